@@ -1,0 +1,908 @@
+//! The typed experiment configuration.
+//!
+//! One TOML file configures a whole experiment; every process reads and validates all of it and
+//! uses its own section. A [`Config`] is resolved from layers, each later one overriding the
+//! earlier ones key by key (tables merge recursively, a section is never replaced whole):
+//!
+//! 1. the defaults, [`Config::default`]: the paper's settings, and DreamerV3's reference settings
+//!    where the paper defers to them;
+//! 2. the named presets ([`PRESETS`]), in the order given;
+//! 3. the user's file, if any;
+//! 4. `--set section.key=value` strings, in the order given; the value is read as a TOML value
+//!    (`32`, `true`, `"cuda:0"`) and, if it is not one, or the field is a string, as the text.
+//!
+//! Every process writes what it resolved into the run folder ([`Config::write_resolved`]); loading
+//! that file again, with no presets and no `--set`, gives an equal [`Config`].
+//!
+//! ```toml
+//! [experiment]
+//! namespace = "cheetah-s1"
+//! seed = 1
+//!
+//! [buffer]
+//! batch_size = 16
+//! ```
+
+use std::fmt;
+use std::fs;
+use std::io;
+use std::ops::RangeInclusive;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use toml::{Table, Value};
+
+/// The presets that ship with `proto`: (name, TOML overlay).
+pub const PRESETS: &[(&str, &str)] = &[
+    ("debug", include_str!("../presets/debug.toml")),
+    ("ci", include_str!("../presets/ci.toml")),
+];
+
+/// The env families an actor can host, the part of `actor.env` before the `/`.
+const ENV_FAMILIES: &[&str] = &["toy", "minatar", "dmc"];
+
+/// The learner's model sizes, DreamerV3's names for them.
+const MODEL_PRESETS: &[&str] = &["size12m", "size1m", "tiny"];
+
+/// The behaviours the pipeline demo can act with.
+const PIPELINE_POLICIES: &[&str] = &["random"];
+
+/// A whole experiment's configuration, one section per concern.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// `[experiment]`: what names and seeds the run.
+    pub experiment: ExperimentConfig,
+    /// `[telemetry]`: logging and the Prometheus endpoints.
+    pub telemetry: TelemetryConfig,
+    /// `[actor]`: the env worker and its slots.
+    pub actor: ActorConfig,
+    /// `[buffer]`: storage and sampling in the buffer-server.
+    pub buffer: BufferConfig,
+    /// `[learner]`: the DreamerV3 learner.
+    pub learner: LearnerConfig,
+    /// `[pipeline]`: the short live demo run until the agents exist.
+    pub pipeline: PipelineConfig,
+}
+
+/// `[experiment]`: the identity of one run.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExperimentConfig {
+    /// The experiment's namespace, the iceoryx2 prefix and part of every service name, so two
+    /// experiments (or two tests) on one host never collide. Allowed: 1 to 32 characters of
+    /// `a-z`, `0-9`, `_`, `-`, starting with a letter or digit. Default `"default"`.
+    pub namespace: String,
+    /// The run folder: resolved configs, metrics, checkpoints and recordings go under it.
+    /// Allowed: any non-empty path. Default `"runs/default"`.
+    pub run_dir: PathBuf,
+    /// The seed every process derives its random streams from. Allowed: any `u64`. Default 0.
+    pub seed: u64,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        Self {
+            namespace: "default".to_owned(),
+            run_dir: PathBuf::from("runs/default"),
+            seed: 0,
+        }
+    }
+}
+
+/// `[telemetry]`: logs and metrics, the same for every process.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TelemetryConfig {
+    /// The `tracing` filter, in `RUST_LOG` syntax (`"info"`, `"warn,learner=debug"`); `RUST_LOG`
+    /// overrides it at run time. Allowed: any valid env-filter directive. Default `"info"`.
+    pub log: String,
+    /// The actor's Prometheus port on 127.0.0.1. Allowed: 0 (pick a free port) or a port no other
+    /// process uses. Default 0.
+    pub actor_metrics_port: u16,
+    /// The buffer-server's Prometheus port on 127.0.0.1. Allowed as for `actor_metrics_port`.
+    /// Default 0.
+    pub buffer_metrics_port: u16,
+    /// The learner's Prometheus port on 127.0.0.1. Allowed as for `actor_metrics_port`. Default 0.
+    pub learner_metrics_port: u16,
+}
+
+impl Default for TelemetryConfig {
+    fn default() -> Self {
+        Self {
+            log: "info".to_owned(),
+            actor_metrics_port: 0,
+            buffer_metrics_port: 0,
+            learner_metrics_port: 0,
+        }
+    }
+}
+
+/// What an env slot observes.
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ObsMode {
+    /// The low-dimensional state vector (joint positions, velocities, ...).
+    Proprio,
+    /// Rendered images (64×64 for DMC, 32×32 for MinAtar in the paper).
+    Vision,
+}
+
+/// `[actor]`: the env worker.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// The environment, `<family>/<name>`. Allowed: family one of `toy`, `minatar`, `dmc`; name
+    /// non-empty, of ASCII letters, digits, `_`, `-`, `.`. Default `"toy/corridor"`.
+    pub env: String,
+    /// What the slots observe. Allowed: `"proprio"`, `"vision"`. Default `"proprio"`.
+    pub obs: ObsMode,
+    /// Env slots in this actor, stepped in lockstep. Allowed: 1..=64. Default 4, the paper's
+    /// parallel envs (Appendix A, table of environment hyperparameters).
+    pub slots: u32,
+    /// How long a slot waits for its next action before it gives up on the lease, in ms.
+    /// Allowed: >= 1. Default 10000.
+    pub action_timeout_ms: u64,
+    /// Steps after which an episode is truncated. Allowed: any `u32`; 0 keeps the env's own limit
+    /// (2500 for MinAtar in the paper). Default 0.
+    pub max_episode_steps: u32,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            env: "toy/corridor".to_owned(),
+            obs: ObsMode::Proprio,
+            slots: 4,
+            action_timeout_ms: 10_000,
+            max_episode_steps: 0,
+        }
+    }
+}
+
+/// When the buffer-server makes stored steps durable.
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum FsyncPolicy {
+    /// After every sealed chunk: a crash loses at most the chunk being filled.
+    Chunk,
+    /// Only on a clean shutdown: faster, a crash may lose everything since the last start.
+    Shutdown,
+    /// Never; the OS writes back when it likes. For tests and throwaway runs.
+    Never,
+}
+
+/// `[buffer]`: the buffer-server's datasets and samplers.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct BufferConfig {
+    /// Steps a dataset holds. Allowed: >= 1. Default 1_000_000, the paper's 1M env steps per
+    /// task, so the Passive agent's dataset is the Active agent's whole history.
+    pub capacity_steps: u64,
+    /// Steps per storage chunk, the unit of writing and fsync. Allowed: 1..=65536. Default 256.
+    pub chunk_steps: u32,
+    /// When stored steps are made durable. Allowed: `"chunk"`, `"shutdown"`, `"never"`.
+    /// Default `"chunk"`.
+    pub fsync: FsyncPolicy,
+    /// Sequences per training batch. Allowed: 1..=4096. Default 16 (DreamerV3).
+    pub batch_size: u32,
+    /// Steps per sequence in a batch. Allowed: 1..=4096. Default 64 (DreamerV3).
+    pub batch_length: u32,
+    /// Replayed steps per env step: one train step of `batch_size × batch_length` steps every
+    /// `batch_size × batch_length / train_ratio` env steps. Allowed: a finite number > 0.
+    /// Default 512, the paper's train ratio (one train step every 2 env steps).
+    pub train_ratio: f64,
+    /// Steps stored before the first batch is handed out. Allowed: 0..=`capacity_steps`.
+    /// Default 1024.
+    pub min_steps: u64,
+}
+
+impl Default for BufferConfig {
+    fn default() -> Self {
+        Self {
+            capacity_steps: 1_000_000,
+            chunk_steps: 256,
+            fsync: FsyncPolicy::Chunk,
+            batch_size: 16,
+            batch_length: 64,
+            train_ratio: 512.0,
+            min_steps: 1024,
+        }
+    }
+}
+
+/// `[learner]`: the DreamerV3 learner.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Where the networks run. Allowed: `"cpu"`, `"cuda"`, `"cuda:N"` (N a GPU index).
+    /// Default `"cpu"`.
+    pub device: String,
+    /// The model size, by DreamerV3's preset name. Allowed: `"size12m"`, `"size1m"`, `"tiny"`
+    /// (`tiny` is ours, for tests). Default `"size12m"`.
+    pub preset: String,
+    /// Env steps between evaluations. Allowed: >= 1. Default 5000, the paper's 5K.
+    pub eval_every_env_steps: u64,
+    /// Episodes per evaluation. Allowed: 1..=1024. Default 4, as in the paper.
+    pub eval_episodes: u32,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            device: "cpu".to_owned(),
+            preset: "size12m".to_owned(),
+            eval_every_env_steps: 5000,
+            eval_episodes: 4,
+        }
+    }
+}
+
+/// `[pipeline]`: the short live demo (actor → buffer-server → sampler) that the README's main
+/// command runs until the agents exist.
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Env steps each slot takes before the demo ends. Allowed: >= 1. Default 500.
+    pub steps_per_slot: u64,
+    /// How the demo picks actions. Allowed: `"random"`. Default `"random"`.
+    pub policy: String,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            steps_per_slot: 500,
+            policy: "random".to_owned(),
+        }
+    }
+}
+
+/// Why a config could not be loaded, validated or written.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The config file could not be read.
+    #[error("cannot read config file {}: {source}; check the path passed as the config file", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// What the OS said.
+        source: io::Error,
+    },
+    /// A layer is not valid TOML, or a value has the wrong type for its field.
+    #[error("config {origin} does not parse; fix it there:\n{message}")]
+    Parse {
+        /// Where the text came from: `file <path>`, ``preset `<name>` ``, `--set <arg>`.
+        origin: String,
+        /// The TOML parser's message, with the line and column where it has them.
+        message: String,
+    },
+    /// A layer names a field or section that the schema does not have.
+    #[error(
+        "unknown config field `{field}` in {origin}{}; fix the name or remove it (the keys of {scope} are: {known})",
+        did_you_mean(.suggestion)
+    )]
+    UnknownField {
+        /// The dotted path of the unknown key, e.g. `buffer.batch_sise`.
+        field: String,
+        /// Where the key came from, as in [`ConfigError::Parse`].
+        origin: String,
+        /// The table the key was found in: `the top level` or `[buffer]`.
+        scope: String,
+        /// The keys that table does have, comma-separated.
+        known: String,
+        /// The dotted path of a known field that is probably what was meant.
+        suggestion: Option<String>,
+    },
+    /// A field has a value outside its allowed set.
+    #[error("config field {field} = {value} is invalid: allowed {allowed}")]
+    Invalid {
+        /// The dotted path, e.g. `buffer.batch_size`.
+        field: String,
+        /// The offending value, as TOML would write it.
+        value: String,
+        /// What is allowed, e.g. `1..=4096`.
+        allowed: String,
+    },
+    /// A `--set` argument is not of the form `section.key=value`.
+    #[error("bad --set `{arg}`: {reason}; write it as section.key=value, e.g. --set buffer.batch_size=32")]
+    BadSet {
+        /// The argument as given.
+        arg: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A preset name that `proto` does not ship.
+    #[error("unknown config preset `{name}`; choose from: {known}")]
+    UnknownPreset {
+        /// The name as given.
+        name: String,
+        /// The shipped presets, comma-separated.
+        known: String,
+    },
+    /// The resolved config could not be written into the run folder.
+    #[error("cannot write the resolved config to {}: {source}; check that the run folder is writable", path.display())]
+    Write {
+        /// The file or folder that could not be written.
+        path: PathBuf,
+        /// What the OS said.
+        source: io::Error,
+    },
+}
+
+fn did_you_mean(suggestion: &Option<String>) -> String {
+    match suggestion {
+        Some(field) => format!(" (did you mean `{field}`?)"),
+        None => String::new(),
+    }
+}
+
+/// Resolves the config from the defaults, the named `presets` (in order), the optional `file`
+/// and the `sets` (`section.key=value`, in order), then validates it.
+pub fn load(file: Option<&Path>, presets: &[String], sets: &[String]) -> Result<Config, ConfigError> {
+    resolve(PRESETS, file, presets, sets)
+}
+
+/// [`load`] with the set of available presets as a parameter, so tests can bring their own.
+fn resolve(
+    available: &[(&str, &str)],
+    file: Option<&Path>,
+    presets: &[String],
+    sets: &[String],
+) -> Result<Config, ConfigError> {
+    let known = defaults_table();
+    let mut merged = known.clone();
+    for name in presets {
+        let text = available
+            .iter()
+            .find(|(preset, _)| preset == name)
+            .map(|(_, text)| *text)
+            .ok_or_else(|| ConfigError::UnknownPreset {
+                name: name.clone(),
+                known: join(available.iter().map(|(preset, _)| *preset)),
+            })?;
+        merge(&mut merged, parse_layer(text, &format!("preset `{name}`"), &known)?);
+    }
+    if let Some(path) = file {
+        let text = fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        merge(&mut merged, parse_layer(&text, &format!("file {}", path.display()), &known)?);
+    }
+    for arg in sets {
+        merge(&mut merged, parse_set(arg, &known)?);
+    }
+    let config: Config = merged.try_into().map_err(|error: toml::de::Error| ConfigError::Parse {
+        origin: "(all layers merged)".to_owned(),
+        message: error.to_string().trim_end().to_owned(),
+    })?;
+    config.validate()?;
+    Ok(config)
+}
+
+/// The defaults as a TOML table: the base layer, and the schema that layers are checked against
+/// (every field serializes, so every known key is in it).
+fn defaults_table() -> Table {
+    Table::try_from(Config::default()).expect("the default Config serializes to a TOML table")
+}
+
+/// Parses one TOML layer and checks it against the schema, so an error names its origin.
+fn parse_layer(text: &str, origin: &str, known: &Table) -> Result<Table, ConfigError> {
+    let parse_error = |error: toml::de::Error| ConfigError::Parse {
+        origin: origin.to_owned(),
+        message: error.to_string().trim_end().to_owned(),
+    };
+    let table: Table = text.parse().map_err(parse_error)?;
+    check_keys(&table, known, "", origin)?;
+    // Type errors found here still have the text, so the message points at the line.
+    toml::from_str::<Config>(text).map_err(parse_error)?;
+    Ok(table)
+}
+
+/// Turns `section.key=value` into a one-key layer.
+fn parse_set(arg: &str, known: &Table) -> Result<Table, ConfigError> {
+    let bad = |reason: &str| ConfigError::BadSet {
+        arg: arg.to_owned(),
+        reason: reason.to_owned(),
+    };
+    let (key, raw) = arg.split_once('=').ok_or_else(|| bad("there is no `=`"))?;
+    let path: Vec<&str> = key.trim().split('.').collect();
+    if path.len() < 2 || path.iter().any(|part| part.is_empty()) {
+        return Err(bad("the key must be a dotted path like section.key"));
+    }
+    let raw = raw.trim();
+    let mut value = raw.parse::<Value>().unwrap_or_else(|_| Value::String(raw.to_owned()));
+    // A string field takes the text as written, so `experiment.namespace=007` stays "007".
+    if matches!(lookup(known, &path), Some(Value::String(_))) && !value.is_str() {
+        value = Value::String(raw.to_owned());
+    }
+    let mut layer = Table::new();
+    let (leaf, sections) = path.split_last().expect("the path has at least two parts");
+    let mut table = &mut layer;
+    for section in sections {
+        table = table
+            .entry(*section)
+            .or_insert_with(|| Value::Table(Table::new()))
+            .as_table_mut()
+            .expect("the entry was just inserted as a table");
+    }
+    table.insert((*leaf).to_owned(), value);
+    let origin = format!("--set {arg}");
+    check_keys(&layer, known, "", &origin)?;
+    layer.clone().try_into::<Config>().map_err(|error| ConfigError::Parse {
+        origin,
+        message: error.to_string().trim_end().to_owned(),
+    })?;
+    Ok(layer)
+}
+
+fn lookup<'a>(table: &'a Table, path: &[&str]) -> Option<&'a Value> {
+    let (first, rest) = path.split_first()?;
+    let value = table.get(*first)?;
+    match value {
+        Value::Table(inner) if !rest.is_empty() => lookup(inner, rest),
+        _ if rest.is_empty() => Some(value),
+        _ => None,
+    }
+}
+
+/// Rejects any key of `layer` that `known` lacks, naming it by its dotted path.
+fn check_keys(layer: &Table, known: &Table, prefix: &str, origin: &str) -> Result<(), ConfigError> {
+    for (key, value) in layer {
+        let field = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+        match known.get(key) {
+            None => {
+                return Err(ConfigError::UnknownField {
+                    suggestion: suggest(key, known, prefix),
+                    field,
+                    origin: origin.to_owned(),
+                    scope: if prefix.is_empty() { "the top level".to_owned() } else { format!("[{prefix}]") },
+                    known: join(known.keys().map(String::as_str)),
+                });
+            }
+            Some(Value::Table(known_inner)) => {
+                // A non-table here is a type error, which serde reports with the line.
+                if let Value::Table(inner) = value {
+                    check_keys(inner, known_inner, &field, origin)?;
+                }
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
+}
+
+/// A known field that an unknown `key` probably meant: a near spelling in the same table, or
+/// the same name in another section.
+fn suggest(key: &str, known: &Table, prefix: &str) -> Option<String> {
+    let qualify = |name: &str| if prefix.is_empty() { name.to_owned() } else { format!("{prefix}.{name}") };
+    let near = known
+        .keys()
+        .map(|name| (edit_distance(key, name), name))
+        .filter(|(distance, _)| *distance <= 2)
+        .min();
+    if let Some((_, name)) = near {
+        return Some(qualify(name));
+    }
+    defaults_table().iter().find_map(|(section, fields)| {
+        let fields = fields.as_table()?;
+        fields.contains_key(key).then(|| format!("{section}.{key}"))
+    })
+}
+
+/// Levenshtein distance, for typo suggestions.
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diagonal = row[0];
+        row[0] = i + 1;
+        for (j, cb) in b.iter().enumerate() {
+            let substitute = diagonal + usize::from(ca != *cb);
+            diagonal = row[j + 1];
+            row[j + 1] = substitute.min(row[j] + 1).min(diagonal + 1);
+        }
+    }
+    row[b.len()]
+}
+
+/// Overlays `layer` on `base`: tables merge key by key, anything else replaces.
+fn merge(base: &mut Table, layer: Table) {
+    for (key, value) in layer {
+        match (base.get_mut(&key), value) {
+            (Some(Value::Table(base_inner)), Value::Table(inner)) => merge(base_inner, inner),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
+fn join<'a>(names: impl Iterator<Item = &'a str>) -> String {
+    names.collect::<Vec<_>>().join(", ")
+}
+
+fn invalid(field: &str, value: impl fmt::Debug, allowed: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field: field.to_owned(),
+        value: format!("{value:?}"),
+        allowed: allowed.into(),
+    }
+}
+
+fn check_range<T>(field: &str, value: T, range: RangeInclusive<T>) -> Result<(), ConfigError>
+where
+    T: PartialOrd + fmt::Debug,
+{
+    if range.contains(&value) {
+        Ok(())
+    } else {
+        Err(invalid(field, value, format!("{:?}..={:?}", range.start(), range.end())))
+    }
+}
+
+fn check_at_least<T>(field: &str, value: T, min: T) -> Result<(), ConfigError>
+where
+    T: PartialOrd + fmt::Debug,
+{
+    if value >= min {
+        Ok(())
+    } else {
+        Err(invalid(field, value, format!(">= {min:?}")))
+    }
+}
+
+fn check_one_of(field: &str, value: &str, allowed: &[&str]) -> Result<(), ConfigError> {
+    if allowed.contains(&value) {
+        Ok(())
+    } else {
+        let allowed = allowed.iter().map(|name| format!("{name:?}")).collect::<Vec<_>>();
+        Err(invalid(field, value, format!("one of {}", allowed.join(", "))))
+    }
+}
+
+impl Config {
+    /// Checks every field against its allowed values; [`load`] calls it.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.experiment.validate()?;
+        self.telemetry.validate()?;
+        self.actor.validate()?;
+        self.buffer.validate()?;
+        self.learner.validate()?;
+        self.pipeline.validate()
+    }
+
+    /// The config as TOML, every field written out; [`load`] reads it back to an equal config.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a Config serializes to TOML: it holds only tables of scalars")
+    }
+
+    /// Writes [`Config::to_toml`] to `<dir>/config.<process>.resolved.toml`, creating `dir`, and
+    /// returns the file's path.
+    pub fn write_resolved(&self, dir: &Path, process: &str) -> Result<PathBuf, ConfigError> {
+        fs::create_dir_all(dir).map_err(|source| ConfigError::Write {
+            path: dir.to_owned(),
+            source,
+        })?;
+        let path = dir.join(format!("config.{process}.resolved.toml"));
+        let text = format!(
+            "# The configuration the {process} process ran with: defaults, presets, file and --set resolved.\n\n{}",
+            self.to_toml()
+        );
+        fs::write(&path, text).map_err(|source| ConfigError::Write {
+            path: path.clone(),
+            source,
+        })?;
+        Ok(path)
+    }
+}
+
+impl ExperimentConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let namespace = &self.namespace;
+        let allowed_char = |c: char| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-';
+        let first_ok = namespace.starts_with(|c: char| c.is_ascii_lowercase() || c.is_ascii_digit());
+        if !(1..=32).contains(&namespace.len()) || !first_ok || !namespace.chars().all(allowed_char) {
+            return Err(invalid(
+                "experiment.namespace",
+                namespace,
+                "1 to 32 characters of a-z, 0-9, _ and -, starting with a letter or digit",
+            ));
+        }
+        match self.run_dir.to_str() {
+            Some(dir) if !dir.is_empty() => Ok(()),
+            _ => Err(invalid("experiment.run_dir", &self.run_dir, "a non-empty UTF-8 path")),
+        }
+    }
+}
+
+impl TelemetryConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if let Err(error) = tracing_subscriber::EnvFilter::try_new(&self.log) {
+            return Err(invalid(
+                "telemetry.log",
+                &self.log,
+                format!("an env-filter directive like \"info\" or \"warn,learner=debug\" ({error})"),
+            ));
+        }
+        let ports = [
+            ("telemetry.actor_metrics_port", self.actor_metrics_port),
+            ("telemetry.buffer_metrics_port", self.buffer_metrics_port),
+            ("telemetry.learner_metrics_port", self.learner_metrics_port),
+        ];
+        for (i, (field, port)) in ports.iter().enumerate() {
+            if let Some((other, _)) = ports[..i].iter().find(|(_, p)| *port != 0 && p == port) {
+                return Err(invalid(field, port, format!("0 or a port other than {other}'s")));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl ActorConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let name_ok = |name: &str| {
+            !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+        };
+        match self.env.split_once('/') {
+            Some((family, name)) if ENV_FAMILIES.contains(&family) && name_ok(name) => {}
+            _ => {
+                return Err(invalid(
+                    "actor.env",
+                    &self.env,
+                    format!(
+                        "<family>/<name> with family one of {} and name of letters, digits, _, - and .",
+                        join(ENV_FAMILIES.iter().copied())
+                    ),
+                ))
+            }
+        }
+        check_range("actor.slots", self.slots, 1..=64)?;
+        check_at_least("actor.action_timeout_ms", self.action_timeout_ms, 1)
+    }
+}
+
+impl BufferConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        check_at_least("buffer.capacity_steps", self.capacity_steps, 1)?;
+        check_range("buffer.chunk_steps", self.chunk_steps, 1..=65536)?;
+        check_range("buffer.batch_size", self.batch_size, 1..=4096)?;
+        check_range("buffer.batch_length", self.batch_length, 1..=4096)?;
+        if !(self.train_ratio.is_finite() && self.train_ratio > 0.0) {
+            return Err(invalid("buffer.train_ratio", self.train_ratio, "a finite number > 0"));
+        }
+        if self.min_steps > self.capacity_steps {
+            return Err(invalid(
+                "buffer.min_steps",
+                self.min_steps,
+                format!("0..={} (buffer.capacity_steps)", self.capacity_steps),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl LearnerConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let device_ok = match self.device.as_str() {
+            "cpu" | "cuda" => true,
+            device => device
+                .strip_prefix("cuda:")
+                .is_some_and(|index| !index.is_empty() && index.chars().all(|c| c.is_ascii_digit())),
+        };
+        if !device_ok {
+            return Err(invalid("learner.device", &self.device, "\"cpu\", \"cuda\" or \"cuda:N\""));
+        }
+        check_one_of("learner.preset", &self.preset, MODEL_PRESETS)?;
+        check_at_least("learner.eval_every_env_steps", self.eval_every_env_steps, 1)?;
+        check_range("learner.eval_episodes", self.eval_episodes, 1..=1024)
+    }
+}
+
+impl PipelineConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        check_at_least("pipeline.steps_per_slot", self.steps_per_slot, 1)?;
+        check_one_of("pipeline.policy", &self.policy, PIPELINE_POLICIES)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn strings(items: &[&str]) -> Vec<String> {
+        items.iter().map(|item| (*item).to_owned()).collect()
+    }
+
+    /// A fresh folder under the system temp dir, unique to this process and test.
+    fn scratch_dir(test: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("tandem-proto-config-{}-{test}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn defaults_equal_the_documented_paper_values() {
+        let config = Config::default();
+        assert_eq!(config.experiment.namespace, "default");
+        assert_eq!(config.experiment.run_dir, PathBuf::from("runs/default"));
+        assert_eq!(config.experiment.seed, 0);
+        assert_eq!(config.telemetry.log, "info");
+        assert_eq!(config.telemetry.actor_metrics_port, 0);
+        assert_eq!(config.telemetry.buffer_metrics_port, 0);
+        assert_eq!(config.telemetry.learner_metrics_port, 0);
+        assert_eq!(config.actor.env, "toy/corridor");
+        assert_eq!(config.actor.obs, ObsMode::Proprio);
+        // Paper, Appendix A, environment hyperparameters: 4 parallel envs, train ratio 512.
+        assert_eq!(config.actor.slots, 4);
+        assert_eq!(config.buffer.train_ratio, 512.0);
+        assert_eq!(config.actor.action_timeout_ms, 10_000);
+        assert_eq!(config.actor.max_episode_steps, 0);
+        // Paper, Environment Setup: 1M env steps per task, all of them kept.
+        assert_eq!(config.buffer.capacity_steps, 1_000_000);
+        assert_eq!(config.buffer.chunk_steps, 256);
+        assert_eq!(config.buffer.fsync, FsyncPolicy::Chunk);
+        // DreamerV3 defaults, which the paper follows: batch 16 sequences of 64 steps.
+        assert_eq!(config.buffer.batch_size, 16);
+        assert_eq!(config.buffer.batch_length, 64);
+        assert_eq!(config.buffer.min_steps, 1024);
+        assert_eq!(config.learner.device, "cpu");
+        assert_eq!(config.learner.preset, "size12m");
+        // Paper, Metrics for Analysis: every 5K env steps, 4 episodes.
+        assert_eq!(config.learner.eval_every_env_steps, 5000);
+        assert_eq!(config.learner.eval_episodes, 4);
+        assert_eq!(config.pipeline.steps_per_slot, 500);
+        assert_eq!(config.pipeline.policy, "random");
+        config.validate().unwrap();
+        assert_eq!(load(None, &[], &[]).unwrap(), config);
+    }
+
+    #[test]
+    fn an_unknown_field_is_rejected_naming_it() {
+        let dir = scratch_dir("unknown-field");
+        let file = dir.join("experiment.toml");
+        fs::write(&file, "[buffer]\nbatch_sise = 32\n").unwrap();
+        let error = load(Some(&file), &[], &[]).unwrap_err();
+        assert!(matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffer.batch_sise"));
+        let message = error.to_string();
+        assert!(message.contains("`buffer.batch_sise`"), "{message}");
+        assert!(message.contains("did you mean `buffer.batch_size`"), "{message}");
+        assert!(message.contains(&file.display().to_string()), "{message}");
+
+        let error = load(None, &[], &strings(&["seed=3"])).unwrap_err();
+        assert!(error.to_string().contains("did you mean `experiment.seed`"), "{error}");
+        let error = load(None, &[], &strings(&["buffr.batch_size=3"])).unwrap_err();
+        assert!(matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffr"), "{error}");
+        fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn an_out_of_range_value_names_field_value_and_allowed_range() {
+        let error = load(None, &[], &strings(&["buffer.batch_size=0"])).unwrap_err();
+        assert_eq!(error.to_string(), "config field buffer.batch_size = 0 is invalid: allowed 1..=4096");
+
+        let error = load(None, &[], &strings(&["experiment.namespace=Bad Name"])).unwrap_err();
+        let message = error.to_string();
+        assert!(message.starts_with("config field experiment.namespace = \"Bad Name\" is invalid"), "{message}");
+
+        let error = load(None, &[], &strings(&["actor.env=atari/pong"])).unwrap_err();
+        assert!(matches!(&error, ConfigError::Invalid { field, .. } if field == "actor.env"), "{error}");
+        let error = load(None, &[], &strings(&["learner.device=gpu"])).unwrap_err();
+        assert!(matches!(&error, ConfigError::Invalid { field, .. } if field == "learner.device"), "{error}");
+    }
+
+    #[test]
+    fn a_wrongly_typed_value_in_a_file_is_reported_with_its_line() {
+        let dir = scratch_dir("wrong-type");
+        let file = dir.join("experiment.toml");
+        fs::write(&file, "[buffer]\nbatch_length = 8\nbatch_size = \"many\"\n").unwrap();
+        let message = load(Some(&file), &[], &[]).unwrap_err().to_string();
+        assert!(message.contains("line 3"), "{message}");
+        fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn presets_overlay_key_by_key() {
+        let available = [("big-batch", "[buffer]\nbatch_size = 32\n")];
+        let config = resolve(&available, None, &strings(&["big-batch"]), &[]).unwrap();
+        assert_eq!(config.buffer.batch_size, 32);
+        assert_eq!(config.buffer.batch_length, BufferConfig::default().batch_length);
+        assert_eq!(config.actor, ActorConfig::default());
+    }
+
+    #[test]
+    fn later_presets_override_earlier_ones() {
+        let config = load(None, &strings(&["debug", "ci"]), &[]).unwrap();
+        assert_eq!(config.pipeline.steps_per_slot, 100);
+        let config = load(None, &strings(&["ci", "debug"]), &[]).unwrap();
+        assert_eq!(config.pipeline.steps_per_slot, 200);
+    }
+
+    #[test]
+    fn shipped_presets_load_and_keep_what_they_do_not_set() {
+        let debug = load(None, &strings(&["debug"]), &[]).unwrap();
+        assert_eq!(debug.actor.slots, 2);
+        assert_eq!(debug.buffer.capacity_steps, 10_000);
+        assert_eq!(debug.buffer.chunk_steps, 64);
+        assert_eq!(debug.buffer.min_steps, 64);
+        assert_eq!(debug.buffer.batch_size, 4);
+        assert_eq!(debug.buffer.batch_length, 16);
+        assert_eq!(debug.learner.preset, "tiny");
+        assert_eq!(debug.pipeline.steps_per_slot, 200);
+        assert_eq!(debug.buffer.train_ratio, 512.0);
+        assert_eq!(debug.experiment, ExperimentConfig::default());
+
+        let ci = load(None, &strings(&["ci"]), &[]).unwrap();
+        assert_eq!(ci.buffer.fsync, FsyncPolicy::Chunk);
+        assert_eq!(ci.pipeline.steps_per_slot, 100);
+        assert_eq!(ci.actor, debug.actor);
+        assert_eq!(ci.buffer, debug.buffer);
+        assert_eq!(ci.learner, debug.learner);
+    }
+
+    #[test]
+    fn an_unknown_preset_is_rejected_listing_the_known_ones() {
+        let message = load(None, &strings(&["fast"]), &[]).unwrap_err().to_string();
+        assert!(message.contains("`fast`"), "{message}");
+        assert!(message.contains("debug, ci"), "{message}");
+    }
+
+    #[test]
+    fn file_overrides_preset() {
+        let dir = scratch_dir("file-over-preset");
+        let file = dir.join("experiment.toml");
+        fs::write(&file, "[buffer]\nbatch_size = 8\n").unwrap();
+        let config = load(Some(&file), &strings(&["debug"]), &[]).unwrap();
+        assert_eq!(config.buffer.batch_size, 8);
+        assert_eq!(config.buffer.batch_length, 16, "the preset's other keys survive");
+        fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn set_overrides_file() {
+        let dir = scratch_dir("set-over-file");
+        let file = dir.join("experiment.toml");
+        fs::write(&file, "[buffer]\nbatch_size = 8\nbatch_length = 32\n[learner]\ndevice = \"cuda\"\n").unwrap();
+        let sets = strings(&["buffer.batch_size=12", "learner.device=cuda:1", "experiment.namespace=007"]);
+        let config = load(Some(&file), &[], &sets).unwrap();
+        assert_eq!(config.buffer.batch_size, 12);
+        assert_eq!(config.buffer.batch_length, 32);
+        assert_eq!(config.learner.device, "cuda:1");
+        assert_eq!(config.experiment.namespace, "007");
+        fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn a_set_without_section_or_equals_sign_is_rejected() {
+        for arg in ["batch_size=3", "buffer.batch_size", ".batch_size=3"] {
+            let error = load(None, &[], &strings(&[arg])).unwrap_err();
+            assert!(matches!(error, ConfigError::BadSet { .. }), "{arg}: {error}");
+        }
+        let error = load(None, &[], &strings(&["buffer.batch_size=many"])).unwrap_err();
+        assert!(matches!(error, ConfigError::Parse { .. }), "{error}");
+    }
+
+    #[test]
+    fn resolved_config_round_trips_through_to_toml_and_load() {
+        let sets = strings(&["actor.obs=vision", "buffer.fsync=never", "buffer.train_ratio=256", "experiment.seed=9"]);
+        let config = load(None, &strings(&["debug"]), &sets).unwrap();
+        let dir = scratch_dir("round-trip");
+        let file = dir.join("resolved.toml");
+        fs::write(&file, config.to_toml()).unwrap();
+        assert_eq!(load(Some(&file), &[], &[]).unwrap(), config);
+        fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn write_resolved_writes_the_file() {
+        let dir = scratch_dir("write-resolved");
+        let run_dir = dir.join("runs").join("a");
+        let config = load(None, &strings(&["ci"]), &[]).unwrap();
+        let path = config.write_resolved(&run_dir, "buffer-server").unwrap();
+        assert_eq!(path, run_dir.join("config.buffer-server.resolved.toml"));
+        assert_eq!(load(Some(&path), &[], &[]).unwrap(), config);
+        fs::remove_dir_all(dir).unwrap();
+    }
+}

@@ -1,0 +1,242 @@
+//! Control messages between processes, encoded as msgpack (rmp-serde, named fields).
+//!
+//! Control traffic is small and rare next to steps and batches, so it favours evolvability over
+//! speed: every message travels in an [`Envelope`] with a protocol version and a request id, and
+//! fields are encoded by name. [`decode`] checks size and version and returns a [`DecodeError`]
+//! for anything malformed; it never panics.
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+
+use crate::wire::DecodeError;
+
+/// Bumped when a message changes incompatibly.
+pub const CONTROL_VERSION: u16 = 1;
+/// Control messages larger than this are rejected unread.
+pub const MAX_CONTROL_BYTES: usize = 1 << 20;
+
+/// Wraps every control message.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Envelope<T> {
+    /// [`CONTROL_VERSION`] of the sender.
+    pub version: u16,
+    /// Chosen by the requester; the reply carries the same id.
+    pub id: u64,
+    pub body: T,
+}
+
+/// What a client asks the buffer-server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Request {
+    /// An actor announces its slots and the step stream it publishes.
+    RegisterActor(ActorRegistration),
+    /// An actor is leaving after publishing `published[slot]` steps per slot; the reply comes once
+    /// every one of them is durable.
+    UnregisterActor { actor: String, published: Vec<u64> },
+    /// A learner asks for actor time.
+    Lease(LeaseRequest),
+    /// A learner gives a lease back early.
+    LeaseRelease { lease_id: u64 },
+    /// A learner is alive; leases of learners whose heartbeats stop are revoked.
+    Heartbeat { learner: String },
+    /// A learner asks for a batch.
+    Batch(BatchRequest),
+    /// Liveness probe.
+    Ping,
+}
+
+/// What the buffer-server answers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Reply {
+    /// The actor is registered and its step stream is being read.
+    Registered { actor: String, dataset: String },
+    /// Every step the actor published is durable (`acknowledged[slot]` steps per slot).
+    Unregistered { actor: String, acknowledged: Vec<u64> },
+    LeaseGrant(LeaseGrant),
+    LeaseReleased { lease_id: u64 },
+    HeartbeatOk,
+    Batch(BatchReady),
+    Pong,
+    Error(ErrorReply),
+}
+
+/// Observation layout of an env.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ObsSpec {
+    /// f32 vector of this length (`proprio`).
+    Vector { dim: u32 },
+    /// u8 image of height × width × channels (`vision`).
+    Image { height: u32, width: u32, channels: u32 },
+}
+
+/// Action layout of an env.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ActionSpec {
+    Discrete { n: u32 },
+    Continuous { dim: u32, low: f32, high: f32 },
+}
+
+/// An actor's announcement of itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActorRegistration {
+    /// Unique actor name within the experiment.
+    pub actor: String,
+    /// Number of env slots it hosts.
+    pub slots: u32,
+    /// Env id, e.g. `minatar/breakout`.
+    pub env: String,
+    pub obs: ObsSpec,
+    pub action: ActionSpec,
+    /// Dataset its self-driven (lease-less) steps go to.
+    pub dataset: String,
+}
+
+/// Whether leased steps are stored.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LeaseMode {
+    /// Steps are stored into the named dataset.
+    Train { dataset: String },
+    /// Steps are never stored and never learned from.
+    Eval,
+}
+
+/// How long a lease lasts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum LeaseAmount {
+    Steps(u64),
+    Episodes(u64),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LeaseRequest {
+    pub learner: String,
+    pub slots: u32,
+    pub mode: LeaseMode,
+    pub amount: LeaseAmount,
+    /// Seed for the slots' resets.
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LeaseGrant {
+    pub lease_id: u64,
+    pub actor: String,
+    pub slots: Vec<u32>,
+}
+
+/// Where a batch comes from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum BatchMode {
+    /// Sample uniformly; not recorded.
+    Sample,
+    /// Sample and append the windows to the named recording.
+    Record { recording: String },
+    /// Return batch `index` of the named recording, byte-identical.
+    Replay { recording: String, index: u64 },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BatchRequest {
+    pub learner: String,
+    pub dataset: String,
+    /// `full`, `first_half`, `second_half`, `uniform_half` or `with_overlay`.
+    pub view: String,
+    pub mode: BatchMode,
+    pub batch_size: u32,
+    pub batch_length: u32,
+    pub timeout_ms: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BatchReady {
+    /// Train-step index within the recording, when recorded or replayed.
+    pub index: Option<u64>,
+    /// Service carrying the batch slice.
+    pub service: String,
+    /// Running hash of batch contents so far (Tandem checks it against its Active twin).
+    pub running_hash: u64,
+}
+
+/// Machine-readable class of an [`ErrorReply`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ErrorCode {
+    Malformed,
+    UnsupportedVersion,
+    UnknownActor,
+    UnknownDataset,
+    UnknownView,
+    NoCapacity,
+    Timeout,
+    Internal,
+}
+
+/// An error answer: a code to act on and a message for the human.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorReply {
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+/// Encodes a message in an envelope.
+pub fn encode<T: Serialize>(id: u64, body: &T) -> Vec<u8> {
+    #[derive(Serialize)]
+    struct Out<'a, T> {
+        version: u16,
+        id: u64,
+        body: &'a T,
+    }
+    // Serialising our own plain data types cannot fail.
+    rmp_serde::to_vec_named(&Out { version: CONTROL_VERSION, id, body }).expect("control messages serialise")
+}
+
+/// Decodes and checks an envelope.
+pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<Envelope<T>, DecodeError> {
+    if bytes.len() > MAX_CONTROL_BYTES {
+        return Err(DecodeError::LengthMismatch { what: "control message (limit)", declared: bytes.len(), available: MAX_CONTROL_BYTES });
+    }
+    // Peek at the version first so an old peer gets a version error, not a field error.
+    #[derive(Deserialize)]
+    struct VersionOnly {
+        version: u16,
+    }
+    let v: VersionOnly = rmp_serde::from_slice(bytes).map_err(|e| DecodeError::Msgpack(e.to_string()))?;
+    if v.version != CONTROL_VERSION {
+        return Err(DecodeError::UnsupportedVersion { found: v.version, supported: CONTROL_VERSION });
+    }
+    rmp_serde::from_slice(bytes).map_err(|e| DecodeError::Msgpack(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_lease_request_round_trips() {
+        let req = Request::Lease(LeaseRequest {
+            learner: "active-0".into(),
+            slots: 4,
+            mode: LeaseMode::Train { dataset: "active".into() },
+            amount: LeaseAmount::Steps(5000),
+            seed: 3,
+        });
+        let env: Envelope<Request> = decode(&encode(17, &req)).unwrap();
+        assert_eq!((env.version, env.id, env.body), (CONTROL_VERSION, 17, req));
+    }
+
+    #[test]
+    fn a_message_from_another_protocol_version_is_rejected_as_such() {
+        #[derive(Serialize)]
+        struct Old {
+            version: u16,
+            id: u64,
+            body: Request,
+        }
+        let bytes = rmp_serde::to_vec_named(&Old { version: 0, id: 1, body: Request::Ping }).unwrap();
+        let err = decode::<Request>(&bytes).unwrap_err();
+        assert!(matches!(err, DecodeError::UnsupportedVersion { found: 0, .. }), "{err}");
+    }
+
+    #[test]
+    fn garbage_is_a_msgpack_error() {
+        assert!(matches!(decode::<Reply>(&[0xc1, 0x00]), Err(DecodeError::Msgpack(_))));
+        assert!(matches!(decode::<Reply>(&[]), Err(DecodeError::Msgpack(_))));
+    }
+}

@@ -1,0 +1,17 @@
+//! The contract between tandem's processes.
+//!
+//! - [`wire`]: the `#[repr(C)]` layouts that travel through shared memory, each behind a
+//!   [`wire::FrameHeader`], and their validating decoders.
+//! - [`control`]: control messages (leases, batch requests, errors) in msgpack.
+//! - [`names`]: experiment namespaces and the service names derived from them.
+//! - [`transport`]: the thin layer over iceoryx2 that every process uses.
+//! - [`config`]: the typed experiment configuration, its presets and validation.
+//! - [`fuzz`]: random and mutated inputs for every decoder (property test and long fuzz run).
+//! - [`telemetry`]: tracing set-up and the Prometheus `/metrics` endpoint.
+pub mod config;
+pub mod control;
+pub mod fuzz;
+pub mod names;
+pub mod telemetry;
+pub mod transport;
+pub mod wire;

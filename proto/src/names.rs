@@ -1,0 +1,89 @@
+//! Experiment namespaces and the names derived from them.
+//!
+//! Every service is called `tandem/<namespace>/<service>`, and every iceoryx2 file of an experiment
+//! carries the prefix `tandem_<namespace>_`: two experiments (or two tests) with different
+//! namespaces share nothing, not even iceoryx2's management files.
+use std::fmt;
+
+/// A validated experiment namespace: 1–32 characters of `[a-z0-9_-]`, starting with a letter or digit.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Namespace(String);
+
+/// The namespace is not usable as part of a service name and a file prefix.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("namespace {value:?} is invalid: use 1-32 characters of a-z, 0-9, '_' or '-', starting with a letter or digit")]
+pub struct NamespaceError {
+    pub value: String,
+}
+
+impl Namespace {
+    pub fn new(value: &str) -> Result<Self, NamespaceError> {
+        let ok = !value.is_empty()
+            && value.len() <= 32
+            && value.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
+            && value.as_bytes()[0].is_ascii_alphanumeric();
+        if ok {
+            Ok(Self(value.to_owned()))
+        } else {
+            Err(NamespaceError { value: value.to_owned() })
+        }
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+
+    /// `tandem/<namespace>/<service>`.
+    pub fn service(&self, service: &str) -> String {
+        format!("tandem/{}/{}", self.0, service)
+    }
+
+    /// The iceoryx2 file prefix of this experiment.
+    pub fn iceoryx_prefix(&self) -> String {
+        format!("tandem_{}_", self.0)
+    }
+}
+
+impl fmt::Display for Namespace {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// Service names used by the processes, relative to the namespace.
+pub mod services {
+    /// Control requests to the buffer-server (registration, leases, batches).
+    pub const BUFFER_CONTROL: &str = "buffer/control";
+
+    /// The step stream an actor publishes (one writer, many readers).
+    pub fn actor_steps(actor: &str) -> String {
+        format!("actor/{actor}/steps")
+    }
+
+    /// The action stream a lease holder publishes to an actor.
+    pub fn actor_actions(actor: &str) -> String {
+        format!("actor/{actor}/actions")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn two_namespaces_give_different_services_and_prefixes() {
+        let a = Namespace::new("exp-a").unwrap();
+        let b = Namespace::new("exp_b").unwrap();
+        assert_eq!(a.service("buffer/control"), "tandem/exp-a/buffer/control");
+        assert_ne!(a.service("x"), b.service("x"));
+        assert_ne!(a.iceoryx_prefix(), b.iceoryx_prefix());
+    }
+
+    #[test]
+    fn namespaces_with_slashes_capitals_or_too_long_are_rejected() {
+        for bad in ["", "a/b", "Exp", "-x", &"x".repeat(33), "a b"] {
+            assert!(Namespace::new(bad).is_err(), "{bad:?} accepted");
+        }
+        assert!(Namespace::new(&"x".repeat(32)).is_ok());
+    }
+}

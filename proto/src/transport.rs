@@ -1,0 +1,776 @@
+//! The thin layer over iceoryx2 that every tandem process uses.
+//!
+//! - One [`Transport`] per process: one iceoryx2 node, configured with the experiment's file prefix
+//!   (`tandem_<namespace>_`), so experiments and tests never see each other's services. Dead nodes of
+//!   earlier runs are cleaned when it opens.
+//! - Each process has an **inbox**, an event service `tandem/<ns>/inbox/<process>`. Whoever sends a
+//!   process something (a frame, a control request, a reply) notifies its inbox; the process waits on
+//!   that one listener with a timeout ([`Transport::wait`]). Nothing busy-polls.
+//! - A **stream** ([`StreamWriter`] → [`StreamReader`]s) is publish–subscribe of `[u8]` frames behind a
+//!   [`FrameHeader`], with safe overflow off and retry-until-delivered: a slow reader slows the writer
+//!   down and never loses a frame. Because iceoryx2 drops samples sent to a subscriber that is not yet
+//!   connected, a reader counts only after a **handshake**: it connects, sends a hello (with its inbox)
+//!   through the stream's request–response service, and the writer, having connected to it, answers
+//!   with the first `stream_seq` it promises. Frames before that are not promised and dropped.
+//! - A reader that stalls longer than [`StreamOptions::stall_timeout`] makes the writer clean up dead
+//!   nodes and resend; readers drop frames whose `stream_seq` they already have, so a resend never
+//!   duplicates (counted in [`ReaderStats::redelivered`]).
+//! - **Control** ([`ControlServer`] / [`ControlClient`]) is request–response of msgpack bytes
+//!   ([`crate::control`]), with the requester's inbox in the request so the server can wake it.
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+
+use crate::names::Namespace;
+use crate::wire::{FrameHeader, PayloadKind, DecodeError};
+
+type Ipc = ipc::Service;
+
+/// Anything the transport can fail at. Messages name the service and suggest a fix.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// iceoryx2 refused to create or open something (node, service, port).
+    #[error("cannot set up {what} {name:?}: {detail}")]
+    Setup { what: &'static str, name: String, detail: String },
+    /// Another live process of this experiment already uses the process name.
+    #[error("process name {process:?} is already in use in namespace {namespace:?}: give each process its own name, or stop the other one")]
+    NameInUse { process: String, namespace: String },
+    /// A send failed for a reason other than backpressure.
+    #[error("sending on {service:?} failed: {detail}")]
+    Send { service: String, detail: String },
+    /// A receive failed.
+    #[error("receiving on {service:?} failed: {detail}")]
+    Receive { service: String, detail: String },
+    /// No answer came in time.
+    #[error("timed out after {waited:?} waiting for {what} on {service:?}; is the peer process running in namespace {namespace:?}?")]
+    Timeout { what: &'static str, service: String, namespace: String, waited: Duration },
+    /// A peer sent a frame or message that failed validation.
+    #[error("invalid data on {service:?}: {source}")]
+    Invalid { service: String, #[source] source: DecodeError },
+    /// SIGINT or SIGTERM arrived.
+    #[error("termination requested")]
+    Terminated,
+}
+
+fn setup(what: &'static str, name: &str, e: impl std::fmt::Debug) -> TransportError {
+    TransportError::Setup { what, name: name.to_owned(), detail: format!("{e:?}") }
+}
+
+fn service_name(name: &str) -> Result<ServiceName, TransportError> {
+    ServiceName::new(name).map_err(|e| setup("service name", name, e))
+}
+
+/// One process's connection to an experiment's shared memory.
+pub struct Transport {
+    node: Node<Ipc>,
+    namespace: Namespace,
+    process: String,
+    inbox: Listener<Ipc>,
+    /// Notifiers to other processes' inboxes, opened on first use.
+    peers: std::cell::RefCell<HashMap<String, Notifier<Ipc>>>,
+}
+
+impl Transport {
+    /// Opens the node of `process` in `namespace` and its inbox.
+    pub fn open(namespace: &Namespace, process: &str) -> Result<Self, TransportError> {
+        let mut config = iceoryx2::config::Config::default();
+        config.global.prefix = FileName::new(namespace.iceoryx_prefix().as_bytes())
+            .map_err(|e| setup("iceoryx2 prefix", &namespace.iceoryx_prefix(), e))?;
+        config.global.node.cleanup_dead_nodes_on_creation = true;
+        let node_name = NodeName::new(process).map_err(|e| setup("node name", process, e))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<Ipc>()
+            .map_err(|e| setup("node", process, e))?;
+        let cleaned = node.try_cleanup_dead_nodes();
+        if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
+            tracing::info!(cleanups = cleaned.cleanups, failed = cleaned.failed_cleanups, "removed resources of dead iceoryx2 nodes");
+        }
+        let inbox_name = inbox_service(namespace, process);
+        let inbox_service = node
+            .service_builder(&service_name(&inbox_name)?)
+            .event()
+            .max_listeners(1)
+            .max_notifiers(64)
+            .open_or_create()
+            .map_err(|e| setup("inbox service", &inbox_name, e))?;
+        let inbox = inbox_service.listener_builder().create().map_err(|_| TransportError::NameInUse {
+            process: process.to_owned(),
+            namespace: namespace.to_string(),
+        })?;
+        Ok(Self { node, namespace: namespace.clone(), process: process.to_owned(), inbox, peers: Default::default() })
+    }
+
+    pub fn namespace(&self) -> &Namespace {
+        &self.namespace
+    }
+
+    pub fn process(&self) -> &str {
+        &self.process
+    }
+
+    /// Waits until something notifies this process's inbox, or `timeout` passes. Returns whether it was woken.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, TransportError> {
+        if self.termination_requested() {
+            return Err(TransportError::Terminated);
+        }
+        let n = self
+            .inbox
+            .timed_wait(|_| {}, timeout)
+            .map_err(|e| TransportError::Receive { service: self.inbox_name(), detail: format!("{e:?}") })?;
+        Ok(n > 0)
+    }
+
+    /// Whether SIGINT/SIGTERM was received.
+    pub fn termination_requested(&self) -> bool {
+        self.node.wait(Duration::ZERO).is_err()
+    }
+
+    /// Wakes the process `peer` (notifies its inbox). Unknown or dead peers are ignored.
+    pub fn notify(&self, peer: &str) {
+        let mut peers = self.peers.borrow_mut();
+        if !peers.contains_key(peer) {
+            let name = inbox_service(&self.namespace, peer);
+            let Ok(sn) = ServiceName::new(&name) else { return };
+            let Ok(service) = self.node.service_builder(&sn).event().open() else { return };
+            let Ok(notifier) = service.notifier_builder().create() else { return };
+            peers.insert(peer.to_owned(), notifier);
+        }
+        if let Some(n) = peers.get(peer) {
+            if n.notify().is_err() {
+                peers.remove(peer);
+            }
+        }
+    }
+
+    fn inbox_name(&self) -> String {
+        inbox_service(&self.namespace, &self.process)
+    }
+
+    /// Removes resources of dead nodes now (the writer does this when a reader stalls).
+    pub fn cleanup_dead_nodes(&self) -> usize {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+
+    pub(crate) fn node(&self) -> &Node<Ipc> {
+        &self.node
+    }
+}
+
+fn inbox_service(namespace: &Namespace, process: &str) -> String {
+    namespace.service(&format!("inbox/{process}"))
+}
+
+/// Settings shared by the writer and readers of a stream; both sides must use the same values.
+#[derive(Debug, Clone)]
+pub struct StreamOptions {
+    /// Largest payload a frame may carry, in bytes.
+    pub max_payload: usize,
+    /// Frames a reader can hold before the writer blocks.
+    pub reader_buffer: usize,
+    /// Most readers at once.
+    pub max_readers: usize,
+    /// The writer wakes readers at least every this many frames (and on [`StreamWriter::flush`]).
+    /// Must not exceed `reader_buffer`, or a sleeping reader could leave the writer blocked.
+    pub notify_every: u32,
+    /// How long a blocked send waits on one reader before the writer checks for dead readers and resends.
+    pub stall_timeout: Duration,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        Self { max_payload: 1 << 16, reader_buffer: 256, max_readers: 8, notify_every: 64, stall_timeout: Duration::from_secs(1) }
+    }
+}
+
+/// Hello of a reader: where to wake it.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("tandem::StreamHello")]
+pub struct StreamHello {
+    pub inbox_len: u32,
+    pub inbox: [u8; 64],
+}
+
+/// Answer to a hello: the writer's epoch and the first frame promised to the reader.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("tandem::StreamWelcome")]
+pub struct StreamWelcome {
+    pub epoch: u64,
+    pub first_stream_seq: u64,
+}
+
+fn stream_service<'a>(
+    transport: &'a Transport,
+    service: &str,
+    opts: &StreamOptions,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>, TransportError> {
+    transport
+        .node()
+        .service_builder(&service_name(service)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<FrameHeader>()
+        .payload_alignment(Alignment::new(8).expect("8 is a power of two"))
+        .enable_safe_overflow(false)
+        .history_size(0)
+        .subscriber_max_buffer_size(opts.reader_buffer)
+        .subscriber_max_borrowed_samples(opts.reader_buffer.min(64))
+        .max_subscribers(opts.max_readers)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| setup("stream", service, e))
+}
+
+fn hello_service(
+    transport: &Transport,
+    service: &str,
+) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, StreamHello, (), StreamWelcome, ()>, TransportError> {
+    let name = format!("{service}/hello");
+    transport
+        .node()
+        .service_builder(&service_name(&name)?)
+        .request_response::<StreamHello, StreamWelcome>()
+        .max_clients(16)
+        .max_servers(2)
+        .open_or_create()
+        .map_err(|e| setup("stream hello service", &name, e))
+}
+
+/// The single writer of a stream.
+pub struct StreamWriter {
+    service: String,
+    opts: StreamOptions,
+    publisher: Publisher<Ipc, [u8], FrameHeader>,
+    hello: Server<Ipc, StreamHello, (), StreamWelcome, ()>,
+    /// Inboxes of the readers that completed the handshake.
+    readers: Vec<String>,
+    epoch: u64,
+    next_stream_seq: u64,
+    since_notify: u32,
+    /// Number of resends after a stalled reader (diagnostics).
+    pub resends: u64,
+}
+
+impl StreamWriter {
+    pub fn create(transport: &Transport, service: &str, opts: StreamOptions) -> Result<Self, TransportError> {
+        assert!(opts.notify_every as usize <= opts.reader_buffer, "notify_every must not exceed reader_buffer");
+        let ps = stream_service(transport, service, &opts)?;
+        let stall = opts.stall_timeout;
+        let publisher = ps
+            .publisher_builder()
+            .initial_max_slice_len(opts.max_payload)
+            .allocation_strategy(AllocationStrategy::Static)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                if info.elapsed_time > stall {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| setup("stream writer", service, e))?;
+        let hello = hello_service(transport, service)?
+            .server_builder()
+            .create()
+            .map_err(|e| setup("stream hello server", service, e))?;
+        Ok(Self {
+            service: service.to_owned(),
+            opts,
+            publisher,
+            hello,
+            readers: Vec::new(),
+            epoch: random_u64(),
+            next_stream_seq: 0,
+            since_notify: 0,
+            resends: 0,
+        })
+    }
+
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+
+    /// Readers that completed the handshake (by inbox).
+    pub fn readers(&self) -> &[String] {
+        &self.readers
+    }
+
+    /// The `stream_seq` the next frame will get.
+    pub fn next_stream_seq(&self) -> u64 {
+        self.next_stream_seq
+    }
+
+    /// Answers pending hellos: connects to the new readers and promises them the next frame on.
+    pub fn accept_readers(&mut self, transport: &Transport) -> Result<usize, TransportError> {
+        let mut accepted = 0;
+        loop {
+            let request = self
+                .hello
+                .receive()
+                .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
+            let Some(request) = request else { break };
+            let hello = *request.payload();
+            let len = (hello.inbox_len as usize).min(hello.inbox.len());
+            let Ok(inbox) = std::str::from_utf8(&hello.inbox[..len]).map(str::to_owned) else {
+                tracing::warn!(service = %self.service, "ignored a hello with a non-UTF-8 inbox name");
+                continue;
+            };
+            // Connect before promising: frames sent from here on reach the new subscriber.
+            self.publisher
+                .update_connections()
+                .map_err(|e| setup("stream connection", &self.service, e))?;
+            let welcome = StreamWelcome { epoch: self.epoch, first_stream_seq: self.next_stream_seq };
+            if request.send_copy(welcome).is_err() {
+                continue;
+            }
+            transport.notify(&inbox);
+            if !self.readers.contains(&inbox) {
+                self.readers.push(inbox);
+            }
+            accepted += 1;
+        }
+        Ok(accepted)
+    }
+
+    /// Blocks until `n` readers completed the handshake, serving hellos meanwhile.
+    pub fn wait_for_readers(&mut self, transport: &Transport, n: usize, timeout: Duration) -> Result<(), TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.accept_readers(transport)?;
+            if self.readers.len() >= n {
+                return Ok(());
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(TransportError::Timeout {
+                    what: "readers",
+                    service: self.service.clone(),
+                    namespace: transport.namespace().to_string(),
+                    waited: timeout,
+                });
+            }
+            transport.wait((deadline - now).min(Duration::from_millis(100)))?;
+        }
+    }
+
+    /// Publishes one frame. Blocks while a reader's buffer is full (backpressure, never overwrite).
+    /// Returns the frame's `stream_seq`.
+    pub fn publish(&mut self, transport: &Transport, kind: PayloadKind, seq: u64, payload: &[u8]) -> Result<u64, TransportError> {
+        if payload.len() > self.opts.max_payload {
+            return Err(TransportError::Send {
+                service: self.service.clone(),
+                detail: format!("payload of {} bytes exceeds the stream's max_payload {}", payload.len(), self.opts.max_payload),
+            });
+        }
+        if self.since_notify == 0 {
+            self.accept_readers(transport)?;
+        }
+        let mut header = FrameHeader::new(kind, payload.len() as u32);
+        header.epoch = self.epoch;
+        header.stream_seq = self.next_stream_seq;
+        header.seq = seq;
+        loop {
+            let mut sample = self
+                .publisher
+                .loan_slice_uninit(payload.len())
+                .map_err(|e| TransportError::Send { service: self.service.clone(), detail: format!("loan: {e:?}") })?;
+            *sample.user_header_mut() = header;
+            let sample = sample.write_from_slice(payload);
+            match sample.send() {
+                Ok(_) => break,
+                Err(iceoryx2::port::SendError::UnableToDeliver) => {
+                    // A reader stalled past stall_timeout: maybe it died. Clean up and resend; readers
+                    // that already have this frame drop the copy by its stream_seq.
+                    self.resends += 1;
+                    let cleaned = transport.cleanup_dead_nodes();
+                    self.notify_readers(transport);
+                    if transport.termination_requested() {
+                        return Err(TransportError::Terminated);
+                    }
+                    tracing::debug!(service = %self.service, cleaned, "reader stalled; resending");
+                }
+                Err(e) => return Err(TransportError::Send { service: self.service.clone(), detail: format!("{e:?}") }),
+            }
+        }
+        self.next_stream_seq += 1;
+        self.since_notify += 1;
+        if self.since_notify >= self.opts.notify_every {
+            self.notify_readers(transport);
+        }
+        Ok(header.stream_seq)
+    }
+
+    /// Wakes all readers now (call after the last frame of a burst).
+    pub fn flush(&mut self, transport: &Transport) {
+        self.notify_readers(transport);
+    }
+
+    fn notify_readers(&mut self, transport: &Transport) {
+        for r in &self.readers {
+            transport.notify(r);
+        }
+        self.since_notify = 0;
+    }
+}
+
+/// Counters of a [`StreamReader`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReaderStats {
+    /// Frames handed to the caller.
+    pub delivered: u64,
+    /// Frames dropped because their `stream_seq` was already delivered (resends).
+    pub redelivered: u64,
+    /// Frames missing between two delivered ones (should stay 0).
+    pub gaps: u64,
+    /// Frames dropped because they preceded the promise of the handshake.
+    pub unpromised: u64,
+    /// Frames that failed header validation.
+    pub invalid: u64,
+    /// Times the writer restarted (a new epoch).
+    pub writer_restarts: u64,
+}
+
+/// One received frame, read in place from shared memory until dropped.
+pub struct Frame {
+    sample: Sample<Ipc, [u8], FrameHeader>,
+}
+
+impl Frame {
+    pub fn header(&self) -> &FrameHeader {
+        self.sample.user_header()
+    }
+    /// The payload bytes (exactly `payload_len`, validated).
+    pub fn payload(&self) -> &[u8] {
+        &self.sample.payload()[..self.header().payload_len as usize]
+    }
+}
+
+/// A reader of a stream. Everything from [`StreamReader::first_promised`] on arrives once, in order.
+pub struct StreamReader {
+    service: String,
+    subscriber: Subscriber<Ipc, [u8], FrameHeader>,
+    epoch: u64,
+    first_promised: u64,
+    next_expected: u64,
+    stats: ReaderStats,
+}
+
+impl StreamReader {
+    /// Connects to the stream `service` whose writer runs in process `writer_process`, and completes
+    /// the handshake within `timeout` (the writer may start later, within that time).
+    pub fn connect(
+        transport: &Transport,
+        service: &str,
+        writer_process: &str,
+        opts: &StreamOptions,
+        timeout: Duration,
+    ) -> Result<Self, TransportError> {
+        let ps = stream_service(transport, service, opts)?;
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(opts.reader_buffer)
+            .create()
+            .map_err(|e| setup("stream reader", service, e))?;
+        let client = hello_service(transport, service)?
+            .client_builder()
+            .create()
+            .map_err(|e| setup("stream hello client", service, e))?;
+        let mut hello = StreamHello { inbox_len: 0, inbox: [0; 64] };
+        let inbox = inbox_service(transport.namespace(), transport.process());
+        let name = transport.process().as_bytes();
+        if name.len() > hello.inbox.len() {
+            return Err(setup("stream reader", service, format!("process name {inbox:?} longer than 64 bytes")));
+        }
+        hello.inbox[..name.len()].copy_from_slice(name);
+        hello.inbox_len = name.len() as u32;
+
+        let deadline = Instant::now() + timeout;
+        let welcome = 'handshake: loop {
+            subscriber.update_connections().map_err(|e| setup("stream reader connection", service, e))?;
+            let pending = send_hello(&client, hello, service)?;
+            transport.notify(writer_process);
+            let retry_at = Instant::now() + Duration::from_millis(200);
+            loop {
+                if let Some(resp) = pending
+                    .receive()
+                    .map_err(|e| TransportError::Receive { service: service.to_owned(), detail: format!("{e:?}") })?
+                {
+                    break 'handshake *resp.payload();
+                }
+                let now = Instant::now();
+                if now >= deadline {
+                    return Err(TransportError::Timeout {
+                        what: "the writer's answer to the handshake",
+                        service: service.to_owned(),
+                        namespace: transport.namespace().to_string(),
+                        waited: timeout,
+                    });
+                }
+                if now >= retry_at {
+                    // The writer may not have existed yet; connect again and resend.
+                    continue 'handshake;
+                }
+                transport.wait((retry_at.min(deadline) - now).max(Duration::from_millis(1)))?;
+            }
+        };
+        Ok(Self {
+            service: service.to_owned(),
+            subscriber,
+            epoch: welcome.epoch,
+            first_promised: welcome.first_stream_seq,
+            next_expected: welcome.first_stream_seq,
+            stats: ReaderStats::default(),
+        })
+    }
+
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+
+    /// The first `stream_seq` the writer promised to this reader.
+    pub fn first_promised(&self) -> u64 {
+        self.first_promised
+    }
+
+    pub fn stats(&self) -> ReaderStats {
+        self.stats
+    }
+
+    /// Returns the next frame if one is there (never blocks). Invalid, unpromised and resent frames
+    /// are dropped and counted; gaps are counted and logged.
+    pub fn try_recv(&mut self) -> Result<Option<Frame>, TransportError> {
+        loop {
+            let sample = self
+                .subscriber
+                .receive()
+                .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
+            let Some(sample) = sample else { return Ok(None) };
+            let header = *sample.user_header();
+            if let Err(e) = header.validate(sample.payload().len()) {
+                self.stats.invalid += 1;
+                tracing::warn!(service = %self.service, error = %e, "dropped an invalid frame");
+                continue;
+            }
+            if header.epoch != self.epoch {
+                // The writer restarted: it promised us nothing yet, but a restarted writer starts at 0.
+                self.stats.writer_restarts += 1;
+                tracing::warn!(service = %self.service, old = self.epoch, new = header.epoch, "stream writer restarted");
+                self.epoch = header.epoch;
+                self.next_expected = 0;
+            }
+            let s = header.stream_seq;
+            if s < self.next_expected {
+                if s < self.first_promised && self.stats.delivered == 0 {
+                    self.stats.unpromised += 1;
+                } else {
+                    self.stats.redelivered += 1;
+                }
+                continue;
+            }
+            if s > self.next_expected {
+                let missing = s - self.next_expected;
+                self.stats.gaps += missing;
+                tracing::error!(service = %self.service, expected = self.next_expected, got = s, missing, "gap in stream");
+            }
+            self.next_expected = s + 1;
+            self.stats.delivered += 1;
+            return Ok(Some(Frame { sample }));
+        }
+    }
+
+    /// Waits (on the process inbox) up to `timeout` for the next frame.
+    pub fn recv(&mut self, transport: &Transport, timeout: Duration) -> Result<Option<Frame>, TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(f) = self.try_recv()? {
+                return Ok(Some(f));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            transport.wait(deadline - now)?;
+        }
+    }
+}
+
+fn send_hello(
+    client: &Client<Ipc, StreamHello, (), StreamWelcome, ()>,
+    hello: StreamHello,
+    service: &str,
+) -> Result<iceoryx2::pending_response::PendingResponse<Ipc, StreamHello, (), StreamWelcome, ()>, TransportError> {
+    client
+        .send_copy(hello)
+        .map_err(|e| TransportError::Send { service: format!("{service}/hello"), detail: format!("{e:?}") })
+}
+
+/// Serves msgpack control requests ([`crate::control`]) on one service.
+pub struct ControlServer {
+    service: String,
+    server: Server<Ipc, [u8], (), [u8], ()>,
+}
+
+/// A request being handled: its bytes, and where to answer.
+pub struct ControlCall<'a> {
+    server: &'a ControlServer,
+    request: iceoryx2::active_request::ActiveRequest<Ipc, [u8], (), [u8], ()>,
+}
+
+fn control_service(
+    transport: &Transport,
+    service: &str,
+) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, [u8], (), [u8], ()>, TransportError> {
+    transport
+        .node()
+        .service_builder(&service_name(service)?)
+        .request_response::<[u8], [u8]>()
+        .max_clients(64)
+        .max_servers(1)
+        .max_active_requests_per_client(4)
+        .open_or_create()
+        .map_err(|e| setup("control service", service, e))
+}
+
+/// Requests carry `inbox name (1 byte length + bytes)` in front of the msgpack body.
+fn split_inbox(bytes: &[u8]) -> Option<(&str, &[u8])> {
+    let (&len, rest) = bytes.split_first()?;
+    let len = len as usize;
+    if rest.len() < len {
+        return None;
+    }
+    let inbox = std::str::from_utf8(&rest[..len]).ok()?;
+    Some((inbox, &rest[len..]))
+}
+
+impl ControlServer {
+    pub fn create(transport: &Transport, service: &str) -> Result<Self, TransportError> {
+        let server = control_service(transport, service)?
+            .server_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|_| setup("control server", service, "another server already serves it (max 1); stop it first"))?;
+        Ok(Self { service: service.to_owned(), server })
+    }
+
+    /// The next pending request, if any (never blocks).
+    pub fn try_recv(&self) -> Result<Option<ControlCall<'_>>, TransportError> {
+        let request = self
+            .server
+            .receive()
+            .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
+        Ok(request.map(|request| ControlCall { server: self, request }))
+    }
+}
+
+impl ControlCall<'_> {
+    /// The msgpack body of the request (`None` if the framing itself is broken).
+    pub fn body(&self) -> Option<&[u8]> {
+        split_inbox(self.request.payload()).map(|(_, b)| b)
+    }
+
+    /// Sends the reply bytes and wakes the requester.
+    pub fn reply(self, transport: &Transport, bytes: &[u8]) -> Result<(), TransportError> {
+        let inbox = split_inbox(self.request.payload()).map(|(i, _)| i.to_owned());
+        let service = &self.server.service;
+        let loan = self
+            .request
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| TransportError::Send { service: service.clone(), detail: format!("loan: {e:?}") })?;
+        loan.write_from_slice(bytes)
+            .send()
+            .map_err(|e| TransportError::Send { service: service.clone(), detail: format!("{e:?}") })?;
+        if let Some(inbox) = inbox {
+            transport.notify(&inbox);
+        }
+        Ok(())
+    }
+}
+
+/// Sends msgpack control requests and waits for the answers.
+pub struct ControlClient {
+    service: String,
+    server_process: String,
+    client: Client<Ipc, [u8], (), [u8], ()>,
+}
+
+impl ControlClient {
+    /// Opens the control service `service`, served by process `server_process`.
+    pub fn create(transport: &Transport, service: &str, server_process: &str) -> Result<Self, TransportError> {
+        let client = control_service(transport, service)?
+            .client_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| setup("control client", service, e))?;
+        Ok(Self { service: service.to_owned(), server_process: server_process.to_owned(), client })
+    }
+
+    /// Sends `body` (msgpack) and waits up to `timeout` for the reply bytes. The request is resent
+    /// while no server is connected yet (the server may still be starting).
+    pub fn call(&self, transport: &Transport, body: &[u8], timeout: Duration) -> Result<Vec<u8>, TransportError> {
+        let inbox = transport.process().as_bytes();
+        let mut framed = Vec::with_capacity(1 + inbox.len() + body.len());
+        framed.push(inbox.len() as u8);
+        framed.extend_from_slice(inbox);
+        framed.extend_from_slice(body);
+        let deadline = Instant::now() + timeout;
+        'send: loop {
+            self.client.update_connections().map_err(|e| setup("control connection", &self.service, e))?;
+            let pending = self
+                .client
+                .loan_slice_uninit(framed.len())
+                .map_err(|e| TransportError::Send { service: self.service.clone(), detail: format!("loan: {e:?}") })?
+                .write_from_slice(&framed)
+                .send()
+                .map_err(|e| TransportError::Send { service: self.service.clone(), detail: format!("{e:?}") })?;
+            transport.notify(&self.server_process);
+            let resend_at = Instant::now() + Duration::from_millis(200);
+            loop {
+                if let Some(resp) = pending
+                    .receive()
+                    .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?
+                {
+                    return Ok(resp.payload().to_vec());
+                }
+                let now = Instant::now();
+                if now >= deadline {
+                    return Err(TransportError::Timeout {
+                        what: "a control reply",
+                        service: self.service.clone(),
+                        namespace: transport.namespace().to_string(),
+                        waited: timeout,
+                    });
+                }
+                if now >= resend_at && pending.number_of_server_connections() == 0 {
+                    continue 'send;
+                }
+                transport.wait((deadline - now).min(Duration::from_millis(50)))?;
+            }
+        }
+    }
+}
+
+/// A random u64 from the OS, for writer epochs.
+fn random_u64() -> u64 {
+    let mut buf = [0u8; 8];
+    if std::fs::File::open("/dev/urandom").and_then(|mut f| std::io::Read::read_exact(&mut f, &mut buf)).is_ok() {
+        return u64::from_le_bytes(buf);
+    }
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    t.as_nanos() as u64 ^ ((std::process::id() as u64) << 32)
+}
