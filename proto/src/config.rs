@@ -339,7 +339,11 @@ fn did_you_mean(suggestion: &Option<String>) -> String {
 
 /// Resolves the config from the defaults, the named `presets` (in order), the optional `file`
 /// and the `sets` (`section.key=value`, in order), then validates it.
-pub fn load(file: Option<&Path>, presets: &[String], sets: &[String]) -> Result<Config, ConfigError> {
+pub fn load(
+    file: Option<&Path>,
+    presets: &[String],
+    sets: &[String],
+) -> Result<Config, ConfigError> {
     resolve(PRESETS, file, presets, sets)
 }
 
@@ -361,22 +365,31 @@ fn resolve(
                 name: name.clone(),
                 known: join(available.iter().map(|(preset, _)| *preset)),
             })?;
-        merge(&mut merged, parse_layer(text, &format!("preset `{name}`"), &known)?);
+        merge(
+            &mut merged,
+            parse_layer(text, &format!("preset `{name}`"), &known)?,
+        );
     }
     if let Some(path) = file {
         let text = fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.to_owned(),
             source,
         })?;
-        merge(&mut merged, parse_layer(&text, &format!("file {}", path.display()), &known)?);
+        merge(
+            &mut merged,
+            parse_layer(&text, &format!("file {}", path.display()), &known)?,
+        );
     }
     for arg in sets {
         merge(&mut merged, parse_set(arg, &known)?);
     }
-    let config: Config = merged.try_into().map_err(|error: toml::de::Error| ConfigError::Parse {
-        origin: "(all layers merged)".to_owned(),
-        message: error.to_string().trim_end().to_owned(),
-    })?;
+    let config: Config =
+        merged
+            .try_into()
+            .map_err(|error: toml::de::Error| ConfigError::Parse {
+                origin: "(all layers merged)".to_owned(),
+                message: error.to_string().trim_end().to_owned(),
+            })?;
     config.validate()?;
     Ok(config)
 }
@@ -409,10 +422,18 @@ fn parse_set(arg: &str, known: &Table) -> Result<Table, ConfigError> {
     let (key, raw) = arg.split_once('=').ok_or_else(|| bad("there is no `=`"))?;
     let path: Vec<&str> = key.trim().split('.').collect();
     if path.len() < 2 || path.iter().any(|part| part.is_empty()) {
-        return Err(bad("the key must be a dotted path like section.key"));
+        let hint = match suggest(key.trim(), known, "") {
+            Some(field) => format!(" (did you mean `{field}`?)"),
+            None => String::new(),
+        };
+        return Err(bad(&format!(
+            "the key must be a dotted path like section.key{hint}"
+        )));
     }
     let raw = raw.trim();
-    let mut value = raw.parse::<Value>().unwrap_or_else(|_| Value::String(raw.to_owned()));
+    let mut value = raw
+        .parse::<Value>()
+        .unwrap_or_else(|_| Value::String(raw.to_owned()));
     // A string field takes the text as written, so `experiment.namespace=007` stays "007".
     if matches!(lookup(known, &path), Some(Value::String(_))) && !value.is_str() {
         value = Value::String(raw.to_owned());
@@ -430,10 +451,13 @@ fn parse_set(arg: &str, known: &Table) -> Result<Table, ConfigError> {
     table.insert((*leaf).to_owned(), value);
     let origin = format!("--set {arg}");
     check_keys(&layer, known, "", &origin)?;
-    layer.clone().try_into::<Config>().map_err(|error| ConfigError::Parse {
-        origin,
-        message: error.to_string().trim_end().to_owned(),
-    })?;
+    layer
+        .clone()
+        .try_into::<Config>()
+        .map_err(|error| ConfigError::Parse {
+            origin,
+            message: error.to_string().trim_end().to_owned(),
+        })?;
     Ok(layer)
 }
 
@@ -450,14 +474,22 @@ fn lookup<'a>(table: &'a Table, path: &[&str]) -> Option<&'a Value> {
 /// Rejects any key of `layer` that `known` lacks, naming it by its dotted path.
 fn check_keys(layer: &Table, known: &Table, prefix: &str, origin: &str) -> Result<(), ConfigError> {
     for (key, value) in layer {
-        let field = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+        let field = if prefix.is_empty() {
+            key.clone()
+        } else {
+            format!("{prefix}.{key}")
+        };
         match known.get(key) {
             None => {
                 return Err(ConfigError::UnknownField {
                     suggestion: suggest(key, known, prefix),
                     field,
                     origin: origin.to_owned(),
-                    scope: if prefix.is_empty() { "the top level".to_owned() } else { format!("[{prefix}]") },
+                    scope: if prefix.is_empty() {
+                        "the top level".to_owned()
+                    } else {
+                        format!("[{prefix}]")
+                    },
                     known: join(known.keys().map(String::as_str)),
                 });
             }
@@ -476,7 +508,13 @@ fn check_keys(layer: &Table, known: &Table, prefix: &str, origin: &str) -> Resul
 /// A known field that an unknown `key` probably meant: a near spelling in the same table, or
 /// the same name in another section.
 fn suggest(key: &str, known: &Table, prefix: &str) -> Option<String> {
-    let qualify = |name: &str| if prefix.is_empty() { name.to_owned() } else { format!("{prefix}.{name}") };
+    let qualify = |name: &str| {
+        if prefix.is_empty() {
+            name.to_owned()
+        } else {
+            format!("{prefix}.{name}")
+        }
+    };
     let near = known
         .keys()
         .map(|name| (edit_distance(key, name), name))
@@ -538,7 +576,11 @@ where
     if range.contains(&value) {
         Ok(())
     } else {
-        Err(invalid(field, value, format!("{:?}..={:?}", range.start(), range.end())))
+        Err(invalid(
+            field,
+            value,
+            format!("{:?}..={:?}", range.start(), range.end()),
+        ))
     }
 }
 
@@ -557,8 +599,15 @@ fn check_one_of(field: &str, value: &str, allowed: &[&str]) -> Result<(), Config
     if allowed.contains(&value) {
         Ok(())
     } else {
-        let allowed = allowed.iter().map(|name| format!("{name:?}")).collect::<Vec<_>>();
-        Err(invalid(field, value, format!("one of {}", allowed.join(", "))))
+        let allowed = allowed
+            .iter()
+            .map(|name| format!("{name:?}"))
+            .collect::<Vec<_>>();
+        Err(invalid(
+            field,
+            value,
+            format!("one of {}", allowed.join(", ")),
+        ))
     }
 }
 
@@ -601,9 +650,12 @@ impl Config {
 impl ExperimentConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         let namespace = &self.namespace;
-        let allowed_char = |c: char| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-';
-        let first_ok = namespace.starts_with(|c: char| c.is_ascii_lowercase() || c.is_ascii_digit());
-        if !(1..=32).contains(&namespace.len()) || !first_ok || !namespace.chars().all(allowed_char) {
+        let allowed_char =
+            |c: char| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-';
+        let first_ok =
+            namespace.starts_with(|c: char| c.is_ascii_lowercase() || c.is_ascii_digit());
+        if !(1..=32).contains(&namespace.len()) || !first_ok || !namespace.chars().all(allowed_char)
+        {
             return Err(invalid(
                 "experiment.namespace",
                 namespace,
@@ -612,7 +664,11 @@ impl ExperimentConfig {
         }
         match self.run_dir.to_str() {
             Some(dir) if !dir.is_empty() => Ok(()),
-            _ => Err(invalid("experiment.run_dir", &self.run_dir, "a non-empty UTF-8 path")),
+            _ => Err(invalid(
+                "experiment.run_dir",
+                &self.run_dir,
+                "a non-empty UTF-8 path",
+            )),
         }
     }
 }
@@ -623,7 +679,9 @@ impl TelemetryConfig {
             return Err(invalid(
                 "telemetry.log",
                 &self.log,
-                format!("an env-filter directive like \"info\" or \"warn,learner=debug\" ({error})"),
+                format!(
+                    "an env-filter directive like \"info\" or \"warn,learner=debug\" ({error})"
+                ),
             ));
         }
         let ports = [
@@ -633,7 +691,11 @@ impl TelemetryConfig {
         ];
         for (i, (field, port)) in ports.iter().enumerate() {
             if let Some((other, _)) = ports[..i].iter().find(|(_, p)| *port != 0 && p == port) {
-                return Err(invalid(field, port, format!("0 or a port other than {other}'s")));
+                return Err(invalid(
+                    field,
+                    port,
+                    format!("0 or a port other than {other}'s"),
+                ));
             }
         }
         Ok(())
@@ -643,20 +705,22 @@ impl TelemetryConfig {
 impl ActorConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         let name_ok = |name: &str| {
-            !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
+            !name.is_empty()
+                && name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
         };
-        match self.env.split_once('/') {
-            Some((family, name)) if ENV_FAMILIES.contains(&family) && name_ok(name) => {}
-            _ => {
-                return Err(invalid(
-                    "actor.env",
-                    &self.env,
-                    format!(
-                        "<family>/<name> with family one of {} and name of letters, digits, _, - and .",
-                        join(ENV_FAMILIES.iter().copied())
-                    ),
-                ))
-            }
+        let env_ok = self
+            .env
+            .split_once('/')
+            .is_some_and(|(family, name)| ENV_FAMILIES.contains(&family) && name_ok(name));
+        if !env_ok {
+            let families = join(ENV_FAMILIES.iter().copied());
+            return Err(invalid(
+                "actor.env",
+                &self.env,
+                format!("<family>/<name>, family one of {families}, name of letters, digits, _, - and ."),
+            ));
         }
         check_range("actor.slots", self.slots, 1..=64)?;
         check_at_least("actor.action_timeout_ms", self.action_timeout_ms, 1)
@@ -670,7 +734,11 @@ impl BufferConfig {
         check_range("buffer.batch_size", self.batch_size, 1..=4096)?;
         check_range("buffer.batch_length", self.batch_length, 1..=4096)?;
         if !(self.train_ratio.is_finite() && self.train_ratio > 0.0) {
-            return Err(invalid("buffer.train_ratio", self.train_ratio, "a finite number > 0"));
+            return Err(invalid(
+                "buffer.train_ratio",
+                self.train_ratio,
+                "a finite number > 0",
+            ));
         }
         if self.min_steps > self.capacity_steps {
             return Err(invalid(
@@ -687,12 +755,16 @@ impl LearnerConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         let device_ok = match self.device.as_str() {
             "cpu" | "cuda" => true,
-            device => device
-                .strip_prefix("cuda:")
-                .is_some_and(|index| !index.is_empty() && index.chars().all(|c| c.is_ascii_digit())),
+            device => device.strip_prefix("cuda:").is_some_and(|index| {
+                !index.is_empty() && index.chars().all(|c| c.is_ascii_digit())
+            }),
         };
         if !device_ok {
-            return Err(invalid("learner.device", &self.device, "\"cpu\", \"cuda\" or \"cuda:N\""));
+            return Err(invalid(
+                "learner.device",
+                &self.device,
+                "\"cpu\", \"cuda\" or \"cuda:N\"",
+            ));
         }
         check_one_of("learner.preset", &self.preset, MODEL_PRESETS)?;
         check_at_least("learner.eval_every_env_steps", self.eval_every_env_steps, 1)?;
@@ -717,7 +789,8 @@ mod tests {
 
     /// A fresh folder under the system temp dir, unique to this process and test.
     fn scratch_dir(test: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("tandem-proto-config-{}-{test}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("tandem-proto-config-{}-{test}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
         fs::create_dir_all(&dir).unwrap();
         dir
@@ -765,32 +838,60 @@ mod tests {
         let file = dir.join("experiment.toml");
         fs::write(&file, "[buffer]\nbatch_sise = 32\n").unwrap();
         let error = load(Some(&file), &[], &[]).unwrap_err();
-        assert!(matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffer.batch_sise"));
+        assert!(
+            matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffer.batch_sise")
+        );
         let message = error.to_string();
         assert!(message.contains("`buffer.batch_sise`"), "{message}");
-        assert!(message.contains("did you mean `buffer.batch_size`"), "{message}");
+        assert!(
+            message.contains("did you mean `buffer.batch_size`"),
+            "{message}"
+        );
         assert!(message.contains(&file.display().to_string()), "{message}");
 
-        let error = load(None, &[], &strings(&["seed=3"])).unwrap_err();
-        assert!(error.to_string().contains("did you mean `experiment.seed`"), "{error}");
+        fs::write(&file, "seed = 3\n").unwrap();
+        let error = load(Some(&file), &[], &[]).unwrap_err();
+        assert!(
+            matches!(&error, ConfigError::UnknownField { field, .. } if field == "seed"),
+            "{error}"
+        );
+        assert!(
+            error.to_string().contains("did you mean `experiment.seed`"),
+            "{error}"
+        );
         let error = load(None, &[], &strings(&["buffr.batch_size=3"])).unwrap_err();
-        assert!(matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffr"), "{error}");
+        assert!(
+            matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffr"),
+            "{error}"
+        );
         fs::remove_dir_all(dir).unwrap();
     }
 
     #[test]
     fn an_out_of_range_value_names_field_value_and_allowed_range() {
         let error = load(None, &[], &strings(&["buffer.batch_size=0"])).unwrap_err();
-        assert_eq!(error.to_string(), "config field buffer.batch_size = 0 is invalid: allowed 1..=4096");
+        assert_eq!(
+            error.to_string(),
+            "config field buffer.batch_size = 0 is invalid: allowed 1..=4096"
+        );
 
         let error = load(None, &[], &strings(&["experiment.namespace=Bad Name"])).unwrap_err();
         let message = error.to_string();
-        assert!(message.starts_with("config field experiment.namespace = \"Bad Name\" is invalid"), "{message}");
+        assert!(
+            message.starts_with("config field experiment.namespace = \"Bad Name\" is invalid"),
+            "{message}"
+        );
 
         let error = load(None, &[], &strings(&["actor.env=atari/pong"])).unwrap_err();
-        assert!(matches!(&error, ConfigError::Invalid { field, .. } if field == "actor.env"), "{error}");
+        assert!(
+            matches!(&error, ConfigError::Invalid { field, .. } if field == "actor.env"),
+            "{error}"
+        );
         let error = load(None, &[], &strings(&["learner.device=gpu"])).unwrap_err();
-        assert!(matches!(&error, ConfigError::Invalid { field, .. } if field == "learner.device"), "{error}");
+        assert!(
+            matches!(&error, ConfigError::Invalid { field, .. } if field == "learner.device"),
+            "{error}"
+        );
     }
 
     #[test]
@@ -808,7 +909,10 @@ mod tests {
         let available = [("big-batch", "[buffer]\nbatch_size = 32\n")];
         let config = resolve(&available, None, &strings(&["big-batch"]), &[]).unwrap();
         assert_eq!(config.buffer.batch_size, 32);
-        assert_eq!(config.buffer.batch_length, BufferConfig::default().batch_length);
+        assert_eq!(
+            config.buffer.batch_length,
+            BufferConfig::default().batch_length
+        );
         assert_eq!(config.actor, ActorConfig::default());
     }
 
@@ -844,7 +948,9 @@ mod tests {
 
     #[test]
     fn an_unknown_preset_is_rejected_listing_the_known_ones() {
-        let message = load(None, &strings(&["fast"]), &[]).unwrap_err().to_string();
+        let message = load(None, &strings(&["fast"]), &[])
+            .unwrap_err()
+            .to_string();
         assert!(message.contains("`fast`"), "{message}");
         assert!(message.contains("debug, ci"), "{message}");
     }
@@ -856,7 +962,10 @@ mod tests {
         fs::write(&file, "[buffer]\nbatch_size = 8\n").unwrap();
         let config = load(Some(&file), &strings(&["debug"]), &[]).unwrap();
         assert_eq!(config.buffer.batch_size, 8);
-        assert_eq!(config.buffer.batch_length, 16, "the preset's other keys survive");
+        assert_eq!(
+            config.buffer.batch_length, 16,
+            "the preset's other keys survive"
+        );
         fs::remove_dir_all(dir).unwrap();
     }
 
@@ -864,8 +973,16 @@ mod tests {
     fn set_overrides_file() {
         let dir = scratch_dir("set-over-file");
         let file = dir.join("experiment.toml");
-        fs::write(&file, "[buffer]\nbatch_size = 8\nbatch_length = 32\n[learner]\ndevice = \"cuda\"\n").unwrap();
-        let sets = strings(&["buffer.batch_size=12", "learner.device=cuda:1", "experiment.namespace=007"]);
+        fs::write(
+            &file,
+            "[buffer]\nbatch_size = 8\nbatch_length = 32\n[learner]\ndevice = \"cuda\"\n",
+        )
+        .unwrap();
+        let sets = strings(&[
+            "buffer.batch_size=12",
+            "learner.device=cuda:1",
+            "experiment.namespace=007",
+        ]);
         let config = load(Some(&file), &[], &sets).unwrap();
         assert_eq!(config.buffer.batch_size, 12);
         assert_eq!(config.buffer.batch_length, 32);
@@ -878,15 +995,28 @@ mod tests {
     fn a_set_without_section_or_equals_sign_is_rejected() {
         for arg in ["batch_size=3", "buffer.batch_size", ".batch_size=3"] {
             let error = load(None, &[], &strings(&[arg])).unwrap_err();
-            assert!(matches!(error, ConfigError::BadSet { .. }), "{arg}: {error}");
+            assert!(
+                matches!(error, ConfigError::BadSet { .. }),
+                "{arg}: {error}"
+            );
         }
+        let error = load(None, &[], &strings(&["seed=3"])).unwrap_err();
+        assert!(
+            error.to_string().contains("did you mean `experiment.seed`"),
+            "{error}"
+        );
         let error = load(None, &[], &strings(&["buffer.batch_size=many"])).unwrap_err();
         assert!(matches!(error, ConfigError::Parse { .. }), "{error}");
     }
 
     #[test]
     fn resolved_config_round_trips_through_to_toml_and_load() {
-        let sets = strings(&["actor.obs=vision", "buffer.fsync=never", "buffer.train_ratio=256", "experiment.seed=9"]);
+        let sets = strings(&[
+            "actor.obs=vision",
+            "buffer.fsync=never",
+            "buffer.train_ratio=256",
+            "experiment.seed=9",
+        ]);
         let config = load(None, &strings(&["debug"]), &sets).unwrap();
         let dir = scratch_dir("round-trip");
         let file = dir.join("resolved.toml");

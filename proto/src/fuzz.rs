@@ -202,7 +202,12 @@ pub fn run(decoder: Decoder, cases: u64, seed: u64) -> Report {
     }
     let mut report = Report::default();
     for i in 0..cases {
-        let bytes = if i % 2 == 0 { mutate(&mut rng, &seeds[rng.below(seeds.len())]) } else { random(&mut rng) };
+        let bytes = if i % 2 == 0 {
+            let pick = rng.below(seeds.len());
+            mutate(&mut rng, &seeds[pick])
+        } else {
+            random(&mut rng)
+        };
         if check(decoder, &bytes) {
             report.accepted += 1;
         } else {

@@ -79,7 +79,9 @@ pub fn init_tracing(default_filter: &str) {
     };
     let filter = from_env.unwrap_or_else(|| {
         EnvFilter::try_new(default_filter).unwrap_or_else(|error| {
-            problems.push(format!("ignoring log filter {default_filter:?}, using \"info\": {error}"));
+            problems.push(format!(
+                "ignoring log filter {default_filter:?}, using \"info\": {error}"
+            ));
             EnvFilter::new("info")
         })
     });
@@ -114,7 +116,9 @@ pub fn metric_name(crate_name: &str, name: &str, unit: &str, counter: bool) -> S
     }
     debug_assert!(
         metric.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_')
-            && metric.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
+            && metric
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_'),
         "{metric:?} is not a valid Prometheus metric name"
     );
     metric
@@ -163,8 +167,13 @@ impl Drop for MetricsServer {
 /// Serves `registry` on `http://127.0.0.1:<port>/metrics` (port 0: a free one) from a background
 /// thread, until the returned server is dropped. `GET /metrics` answers in Prometheus's text
 /// format; other paths get 404, other methods 405, and malformed requests 400.
-pub fn serve_metrics(registry: Registry, port: u16, process: &str) -> Result<MetricsServer, TelemetryError> {
-    let listener = StdTcpListener::bind((Ipv4Addr::LOCALHOST, port)).map_err(|source| TelemetryError::Bind { port, source })?;
+pub fn serve_metrics(
+    registry: Registry,
+    port: u16,
+    process: &str,
+) -> Result<MetricsServer, TelemetryError> {
+    let listener = StdTcpListener::bind((Ipv4Addr::LOCALHOST, port))
+        .map_err(|source| TelemetryError::Bind { port, source })?;
     let start_error = |source| TelemetryError::Start {
         process: process.to_owned(),
         source,
@@ -193,7 +202,11 @@ pub fn serve_metrics(registry: Registry, port: u16, process: &str) -> Result<Met
     })
 }
 
-async fn accept_loop(listener: TcpListener, registry: Registry, mut stopped: oneshot::Receiver<()>) {
+async fn accept_loop(
+    listener: TcpListener,
+    registry: Registry,
+    mut stopped: oneshot::Receiver<()>,
+) {
     loop {
         tokio::select! {
             _ = &mut stopped => break,
@@ -225,8 +238,16 @@ async fn answer(mut stream: TcpStream, registry: &Registry) -> io::Result<()> {
     };
     let response = match head.as_deref().and_then(request_line) {
         Some(("GET", "/metrics")) => metrics_response(registry),
-        Some(("GET", _)) => response("404 Not Found", "text/plain", b"not found; metrics are at /metrics\n"),
-        Some(_) => response("405 Method Not Allowed", "text/plain", b"only GET is served\n"),
+        Some(("GET", _)) => response(
+            "404 Not Found",
+            "text/plain",
+            b"not found; metrics are at /metrics\n",
+        ),
+        Some(_) => response(
+            "405 Method Not Allowed",
+            "text/plain",
+            b"only GET is served\n",
+        ),
         None => response("400 Bad Request", "text/plain", b"malformed request\n"),
     };
     stream.write_all(&response).await?;
@@ -276,7 +297,11 @@ fn metrics_response(registry: &Registry) -> Vec<u8> {
         Ok(()) => response("200 OK", encoder.format_type(), &body),
         Err(error) => {
             warn!(%error, "cannot encode metrics");
-            response("500 Internal Server Error", "text/plain", format!("{error}\n").as_bytes())
+            response(
+                "500 Internal Server Error",
+                "text/plain",
+                format!("{error}\n").as_bytes(),
+            )
         }
     }
 }
@@ -303,7 +328,9 @@ mod tests {
     /// Sends `request` as is and returns the whole response.
     fn exchange(addr: SocketAddr, request: &[u8]) -> String {
         let mut stream = TcpStream::connect(addr).unwrap();
-        stream.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_secs(10)))
+            .unwrap();
         stream.write_all(request).unwrap();
         let mut response = String::new();
         stream.read_to_string(&mut response).unwrap();
@@ -311,7 +338,10 @@ mod tests {
     }
 
     fn get(addr: SocketAddr, path: &str) -> String {
-        exchange(addr, format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes())
+        exchange(
+            addr,
+            format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes(),
+        )
     }
 
     fn registry_with_counter(value: u64) -> Registry {
@@ -328,17 +358,29 @@ mod tests {
         let server = serve_metrics(registry_with_counter(42), 0, "test").unwrap();
         let response = get(server.local_addr(), "/metrics");
         assert!(response.starts_with("HTTP/1.1 200 OK\r\n"), "{response}");
-        assert!(response.contains("Content-Type: text/plain; version=0.0.4\r\n"), "{response}");
-        assert!(response.contains("\nproto_test_scraped_requests_total 42\n"), "{response}");
+        assert!(
+            response.contains("Content-Type: text/plain; version=0.0.4\r\n"),
+            "{response}"
+        );
+        assert!(
+            response.contains("\nproto_test_scraped_requests_total 42\n"),
+            "{response}"
+        );
         let (head, body) = response.split_once("\r\n\r\n").unwrap();
-        assert!(head.contains(&format!("Content-Length: {}\r\n", body.len())), "{response}");
+        assert!(
+            head.contains(&format!("Content-Length: {}\r\n", body.len())),
+            "{response}"
+        );
     }
 
     #[test]
     fn an_unknown_path_gets_404() {
         let server = serve_metrics(Registry::new(), 0, "test").unwrap();
         let response = get(server.local_addr(), "/metric");
-        assert!(response.starts_with("HTTP/1.1 404 Not Found\r\n"), "{response}");
+        assert!(
+            response.starts_with("HTTP/1.1 404 Not Found\r\n"),
+            "{response}"
+        );
     }
 
     #[test]
@@ -346,7 +388,10 @@ mod tests {
         let server = serve_metrics(registry_with_counter(7), 0, "test").unwrap();
         let addr = server.local_addr();
         let response = exchange(addr, b"\x00\xffnot http at all\r\n\r\n");
-        assert!(response.starts_with("HTTP/1.1 400 Bad Request\r\n"), "{response}");
+        assert!(
+            response.starts_with("HTTP/1.1 400 Bad Request\r\n"),
+            "{response}"
+        );
         // A head longer than the cap, and a peer that hangs up before finishing its head.
         exchange(addr, &[b'a'; MAX_HEAD_BYTES + 10]);
         let mut half = TcpStream::connect(addr).unwrap();
@@ -354,7 +399,10 @@ mod tests {
         half.shutdown(Shutdown::Both).unwrap();
 
         let response = get(addr, "/metrics");
-        assert!(response.contains("\nproto_test_scraped_requests_total 7\n"), "{response}");
+        assert!(
+            response.contains("\nproto_test_scraped_requests_total 7\n"),
+            "{response}"
+        );
     }
 
     #[test]
@@ -385,8 +433,14 @@ mod tests {
 
     #[test]
     fn metric_names_follow_the_convention() {
-        assert_eq!(metric_name("buffer-server", "inserted", "steps", true), "buffer_server_inserted_steps_total");
-        assert_eq!(metric_name("learner", "train_step", "seconds", false), "learner_train_step_seconds");
+        assert_eq!(
+            metric_name("buffer-server", "inserted", "steps", true),
+            "buffer_server_inserted_steps_total"
+        );
+        assert_eq!(
+            metric_name("learner", "train_step", "seconds", false),
+            "learner_train_step_seconds"
+        );
         assert_eq!(metric_name("learner", "ood", "", false), "learner_ood");
     }
 

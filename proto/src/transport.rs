@@ -160,7 +160,7 @@ impl Transport {
     }
 
     /// Removes resources of dead nodes now (the writer does this when a reader stalls).
-    pub fn cleanup_dead_nodes(&self) -> usize {
+    pub fn cleanup_dead_nodes(&self) -> u64 {
         self.node.try_cleanup_dead_nodes().cleanups
     }
 
