@@ -648,17 +648,16 @@ impl Config {
 }
 
 impl ExperimentConfig {
+    /// The validated namespace (validation at load guarantees it is well-formed).
+    pub fn namespace(&self) -> crate::names::Namespace {
+        crate::names::Namespace::new(&self.namespace).expect("validated at load")
+    }
+
     fn validate(&self) -> Result<(), ConfigError> {
-        let namespace = &self.namespace;
-        let allowed_char =
-            |c: char| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-';
-        let first_ok =
-            namespace.starts_with(|c: char| c.is_ascii_lowercase() || c.is_ascii_digit());
-        if !(1..=32).contains(&namespace.len()) || !first_ok || !namespace.chars().all(allowed_char)
-        {
+        if crate::names::Namespace::new(&self.namespace).is_err() {
             return Err(invalid(
                 "experiment.namespace",
-                namespace,
+                &self.namespace,
                 "1 to 32 characters of a-z, 0-9, _ and -, starting with a letter or digit",
             ));
         }

@@ -4,24 +4,7 @@
 use crate::control::{self, ActionSpec, ActorRegistration, BatchMode, BatchRequest, LeaseAmount, LeaseMode, LeaseRequest, ObsSpec, Reply, Request};
 use crate::wire::{self, ActionKind, ActionMeta, FrameHeader, ObsKind, PayloadKind, StepMeta, StepView, ActionView};
 
-/// SplitMix64: small, seedable, good enough to drive mutations.
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.next_u64() % n.max(1) as u64) as usize
-    }
-}
+use crate::rng::SplitMix64 as Rng;
 
 /// The decoders under test.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -5,13 +5,17 @@
 //! - [`control`]: control messages (leases, batch requests, errors) in msgpack.
 //! - [`names`]: experiment namespaces and the service names derived from them.
 //! - [`transport`]: the thin layer over iceoryx2 that every process uses.
+//! - [`cli`]: the config arguments every binary shares.
+//! - [`rng`]: a small seedable generator.
 //! - [`config`]: the typed experiment configuration, its presets and validation.
 //! - [`fuzz`]: random and mutated inputs for every decoder (property test and long fuzz run).
 //! - [`telemetry`]: tracing set-up and the Prometheus `/metrics` endpoint.
+pub mod cli;
 pub mod config;
 pub mod control;
 pub mod fuzz;
 pub mod names;
+pub mod rng;
 pub mod telemetry;
 pub mod transport;
 pub mod wire;

@@ -479,62 +479,14 @@ impl StreamReader {
         opts: &StreamOptions,
         timeout: Duration,
     ) -> Result<Self, TransportError> {
-        let ps = stream_service(transport, service, opts)?;
-        let subscriber = ps
-            .subscriber_builder()
-            .buffer_size(opts.reader_buffer)
-            .create()
-            .map_err(|e| setup("stream reader", service, e))?;
-        let client = hello_service(transport, service)?
-            .client_builder()
-            .create()
-            .map_err(|e| setup("stream hello client", service, e))?;
-        let mut hello = StreamHello { inbox_len: 0, inbox: [0; 64] };
-        let inbox = inbox_service(transport.namespace(), transport.process());
-        let name = transport.process().as_bytes();
-        if name.len() > hello.inbox.len() {
-            return Err(setup("stream reader", service, format!("process name {inbox:?} longer than 64 bytes")));
+        let mut pending = PendingReader::start(transport, service, writer_process, opts, timeout)?;
+        loop {
+            pending = match pending.poll(transport)? {
+                Polled::Ready(reader) => return Ok(reader),
+                Polled::Pending(p) => p,
+            };
+            transport.wait(pending.next_wake())?;
         }
-        hello.inbox[..name.len()].copy_from_slice(name);
-        hello.inbox_len = name.len() as u32;
-
-        let deadline = Instant::now() + timeout;
-        let welcome = 'handshake: loop {
-            subscriber.update_connections().map_err(|e| setup("stream reader connection", service, e))?;
-            let pending = send_hello(&client, hello, service)?;
-            transport.notify(writer_process);
-            let retry_at = Instant::now() + Duration::from_millis(200);
-            loop {
-                if let Some(resp) = pending
-                    .receive()
-                    .map_err(|e| TransportError::Receive { service: service.to_owned(), detail: format!("{e:?}") })?
-                {
-                    break 'handshake *resp.payload();
-                }
-                let now = Instant::now();
-                if now >= deadline {
-                    return Err(TransportError::Timeout {
-                        what: "the writer's answer to the handshake",
-                        service: service.to_owned(),
-                        namespace: transport.namespace().to_string(),
-                        waited: timeout,
-                    });
-                }
-                if now >= retry_at {
-                    // The writer may not have existed yet; connect again and resend.
-                    continue 'handshake;
-                }
-                transport.wait((retry_at.min(deadline) - now).max(Duration::from_millis(1)))?;
-            }
-        };
-        Ok(Self {
-            service: service.to_owned(),
-            subscriber,
-            epoch: welcome.epoch,
-            first_promised: welcome.first_stream_seq,
-            next_expected: welcome.first_stream_seq,
-            stats: ReaderStats::default(),
-        })
     }
 
     pub fn service(&self) -> &str {
@@ -605,6 +557,110 @@ impl StreamReader {
             }
             transport.wait(deadline - now)?;
         }
+    }
+}
+
+/// A reader whose handshake is under way; [`PendingReader::poll`] it from an event loop, so that a
+/// process serving others never blocks on one slow writer.
+pub struct PendingReader {
+    service: String,
+    writer_process: String,
+    subscriber: Subscriber<Ipc, [u8], FrameHeader>,
+    client: Client<Ipc, StreamHello, (), StreamWelcome, ()>,
+    hello: StreamHello,
+    pending: Option<iceoryx2::pending_response::PendingResponse<Ipc, StreamHello, (), StreamWelcome, ()>>,
+    retry_at: Instant,
+    deadline: Instant,
+    timeout: Duration,
+}
+
+/// Result of polling a [`PendingReader`].
+pub enum Polled {
+    Ready(StreamReader),
+    Pending(PendingReader),
+}
+
+impl PendingReader {
+    /// Creates the reader's ports and sends the first hello.
+    pub fn start(
+        transport: &Transport,
+        service: &str,
+        writer_process: &str,
+        opts: &StreamOptions,
+        timeout: Duration,
+    ) -> Result<Self, TransportError> {
+        let ps = stream_service(transport, service, opts)?;
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(opts.reader_buffer)
+            .create()
+            .map_err(|e| setup("stream reader", service, e))?;
+        let client = hello_service(transport, service)?
+            .client_builder()
+            .create()
+            .map_err(|e| setup("stream hello client", service, e))?;
+        let mut hello = StreamHello { inbox_len: 0, inbox: [0; 64] };
+        let name = transport.process().as_bytes();
+        if name.len() > hello.inbox.len() {
+            return Err(setup("stream reader", service, format!("process name {:?} is longer than 64 bytes", transport.process())));
+        }
+        hello.inbox[..name.len()].copy_from_slice(name);
+        hello.inbox_len = name.len() as u32;
+        let now = Instant::now();
+        Ok(Self {
+            service: service.to_owned(),
+            writer_process: writer_process.to_owned(),
+            subscriber,
+            client,
+            hello,
+            pending: None,
+            retry_at: now,
+            deadline: now + timeout,
+            timeout,
+        })
+    }
+
+    /// How long a caller may sleep before polling again.
+    pub fn next_wake(&self) -> Duration {
+        let now = Instant::now();
+        (self.retry_at.min(self.deadline).saturating_duration_since(now)).max(Duration::from_millis(1))
+    }
+
+    /// Advances the handshake without blocking.
+    pub fn poll(mut self, transport: &Transport) -> Result<Polled, TransportError> {
+        if let Some(pending) = &self.pending {
+            if let Some(resp) = pending
+                .receive()
+                .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?
+            {
+                let welcome = *resp.payload();
+                return Ok(Polled::Ready(StreamReader {
+                    service: self.service,
+                    subscriber: self.subscriber,
+                    epoch: welcome.epoch,
+                    first_promised: welcome.first_stream_seq,
+                    next_expected: welcome.first_stream_seq,
+                    stats: ReaderStats::default(),
+                }));
+            }
+        }
+        let now = Instant::now();
+        if now >= self.deadline {
+            return Err(TransportError::Timeout {
+                what: "the writer's answer to the handshake",
+                service: self.service,
+                namespace: transport.namespace().to_string(),
+                waited: self.timeout,
+            });
+        }
+        if now >= self.retry_at {
+            // First hello, or the writer may not have existed yet: connect again and resend.
+            self.subscriber.update_connections().map_err(|e| setup("stream reader connection", &self.service, e))?;
+            self.pending = Some(send_hello(&self.client, self.hello, &self.service)?);
+            transport.notify(&self.writer_process);
+            self.retry_at = now + Duration::from_millis(200);
+        }
+        Ok(Polled::Pending(self))
     }
 }
 

@@ -9,7 +9,7 @@
 //! Payloads (all integers and floats little-endian, offsets in bytes):
 //!
 //! ```text
-//! Step   : StepMeta (48 B) | observation (obs_len B) | pad to 4 | action (action_len × f32)
+//! Step   : StepMeta (56 B) | observation (obs_len B) | pad to 4 | action (action_len × f32)
 //! Action : ActionMeta (32 B) | action (action_len × f32)
 //! ```
 //!
@@ -252,7 +252,7 @@ pub struct StepMeta {
 }
 
 /// Serialised size of [`StepMeta`].
-pub const STEP_META_BYTES: usize = 48;
+pub const STEP_META_BYTES: usize = 56;
 
 fn pad4(n: usize) -> usize {
     (n + 3) & !3
@@ -299,7 +299,7 @@ impl<'a> StepView<'a> {
         let action_kind = action_kind(r.u16()?)?;
         let obs_len = r.u32()?;
         let action_len = r.u32()?;
-        let _reserved = r.u32()?;
+        let _reserved = (r.u32()?, r.u32()?);
         if flags & !step_flags::ALL != 0 {
             return Err(DecodeError::InvalidField { field: "step flags", value: flags as u64 });
         }
@@ -380,6 +380,7 @@ pub fn encode_step(meta: &StepMeta, obs: &[u8], action: &[f32], out: &mut [u8]) 
     w.u16(meta.action_kind as u16);
     w.u32(meta.obs_len);
     w.u32(meta.action_len);
+    w.u32(0);
     w.u32(0);
     w.bytes(obs);
     w.zeros(pad4(obs.len()) - obs.len());
