@@ -1,1 +1,10 @@
-pub fn hello() {}
+//! The actor: hosts env slots and publishes every step once into shared memory.
+//!
+//! - [`env`]: the env interface and the env ids this build hosts.
+//! - [`pipeline`]: the self-driven random-policy actor of the quickstart pipeline.
+//! - [`physics`]: MuJoCo, linked at run time through rpath, with a self-check.
+//! - [`metrics`]: the actor's Prometheus metrics.
+pub mod env;
+pub mod metrics;
+pub mod physics;
+pub mod pipeline;

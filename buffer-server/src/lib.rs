@@ -1,1 +1,12 @@
-pub fn hello() {}
+//! The buffer-server: the hub that stores every step actors publish.
+//!
+//! - [`server`]: the event loop (control, handshakes, ingest, acknowledgement).
+//! - [`store`]: append-only segment files of checksummed chunks.
+//! - [`summary`]: a dataset's summary and audit, read back from disk.
+//! - [`bench`]: `buffer-server bench ipc`, our stream against raw iceoryx2 and a socket.
+//! - [`metrics`]: Prometheus metrics.
+pub mod bench;
+pub mod metrics;
+pub mod server;
+pub mod store;
+pub mod summary;

@@ -52,6 +52,14 @@ impl fmt::Display for Namespace {
 
 /// Service names used by the processes, relative to the namespace.
 pub mod services {
+    /// Process (and inbox) name of the buffer-server.
+    pub const BUFFER_SERVER_PROCESS: &str = "buffer-server";
+
+    /// Process (and inbox) name of actor `id`.
+    pub fn actor_process(id: &str) -> String {
+        format!("actor-{id}")
+    }
+
     /// Control requests to the buffer-server (registration, leases, batches).
     pub const BUFFER_CONTROL: &str = "buffer/control";
 

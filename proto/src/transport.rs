@@ -121,16 +121,16 @@ impl Transport {
         &self.process
     }
 
-    /// Waits until something notifies this process's inbox, or `timeout` passes. Returns whether it was woken.
+    /// Waits until something notifies this process's inbox, or `timeout` passes. Returns whether it
+    /// was woken. A termination request does not end the wait early by itself: loops that should stop
+    /// on Ctrl-C check [`Transport::termination_requested`], so shutdown paths can still talk.
     pub fn wait(&self, timeout: Duration) -> Result<bool, TransportError> {
-        if self.termination_requested() {
-            return Err(TransportError::Terminated);
+        match self.inbox.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            // A signal interrupts the wait; the caller's loop decides what a termination request means.
+            Err(_) if self.termination_requested() => Ok(false),
+            Err(e) => Err(TransportError::Receive { service: self.inbox_name(), detail: format!("{e:?}") }),
         }
-        let n = self
-            .inbox
-            .timed_wait(|_| {}, timeout)
-            .map_err(|e| TransportError::Receive { service: self.inbox_name(), detail: format!("{e:?}") })?;
-        Ok(n > 0)
     }
 
     /// Whether SIGINT/SIGTERM was received.
@@ -444,6 +444,10 @@ pub struct ReaderStats {
     pub writer_restarts: u64,
 }
 
+/// Longest time [`StreamReader::recv`] keeps checking (yielding the CPU) before it sleeps.
+pub const MAX_SPIN: Duration = Duration::from_micros(100);
+const MIN_SPIN: Duration = Duration::from_micros(1);
+
 /// One received frame, read in place from shared memory until dropped.
 pub struct Frame {
     sample: Sample<Ipc, [u8], FrameHeader>,
@@ -467,6 +471,8 @@ pub struct StreamReader {
     first_promised: u64,
     next_expected: u64,
     stats: ReaderStats,
+    /// Current spin budget of [`StreamReader::recv`].
+    spin: Duration,
 }
 
 impl StreamReader {
@@ -544,16 +550,33 @@ impl StreamReader {
         }
     }
 
-    /// Waits (on the process inbox) up to `timeout` for the next frame.
+    /// Waits up to `timeout` for the next frame. It first checks again for a short, adaptive time,
+    /// yielding the CPU between checks, and then sleeps on the process inbox until the writer's next
+    /// wake-up. The spin budget doubles (up to [`MAX_SPIN`]) each time a frame arrives within it and
+    /// halves each time the reader has to sleep: a writer mid-burst costs no event round trip, and
+    /// a sparse stream costs next to no spinning.
     pub fn recv(&mut self, transport: &Transport, timeout: Duration) -> Result<Option<Frame>, TransportError> {
-        let deadline = Instant::now() + timeout;
+        let start = Instant::now();
+        let deadline = start + timeout;
+        let mut slept = false;
         loop {
             if let Some(f) = self.try_recv()? {
+                if !slept {
+                    self.spin = (self.spin * 2).clamp(MIN_SPIN, MAX_SPIN);
+                }
                 return Ok(Some(f));
             }
             let now = Instant::now();
             if now >= deadline {
                 return Ok(None);
+            }
+            if !slept && now - start < self.spin {
+                std::thread::yield_now();
+                continue;
+            }
+            if !slept {
+                self.spin /= 2;
+                slept = true;
             }
             transport.wait(deadline - now)?;
         }
@@ -641,6 +664,7 @@ impl PendingReader {
                     first_promised: welcome.first_stream_seq,
                     next_expected: welcome.first_stream_seq,
                     stats: ReaderStats::default(),
+                    spin: MAX_SPIN,
                 }));
             }
         }
@@ -681,8 +705,8 @@ pub struct ControlServer {
 }
 
 /// A request being handled: its bytes, and where to answer.
-pub struct ControlCall<'a> {
-    server: &'a ControlServer,
+pub struct ControlCall {
+    service: String,
     request: iceoryx2::active_request::ActiveRequest<Ipc, [u8], (), [u8], ()>,
 }
 
@@ -724,16 +748,16 @@ impl ControlServer {
     }
 
     /// The next pending request, if any (never blocks).
-    pub fn try_recv(&self) -> Result<Option<ControlCall<'_>>, TransportError> {
+    pub fn try_recv(&self) -> Result<Option<ControlCall>, TransportError> {
         let request = self
             .server
             .receive()
             .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
-        Ok(request.map(|request| ControlCall { server: self, request }))
+        Ok(request.map(|request| ControlCall { service: self.service.clone(), request }))
     }
 }
 
-impl ControlCall<'_> {
+impl ControlCall {
     /// The msgpack body of the request (`None` if the framing itself is broken).
     pub fn body(&self) -> Option<&[u8]> {
         split_inbox(self.request.payload()).map(|(_, b)| b)
@@ -742,7 +766,7 @@ impl ControlCall<'_> {
     /// Sends the reply bytes and wakes the requester.
     pub fn reply(self, transport: &Transport, bytes: &[u8]) -> Result<(), TransportError> {
         let inbox = split_inbox(self.request.payload()).map(|(i, _)| i.to_owned());
-        let service = &self.server.service;
+        let service = &self.service;
         let loan = self
             .request
             .loan_slice_uninit(bytes.len())

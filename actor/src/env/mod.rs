@@ -1,0 +1,76 @@
+//! The environment interface the actor hosts, and the registry of env ids.
+//!
+//! Env ids are `<family>/<name>`: `toy/…` (small deterministic envs for tests and the quickstart),
+//! and, as they land, `minatar/<game>` and `dmc/<domain>_<task>`.
+use proto::config::ObsMode;
+use proto::control::{ActionSpec, ObsSpec};
+
+pub mod corridor;
+
+/// An observation as the env produced it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Observation {
+    /// `proprio`: an f32 vector.
+    Vector(Vec<f32>),
+    /// `vision`: u8 pixels, H×W×C.
+    Image(Vec<u8>),
+}
+
+impl Observation {
+    /// The bytes that travel in a step record (f32 little-endian, or the pixels).
+    pub fn write_bytes(&self, out: &mut Vec<u8>) {
+        out.clear();
+        match self {
+            Observation::Vector(v) => out.extend(v.iter().flat_map(|x| x.to_le_bytes())),
+            Observation::Image(p) => out.extend_from_slice(p),
+        }
+    }
+}
+
+/// One env transition, DreamerV3-style: the observation after the step and what came with it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub obs: Observation,
+    pub reward: f32,
+    /// 0 at a terminal state, 1 otherwise.
+    pub discount: f32,
+    /// First step after `reset`.
+    pub is_first: bool,
+    /// Episode ends here (terminal or truncated).
+    pub is_last: bool,
+    /// The end is a true terminal state (not a time limit).
+    pub is_terminal: bool,
+}
+
+/// An environment slot.
+pub trait Env: Send {
+    fn obs_spec(&self) -> ObsSpec;
+    fn action_spec(&self) -> ActionSpec;
+    /// Starts an episode; the returned step has `is_first` set, zero reward and discount 1.
+    fn reset(&mut self, seed: u64) -> Step;
+    /// Applies an action (discrete: one value holding the index; continuous: the vector).
+    fn step(&mut self, action: &[f32]) -> Step;
+}
+
+/// Why an env could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error("unknown env id {id:?}; available: {available}")]
+    Unknown { id: String, available: String },
+    #[error("env {id:?} has no {mode:?} observations; use obs = \"{supported}\"")]
+    UnsupportedObs { id: String, mode: ObsMode, supported: &'static str },
+}
+
+/// Env ids this build can host.
+pub const AVAILABLE: &[&str] = &["toy/corridor"];
+
+/// Makes the env `id` with observation mode `obs`.
+pub fn make(id: &str, obs: ObsMode) -> Result<Box<dyn Env>, EnvError> {
+    match id {
+        "toy/corridor" => match obs {
+            ObsMode::Proprio => Ok(Box::new(corridor::Corridor::default())),
+            ObsMode::Vision => Err(EnvError::UnsupportedObs { id: id.into(), mode: obs, supported: "proprio" }),
+        },
+        _ => Err(EnvError::Unknown { id: id.into(), available: AVAILABLE.join(", ") }),
+    }
+}

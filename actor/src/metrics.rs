@@ -1,0 +1,46 @@
+//! The actor's Prometheus metrics (`actor_<name>_<unit>[_total]`).
+use prometheus::{Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
+use proto::telemetry::metric_name;
+
+pub struct ActorMetrics {
+    pub registry: Registry,
+    /// Steps published, all slots.
+    pub steps: IntCounter,
+    /// Episodes finished, all slots.
+    pub episodes: IntCounter,
+    /// Env failures that ended an episode early.
+    pub env_failures: IntCounter,
+    /// Slots hosted.
+    pub slots: IntGauge,
+    /// Time one publish waited (backpressure from a slow reader shows here).
+    pub publish_wait: Histogram,
+}
+
+impl ActorMetrics {
+    pub fn new() -> Self {
+        let registry = Registry::new();
+        let counter = |name: &str, unit: &str, help: &str| {
+            let c = IntCounter::new(metric_name("actor", name, unit, true), help).expect("valid metric");
+            registry.register(Box::new(c.clone())).expect("unique metric");
+            c
+        };
+        let steps = counter("published", "steps", "Steps published on the step stream.");
+        let episodes = counter("finished", "episodes", "Episodes finished.");
+        let env_failures = counter("env_failure", "episodes", "Episodes cut short by an env failure.");
+        let slots = IntGauge::new(metric_name("actor", "hosted", "slots", false), "Env slots hosted.").expect("valid metric");
+        registry.register(Box::new(slots.clone())).expect("unique metric");
+        let publish_wait = Histogram::with_opts(
+            HistogramOpts::new(metric_name("actor", "publish_wait", "seconds", false), "Time one step publish waited.")
+                .buckets(prometheus::exponential_buckets(1e-6, 4.0, 12).expect("valid buckets")),
+        )
+        .expect("valid metric");
+        registry.register(Box::new(publish_wait.clone())).expect("unique metric");
+        Self { registry, steps, episodes, env_failures, slots, publish_wait }
+    }
+}
+
+impl Default for ActorMetrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}

@@ -1,0 +1,254 @@
+//! The self-driven actor of the quickstart pipeline: K slots of one env under a seeded random
+//! policy, every step published once on the actor's step stream for the buffer-server to store.
+//!
+//! Order of events: register with the buffer-server → wait until it completed the stream handshake
+//! (so nothing is published to a reader that is not listening) → run the slots round by round →
+//! unregister with the per-slot step counts and wait until the server reports them all durable.
+use std::time::{Duration, Instant};
+
+use proto::config::Config;
+use proto::control::{self, ActionSpec, ActorRegistration, Reply, Request};
+use proto::names::services;
+use proto::rng::SplitMix64;
+use proto::transport::{ControlClient, StreamOptions, StreamWriter, Transport, TransportError};
+use proto::wire::{self, step_flags, ActionKind, ObsKind, PayloadKind, StepMeta};
+use serde::Serialize;
+
+use crate::env::{self, Env, EnvError, Observation, Step};
+use crate::metrics::ActorMetrics;
+
+/// Why the pipeline actor stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error("the buffer-server sent an unreadable reply: {0}")]
+    Protocol(#[from] proto::wire::DecodeError),
+    #[error("the buffer-server refused: {0}")]
+    Rejected(String),
+    #[error("the buffer-server acknowledged {acknowledged:?} steps per slot but {published:?} were published")]
+    Incomplete { published: Vec<u64>, acknowledged: Vec<u64> },
+}
+
+/// What the actor did, printed as JSON at the end.
+#[derive(Debug, Clone, Serialize)]
+pub struct PipelineSummary {
+    pub actor: String,
+    pub env: String,
+    pub slots: u32,
+    /// Steps published per slot (including each episode's first step).
+    pub published: Vec<u64>,
+    /// Steps the buffer-server reported durable per slot.
+    pub acknowledged: Vec<u64>,
+    pub episodes: u64,
+    /// Mean undiscounted return of the finished episodes.
+    pub return_mean: f64,
+    pub steps_per_second: f64,
+}
+
+const CONTROL_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// A uniformly random action for `spec`.
+pub fn random_action(spec: &ActionSpec, rng: &mut SplitMix64, out: &mut Vec<f32>) {
+    out.clear();
+    match *spec {
+        ActionSpec::Discrete { n } => out.push(rng.below(n as usize) as f32),
+        ActionSpec::Continuous { dim, low, high } => {
+            out.extend((0..dim).map(|_| low + (high - low) * rng.unit_f32()));
+        }
+    }
+}
+
+fn action_len(spec: &ActionSpec) -> u32 {
+    match *spec {
+        ActionSpec::Discrete { .. } => 1,
+        ActionSpec::Continuous { dim, .. } => dim,
+    }
+}
+
+/// Per-slot state of the running episode.
+struct Slot {
+    env: Box<dyn Env>,
+    rng: SplitMix64,
+    seq: u64,
+    episode: u64,
+    step_in_episode: u32,
+    episode_return: f64,
+}
+
+/// Encodes and publishes one step of `slot`.
+#[allow(clippy::too_many_arguments)]
+fn publish_step(
+    transport: &Transport,
+    writer: &mut StreamWriter,
+    metrics: &ActorMetrics,
+    index: u32,
+    slot: &mut Slot,
+    step: &Step,
+    action: &[f32],
+    spec: &ActionSpec,
+    obs_bytes: &mut Vec<u8>,
+    payload: &mut Vec<u8>,
+) -> Result<(), ActorError> {
+    step.obs.write_bytes(obs_bytes);
+    let mut flags = 0;
+    if step.is_first {
+        flags |= step_flags::IS_FIRST;
+    }
+    if step.is_last {
+        flags |= step_flags::IS_LAST;
+    }
+    if step.is_terminal {
+        flags |= step_flags::IS_TERMINAL;
+    }
+    let meta = StepMeta {
+        lease_id: 0,
+        episode: slot.episode,
+        step_in_episode: slot.step_in_episode,
+        slot: index,
+        reward: step.reward,
+        discount: step.discount,
+        flags,
+        obs_kind: match step.obs {
+            Observation::Vector(_) => ObsKind::F32Vector,
+            Observation::Image(_) => ObsKind::U8Image,
+        },
+        action_kind: match spec {
+            ActionSpec::Discrete { .. } => ActionKind::Discrete,
+            ActionSpec::Continuous { .. } => ActionKind::Continuous,
+        },
+        obs_len: obs_bytes.len() as u32,
+        action_len: action.len() as u32,
+    };
+    payload.resize(meta.payload_len(), 0);
+    wire::encode_step(&meta, obs_bytes, action, payload).expect("payload sized from its meta");
+    let t = Instant::now();
+    writer.publish(transport, PayloadKind::Step, slot.seq, payload)?;
+    metrics.publish_wait.observe(t.elapsed().as_secs_f64());
+    metrics.steps.inc();
+    slot.seq += 1;
+    Ok(())
+}
+
+fn call(transport: &Transport, client: &ControlClient, id: u64, request: &Request) -> Result<Reply, ActorError> {
+    let bytes = client.call(transport, &control::encode(id, request), CONTROL_TIMEOUT)?;
+    match control::decode::<Reply>(&bytes)?.body {
+        Reply::Error(e) => Err(ActorError::Rejected(format!("{:?}: {}", e.code, e.message))),
+        other => Ok(other),
+    }
+}
+
+/// Runs the pipeline actor `actor_id` to completion (or until SIGINT/SIGTERM).
+pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetrics) -> Result<PipelineSummary, ActorError> {
+    let ns = config.experiment.namespace();
+    let transport = Transport::open(&ns, &services::actor_process(actor_id))?;
+    let slots_n = config.actor.slots;
+    let mut slots = Vec::with_capacity(slots_n as usize);
+    for i in 0..slots_n {
+        slots.push(Slot {
+            env: env::make(&config.actor.env, config.actor.obs)?,
+            rng: SplitMix64::new(config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
+            seq: 0,
+            episode: 0,
+            step_in_episode: 0,
+            episode_return: 0.0,
+        });
+    }
+    let obs_spec = slots[0].env.obs_spec();
+    let action_spec = slots[0].env.action_spec();
+    metrics.slots.set(slots_n as i64);
+
+    // Largest step payload of this env: meta + observation (padded) + action.
+    let obs_bytes_len = match obs_spec {
+        control::ObsSpec::Vector { dim } => 4 * dim as usize,
+        control::ObsSpec::Image { height, width, channels } => (height * width * channels) as usize,
+    };
+    let max_payload = wire::STEP_META_BYTES + obs_bytes_len.div_ceil(4) * 4 + 4 * action_len(&action_spec) as usize;
+    let steps_service = ns.service(&services::actor_steps(actor_id));
+    let mut writer = StreamWriter::create(&transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
+    let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
+
+    let registration = ActorRegistration {
+        actor: actor_id.to_owned(),
+        slots: slots_n,
+        env: config.actor.env.clone(),
+        obs: obs_spec,
+        action: action_spec.clone(),
+        dataset: dataset.to_owned(),
+    };
+    match call(&transport, &client, 1, &Request::RegisterActor(registration))? {
+        Reply::Registered { .. } => {}
+        other => return Err(ActorError::Rejected(format!("unexpected reply to RegisterActor: {other:?}"))),
+    }
+    writer.wait_for_readers(&transport, 1, CONTROL_TIMEOUT)?;
+    tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, "registered; publishing steps");
+
+    let started = Instant::now();
+    let target = config.pipeline.steps_per_slot;
+    let mut obs_bytes = Vec::new();
+    let mut payload = Vec::new();
+    let mut action = Vec::new();
+    let zero_action = vec![0.0f32; action_len(&action_spec) as usize];
+    let mut returns = Vec::new();
+    let mut pending_reset = vec![true; slots_n as usize];
+    let mut interrupted = false;
+    'rounds: while slots.iter().any(|s| s.seq < target) {
+        for (i, slot) in slots.iter_mut().enumerate() {
+            if slot.seq >= target {
+                continue;
+            }
+            let (step, act) = if pending_reset[i] {
+                pending_reset[i] = false;
+                slot.step_in_episode = 0;
+                slot.episode_return = 0.0;
+                let seed = slot.rng.next_u64();
+                (slot.env.reset(seed), &zero_action)
+            } else {
+                random_action(&action_spec, &mut slot.rng, &mut action);
+                slot.step_in_episode += 1;
+                (slot.env.step(&action), &action)
+            };
+            slot.episode_return += step.reward as f64;
+            publish_step(&transport, &mut writer, metrics, i as u32, slot, &step, act, &action_spec, &mut obs_bytes, &mut payload)?;
+            if step.is_last {
+                returns.push(slot.episode_return);
+                slot.episode += 1;
+                metrics.episodes.inc();
+                pending_reset[i] = true;
+            }
+        }
+        writer.flush(&transport);
+        if transport.termination_requested() {
+            tracing::warn!("termination requested; unregistering with what was published");
+            interrupted = true;
+            break 'rounds;
+        }
+    }
+    let elapsed = started.elapsed().as_secs_f64();
+    writer.flush(&transport);
+
+    let published: Vec<u64> = slots.iter().map(|s| s.seq).collect();
+    let acknowledged = match call(&transport, &client, 2, &Request::UnregisterActor { actor: actor_id.to_owned(), published: published.clone() })? {
+        Reply::Unregistered { acknowledged, .. } => acknowledged,
+        other => return Err(ActorError::Rejected(format!("unexpected reply to UnregisterActor: {other:?}"))),
+    };
+    if acknowledged != published {
+        return Err(ActorError::Incomplete { published, acknowledged });
+    }
+    if interrupted {
+        tracing::info!("stopped early by a termination request; everything published is durable");
+    }
+    let total: u64 = published.iter().sum();
+    Ok(PipelineSummary {
+        actor: actor_id.to_owned(),
+        env: config.actor.env.clone(),
+        slots: slots_n,
+        published,
+        acknowledged,
+        episodes: returns.len() as u64,
+        return_mean: if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
+        steps_per_second: total as f64 / elapsed.max(1e-9),
+    })
+}

@@ -1,0 +1,424 @@
+//! `buffer-server bench ipc`: our step stream against its baselines, measured in one run.
+//!
+//! Every measurement streams frames from a writer thread to reader threads, each thread with its own
+//! iceoryx2 node (as separate processes would have), for a fixed time, and reports what the readers
+//! received per second. Baselines on the same payloads:
+//! - raw iceoryx2 publish–subscribe with the same service settings (no overflow, retry until
+//!   delivered), the reader polling `receive()` and yielding when empty;
+//! - a Unix-domain socket carrying length-prefixed rmp-serde messages.
+//! Plus a ping–pong round trip over two of our streams, each hop woken through the inbox event.
+use std::io::{Read, Write};
+use std::os::unix::net::UnixStream;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Barrier};
+use std::thread;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use proto::names::Namespace;
+use proto::transport::{StreamOptions, StreamReader, StreamWriter, Transport, TransportError};
+use proto::wire::{FrameHeader, PayloadKind};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+const END: u64 = u64::MAX;
+
+/// Frames per second seen by each reader and the bytes per second they amount to.
+#[derive(Debug, Clone, Serialize)]
+pub struct Throughput {
+    pub payload_bytes: usize,
+    pub readers: usize,
+    /// Frames per second, per reader (mean over readers).
+    pub records_per_s: f64,
+    /// Payload GB/s, per reader.
+    pub gb_per_s: f64,
+}
+
+fn throughput(payload: usize, readers: usize, per_reader: &[(u64, f64)]) -> Throughput {
+    let rate = per_reader.iter().map(|(n, s)| *n as f64 / s.max(1e-9)).sum::<f64>() / per_reader.len().max(1) as f64;
+    Throughput { payload_bytes: payload, readers, records_per_s: rate, gb_per_s: rate * payload as f64 / 1e9 }
+}
+
+fn bench_namespace(tag: &str) -> Namespace {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().subsec_nanos();
+    Namespace::new(&format!("bench-{tag}-{}-{:x}", std::process::id(), nanos)[..]).expect("valid namespace")
+}
+
+fn remove_namespace_files(ns: &Namespace) {
+    let prefix = ns.iceoryx_prefix();
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// Our stream: one writer, `readers` readers, for `duration`.
+fn ours(payload: usize, readers: usize, duration: Duration) -> Result<Throughput, TransportError> {
+    let ns = bench_namespace("ours");
+    let service = ns.service("bench/steps");
+    let opts = StreamOptions { max_payload: payload, ..StreamOptions::default() };
+    let mut handles = Vec::new();
+    for r in 0..readers {
+        let (ns, service, opts) = (ns.clone(), service.clone(), opts.clone());
+        handles.push(thread::spawn(move || -> Result<(u64, f64), TransportError> {
+            let t = Transport::open(&ns, &format!("reader-{r}"))?;
+            let mut reader = StreamReader::connect(&t, &service, "writer", &opts, Duration::from_secs(20))?;
+            let mut n = 0u64;
+            let mut start = None;
+            loop {
+                let Some(frame) = reader.recv(&t, Duration::from_secs(20))? else { break };
+                if frame.header().seq == END {
+                    break;
+                }
+                start.get_or_insert_with(Instant::now);
+                n += 1;
+            }
+            Ok((n, start.map_or(0.0, |s| s.elapsed().as_secs_f64())))
+        }));
+    }
+    let t = Transport::open(&ns, "writer")?;
+    let mut writer = StreamWriter::create(&t, &service, opts)?;
+    writer.wait_for_readers(&t, readers, Duration::from_secs(20))?;
+    let buf = vec![7u8; payload];
+    let until = Instant::now() + duration;
+    let mut seq = 0u64;
+    while Instant::now() < until {
+        for _ in 0..256 {
+            writer.publish(&t, PayloadKind::Raw, seq, &buf)?;
+            seq += 1;
+        }
+    }
+    writer.publish(&t, PayloadKind::Raw, END, &buf)?;
+    writer.flush(&t);
+    let results: Vec<(u64, f64)> = handles.into_iter().map(|h| h.join().expect("reader thread")).collect::<Result<_, _>>()?;
+    drop(writer);
+    drop(t);
+    remove_namespace_files(&ns);
+    Ok(throughput(payload, readers, &results))
+}
+
+/// Raw iceoryx2 with the same service settings, the reader yielding while empty.
+fn raw_iceoryx2(payload: usize, readers: usize, duration: Duration) -> Result<Throughput, String> {
+    let ns = bench_namespace("raw");
+    let mut config = iceoryx2::config::Config::default();
+    config.global.prefix = FileName::new(ns.iceoryx_prefix().as_bytes()).map_err(|e| format!("{e:?}"))?;
+    let service_name = ns.service("bench/raw");
+    let open = {
+        let config = config.clone();
+        let service_name = service_name.clone();
+        move |node_name: &str| -> Result<_, String> {
+            let node = NodeBuilder::new()
+                .name(&NodeName::new(node_name).map_err(|e| format!("{e:?}"))?)
+                .config(&config)
+                .create::<ipc::Service>()
+                .map_err(|e| format!("{e:?}"))?;
+            let service = node
+                .service_builder(&ServiceName::new(&service_name).map_err(|e| format!("{e:?}"))?)
+                .publish_subscribe::<[u8]>()
+                .user_header::<FrameHeader>()
+                .payload_alignment(Alignment::new(8).expect("power of two"))
+                .enable_safe_overflow(false)
+                .history_size(0)
+                .subscriber_max_buffer_size(256)
+                .subscriber_max_borrowed_samples(64)
+                .max_subscribers(8)
+                .max_publishers(2)
+                .open_or_create()
+                .map_err(|e| format!("{e:?}"))?;
+            Ok((node, service))
+        }
+    };
+    let (_node, service) = open("raw-writer")?;
+    let publisher = service
+        .publisher_builder()
+        .initial_max_slice_len(payload)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .create()
+        .map_err(|e| format!("{e:?}"))?;
+    let ready = Arc::new(Barrier::new(readers + 1));
+    let mut handles = Vec::new();
+    for r in 0..readers {
+        let open = open.clone();
+        let ready = ready.clone();
+        handles.push(thread::spawn(move || -> Result<(u64, f64), String> {
+            let (_node, service) = open(&format!("raw-reader-{r}"))?;
+            let sub = service.subscriber_builder().buffer_size(256).create().map_err(|e| format!("{e:?}"))?;
+            sub.update_connections().map_err(|e| format!("{e:?}"))?;
+            ready.wait();
+            let mut n = 0u64;
+            let mut start = None;
+            let give_up = Instant::now() + Duration::from_secs(60);
+            loop {
+                match sub.receive().map_err(|e| format!("{e:?}"))? {
+                    Some(sample) => {
+                        if sample.user_header().seq == END {
+                            break;
+                        }
+                        start.get_or_insert_with(Instant::now);
+                        n += 1;
+                    }
+                    None if Instant::now() > give_up => break,
+                    None => thread::yield_now(),
+                }
+            }
+            Ok((n, start.map_or(0.0, |s| s.elapsed().as_secs_f64())))
+        }));
+    }
+    ready.wait();
+    // Let the publisher see its subscribers (the start-up loss the handshake exists for).
+    thread::sleep(Duration::from_millis(50));
+    publisher.update_connections().map_err(|e| format!("{e:?}"))?;
+    let buf = vec![7u8; payload];
+    let send = |seq: u64| -> Result<(), String> {
+        let mut s = publisher.loan_slice_uninit(payload).map_err(|e| format!("{e:?}"))?;
+        let mut h = FrameHeader::new(PayloadKind::Raw, payload as u32);
+        h.seq = seq;
+        *s.user_header_mut() = h;
+        s.write_from_slice(&buf).send().map_err(|e| format!("{e:?}"))?;
+        Ok(())
+    };
+    let until = Instant::now() + duration;
+    let mut seq = 0;
+    while Instant::now() < until {
+        for _ in 0..256 {
+            send(seq)?;
+            seq += 1;
+        }
+    }
+    send(END)?;
+    let results: Vec<(u64, f64)> = handles.into_iter().map(|h| h.join().expect("reader thread")).collect::<Result<_, _>>()?;
+    drop(publisher);
+    remove_namespace_files(&ns);
+    Ok(throughput(payload, readers, &results))
+}
+
+/// What the socket baseline sends: the same fields a step header carries, and the payload.
+#[derive(Serialize, Deserialize)]
+struct SocketFrame {
+    seq: u64,
+    stream_seq: u64,
+    #[serde(with = "serde_bytes_compat")]
+    payload: Vec<u8>,
+}
+
+/// rmp-serde encodes `Vec<u8>` as an array of integers unless told it is bytes.
+mod serde_bytes_compat {
+    use serde::{Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(v: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(v)
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Vec<u8>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("bytes")
+            }
+            fn visit_bytes<E>(self, v: &[u8]) -> Result<Vec<u8>, E> {
+                Ok(v.to_vec())
+            }
+            fn visit_byte_buf<E>(self, v: Vec<u8>) -> Result<Vec<u8>, E> {
+                Ok(v)
+            }
+        }
+        d.deserialize_bytes(V)
+    }
+}
+
+/// Unix-domain socket + rmp-serde, length-prefixed.
+fn socket_msgpack(payload: usize, duration: Duration) -> std::io::Result<Throughput> {
+    let (mut tx, mut rx) = UnixStream::pair()?;
+    let reader = thread::spawn(move || -> std::io::Result<(u64, f64)> {
+        let mut n = 0u64;
+        let mut start = None;
+        let mut len = [0u8; 4];
+        let mut body = Vec::new();
+        loop {
+            rx.read_exact(&mut len)?;
+            body.resize(u32::from_le_bytes(len) as usize, 0);
+            rx.read_exact(&mut body)?;
+            let frame: SocketFrame = rmp_serde::from_slice(&body).map_err(|e| std::io::Error::other(e.to_string()))?;
+            if frame.seq == END {
+                break;
+            }
+            start.get_or_insert_with(Instant::now);
+            n += 1;
+        }
+        Ok((n, start.map_or(0.0, |s| s.elapsed().as_secs_f64())))
+    });
+    let until = Instant::now() + duration;
+    let mut seq = 0;
+    let mut frame = SocketFrame { seq: 0, stream_seq: 0, payload: vec![7u8; payload] };
+    let mut out = Vec::new();
+    let mut send = |frame: &SocketFrame| -> std::io::Result<()> {
+        out.clear();
+        out.extend_from_slice(&[0; 4]);
+        rmp_serde::encode::write(&mut out, frame).map_err(|e| std::io::Error::other(e.to_string()))?;
+        let len = (out.len() - 4) as u32;
+        out[..4].copy_from_slice(&len.to_le_bytes());
+        tx.write_all(&out)
+    };
+    while Instant::now() < until {
+        for _ in 0..64 {
+            frame.seq = seq;
+            frame.stream_seq = seq;
+            send(&frame)?;
+            seq += 1;
+        }
+    }
+    frame.seq = END;
+    send(&frame)?;
+    let result = reader.join().expect("reader thread")?;
+    Ok(throughput(payload, 1, &[result]))
+}
+
+/// Round trips over two of our streams (ping → echo → pong), each hop woken by an event.
+fn ping_pong(payload: usize, duration: Duration) -> Result<Value, TransportError> {
+    let ns = bench_namespace("pingpong");
+    let opts = StreamOptions { max_payload: payload, ..StreamOptions::default() };
+    let (ping, pong) = (ns.service("bench/ping"), ns.service("bench/pong"));
+    let stop = Arc::new(AtomicBool::new(false));
+    let echo = {
+        let (ns, ping, pong, opts, stop) = (ns.clone(), ping.clone(), pong.clone(), opts.clone(), stop.clone());
+        thread::spawn(move || -> Result<(), TransportError> {
+            let t = Transport::open(&ns, "echo")?;
+            let mut out = StreamWriter::create(&t, &pong, opts.clone())?;
+            let mut inp = StreamReader::connect(&t, &ping, "client", &opts, Duration::from_secs(20))?;
+            out.wait_for_readers(&t, 1, Duration::from_secs(20))?;
+            while !stop.load(Ordering::Relaxed) {
+                if let Some(f) = inp.recv(&t, Duration::from_millis(200))? {
+                    let seq = f.header().seq;
+                    let body = f.payload().to_vec();
+                    drop(f);
+                    out.publish(&t, PayloadKind::Raw, seq, &body)?;
+                    out.flush(&t);
+                    if seq == END {
+                        break;
+                    }
+                }
+            }
+            Ok(())
+        })
+    };
+    let t = Transport::open(&ns, "client")?;
+    let mut out = StreamWriter::create(&t, &ping, opts.clone())?;
+    out.wait_for_readers(&t, 1, Duration::from_secs(20))?;
+    let mut inp = StreamReader::connect(&t, &pong, "echo", &opts, Duration::from_secs(20))?;
+    let buf = vec![1u8; payload];
+    let mut rtts = Vec::new();
+    let until = Instant::now() + duration;
+    let mut seq = 0;
+    while Instant::now() < until {
+        let t0 = Instant::now();
+        out.publish(&t, PayloadKind::Raw, seq, &buf)?;
+        out.flush(&t);
+        loop {
+            match inp.recv(&t, Duration::from_secs(5))? {
+                Some(f) if f.header().seq == seq => break,
+                Some(_) => continue,
+                None => {
+                    return Err(TransportError::Timeout {
+                        what: "pong",
+                        service: pong.clone(),
+                        namespace: ns.to_string(),
+                        waited: Duration::from_secs(5),
+                    })
+                }
+            }
+        }
+        rtts.push(t0.elapsed().as_secs_f64() * 1e6);
+        seq += 1;
+    }
+    stop.store(true, Ordering::Relaxed);
+    out.publish(&t, PayloadKind::Raw, END, &buf)?;
+    out.flush(&t);
+    echo.join().expect("echo thread")?;
+    remove_namespace_files(&ns);
+    rtts.sort_by(|a, b| a.total_cmp(b));
+    let q = |p: f64| rtts.get(((rtts.len() as f64 - 1.0) * p) as usize).copied().unwrap_or(f64::NAN);
+    Ok(json!({ "payload_bytes": payload, "round_trips": rtts.len(), "p50_us": q(0.5), "p90_us": q(0.9), "p99_us": q(0.99) }))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// A configuration measured `rounds` times: the median and every sample (records/s per reader).
+fn summarize(samples: Vec<Throughput>) -> Value {
+    let first = samples[0].clone();
+    let rates: Vec<f64> = samples.iter().map(|t| t.records_per_s).collect();
+    let med = median(rates.clone());
+    json!({
+        "payload_bytes": first.payload_bytes,
+        "readers": first.readers,
+        "records_per_s": med,
+        "gb_per_s": med * first.payload_bytes as f64 / 1e9,
+        "samples_records_per_s": rates,
+    })
+}
+
+/// Runs every measurement `rounds` times for `duration` each, ours and raw iceoryx2 alternating
+/// (this machine is noisy), and reports medians and the ratios of medians.
+pub fn ipc(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
+    let rounds = rounds.max(1);
+    let mut ours_runs = Vec::new();
+    let mut raw_runs = Vec::new();
+    let mut socket_runs = Vec::new();
+    for payload in [12 * 1024, 256] {
+        for readers in [1, 2] {
+            let (mut o, mut r) = (Vec::new(), Vec::new());
+            for round in 0..rounds {
+                if round % 2 == 0 {
+                    o.push(ours(payload, readers, duration)?);
+                    r.push(raw_iceoryx2(payload, readers, duration).map_err(anyhow::Error::msg)?);
+                } else {
+                    r.push(raw_iceoryx2(payload, readers, duration).map_err(anyhow::Error::msg)?);
+                    o.push(ours(payload, readers, duration)?);
+                }
+            }
+            ours_runs.push(summarize(o));
+            raw_runs.push(summarize(r));
+        }
+        let s = (0..rounds).map(|_| socket_msgpack(payload, duration)).collect::<Result<Vec<_>, _>>()?;
+        socket_runs.push(summarize(s));
+    }
+    let find = |runs: &[Value], payload: usize, readers: usize| {
+        runs.iter()
+            .find(|t| t["payload_bytes"] == payload && t["readers"] == readers)
+            .and_then(|t| t["records_per_s"].as_f64())
+            .unwrap_or(f64::NAN)
+    };
+    let k12 = 12 * 1024;
+    let ratio = |a: f64, b: f64| a / b;
+    let r12_1 = ratio(find(&ours_runs, k12, 1), find(&raw_runs, k12, 1));
+    let r12_2 = ratio(find(&ours_runs, k12, 2), find(&raw_runs, k12, 2));
+    let s12 = ratio(find(&ours_runs, k12, 1), find(&socket_runs, k12, 1));
+    Ok(json!({
+        "bench": "ipc",
+        "seconds_per_measurement": duration.as_secs_f64(),
+        "rounds": rounds,
+        "cpus": thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+        "ours": ours_runs,
+        "raw_iceoryx2": raw_runs,
+        "unix_socket_rmp_serde": socket_runs,
+        "ping_pong_ours": [ping_pong(256, duration)?, ping_pong(12 * 1024, duration)?],
+        "ratios": {
+            "ours_vs_raw_iceoryx2_12k_1_reader": r12_1,
+            "ours_vs_raw_iceoryx2_12k_2_readers": r12_2,
+            "ours_vs_socket_12k": s12,
+            "ours_vs_raw_iceoryx2_256_1_reader": ratio(find(&ours_runs, 256, 1), find(&raw_runs, 256, 1)),
+            "ours_vs_raw_iceoryx2_256_2_readers": ratio(find(&ours_runs, 256, 2), find(&raw_runs, 256, 2)),
+            "ours_vs_socket_256": ratio(find(&ours_runs, 256, 1), find(&socket_runs, 256, 1)),
+        },
+        "targets": {
+            "ours_vs_raw_iceoryx2_12k_at_least": 0.8,
+            "ours_vs_socket_12k_at_least": 10.0,
+            "met": r12_1 >= 0.8 && r12_2 >= 0.8 && s12 >= 10.0,
+        },
+    }))
+}

@@ -1,0 +1,377 @@
+//! Durable, append-only storage of step records: one folder per dataset, segment files of
+//! checksummed chunks.
+//!
+//! ```text
+//! segment file : b"TDSEG\0v1" | chunk*
+//! chunk        : magic u32 "TDCK" | count u32 | body_len u32 | crc32(body) u32 | body
+//! body         : record*  (count of them)
+//! record       : source u16 | reserved u16 | frame_len u32 | FrameHeader (40 B) | payload
+//! ```
+//!
+//! A chunk is either whole and matching its CRC, or it is a torn tail: opening a segment for
+//! append truncates everything from the first bad chunk on. `source` indexes the dataset's
+//! `meta.json` list of producers (actor ids). Records are appended in arrival order.
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+use proto::config::FsyncPolicy;
+use proto::wire::{FrameHeader, FRAME_HEADER_BYTES};
+use serde::{Deserialize, Serialize};
+
+const SEGMENT_MAGIC: &[u8; 8] = b"TDSEG\0v1";
+const CHUNK_MAGIC: u32 = u32::from_le_bytes(*b"TDCK");
+const CHUNK_HEADER_BYTES: usize = 16;
+const RECORD_PREFIX_BYTES: usize = 8;
+/// Segments roll over at this size.
+const SEGMENT_BYTES: u64 = 256 << 20;
+/// Chunks larger than this are treated as corrupt when scanning.
+const MAX_CHUNK_BYTES: usize = 1 << 30;
+
+/// A storage failure, naming the file.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, #[source] source: io::Error },
+    #[error("{path} is not a tandem segment file (bad magic); move it out of the dataset folder")]
+    NotASegment { path: PathBuf },
+    #[error("{path}: {detail}")]
+    Meta { path: PathBuf, detail: String },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io { path: path.to_owned(), source }
+}
+
+/// What a dataset holds, kept in `meta.json` beside its segments.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetMeta {
+    pub name: String,
+    pub env: String,
+    pub obs: proto::control::ObsSpec,
+    pub action: proto::control::ActionSpec,
+    /// Producers, indexed by a record's `source`.
+    pub sources: Vec<String>,
+}
+
+impl DatasetMeta {
+    pub fn load(dir: &Path) -> Result<Option<Self>, StoreError> {
+        let path = dir.join("meta.json");
+        match fs::read(&path) {
+            Ok(bytes) => serde_json::from_slice(&bytes)
+                .map(Some)
+                .map_err(|e| StoreError::Meta { path, detail: format!("unreadable dataset metadata: {e}") }),
+            Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(StoreError::Io { path, source: e }),
+        }
+    }
+
+    /// Writes `meta.json` atomically (temporary file, fsync, rename).
+    pub fn save(&self, dir: &Path) -> Result<(), StoreError> {
+        let tmp = dir.join("meta.json.tmp");
+        let path = dir.join("meta.json");
+        let text = serde_json::to_vec_pretty(self).expect("metadata serialises");
+        let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
+        f.write_all(&text).and_then(|_| f.sync_all()).map_err(io_err(&tmp))?;
+        fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        Ok(())
+    }
+}
+
+fn segment_path(dir: &Path, index: u32) -> PathBuf {
+    dir.join(format!("segment-{index:06}.tds"))
+}
+
+/// Segment files of a dataset folder, in order.
+pub fn segments(dir: &Path) -> Result<Vec<PathBuf>, StoreError> {
+    let mut out: Vec<PathBuf> = fs::read_dir(dir)
+        .map_err(io_err(dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "tds"))
+        .collect();
+    out.sort();
+    Ok(out)
+}
+
+/// One stored record, borrowed from a scanned chunk.
+pub struct StoredRecord<'a> {
+    pub source: u16,
+    pub header: FrameHeader,
+    pub payload: &'a [u8],
+}
+
+/// What a scan of one segment found.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct ScanReport {
+    pub chunks: u64,
+    pub records: u64,
+    /// Bytes after the last good chunk (a torn write, or corruption).
+    pub torn_tail_bytes: u64,
+    /// Byte offset where the good data ends.
+    pub valid_end: u64,
+}
+
+fn parse_chunk_records<'a>(body: &'a [u8], count: u32, mut each: impl FnMut(StoredRecord<'a>)) -> bool {
+    let mut pos = 0usize;
+    for _ in 0..count {
+        let Some(prefix) = body.get(pos..pos + RECORD_PREFIX_BYTES) else { return false };
+        let source = u16::from_le_bytes([prefix[0], prefix[1]]);
+        let frame_len = u32::from_le_bytes([prefix[4], prefix[5], prefix[6], prefix[7]]) as usize;
+        let start = pos + RECORD_PREFIX_BYTES;
+        let Some(frame) = body.get(start..start.saturating_add(frame_len)) else { return false };
+        let Ok(header) = FrameHeader::from_bytes(frame) else { return false };
+        let payload = &frame[FRAME_HEADER_BYTES..];
+        if header.payload_len as usize != payload.len() {
+            return false;
+        }
+        each(StoredRecord { source, header, payload });
+        pos = start + frame_len;
+    }
+    pos == body.len()
+}
+
+/// Reads a segment, calling `each` for every record of every good chunk, and stops at the first
+/// bad one (reported as the torn tail).
+pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Result<ScanReport, StoreError> {
+    let mut f = File::open(path).map_err(io_err(path))?;
+    let len = f.metadata().map_err(io_err(path))?.len();
+    let mut magic = [0u8; 8];
+    if len < 8 || f.read_exact(&mut magic).is_err() || &magic != SEGMENT_MAGIC {
+        if len == 0 {
+            return Ok(ScanReport::default());
+        }
+        return Err(StoreError::NotASegment { path: path.to_owned() });
+    }
+    let mut report = ScanReport { valid_end: 8, ..Default::default() };
+    let mut pos = 8u64;
+    let mut body = Vec::new();
+    loop {
+        let mut h = [0u8; CHUNK_HEADER_BYTES];
+        if f.read_exact(&mut h).is_err() {
+            break;
+        }
+        let word = |i: usize| u32::from_le_bytes([h[i], h[i + 1], h[i + 2], h[i + 3]]);
+        let (magic, count, body_len, crc) = (word(0), word(4), word(8) as usize, word(12));
+        if magic != CHUNK_MAGIC || body_len > MAX_CHUNK_BYTES || pos + (CHUNK_HEADER_BYTES + body_len) as u64 > len {
+            break;
+        }
+        body.resize(body_len, 0);
+        if f.read_exact(&mut body).is_err() || crc32fast::hash(&body) != crc {
+            break;
+        }
+        let mut records = Vec::new();
+        if !parse_chunk_records(&body, count, |r| records.push((r.source, r.header, r.payload))) {
+            break;
+        }
+        for (source, header, payload) in records {
+            each(StoredRecord { source, header, payload });
+        }
+        report.chunks += 1;
+        report.records += count as u64;
+        pos += (CHUNK_HEADER_BYTES + body_len) as u64;
+        report.valid_end = pos;
+    }
+    report.torn_tail_bytes = len - report.valid_end;
+    Ok(report)
+}
+
+/// Appends records to a dataset's newest segment.
+pub struct DatasetWriter {
+    dir: PathBuf,
+    segment_index: u32,
+    file: File,
+    file_len: u64,
+    fsync: FsyncPolicy,
+    chunk_records: u32,
+    body: Vec<u8>,
+    count: u32,
+}
+
+impl DatasetWriter {
+    /// Opens the dataset folder for appending, truncating a torn tail of its last segment.
+    pub fn open(dir: &Path, chunk_records: u32, fsync: FsyncPolicy) -> Result<(Self, ScanReport), StoreError> {
+        fs::create_dir_all(dir).map_err(io_err(dir))?;
+        let existing = segments(dir)?;
+        let (index, report) = match existing.last() {
+            Some(last) => {
+                let index = last
+                    .file_stem()
+                    .and_then(|s| s.to_str())
+                    .and_then(|s| s.strip_prefix("segment-"))
+                    .and_then(|s| s.parse().ok())
+                    .unwrap_or(existing.len() as u32 - 1);
+                (index, scan_segment(last, |_| {})?)
+            }
+            None => (0, ScanReport::default()),
+        };
+        let path = segment_path(dir, index);
+        let mut file = OpenOptions::new().create(true).read(true).write(true).truncate(false).open(&path).map_err(io_err(&path))?;
+        let mut file_len = report.valid_end;
+        if file_len == 0 {
+            file.set_len(0).map_err(io_err(&path))?;
+            file.write_all(SEGMENT_MAGIC).map_err(io_err(&path))?;
+            file_len = SEGMENT_MAGIC.len() as u64;
+        } else if report.torn_tail_bytes > 0 {
+            tracing::warn!(segment = %path.display(), bytes = report.torn_tail_bytes, "truncating a torn tail");
+            file.set_len(file_len).map_err(io_err(&path))?;
+            file.sync_all().map_err(io_err(&path))?;
+        }
+        file.seek(SeekFrom::Start(file_len)).map_err(io_err(&path))?;
+        Ok((
+            Self { dir: dir.to_owned(), segment_index: index, file, file_len, fsync, chunk_records: chunk_records.max(1), body: Vec::new(), count: 0 },
+            report,
+        ))
+    }
+
+    /// Buffers one record; returns true when the chunk is full and should be written.
+    pub fn append(&mut self, source: u16, header: &FrameHeader, payload: &[u8]) -> bool {
+        self.body.extend_from_slice(&source.to_le_bytes());
+        self.body.extend_from_slice(&0u16.to_le_bytes());
+        self.body.extend_from_slice(&((FRAME_HEADER_BYTES + payload.len()) as u32).to_le_bytes());
+        self.body.extend_from_slice(&header.to_bytes());
+        self.body.extend_from_slice(payload);
+        self.count += 1;
+        self.count >= self.chunk_records
+    }
+
+    /// Records buffered but not yet written.
+    pub fn buffered(&self) -> u32 {
+        self.count
+    }
+
+    /// Writes the buffered records as one chunk; with `durable` (or the `chunk` policy) fsyncs it.
+    /// Returns how many records it wrote.
+    pub fn write_chunk(&mut self, durable: bool) -> Result<u32, StoreError> {
+        if self.count == 0 {
+            if durable {
+                self.sync()?;
+            }
+            return Ok(0);
+        }
+        if self.file_len > SEGMENT_BYTES {
+            self.roll()?;
+        }
+        let path = segment_path(&self.dir, self.segment_index);
+        let mut header = [0u8; CHUNK_HEADER_BYTES];
+        header[0..4].copy_from_slice(&CHUNK_MAGIC.to_le_bytes());
+        header[4..8].copy_from_slice(&self.count.to_le_bytes());
+        header[8..12].copy_from_slice(&(self.body.len() as u32).to_le_bytes());
+        header[12..16].copy_from_slice(&crc32fast::hash(&self.body).to_le_bytes());
+        self.file.write_all(&header).and_then(|_| self.file.write_all(&self.body)).map_err(io_err(&path))?;
+        self.file_len += (CHUNK_HEADER_BYTES + self.body.len()) as u64;
+        if durable || self.fsync == FsyncPolicy::Chunk {
+            self.sync()?;
+        }
+        let written = self.count;
+        self.body.clear();
+        self.count = 0;
+        Ok(written)
+    }
+
+    fn sync(&mut self) -> Result<(), StoreError> {
+        let path = segment_path(&self.dir, self.segment_index);
+        self.file.sync_data().map_err(io_err(&path))
+    }
+
+    fn roll(&mut self) -> Result<(), StoreError> {
+        self.sync()?;
+        self.segment_index += 1;
+        let path = segment_path(&self.dir, self.segment_index);
+        let mut file = OpenOptions::new().create_new(true).write(true).open(&path).map_err(io_err(&path))?;
+        file.write_all(SEGMENT_MAGIC).map_err(io_err(&path))?;
+        self.file = file;
+        self.file_len = SEGMENT_MAGIC.len() as u64;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::wire::PayloadKind;
+
+    fn tmpdir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("tandem-store-{name}-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&d);
+        d
+    }
+
+    fn header(seq: u64, len: usize) -> FrameHeader {
+        let mut h = FrameHeader::new(PayloadKind::Step, len as u32);
+        h.seq = seq;
+        h
+    }
+
+    fn read_all(dir: &Path) -> Vec<(u16, u64, Vec<u8>)> {
+        let mut out = Vec::new();
+        for s in segments(dir).unwrap() {
+            scan_segment(&s, |r| out.push((r.source, r.header.seq, r.payload.to_vec()))).unwrap();
+        }
+        out
+    }
+
+    #[test]
+    fn records_come_back_in_order_after_reopening() {
+        let dir = tmpdir("order");
+        let (mut w, _) = DatasetWriter::open(&dir, 3, FsyncPolicy::Chunk).unwrap();
+        for i in 0..7u64 {
+            if w.append((i % 2) as u16, &header(i, 2), &[i as u8, 1]) {
+                assert_eq!(w.write_chunk(false).unwrap(), 3);
+            }
+        }
+        assert_eq!(w.write_chunk(true).unwrap(), 1);
+        drop(w);
+        let got = read_all(&dir);
+        assert_eq!(got.len(), 7);
+        for (i, (source, seq, payload)) in got.into_iter().enumerate() {
+            assert_eq!((source, seq, payload), ((i % 2) as u16, i as u64, vec![i as u8, 1]));
+        }
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_torn_tail_is_truncated_and_appending_continues_after_the_last_good_chunk() {
+        let dir = tmpdir("torn");
+        let (mut w, _) = DatasetWriter::open(&dir, 2, FsyncPolicy::Chunk).unwrap();
+        for i in 0..4u64 {
+            if w.append(0, &header(i, 1), &[i as u8]) {
+                w.write_chunk(false).unwrap();
+            }
+        }
+        drop(w);
+        let seg = segments(&dir).unwrap().pop().unwrap();
+        let good = fs::metadata(&seg).unwrap().len();
+        // Half a chunk, as a crash in the middle of a write leaves it.
+        let mut f = OpenOptions::new().append(true).open(&seg).unwrap();
+        f.write_all(&CHUNK_MAGIC.to_le_bytes()).unwrap();
+        f.write_all(&[2, 0, 0, 0, 99]).unwrap();
+        drop(f);
+        let (mut w, report) = DatasetWriter::open(&dir, 2, FsyncPolicy::Chunk).unwrap();
+        assert_eq!((report.records, report.torn_tail_bytes), (4, 9));
+        assert_eq!(fs::metadata(&seg).unwrap().len(), good);
+        w.append(0, &header(4, 1), &[4]);
+        w.write_chunk(true).unwrap();
+        assert_eq!(read_all(&dir).iter().map(|r| r.1).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_flipped_bit_ends_the_scan_at_the_damaged_chunk() {
+        let dir = tmpdir("crc");
+        let (mut w, _) = DatasetWriter::open(&dir, 1, FsyncPolicy::Never).unwrap();
+        for i in 0..3u64 {
+            w.append(0, &header(i, 4), &[1, 2, 3, 4]);
+            w.write_chunk(false).unwrap();
+        }
+        drop(w);
+        let seg = segments(&dir).unwrap().pop().unwrap();
+        let mut bytes = fs::read(&seg).unwrap();
+        let second_chunk_body = 8 + (16 + 8 + 40 + 4) + 16 + 10;
+        bytes[second_chunk_body] ^= 0x10;
+        fs::write(&seg, &bytes).unwrap();
+        let report = scan_segment(&seg, |_| {}).unwrap();
+        assert_eq!((report.chunks, report.records), (1, 1));
+        assert!(report.torn_tail_bytes > 0);
+        let _ = fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,103 @@
+//! A dataset's summary, computed from what is on disk (not from what the server remembers), so it
+//! doubles as an audit: per-slot sequence numbers must run 0, 1, 2, … without gaps or repeats.
+use std::collections::HashMap;
+use std::path::Path;
+
+use proto::wire::{PayloadKind, StepView};
+use serde::Serialize;
+
+use crate::store::{self, DatasetMeta, StoreError};
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct DatasetSummary {
+    pub dataset: String,
+    pub env: String,
+    pub sources: Vec<String>,
+    pub steps: u64,
+    /// Episodes that ended (`is_last`) in the data.
+    pub episodes: u64,
+    /// Mean return of the episodes stored from `is_first` to `is_last`.
+    pub return_mean: f64,
+    pub terminal_steps: u64,
+    pub segments: usize,
+    pub chunks: u64,
+    pub bytes_on_disk: u64,
+    /// Steps whose per-slot sequence number skipped ahead (missing steps), summed.
+    pub gaps: u64,
+    /// Steps whose per-slot sequence number repeated or went back.
+    pub duplicates: u64,
+    /// Records that were not valid steps.
+    pub invalid: u64,
+    pub torn_tail_bytes: u64,
+}
+
+/// Scans the dataset folder `dir`.
+pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
+    let meta = DatasetMeta::load(dir)?.ok_or_else(|| StoreError::Meta {
+        path: dir.join("meta.json"),
+        detail: "missing: this folder is not a tandem dataset (run the buffer-server to create one)".into(),
+    })?;
+    let mut next_seq: HashMap<(u16, u32), u64> = HashMap::new();
+    let mut episode_return: HashMap<(u16, u32), f64> = HashMap::new();
+    let mut returns = Vec::new();
+    let mut s = DatasetSummary {
+        dataset: meta.name.clone(),
+        env: meta.env.clone(),
+        sources: meta.sources.clone(),
+        steps: 0,
+        episodes: 0,
+        return_mean: 0.0,
+        terminal_steps: 0,
+        segments: 0,
+        chunks: 0,
+        bytes_on_disk: 0,
+        gaps: 0,
+        duplicates: 0,
+        invalid: 0,
+        torn_tail_bytes: 0,
+    };
+    for seg in store::segments(dir)? {
+        s.segments += 1;
+        s.bytes_on_disk += std::fs::metadata(&seg).map(|m| m.len()).unwrap_or(0);
+        let report = store::scan_segment(&seg, |r| {
+            let step = match (r.header.validate(r.payload.len()), StepView::decode(r.payload)) {
+                (Ok(PayloadKind::Step), Ok(step)) => step,
+                _ => {
+                    s.invalid += 1;
+                    return;
+                }
+            };
+            let key = (r.source, step.meta.slot);
+            let expected = next_seq.entry(key).or_insert(0);
+            let seq = r.header.seq;
+            if seq < *expected {
+                s.duplicates += 1;
+                return;
+            }
+            s.gaps += seq - *expected;
+            *expected = seq + 1;
+            s.steps += 1;
+            let ret = episode_return.entry(key).or_insert(f64::NAN);
+            if step.meta.is_first() {
+                *ret = 0.0;
+            }
+            *ret += step.meta.reward as f64;
+            if step.meta.is_terminal() {
+                s.terminal_steps += 1;
+            }
+            if step.meta.is_last() {
+                s.episodes += 1;
+                if ret.is_finite() {
+                    returns.push(*ret);
+                }
+                *ret = f64::NAN;
+            }
+        })?;
+        s.chunks += report.chunks;
+        s.torn_tail_bytes += report.torn_tail_bytes;
+    }
+    if !returns.is_empty() {
+        s.return_mean = returns.iter().sum::<f64>() / returns.len() as f64;
+    }
+    Ok(s)
+}
