@@ -38,10 +38,13 @@ pub struct PipelineSummary {
     pub actor: String,
     pub env: String,
     pub slots: u32,
-    /// Steps published per slot (including each episode's first step).
+    /// Per slot, one past the last sequence number published (steps ever published by this actor
+    /// id into the dataset, each episode's first step included).
     pub published: Vec<u64>,
-    /// Steps the buffer-server reported durable per slot.
+    /// Per slot, the steps the buffer-server holds durably for this actor id.
     pub acknowledged: Vec<u64>,
+    /// Steps published in this run, all slots.
+    pub steps_this_run: u64,
     pub episodes: u64,
     /// Mean undiscounted return of the finished episodes.
     pub return_mean: f64,
@@ -72,7 +75,10 @@ fn action_len(spec: &ActionSpec) -> u32 {
 struct Slot {
     env: Box<dyn Env>,
     rng: SplitMix64,
+    /// Per-slot sequence number of the next step (continues across actor restarts).
     seq: u64,
+    /// Sequence number this run started at.
+    first_seq: u64,
     episode: u64,
     step_in_episode: u32,
     episode_return: f64,
@@ -151,6 +157,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
             env: env::make(&config.actor.env, config.actor.obs)?,
             rng: SplitMix64::new(config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
             seq: 0,
+            first_seq: 0,
             episode: 0,
             step_in_episode: 0,
             episode_return: 0.0,
@@ -179,7 +186,13 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         dataset: dataset.to_owned(),
     };
     match call(&transport, &client, 1, &Request::RegisterActor(registration))? {
-        Reply::Registered { .. } => {}
+        Reply::Registered { next_seq, .. } if next_seq.len() == slots.len() => {
+            // A restarted actor continues its slots' sequence numbers where the stored data ends.
+            for (slot, seq) in slots.iter_mut().zip(next_seq) {
+                slot.seq = seq;
+                slot.first_seq = seq;
+            }
+        }
         other => return Err(ActorError::Rejected(format!("unexpected reply to RegisterActor: {other:?}"))),
     }
     writer.wait_for_readers(&transport, 1, CONTROL_TIMEOUT)?;
@@ -194,9 +207,9 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     let mut returns = Vec::new();
     let mut pending_reset = vec![true; slots_n as usize];
     let mut interrupted = false;
-    'rounds: while slots.iter().any(|s| s.seq < target) {
+    'rounds: while slots.iter().any(|s| s.seq - s.first_seq < target) {
         for (i, slot) in slots.iter_mut().enumerate() {
-            if slot.seq >= target {
+            if slot.seq - slot.first_seq >= target {
                 continue;
             }
             let (step, act) = if pending_reset[i] {
@@ -229,6 +242,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     let elapsed = started.elapsed().as_secs_f64();
     writer.flush(&transport);
 
+    // Per-slot sequence numbers reached: what the buffer-server must hold once we unregister.
     let published: Vec<u64> = slots.iter().map(|s| s.seq).collect();
     let acknowledged = match call(&transport, &client, 2, &Request::UnregisterActor { actor: actor_id.to_owned(), published: published.clone() })? {
         Reply::Unregistered { acknowledged, .. } => acknowledged,
@@ -240,13 +254,14 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     if interrupted {
         tracing::info!("stopped early by a termination request; everything published is durable");
     }
-    let total: u64 = published.iter().sum();
+    let total: u64 = slots.iter().map(|s| s.seq - s.first_seq).sum();
     Ok(PipelineSummary {
         actor: actor_id.to_owned(),
         env: config.actor.env.clone(),
         slots: slots_n,
         published,
         acknowledged,
+        steps_this_run: total,
         episodes: returns.len() as u64,
         return_mean: if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
         steps_per_second: total as f64 / elapsed.max(1e-9),

@@ -36,6 +36,8 @@ struct Dataset {
     writer: DatasetWriter,
     /// Records buffered in the current chunk, per (actor, slot): acknowledged when it is written.
     pending: HashMap<(String, u32), u64>,
+    /// Next per-slot sequence number stored, per (source, slot), so a restarted actor continues.
+    next_seq: HashMap<(u16, u32), u64>,
 }
 
 enum ActorStream {
@@ -61,6 +63,20 @@ pub struct BufferServer {
     datasets: HashMap<String, Dataset>,
     actors: HashMap<String, Actor>,
     metrics: BufferMetrics,
+}
+
+/// Per (source, slot): one past the highest sequence number stored in the dataset folder.
+fn stored_next_seq(dir: &std::path::Path) -> Result<HashMap<(u16, u32), u64>, StoreError> {
+    let mut next = HashMap::new();
+    for seg in crate::store::segments(dir)? {
+        crate::store::scan_segment(&seg, |r| {
+            if let Ok(step) = StepView::decode(r.payload) {
+                let e = next.entry((r.source, step.meta.slot)).or_insert(0);
+                *e = (*e).max(r.header.seq + 1);
+            }
+        })?;
+    }
+    Ok(next)
 }
 
 fn valid_name(s: &str) -> bool {
@@ -157,8 +173,9 @@ impl BufferServer {
                 Some(meta) => meta,
                 None => DatasetMeta { name: reg.dataset.clone(), env: reg.env.clone(), obs: reg.obs.clone(), action: reg.action.clone(), sources: vec![] },
             };
-            tracing::info!(dataset = %reg.dataset, records = report.records, torn = report.torn_tail_bytes, "opened dataset");
-            self.datasets.insert(reg.dataset.clone(), Dataset { dir, meta, writer, pending: HashMap::new() });
+            let next_seq = stored_next_seq(&dir)?;
+            tracing::info!(dataset = %reg.dataset, torn = report.torn_tail_bytes, stored = next_seq.values().sum::<u64>(), "opened dataset");
+            self.datasets.insert(reg.dataset.clone(), Dataset { dir, meta, writer, pending: HashMap::new(), next_seq });
         }
         let ds = self.datasets.get_mut(&reg.dataset).expect("inserted above");
         if ds.meta.env != reg.env || ds.meta.obs != reg.obs || ds.meta.action != reg.action {
@@ -178,6 +195,7 @@ impl BufferServer {
                 ds.meta.sources.len() - 1
             }
         } as u16;
+        let ds = &self.datasets[&reg.dataset];
         let ns = self.transport.namespace().clone();
         let service = ns.service(&services::actor_steps(&reg.actor));
         let pending = PendingReader::start(&self.transport, &service, &services::actor_process(&reg.actor), &StreamOptions::default(), HANDSHAKE_TIMEOUT)?;
@@ -186,13 +204,20 @@ impl BufferServer {
         }
         let slots = reg.slots as usize;
         let dataset = reg.dataset.clone();
+        let next_seq: Vec<u64> = (0..reg.slots).map(|slot| ds.next_seq.get(&(source, slot)).copied().unwrap_or(0)).collect();
         self.actors.insert(
             reg.actor.clone(),
-            Actor { registration: reg.clone(), source, stream: Some(ActorStream::Connecting(pending)), next_seq: vec![0; slots], acknowledged: vec![0; slots] },
+            Actor {
+                registration: reg.clone(),
+                source,
+                stream: Some(ActorStream::Connecting(pending)),
+                next_seq: next_seq.clone(),
+                acknowledged: next_seq.clone(),
+            },
         );
         self.metrics.actors.set(self.actors.len() as i64);
         tracing::info!(actor = %reg.actor, slots, env = %reg.env, dataset = %dataset, "actor registered");
-        Ok(Reply::Registered { actor: reg.actor, dataset })
+        Ok(Reply::Registered { actor: reg.actor, dataset, next_seq })
     }
 
     fn unregister(&mut self, actor: &str, published: &[u64]) -> Result<Reply, ServerError> {
@@ -270,6 +295,7 @@ impl BufferServer {
                 tracing::error!(actor = name, slot, seq = header.seq, expected, "gap in a slot's steps");
             }
             actor.next_seq[slot] = header.seq + 1;
+            ds.next_seq.insert((actor.source, slot as u32), header.seq + 1);
             self.metrics.received.inc();
             full |= ds.writer.append(actor.source, &header, frame.payload());
             *ds.pending.entry((name.to_owned(), slot as u32)).or_insert(0) += 1;

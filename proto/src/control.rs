@@ -28,8 +28,8 @@ pub struct Envelope<T> {
 pub enum Request {
     /// An actor announces its slots and the step stream it publishes.
     RegisterActor(ActorRegistration),
-    /// An actor is leaving after publishing `published[slot]` steps per slot; the reply comes once
-    /// every one of them is durable.
+    /// An actor is leaving; `published[slot]` is one past the last sequence number it published on
+    /// each slot. The reply comes once every one of them is durable.
     UnregisterActor { actor: String, published: Vec<u64> },
     /// A learner asks for actor time.
     Lease(LeaseRequest),
@@ -46,8 +46,9 @@ pub enum Request {
 /// What the buffer-server answers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Reply {
-    /// The actor is registered and its step stream is being read.
-    Registered { actor: String, dataset: String },
+    /// The actor is registered and its step stream is being read. `next_seq[slot]` is the per-slot
+    /// sequence number to continue from (0 for a new actor; more after a restart).
+    Registered { actor: String, dataset: String, next_seq: Vec<u64> },
     /// Every step the actor published is durable (`acknowledged[slot]` steps per slot).
     Unregistered { actor: String, acknowledged: Vec<u64> },
     LeaseGrant(LeaseGrant),

@@ -36,6 +36,9 @@ use crate::wire::{FrameHeader, PayloadKind, DecodeError};
 
 type Ipc = ipc::Service;
 
+/// Set once a termination request was seen (iceoryx2 hands each signal out only once).
+static TERMINATION_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 /// Anything the transport can fail at. Messages name the service and suggest a fix.
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
@@ -133,9 +136,17 @@ impl Transport {
         }
     }
 
-    /// Whether SIGINT/SIGTERM was received.
+    /// Whether SIGINT/SIGTERM was received. Sticky: iceoryx2 reports a signal once, so the answer
+    /// is remembered for the whole process.
     pub fn termination_requested(&self) -> bool {
-        self.node.wait(Duration::ZERO).is_err()
+        if TERMINATION_REQUESTED.load(std::sync::atomic::Ordering::Relaxed) {
+            return true;
+        }
+        let requested = self.node.wait(Duration::ZERO).is_err();
+        if requested {
+            TERMINATION_REQUESTED.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+        requested
     }
 
     /// Wakes the process `peer` (notifies its inbox). Unknown or dead peers are ignored.
