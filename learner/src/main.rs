@@ -1,4 +1,30 @@
-fn main() {
-    let t = tch::Tensor::from_slice(&[1.0f32, 2.0, 3.0]);
-    println!("{}", f64::try_from((&t * 2).sum(tch::Kind::Float)).unwrap());
+//! `learner`: DreamerV3 agents (see the library docs).
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(version, about = "tandem learner: DreamerV3 on libtorch")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Check libtorch: runs a small matrix product on the device and prints a JSON report.
+    Doctor {
+        /// cpu, cuda or cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Doctor { device } => {
+            let report = learner::doctor(&device)?;
+            println!("{}", serde_json::to_string(&report)?);
+            anyhow::ensure!(report.ok, "libtorch computed a wrong matrix product: {:?}", report.matmul);
+        }
+    }
+    Ok(())
 }
