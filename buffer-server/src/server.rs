@@ -126,6 +126,10 @@ impl BufferServer {
     /// One turn of the loop; returns whether there was anything to do.
     fn turn(&mut self) -> Result<bool, ServerError> {
         let mut busy = false;
+        let names: Vec<String> = self.actors.keys().cloned().collect();
+        for name in &names {
+            busy |= self.advance_handshake(name)?;
+        }
         while let Some(call) = self.control.try_recv()? {
             busy = true;
             let reply = match call.body().map(control::decode::<Request>) {
@@ -140,8 +144,8 @@ impl BufferServer {
             call.reply(&self.transport, &control::encode(reply.0, &reply.1))?;
         }
         let names: Vec<String> = self.actors.keys().cloned().collect();
+        // Actors registered by the requests above are still connecting; unregistered ones are gone.
         for name in &names {
-            busy |= self.advance_handshake(name)?;
             busy |= self.drain_actor(name, DRAIN_PER_TURN)? > 0;
         }
         Ok(busy)
@@ -224,9 +228,25 @@ impl BufferServer {
         if !self.actors.contains_key(actor) {
             return Ok(error(ErrorCode::UnknownActor, format!("actor {actor:?} is not registered")));
         }
+        // The actor published only after its handshake was answered, so the welcome is waiting for
+        // us even if this turn has not polled it yet: finish the handshake first.
+        let deadline = std::time::Instant::now() + HANDSHAKE_TIMEOUT;
+        while matches!(self.actors.get(actor).and_then(|a| a.stream.as_ref()), Some(ActorStream::Connecting(_))) {
+            if std::time::Instant::now() > deadline {
+                break;
+            }
+            if !self.advance_handshake(actor)? {
+                self.transport.wait(Duration::from_millis(10))?;
+            }
+        }
+        if !self.actors.contains_key(actor) {
+            return Ok(error(ErrorCode::UnknownActor, format!("actor {actor:?}: its step stream failed before it unregistered")));
+        }
         // Everything the actor published before asking is already in our stream buffer.
         self.drain_actor(actor, usize::MAX)?;
-        let dataset = self.actors[actor].registration.dataset.clone();
+        let Some(dataset) = self.actors.get(actor).map(|a| a.registration.dataset.clone()) else {
+            return Ok(error(ErrorCode::UnknownActor, format!("actor {actor:?}: its step stream failed while draining")));
+        };
         self.write_chunk(&dataset, true)?;
         let a = self.actors.remove(actor).expect("checked above");
         self.metrics.actors.set(self.actors.len() as i64);
@@ -260,13 +280,37 @@ impl BufferServer {
         }
     }
 
-    /// Moves up to `limit` frames of one actor's stream into its dataset. Returns frames handled.
+    /// Moves up to `limit` frames of one actor's stream into its dataset, writing chunks as they
+    /// fill. Returns frames handled. A broken stream drops the actor (logged); the server goes on.
     fn drain_actor(&mut self, name: &str, limit: usize) -> Result<usize, ServerError> {
-        let Some(actor) = self.actors.get_mut(name) else { return Ok(0) };
-        let Some(ActorStream::Reading(reader)) = &mut actor.stream else { return Ok(0) };
+        let mut handled = 0;
+        while handled < limit {
+            let (n, full) = match self.drain_until_full(name, limit - handled) {
+                Ok(v) => v,
+                Err(e) => {
+                    tracing::error!(actor = name, error = %e, "step stream failed; dropping the actor");
+                    self.actors.remove(name);
+                    self.metrics.actors.set(self.actors.len() as i64);
+                    return Ok(handled);
+                }
+            };
+            handled += n;
+            if !full {
+                break;
+            }
+            let dataset = self.actors[name].registration.dataset.clone();
+            self.write_chunk(&dataset, false)?;
+        }
+        Ok(handled)
+    }
+
+    /// Appends frames until the chunk is full, the stream is empty or `limit` is reached.
+    /// Returns (frames handled, chunk full).
+    fn drain_until_full(&mut self, name: &str, limit: usize) -> Result<(usize, bool), TransportError> {
+        let Some(actor) = self.actors.get_mut(name) else { return Ok((0, false)) };
+        let Some(ActorStream::Reading(reader)) = &mut actor.stream else { return Ok((0, false)) };
         let ds = self.datasets.get_mut(&actor.registration.dataset).expect("registered actors have a dataset");
         let mut handled = 0;
-        let mut full = false;
         while handled < limit {
             let Some(frame) = reader.try_recv()? else { break };
             handled += 1;
@@ -297,15 +341,12 @@ impl BufferServer {
             actor.next_seq[slot] = header.seq + 1;
             ds.next_seq.insert((actor.source, slot as u32), header.seq + 1);
             self.metrics.received.inc();
-            full |= ds.writer.append(actor.source, &header, frame.payload());
             *ds.pending.entry((name.to_owned(), slot as u32)).or_insert(0) += 1;
-            if full {
-                let dataset = actor.registration.dataset.clone();
-                self.write_chunk(&dataset, false)?;
-                return Ok(handled + self.drain_actor(name, limit - handled)?);
+            if ds.writer.append(actor.source, &header, frame.payload()) {
+                return Ok((handled, true));
             }
         }
-        Ok(handled)
+        Ok((handled, false))
     }
 
     /// Writes the dataset's buffered chunk and acknowledges its records.

@@ -135,6 +135,15 @@ pub struct MetricsServer {
 }
 
 impl MetricsServer {
+    /// Writes `127.0.0.1:<port>` to `<dir>/metrics-<process>.addr`, so scrapers and tests can find
+    /// an endpoint whose port was picked at random (port 0).
+    pub fn write_address(&self, dir: &std::path::Path, process: &str) -> std::io::Result<std::path::PathBuf> {
+        std::fs::create_dir_all(dir)?;
+        let path = dir.join(format!("metrics-{process}.addr"));
+        std::fs::write(&path, self.local_addr().to_string())?;
+        Ok(path)
+    }
+
     /// The address the endpoint listens on.
     pub fn local_addr(&self) -> SocketAddr {
         self.local_addr

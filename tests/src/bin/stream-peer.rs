@@ -3,7 +3,10 @@
 //! ```text
 //! stream-peer write NAMESPACE SERVICE COUNT PAYLOAD_BYTES READERS [INTERVAL_US]
 //! stream-peer read  NAMESPACE SERVICE WRITER_PROCESS NAME LAST_SEQ [DELAY_MS_PER_64]
+//! stream-peer control NAMESPACE garbage|old-version|ping
 //! ```
+//! `control` sends one request to the buffer-server's control service (malformed on purpose, or a
+//! ping) and prints the decoded reply as `{"reply": "<debug>"}`.
 //! The writer is process `writer`; it waits for READERS handshakes, then publishes COUNT frames whose
 //! payload encodes their stream_seq. A reader stops after frame LAST_SEQ (or 20 s of silence) and
 //! prints one JSON line: what it received, and whether every payload matched its sequence number.
@@ -23,7 +26,7 @@ fn payload_for(seq: u64, len: usize) -> Vec<u8> {
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let ns = Namespace::new(&args[1])?;
-    let service = ns.service(&args[2]);
+    let service = ns.service(args.get(2).map_or("", String::as_str));
     let opts = StreamOptions { max_payload: 1 << 16, ..StreamOptions::default() };
     match args[0].as_str() {
         "write" => {
@@ -96,7 +99,32 @@ fn main() -> anyhow::Result<()> {
                 s.invalid
             );
         }
-        other => anyhow::bail!("unknown mode {other:?}: use write or read"),
+        "control" => {
+            let transport = Transport::open(&ns, "control-peer")?;
+            let client = proto::transport::ControlClient::create(
+                &transport,
+                &ns.service(proto::names::services::BUFFER_CONTROL),
+                proto::names::services::BUFFER_SERVER_PROCESS,
+            )?;
+            let body = match args[2].as_str() {
+                "garbage" => vec![0xc1, 0xff, 0x00, 0x13],
+                "old-version" => {
+                    #[derive(serde::Serialize)]
+                    struct Old {
+                        version: u16,
+                        id: u64,
+                        body: proto::control::Request,
+                    }
+                    rmp_serde::to_vec_named(&Old { version: 0, id: 9, body: proto::control::Request::Ping })?
+                }
+                "ping" => proto::control::encode(1, &proto::control::Request::Ping),
+                other => anyhow::bail!("unknown control case {other:?}"),
+            };
+            let reply = client.call(&transport, &body, Duration::from_secs(30))?;
+            let decoded = proto::control::decode::<proto::control::Reply>(&reply)?;
+            println!("{}", serde_json::json!({ "reply": format!("{:?}", decoded.body) }));
+        }
+        other => anyhow::bail!("unknown mode {other:?}: use write, read or control"),
     }
     Ok(())
 }

@@ -1,0 +1,234 @@
+//! The quickstart pipeline through the real binaries: an actor and a buffer-server as separate
+//! processes talking over iceoryx2, with durable storage audited from disk.
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+
+struct Experiment {
+    ns: String,
+    run_dir: PathBuf,
+}
+
+impl Experiment {
+    fn new(test: &str) -> Self {
+        let ns = unique_namespace(test);
+        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
+        let _ = std::fs::remove_dir_all(&run_dir);
+        Self { ns, run_dir }
+    }
+
+    fn args(&self, extra: &[&str]) -> Vec<String> {
+        let mut a = vec![
+            "--preset".to_owned(),
+            "ci".to_owned(),
+            "--set".to_owned(),
+            format!("experiment.namespace=\"{}\"", self.ns),
+            "--set".to_owned(),
+            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    }
+
+    fn server(&self) -> Proc {
+        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])))
+    }
+
+    fn actor(&self, extra: &[&str]) -> Proc {
+        Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(self.args(extra)))
+    }
+
+    fn stored_summary(&self) -> serde_json::Value {
+        let out = Command::new(bin("buffer-server"))
+            .args(["summary", "--run-dir"])
+            .arg(&self.run_dir)
+            .output()
+            .expect("buffer-server summary runs");
+        last_json("buffer-server summary", &out)
+    }
+}
+
+impl Drop for Experiment {
+    fn drop(&mut self) {
+        remove_namespace_files(&self.ns);
+        let _ = std::fs::remove_dir_all(&self.run_dir);
+    }
+}
+
+fn wait_for_file(path: &Path, timeout: Duration) -> String {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Ok(s) = std::fs::read_to_string(path) {
+            if !s.is_empty() {
+                return s;
+            }
+        }
+        assert!(Instant::now() < deadline, "{} did not appear", path.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn http_get(addr: &str, path: &str) -> String {
+    let mut s = TcpStream::connect(addr).expect("metrics endpoint accepts connections");
+    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
+}
+
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines().find_map(|l| l.strip_prefix(name).and_then(|rest| rest.trim().parse().ok()))
+}
+
+#[test]
+fn the_buffer_server_stores_every_step_the_actor_published_and_reports_it() {
+    let exp = Experiment::new("pipeline");
+    let server = exp.server();
+    let actor = last_json("actor", &exp.actor(&[]).finish(Duration::from_secs(60)));
+    // ci preset: 2 slots × 100 steps.
+    assert_eq!(actor["published"], serde_json::json!([100, 100]), "{actor}");
+    assert_eq!(actor["acknowledged"], actor["published"]);
+
+    let addr = wait_for_file(&exp.run_dir.join("metrics-buffer-server.addr"), Duration::from_secs(5));
+    let metrics = http_get(&addr, "/metrics");
+    assert!(metrics.starts_with("HTTP/1.1 200"), "{metrics}");
+    assert_eq!(metric(&metrics, "buffer_server_acknowledged_steps_total"), Some(200.0), "{metrics}");
+    assert_eq!(metric(&metrics, "buffer_server_gap_steps_total"), Some(0.0));
+
+    server.interrupt();
+    let out = server.finish(Duration::from_secs(30));
+    assert!(out.status.success(), "buffer-server exit {:?}: {}", out.status, String::from_utf8_lossy(&out.stderr));
+    let at_exit = last_json("buffer-server", &out);
+    let stored = &at_exit["datasets"][0];
+    assert_eq!(stored["steps"], 200, "{at_exit}");
+    assert_eq!((stored["gaps"].as_u64(), stored["duplicates"].as_u64(), stored["invalid"].as_u64()), (Some(0), Some(0), Some(0)));
+    assert_eq!(stored["episodes"], actor["episodes"], "episodes stored vs finished by the actor");
+    assert_eq!(stored["return_mean"], actor["return_mean"]);
+
+    let audited = exp.stored_summary();
+    assert_eq!(&audited, stored, "the summary read back from disk must match the server's");
+    for process in ["buffer-server", "actor-0"] {
+        let resolved = exp.run_dir.join(format!("config.{process}.resolved.toml"));
+        let text = std::fs::read_to_string(&resolved).unwrap_or_else(|_| panic!("{} missing", resolved.display()));
+        assert!(text.contains(&exp.ns), "resolved config of {process} lacks the namespace");
+    }
+}
+
+#[test]
+fn an_actor_that_runs_again_continues_its_sequence_numbers_without_duplicates() {
+    let exp = Experiment::new("restart");
+    let server = exp.server();
+    let first = last_json("actor", &exp.actor(&[]).finish(Duration::from_secs(60)));
+    let second = last_json("actor", &exp.actor(&[]).finish(Duration::from_secs(60)));
+    assert_eq!(first["published"], serde_json::json!([100, 100]));
+    assert_eq!(second["published"], serde_json::json!([200, 200]), "{second}");
+    assert_eq!(second["acknowledged"], second["published"]);
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+    let stored = exp.stored_summary();
+    assert_eq!(stored["steps"], 400, "{stored}");
+    assert_eq!(stored["duplicates"], 0);
+    assert_eq!(stored["gaps"], 0);
+}
+
+#[test]
+fn ctrl_c_stops_the_actor_cleanly_with_everything_it_published_stored() {
+    let exp = Experiment::new("ctrlc");
+    let server = exp.server();
+    let actor = exp.actor(&["--set", "pipeline.steps_per_slot=1000000000"]);
+    wait_for_file(&exp.run_dir.join("metrics-actor-0.addr"), Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(500));
+    actor.interrupt();
+    let out = actor.finish(Duration::from_secs(30));
+    assert!(out.status.success(), "actor exit {:?}: {}", out.status, String::from_utf8_lossy(&out.stderr));
+    let summary = last_json("actor", &out);
+    let published: u64 = summary["published"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum();
+    assert!(published > 0 && published < 2_000_000_000, "{summary}");
+    assert_eq!(summary["acknowledged"], summary["published"]);
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+    let stored = exp.stored_summary();
+    assert_eq!(stored["steps"].as_u64(), Some(published), "{stored}");
+    assert_eq!(stored["gaps"], 0);
+}
+
+#[test]
+fn a_malformed_control_request_gets_an_error_and_the_server_keeps_serving() {
+    let exp = Experiment::new("badcontrol");
+    let server = exp.server();
+    let peer = |case: &str| {
+        let out = Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["control", &exp.ns, case]).output().unwrap();
+        last_json(case, &out)["reply"].as_str().unwrap().to_owned()
+    };
+    let garbage = peer("garbage");
+    assert!(garbage.contains("Malformed") && garbage.contains("could not decode"), "{garbage}");
+    let old = peer("old-version");
+    assert!(old.contains("Malformed") && old.contains("version 0"), "{old}");
+    assert_eq!(peer("ping"), "Pong");
+    let actor = last_json("actor", &exp.actor(&[]).finish(Duration::from_secs(60)));
+    assert_eq!(actor["acknowledged"], serde_json::json!([100, 100]));
+    let addr = wait_for_file(&exp.run_dir.join("metrics-buffer-server.addr"), Duration::from_secs(5));
+    assert_eq!(metric(&http_get(&addr, "/metrics"), "buffer_server_control_error_requests_total"), Some(2.0));
+    server.interrupt();
+    assert!(server.finish(Duration::from_secs(30)).status.success());
+}
+
+#[test]
+fn a_config_with_an_unknown_field_or_a_bad_value_is_rejected_naming_it() {
+    let exp = Experiment::new("badconfig");
+    std::fs::create_dir_all(&exp.run_dir).unwrap();
+    let file = exp.run_dir.join("bad.toml");
+    std::fs::write(&file, "[buffer]\nbatch_sise = 16\n").unwrap();
+    let out = Command::new(bin("actor")).args(["run", "--config"]).arg(&file).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("buffer.batch_sise"), "{err}");
+    assert!(err.contains("batch_size"), "the error should suggest the right name: {err}");
+
+    let out = Command::new(bin("buffer-server")).args(["serve", "--set", "buffer.batch_size=0"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("buffer.batch_size = 0") && err.contains("allowed"), "{err}");
+}
+
+#[test]
+fn the_binaries_find_libtorch_and_libmujoco_without_ld_library_path() {
+    let out = Command::new(bin("actor")).arg("doctor").env_remove("LD_LIBRARY_PATH").output().unwrap();
+    let actor = last_json("actor doctor", &out);
+    assert_eq!(actor["mujoco_version"], "3.17.0");
+    assert_eq!(actor["ok"], true, "{actor}");
+    let out = Command::new(bin("learner")).arg("doctor").env_remove("LD_LIBRARY_PATH").output().unwrap();
+    let learner = last_json("learner doctor", &out);
+    assert_eq!(learner["matmul"], serde_json::json!([19.0, 22.0, 43.0, 50.0]), "{learner}");
+}
+
+#[test]
+fn bench_ipc_measures_ours_and_every_baseline_in_one_run() {
+    let out = Command::new(bin("buffer-server"))
+        .args(["bench", "ipc", "--json", "--seconds", "0.1", "--rounds", "1"])
+        .output()
+        .unwrap();
+    let report = last_json_object(&out);
+    for key in ["ours", "raw_iceoryx2"] {
+        let runs = report[key].as_array().unwrap_or_else(|| panic!("{key} missing: {report}"));
+        let configs: Vec<(u64, u64)> = runs.iter().map(|r| (r["payload_bytes"].as_u64().unwrap(), r["readers"].as_u64().unwrap())).collect();
+        assert_eq!(configs, vec![(12288, 1), (12288, 2), (256, 1), (256, 2)], "{key}");
+        assert!(runs.iter().all(|r| r["records_per_s"].as_f64().unwrap() > 0.0), "{key}: {report}");
+    }
+    assert_eq!(report["unix_socket_rmp_serde"].as_array().unwrap().len(), 2);
+    assert!(report["ping_pong_ours"][0]["p50_us"].as_f64().unwrap() > 0.0);
+    for ratio in ["ours_vs_raw_iceoryx2_12k_1_reader", "ours_vs_raw_iceoryx2_12k_2_readers", "ours_vs_socket_12k"] {
+        assert!(report["ratios"][ratio].as_f64().is_some_and(f64::is_finite), "{ratio}: {report}");
+    }
+}
+
+/// The bench prints one pretty JSON object over several lines.
+fn last_json_object(out: &std::process::Output) -> serde_json::Value {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!("bench printed no JSON ({e}): {}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+    })
+}
