@@ -3,8 +3,10 @@
 //! - [`env`]: the env interface and the env ids this build hosts.
 //! - [`pipeline`]: the self-driven random-policy actor of the quickstart pipeline.
 //! - [`physics`]: MuJoCo, linked at run time through rpath, with a self-check.
+//! - [`rollout`]: `actor rollout` and `actor bench`, in process.
 //! - [`metrics`]: the actor's Prometheus metrics.
 pub mod env;
 pub mod metrics;
 pub mod physics;
 pub mod pipeline;
+pub mod rollout;

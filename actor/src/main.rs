@@ -22,8 +22,53 @@ enum Command {
         #[arg(long, default_value = "pipeline")]
         dataset: String,
     },
+    /// Run episodes of one env under a policy in this process and print a JSON summary.
+    Rollout {
+        /// Env id, e.g. toy/corridor, minatar/breakout, dmc/cheetah_run.
+        #[arg(long)]
+        env: String,
+        #[arg(long, value_enum, default_value = "proprio")]
+        obs: ObsArg,
+        /// Only `random` for now.
+        #[arg(long, default_value = "random")]
+        policy: String,
+        #[arg(long, default_value_t = 10)]
+        episodes: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print JSON (the only format).
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure env steps per second (and, for simulated envs, the bare simulator loop) as JSON.
+    Bench {
+        #[arg(long)]
+        env: String,
+        #[arg(long, value_enum, default_value = "proprio")]
+        obs: ObsArg,
+        #[arg(long, default_value_t = 20_000)]
+        steps: u64,
+        /// Print JSON (the only format).
+        #[arg(long)]
+        json: bool,
+    },
     /// Check the native libraries: prints MuJoCo's version and a free-fall self-check as JSON.
     Doctor,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ObsArg {
+    Proprio,
+    Vision,
+}
+
+impl From<ObsArg> for proto::config::ObsMode {
+    fn from(o: ObsArg) -> Self {
+        match o {
+            ObsArg::Proprio => Self::Proprio,
+            ObsArg::Vision => Self::Vision,
+        }
+    }
 }
 
 fn main() -> anyhow::Result<()> {
@@ -38,6 +83,15 @@ fn main() -> anyhow::Result<()> {
             server.write_address(&config.experiment.run_dir, &format!("actor-{id}"))?;
             let summary = actor::pipeline::run(&config, &id, &dataset, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Rollout { env, obs, policy, episodes, seed, json: _ } => {
+            anyhow::ensure!(policy == "random", "unknown policy {policy:?}: only `random` is available");
+            let summary = actor::rollout::rollout(&env, obs.into(), episodes, seed)?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Bench { env, obs, steps, json: _ } => {
+            let report = actor::rollout::bench(&env, obs.into(), steps, 0)?;
+            println!("{}", serde_json::to_string(&report)?);
         }
         Command::Doctor => {
             let fell = actor::physics::free_fall(100, 0.002).map_err(anyhow::Error::msg)?;

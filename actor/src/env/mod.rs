@@ -6,6 +6,8 @@ use proto::config::ObsMode;
 use proto::control::{ActionSpec, ObsSpec};
 
 pub mod corridor;
+pub mod dmc;
+pub mod minatar;
 
 /// An observation as the env produced it.
 #[derive(Debug, Clone, PartialEq)]
@@ -50,6 +52,11 @@ pub trait Env: Send {
     fn reset(&mut self, seed: u64) -> Step;
     /// Applies an action (discrete: one value holding the index; continuous: the vector).
     fn step(&mut self, action: &[f32]) -> Step;
+    /// For physics-based envs: bare simulator steps per second of the same model, measured over
+    /// `steps` steps, as the baseline of `actor bench`. `None` where there is no simulator.
+    fn bare_physics_steps_per_second(&mut self, _steps: usize) -> Option<f64> {
+        None
+    }
 }
 
 /// Why an env could not be made.
@@ -62,15 +69,23 @@ pub enum EnvError {
 }
 
 /// Env ids this build can host.
-pub const AVAILABLE: &[&str] = &["toy/corridor"];
+pub fn available() -> Vec<&'static str> {
+    let mut ids = vec!["toy/corridor"];
+    ids.extend_from_slice(minatar::IDS);
+    ids.extend_from_slice(dmc::IDS);
+    ids
+}
 
 /// Makes the env `id` with observation mode `obs`.
 pub fn make(id: &str, obs: ObsMode) -> Result<Box<dyn Env>, EnvError> {
-    match id {
-        "toy/corridor" => match obs {
+    let unknown = || EnvError::Unknown { id: id.into(), available: available().join(", ") };
+    match id.split_once('/') {
+        Some(("toy", "corridor")) => match obs {
             ObsMode::Proprio => Ok(Box::new(corridor::Corridor::default())),
             ObsMode::Vision => Err(EnvError::UnsupportedObs { id: id.into(), mode: obs, supported: "proprio" }),
         },
-        _ => Err(EnvError::Unknown { id: id.into(), available: AVAILABLE.join(", ") }),
+        Some(("minatar", name)) => minatar::make(name, obs).unwrap_or_else(|| Err(unknown())),
+        Some(("dmc", name)) => dmc::make(name, obs).unwrap_or_else(|| Err(unknown())),
+        _ => Err(unknown()),
     }
 }
