@@ -69,3 +69,22 @@ fn two_namespaces_with_the_same_service_names_do_not_cross_talk() {
     assert_eq!((ja["received"].as_u64(), ja["last"].as_u64(), ja["payload_ok"].as_bool()), (Some(1000), Some(999), Some(true)), "{ja}");
     assert_eq!((jb["received"].as_u64(), jb["last"].as_u64(), jb["payload_ok"].as_bool()), (Some(500), Some(499), Some(true)), "{jb}");
 }
+
+#[test]
+fn a_writer_killed_with_sigkill_leaves_nothing_that_blocks_its_restart() {
+    let ns = unique_namespace("sigkill");
+    // The first writer waits for a reader that never comes; kill -9 leaves its node, inbox and
+    // services behind in shared memory.
+    let doomed = Proc::spawn("doomed writer", peer().args(["write", &ns, "steps", "10", "64", "1"]));
+    std::thread::sleep(Duration::from_millis(500));
+    let _ = Command::new("kill").args(["-KILL", &doomed.pid().to_string()]).status();
+    let _ = doomed.finish(Duration::from_secs(10));
+    // A new writer with the same process name must start (stale resources cleaned) and serve.
+    let reader = Proc::spawn("reader", peer().args(["read", &ns, "steps", "writer", "r", "999"]));
+    let writer = Proc::spawn("writer", peer().args(["write", &ns, "steps", "1000", "64", "1"]));
+    let w = writer.finish(Duration::from_secs(60));
+    assert!(w.status.success(), "restarted writer failed: {}", String::from_utf8_lossy(&w.stderr));
+    let r = last_json("reader", &reader.finish(Duration::from_secs(60)));
+    remove_namespace_files(&ns);
+    assert_eq!((r["received"].as_u64(), r["gaps"].as_u64(), r["payload_ok"].as_bool()), (Some(1000), Some(0), Some(true)), "{r}");
+}
