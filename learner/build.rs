@@ -8,8 +8,8 @@ fn main() {
     let lib = std::env::var("DEP_TCH_LIBTORCH_LIB").expect("torch-sys reports its libtorch lib folder");
     let lib = std::path::Path::new(&lib);
     let cuda = lib.join("libtorch_cuda.so");
-    // The wheel's CUDA libraries (cuBLAS, cuDNN, …) sit in site-packages/nvidia beside torch/.
-    let stack = lib.join("../../nvidia/cublas");
+    // The wheel's CUDA 13 libraries (cuBLAS, cuDNN, …) sit in site-packages/nvidia beside torch/.
+    let stack = lib.join("../../nvidia/cu13/lib/libcublas.so.13");
     if !cuda.exists() || !stack.exists() {
         panic!(
             "the `cuda` feature needs libtorch's CUDA build with its CUDA libraries: {} or {} is missing. \

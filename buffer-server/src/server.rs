@@ -247,7 +247,8 @@ impl BufferServer {
         let Some(dataset) = self.actors.get(actor).map(|a| a.registration.dataset.clone()) else {
             return Ok(error(ErrorCode::UnknownActor, format!("actor {actor:?}: its step stream failed while draining")));
         };
-        self.write_chunk(&dataset, true)?;
+        let sync = self.config.buffer.fsync != FsyncPolicy::Never;
+        self.write_chunk(&dataset, sync)?;
         let a = self.actors.remove(actor).expect("checked above");
         self.metrics.actors.set(self.actors.len() as i64);
         if a.acknowledged.as_slice() != published {

@@ -19,7 +19,9 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    proto::telemetry::init_tracing("info");
+    match cli.command {
         Command::Doctor { device } => {
             let report = learner::doctor(&device)?;
             println!("{}", serde_json::to_string(&report)?);

@@ -160,13 +160,16 @@ impl Default for ActorConfig {
     }
 }
 
-/// When the buffer-server makes stored steps durable.
+/// When the buffer-server fsyncs stored steps. A step is acknowledged once its chunk is written:
+/// under `chunk` that includes the fsync (it survives a power loss); under the other policies the
+/// chunk is in the OS page cache (it survives a crash of the server, not of the machine).
 #[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum FsyncPolicy {
-    /// After every sealed chunk: a crash loses at most the chunk being filled.
+    /// After every written chunk: acknowledged steps survive a power loss.
     Chunk,
-    /// Only on a clean shutdown: faster, a crash may lose everything since the last start.
+    /// Only on a clean shutdown (and when an actor unregisters): faster; a power loss may lose
+    /// steps written since the last sync.
     Shutdown,
     /// Never; the OS writes back when it likes. For tests and throwaway runs.
     Never,

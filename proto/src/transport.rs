@@ -754,7 +754,7 @@ impl ControlServer {
             .initial_max_slice_len(4096)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
-            .map_err(|_| setup("control server", service, "another server already serves it (max 1); stop it first"))?;
+            .map_err(|e| setup("control server", service, format!("{e:?} (only one server may serve it: is another buffer-server running in this namespace?)")))?;
         Ok(Self { service: service.to_owned(), server })
     }
 

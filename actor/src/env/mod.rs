@@ -66,6 +66,9 @@ pub enum EnvError {
     Unknown { id: String, available: String },
     #[error("env {id:?} has no {mode:?} observations; use obs = \"{supported}\"")]
     UnsupportedObs { id: String, mode: ObsMode, supported: &'static str },
+    /// The env exists but could not be built here (e.g. a simulator asset is missing).
+    #[error("env {id:?} could not be built: {reason}")]
+    Build { id: String, reason: String },
 }
 
 /// Env ids this build can host.
