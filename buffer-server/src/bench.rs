@@ -6,6 +6,7 @@
 //! - raw iceoryx2 publish–subscribe with the same service settings (no overflow, retry until
 //!   delivered), the reader polling `receive()` and yielding when empty;
 //! - a Unix-domain socket carrying length-prefixed rmp-serde messages.
+//!
 //! Plus a ping–pong round trip over two of our streams, each hop woken through the inbox event.
 use std::io::{Read, Write};
 use std::os::unix::net::UnixStream;

@@ -35,6 +35,7 @@ use crate::names::Namespace;
 use crate::wire::{FrameHeader, PayloadKind, DecodeError};
 
 type Ipc = ipc::Service;
+type ControlFactory = iceoryx2::service::port_factory::request_response::PortFactory<Ipc, [u8], (), [u8], ()>;
 
 /// Set once a termination request was seen (iceoryx2 hands each signal out only once).
 static TERMINATION_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
@@ -224,8 +225,8 @@ pub struct StreamWelcome {
     pub first_stream_seq: u64,
 }
 
-fn stream_service<'a>(
-    transport: &'a Transport,
+fn stream_service(
+    transport: &Transport,
     service: &str,
     opts: &StreamOptions,
 ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], FrameHeader>, TransportError> {
@@ -724,7 +725,7 @@ pub struct ControlCall {
 fn control_service(
     transport: &Transport,
     service: &str,
-) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, [u8], (), [u8], ()>, TransportError> {
+) -> Result<ControlFactory, TransportError> {
     transport
         .node()
         .service_builder(&service_name(service)?)

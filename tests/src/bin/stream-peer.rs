@@ -80,7 +80,7 @@ fn main() -> anyhow::Result<()> {
                 prev = Some(h.stream_seq);
                 received += 1;
                 drop(frame);
-                if !delay.is_zero() && received % 64 == 0 {
+                if !delay.is_zero() && received.is_multiple_of(64) {
                     std::thread::sleep(delay);
                 }
                 if h.stream_seq >= last {
