@@ -2,11 +2,13 @@
 //!
 //! - [`server`]: the event loop (control, handshakes, ingest, acknowledgement).
 //! - [`store`]: append-only segment files of checksummed chunks.
+//! - [`sampler`]: uniform windows over the stored streams, and the train-ratio limiter.
 //! - [`summary`]: a dataset's summary and audit, read back from disk.
 //! - [`bench`]: `buffer-server bench ipc`, our stream against raw iceoryx2 and a socket.
 //! - [`metrics`]: Prometheus metrics.
 pub mod bench;
 pub mod metrics;
+pub mod sampler;
 pub mod server;
 pub mod store;
 pub mod summary;
