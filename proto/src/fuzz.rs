@@ -12,11 +12,13 @@ pub enum Decoder {
     Frame,
     Step,
     Action,
+    Batch,
     ControlRequest,
     ControlReply,
 }
 
-pub const DECODERS: [Decoder; 5] = [Decoder::Frame, Decoder::Step, Decoder::Action, Decoder::ControlRequest, Decoder::ControlReply];
+pub const DECODERS: [Decoder; 6] =
+    [Decoder::Frame, Decoder::Step, Decoder::Action, Decoder::Batch, Decoder::ControlRequest, Decoder::ControlReply];
 
 /// Outcome counts of a run.
 #[derive(Debug, Default, Clone, Copy)]
@@ -61,6 +63,22 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
             let mut b = vec![0u8; 64];
             let n = wire::encode_action(&meta, &[1.0, 2.0, 3.0], &mut b).expect("seed encodes");
             b.truncate(n);
+            vec![b]
+        }
+        Decoder::Batch => {
+            let meta = wire::BatchMeta {
+                batch_size: 2,
+                length: 3,
+                obs_kind: ObsKind::F32Vector,
+                action_kind: ActionKind::Discrete,
+                obs_bytes: 8,
+                action_len: 1,
+                index: 1,
+                running_hash: 2,
+            };
+            let layout = wire::BatchLayout::of(&meta).expect("small layout");
+            let mut b = vec![0u8; layout.total];
+            wire::encode_batch_meta(&meta, &mut b).expect("seed encodes");
             vec![b]
         }
         Decoder::ControlRequest => vec![
@@ -167,6 +185,13 @@ pub fn check(decoder: Decoder, bytes: &[u8]) -> bool {
         Decoder::Action => match ActionView::decode(bytes) {
             Ok(v) => {
                 assert_eq!(v.values().count(), v.meta.action_len as usize);
+                true
+            }
+            Err(_) => false,
+        },
+        Decoder::Batch => match wire::BatchView::decode(bytes) {
+            Ok(v) => {
+                assert!(v.layout.total <= bytes.len() && v.layout.is_terminal.end <= v.layout.total);
                 true
             }
             Err(_) => false,
