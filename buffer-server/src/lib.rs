@@ -1,13 +1,19 @@
 //! The buffer-server: the hub that stores every step actors publish.
 //!
 //! - [`server`]: the event loop (control, handshakes, ingest, acknowledgement).
+//! - [`index`]: where every stored step lies; reading steps back through memory maps.
+//! - [`batch`]: cutting a batch straight into its shared-memory slice.
+//! - [`recording`]: batch recordings for Tandem replay.
 //! - [`store`]: append-only segment files of checksummed chunks.
 //! - [`sampler`]: uniform windows over the stored streams, and the train-ratio limiter.
 //! - [`summary`]: a dataset's summary and audit, read back from disk.
 //! - [`bench`]: `buffer-server bench ipc`, our stream against raw iceoryx2 and a socket.
 //! - [`metrics`]: Prometheus metrics.
+pub mod batch;
 pub mod bench;
+pub mod index;
 pub mod metrics;
+pub mod recording;
 pub mod sampler;
 pub mod server;
 pub mod store;

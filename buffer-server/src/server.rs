@@ -343,7 +343,7 @@ impl BufferServer {
             ds.next_seq.insert((actor.source, slot as u32), header.seq + 1);
             self.metrics.received.inc();
             *ds.pending.entry((name.to_owned(), slot as u32)).or_insert(0) += 1;
-            if ds.writer.append(actor.source, &header, frame.payload()) {
+            if ds.writer.append(actor.source, slot as u32, &header, frame.payload()) {
                 return Ok((handled, true));
             }
         }
@@ -355,8 +355,8 @@ impl BufferServer {
         let Some(ds) = self.datasets.get_mut(dataset) else { return Ok(()) };
         let durable = durable || self.config.buffer.fsync == FsyncPolicy::Chunk;
         let written = ds.writer.write_chunk(durable)?;
-        if written > 0 {
-            self.metrics.acknowledged.inc_by(written as u64);
+        if !written.is_empty() {
+            self.metrics.acknowledged.inc_by(written.len() as u64);
             for ((actor, slot), n) in ds.pending.drain() {
                 if let Some(a) = self.actors.get_mut(&actor) {
                     a.acknowledged[slot as usize] += n;

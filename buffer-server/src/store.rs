@@ -98,6 +98,26 @@ pub struct StoredRecord<'a> {
     pub source: u16,
     pub header: FrameHeader,
     pub payload: &'a [u8],
+    /// File offset of the record's frame (its FrameHeader), and the frame's length.
+    pub frame_offset: u64,
+    pub frame_len: u32,
+}
+
+/// Where a stored frame (FrameHeader + payload) lies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameLoc {
+    pub segment: u32,
+    pub offset: u64,
+    pub len: u32,
+}
+
+/// A record that a chunk write made durable, with its location.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WrittenRecord {
+    pub source: u16,
+    pub slot: u32,
+    pub seq: u64,
+    pub loc: FrameLoc,
 }
 
 /// What a scan of one segment found.
@@ -111,7 +131,8 @@ pub struct ScanReport {
     pub valid_end: u64,
 }
 
-fn parse_chunk_records<'a>(body: &'a [u8], count: u32, mut each: impl FnMut(StoredRecord<'a>)) -> bool {
+/// `body_offset` is the file offset of the chunk body, so records know where their frames lie.
+fn parse_chunk_records<'a>(body: &'a [u8], body_offset: u64, count: u32, mut each: impl FnMut(StoredRecord<'a>)) -> bool {
     let mut pos = 0usize;
     for _ in 0..count {
         let Some(prefix) = body.get(pos..pos + RECORD_PREFIX_BYTES) else { return false };
@@ -124,7 +145,7 @@ fn parse_chunk_records<'a>(body: &'a [u8], count: u32, mut each: impl FnMut(Stor
         if header.payload_len as usize != payload.len() {
             return false;
         }
-        each(StoredRecord { source, header, payload });
+        each(StoredRecord { source, header, payload, frame_offset: body_offset + start as u64, frame_len: frame_len as u32 });
         pos = start + frame_len;
     }
     pos == body.len()
@@ -159,13 +180,12 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
         if f.read_exact(&mut body).is_err() || crc32fast::hash(&body) != crc {
             break;
         }
-        let mut records = Vec::new();
-        if !parse_chunk_records(&body, count, |r| records.push((r.source, r.header, r.payload))) {
+        let body_offset = pos + CHUNK_HEADER_BYTES as u64;
+        // Validate the whole chunk before handing out any of its records.
+        if !parse_chunk_records(&body, body_offset, count, |_| {}) {
             break;
         }
-        for (source, header, payload) in records {
-            each(StoredRecord { source, header, payload });
-        }
+        parse_chunk_records(&body, body_offset, count, &mut each);
         report.chunks += 1;
         report.records += count as u64;
         pos += (CHUNK_HEADER_BYTES + body_len) as u64;
@@ -185,6 +205,8 @@ pub struct DatasetWriter {
     chunk_records: u32,
     body: Vec<u8>,
     count: u32,
+    /// (source, slot, seq, offset of the frame within `body`, frame length) of buffered records.
+    pending: Vec<(u16, u32, u64, u32, u32)>,
 }
 
 impl DatasetWriter {
@@ -218,13 +240,25 @@ impl DatasetWriter {
         }
         file.seek(SeekFrom::Start(file_len)).map_err(io_err(&path))?;
         Ok((
-            Self { dir: dir.to_owned(), segment_index: index, file, file_len, fsync, chunk_records: chunk_records.max(1), body: Vec::new(), count: 0 },
+            Self {
+                dir: dir.to_owned(),
+                segment_index: index,
+                file,
+                file_len,
+                fsync,
+                chunk_records: chunk_records.max(1),
+                body: Vec::new(),
+                count: 0,
+                pending: Vec::new(),
+            },
             report,
         ))
     }
 
-    /// Buffers one record; returns true when the chunk is full and should be written.
-    pub fn append(&mut self, source: u16, header: &FrameHeader, payload: &[u8]) -> bool {
+    /// Buffers one record of `slot`; returns true when the chunk is full and should be written.
+    pub fn append(&mut self, source: u16, slot: u32, header: &FrameHeader, payload: &[u8]) -> bool {
+        let frame_len = (FRAME_HEADER_BYTES + payload.len()) as u32;
+        self.pending.push((source, slot, header.seq, (self.body.len() + RECORD_PREFIX_BYTES) as u32, frame_len));
         self.body.extend_from_slice(&source.to_le_bytes());
         self.body.extend_from_slice(&0u16.to_le_bytes());
         self.body.extend_from_slice(&((FRAME_HEADER_BYTES + payload.len()) as u32).to_le_bytes());
@@ -240,13 +274,13 @@ impl DatasetWriter {
     }
 
     /// Writes the buffered records as one chunk; with `durable` (or the `chunk` policy) fsyncs it.
-    /// Returns how many records it wrote.
-    pub fn write_chunk(&mut self, durable: bool) -> Result<u32, StoreError> {
+    /// Returns the records it wrote, with their locations.
+    pub fn write_chunk(&mut self, durable: bool) -> Result<Vec<WrittenRecord>, StoreError> {
         if self.count == 0 {
             if durable {
                 self.sync()?;
             }
-            return Ok(0);
+            return Ok(Vec::new());
         }
         if self.file_len > SEGMENT_BYTES {
             self.roll()?;
@@ -258,11 +292,17 @@ impl DatasetWriter {
         header[8..12].copy_from_slice(&(self.body.len() as u32).to_le_bytes());
         header[12..16].copy_from_slice(&crc32fast::hash(&self.body).to_le_bytes());
         self.file.write_all(&header).and_then(|_| self.file.write_all(&self.body)).map_err(io_err(&path))?;
+        let body_offset = self.file_len + CHUNK_HEADER_BYTES as u64;
         self.file_len += (CHUNK_HEADER_BYTES + self.body.len()) as u64;
         if durable || self.fsync == FsyncPolicy::Chunk {
             self.sync()?;
         }
-        let written = self.count;
+        let segment = self.segment_index;
+        let written = self
+            .pending
+            .drain(..)
+            .map(|(source, slot, seq, rel, len)| WrittenRecord { source, slot, seq, loc: FrameLoc { segment, offset: body_offset + rel as u64, len } })
+            .collect();
         self.body.clear();
         self.count = 0;
         Ok(written)
@@ -315,11 +355,13 @@ mod tests {
         let dir = tmpdir("order");
         let (mut w, _) = DatasetWriter::open(&dir, 3, FsyncPolicy::Chunk).unwrap();
         for i in 0..7u64 {
-            if w.append((i % 2) as u16, &header(i, 2), &[i as u8, 1]) {
-                assert_eq!(w.write_chunk(false).unwrap(), 3);
+            if w.append((i % 2) as u16, 0, &header(i, 2), &[i as u8, 1]) {
+                assert_eq!(w.write_chunk(false).unwrap().len(), 3);
             }
         }
-        assert_eq!(w.write_chunk(true).unwrap(), 1);
+        let last = w.write_chunk(true).unwrap();
+        assert_eq!(last.len(), 1);
+        assert_eq!((last[0].source, last[0].seq), (0, 6));
         drop(w);
         let got = read_all(&dir);
         assert_eq!(got.len(), 7);
@@ -330,11 +372,31 @@ mod tests {
     }
 
     #[test]
+    fn written_locations_point_at_the_frames_in_the_file() {
+        let dir = tmpdir("locs");
+        let (mut w, _) = DatasetWriter::open(&dir, 2, FsyncPolicy::Never).unwrap();
+        w.append(3, 1, &header(10, 3), &[7, 8, 9]);
+        w.append(3, 2, &header(11, 1), &[5]);
+        let written = w.write_chunk(false).unwrap();
+        let bytes = fs::read(segments(&dir).unwrap().pop().unwrap()).unwrap();
+        for (r, payload) in written.iter().zip([&[7u8, 8, 9][..], &[5]]) {
+            let frame = &bytes[r.loc.offset as usize..(r.loc.offset + r.loc.len as u64) as usize];
+            let (h, _, p) = proto::wire::decode_frame(frame).unwrap();
+            assert_eq!((h.seq, p), (r.seq, payload));
+        }
+        assert_eq!((written[0].slot, written[1].slot), (1, 2));
+        let mut scanned = Vec::new();
+        scan_segment(&segments(&dir).unwrap()[0], |r| scanned.push((r.frame_offset, r.frame_len))).unwrap();
+        assert_eq!(scanned, written.iter().map(|r| (r.loc.offset, r.loc.len)).collect::<Vec<_>>());
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn a_torn_tail_is_truncated_and_appending_continues_after_the_last_good_chunk() {
         let dir = tmpdir("torn");
         let (mut w, _) = DatasetWriter::open(&dir, 2, FsyncPolicy::Chunk).unwrap();
         for i in 0..4u64 {
-            if w.append(0, &header(i, 1), &[i as u8]) {
+            if w.append(0, 0, &header(i, 1), &[i as u8]) {
                 w.write_chunk(false).unwrap();
             }
         }
@@ -349,7 +411,7 @@ mod tests {
         let (mut w, report) = DatasetWriter::open(&dir, 2, FsyncPolicy::Chunk).unwrap();
         assert_eq!((report.records, report.torn_tail_bytes), (4, 9));
         assert_eq!(fs::metadata(&seg).unwrap().len(), good);
-        w.append(0, &header(4, 1), &[4]);
+        w.append(0, 0, &header(4, 1), &[4]);
         w.write_chunk(true).unwrap();
         assert_eq!(read_all(&dir).iter().map(|r| r.1).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
         let _ = fs::remove_dir_all(&dir);
@@ -360,7 +422,7 @@ mod tests {
         let dir = tmpdir("crc");
         let (mut w, _) = DatasetWriter::open(&dir, 1, FsyncPolicy::Never).unwrap();
         for i in 0..3u64 {
-            w.append(0, &header(i, 4), &[1, 2, 3, 4]);
+            w.append(0, 0, &header(i, 4), &[1, 2, 3, 4]);
             w.write_chunk(false).unwrap();
         }
         drop(w);

@@ -382,26 +382,49 @@ impl StreamWriter {
     /// Publishes one frame. Blocks while a reader's buffer is full (backpressure, never overwrite).
     /// Returns the frame's `stream_seq`.
     pub fn publish(&mut self, transport: &Transport, kind: PayloadKind, seq: u64, payload: &[u8]) -> Result<u64, TransportError> {
-        if payload.len() > self.opts.max_payload {
+        // SAFETY: the closure initialises all `payload.len()` bytes of the loan.
+        unsafe {
+            self.publish_in_place(transport, kind, seq, payload.len(), |out| {
+                std::ptr::copy_nonoverlapping(payload.as_ptr(), out.as_mut_ptr().cast::<u8>(), payload.len());
+            })
+        }
+    }
+
+    /// Publishes one frame of `len` bytes that `fill` writes directly into shared memory (no copy).
+    /// `fill` may be called again if the frame has to be resent after a stalled reader.
+    ///
+    /// # Safety
+    /// `fill` must initialise every one of the `len` bytes it is given.
+    pub unsafe fn publish_in_place(
+        &mut self,
+        transport: &Transport,
+        kind: PayloadKind,
+        seq: u64,
+        len: usize,
+        mut fill: impl FnMut(&mut [std::mem::MaybeUninit<u8>]),
+    ) -> Result<u64, TransportError> {
+        if len > self.opts.max_payload {
             return Err(TransportError::Send {
                 service: self.service.clone(),
-                detail: format!("payload of {} bytes exceeds the stream's max_payload {}", payload.len(), self.opts.max_payload),
+                detail: format!("payload of {len} bytes exceeds the stream's max_payload {}", self.opts.max_payload),
             });
         }
         if self.since_notify == 0 {
             self.accept_readers(transport)?;
         }
-        let mut header = FrameHeader::new(kind, payload.len() as u32);
+        let mut header = FrameHeader::new(kind, len as u32);
         header.epoch = self.epoch;
         header.stream_seq = self.next_stream_seq;
         header.seq = seq;
         loop {
             let mut sample = self
                 .publisher
-                .loan_slice_uninit(payload.len())
+                .loan_slice_uninit(len)
                 .map_err(|e| TransportError::Send { service: self.service.clone(), detail: format!("loan: {e:?}") })?;
             *sample.user_header_mut() = header;
-            let sample = sample.write_from_slice(payload);
+            fill(sample.payload_mut());
+            // SAFETY: the caller's contract: `fill` initialised all `len` bytes.
+            let sample = unsafe { sample.assume_init() };
             match sample.send() {
                 Ok(_) => break,
                 Err(iceoryx2::port::SendError::UnableToDeliver) => {

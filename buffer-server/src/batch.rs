@@ -1,0 +1,99 @@
+//! Cutting a batch out of the stored streams, straight into its shared-memory slice.
+//!
+//! Layout: `proto::wire::BatchLayout` (every key contiguous, `[B, T, …]`, 8-byte aligned). For
+//! row `b` and step `t` of window `(stream, start)` the step at position `start + t` of the
+//! stream is read from the segment maps and its fields are written to index `b·T + t` of each key.
+//! Every byte of the slice is written (padding included), so the slice may start uninitialised.
+use std::mem::MaybeUninit;
+
+use proto::wire::{self, BatchLayout, BatchMeta, BATCH_META_BYTES};
+
+use crate::index::{Index, ReadError, SegmentMaps};
+use crate::sampler::WindowStart;
+
+/// Writes into possibly uninitialised memory through raw copies, bounds-checked.
+struct Out<'a> {
+    buf: &'a mut [MaybeUninit<u8>],
+}
+
+impl Out<'_> {
+    fn put(&mut self, at: usize, bytes: &[u8]) {
+        let dst = &mut self.buf[at..at + bytes.len()];
+        // SAFETY: `dst` has exactly `bytes.len()` elements (checked by the slice above).
+        unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), dst.as_mut_ptr().cast::<u8>(), bytes.len()) }
+    }
+
+    fn zero(&mut self, range: std::ops::Range<usize>) {
+        for b in &mut self.buf[range] {
+            b.write(0);
+        }
+    }
+}
+
+/// Fills `buf` (exactly `layout.total` bytes) with the batch of `windows` × `meta.length` steps.
+/// `meta.running_hash` is written as given; see [`finish_hash`].
+pub fn assemble(
+    index: &Index,
+    maps: &mut SegmentMaps,
+    windows: &[WindowStart],
+    meta: &BatchMeta,
+    layout: &BatchLayout,
+    buf: &mut [MaybeUninit<u8>],
+) -> Result<(), ReadError> {
+    assert_eq!(buf.len(), layout.total, "batch slice must match its layout");
+    let mut out = Out { buf };
+    let mut head = [0u8; BATCH_META_BYTES];
+    wire::encode_batch_meta(meta, &mut head).expect("meta buffer is BATCH_META_BYTES long");
+    out.put(0, &head);
+    // Alignment gaps between sections.
+    let sections = [&layout.seq, &layout.action, &layout.reward, &layout.obs, &layout.stream, &layout.is_first, &layout.is_last, &layout.is_terminal];
+    for pair in sections.windows(2) {
+        out.zero(pair[0].end..pair[1].start);
+    }
+    out.zero(layout.is_terminal.end..layout.total);
+
+    let t_len = meta.length as usize;
+    let obs_bytes = meta.obs_bytes as usize;
+    let action_bytes = 4 * meta.action_len as usize;
+    for (row, w) in windows.iter().enumerate() {
+        for t in 0..t_len {
+            let i = row * t_len + t;
+            let loc = index.loc(w.stream, w.start + t as u64);
+            let (seq, step) = maps.step(loc)?;
+            let m = &step.meta;
+            if step.obs.len() != obs_bytes || m.action_len as usize * 4 != action_bytes {
+                return Err(ReadError::Corrupt {
+                    segment: loc.segment,
+                    offset: loc.offset,
+                    source: wire::DecodeError::LengthMismatch { what: "stored step vs dataset spec", declared: obs_bytes, available: step.obs.len() },
+                });
+            }
+            out.put(layout.seq.start + 8 * i, &seq.to_le_bytes());
+            let mut a = layout.action.start + action_bytes * i;
+            for v in step.action() {
+                out.put(a, &v.to_le_bytes());
+                a += 4;
+            }
+            out.put(layout.reward.start + 4 * i, &m.reward.to_le_bytes());
+            out.put(layout.obs.start + obs_bytes * i, step.obs);
+            out.put(layout.stream.start + 4 * i, &(w.stream as u32).to_le_bytes());
+            out.put(layout.is_first.start + i, &[m.is_first() as u8]);
+            out.put(layout.is_last.start + i, &[m.is_last() as u8]);
+            out.put(layout.is_terminal.start + i, &[m.is_terminal() as u8]);
+        }
+    }
+    Ok(())
+}
+
+/// Offset of `running_hash` inside the batch meta.
+pub const RUNNING_HASH_OFFSET: usize = 32;
+
+/// Extends `state` with the batch's data keys (everything after the meta) and writes the result
+/// into the meta's `running_hash`. Returns the new state. `buf` must have been filled by [`assemble`].
+pub fn finish_hash(state: u64, buf: &mut [MaybeUninit<u8>]) -> u64 {
+    // SAFETY: `assemble` initialised every byte of `buf`.
+    let bytes: &[u8] = unsafe { std::slice::from_raw_parts(buf.as_ptr().cast::<u8>(), buf.len()) };
+    let h = wire::batch_hash(state, &bytes[BATCH_META_BYTES..]);
+    Out { buf }.put(RUNNING_HASH_OFFSET, &h.to_le_bytes());
+    h
+}

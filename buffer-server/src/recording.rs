@@ -1,0 +1,169 @@
+//! Batch recordings: for every train step `i` of an Active learner, the windows its batch was
+//! cut from, so `replay(recording, i)` can cut the byte-identical batch again, live or later.
+//!
+//! `<run_dir>/recordings/<name>.rec`: `b"TDREC\0v1"`, then one fixed-size entry per batch:
+//! `index u64 | rows u32 | length u32 | rows × (source u16 | 0 u16 | slot u32 | first seq u64) | crc32 u32`
+//! (CRC over the entry before it). `<name>.json` holds the dataset, view and shape. Windows are
+//! stored by sequence number, which stays valid however the dataset index is rebuilt.
+use std::fs::{self, File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::store::StoreError;
+
+const MAGIC: &[u8; 8] = b"TDREC\0v1";
+
+/// What a recording is of.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingMeta {
+    pub name: String,
+    pub dataset: String,
+    pub view: String,
+    pub batch_size: u32,
+    pub batch_length: u32,
+    /// The learner that recorded it.
+    pub learner: String,
+}
+
+/// One window of a recorded batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecordedWindow {
+    pub source: u16,
+    pub slot: u32,
+    pub first_seq: u64,
+}
+
+pub struct Recording {
+    pub meta: RecordingMeta,
+    path: PathBuf,
+    file: File,
+    pub entries: Vec<Vec<RecordedWindow>>,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io { path: path.to_owned(), source }
+}
+
+fn entry_bytes(rows: u32) -> usize {
+    16 + 16 * rows as usize + 4
+}
+
+impl Recording {
+    /// Opens `name` under `dir`, creating it with `meta` if it does not exist. An existing
+    /// recording must have the same dataset, view and shape.
+    pub fn open(dir: &Path, meta: RecordingMeta) -> Result<Self, StoreError> {
+        fs::create_dir_all(dir).map_err(io(dir))?;
+        let path = dir.join(format!("{}.rec", meta.name));
+        let meta_path = dir.join(format!("{}.json", meta.name));
+        if let Ok(text) = fs::read(&meta_path) {
+            let existing: RecordingMeta = serde_json::from_slice(&text)
+                .map_err(|e| StoreError::Meta { path: meta_path.clone(), detail: format!("unreadable recording metadata: {e}") })?;
+            if (existing.dataset.as_str(), existing.view.as_str(), existing.batch_size, existing.batch_length)
+                != (meta.dataset.as_str(), meta.view.as_str(), meta.batch_size, meta.batch_length)
+            {
+                return Err(StoreError::Meta {
+                    path: meta_path,
+                    detail: format!("recording {:?} holds {existing:?}; the request asks for {meta:?}: use another recording name", meta.name),
+                });
+            }
+            return Self::load(dir, &meta.name);
+        }
+        fs::write(&meta_path, serde_json::to_vec_pretty(&meta).expect("meta serialises")).map_err(io(&meta_path))?;
+        let mut file = File::create(&path).map_err(io(&path))?;
+        file.write_all(MAGIC).and_then(|_| file.sync_all()).map_err(io(&path))?;
+        Ok(Self { meta, path, file, entries: Vec::new() })
+    }
+
+    /// Loads an existing recording (for replay), dropping a torn last entry.
+    pub fn load(dir: &Path, name: &str) -> Result<Self, StoreError> {
+        let path = dir.join(format!("{name}.rec"));
+        let meta_path = dir.join(format!("{name}.json"));
+        let text = fs::read(&meta_path).map_err(io(&meta_path))?;
+        let meta: RecordingMeta = serde_json::from_slice(&text)
+            .map_err(|e| StoreError::Meta { path: meta_path.clone(), detail: format!("unreadable recording metadata: {e}") })?;
+        let bytes = fs::read(&path).map_err(io(&path))?;
+        if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
+            return Err(StoreError::Meta { path, detail: "not a tandem recording (bad magic)".into() });
+        }
+        let size = entry_bytes(meta.batch_size);
+        let mut entries = Vec::new();
+        let mut pos = MAGIC.len();
+        while pos + size <= bytes.len() {
+            let e = &bytes[pos..pos + size];
+            let crc = u32::from_le_bytes(e[size - 4..].try_into().expect("4 bytes"));
+            let index = u64::from_le_bytes(e[0..8].try_into().expect("8 bytes"));
+            if crc32fast::hash(&e[..size - 4]) != crc || index != entries.len() as u64 {
+                break;
+            }
+            let windows = (0..meta.batch_size as usize)
+                .map(|r| {
+                    let w = &e[16 + 16 * r..32 + 16 * r];
+                    RecordedWindow {
+                        source: u16::from_le_bytes([w[0], w[1]]),
+                        slot: u32::from_le_bytes(w[4..8].try_into().expect("4 bytes")),
+                        first_seq: u64::from_le_bytes(w[8..16].try_into().expect("8 bytes")),
+                    }
+                })
+                .collect();
+            entries.push(windows);
+            pos += size;
+        }
+        let file = OpenOptions::new().write(true).open(&path).map_err(io(&path))?;
+        if pos < bytes.len() {
+            tracing::warn!(recording = name, bytes = bytes.len() - pos, "truncating a torn recording tail");
+            file.set_len(pos as u64).map_err(io(&path))?;
+        }
+        Ok(Self { meta, path, file, entries })
+    }
+
+    /// Appends batch `entries.len()` and makes it durable. Returns its index.
+    pub fn append(&mut self, windows: Vec<RecordedWindow>) -> Result<u64, StoreError> {
+        let index = self.entries.len() as u64;
+        let mut e = Vec::with_capacity(entry_bytes(windows.len() as u32));
+        e.extend_from_slice(&index.to_le_bytes());
+        e.extend_from_slice(&(windows.len() as u32).to_le_bytes());
+        e.extend_from_slice(&self.meta.batch_length.to_le_bytes());
+        for w in &windows {
+            e.extend_from_slice(&w.source.to_le_bytes());
+            e.extend_from_slice(&0u16.to_le_bytes());
+            e.extend_from_slice(&w.slot.to_le_bytes());
+            e.extend_from_slice(&w.first_seq.to_le_bytes());
+        }
+        let crc = crc32fast::hash(&e);
+        e.extend_from_slice(&crc.to_le_bytes());
+        use std::io::Seek;
+        self.file.seek(std::io::SeekFrom::End(0)).map_err(io(&self.path))?;
+        self.file.write_all(&e).and_then(|_| self.file.sync_data()).map_err(io(&self.path))?;
+        self.entries.push(windows);
+        Ok(index)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_recording_survives_reopening_and_a_torn_entry_is_dropped() {
+        let dir = std::env::temp_dir().join(format!("tandem-rec-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
+        let w = |s: u64| vec![RecordedWindow { source: 0, slot: 1, first_seq: s }, RecordedWindow { source: 1, slot: 0, first_seq: s + 1 }];
+        let mut rec = Recording::open(&dir, meta.clone()).unwrap();
+        assert_eq!(rec.append(w(10)).unwrap(), 0);
+        assert_eq!(rec.append(w(20)).unwrap(), 1);
+        drop(rec);
+        let mut f = OpenOptions::new().append(true).open(dir.join("r.rec")).unwrap();
+        f.write_all(&[1, 2, 3]).unwrap();
+        drop(f);
+        let mut rec = Recording::open(&dir, meta.clone()).unwrap();
+        assert_eq!(rec.entries, vec![w(10), w(20)]);
+        assert_eq!(rec.append(w(30)).unwrap(), 2);
+        assert_eq!(Recording::load(&dir, "r").unwrap().entries.len(), 3);
+        let other = RecordingMeta { view: "first_half".into(), ..meta };
+        assert!(Recording::open(&dir, other).is_err(), "a recording of another view must not be reused");
+        let _ = fs::remove_dir_all(&dir);
+    }
+}
