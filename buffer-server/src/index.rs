@@ -81,6 +81,11 @@ impl Index {
     pub fn seq(&self, stream: usize, position: u64) -> u64 {
         self.seqs[stream][position as usize]
     }
+
+    /// Position of the step with sequence number `seq` in `stream` (sequence numbers increase).
+    pub fn position_of_seq(&self, stream: usize, seq: u64) -> Option<u64> {
+        self.seqs[stream].binary_search(&seq).ok().map(|p| p as u64)
+    }
 }
 
 fn segment_number(path: &Path) -> Option<u32> {

@@ -7,13 +7,18 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use proto::config::{Config, FsyncPolicy};
-use proto::control::{self, ActorRegistration, ErrorCode, ErrorReply, Reply, Request};
-use proto::names::services;
-use proto::transport::{ControlServer, PendingReader, Polled, StreamOptions, StreamReader, Transport, TransportError};
-use proto::wire::{step_flags, PayloadKind, StepView};
+use std::time::Instant;
 
+use proto::config::{Config, FsyncPolicy};
+use proto::control::{self, ActionSpec, ActorRegistration, BatchMode, BatchReady, BatchRequest, ErrorCode, ErrorReply, ObsSpec, Reply, Request};
+use proto::names::services;
+use proto::transport::{ControlCall, ControlServer, PendingReader, Polled, StreamOptions, StreamReader, StreamWriter, Transport, TransportError};
+use proto::wire::{self, step_flags, ActionKind, BatchLayout, BatchMeta, ObsKind, PayloadKind, StepView};
+
+use crate::index::{Index, SegmentMaps};
 use crate::metrics::BufferMetrics;
+use crate::recording::{RecordedWindow, Recording, RecordingMeta};
+use crate::sampler::{WindowSampler, WindowStart};
 use crate::store::{DatasetMeta, DatasetWriter, StoreError};
 use crate::summary::{self, DatasetSummary};
 
@@ -38,6 +43,26 @@ struct Dataset {
     pending: HashMap<(String, u32), u64>,
     /// Next per-slot sequence number stored, per (source, slot), so a restarted actor continues.
     next_seq: HashMap<(u16, u32), u64>,
+    /// Where every written step lies, for sampling.
+    index: Index,
+    maps: SegmentMaps,
+}
+
+/// What the server keeps per learner that asks for batches.
+struct LearnerBatches {
+    /// The learner's batch stream, created at its first request.
+    writer: Option<StreamWriter>,
+    sampler: WindowSampler,
+    /// Running hash of the batch contents this learner received, in order.
+    running_hash: u64,
+}
+
+/// A replay request for a batch that is not recorded yet.
+struct Parked {
+    call: ControlCall,
+    id: u64,
+    request: BatchRequest,
+    deadline: Instant,
 }
 
 enum ActorStream {
@@ -62,21 +87,10 @@ pub struct BufferServer {
     control: ControlServer,
     datasets: HashMap<String, Dataset>,
     actors: HashMap<String, Actor>,
+    learners: HashMap<String, LearnerBatches>,
+    recordings: HashMap<String, Recording>,
+    parked: Vec<Parked>,
     metrics: BufferMetrics,
-}
-
-/// Per (source, slot): one past the highest sequence number stored in the dataset folder.
-fn stored_next_seq(dir: &std::path::Path) -> Result<HashMap<(u16, u32), u64>, StoreError> {
-    let mut next = HashMap::new();
-    for seg in crate::store::segments(dir)? {
-        crate::store::scan_segment(&seg, |r| {
-            if let Ok(step) = StepView::decode(r.payload) {
-                let e = next.entry((r.source, step.meta.slot)).or_insert(0);
-                *e = (*e).max(r.header.seq + 1);
-            }
-        })?;
-    }
-    Ok(next)
 }
 
 fn valid_name(s: &str) -> bool {
@@ -92,7 +106,17 @@ impl BufferServer {
         let ns = config.experiment.namespace();
         let transport = Transport::open(&ns, services::BUFFER_SERVER_PROCESS)?;
         let control = ControlServer::create(&transport, &ns.service(services::BUFFER_CONTROL))?;
-        Ok(Self { config, transport, control, datasets: HashMap::new(), actors: HashMap::new(), metrics })
+        Ok(Self {
+            config,
+            transport,
+            control,
+            datasets: HashMap::new(),
+            actors: HashMap::new(),
+            learners: HashMap::new(),
+            recordings: HashMap::new(),
+            parked: Vec::new(),
+            metrics,
+        })
     }
 
     fn datasets_dir(&self) -> PathBuf {
@@ -132,18 +156,30 @@ impl BufferServer {
         }
         while let Some(call) = self.control.try_recv()? {
             busy = true;
-            let reply = match call.body().map(control::decode::<Request>) {
-                Some(Ok(envelope)) => (envelope.id, self.handle(envelope.body)?),
-                Some(Err(e)) => (0, error(ErrorCode::Malformed, format!("could not decode the request: {e}"))),
-                None => (0, error(ErrorCode::Malformed, "request framing is broken (no inbox prefix)")),
+            let (id, request) = match call.body().map(control::decode::<Request>) {
+                Some(Ok(envelope)) => (envelope.id, envelope.body),
+                Some(Err(e)) => {
+                    self.answer(call, 0, error(ErrorCode::Malformed, format!("could not decode the request: {e}")))?;
+                    continue;
+                }
+                None => {
+                    self.answer(call, 0, error(ErrorCode::Malformed, "request framing is broken (no inbox prefix)"))?;
+                    continue;
+                }
             };
-            if let Reply::Error(e) = &reply.1 {
-                self.metrics.control_errors.inc();
-                tracing::warn!(code = ?e.code, message = %e.message, "control request refused");
+            if let Request::Batch(req) = request {
+                self.batch(call, id, req)?;
+                continue;
             }
-            call.reply(&self.transport, &control::encode(reply.0, &reply.1))?;
+            let reply = self.handle(request)?;
+            self.answer(call, id, reply)?;
         }
-        let names: Vec<String> = self.actors.keys().cloned().collect();
+        for learner in self.learners.values_mut() {
+            if let Some(w) = &mut learner.writer {
+                busy |= w.accept_readers(&self.transport)? > 0;
+            }
+        }
+        busy |= self.serve_parked()?;
         // Actors registered by the requests above are still connecting; unregistered ones are gone.
         for name in &names {
             busy |= self.drain_actor(name, DRAIN_PER_TURN)? > 0;
@@ -151,14 +187,26 @@ impl BufferServer {
         Ok(busy)
     }
 
+    /// Sends a reply, counting and logging errors.
+    fn answer(&mut self, call: ControlCall, id: u64, reply: Reply) -> Result<(), ServerError> {
+        if let Reply::Error(e) = &reply {
+            self.metrics.control_errors.inc();
+            tracing::warn!(code = ?e.code, message = %e.message, "control request refused");
+        }
+        call.reply(&self.transport, &control::encode(id, &reply))?;
+        Ok(())
+    }
+
     fn handle(&mut self, request: Request) -> Result<Reply, ServerError> {
         Ok(match request {
             Request::Ping => Reply::Pong,
             Request::RegisterActor(reg) => self.register(reg)?,
             Request::UnregisterActor { actor, published } => self.unregister(&actor, &published)?,
-            Request::Lease(_) | Request::LeaseRelease { .. } | Request::Heartbeat { .. } | Request::Batch(_) => {
-                error(ErrorCode::Internal, "leases and batches are not served by this version of the buffer-server yet")
+            Request::Lease(_) | Request::LeaseRelease { .. } | Request::Heartbeat { .. } => {
+                error(ErrorCode::Internal, "leases are not served by this version of the buffer-server yet")
             }
+            Request::OpenBatches { learner } => self.open_batches(&learner)?,
+            Request::Batch(_) => unreachable!("batch requests are answered by `batch`"),
         })
     }
 
@@ -170,16 +218,8 @@ impl BufferServer {
             ));
         }
         if !self.datasets.contains_key(&reg.dataset) {
-            let dir = self.datasets_dir().join(&reg.dataset);
-            let chunk = self.config.buffer.chunk_steps;
-            let (writer, report) = DatasetWriter::open(&dir, chunk, self.config.buffer.fsync)?;
-            let meta = match DatasetMeta::load(&dir)? {
-                Some(meta) => meta,
-                None => DatasetMeta { name: reg.dataset.clone(), env: reg.env.clone(), obs: reg.obs.clone(), action: reg.action.clone(), sources: vec![] },
-            };
-            let next_seq = stored_next_seq(&dir)?;
-            tracing::info!(dataset = %reg.dataset, torn = report.torn_tail_bytes, stored = next_seq.values().sum::<u64>(), "opened dataset");
-            self.datasets.insert(reg.dataset.clone(), Dataset { dir, meta, writer, pending: HashMap::new(), next_seq });
+            let fresh = DatasetMeta { name: reg.dataset.clone(), env: reg.env.clone(), obs: reg.obs.clone(), action: reg.action.clone(), sources: vec![] };
+            self.open_dataset(&reg.dataset, Some(fresh))?;
         }
         let ds = self.datasets.get_mut(&reg.dataset).expect("inserted above");
         if ds.meta.env != reg.env || ds.meta.obs != reg.obs || ds.meta.action != reg.action {
@@ -356,6 +396,7 @@ impl BufferServer {
         let durable = durable || self.config.buffer.fsync == FsyncPolicy::Chunk;
         let written = ds.writer.write_chunk(durable)?;
         if !written.is_empty() {
+            ds.index.add(&written);
             self.metrics.acknowledged.inc_by(written.len() as u64);
             for ((actor, slot), n) in ds.pending.drain() {
                 if let Some(a) = self.actors.get_mut(&actor) {
@@ -366,6 +407,230 @@ impl BufferServer {
         Ok(())
     }
 
+    /// Opens the dataset folder `name` (creating it with `fresh` metadata if given and absent),
+    /// truncating a torn tail and indexing what it holds. Returns false if it does not exist and
+    /// no `fresh` metadata was given.
+    fn open_dataset(&mut self, name: &str, fresh: Option<DatasetMeta>) -> Result<bool, ServerError> {
+        let dir = self.datasets_dir().join(name);
+        let meta = match (DatasetMeta::load(&dir)?, fresh) {
+            (Some(meta), _) => meta,
+            (None, Some(fresh)) => fresh,
+            (None, None) => return Ok(false),
+        };
+        let (writer, report) = DatasetWriter::open(&dir, self.config.buffer.chunk_steps, self.config.buffer.fsync)?;
+        let index = Index::load(&dir)?;
+        let mut next_seq = HashMap::new();
+        for (s, key) in index.streams.iter().enumerate() {
+            let n = index.stream_len(s);
+            if n > 0 {
+                next_seq.insert(*key, index.seq(s, n - 1) + 1);
+            }
+        }
+        tracing::info!(dataset = name, torn = report.torn_tail_bytes, stored = index.len, "opened dataset");
+        let maps = SegmentMaps::new(&dir);
+        self.datasets.insert(name.to_owned(), Dataset { dir, meta, writer, pending: HashMap::new(), next_seq, index, maps });
+        Ok(true)
+    }
+
+    /// Answers a batch request now, or parks a replay of a batch not yet recorded.
+    fn batch(&mut self, call: ControlCall, id: u64, request: BatchRequest) -> Result<(), ServerError> {
+        match self.try_batch(&request)? {
+            BatchOutcome::Ready(reply) => self.answer(call, id, reply),
+            BatchOutcome::NotYet => {
+                let deadline = Instant::now() + Duration::from_millis(request.timeout_ms);
+                self.parked.push(Parked { call, id, request, deadline });
+                Ok(())
+            }
+        }
+    }
+
+    /// Serves parked replays whose batch exists now, and times out the others.
+    fn serve_parked(&mut self) -> Result<bool, ServerError> {
+        let mut served = false;
+        for p in std::mem::take(&mut self.parked) {
+            match self.try_batch(&p.request)? {
+                BatchOutcome::Ready(reply) => {
+                    served = true;
+                    self.answer(p.call, p.id, reply)?;
+                }
+                BatchOutcome::NotYet if Instant::now() >= p.deadline => {
+                    served = true;
+                    let BatchMode::Replay { recording, index } = &p.request.mode else { unreachable!("only replays park") };
+                    let msg = format!("batch {index} of recording {recording:?} was not recorded within {} ms", p.request.timeout_ms);
+                    self.answer(p.call, p.id, error(ErrorCode::Timeout, msg))?;
+                }
+                BatchOutcome::NotYet => self.parked.push(p),
+            }
+        }
+        Ok(served)
+    }
+
+    fn try_batch(&mut self, req: &BatchRequest) -> Result<BatchOutcome, ServerError> {
+        let fail = |code, msg: String| Ok(BatchOutcome::Ready(error(code, msg)));
+        if !valid_name(&req.learner) || !valid_name(&req.dataset) {
+            return fail(ErrorCode::Malformed, format!("learner {:?} / dataset {:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'", req.learner, req.dataset));
+        }
+        if req.batch_size == 0 || req.batch_length == 0 || req.batch_size as u64 * req.batch_length as u64 > 1 << 20 {
+            return fail(ErrorCode::Malformed, format!("batch {}×{} is invalid: both must be ≥ 1 and their product ≤ 1048576", req.batch_size, req.batch_length));
+        }
+        // A replay reads the dataset and view its recording was made from.
+        let (dataset, view) = match &req.mode {
+            BatchMode::Replay { recording, .. } => match self.recording(recording)? {
+                Some(r) if (r.meta.batch_size, r.meta.batch_length) == (req.batch_size, req.batch_length) => (r.meta.dataset.clone(), r.meta.view.clone()),
+                Some(r) => {
+                    let (b, t) = (r.meta.batch_size, r.meta.batch_length);
+                    return fail(ErrorCode::Malformed, format!("recording {recording:?} holds {b}×{t} batches; the request asks for {}×{}", req.batch_size, req.batch_length));
+                }
+                None => return Ok(BatchOutcome::NotYet),
+            },
+            _ => (req.dataset.clone(), req.view.clone()),
+        };
+        if !self.datasets.contains_key(&dataset) && !self.open_dataset(&dataset, None)? {
+            let mut known: Vec<&String> = self.datasets.keys().collect();
+            known.sort();
+            return fail(ErrorCode::UnknownDataset, format!("no dataset {dataset:?} under {} (open now: {known:?})", self.datasets_dir().display()));
+        }
+        let ds = self.datasets.get_mut(&dataset).expect("opened above");
+        let ranges = match view_ranges(&ds.index, &view) {
+            Some(r) => r,
+            None => return fail(ErrorCode::UnknownView, format!("view {view:?} is not served: use full, first_half or second_half")),
+        };
+        let t = req.batch_length as u64;
+        let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, req.learner.as_bytes());
+        let learner = self.learners.entry(req.learner.clone()).or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START });
+        let (windows, index) = match &req.mode {
+            BatchMode::Sample | BatchMode::Record { .. } => {
+                for (s, (lo, hi)) in ranges.iter().enumerate() {
+                    learner.sampler.set_range(s, *lo, *hi);
+                }
+                let Some(windows) = learner.sampler.sample_batch(req.batch_size as usize, t) else {
+                    return fail(ErrorCode::NoCapacity, format!("dataset {dataset:?} view {view:?} holds no window of {t} steps yet ({} steps stored)", ds.index.len));
+                };
+                (windows, None)
+            }
+            BatchMode::Replay { recording, index } => {
+                let rec = self.recordings.get(recording).expect("loaded above");
+                let Some(entry) = rec.entries.get(*index as usize) else { return Ok(BatchOutcome::NotYet) };
+                // A recorded window stays valid whatever the view's bounds are now.
+                let all = view_ranges(&ds.index, "full").expect("full is a view");
+                match resolve_windows(&ds.index, entry, &all, t) {
+                    Some(w) => (w, Some(*index)),
+                    None => return fail(ErrorCode::Internal, format!("batch {index} of recording {recording:?} refers to steps this dataset no longer holds")),
+                }
+            }
+        };
+        let index = match &req.mode {
+            BatchMode::Record { recording } => {
+                let recorded: Vec<RecordedWindow> = windows
+                    .iter()
+                    .map(|w| {
+                        let (source, slot) = ds.index.streams[w.stream];
+                        RecordedWindow { source, slot, first_seq: ds.index.seq(w.stream, w.start) }
+                    })
+                    .collect();
+                let dir = self.config.experiment.run_dir.join("recordings");
+                let rec = match self.recordings.entry(recording.clone()) {
+                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(v) => {
+                        let meta = RecordingMeta { name: recording.clone(), dataset: dataset.clone(), view: view.clone(), batch_size: req.batch_size, batch_length: req.batch_length, learner: req.learner.clone() };
+                        match Recording::open(&dir, meta) {
+                            Ok(r) => v.insert(r),
+                            Err(e) => return fail(ErrorCode::Malformed, e.to_string()),
+                        }
+                    }
+                };
+                Some(rec.append(recorded)?)
+            }
+            _ => index,
+        };
+        let (obs_kind, obs_bytes) = match ds.meta.obs {
+            ObsSpec::Vector { dim } => (ObsKind::F32Vector, 4 * dim),
+            ObsSpec::Image { height, width, channels } => (ObsKind::U8Image, height * width * channels),
+        };
+        let (action_kind, action_len) = match ds.meta.action {
+            ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1),
+            ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim),
+        };
+        let meta = BatchMeta {
+            batch_size: req.batch_size,
+            length: req.batch_length,
+            obs_kind,
+            action_kind,
+            obs_bytes,
+            action_len,
+            index: index.unwrap_or(u64::MAX),
+            running_hash: 0,
+        };
+        let layout = BatchLayout::of(&meta).expect("sizes were bounded above");
+        // Validate every step before writing into shared memory, so a corrupt store never yields
+        // a half-written batch.
+        for w in &windows {
+            for k in 0..t {
+                if let Err(e) = ds.maps.step(ds.index.loc(w.stream, w.start + k)) {
+                    return fail(ErrorCode::Internal, format!("dataset {dataset:?}: {e}"));
+                }
+            }
+        }
+        let Some(writer) = learner.writer.as_mut().filter(|w| !w.readers().is_empty()) else {
+            return fail(ErrorCode::Malformed, format!("learner {:?} has no connected batch stream: send OpenBatches and connect to the service it names first", req.learner));
+        };
+        let service = writer.service().to_owned();
+        let prev = learner.running_hash;
+        let mut hash = prev;
+        let mut read_error = None;
+        // SAFETY: `assemble` writes every byte of the slice (sections and padding).
+        let sent = unsafe {
+            writer.publish_in_place(&self.transport, PayloadKind::Batch, meta.index, layout.total, |buf| {
+                if let Err(e) = crate::batch::assemble(&ds.index, &mut ds.maps, &windows, &meta, &layout, buf) {
+                    read_error = Some(e);
+                    for b in buf.iter_mut() {
+                        b.write(0);
+                    }
+                }
+                hash = crate::batch::finish_hash(prev, buf);
+            })
+        };
+        writer.flush(&self.transport);
+        if let Err(e) = sent {
+            self.learners.remove(&req.learner);
+            return fail(ErrorCode::Timeout, format!("could not deliver the batch to learner {:?}: {e}", req.learner));
+        }
+        if let Some(e) = read_error {
+            tracing::error!(error = %e, "a step failed to read after validation");
+        }
+        learner.running_hash = hash;
+        Ok(BatchOutcome::Ready(Reply::Batch(BatchReady { index, service, running_hash: hash })))
+    }
+
+    /// Creates the batch stream of `learner` (once); the learner then connects a reader to it.
+    fn open_batches(&mut self, learner: &str) -> Result<Reply, ServerError> {
+        if !valid_name(learner) {
+            return Ok(error(ErrorCode::Malformed, format!("learner {learner:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'")));
+        }
+        let service = self.transport.namespace().service(&services::learner_batches(learner));
+        let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, learner.as_bytes());
+        let entry = self
+            .learners
+            .entry(learner.to_owned())
+            .or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START });
+        if entry.writer.is_none() {
+            entry.writer = Some(StreamWriter::create(&self.transport, &service, StreamOptions::for_batches())?);
+        }
+        Ok(Reply::BatchesOpen { service })
+    }
+
+    /// The recording `name`, loaded from disk on first use; `None` if it does not exist yet.
+    fn recording(&mut self, name: &str) -> Result<Option<&Recording>, ServerError> {
+        if !self.recordings.contains_key(name) {
+            let dir = self.config.experiment.run_dir.join("recordings");
+            if !dir.join(format!("{name}.rec")).exists() {
+                return Ok(None);
+            }
+            self.recordings.insert(name.to_owned(), Recording::load(&dir, name)?);
+        }
+        Ok(self.recordings.get(name))
+    }
+
     fn sync_all(&mut self) -> Result<(), ServerError> {
         let names: Vec<String> = self.datasets.keys().cloned().collect();
         for name in names {
@@ -374,4 +639,36 @@ impl BufferServer {
         }
         Ok(())
     }
+}
+
+enum BatchOutcome {
+    Ready(Reply),
+    /// A replay of a batch that is not recorded yet.
+    NotYet,
+}
+
+/// Per stream, the `[lo, hi)` positions a view covers; `None` for a view not served.
+/// Halves split the dataset by insertion order, i.e. by env step.
+fn view_ranges(index: &Index, view: &str) -> Option<Vec<(u64, u64)>> {
+    let half = index.len / 2;
+    let (from, to) = match view {
+        "full" => (0, u64::MAX),
+        "first_half" => (0, half),
+        "second_half" => (half, u64::MAX),
+        _ => return None,
+    };
+    Some((0..index.streams.len()).map(|s| index.positions_between(s, from, to)).collect())
+}
+
+/// Maps recorded windows back to stream positions; `None` if a step is no longer held.
+fn resolve_windows(index: &Index, entry: &[RecordedWindow], ranges: &[(u64, u64)], length: u64) -> Option<Vec<WindowStart>> {
+    entry
+        .iter()
+        .map(|w| {
+            let stream = index.streams.iter().position(|k| *k == (w.source, w.slot))?;
+            let start = index.position_of_seq(stream, w.first_seq)?;
+            let (lo, hi) = ranges[stream];
+            (start >= lo && start + length <= hi).then_some(WindowStart { stream, start })
+        })
+        .collect()
 }

@@ -37,6 +37,9 @@ pub enum Request {
     LeaseRelease { lease_id: u64 },
     /// A learner is alive; leases of learners whose heartbeats stop are revoked.
     Heartbeat { learner: String },
+    /// A learner asks for its batch stream; it connects to the returned service before asking for
+    /// batches.
+    OpenBatches { learner: String },
     /// A learner asks for a batch.
     Batch(BatchRequest),
     /// Liveness probe.
@@ -54,6 +57,8 @@ pub enum Reply {
     LeaseGrant(LeaseGrant),
     LeaseReleased { lease_id: u64 },
     HeartbeatOk,
+    /// The learner's batch stream exists; connect a stream reader to `service`.
+    BatchesOpen { service: String },
     Batch(BatchReady),
     Pong,
     Error(ErrorReply),

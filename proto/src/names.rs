@@ -68,6 +68,11 @@ pub mod services {
         format!("actor/{actor}/steps")
     }
 
+    /// The batches the buffer-server cuts for one learner.
+    pub fn learner_batches(learner: &str) -> String {
+        format!("buffer/batches/{learner}")
+    }
+
     /// The action stream a lease holder publishes to an actor.
     pub fn actor_actions(actor: &str) -> String {
         format!("actor/{actor}/actions")

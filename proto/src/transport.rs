@@ -199,11 +199,41 @@ pub struct StreamOptions {
     pub notify_every: u32,
     /// How long a blocked send waits on one reader before the writer checks for dead readers and resends.
     pub stall_timeout: Duration,
+    /// If set, a frame that could not be delivered within this time fails with an error instead
+    /// of blocking on (a server must not hang on one client). `None`: block as long as it takes.
+    pub give_up_after: Option<Duration>,
+    /// Let the writer's shared memory grow (power-of-two steps) when a frame exceeds `max_payload`.
+    pub growable: bool,
 }
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        Self { max_payload: 1 << 16, reader_buffer: 256, max_readers: 8, notify_every: 64, stall_timeout: Duration::from_secs(1) }
+        Self {
+            max_payload: 1 << 16,
+            reader_buffer: 256,
+            max_readers: 8,
+            notify_every: 64,
+            stall_timeout: Duration::from_secs(1),
+            give_up_after: None,
+            growable: false,
+        }
+    }
+}
+
+impl StreamOptions {
+    /// The batch stream of one learner: large frames (memory grows with the largest batch), few in
+    /// flight, every frame wakes the reader, and the server gives up on a learner that does not
+    /// read within 10 s.
+    pub fn for_batches() -> Self {
+        Self {
+            max_payload: 1 << 20,
+            growable: true,
+            reader_buffer: 2,
+            max_readers: 2,
+            notify_every: 1,
+            stall_timeout: Duration::from_millis(500),
+            give_up_after: Some(Duration::from_secs(10)),
+        }
     }
 }
 
@@ -284,7 +314,7 @@ impl StreamWriter {
         let publisher = ps
             .publisher_builder()
             .initial_max_slice_len(opts.max_payload)
-            .allocation_strategy(AllocationStrategy::Static)
+            .allocation_strategy(if opts.growable { AllocationStrategy::PowerOfTwo } else { AllocationStrategy::Static })
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
                 if info.elapsed_time > stall {
@@ -403,7 +433,7 @@ impl StreamWriter {
         len: usize,
         mut fill: impl FnMut(&mut [std::mem::MaybeUninit<u8>]),
     ) -> Result<u64, TransportError> {
-        if len > self.opts.max_payload {
+        if len > self.opts.max_payload && !self.opts.growable {
             return Err(TransportError::Send {
                 service: self.service.clone(),
                 detail: format!("payload of {len} bytes exceeds the stream's max_payload {}", self.opts.max_payload),
@@ -416,6 +446,7 @@ impl StreamWriter {
         header.epoch = self.epoch;
         header.stream_seq = self.next_stream_seq;
         header.seq = seq;
+        let started = Instant::now();
         loop {
             let mut sample = self
                 .publisher
@@ -435,6 +466,12 @@ impl StreamWriter {
                     self.notify_readers(transport);
                     if transport.termination_requested() {
                         return Err(TransportError::Terminated);
+                    }
+                    if self.opts.give_up_after.is_some_and(|limit| started.elapsed() > limit) {
+                        return Err(TransportError::Send {
+                            service: self.service.clone(),
+                            detail: format!("a reader has not taken the frame for {:?}; giving up on it", started.elapsed()),
+                        });
                     }
                     tracing::debug!(service = %self.service, cleaned, "reader stalled; resending");
                 }

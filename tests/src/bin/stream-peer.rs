@@ -4,7 +4,11 @@
 //! stream-peer write NAMESPACE SERVICE COUNT PAYLOAD_BYTES READERS [INTERVAL_US]
 //! stream-peer read  NAMESPACE SERVICE WRITER_PROCESS NAME LAST_SEQ [DELAY_MS_PER_64]
 //! stream-peer control NAMESPACE garbage|old-version|ping
+//! stream-peer batch NAMESPACE LEARNER DATASET VIEW MODE COUNT B T   (MODE: sample | record:NAME | replay:NAME)
 //! ```
+//! `batch` is a minimal learner: it connects to its batch stream, asks for COUNT batches, checks
+//! each against its layout and prints `{"batches", "hashes" (per batch, over the data keys),
+//! "running_hash" (its own), "server_hash" (the server's), "rows_consecutive", "first_flags_ok"}`.
 //! `control` sends one request to the buffer-server's control service (malformed on purpose, or a
 //! ping) and prints the decoded reply as `{"reply": "<debug>"}`.
 //! The writer is process `writer`; it waits for READERS handshakes, then publishes COUNT frames whose
@@ -124,7 +128,93 @@ fn main() -> anyhow::Result<()> {
             let decoded = proto::control::decode::<proto::control::Reply>(&reply)?;
             println!("{}", serde_json::json!({ "reply": format!("{:?}", decoded.body) }));
         }
-        other => anyhow::bail!("unknown mode {other:?}: use write, read or control"),
+        "batch" => {
+            use proto::control::{BatchMode, BatchRequest, Reply, Request};
+            use proto::wire::{batch_hash, BatchView, HASH_START, BATCH_META_BYTES};
+            let (learner, dataset, view, mode) = (&args[2], &args[3], &args[4], &args[5]);
+            let count: u64 = args[6].parse()?;
+            let (b, t): (u32, u32) = (args[7].parse()?, args[8].parse()?);
+            let transport = Transport::open(&ns, &format!("learner-{learner}"))?;
+            let control = proto::transport::ControlClient::create(
+                &transport,
+                &ns.service(proto::names::services::BUFFER_CONTROL),
+                proto::names::services::BUFFER_SERVER_PROCESS,
+            )?;
+            let open = control.call(&transport, &proto::control::encode(0, &Request::OpenBatches { learner: learner.clone() }), Duration::from_secs(30))?;
+            let service = match proto::control::decode::<Reply>(&open)?.body {
+                Reply::BatchesOpen { service } => service,
+                other => anyhow::bail!("OpenBatches: {other:?}"),
+            };
+            let mut reader = StreamReader::connect(
+                &transport,
+                &service,
+                proto::names::services::BUFFER_SERVER_PROCESS,
+                &StreamOptions::for_batches(),
+                Duration::from_secs(30),
+            )?;
+            let (mut hashes, mut running, mut server_hash) = (Vec::new(), HASH_START, 0u64);
+            let (mut rows_consecutive, mut first_flags_ok) = (true, true);
+            for i in 0..count {
+                let mode = match mode.split_once(':') {
+                    None if mode == "sample" => BatchMode::Sample,
+                    Some(("record", name)) => BatchMode::Record { recording: name.into() },
+                    Some(("replay", name)) => BatchMode::Replay { recording: name.into(), index: i },
+                    _ => anyhow::bail!("bad mode {mode:?}"),
+                };
+                let req = Request::Batch(BatchRequest {
+                    learner: learner.clone(),
+                    dataset: dataset.clone(),
+                    view: view.clone(),
+                    mode,
+                    batch_size: b,
+                    batch_length: t,
+                    timeout_ms: 30_000,
+                });
+                let reply = control.call(&transport, &proto::control::encode(i, &req), Duration::from_secs(60))?;
+                let ready = match proto::control::decode::<Reply>(&reply)?.body {
+                    Reply::Batch(r) => r,
+                    other => anyhow::bail!("batch {i}: {other:?}"),
+                };
+                server_hash = ready.running_hash;
+                let r = &mut reader;
+                let frame = r.recv(&transport, Duration::from_secs(30))?.ok_or_else(|| anyhow::anyhow!("batch {i} did not arrive"))?;
+                let v = BatchView::decode(frame.payload())?;
+                anyhow::ensure!(v.meta.batch_size == b && v.meta.length == t, "batch {i} has shape {}x{}", v.meta.batch_size, v.meta.length);
+                let data = &v.bytes[BATCH_META_BYTES..];
+                hashes.push(format!("{:016x}", batch_hash(HASH_START, data)));
+                running = batch_hash(running, data);
+                anyhow::ensure!(v.meta.running_hash == server_hash, "meta hash differs from the reply's");
+                let obs = v.key(&v.layout.obs);
+                let first = v.key(&v.layout.is_first);
+                let step_obs = v.meta.obs_bytes as usize;
+                for row in 0..b as usize {
+                    for k in 0..t as usize {
+                        let i = row * t as usize + k;
+                        if k > 0 && v.seq(row, k) != v.seq(row, k - 1) + 1 {
+                            rows_consecutive = false;
+                        }
+                        // toy/corridor: the last observation value (time left) is 1.0 exactly on is_first.
+                        if v.meta.obs_kind == proto::wire::ObsKind::F32Vector {
+                            let o = &obs[i * step_obs..(i + 1) * step_obs];
+                            let last = f32::from_le_bytes(o[step_obs - 4..].try_into()?);
+                            first_flags_ok &= (last == 1.0) == (first[i] == 1);
+                        }
+                    }
+                }
+            }
+            println!(
+                "{}",
+                serde_json::json!({
+                    "batches": hashes.len(),
+                    "hashes": hashes,
+                    "running_hash": format!("{running:016x}"),
+                    "server_hash": format!("{server_hash:016x}"),
+                    "rows_consecutive": rows_consecutive,
+                    "first_flags_ok": first_flags_ok,
+                })
+            );
+        }
+        other => anyhow::bail!("unknown mode {other:?}: use write, read, control or batch"),
     }
     Ok(())
 }

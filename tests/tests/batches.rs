@@ -1,0 +1,117 @@
+//! Batches through the real buffer-server: an Active learner records the windows of every batch it
+//! trains on; a Tandem learner replays them and must see byte-identical batches in the same order
+//! (invariant 2 of the design), whether it runs after the Active learner or beside it.
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Duration;
+
+use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+
+struct Experiment {
+    ns: String,
+    run_dir: PathBuf,
+    server: Option<Proc>,
+}
+
+impl Experiment {
+    /// A buffer-server holding the `pipeline` dataset of one actor run (ci preset: 2 slots × 100 steps).
+    fn with_data(test: &str) -> Self {
+        let ns = unique_namespace(test);
+        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
+        let _ = std::fs::remove_dir_all(&run_dir);
+        let mut exp = Self { ns, run_dir, server: None };
+        exp.server = Some(Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(exp.args())));
+        let actor = Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(exp.args()));
+        let summary = last_json("actor", &actor.finish(Duration::from_secs(60)));
+        assert_eq!(summary["acknowledged"], serde_json::json!([100, 100]), "{summary}");
+        exp
+    }
+
+    fn args(&self) -> Vec<String> {
+        vec![
+            "--preset".into(),
+            "ci".into(),
+            "--set".into(),
+            format!("experiment.namespace=\"{}\"", self.ns),
+            "--set".into(),
+            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
+        ]
+    }
+
+    /// A minimal learner process asking for `count` batches of 4×16.
+    fn learner(&self, name: &str, view: &str, mode: &str, count: u32) -> Proc {
+        Proc::spawn(
+            name,
+            Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["batch", &self.ns, name, "pipeline", view, mode, &count.to_string(), "4", "16"]),
+        )
+    }
+}
+
+impl Drop for Experiment {
+    fn drop(&mut self) {
+        if let Some(s) = self.server.take() {
+            s.interrupt();
+            let _ = s.finish(Duration::from_secs(30));
+        }
+        remove_namespace_files(&self.ns);
+        let _ = std::fs::remove_dir_all(&self.run_dir);
+    }
+}
+
+fn check_batches(name: &str, v: &serde_json::Value, count: usize) {
+    assert_eq!(v["batches"], count, "{name}: {v}");
+    assert_eq!(v["running_hash"], v["server_hash"], "{name}: its own running hash must equal the server's");
+    assert_eq!(v["rows_consecutive"], true, "{name}: every row must be T consecutive steps of one slot");
+    assert_eq!(v["first_flags_ok"], true, "{name}: is_first must mark exactly the reset observations");
+}
+
+#[test]
+fn a_tandem_learner_sees_the_same_batches_as_active() {
+    let exp = Experiment::with_data("tandemafter");
+    let active = last_json("active", &exp.learner("active", "full", "record:run1", 6).finish(Duration::from_secs(60)));
+    let tandem = last_json("tandem", &exp.learner("tandem", "full", "replay:run1", 6).finish(Duration::from_secs(60)));
+    check_batches("active", &active, 6);
+    check_batches("tandem", &tandem, 6);
+    assert_eq!(active["hashes"], tandem["hashes"], "batch by batch");
+    assert_eq!(active["running_hash"], tandem["running_hash"]);
+    let distinct: std::collections::HashSet<_> = active["hashes"].as_array().unwrap().iter().collect();
+    assert!(distinct.len() > 1, "sampled batches should differ from one another: {active}");
+    assert!(exp.run_dir.join("recordings/run1.rec").exists());
+}
+
+#[test]
+fn a_tandem_learner_started_first_waits_for_each_batch_to_be_recorded() {
+    let exp = Experiment::with_data("tandemlive");
+    let tandem = exp.learner("tandem", "full", "replay:live", 4);
+    std::thread::sleep(Duration::from_millis(300));
+    let active = last_json("active", &exp.learner("active", "full", "record:live", 4).finish(Duration::from_secs(60)));
+    let tandem = last_json("tandem", &tandem.finish(Duration::from_secs(60)));
+    check_batches("active", &active, 4);
+    assert_eq!(active["hashes"], tandem["hashes"]);
+}
+
+#[test]
+fn two_learners_sampling_the_same_data_get_different_but_valid_batches() {
+    let exp = Experiment::with_data("sampling");
+    let a = last_json("a", &exp.learner("a", "second_half", "sample", 3).finish(Duration::from_secs(60)));
+    let b = last_json("b", &exp.learner("b", "first_half", "sample", 3).finish(Duration::from_secs(60)));
+    check_batches("a", &a, 3);
+    check_batches("b", &b, 3);
+    assert_ne!(a["hashes"], b["hashes"]);
+}
+
+#[test]
+fn an_unknown_view_or_dataset_is_refused_by_name_and_the_server_keeps_serving() {
+    let exp = Experiment::with_data("badbatch");
+    let out = exp.learner("x", "no_such_view", "sample", 1).finish(Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("UnknownView") && err.contains("no_such_view"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_stream-peer"))
+        .args(["batch", &exp.ns, "y", "no_such_dataset", "full", "sample", "1", "4", "16"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("UnknownDataset") && err.contains("no_such_dataset"), "{err}");
+    let ok = last_json("z", &exp.learner("z", "full", "sample", 2).finish(Duration::from_secs(60)));
+    check_batches("z", &ok, 2);
+}
