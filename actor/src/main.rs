@@ -54,6 +54,21 @@ enum Command {
     },
     /// Check the native libraries: prints MuJoCo's version and a free-fall self-check as JSON.
     Doctor,
+    /// Replay actions on a DMC task from a given start state: one JSON line per agent step.
+    Replay {
+        /// Env id, e.g. dmc/cheetah_run.
+        #[arg(long)]
+        env: String,
+        /// Start state: qpos, qvel, act, qacc_warmstart, time and the task's random model fields.
+        #[arg(long)]
+        state: std::path::PathBuf,
+        /// Actions: a JSON list of control vectors, as dm_control receives them.
+        #[arg(long)]
+        actions: std::path::PathBuf,
+        /// Control steps per action (DreamerV3's DMC setting: 2).
+        #[arg(long, default_value_t = actor::env::dmc::ACTION_REPEAT)]
+        action_repeat: u32,
+    },
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -92,6 +107,9 @@ fn main() -> anyhow::Result<()> {
         Command::Bench { env, obs, steps, json: _ } => {
             let report = actor::rollout::bench(&env, obs.into(), steps, 0)?;
             println!("{}", serde_json::to_string(&report)?);
+        }
+        Command::Replay { env, state, actions, action_repeat } => {
+            actor::env::dmc::replay::replay(&env, &state, &actions, action_repeat, &mut std::io::stdout().lock())?;
         }
         Command::Doctor => {
             let fell = actor::physics::free_fall(100, 0.002).map_err(anyhow::Error::msg)?;

@@ -1,0 +1,129 @@
+//! `actor replay`: a DMC task from a given start state under given actions, one JSON line per
+//! agent step. Identical starts across agents are what the paper's per-step analysis needs, and
+//! the same files drive dm_control in Python for the reference check (`tests/dmc_reference.rs`).
+//!
+//! `S.json`: `{"qpos", "qvel", "act", "qacc_warmstart", "time", "task"}`, where `task` maps the model
+//! fields the task randomises to element names to values, e.g. reacher's
+//! `{"geom_pos": {"target": [x, y, z]}, "geom_size": {"target": [r, 0, 0]}}`. Numbers may be
+//! JSON numbers or decimal strings: serde_json (without its `float_roundtrip` feature) reads about
+//! one 17-digit number in ten one ulp off, strings are parsed exactly.
+//! `A.json`: a list of actions, each the task's control vector as dm_control receives it.
+//! Output: line `t` = 0 is the start state's observation (reward 0); line `t` ≥ 1 follows agent
+//! step `t` (`repeat` control steps): `{"t", "reward", "discount", "obs"}`, in f64 (the env hands the
+//! same values to agents as f32).
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Deserializer};
+
+use super::DmcEnv;
+use crate::env::EnvError;
+
+/// A number as a JSON number or a decimal string (exact).
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum Num {
+    Number(f64),
+    Text(String),
+}
+
+impl Num {
+    fn value<E: serde::de::Error>(self) -> Result<f64, E> {
+        match self {
+            Num::Number(x) => Ok(x),
+            Num::Text(s) => s.trim().parse().map_err(|_| E::custom(format!("{s:?} is not a number"))),
+        }
+    }
+}
+
+fn exact<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Num::deserialize(d)?.value()
+}
+
+fn exact_vec<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    Vec::<Num>::deserialize(d)?.into_iter().map(Num::value).collect()
+}
+
+#[derive(Deserialize)]
+struct Values(#[serde(deserialize_with = "exact_vec")] Vec<f64>);
+
+/// Model field → element name → values.
+pub type TaskFields = BTreeMap<String, BTreeMap<String, Vec<f64>>>;
+
+fn exact_task<'de, D: Deserializer<'de>>(d: D) -> Result<TaskFields, D::Error> {
+    let raw = BTreeMap::<String, BTreeMap<String, Values>>::deserialize(d)?;
+    Ok(raw.into_iter().map(|(f, m)| (f, m.into_iter().map(|(n, v)| (n, v.0)).collect())).collect())
+}
+
+/// The physics state and task parameters a replay starts from (`S.json`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StartState {
+    #[serde(deserialize_with = "exact_vec")]
+    pub qpos: Vec<f64>,
+    #[serde(deserialize_with = "exact_vec")]
+    pub qvel: Vec<f64>,
+    /// Actuator activations (empty for tasks without stateful actuators).
+    #[serde(default, deserialize_with = "exact_vec")]
+    pub act: Vec<f64>,
+    /// The constraint solver's warm start: part of the state that decides the next step.
+    #[serde(deserialize_with = "exact_vec")]
+    pub qacc_warmstart: Vec<f64>,
+    #[serde(deserialize_with = "exact")]
+    pub time: f64,
+    /// The model fields the task randomises, by element name.
+    #[serde(default, deserialize_with = "exact_task")]
+    pub task: TaskFields,
+}
+
+#[derive(Deserialize)]
+struct Actions(Vec<Values>);
+
+/// Why a replay failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("replay hosts dmc/<task> envs only, not {0:?}")]
+    NotDmc(String),
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error("cannot read {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{path} is not a valid {what}: {source}")]
+    Parse { path: PathBuf, what: &'static str, source: serde_json::Error },
+    #[error("the start state does not fit: {0}")]
+    Start(String),
+    #[error("action {index} has {got} values; the task has {want} actuators")]
+    ActionLength { index: usize, got: usize, want: usize },
+    #[error("cannot write the output: {0}")]
+    Write(#[from] std::io::Error),
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path, what: &'static str) -> Result<T, ReplayError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ReplayError::Read { path: path.into(), source })?;
+    serde_json::from_str(&text).map_err(|source| ReplayError::Parse { path: path.into(), what, source })
+}
+
+/// Replays `actions` on `env` (`dmc/<task>`) from `state`, `repeat` control steps per action,
+/// writing one JSON line per agent step to `out`.
+pub fn replay(env: &str, state: &Path, actions: &Path, repeat: u32, out: &mut impl Write) -> Result<(), ReplayError> {
+    let name = env.strip_prefix("dmc/").ok_or_else(|| ReplayError::NotDmc(env.into()))?;
+    if !super::IDS.contains(&env) {
+        return Err(EnvError::Unknown { id: env.into(), available: super::IDS.join(", ") }.into());
+    }
+    let start: StartState = read_json(state, "start state (S.json)")?;
+    let Actions(actions) = read_json(actions, "action list (A.json)")?;
+    let mut dmc = DmcEnv::with_repeat(name, repeat)?;
+    dmc.set_start(&start).map_err(ReplayError::Start)?;
+    let nu = dmc.ctrl.len();
+    let line = |t: usize, reward: f64, obs: &[f64]| serde_json::json!({"t": t, "reward": reward, "discount": 1.0, "obs": obs});
+    writeln!(out, "{}", line(0, 0.0, dmc.observation_f64()))?;
+    for (index, Values(action)) in actions.into_iter().enumerate() {
+        if action.len() != nu {
+            return Err(ReplayError::ActionLength { index, got: action.len(), want: nu });
+        }
+        let (reward, _) = dmc.step_f64(&action);
+        writeln!(out, "{}", line(index + 1, reward, dmc.observation_f64()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,55 @@
+//! The DMC envs as tandem hosts them: episode shape, action scaling, and the error without
+//! dm_control. (Their agreement with dm_control itself is `dmc_reference.rs`.)
+use std::process::Command;
+
+use actor::env::dmc::{DmcEnv, ACTION_REPEAT, EPISODE_CONTROL_STEPS};
+use actor::env::{self, Env, Observation};
+use proto::config::ObsMode;
+use proto::control::ActionSpec;
+
+#[test]
+fn a_dmc_episode_is_500_agent_steps_that_end_truncated_with_discount_one() {
+    let mut env = env::make("dmc/cheetah_run", ObsMode::Proprio).unwrap();
+    assert_eq!(env.action_spec(), ActionSpec::Continuous { dim: 6, low: -1.0, high: 1.0 });
+    let first = env.reset(3);
+    assert!(first.is_first && !first.is_last && first.reward == 0.0);
+    let agent_steps = (EPISODE_CONTROL_STEPS / ACTION_REPEAT) as usize;
+    for t in 1..=agent_steps {
+        let step = env.step(&[0.5, -0.5, 0.2, 0.0, 1.0, -1.0]);
+        assert_eq!(step.is_last, t == agent_steps, "agent step {t}");
+        assert!(!step.is_terminal && step.discount == 1.0 && !step.is_first);
+        assert!((0.0..=2.0).contains(&step.reward), "two control steps of rewards in [0, 1]: {}", step.reward);
+    }
+    let again = env.reset(3);
+    assert_eq!(again.obs, first.obs, "the same seed gives the same start");
+}
+
+#[test]
+fn agent_actions_in_the_unit_box_span_each_quadruped_actuator_s_control_range() {
+    // quadruped's lift actuators have ctrlrange [-1, 1.1] and its extend actuators [-.8, .8]: the
+    // agent's +1 must reach each upper end, as DreamerV3's NormalizeAction maps it.
+    let mut agent = DmcEnv::new("quadruped_run").unwrap();
+    let mut raw = DmcEnv::new("quadruped_run").unwrap();
+    agent.reset(7);
+    raw.reset(7);
+    let upper: Vec<f64> = (0..12).map(|i| [1.0, 1.1, 0.8][i % 3]).collect();
+    for _ in 0..5 {
+        let step = agent.step(&[1.0; 12]);
+        raw.step_f64(&upper);
+        let Observation::Vector(obs) = step.obs else { panic!("proprio") };
+        let expected: Vec<f32> = raw.observation_f64().iter().map(|&x| x as f32).collect();
+        assert_eq!(obs, expected);
+    }
+}
+
+#[test]
+fn without_dm_control_the_error_names_the_path_and_the_bootstrap() {
+    let out = Command::new(env!("CARGO_BIN_EXE_actor"))
+        .args(["rollout", "--env", "dmc/cheetah_run", "--episodes", "1", "--json"])
+        .env("TANDEM_DM_CONTROL", "/nonexistent/dm_control")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/dm_control/suite") && err.contains("deploy/bootstrap"), "{err}");
+}
