@@ -12,6 +12,10 @@ pub struct ActorMetrics {
     pub env_failures: IntCounter,
     /// Slots hosted.
     pub slots: IntGauge,
+    /// Times the actor registered again after losing the buffer-server.
+    pub reconnects: IntCounter,
+    /// Steps published again after a reconnect (the server had not made them durable).
+    pub resent: IntCounter,
     /// Time one publish waited (backpressure from a slow reader shows here).
     pub publish_wait: Histogram,
 }
@@ -27,6 +31,8 @@ impl ActorMetrics {
         let steps = counter("published", "steps", "Steps published on the step stream.");
         let episodes = counter("finished", "episodes", "Episodes finished.");
         let env_failures = counter("env_failure", "episodes", "Episodes cut short by an env failure.");
+        let reconnects = counter("reconnect", "", "Re-registrations after losing the buffer-server.");
+        let resent = counter("resent", "steps", "Steps published again after a reconnect.");
         let slots = IntGauge::new(metric_name("actor", "hosted", "slots", false), "Env slots hosted.").expect("valid metric");
         registry.register(Box::new(slots.clone())).expect("unique metric");
         let publish_wait = Histogram::with_opts(
@@ -35,7 +41,7 @@ impl ActorMetrics {
         )
         .expect("valid metric");
         registry.register(Box::new(publish_wait.clone())).expect("unique metric");
-        Self { registry, steps, episodes, env_failures, slots, publish_wait }
+        Self { registry, steps, episodes, env_failures, slots, reconnects, resent, publish_wait }
     }
 }
 

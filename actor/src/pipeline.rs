@@ -4,6 +4,13 @@
 //! Order of events: register with the buffer-server → wait until it completed the stream handshake
 //! (so nothing is published to a reader that is not listening) → run the slots round by round →
 //! unregister with the per-slot step counts and wait until the server reports them all durable.
+//!
+//! The actor keeps every step it published until the server reports it durable (asking every
+//! [`ACK_EVERY_ROUNDS`] rounds). If the buffer-server dies (its reader disappears, or a control
+//! call fails), the actor registers again with whichever server comes up, learns from the reply
+//! which steps are durable, and publishes the rest again: a crash of the server loses no step and
+//! leaves no gap, as long as the server returns within [`RECONNECT_TIMEOUT`].
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use proto::config::Config;
@@ -43,8 +50,10 @@ pub struct PipelineSummary {
     pub published: Vec<u64>,
     /// Per slot, the steps the buffer-server holds durably for this actor id.
     pub acknowledged: Vec<u64>,
-    /// Steps published in this run, all slots.
+    /// Steps published in this run, all slots (republished steps not counted).
     pub steps_this_run: u64,
+    /// Times the actor lost the buffer-server and registered again.
+    pub reconnects: u64,
     pub episodes: u64,
     /// Mean undiscounted return of the finished episodes.
     pub return_mean: f64,
@@ -52,6 +61,13 @@ pub struct PipelineSummary {
 }
 
 const CONTROL_TIMEOUT: Duration = Duration::from_secs(30);
+/// How long the actor keeps trying to reach a buffer-server after losing it.
+pub const RECONNECT_TIMEOUT: Duration = Duration::from_secs(120);
+/// Rounds between asking the server which steps are durable (to release retained copies).
+pub const ACK_EVERY_ROUNDS: u64 = 128;
+/// Most unacknowledged steps kept per slot; beyond that the oldest are dropped (and would show as
+/// a gap if the server then lost them).
+const RETAIN_MAX: usize = 1 << 15;
 
 /// A uniformly random action for `spec`.
 pub fn random_action(spec: &ActionSpec, rng: &mut SplitMix64, out: &mut Vec<f32>) {
@@ -79,6 +95,8 @@ struct Slot {
     seq: u64,
     /// Sequence number this run started at.
     first_seq: u64,
+    /// Published steps not yet reported durable: (seq, payload), oldest first.
+    retained: VecDeque<(u64, Vec<u8>)>,
     episode: u64,
     step_in_episode: u32,
     episode_return: f64,
@@ -134,8 +152,92 @@ fn publish_step(
     writer.publish(transport, PayloadKind::Step, slot.seq, payload)?;
     metrics.publish_wait.observe(t.elapsed().as_secs_f64());
     metrics.steps.inc();
+    if slot.retained.len() >= RETAIN_MAX {
+        slot.retained.pop_front();
+    }
+    slot.retained.push_back((slot.seq, payload.clone()));
     slot.seq += 1;
     Ok(())
+}
+
+/// The actor's connection to the buffer-server: its step stream and control client.
+struct Link<'a> {
+    transport: &'a Transport,
+    writer: StreamWriter,
+    client: ControlClient,
+    registration: ActorRegistration,
+    metrics: &'a ActorMetrics,
+    next_id: u64,
+}
+
+impl Link<'_> {
+    fn call(&mut self, request: &Request) -> Result<Reply, ActorError> {
+        self.next_id += 1;
+        call(self.transport, &self.client, self.next_id, request)
+    }
+
+    /// Registers and waits for the server's reader. Returns the server's per-slot next sequence
+    /// numbers (what it holds durably). Retries until `timeout` while no server answers.
+    fn register(&mut self, timeout: Duration) -> Result<Vec<u64>, ActorError> {
+        let deadline = Instant::now() + timeout;
+        let request = Request::RegisterActor(self.registration.clone());
+        loop {
+            match self.call(&request) {
+                Ok(Reply::Registered { next_seq, .. }) if next_seq.len() == self.registration.slots as usize => {
+                    self.writer.wait_for_readers(self.transport, 1, CONTROL_TIMEOUT)?;
+                    return Ok(next_seq);
+                }
+                Ok(other) => return Err(ActorError::Rejected(format!("unexpected reply to RegisterActor: {other:?}"))),
+                Err(ActorError::Transport(e)) if Instant::now() < deadline && !self.transport.termination_requested() => {
+                    tracing::debug!(error = %e, "no buffer-server yet; retrying");
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// After losing the server: registers again and republishes what it does not hold.
+    fn recover(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
+        tracing::warn!(actor = %self.registration.actor, "lost the buffer-server; registering again");
+        self.metrics.reconnects.inc();
+        self.writer.forget_readers();
+        let next_seq = self.register(RECONNECT_TIMEOUT)?;
+        let mut payload = Vec::new();
+        for (slot, durable) in slots.iter_mut().zip(next_seq) {
+            slot.retained.retain(|(seq, _)| *seq >= durable);
+            if let Some((oldest, _)) = slot.retained.front() {
+                if *oldest > durable {
+                    tracing::error!(durable, oldest, "steps lost: the server holds fewer than the actor still retains");
+                }
+            }
+            for (seq, bytes) in &slot.retained {
+                payload.clone_from(bytes);
+                self.writer.publish(self.transport, PayloadKind::Step, *seq, &payload)?;
+                self.metrics.resent.inc();
+            }
+        }
+        self.writer.flush(self.transport);
+        Ok(())
+    }
+
+    /// Releases retained steps the server reports durable; recovers if the server is gone.
+    fn trim(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
+        let request = Request::Acknowledged { actor: self.registration.actor.clone() };
+        match self.call(&request) {
+            Ok(Reply::Acknowledged { acknowledged, .. }) => {
+                for (slot, durable) in slots.iter_mut().zip(acknowledged) {
+                    while slot.retained.front().is_some_and(|(seq, _)| *seq < durable) {
+                        slot.retained.pop_front();
+                    }
+                }
+                Ok(())
+            }
+            // A restarted server does not know us until we register again.
+            Ok(_) | Err(ActorError::Transport(_)) | Err(ActorError::Rejected(_)) => self.recover(slots),
+            Err(e) => Err(e),
+        }
+    }
 }
 
 fn call(transport: &Transport, client: &ControlClient, id: u64, request: &Request) -> Result<Reply, ActorError> {
@@ -158,6 +260,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
             rng: SplitMix64::new(config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
             seq: 0,
             first_seq: 0,
+            retained: VecDeque::new(),
             episode: 0,
             step_in_episode: 0,
             episode_return: 0.0,
@@ -174,9 +277,8 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     };
     let max_payload = wire::STEP_META_BYTES + obs_bytes_len.div_ceil(4) * 4 + 4 * action_len(&action_spec) as usize;
     let steps_service = ns.service(&services::actor_steps(actor_id));
-    let mut writer = StreamWriter::create(&transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
+    let writer = StreamWriter::create(&transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
     let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
-
     let registration = ActorRegistration {
         actor: actor_id.to_owned(),
         slots: slots_n,
@@ -185,17 +287,12 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         action: action_spec.clone(),
         dataset: dataset.to_owned(),
     };
-    match call(&transport, &client, 1, &Request::RegisterActor(registration))? {
-        Reply::Registered { next_seq, .. } if next_seq.len() == slots.len() => {
-            // A restarted actor continues its slots' sequence numbers where the stored data ends.
-            for (slot, seq) in slots.iter_mut().zip(next_seq) {
-                slot.seq = seq;
-                slot.first_seq = seq;
-            }
-        }
-        other => return Err(ActorError::Rejected(format!("unexpected reply to RegisterActor: {other:?}"))),
+    let mut link = Link { transport: &transport, writer, client, registration, metrics, next_id: 0 };
+    // A restarted actor continues its slots' sequence numbers where the stored data ends.
+    for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {
+        slot.seq = seq;
+        slot.first_seq = seq;
     }
-    writer.wait_for_readers(&transport, 1, CONTROL_TIMEOUT)?;
     tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, "registered; publishing steps");
 
     let started = Instant::now();
@@ -207,7 +304,8 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     let mut returns = Vec::new();
     let mut pending_reset = vec![true; slots_n as usize];
     let mut interrupted = false;
-    'rounds: while slots.iter().any(|s| s.seq - s.first_seq < target) {
+    let mut round = 0u64;
+    while slots.iter().any(|s| s.seq - s.first_seq < target) {
         for (i, slot) in slots.iter_mut().enumerate() {
             if slot.seq - slot.first_seq >= target {
                 continue;
@@ -224,7 +322,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
                 (slot.env.step(&action), &action)
             };
             slot.episode_return += step.reward as f64;
-            publish_step(&transport, &mut writer, metrics, i as u32, slot, &step, act, &action_spec, &mut obs_bytes, &mut payload)?;
+            publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, act, &action_spec, &mut obs_bytes, &mut payload)?;
             if step.is_last {
                 returns.push(slot.episode_return);
                 slot.episode += 1;
@@ -232,21 +330,37 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
                 pending_reset[i] = true;
             }
         }
-        writer.flush(&transport);
+        link.writer.flush(&transport);
+        round += 1;
+        if link.writer.last_recipients() == 0 {
+            link.recover(&mut slots)?;
+        } else if round % ACK_EVERY_ROUNDS == 0 {
+            link.trim(&mut slots)?;
+        }
         if transport.termination_requested() {
             tracing::warn!("termination requested; unregistering with what was published");
             interrupted = true;
-            break 'rounds;
+            break;
         }
     }
     let elapsed = started.elapsed().as_secs_f64();
-    writer.flush(&transport);
+    link.writer.flush(&transport);
 
     // Per-slot sequence numbers reached: what the buffer-server must hold once we unregister.
     let published: Vec<u64> = slots.iter().map(|s| s.seq).collect();
-    let acknowledged = match call(&transport, &client, 2, &Request::UnregisterActor { actor: actor_id.to_owned(), published: published.clone() })? {
-        Reply::Unregistered { acknowledged, .. } => acknowledged,
-        other => return Err(ActorError::Rejected(format!("unexpected reply to UnregisterActor: {other:?}"))),
+    let unregister = Request::UnregisterActor { actor: actor_id.to_owned(), published: published.clone() };
+    let mut attempts = 0;
+    let acknowledged = loop {
+        attempts += 1;
+        match link.call(&unregister) {
+            Ok(Reply::Unregistered { acknowledged, .. }) if acknowledged == published || attempts >= 3 => break acknowledged,
+            // The server restarted (or lost steps in flight): republish what it lacks, then ask again.
+            Ok(Reply::Unregistered { .. }) | Ok(Reply::Error(_)) | Err(ActorError::Transport(_)) | Err(ActorError::Rejected(_)) if attempts < 3 => {
+                link.recover(&mut slots)?;
+            }
+            Ok(other) => return Err(ActorError::Rejected(format!("unexpected reply to UnregisterActor: {other:?}"))),
+            Err(e) => return Err(e),
+        }
     };
     if acknowledged != published {
         return Err(ActorError::Incomplete { published, acknowledged });
@@ -262,6 +376,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         published,
         acknowledged,
         steps_this_run: total,
+        reconnects: metrics.reconnects.get(),
         episodes: returns.len() as u64,
         return_mean: if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
         steps_per_second: total as f64 / elapsed.max(1e-9),

@@ -206,6 +206,10 @@ impl BufferServer {
                 error(ErrorCode::Internal, "leases are not served by this version of the buffer-server yet")
             }
             Request::OpenBatches { learner } => self.open_batches(&learner)?,
+            Request::Acknowledged { actor } => match self.actors.get(&actor) {
+                Some(a) => Reply::Acknowledged { actor, acknowledged: a.acknowledged.clone() },
+                None => error(ErrorCode::UnknownActor, format!("actor {actor:?} is not registered")),
+            },
             Request::Batch(_) => unreachable!("batch requests are answered by `batch`"),
         })
     }

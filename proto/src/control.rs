@@ -31,6 +31,8 @@ pub enum Request {
     /// An actor is leaving; `published[slot]` is one past the last sequence number it published on
     /// each slot. The reply comes once every one of them is durable.
     UnregisterActor { actor: String, published: Vec<u64> },
+    /// How many of an actor's steps are durable (per slot); also what a test waits on.
+    Acknowledged { actor: String },
     /// A learner asks for actor time.
     Lease(LeaseRequest),
     /// A learner gives a lease back early.
@@ -54,6 +56,8 @@ pub enum Reply {
     Registered { actor: String, dataset: String, next_seq: Vec<u64> },
     /// Every step the actor published is durable (`acknowledged[slot]` steps per slot).
     Unregistered { actor: String, acknowledged: Vec<u64> },
+    /// `acknowledged[slot]`: one past the last durable sequence number of each slot.
+    Acknowledged { actor: String, acknowledged: Vec<u64> },
     LeaseGrant(LeaseGrant),
     LeaseReleased { lease_id: u64 },
     HeartbeatOk,

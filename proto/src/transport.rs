@@ -102,18 +102,33 @@ impl Transport {
         if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
             tracing::info!(cleanups = cleaned.cleanups, failed = cleaned.failed_cleanups, "removed resources of dead iceoryx2 nodes");
         }
+        // Process names are unique among live processes of an experiment.
+        let mut twin = false;
+        let _ = Node::<Ipc>::list(node.config(), |state| {
+            if let NodeState::Alive(view) = state {
+                use iceoryx2::node::NodeView;
+                let same_name = view.details().as_ref().is_some_and(|d| d.name().as_str() == process);
+                if same_name && view.id() != node.id() {
+                    twin = true;
+                    return CallbackProgression::Stop;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        if twin {
+            return Err(TransportError::NameInUse { process: process.to_owned(), namespace: namespace.to_string() });
+        }
         let inbox_name = inbox_service(namespace, process);
+        // Several listener slots: a predecessor killed with SIGKILL may leave its listener behind
+        // (until its node is cleaned up) while peers still hold the service open.
         let inbox_service = node
             .service_builder(&service_name(&inbox_name)?)
             .event()
-            .max_listeners(1)
+            .max_listeners(8)
             .max_notifiers(64)
             .open_or_create()
             .map_err(|e| setup("inbox service", &inbox_name, e))?;
-        let inbox = inbox_service.listener_builder().create().map_err(|_| TransportError::NameInUse {
-            process: process.to_owned(),
-            namespace: namespace.to_string(),
-        })?;
+        let inbox = inbox_service.listener_builder().create().map_err(|e| setup("inbox listener", &inbox_name, e))?;
         Ok(Self { node, namespace: namespace.clone(), process: process.to_owned(), inbox, peers: Default::default() })
     }
 
@@ -302,6 +317,8 @@ pub struct StreamWriter {
     epoch: u64,
     next_stream_seq: u64,
     since_notify: u32,
+    /// Readers the last frame reached (0: nobody is listening any more).
+    last_recipients: usize,
     /// Number of resends after a stalled reader (diagnostics).
     pub resends: u64,
 }
@@ -338,6 +355,7 @@ impl StreamWriter {
             epoch: random_u64(),
             next_stream_seq: 0,
             since_notify: 0,
+            last_recipients: 0,
             resends: 0,
         })
     }
@@ -349,6 +367,18 @@ impl StreamWriter {
     /// Readers that completed the handshake (by inbox).
     pub fn readers(&self) -> &[String] {
         &self.readers
+    }
+
+    /// How many readers the last published frame reached. 0 after a handshake means every reader
+    /// is gone (e.g. the buffer-server died): what was published since is not promised to anyone.
+    pub fn last_recipients(&self) -> usize {
+        self.last_recipients
+    }
+
+    /// Forgets the readers that completed a handshake, so [`StreamWriter::wait_for_readers`] waits
+    /// for new ones (after the old ones died).
+    pub fn forget_readers(&mut self) {
+        self.readers.clear();
     }
 
     /// The `stream_seq` the next frame will get.
@@ -457,7 +487,10 @@ impl StreamWriter {
             // SAFETY: the caller's contract: `fill` initialised all `len` bytes.
             let sample = unsafe { sample.assume_init() };
             match sample.send() {
-                Ok(_) => break,
+                Ok(n) => {
+                    self.last_recipients = n;
+                    break;
+                }
                 Err(iceoryx2::port::SendError::UnableToDeliver) => {
                     // A reader stalled past stall_timeout: maybe it died. Clean up and resend; readers
                     // that already have this frame drop the copy by its stream_seq.
@@ -908,8 +941,12 @@ impl ControlClient {
                         waited: timeout,
                     });
                 }
-                if now >= resend_at && pending.number_of_server_connections() == 0 {
-                    continue 'send;
+                if now >= resend_at {
+                    // A server that died still counts as connected until its node is cleaned up.
+                    transport.cleanup_dead_nodes();
+                    if pending.number_of_server_connections() == 0 {
+                        continue 'send;
+                    }
                 }
                 transport.wait((deadline - now).min(Duration::from_millis(50)))?;
             }

@@ -1,0 +1,93 @@
+//! kill -9 of the buffer-server at arbitrary moments during ingest: after every restart it still
+//! holds every step it acknowledged, the actor re-registers and republishes what was not durable,
+//! and at the end every slot's sequence is complete: no gap, no duplicate.
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+
+fn args(ns: &str, run_dir: &Path, extra: &[&str]) -> Vec<String> {
+    let mut a = vec![
+        "--preset".to_owned(),
+        "ci".to_owned(),
+        "--set".to_owned(),
+        format!("experiment.namespace=\"{ns}\""),
+        "--set".to_owned(),
+        format!("experiment.run_dir=\"{}\"", run_dir.display()),
+    ];
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+/// The acknowledged-steps counter of the running server (whose address file the test removed
+/// before starting it, so a stale file of its predecessor is never read).
+fn acknowledged_metric(run_dir: &Path) -> u64 {
+    let path = run_dir.join("metrics-buffer-server.addr");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        if path.exists() {
+            if let Ok(addr) = std::fs::read_to_string(&path) {
+                if let Ok(mut s) = std::net::TcpStream::connect(addr.trim()) {
+                    use std::io::{Read, Write};
+                    let _ = write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+                    let mut text = String::new();
+                    let _ = s.read_to_string(&mut text);
+                    if let Some(v) = text.lines().find_map(|l| l.strip_prefix("buffer_server_acknowledged_steps_total ")) {
+                        return v.trim().parse().unwrap();
+                    }
+                }
+            }
+        }
+        assert!(Instant::now() < deadline, "the buffer-server's metrics did not come up");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn stored(run_dir: &PathBuf) -> serde_json::Value {
+    let out = Command::new(bin("buffer-server")).args(["summary", "--run-dir"]).arg(run_dir).output().unwrap();
+    last_json("buffer-server summary", &out)
+}
+
+#[test]
+fn the_buffer_server_killed_repeatedly_during_ingest_keeps_every_acknowledged_step() {
+    let ns = unique_namespace("sigkillserver");
+    let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let serve = || {
+        let _ = std::fs::remove_file(run_dir.join("metrics-buffer-server.addr"));
+        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(args(&ns, &run_dir, &[])))
+    };
+    let mut server = serve();
+    // 2 slots × 400 000 steps, every 64-step chunk fsynced: long enough to be killed mid-stream.
+    let actor = Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(args(&ns, &run_dir, &["--set", "pipeline.steps_per_slot=400000"])));
+    let mut held_before = 0u64;
+    for kill in 0..4 {
+        std::thread::sleep(Duration::from_millis(300 + 150 * kill));
+        let acked = acknowledged_metric(&run_dir);
+        let _ = Command::new("kill").args(["-KILL", &server.pid().to_string()]).status();
+        let _ = server.finish(Duration::from_secs(10));
+        let s = stored(&run_dir);
+        let steps = s["steps"].as_u64().unwrap();
+        assert!(
+            steps >= held_before + acked,
+            "kill {kill}: {steps} steps on disk, but {held_before} were held at start and {acked} acknowledged since: {s}"
+        );
+        assert_eq!((s["gaps"].as_u64(), s["duplicates"].as_u64()), (Some(0), Some(0)), "kill {kill}: {s}");
+        held_before = steps;
+        server = serve();
+    }
+    let out = actor.finish(Duration::from_secs(240));
+    assert!(out.status.success(), "actor failed: {}", String::from_utf8_lossy(&out.stderr));
+    let summary = last_json("actor", &out);
+    assert_eq!(summary["published"], serde_json::json!([400000, 400000]), "{summary}");
+    assert_eq!(summary["acknowledged"], summary["published"]);
+    assert!(summary["reconnects"].as_u64().unwrap() >= 1, "the actor should have lost the server at least once: {summary}");
+    server.interrupt();
+    let _ = server.finish(Duration::from_secs(30));
+    let s = stored(&run_dir);
+    assert_eq!(s["steps"], 800000, "{s}");
+    assert_eq!((s["gaps"].as_u64(), s["duplicates"].as_u64(), s["invalid"].as_u64()), (Some(0), Some(0), Some(0)), "{s}");
+    remove_namespace_files(&ns);
+    let _ = std::fs::remove_dir_all(&run_dir);
+}
