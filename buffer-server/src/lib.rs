@@ -6,6 +6,7 @@
 //! - [`recording`]: batch recordings for Tandem replay.
 //! - [`store`]: append-only segment files of checksummed chunks.
 //! - [`sampler`]: uniform windows over the stored streams, and the train-ratio limiter.
+//! - [`npz`]: episodes to and from `.npz` files with DreamerV3's replay keys.
 //! - [`summary`]: a dataset's summary and audit, read back from disk.
 //! - [`bench`]: `buffer-server bench ipc`, our stream against raw iceoryx2 and a socket.
 //! - [`metrics`]: Prometheus metrics.
@@ -13,6 +14,7 @@ pub mod batch;
 pub mod bench;
 pub mod index;
 pub mod metrics;
+pub mod npz;
 pub mod recording;
 pub mod sampler;
 pub mod server;

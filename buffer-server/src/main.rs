@@ -27,6 +27,33 @@ enum Command {
         #[arg(long, default_value = "pipeline")]
         dataset: String,
     },
+    /// Export a dataset's episodes as `.npz` files with DreamerV3's replay keys.
+    Export {
+        #[arg(long)]
+        run_dir: PathBuf,
+        #[arg(long, default_value = "pipeline")]
+        dataset: String,
+        /// Folder for the .npz files (created).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Import `.npz` episodes (DreamerV3 replay keys) as a new dataset.
+    Import {
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Name of the new dataset.
+        #[arg(long)]
+        dataset: String,
+        /// Folder holding the .npz files.
+        #[arg(long)]
+        from: PathBuf,
+        /// Env id the episodes come from, e.g. dmc/cheetah_run.
+        #[arg(long)]
+        env: String,
+        /// `discrete:N` or `continuous:DIM[:LOW:HIGH]` (default box [-1, 1]).
+        #[arg(long)]
+        action: String,
+    },
     /// Benchmarks; `bench ipc --json` compares our step stream with raw iceoryx2 and a socket.
     Bench {
         /// What to measure: `ipc`.
@@ -59,6 +86,15 @@ fn main() -> anyhow::Result<()> {
             let s = buffer_server::summary::summarize(&run_dir.join("datasets").join(&dataset))?;
             println!("{}", serde_json::to_string(&s)?);
         }
+        Command::Export { run_dir, dataset, out } => {
+            let files = buffer_server::npz::export(&run_dir.join("datasets").join(&dataset), &out)?;
+            println!("{}", serde_json::json!({ "dataset": dataset, "episodes": files, "out": out }));
+        }
+        Command::Import { run_dir, dataset, from, env, action } => {
+            let spec = parse_action(&action)?;
+            let (episodes, steps) = buffer_server::npz::import(&from, &run_dir.join("datasets").join(&dataset), &dataset, &env, spec)?;
+            println!("{}", serde_json::json!({ "dataset": dataset, "episodes": episodes, "steps": steps }));
+        }
         Command::Bench { what, json: _, seconds, rounds } => match what.as_str() {
             "ipc" => {
                 proto::telemetry::init_tracing("warn");
@@ -69,4 +105,19 @@ fn main() -> anyhow::Result<()> {
         },
     }
     Ok(())
+}
+
+fn parse_action(s: &str) -> anyhow::Result<proto::control::ActionSpec> {
+    let parts: Vec<&str> = s.split(':').collect();
+    let bad = || anyhow::anyhow!("--action {s:?}: use discrete:N or continuous:DIM[:LOW:HIGH]");
+    Ok(match parts.as_slice() {
+        ["discrete", n] => proto::control::ActionSpec::Discrete { n: n.parse().map_err(|_| bad())? },
+        ["continuous", dim] => proto::control::ActionSpec::Continuous { dim: dim.parse().map_err(|_| bad())?, low: -1.0, high: 1.0 },
+        ["continuous", dim, low, high] => proto::control::ActionSpec::Continuous {
+            dim: dim.parse().map_err(|_| bad())?,
+            low: low.parse().map_err(|_| bad())?,
+            high: high.parse().map_err(|_| bad())?,
+        },
+        _ => return Err(bad()),
+    })
 }

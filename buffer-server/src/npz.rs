@@ -1,0 +1,342 @@
+//! Episodes to and from `.npz` files that `numpy.load` reads, with DreamerV3's replay keys.
+//!
+//! One file per stored episode (`is_first` … `is_last` of one slot), arrays of length L:
+//! - `image` (L, H, W, C) uint8 for image observations, or `vector` (L, D) float32;
+//! - `action` (L, A) float32 for continuous actions, or (L,) int32 action indices for discrete ones
+//!   (the action that led to each step; zeros on the first);
+//! - `reward` (L,) float32; `is_first`, `is_last`, `is_terminal` (L,) bool.
+//!
+//! Export writes uncompressed archives (as `numpy.savez`); import reads both `savez` and
+//! `savez_compressed` archives. An imported episode becomes a stream of its own in the dataset
+//! (source `import`, one slot per file), so no batch window crosses from one file into another.
+use std::collections::HashMap;
+use std::fs::File;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use proto::control::{ActionSpec, ObsSpec};
+use proto::wire::{self, step_flags, ActionKind, FrameHeader, ObsKind, PayloadKind, StepMeta, StepView};
+
+use crate::store::{self, DatasetMeta, DatasetWriter, StoreError};
+
+/// Export or import failure, naming the file and what is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum NpzError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, #[source] source: std::io::Error },
+    #[error("{path}: {detail}")]
+    Format { path: PathBuf, detail: String },
+}
+
+/// One array of an archive: dtype descriptor, shape, raw little-endian C-order data.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Array {
+    pub descr: String,
+    pub shape: Vec<usize>,
+    pub data: Vec<u8>,
+}
+
+impl Array {
+    fn new(descr: &str, shape: Vec<usize>, data: Vec<u8>) -> Self {
+        Self { descr: descr.to_owned(), shape, data }
+    }
+
+    /// The `.npy` (format 1.0) bytes of this array.
+    fn to_npy(&self) -> Vec<u8> {
+        let shape = match self.shape.as_slice() {
+            [n] => format!("({n},)"),
+            dims => format!("({})", dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
+        };
+        let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {shape}, }}", self.descr);
+        // magic (6) + version (2) + header length (2) + header, padded with spaces to 64 bytes, ending in '\n'.
+        let unpadded = 10 + header.len() + 1;
+        header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
+        header.push('\n');
+        let mut out = Vec::with_capacity(10 + header.len() + self.data.len());
+        out.extend_from_slice(b"\x93NUMPY\x01\x00");
+        out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        out.extend_from_slice(header.as_bytes());
+        out.extend_from_slice(&self.data);
+        out
+    }
+
+    /// Parses `.npy` bytes (format 1.x or 2.x, little-endian, C order).
+    fn from_npy(bytes: &[u8]) -> Result<Self, String> {
+        if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+            return Err("not a .npy array (bad magic)".into());
+        }
+        let (header_len, start) = match bytes[6] {
+            1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+            2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
+            v => return Err(format!(".npy format version {v} is not supported")),
+        };
+        let header = bytes.get(start..start + header_len).ok_or("truncated .npy header")?;
+        let header = std::str::from_utf8(header).map_err(|_| "non-UTF-8 .npy header")?;
+        let field = |key: &str| -> Result<&str, String> {
+            let at = header.find(&format!("'{key}':")).ok_or(format!("header lacks '{key}'"))?;
+            Ok(header[at + key.len() + 3..].trim_start())
+        };
+        let descr = field("descr")?.strip_prefix('\'').and_then(|r| r.split('\'').next()).ok_or("bad descr")?.to_owned();
+        if field("fortran_order")?.starts_with("True") {
+            return Err("Fortran-order arrays are not supported; save with np.ascontiguousarray".into());
+        }
+        let shape_text = field("shape")?.strip_prefix('(').and_then(|r| r.split(')').next()).ok_or("bad shape")?;
+        let shape = shape_text
+            .split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(|s| s.parse::<usize>().map_err(|_| format!("bad shape entry {s:?}")))
+            .collect::<Result<Vec<_>, _>>()?;
+        let data = bytes[start + header_len..].to_vec();
+        let item = match descr.as_str() {
+            "|u1" | "|b1" | "|i1" => 1,
+            "<f4" | "<i4" | "<u4" => 4,
+            "<f8" | "<i8" | "<u8" => 8,
+            d => return Err(format!("dtype {d:?} is not supported (use little-endian uint8, bool, int32/64 or float32/64)")),
+        };
+        let n: usize = shape.iter().product();
+        if data.len() != n * item {
+            return Err(format!("array of shape {shape:?} and dtype {descr} needs {} bytes, has {}", n * item, data.len()));
+        }
+        Ok(Self { descr, shape, data })
+    }
+
+    /// Values as f32 (from float32/64 or integer dtypes).
+    fn to_f32(&self) -> Vec<f32> {
+        match self.descr.as_str() {
+            "<f4" => self.data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4"))).collect(),
+            "<f8" => self.data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8")) as f32).collect(),
+            "<i4" => self.data.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().expect("4")) as f32).collect(),
+            "<u4" => self.data.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().expect("4")) as f32).collect(),
+            "<i8" => self.data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8")) as f32).collect(),
+            "<u8" => self.data.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8")) as f32).collect(),
+            _ => self.data.iter().map(|b| *b as f32).collect(),
+        }
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> NpzError + '_ {
+    move |source| NpzError::Io { path: path.to_owned(), source }
+}
+
+fn format_err(path: &Path, detail: impl Into<String>) -> NpzError {
+    NpzError::Format { path: path.to_owned(), detail: detail.into() }
+}
+
+/// Writes `arrays` as an uncompressed `.npz` archive.
+pub fn write_npz(path: &Path, arrays: &[(&str, Array)]) -> Result<(), NpzError> {
+    let file = File::create(path).map_err(io(path))?;
+    let mut zip = zip::ZipWriter::new(file);
+    let options = zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Stored).large_file(true);
+    for (name, array) in arrays {
+        zip.start_file(format!("{name}.npy"), options).map_err(|e| format_err(path, e.to_string()))?;
+        zip.write_all(&array.to_npy()).map_err(io(path))?;
+    }
+    zip.finish().map_err(|e| format_err(path, e.to_string()))?;
+    Ok(())
+}
+
+/// Reads every array of a `.npz` archive.
+pub fn read_npz(path: &Path) -> Result<HashMap<String, Array>, NpzError> {
+    let file = File::open(path).map_err(io(path))?;
+    let mut zip = zip::ZipArchive::new(file).map_err(|e| format_err(path, format!("not a zip archive: {e}")))?;
+    let mut out = HashMap::new();
+    for i in 0..zip.len() {
+        let mut entry = zip.by_index(i).map_err(|e| format_err(path, e.to_string()))?;
+        let name = entry.name().trim_end_matches(".npy").to_owned();
+        let mut bytes = Vec::new();
+        entry.read_to_end(&mut bytes).map_err(io(path))?;
+        let array = Array::from_npy(&bytes).map_err(|e| format_err(path, format!("array {name:?}: {e}")))?;
+        out.insert(name, array);
+    }
+    Ok(out)
+}
+
+/// One episode gathered from the stored steps of a slot.
+#[derive(Default)]
+struct Episode {
+    obs: Vec<u8>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    is_first: Vec<u8>,
+    is_last: Vec<u8>,
+    is_terminal: Vec<u8>,
+}
+
+/// Exports every complete episode of the dataset folder `dir` into `out`. Returns the file count.
+pub fn export(dir: &Path, out: &Path) -> Result<usize, NpzError> {
+    let meta = DatasetMeta::load(dir)?.ok_or_else(|| format_err(&dir.join("meta.json"), "missing: not a tandem dataset"))?;
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let mut open: HashMap<(u16, u32), Episode> = HashMap::new();
+    let mut written = 0usize;
+    let mut failure = None;
+    for seg in store::segments(dir)? {
+        store::scan_segment(&seg, |r| {
+            if failure.is_some() {
+                return;
+            }
+            let Ok(step) = StepView::decode(r.payload) else { return };
+            let key = (r.source, step.meta.slot);
+            if step.meta.is_first() {
+                open.insert(key, Episode::default());
+            }
+            // Steps of an episode whose start is not stored (e.g. a view cut) are skipped.
+            let Some(ep) = open.get_mut(&key) else { return };
+            ep.obs.extend_from_slice(step.obs);
+            ep.action.extend(step.action());
+            ep.reward.push(step.meta.reward);
+            ep.is_first.push(step.meta.is_first() as u8);
+            ep.is_last.push(step.meta.is_last() as u8);
+            ep.is_terminal.push(step.meta.is_terminal() as u8);
+            if step.meta.is_last() {
+                let ep = open.remove(&key).expect("present");
+                let source = meta.sources.get(r.source as usize).map_or("unknown", String::as_str);
+                let path = out.join(format!("{}-{source}-slot{}-{written:06}-len{}.npz", meta.name, key.1, ep.reward.len()));
+                if let Err(e) = write_episode(&path, &meta, ep) {
+                    failure = Some(e);
+                }
+                written += 1;
+            }
+        })?;
+    }
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(written),
+    }
+}
+
+fn write_episode(path: &Path, meta: &DatasetMeta, ep: Episode) -> Result<(), NpzError> {
+    let len = ep.reward.len();
+    let obs = match meta.obs {
+        ObsSpec::Image { height, width, channels } => ("image", Array::new("|u1", vec![len, height as usize, width as usize, channels as usize], ep.obs)),
+        ObsSpec::Vector { dim } => ("vector", Array::new("<f4", vec![len, dim as usize], ep.obs)),
+    };
+    let action = match meta.action {
+        ActionSpec::Discrete { .. } => Array::new("<i4", vec![len], ep.action.iter().flat_map(|a| (*a as i32).to_le_bytes()).collect()),
+        ActionSpec::Continuous { dim, .. } => Array::new("<f4", vec![len, dim as usize], ep.action.iter().flat_map(|a| a.to_le_bytes()).collect()),
+    };
+    let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    write_npz(
+        path,
+        &[
+            obs,
+            ("action", action),
+            ("reward", Array::new("<f4", vec![len], f32s(&ep.reward))),
+            ("is_first", Array::new("|b1", vec![len], ep.is_first)),
+            ("is_last", Array::new("|b1", vec![len], ep.is_last)),
+            ("is_terminal", Array::new("|b1", vec![len], ep.is_terminal)),
+        ],
+    )
+}
+
+/// Imports every `.npz` file of `from` into a new dataset folder `dir` (which must not exist), for
+/// env `env` with the given action spec. Returns (episodes, steps).
+pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec) -> Result<(usize, u64), NpzError> {
+    if dir.join("meta.json").exists() {
+        return Err(format_err(dir, "a dataset already exists here; import into a new dataset name"));
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(from)
+        .map_err(io(from))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "npz"))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(format_err(from, "holds no .npz files"));
+    }
+    let mut meta: Option<DatasetMeta> = None;
+    let (mut writer, _) = DatasetWriter::open(dir, 1024, proto::config::FsyncPolicy::Chunk)?;
+    let mut steps = 0u64;
+    for (slot, path) in files.iter().enumerate() {
+        let arrays = read_npz(path)?;
+        let get = |k: &str| arrays.get(k).ok_or_else(|| format_err(path, format!("missing array {k:?} (DreamerV3 replay keys: image or vector, action, reward, is_first, is_last, is_terminal)")));
+        let (obs_spec, obs_kind, obs) = match (arrays.get("image"), arrays.get("vector")) {
+            (Some(img), _) if img.descr == "|u1" && img.shape.len() == 4 => {
+                let [_, h, w, c] = img.shape[..] else { unreachable!() };
+                (ObsSpec::Image { height: h as u32, width: w as u32, channels: c as u32 }, ObsKind::U8Image, img.data.clone())
+            }
+            (None, Some(vec)) if vec.shape.len() == 2 => {
+                let dim = vec.shape[1] as u32;
+                (ObsSpec::Vector { dim }, ObsKind::F32Vector, vec.to_f32().iter().flat_map(|x| x.to_le_bytes()).collect())
+            }
+            _ => return Err(format_err(path, "needs `image` (L,H,W,C) uint8 or `vector` (L,D)")),
+        };
+        let len = get("reward")?.shape.first().copied().unwrap_or(0);
+        let reward = get("reward")?.to_f32();
+        let action_values = get("action")?.to_f32();
+        let flags: Vec<Vec<f32>> = ["is_first", "is_last", "is_terminal"].iter().map(|k| get(k).map(Array::to_f32)).collect::<Result<_, _>>()?;
+        let (action_kind, action_len) = match action {
+            ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1usize),
+            ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim as usize),
+        };
+        let obs_bytes = obs.len() / len.max(1);
+        if reward.len() != len || action_values.len() != len * action_len || flags.iter().any(|f| f.len() != len) || obs.len() != obs_bytes * len {
+            return Err(format_err(path, format!("arrays disagree on the episode length {len} (or the action size {action_len})")));
+        }
+        match &meta {
+            None => {
+                let m = DatasetMeta { name: name.to_owned(), env: env.to_owned(), obs: obs_spec.clone(), action: action.clone(), sources: vec!["import".into()] };
+                m.save(dir)?;
+                meta = Some(m);
+            }
+            Some(m) if m.obs != obs_spec => return Err(format_err(path, format!("observations {obs_spec:?} differ from the first file's {:?}", m.obs))),
+            Some(_) => {}
+        }
+        let mut payload = Vec::new();
+        for i in 0..len {
+            let mut bits = 0;
+            for (f, bit) in flags.iter().zip([step_flags::IS_FIRST, step_flags::IS_LAST, step_flags::IS_TERMINAL]) {
+                if f[i] != 0.0 {
+                    bits |= bit;
+                }
+            }
+            if bits & step_flags::IS_TERMINAL != 0 {
+                bits |= step_flags::IS_LAST;
+            }
+            let step = StepMeta {
+                lease_id: 0,
+                episode: slot as u64,
+                step_in_episode: i as u32,
+                slot: slot as u32,
+                reward: reward[i],
+                discount: if bits & step_flags::IS_TERMINAL != 0 { 0.0 } else { 1.0 },
+                flags: bits,
+                obs_kind,
+                action_kind,
+                obs_len: obs_bytes as u32,
+                action_len: action_len as u32,
+            };
+            payload.resize(step.payload_len(), 0);
+            wire::encode_step(&step, &obs[i * obs_bytes..(i + 1) * obs_bytes], &action_values[i * action_len..(i + 1) * action_len], &mut payload)
+                .expect("payload sized from its meta");
+            let mut header = FrameHeader::new(PayloadKind::Step, payload.len() as u32);
+            header.seq = i as u64;
+            if writer.append(0, slot as u32, &header, &payload) {
+                writer.write_chunk(false)?;
+            }
+            steps += 1;
+        }
+    }
+    writer.write_chunk(true)?;
+    Ok((files.len(), steps))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn npy_headers_are_64_byte_aligned_and_parse_back() {
+        let a = Array::new("<f4", vec![3, 2], (0..6).flat_map(|i| (i as f32).to_le_bytes()).collect());
+        let bytes = a.to_npy();
+        let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+        assert_eq!((10 + header_len) % 64, 0);
+        assert_eq!(bytes[10 + header_len - 1], b'\n');
+        assert_eq!(Array::from_npy(&bytes).unwrap(), a);
+        let one = Array::new("|b1", vec![4], vec![1, 0, 0, 1]);
+        assert!(String::from_utf8_lossy(&one.to_npy()).contains("'shape': (4,)"));
+        assert!(Array::from_npy(&bytes[..bytes.len() - 1]).is_err());
+    }
+}
