@@ -18,7 +18,7 @@ use proto::wire::{self, step_flags, ActionKind, BatchLayout, BatchMeta, ObsKind,
 use crate::index::{Index, SegmentMaps};
 use crate::metrics::BufferMetrics;
 use crate::recording::{RecordedWindow, Recording, RecordingMeta};
-use crate::sampler::{WindowSampler, WindowStart};
+use crate::sampler::{RatioLimiter, WindowSampler, WindowStart};
 use crate::store::{DatasetMeta, DatasetWriter, StoreError};
 use crate::summary::{self, DatasetSummary};
 
@@ -55,6 +55,8 @@ struct LearnerBatches {
     sampler: WindowSampler,
     /// Running hash of the batch contents this learner received, in order.
     running_hash: u64,
+    /// Sampled (or recorded) batches served, for the train-ratio limiter.
+    sampled: u64,
 }
 
 /// A replay request for a batch that is not recorded yet.
@@ -440,7 +442,7 @@ impl BufferServer {
     fn batch(&mut self, call: ControlCall, id: u64, request: BatchRequest) -> Result<(), ServerError> {
         match self.try_batch(&request)? {
             BatchOutcome::Ready(reply) => self.answer(call, id, reply),
-            BatchOutcome::NotYet => {
+            BatchOutcome::NotYet(_) => {
                 let deadline = Instant::now() + Duration::from_millis(request.timeout_ms);
                 self.parked.push(Parked { call, id, request, deadline });
                 Ok(())
@@ -457,13 +459,12 @@ impl BufferServer {
                     served = true;
                     self.answer(p.call, p.id, reply)?;
                 }
-                BatchOutcome::NotYet if Instant::now() >= p.deadline => {
+                BatchOutcome::NotYet(why) if Instant::now() >= p.deadline => {
                     served = true;
-                    let BatchMode::Replay { recording, index } = &p.request.mode else { unreachable!("only replays park") };
-                    let msg = format!("batch {index} of recording {recording:?} was not recorded within {} ms", p.request.timeout_ms);
+                    let msg = format!("{why}, still after {} ms", p.request.timeout_ms);
                     self.answer(p.call, p.id, error(ErrorCode::Timeout, msg))?;
                 }
-                BatchOutcome::NotYet => self.parked.push(p),
+                BatchOutcome::NotYet(_) => self.parked.push(p),
             }
         }
         Ok(served)
@@ -485,7 +486,7 @@ impl BufferServer {
                     let (b, t) = (r.meta.batch_size, r.meta.batch_length);
                     return fail(ErrorCode::Malformed, format!("recording {recording:?} holds {b}×{t} batches; the request asks for {}×{}", req.batch_size, req.batch_length));
                 }
-                None => return Ok(BatchOutcome::NotYet),
+                None => return Ok(BatchOutcome::NotYet(format!("recording {recording:?} does not exist"))),
             },
             _ => (req.dataset.clone(), req.view.clone()),
         };
@@ -501,9 +502,30 @@ impl BufferServer {
         };
         let t = req.batch_length as u64;
         let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, req.learner.as_bytes());
-        let learner = self.learners.entry(req.learner.clone()).or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START });
+        let learner = self
+            .learners
+            .entry(req.learner.clone())
+            .or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START, sampled: 0 });
         let (windows, index) = match &req.mode {
             BatchMode::Sample | BatchMode::Record { .. } => {
+                let limiter = RatioLimiter {
+                    train_ratio: self.config.buffer.train_ratio,
+                    batch_steps: req.batch_size as u64 * t,
+                    min_steps: self.config.buffer.min_steps,
+                };
+                if !limiter.may_serve(learner.sampled, ds.index.len) {
+                    return Ok(BatchOutcome::NotYet(format!(
+                        "learner {:?} has had {} batches; train ratio {} with {}×{} batches and min_steps {} allows {} after {} env steps",
+                        req.learner,
+                        learner.sampled,
+                        limiter.train_ratio,
+                        req.batch_size,
+                        t,
+                        limiter.min_steps,
+                        limiter.allowed(ds.index.len),
+                        ds.index.len
+                    )));
+                }
                 for (s, (lo, hi)) in ranges.iter().enumerate() {
                     learner.sampler.set_range(s, *lo, *hi);
                 }
@@ -514,7 +536,9 @@ impl BufferServer {
             }
             BatchMode::Replay { recording, index } => {
                 let rec = self.recordings.get(recording).expect("loaded above");
-                let Some(entry) = rec.entries.get(*index as usize) else { return Ok(BatchOutcome::NotYet) };
+                let Some(entry) = rec.entries.get(*index as usize) else {
+                    return Ok(BatchOutcome::NotYet(format!("batch {index} of recording {recording:?} is not recorded ({} are)", rec.entries.len())));
+                };
                 // A recorded window stays valid whatever the view's bounds are now.
                 let all = view_ranges(&ds.index, "full").expect("full is a view");
                 match resolve_windows(&ds.index, entry, &all, t) {
@@ -603,6 +627,9 @@ impl BufferServer {
             tracing::error!(error = %e, "a step failed to read after validation");
         }
         learner.running_hash = hash;
+        if !matches!(req.mode, BatchMode::Replay { .. }) {
+            learner.sampled += 1;
+        }
         Ok(BatchOutcome::Ready(Reply::Batch(BatchReady { index, service, running_hash: hash })))
     }
 
@@ -616,7 +643,7 @@ impl BufferServer {
         let entry = self
             .learners
             .entry(learner.to_owned())
-            .or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START });
+            .or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START, sampled: 0 });
         if entry.writer.is_none() {
             entry.writer = Some(StreamWriter::create(&self.transport, &service, StreamOptions::for_batches())?);
         }
@@ -647,8 +674,9 @@ impl BufferServer {
 
 enum BatchOutcome {
     Ready(Reply),
-    /// A replay of a batch that is not recorded yet.
-    NotYet,
+    /// Not servable yet (a replay of a batch not recorded yet, or a learner ahead of its train
+    /// ratio); the text says why, for the timeout error.
+    NotYet(String),
 }
 
 /// Per stream, the `[lo, hi)` positions a view covers; `None` for a view not served.

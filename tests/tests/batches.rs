@@ -16,11 +16,19 @@ struct Experiment {
 impl Experiment {
     /// A buffer-server holding the `pipeline` dataset of one actor run (ci preset: 2 slots × 100 steps).
     fn with_data(test: &str) -> Self {
+        Self::with_data_and(test, &[])
+    }
+
+    fn with_data_and(test: &str, server_sets: &[&str]) -> Self {
         let ns = unique_namespace(test);
         let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
         let _ = std::fs::remove_dir_all(&run_dir);
         let mut exp = Self { ns, run_dir, server: None };
-        exp.server = Some(Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(exp.args())));
+        let mut server_args = exp.args();
+        for set in server_sets {
+            server_args.extend(["--set".to_owned(), set.to_string()]);
+        }
+        exp.server = Some(Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(server_args)));
         let actor = Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(exp.args()));
         let summary = last_json("actor", &actor.finish(Duration::from_secs(60)));
         assert_eq!(summary["acknowledged"], serde_json::json!([100, 100]), "{summary}");
@@ -114,4 +122,21 @@ fn an_unknown_view_or_dataset_is_refused_by_name_and_the_server_keeps_serving() 
     assert!(!out.status.success() && err.contains("UnknownDataset") && err.contains("no_such_dataset"), "{err}");
     let ok = last_json("z", &exp.learner("z", "full", "sample", 2).finish(Duration::from_secs(60)));
     check_batches("z", &ok, 2);
+}
+
+#[test]
+fn a_learner_ahead_of_its_train_ratio_waits_and_is_told_why() {
+    // Train ratio 0.5 replayed steps per env step, 4×16 batches, min_steps 64 (ci): after the 200
+    // stored steps, 1 + ⌊(200 − 64)·0.5 / 64⌋ = 2 batches are allowed; the third must wait.
+    let exp = Experiment::with_data_and("ratio", &["buffer.train_ratio=0.5"]);
+    let two = exp.learner("paced", "full", "sample", 2);
+    check_batches("paced", &last_json("paced", &two.finish(Duration::from_secs(60))), 2);
+    let out = Proc::spawn(
+        "eager",
+        Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["batch", &exp.ns, "eager", "pipeline", "full", "sample", "3", "4", "16", "500"]),
+    )
+    .finish(Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the third batch must not be served");
+    assert!(err.contains("batch 2") && err.contains("train ratio 0.5") && err.contains("allows 2 after 200 env steps"), "{err}");
 }

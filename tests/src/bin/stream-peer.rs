@@ -4,7 +4,7 @@
 //! stream-peer write NAMESPACE SERVICE COUNT PAYLOAD_BYTES READERS [INTERVAL_US]
 //! stream-peer read  NAMESPACE SERVICE WRITER_PROCESS NAME LAST_SEQ [DELAY_MS_PER_64]
 //! stream-peer control NAMESPACE garbage|old-version|ping
-//! stream-peer batch NAMESPACE LEARNER DATASET VIEW MODE COUNT B T   (MODE: sample | record:NAME | replay:NAME)
+//! stream-peer batch NAMESPACE LEARNER DATASET VIEW MODE COUNT B T [TIMEOUT_MS]   (MODE: sample | record:NAME | replay:NAME)
 //! ```
 //! `batch` is a minimal learner: it connects to its batch stream, asks for COUNT batches, checks
 //! each against its layout and prints `{"batches", "hashes" (per batch, over the data keys),
@@ -134,6 +134,7 @@ fn main() -> anyhow::Result<()> {
             let (learner, dataset, view, mode) = (&args[2], &args[3], &args[4], &args[5]);
             let count: u64 = args[6].parse()?;
             let (b, t): (u32, u32) = (args[7].parse()?, args[8].parse()?);
+            let timeout_ms: u64 = args.get(9).map(|a| a.parse()).transpose()?.unwrap_or(30_000);
             let transport = Transport::open(&ns, &format!("learner-{learner}"))?;
             let control = proto::transport::ControlClient::create(
                 &transport,
@@ -168,7 +169,7 @@ fn main() -> anyhow::Result<()> {
                     mode,
                     batch_size: b,
                     batch_length: t,
-                    timeout_ms: 30_000,
+                    timeout_ms,
                 });
                 let reply = control.call(&transport, &proto::control::encode(i, &req), Duration::from_secs(60))?;
                 let ready = match proto::control::decode::<Reply>(&reply)?.body {
