@@ -36,6 +36,9 @@ enum Command {
         episodes: u64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Render preset of vision frames: paper (dm_control's visuals) or fast.
+        #[arg(long, default_value = "fast")]
+        render: proto::config::RenderPreset,
         /// Print JSON (the only format).
         #[arg(long)]
         json: bool,
@@ -48,6 +51,9 @@ enum Command {
         obs: ObsArg,
         #[arg(long, default_value_t = 20_000)]
         steps: u64,
+        /// Render preset of vision frames: paper (dm_control's visuals) or fast.
+        #[arg(long, default_value = "fast")]
+        render: proto::config::RenderPreset,
         /// Print JSON (the only format).
         #[arg(long)]
         json: bool,
@@ -99,13 +105,13 @@ fn main() -> anyhow::Result<()> {
             let summary = actor::pipeline::run(&config, &id, &dataset, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Rollout { env, obs, policy, episodes, seed, json: _ } => {
+        Command::Rollout { env, obs, policy, episodes, seed, render, json: _ } => {
             anyhow::ensure!(policy == "random", "unknown policy {policy:?}: only `random` is available");
-            let summary = actor::rollout::rollout(&env, obs.into(), episodes, seed)?;
+            let summary = actor::rollout::rollout(&env, obs.into(), render, episodes, seed)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Bench { env, obs, steps, json: _ } => {
-            let report = actor::rollout::bench(&env, obs.into(), steps, 0)?;
+        Command::Bench { env, obs, steps, render, json: _ } => {
+            let report = actor::rollout::bench(&env, obs.into(), render, steps, 0)?;
             println!("{}", serde_json::to_string(&report)?);
         }
         Command::Replay { env, state, actions, action_repeat } => {

@@ -256,7 +256,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     let mut slots = Vec::with_capacity(slots_n as usize);
     for i in 0..slots_n {
         slots.push(Slot {
-            env: env::make(&config.actor.env, config.actor.obs)?,
+            env: env::make_with(&config.actor.env, config.actor.obs, config.actor.render)?,
             rng: SplitMix64::new(config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
             seq: 0,
             first_seq: 0,
@@ -286,6 +286,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         obs: obs_spec,
         action: action_spec.clone(),
         dataset: dataset.to_owned(),
+        render: config.actor.render.to_string(),
     };
     let mut link = Link { transport: &transport, writer, client, registration, metrics, next_id: 0 };
     // A restarted actor continues its slots' sequence numbers where the stored data ends.

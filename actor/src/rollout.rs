@@ -2,7 +2,7 @@
 //! `actor bench`: env steps per second beside the bare simulator's.
 use std::time::Instant;
 
-use proto::config::ObsMode;
+use proto::config::{ObsMode, RenderPreset};
 use proto::rng::SplitMix64;
 use serde::Serialize;
 
@@ -29,8 +29,8 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
 }
 
 /// Runs `episodes` episodes of `id` under a seeded uniform random policy.
-pub fn rollout(id: &str, obs: ObsMode, episodes: u64, seed: u64) -> Result<RolloutSummary, EnvError> {
-    let mut env = env::make(id, obs)?;
+pub fn rollout(id: &str, obs: ObsMode, render: RenderPreset, episodes: u64, seed: u64) -> Result<RolloutSummary, EnvError> {
+    let mut env = env::make_with(id, obs, render)?;
     let spec = env.action_spec();
     let mut rng = SplitMix64::new(seed);
     let mut action = Vec::new();
@@ -74,8 +74,8 @@ pub struct BenchReport {
 }
 
 /// Measures `steps` env steps of `id` under a random policy.
-pub fn bench(id: &str, obs: ObsMode, steps: u64, seed: u64) -> Result<BenchReport, EnvError> {
-    let mut env = env::make(id, obs)?;
+pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, seed: u64) -> Result<BenchReport, EnvError> {
+    let mut env = env::make_with(id, obs, render)?;
     let spec = env.action_spec();
     let mut rng = SplitMix64::new(seed);
     let mut action = Vec::new();
@@ -99,7 +99,7 @@ mod tests {
 
     #[test]
     fn always_truncated_or_arrived_corridor_episodes_have_lengths_within_the_time_limit() {
-        let s = rollout("toy/corridor", ObsMode::Proprio, 200, 1).unwrap();
+        let s = rollout("toy/corridor", ObsMode::Proprio, RenderPreset::Fast, 200, 1).unwrap();
         assert_eq!(s.episodes, 200);
         assert!(s.length_mean >= 7.0 && s.length_mean <= 20.0, "{s:?}");
         assert!((0.0..=1.0).contains(&s.return_mean));

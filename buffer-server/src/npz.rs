@@ -277,7 +277,14 @@ pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec
         }
         match &meta {
             None => {
-                let m = DatasetMeta { name: name.to_owned(), env: env.to_owned(), obs: obs_spec.clone(), action: action.clone(), sources: vec!["import".into()] };
+                let m = DatasetMeta {
+                    name: name.to_owned(),
+                    env: env.to_owned(),
+                    obs: obs_spec.clone(),
+                    action: action.clone(),
+                    sources: vec!["import".into()],
+                    render: String::new(),
+                };
                 m.save(dir)?;
                 meta = Some(m);
             }

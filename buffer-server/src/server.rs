@@ -224,16 +224,24 @@ impl BufferServer {
             ));
         }
         if !self.datasets.contains_key(&reg.dataset) {
-            let fresh = DatasetMeta { name: reg.dataset.clone(), env: reg.env.clone(), obs: reg.obs.clone(), action: reg.action.clone(), sources: vec![] };
+            let fresh = DatasetMeta {
+                name: reg.dataset.clone(),
+                env: reg.env.clone(),
+                obs: reg.obs.clone(),
+                action: reg.action.clone(),
+                sources: vec![],
+                render: reg.render.clone(),
+            };
             self.open_dataset(&reg.dataset, Some(fresh))?;
         }
         let ds = self.datasets.get_mut(&reg.dataset).expect("inserted above");
-        if ds.meta.env != reg.env || ds.meta.obs != reg.obs || ds.meta.action != reg.action {
+        let images = matches!(reg.obs, ObsSpec::Image { .. });
+        if ds.meta.env != reg.env || ds.meta.obs != reg.obs || ds.meta.action != reg.action || (images && ds.meta.render != reg.render) {
             return Ok(error(
                 ErrorCode::UnknownDataset,
                 format!(
-                    "dataset {:?} holds {} {:?} data; actor {:?} produces {} {:?}: use another dataset name",
-                    reg.dataset, ds.meta.env, ds.meta.obs, reg.actor, reg.env, reg.obs
+                    "dataset {:?} holds {} {:?} data (render {:?}); actor {:?} produces {} {:?} (render {:?}): use another dataset name",
+                    reg.dataset, ds.meta.env, ds.meta.obs, ds.meta.render, reg.actor, reg.env, reg.obs, reg.render
                 ),
             ));
         }

@@ -52,6 +52,9 @@ pub struct DatasetMeta {
     pub action: proto::control::ActionSpec,
     /// Producers, indexed by a record's `source`.
     pub sources: Vec<String>,
+    /// Render preset of image observations (`paper` / `fast`), as the producers reported it.
+    #[serde(default)]
+    pub render: String,
 }
 
 impl DatasetMeta {

@@ -12,6 +12,8 @@ use crate::store::{self, DatasetMeta, StoreError};
 pub struct DatasetSummary {
     pub dataset: String,
     pub env: String,
+    /// Render preset of image observations (empty for vectors or unknown).
+    pub render: String,
     pub sources: Vec<String>,
     pub steps: u64,
     /// Episodes that ended (`is_last`) in the data.
@@ -43,6 +45,7 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
     let mut s = DatasetSummary {
         dataset: meta.name.clone(),
         env: meta.env.clone(),
+        render: meta.render.clone(),
         sources: meta.sources.clone(),
         steps: 0,
         episodes: 0,

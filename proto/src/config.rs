@@ -146,6 +146,50 @@ pub struct ActorConfig {
     /// Steps after which an episode is truncated. Allowed: any `u32`; 0 keeps the env's own limit
     /// (2500 for MinAtar in the paper). Default 0.
     pub max_episode_steps: u32,
+    /// How `vision` frames of simulated envs are drawn; recorded with the data. Allowed: `"paper"`
+    /// (dm_control's visual defaults, as in the paper), `"fast"` (no shadows, reflections or
+    /// multisampling; ~25× faster on CPU). Default `"paper"`.
+    pub render: RenderPreset,
+}
+
+/// How frames are drawn; recorded with the data, since the two give different pixels.
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum RenderPreset {
+    /// dm_control's visual defaults, as the suite XMLs set them: shadows (2048² shadow map), the
+    /// floor's reflection, 4× multisampling. What the paper's images look like; ~40 frames/s on CPU.
+    #[default]
+    Paper,
+    /// No shadows (`vis.quality.shadowsize = 0`), no multisampling (`offsamples = 0`), no
+    /// reflections (every material's reflectance 0): about 25× faster on CPU (llvmpipe).
+    Fast,
+}
+
+impl RenderPreset {
+    pub fn name(self) -> &'static str {
+        match self {
+            RenderPreset::Paper => "paper",
+            RenderPreset::Fast => "fast",
+        }
+    }
+}
+
+impl std::fmt::Display for RenderPreset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for RenderPreset {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "paper" => Ok(RenderPreset::Paper),
+            "fast" => Ok(RenderPreset::Fast),
+            _ => Err(format!("unknown render preset {s:?}; use \"paper\" or \"fast\"")),
+        }
+    }
 }
 
 impl Default for ActorConfig {
@@ -156,6 +200,7 @@ impl Default for ActorConfig {
             slots: 4,
             action_timeout_ms: 10_000,
             max_episode_steps: 0,
+            render: RenderPreset::Paper,
         }
     }
 }

@@ -97,6 +97,8 @@ pub struct ActorRegistration {
     pub action: ActionSpec,
     /// Dataset its self-driven (lease-less) steps go to.
     pub dataset: String,
+    /// Render preset of image observations (`paper` or `fast`); recorded with the data.
+    pub render: String,
 }
 
 /// Whether leased steps are stored.

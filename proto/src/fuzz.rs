@@ -96,6 +96,7 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
                 obs: ObsSpec::Image { height: 64, width: 64, channels: 3 },
                 action: ActionSpec::Continuous { dim: 6, low: -1.0, high: 1.0 },
                 dataset: "d".into(),
+                render: "paper".into(),
             })),
             control::encode(3, &Request::Batch(BatchRequest {
                 learner: "l".into(),

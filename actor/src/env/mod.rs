@@ -2,7 +2,7 @@
 //!
 //! Env ids are `<family>/<name>`: `toy/…` (small deterministic envs for tests and the quickstart),
 //! and, as they land, `minatar/<game>` and `dmc/<domain>_<task>`.
-use proto::config::ObsMode;
+use proto::config::{ObsMode, RenderPreset};
 use proto::control::{ActionSpec, ObsSpec};
 
 pub mod corridor;
@@ -79,8 +79,14 @@ pub fn available() -> Vec<&'static str> {
     ids
 }
 
-/// Makes the env `id` with observation mode `obs`.
+/// Makes the env `id` with observation mode `obs`; simulated `vision` frames drawn with the
+/// `fast` preset (tools and tests). Runs choose the preset from config: [`make_with`].
 pub fn make(id: &str, obs: ObsMode) -> Result<Box<dyn Env>, EnvError> {
+    make_with(id, obs, RenderPreset::Fast)
+}
+
+/// Makes the env `id` with observation mode `obs`, drawing simulated frames with `render`.
+pub fn make_with(id: &str, obs: ObsMode, render: RenderPreset) -> Result<Box<dyn Env>, EnvError> {
     let unknown = || EnvError::Unknown { id: id.into(), available: available().join(", ") };
     match id.split_once('/') {
         Some(("toy", "corridor")) => match obs {
@@ -88,7 +94,7 @@ pub fn make(id: &str, obs: ObsMode) -> Result<Box<dyn Env>, EnvError> {
             ObsMode::Vision => Err(EnvError::UnsupportedObs { id: id.into(), mode: obs, supported: "proprio" }),
         },
         Some(("minatar", name)) => minatar::make(name, obs).unwrap_or_else(|| Err(unknown())),
-        Some(("dmc", name)) => dmc::make(name, obs).unwrap_or_else(|| Err(unknown())),
+        Some(("dmc", name)) => dmc::make_with(name, obs, render).unwrap_or_else(|| Err(unknown())),
         _ => Err(unknown()),
     }
 }

@@ -19,10 +19,17 @@
 //! - **Episode**: 1000 control steps, no terminal states (discount 1). As in DreamerV3's DMC
 //!   setting, one agent step repeats its action for [`ACTION_REPEAT`] control steps and sums their
 //!   rewards, so an episode has 500 agent steps and ends with `is_last` (never `is_terminal`).
+//! - **Observations**: `proprio` is the flattened dict; `vision` a 64×64 RGB frame drawn after
+//!   each agent step (and at reset) with a [`RenderPreset`] (see [`render`]).
+//!
+//! MuJoCo's warnings and errors go to `tracing` (target `mujoco`), so none lands in a
+//! `MUJOCO_LOG.TXT` in the working directory.
 use std::path::{Path, PathBuf};
+use std::sync::Once;
 use std::time::Instant;
 
 use mujoco_rs::mujoco_c::{mj_resetData, mj_step1, mj_step2};
+use mujoco_rs::prelude::{MjLogMessage, MjtLogLevel};
 use mujoco_rs::wrappers::mj_model::{MjtDisableBit, MjtObjBase};
 use mujoco_rs::wrappers::{MjData, MjModel};
 use proto::config::ObsMode;
@@ -30,6 +37,8 @@ use proto::control::{ActionSpec, ObsSpec};
 use proto::rng::SplitMix64;
 
 use super::{Env, EnvError, Observation, Step};
+pub use render::RenderPreset;
+use render::{Camera, IMAGE_SIZE};
 
 mod ball_in_cup;
 mod cheetah;
@@ -39,6 +48,7 @@ mod humanoid;
 mod point_mass_maze;
 mod quadruped;
 mod reacher;
+pub mod render;
 pub mod replay;
 pub(crate) mod rewards;
 mod walker;
@@ -66,16 +76,43 @@ pub const ACTION_REPEAT: u32 = 2;
 /// `suite/`); overrides the search next to the executable.
 pub const DM_CONTROL_ENV: &str = "TANDEM_DM_CONTROL";
 
-/// Makes `dmc/<name>`; `None` if this family has no env of that name.
+/// Makes `dmc/<name>`, `vision` drawn with the default preset ([`RenderPreset::Fast`]); `None` if
+/// this family has no env of that name.
 pub fn make(name: &str, obs: ObsMode) -> Option<Result<Box<dyn Env>, EnvError>> {
-    let id = format!("dmc/{name}");
-    if !IDS.contains(&id.as_str()) {
+    make_with(name, obs, RenderPreset::Fast)
+}
+
+/// Makes `dmc/<name>`, `vision` drawn with `preset` (ignored for `proprio`); `None` if this family
+/// has no env of that name.
+pub fn make_with(name: &str, obs: ObsMode, preset: RenderPreset) -> Option<Result<Box<dyn Env>, EnvError>> {
+    if !IDS.contains(&format!("dmc/{name}").as_str()) {
         return None;
     }
-    Some(match obs {
-        ObsMode::Proprio => DmcEnv::new(name).map(|e| Box::new(e) as Box<dyn Env>),
-        ObsMode::Vision => Err(EnvError::UnsupportedObs { id, mode: obs, supported: "proprio" }),
-    })
+    Some(DmcEnv::with_obs(name, ACTION_REPEAT, obs, preset).map(|e| Box::new(e) as Box<dyn Env>))
+}
+
+/// Sends MuJoCo's messages to `tracing` instead of its default (stdout and `MUJOCO_LOG.TXT` in
+/// the working directory), once per process, before this family first touches MuJoCo.
+fn route_mujoco_log() {
+    static ROUTED: Once = Once::new();
+    // SAFETY: every MuJoCo use of this family starts in `build`, which waits here until the
+    // handler is in place, so no thread of ours runs MuJoCo while it is set.
+    ROUTED.call_once(|| unsafe { mujoco_rs::logging::set_log_handler(mujoco_to_tracing) });
+}
+
+fn mujoco_to_tracing(m: &MjLogMessage) {
+    let func = m.func().unwrap_or_default();
+    let subject = m.subject();
+    let body = m.body().unwrap_or_default();
+    let sep = if func.is_empty() { "" } else { ": " };
+    let text = if body.is_empty() { format!("{func}{sep}{subject}") } else { format!("{func}{sep}{subject}\n{body}") };
+    match m.level() {
+        // MuJoCo ends the process after an error message returns.
+        MjtLogLevel::mjLOG_ERROR => tracing::error!(target: "mujoco", "{text}"),
+        MjtLogLevel::mjLOG_WARNING => tracing::warn!(target: "mujoco", "{text}"),
+        MjtLogLevel::mjLOG_INFO => tracing::info!(target: "mujoco", "{text}"),
+        MjtLogLevel::mjLOG_DEBUG => tracing::debug!(target: "mujoco", "{text}"),
+    }
 }
 
 /// The installed dm_control's `suite/` folder: `$TANDEM_DM_CONTROL/suite`, else
@@ -328,6 +365,7 @@ pub(crate) struct Built {
 }
 
 fn build(name: &str) -> Result<Built, EnvError> {
+    route_mujoco_log();
     let suite = suite_dir().map_err(|e| build_error(name, e))?;
     let built = match name {
         "cheetah_run" => cheetah::build(&suite),
@@ -361,8 +399,13 @@ pub struct DmcEnv {
     /// Each actuator's control range: agents act in [−1, 1], mapped linearly onto it as
     /// DreamerV3's `NormalizeAction` does (the identity where the range is [−1, 1]).
     ctrl_range: Vec<(f64, f64)>,
-    /// Scratch for the observation, in f64 before it becomes the env's f32 vector.
+    /// Scratch for the observation, in f64 before it becomes the env's f32 vector (kept under
+    /// `vision` too: replay and tests read it).
     obs: Vec<f64>,
+    /// `vision`: the camera and its preset; `None` under `proprio`.
+    camera: Option<(Camera, RenderPreset)>,
+    /// `vision`: the current frame, `IMAGE_SIZE`² × 3 RGB bytes, top row first.
+    frame: Vec<u8>,
 }
 
 impl DmcEnv {
@@ -373,7 +416,22 @@ impl DmcEnv {
 
     /// `dmc/<name>` with `repeat` control steps per agent step.
     pub fn with_repeat(name: &str, repeat: u32) -> Result<Self, EnvError> {
-        let Built { sim, task } = build(name)?;
+        Self::with_obs(name, repeat, ObsMode::Proprio, RenderPreset::Fast)
+    }
+
+    /// `dmc/<name>` with `repeat` control steps per agent step and observations `obs`; `vision`
+    /// frames come from DreamerV3's camera ([`render::camera_id`]) drawn with `preset`.
+    pub fn with_obs(name: &str, repeat: u32, obs: ObsMode, preset: RenderPreset) -> Result<Self, EnvError> {
+        let Built { mut sim, task } = build(name)?;
+        let camera = match obs {
+            ObsMode::Proprio => None,
+            ObsMode::Vision => {
+                // SAFETY: only visual options change, no size, index or address table.
+                render::apply(preset, unsafe { sim.data.model_mut() });
+                let camera = Camera::new(&mut sim.data, render::camera_id(name)).map_err(|e| build_error(name, e))?;
+                Some((camera, preset))
+            }
+        };
         let nu = sim.model().nu() as usize;
         let ctrl_range = sim.model().actuator_ctrlrange().iter().map(|r| (r[0], r[1])).collect();
         let mut env = Self {
@@ -386,6 +444,8 @@ impl DmcEnv {
             ctrl: vec![0.0; nu],
             ctrl_range,
             obs: Vec::new(),
+            camera,
+            frame: vec![0; IMAGE_SIZE * IMAGE_SIZE * 3],
         };
         env.observe();
         Ok(env)
@@ -394,6 +454,25 @@ impl DmcEnv {
     fn observe(&mut self) {
         self.obs.clear();
         self.task.observe(&self.sim, &mut self.obs);
+        if let Some((camera, _)) = &mut self.camera {
+            if let Err(e) = camera.render(&mut self.sim.data, &mut self.frame) {
+                // The env interface has no error path: the agent sees a black frame, the log says why.
+                tracing::error!(env = %format!("dmc/{}", self.name), "vision frame lost: {e}");
+                self.frame.clear();
+                self.frame.resize(IMAGE_SIZE * IMAGE_SIZE * 3, 0);
+            }
+        }
+    }
+
+    /// `vision`: the current frame (`IMAGE_SIZE`² × 3 RGB bytes, top row first); `None` under
+    /// `proprio`.
+    pub fn frame(&self) -> Option<&[u8]> {
+        self.camera.as_ref().map(|_| self.frame.as_slice())
+    }
+
+    /// `vision`: the preset frames are drawn with; `None` under `proprio`.
+    pub fn render_preset(&self) -> Option<RenderPreset> {
+        self.camera.as_ref().map(|(_, p)| *p)
     }
 
     /// The current observation in f64 (the env hands it out as f32).
@@ -464,8 +543,12 @@ impl DmcEnv {
     }
 
     fn step_record(&self, reward: f64, is_first: bool, is_last: bool) -> Step {
+        let obs = match self.camera {
+            None => Observation::Vector(self.obs.iter().map(|&x| x as f32).collect()),
+            Some(_) => Observation::Image(self.frame.clone()),
+        };
         Step {
-            obs: Observation::Vector(self.obs.iter().map(|&x| x as f32).collect()),
+            obs,
             reward: reward as f32,
             discount: 1.0,
             is_first,
@@ -477,7 +560,10 @@ impl DmcEnv {
 
 impl Env for DmcEnv {
     fn obs_spec(&self) -> ObsSpec {
-        ObsSpec::Vector { dim: self.obs.len() as u32 }
+        match self.camera {
+            None => ObsSpec::Vector { dim: self.obs.len() as u32 },
+            Some(_) => ObsSpec::Image { height: IMAGE_SIZE as u32, width: IMAGE_SIZE as u32, channels: 3 },
+        }
     }
 
     fn action_spec(&self) -> ActionSpec {

@@ -5,8 +5,8 @@
 //! `S.json`: `{"qpos", "qvel", "act", "qacc_warmstart", "time", "task"}`, where `task` maps the model
 //! fields the task randomises to element names to values, e.g. reacher's
 //! `{"geom_pos": {"target": [x, y, z]}, "geom_size": {"target": [r, 0, 0]}}`. Numbers may be
-//! JSON numbers or decimal strings: serde_json (without its `float_roundtrip` feature) reads about
-//! one 17-digit number in ten one ulp off, strings are parsed exactly.
+//! JSON numbers or decimal strings; both are read exactly (the workspace builds serde_json with
+//! `float_roundtrip`, without which it reads about one 17-digit number in ten one ulp off).
 //! `A.json`: a list of actions, each the task's control vector as dm_control receives it.
 //! Output: line `t` = 0 is the start state's observation (reward 0); line `t` ≥ 1 follows agent
 //! step `t` (`repeat` control steps): `{"t", "reward", "discount", "obs"}`, in f64 (the env hands the
@@ -126,4 +126,22 @@ pub fn replay(env: &str, state: &Path, actions: &Path, repeat: u32, out: &mut im
         writeln!(out, "{}", line(index + 1, reward, dmc.observation_f64()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn start_state_numbers_with_17_digits_are_read_exactly_as_json_numbers() {
+        // Without serde_json's `float_roundtrip`, about one in ten of these came back one ulp off.
+        let mut rng = proto::rng::SplitMix64::new(9);
+        let values: Vec<f64> = (0..2000).map(|_| f64::from_bits(rng.next_u64() >> 2 | 0x3f00_0000_0000_0000)).collect();
+        let text: Vec<String> = values.iter().map(|x| format!("{x:.16e}")).collect();
+        let json = format!(r#"{{"qpos": [{}], "qvel": [], "qacc_warmstart": [], "time": 0}}"#, text.join(", "));
+        let start: StartState = serde_json::from_str(&json).unwrap();
+        for (got, t) in start.qpos.iter().zip(&text) {
+            assert_eq!(got.to_bits(), t.parse::<f64>().unwrap().to_bits(), "{t}");
+        }
+    }
 }
