@@ -70,6 +70,10 @@ fn setup(what: &'static str, name: &str, e: impl std::fmt::Debug) -> TransportEr
     TransportError::Setup { what, name: name.to_owned(), detail: format!("{e:?}") }
 }
 
+fn timeout_error(what: &'static str, service: impl Into<String>, transport: &Transport, waited: Duration) -> TransportError {
+    TransportError::Timeout { what, service: service.into(), namespace: transport.namespace().to_string(), waited }
+}
+
 fn service_name(name: &str) -> Result<ServiceName, TransportError> {
     ServiceName::new(name).map_err(|e| setup("service name", name, e))
 }
@@ -428,12 +432,7 @@ impl StreamWriter {
             }
             let now = Instant::now();
             if now >= deadline {
-                return Err(TransportError::Timeout {
-                    what: "readers",
-                    service: self.service.clone(),
-                    namespace: transport.namespace().to_string(),
-                    waited: timeout,
-                });
+                return Err(timeout_error("readers", self.service.clone(), transport, timeout));
             }
             transport.wait((deadline - now).min(Duration::from_millis(100)))?;
         }
@@ -775,12 +774,7 @@ impl PendingReader {
         }
         let now = Instant::now();
         if now >= self.deadline {
-            return Err(TransportError::Timeout {
-                what: "the writer's answer to the handshake",
-                service: self.service,
-                namespace: transport.namespace().to_string(),
-                waited: self.timeout,
-            });
+            return Err(timeout_error("the writer's answer to the handshake", self.service, transport, self.timeout));
         }
         if now >= self.retry_at {
             // First hello, or the writer may not have existed yet: connect again and resend.
@@ -934,12 +928,7 @@ impl ControlClient {
                 }
                 let now = Instant::now();
                 if now >= deadline {
-                    return Err(TransportError::Timeout {
-                        what: "a control reply",
-                        service: self.service.clone(),
-                        namespace: transport.namespace().to_string(),
-                        waited: timeout,
-                    });
+                    return Err(timeout_error("a control reply", self.service.clone(), transport, timeout));
                 }
                 if now >= resend_at {
                     // A server that died still counts as connected until its node is cleaned up.
