@@ -423,3 +423,118 @@ pub fn ipc(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
         },
     }))
 }
+
+/// `bench store`: cutting 16×64 batches of 64×64×3 image steps from stored segments, against a
+/// plain memcpy of the same number of bytes, and the bytes each stored step costs on disk and in
+/// the index, against its raw bytes (observation + action + reward + 3 flags).
+pub fn store(rounds: usize) -> anyhow::Result<Value> {
+    use crate::index::{Index, SegmentMaps};
+    use crate::sampler::WindowSampler;
+    use crate::store::DatasetWriter;
+    use proto::wire::{encode_step, step_flags, ActionKind, BatchLayout, BatchMeta, ObsKind, StepMeta};
+
+    let (b, t, obs_bytes, action_len) = (16usize, 64usize, 64 * 64 * 3, 6usize);
+    let steps_per_slot = 2048u64;
+    let slots = 4u32;
+    let dir = std::env::temp_dir().join(format!("tandem-bench-store-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (mut writer, _) = DatasetWriter::open(&dir, 256, proto::config::FsyncPolicy::Never)?;
+    let mut index = Index::default();
+    let mut payload = Vec::new();
+    let obs: Vec<u8> = (0..obs_bytes).map(|i| (i % 251) as u8).collect();
+    let action = vec![0.25f32; action_len];
+    for seq in 0..steps_per_slot {
+        for slot in 0..slots {
+            let meta = StepMeta {
+                lease_id: 0,
+                episode: 0,
+                step_in_episode: seq as u32,
+                slot,
+                reward: 1.0,
+                discount: 1.0,
+                flags: if seq == 0 { step_flags::IS_FIRST } else { 0 },
+                obs_kind: ObsKind::U8Image,
+                action_kind: ActionKind::Continuous,
+                obs_len: obs_bytes as u32,
+                action_len: action_len as u32,
+            };
+            payload.resize(meta.payload_len(), 0);
+            encode_step(&meta, &obs, &action, &mut payload)?;
+            let mut h = FrameHeader::new(PayloadKind::Step, payload.len() as u32);
+            h.seq = seq;
+            if writer.append(0, slot, &h, &payload) {
+                index.add(&writer.write_chunk(false)?);
+            }
+        }
+    }
+    index.add(&writer.write_chunk(true)?);
+    let mut maps = SegmentMaps::new(&dir);
+    let mut sampler = WindowSampler::new(1);
+    for s in 0..index.streams.len() {
+        sampler.set_range(s, 0, index.stream_len(s));
+    }
+    let meta = BatchMeta {
+        batch_size: b as u32,
+        length: t as u32,
+        obs_kind: ObsKind::U8Image,
+        action_kind: ActionKind::Continuous,
+        obs_bytes: obs_bytes as u32,
+        action_len: action_len as u32,
+        index: 0,
+        running_hash: 0,
+    };
+    let layout = BatchLayout::of(&meta).expect("small layout");
+    let mut out = vec![std::mem::MaybeUninit::<u8>::uninit(); layout.total];
+    let src = vec![7u8; layout.total];
+    let mut dst = vec![0u8; layout.total];
+    let (mut ours, mut memcpy) = (Vec::new(), Vec::new());
+    for _ in 0..rounds.max(1) {
+        let n = 20;
+        let start = Instant::now();
+        for _ in 0..n {
+            let windows = sampler.sample_batch(b, t as u64).expect("windows");
+            crate::batch::assemble(&index, &mut maps, &windows, &meta, &layout, &mut out)?;
+        }
+        ours.push(n as f64 * layout.total as f64 / start.elapsed().as_secs_f64() / 1e9);
+        let start = Instant::now();
+        for _ in 0..n {
+            dst.copy_from_slice(&src);
+            std::hint::black_box(&mut dst);
+        }
+        memcpy.push(n as f64 * layout.total as f64 / start.elapsed().as_secs_f64() / 1e9);
+    }
+    // The running hash the server adds to every served batch (over the data keys).
+    let start = Instant::now();
+    std::hint::black_box(proto::wire::batch_hash(proto::wire::HASH_START, &src));
+    let hash_gb = layout.total as f64 / start.elapsed().as_secs_f64() / 1e9;
+    let stored_steps = index.len;
+    let disk: u64 = crate::store::segments(&dir)?.iter().filter_map(|p| std::fs::metadata(p).ok()).map(|m| m.len()).sum();
+    let raw_step = obs_bytes + 4 * action_len + 4 + 3;
+    let index_bytes_per_step = 24.0;
+    let _ = std::fs::remove_dir_all(&dir);
+    let (ours_gb, memcpy_gb) = (median(ours.clone()), median(memcpy.clone()));
+    let disk_per_step = disk as f64 / stored_steps as f64;
+    Ok(json!({
+        "bench": "store",
+        "batch": format!("{b}x{t} of 64x64x3 u8 + {action_len} f32 actions"),
+        "batch_bytes": layout.total,
+        "rounds": rounds,
+        "sampling_gb_per_s": ours_gb,
+        "memcpy_gb_per_s": memcpy_gb,
+        "sampling_vs_memcpy": ours_gb / memcpy_gb,
+        "samples_gb_per_s": ours,
+        "samples_memcpy_gb_per_s": memcpy,
+        "running_hash_gb_per_s": hash_gb,
+        "stored_steps": stored_steps,
+        "raw_bytes_per_step": raw_step,
+        "disk_bytes_per_step": disk_per_step,
+        "index_bytes_per_step": index_bytes_per_step,
+        "storage_vs_raw": (disk_per_step + index_bytes_per_step) / raw_step as f64,
+        "targets": {
+            "sampling_vs_memcpy_at_least": 0.5,
+            "storage_vs_raw_at_most": 1.1,
+            "met": ours_gb / memcpy_gb >= 0.5 && (disk_per_step + index_bytes_per_step) / raw_step as f64 <= 1.1,
+        },
+        "note": "storage is the page-cached segment files (read through memory maps) plus the index; ingest vs a bare subscriber is not measured yet",
+    }))
+}

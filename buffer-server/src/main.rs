@@ -54,9 +54,10 @@ enum Command {
         #[arg(long)]
         action: String,
     },
-    /// Benchmarks; `bench ipc --json` compares our step stream with raw iceoryx2 and a socket.
+    /// Benchmarks: `bench ipc --json` compares our step stream with raw iceoryx2 and a socket;
+    /// `bench store --json` compares cutting image batches with memcpy and sizes stored steps.
     Bench {
-        /// What to measure: `ipc`.
+        /// What to measure: `ipc` or `store`.
         what: String,
         /// Print JSON (the only format).
         #[arg(long)]
@@ -101,7 +102,11 @@ fn main() -> anyhow::Result<()> {
                 let report = buffer_server::bench::ipc(std::time::Duration::from_secs_f64(seconds), rounds)?;
                 println!("{}", serde_json::to_string_pretty(&report)?);
             }
-            other => anyhow::bail!("unknown benchmark {other:?}: available: ipc"),
+            "store" => {
+                let report = buffer_server::bench::store(rounds)?;
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            }
+            other => anyhow::bail!("unknown benchmark {other:?}: available: ipc, store"),
         },
     }
     Ok(())

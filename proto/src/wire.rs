@@ -603,10 +603,18 @@ impl<'a> BatchView<'a> {
     }
 }
 
-/// FNV-1a 64 over `bytes`, continuing from `state` (start with [`HASH_START`]): the running hash
-/// of batch contents that an Active learner and its Tandem twin both report.
+/// The running hash of batch contents that an Active learner and its Tandem twin both report:
+/// FNV-1a 64 applied to 64-bit little-endian words (8× fewer multiplies than byte-wise FNV-1a;
+/// the bytes after the last whole word are folded in one at a time), continuing from `state`
+/// (start with [`HASH_START`]). Feed each batch whole: `h_i = batch_hash(h_{i−1}, data_i)`.
 pub fn batch_hash(state: u64, bytes: &[u8]) -> u64 {
-    bytes.iter().fold(state, |h, b| (h ^ *b as u64).wrapping_mul(0x0000_0100_0000_01B3))
+    const PRIME: u64 = 0x0000_0100_0000_01B3;
+    let mut words = bytes.chunks_exact(8);
+    let mut h = state;
+    for w in &mut words {
+        h = (h ^ u64::from_le_bytes(w.try_into().expect("8 bytes"))).wrapping_mul(PRIME);
+    }
+    words.remainder().iter().fold(h, |h, b| (h ^ *b as u64).wrapping_mul(PRIME))
 }
 
 /// FNV-1a 64 offset basis.
@@ -788,11 +796,16 @@ mod tests {
     }
 
     #[test]
-    fn the_batch_hash_is_fnv1a_64() {
-        // Published FNV-1a 64 test vectors: "" → cbf29ce484222325, "a" → af63dc4c8601ec8c.
+    fn the_batch_hash_is_fnv1a_over_words_then_bytes() {
+        // Shorter than a word it is byte-wise FNV-1a 64: the published vectors "" → cbf29ce484222325,
+        // "a" → af63dc4c8601ec8c.
         assert_eq!(batch_hash(HASH_START, b""), 0xcbf2_9ce4_8422_2325);
         assert_eq!(batch_hash(HASH_START, b"a"), 0xaf63_dc4c_8601_ec8c);
-        assert_eq!(batch_hash(batch_hash(HASH_START, b"a"), b"b"), batch_hash(HASH_START, b"ab"));
+        // One word: (basis XOR le64("abcdefgh")) · prime, then the tail byte "i" byte-wise.
+        let word = (HASH_START ^ u64::from_le_bytes(*b"abcdefgh")).wrapping_mul(0x100_0000_01B3);
+        assert_eq!(batch_hash(HASH_START, b"abcdefgh"), word);
+        assert_eq!(batch_hash(HASH_START, b"abcdefghi"), (word ^ b'i' as u64).wrapping_mul(0x100_0000_01B3));
+        assert_eq!(batch_hash(batch_hash(HASH_START, b"abcdefgh"), b"i"), batch_hash(HASH_START, b"abcdefghi"));
     }
 
     #[test]
