@@ -1,7 +1,7 @@
 //! The environment interface the actor hosts, and the registry of env ids.
 //!
 //! Env ids are `<family>/<name>`: `toy/…` (small deterministic envs for tests and the quickstart),
-//! and, as they land, `minatar/<game>` and `dmc/<domain>_<task>`.
+//! `minatar/<game>` (the five MinAtar games) and `dmc/<domain>_<task>` (nine DeepMind Control tasks).
 use proto::config::{ObsMode, RenderPreset};
 use proto::control::{ActionSpec, ObsSpec};
 
