@@ -39,8 +39,6 @@ struct Dataset {
     dir: PathBuf,
     meta: DatasetMeta,
     writer: DatasetWriter,
-    /// Records buffered in the current chunk, per (actor, slot): acknowledged when it is written.
-    pending: HashMap<(String, u32), u64>,
     /// Next per-slot sequence number stored, per (source, slot), so a restarted actor continues.
     next_seq: HashMap<(u16, u32), u64>,
     /// Where every written step lies, for sampling.
@@ -78,7 +76,7 @@ struct Actor {
     stream: Option<ActorStream>,
     /// Next expected per-slot sequence number.
     next_seq: Vec<u64>,
-    /// Steps durable per slot.
+    /// Per slot, one past the highest durable sequence number.
     acknowledged: Vec<u64>,
 }
 
@@ -396,7 +394,6 @@ impl BufferServer {
             actor.next_seq[slot] = header.seq + 1;
             ds.next_seq.insert((actor.source, slot as u32), header.seq + 1);
             self.metrics.received.inc();
-            *ds.pending.entry((name.to_owned(), slot as u32)).or_insert(0) += 1;
             if ds.writer.append(actor.source, slot as u32, &header, frame.payload()) {
                 return Ok((handled, true));
             }
@@ -412,9 +409,12 @@ impl BufferServer {
         if !written.is_empty() {
             ds.index.add(&written);
             self.metrics.acknowledged.inc_by(written.len() as u64);
-            for ((actor, slot), n) in ds.pending.drain() {
-                if let Some(a) = self.actors.get_mut(&actor) {
-                    a.acknowledged[slot as usize] += n;
+            // The written records say which producer slots are now durable up to which seq.
+            for a in self.actors.values_mut().filter(|a| a.registration.dataset == dataset) {
+                for r in written.iter().filter(|r| r.source == a.source) {
+                    if let Some(ack) = a.acknowledged.get_mut(r.slot as usize) {
+                        *ack = (*ack).max(r.seq + 1);
+                    }
                 }
             }
         }
@@ -442,7 +442,7 @@ impl BufferServer {
         }
         tracing::info!(dataset = name, torn = report.torn_tail_bytes, stored = index.len, "opened dataset");
         let maps = SegmentMaps::new(&dir);
-        self.datasets.insert(name.to_owned(), Dataset { dir, meta, writer, pending: HashMap::new(), next_seq, index, maps });
+        self.datasets.insert(name.to_owned(), Dataset { dir, meta, writer, next_seq, index, maps });
         Ok(true)
     }
 
