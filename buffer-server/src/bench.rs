@@ -363,42 +363,47 @@ fn summarize(samples: Vec<Throughput>) -> Value {
     })
 }
 
-/// Runs every measurement `rounds` times for `duration` each, ours and raw iceoryx2 alternating
-/// (this machine is noisy), and reports medians and the ratios of medians.
+/// Runs every measurement `rounds` times for `duration` each. Within a round the configurations
+/// being compared run back to back (ours, raw iceoryx2 and, for one reader, the socket; their order
+/// rotating from round to round), and each ratio is the median of the per-round ratios: this
+/// machine drifts between fast and slow phases that last longer than a round, and pairing within
+/// a round cancels the drift.
 pub fn ipc(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
     let rounds = rounds.max(1);
     let mut ours_runs = Vec::new();
     let mut raw_runs = Vec::new();
     let mut socket_runs = Vec::new();
+    let mut ratios = serde_json::Map::new();
     for payload in [12 * 1024, 256] {
+        let tag = if payload == 256 { "256" } else { "12k" };
         for readers in [1, 2] {
-            let (mut o, mut r) = (Vec::new(), Vec::new());
+            let (mut o, mut r, mut s) = (Vec::new(), Vec::new(), Vec::new());
             for round in 0..rounds {
-                if round % 2 == 0 {
-                    o.push(ours(payload, readers, duration)?);
-                    r.push(raw_iceoryx2(payload, readers, duration).map_err(anyhow::Error::msg)?);
-                } else {
-                    r.push(raw_iceoryx2(payload, readers, duration).map_err(anyhow::Error::msg)?);
-                    o.push(ours(payload, readers, duration)?);
+                for k in 0..3 {
+                    match (round + k) % 3 {
+                        0 => o.push(ours(payload, readers, duration)?),
+                        1 => r.push(raw_iceoryx2(payload, readers, duration).map_err(anyhow::Error::msg)?),
+                        _ if readers == 1 => s.push(socket_msgpack(payload, duration)?),
+                        _ => {}
+                    }
                 }
+            }
+            let paired = |a: &[Throughput], b: &[Throughput]| median(a.iter().zip(b).map(|(x, y)| x.records_per_s / y.records_per_s).collect());
+            let suffix = if readers == 1 { "1_reader" } else { "2_readers" };
+            ratios.insert(format!("ours_vs_raw_iceoryx2_{tag}_{suffix}"), json!(paired(&o, &r)));
+            if readers == 1 {
+                ratios.insert(format!("ours_vs_socket_{tag}"), json!(paired(&o, &s)));
+                ratios.insert(format!("raw_iceoryx2_vs_socket_{tag}"), json!(paired(&r, &s)));
+                socket_runs.push(summarize(s));
             }
             ours_runs.push(summarize(o));
             raw_runs.push(summarize(r));
         }
-        let s = (0..rounds).map(|_| socket_msgpack(payload, duration)).collect::<Result<Vec<_>, _>>()?;
-        socket_runs.push(summarize(s));
     }
-    let find = |runs: &[Value], payload: usize, readers: usize| {
-        runs.iter()
-            .find(|t| t["payload_bytes"] == payload && t["readers"] == readers)
-            .and_then(|t| t["records_per_s"].as_f64())
-            .unwrap_or(f64::NAN)
-    };
-    let k12 = 12 * 1024;
-    let ratio = |a: f64, b: f64| a / b;
-    let r12_1 = ratio(find(&ours_runs, k12, 1), find(&raw_runs, k12, 1));
-    let r12_2 = ratio(find(&ours_runs, k12, 2), find(&raw_runs, k12, 2));
-    let s12 = ratio(find(&ours_runs, k12, 1), find(&socket_runs, k12, 1));
+    let get = |k: &str| ratios.get(k).and_then(Value::as_f64).unwrap_or(0.0);
+    let met = get("ours_vs_raw_iceoryx2_12k_1_reader") >= 0.8
+        && get("ours_vs_raw_iceoryx2_12k_2_readers") >= 0.8
+        && get("ours_vs_socket_12k") >= 10.0;
     Ok(json!({
         "bench": "ipc",
         "seconds_per_measurement": duration.as_secs_f64(),
@@ -408,18 +413,11 @@ pub fn ipc(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
         "raw_iceoryx2": raw_runs,
         "unix_socket_rmp_serde": socket_runs,
         "ping_pong_ours": [ping_pong(256, duration)?, ping_pong(12 * 1024, duration)?],
-        "ratios": {
-            "ours_vs_raw_iceoryx2_12k_1_reader": r12_1,
-            "ours_vs_raw_iceoryx2_12k_2_readers": r12_2,
-            "ours_vs_socket_12k": s12,
-            "ours_vs_raw_iceoryx2_256_1_reader": ratio(find(&ours_runs, 256, 1), find(&raw_runs, 256, 1)),
-            "ours_vs_raw_iceoryx2_256_2_readers": ratio(find(&ours_runs, 256, 2), find(&raw_runs, 256, 2)),
-            "ours_vs_socket_256": ratio(find(&ours_runs, 256, 1), find(&socket_runs, 256, 1)),
-        },
+        "ratios": ratios,
         "targets": {
             "ours_vs_raw_iceoryx2_12k_at_least": 0.8,
             "ours_vs_socket_12k_at_least": 10.0,
-            "met": r12_1 >= 0.8 && r12_2 >= 0.8 && s12 >= 10.0,
+            "met": met,
         },
     }))
 }

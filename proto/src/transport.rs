@@ -475,7 +475,8 @@ impl StreamWriter {
         header.epoch = self.epoch;
         header.stream_seq = self.next_stream_seq;
         header.seq = seq;
-        let started = Instant::now();
+        // Set at the first failed delivery only: the common path reads no clock.
+        let mut stalled_since: Option<Instant> = None;
         loop {
             let mut sample = self
                 .publisher
@@ -499,10 +500,12 @@ impl StreamWriter {
                     if transport.termination_requested() {
                         return Err(TransportError::Terminated);
                     }
-                    if self.opts.give_up_after.is_some_and(|limit| started.elapsed() > limit) {
+                    // The first failure came after one stall_timeout already.
+                    let since = *stalled_since.get_or_insert_with(|| Instant::now() - self.opts.stall_timeout);
+                    if self.opts.give_up_after.is_some_and(|limit| since.elapsed() > limit) {
                         return Err(TransportError::Send {
                             service: self.service.clone(),
-                            detail: format!("a reader has not taken the frame for {:?}; giving up on it", started.elapsed()),
+                            detail: format!("a reader has not taken the frame for {:?}; giving up on it", since.elapsed()),
                         });
                     }
                     tracing::debug!(service = %self.service, cleaned, "reader stalled; resending");
@@ -660,6 +663,11 @@ impl StreamReader {
     /// halves each time the reader has to sleep: a writer mid-burst costs no event round trip, and
     /// a sparse stream costs next to no spinning.
     pub fn recv(&mut self, transport: &Transport, timeout: Duration) -> Result<Option<Frame>, TransportError> {
+        // The common case, a frame waiting, reads no clock.
+        if let Some(f) = self.try_recv()? {
+            self.spin = (self.spin * 2).clamp(MIN_SPIN, MAX_SPIN);
+            return Ok(Some(f));
+        }
         let start = Instant::now();
         let deadline = start + timeout;
         let mut slept = false;
