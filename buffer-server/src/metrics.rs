@@ -1,5 +1,5 @@
 //! The buffer-server's Prometheus metrics (`buffer_server_<name>_<unit>[_total]`).
-use prometheus::{IntCounter, IntGauge, Registry};
+use prometheus::{Histogram, HistogramOpts, IntCounter, IntGauge, IntGaugeVec, Opts, Registry};
 use proto::telemetry::metric_name;
 
 pub struct BufferMetrics {
@@ -20,6 +20,14 @@ pub struct BufferMetrics {
     pub control_errors: IntCounter,
     /// Actors currently registered.
     pub actors: IntGauge,
+    /// Steps stored per dataset (label `dataset`).
+    pub dataset_steps: IntGaugeVec,
+    /// Batches recorded per recording (label `recording`).
+    pub recording_batches: IntGaugeVec,
+    /// Batches served (sampled, recorded or replayed).
+    pub batches: IntCounter,
+    /// Time from a batch request's turn to the batch being in the learner's stream.
+    pub batch_seconds: Histogram,
 }
 
 impl BufferMetrics {
@@ -39,7 +47,35 @@ impl BufferMetrics {
         let control_errors = counter("control_error", "requests", "Control requests answered with an error.");
         let actors = IntGauge::new(metric_name("buffer-server", "registered", "actors", false), "Actors registered.").expect("valid metric");
         registry.register(Box::new(actors.clone())).expect("unique metric");
-        Self { registry, received, acknowledged, gaps, duplicates, invalid, eval_skipped, control_errors, actors }
+        let gauge_vec = |name: &str, unit: &str, help: &str, label: &str| {
+            let g = IntGaugeVec::new(Opts::new(metric_name("buffer-server", name, unit, false), help), &[label]).expect("valid metric");
+            registry.register(Box::new(g.clone())).expect("unique metric");
+            g
+        };
+        let dataset_steps = gauge_vec("dataset", "steps", "Steps stored per dataset.", "dataset");
+        let recording_batches = gauge_vec("recording", "batches", "Batches recorded per recording.", "recording");
+        let batches = counter("served", "batches", "Batches served to learners.");
+        let batch_seconds = Histogram::with_opts(
+            HistogramOpts::new(metric_name("buffer-server", "batch", "seconds", false), "Time to cut and deliver one batch.")
+                .buckets(prometheus::exponential_buckets(1e-4, 2.0, 14).expect("valid buckets")),
+        )
+        .expect("valid metric");
+        registry.register(Box::new(batch_seconds.clone())).expect("unique metric");
+        Self {
+            registry,
+            received,
+            acknowledged,
+            gaps,
+            duplicates,
+            invalid,
+            eval_skipped,
+            control_errors,
+            actors,
+            dataset_steps,
+            recording_batches,
+            batches,
+            batch_seconds,
+        }
     }
 }
 

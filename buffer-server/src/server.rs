@@ -409,6 +409,7 @@ impl BufferServer {
         if !written.is_empty() {
             ds.index.add(&written);
             self.metrics.acknowledged.inc_by(written.len() as u64);
+            self.metrics.dataset_steps.with_label_values(&[dataset]).set(ds.index.len as i64);
             // The written records say which producer slots are now durable up to which seq.
             for a in self.actors.values_mut().filter(|a| a.registration.dataset == dataset) {
                 for r in written.iter().filter(|r| r.source == a.source) {
@@ -442,6 +443,7 @@ impl BufferServer {
         }
         tracing::info!(dataset = name, torn = report.torn_tail_bytes, stored = index.len, "opened dataset");
         let maps = SegmentMaps::new(&dir);
+        self.metrics.dataset_steps.with_label_values(&[name]).set(index.len as i64);
         self.datasets.insert(name.to_owned(), Dataset { dir, meta, writer, next_seq, index, maps });
         Ok(true)
     }
@@ -479,6 +481,7 @@ impl BufferServer {
     }
 
     fn try_batch(&mut self, req: &BatchRequest) -> Result<BatchOutcome, ServerError> {
+        let started = Instant::now();
         let fail = |code, msg: String| Ok(BatchOutcome::Ready(error(code, msg)));
         if !valid_name(&req.learner) || !valid_name(&req.dataset) {
             return fail(ErrorCode::Malformed, format!("learner {:?} / dataset {:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'", req.learner, req.dataset));
@@ -575,7 +578,9 @@ impl BufferServer {
                         }
                     }
                 };
-                Some(rec.append(recorded)?)
+                let i = rec.append(recorded)?;
+                self.metrics.recording_batches.with_label_values(&[recording.as_str()]).set(i as i64 + 1);
+                Some(i)
             }
             _ => index,
         };
@@ -638,6 +643,8 @@ impl BufferServer {
         if !matches!(req.mode, BatchMode::Replay { .. }) {
             learner.sampled += 1;
         }
+        self.metrics.batches.inc();
+        self.metrics.batch_seconds.observe(started.elapsed().as_secs_f64());
         Ok(BatchOutcome::Ready(Reply::Batch(BatchReady { index, service, running_hash: hash })))
     }
 

@@ -85,6 +85,21 @@ fn a_tandem_learner_sees_the_same_batches_as_active() {
     let distinct: std::collections::HashSet<_> = active["hashes"].as_array().unwrap().iter().collect();
     assert!(distinct.len() > 1, "sampled batches should differ from one another: {active}");
     assert!(exp.run_dir.join("recordings/run1.rec").exists());
+    let addr = std::fs::read_to_string(exp.run_dir.join("metrics-buffer-server.addr")).unwrap();
+    let metrics = http_get(&addr);
+    assert!(metrics.contains("buffer_server_served_batches_total 12"), "{metrics}");
+    assert!(metrics.contains("buffer_server_recording_batches{recording=\"run1\"} 6"), "{metrics}");
+    assert!(metrics.contains("buffer_server_dataset_steps{dataset=\"pipeline\"} 200"), "{metrics}");
+    assert!(metrics.contains("buffer_server_batch_seconds_count 12"), "{metrics}");
+}
+
+fn http_get(addr: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr.trim()).unwrap();
+    write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
 }
 
 #[test]
