@@ -716,7 +716,8 @@ pub enum Polled {
 }
 
 impl PendingReader {
-    /// Creates the reader's ports and sends the first hello.
+    /// Creates the reader's ports; the first [`PendingReader::poll`] sends the hello (and later polls
+    /// resend it while no writer answers).
     pub fn start(
         transport: &Transport,
         service: &str,
