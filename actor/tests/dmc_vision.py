@@ -7,40 +7,18 @@ strings) and the frame DreamerV3's DMC setting renders from it: `physics.render(
 camera_id=...)` (camera 2 for quadruped, else 0), raw RGB bytes, H x W x C, top row first
 (frame.rgb), and the same from camera 1, a camera DreamerV3 does not use (frame_other_camera.rgb),
 which the test must tell apart.
-bench: agent steps per second of DreamerV3's vision loop in dm_control (2 control steps, then one
-  64x64 frame), with the `paper` preset (the suite's visual defaults) or `fast` (shadow map 0,
-  multisampling 0, every reflectance 0, set before the first render creates the GL context);
-  prints one JSON object.
 Needs MUJOCO_GL=egl.
 """
 import argparse
 import json
 import os
-import time
 
 import numpy as np
 from dm_control import suite
 
-DOMAIN_TASK = {
-    "cheetah_run": ("cheetah", "run"),
-    "walker_walk": ("walker", "walk"),
-    "reacher_hard": ("reacher", "hard"),
-    "cup_catch": ("ball_in_cup", "catch"),
-    "finger_turn_hard": ("finger", "turn_hard"),
-    "hopper_hop": ("hopper", "hop"),
-    "quadruped_run": ("quadruped", "run"),
-    "humanoid_walk": ("humanoid", "walk"),
-}
-
-# Model fields each task randomises, by element name: the `task` object of S.json.
-TASK_FIELDS = {
-    "reacher_hard": {"geom_pos": ["target"], "geom_size": ["target"]},
-    "finger_turn_hard": {"site_pos": ["target"], "site_size": ["target"]},
-}
-
-
-def exact(values):
-    return [repr(float(x)) for x in np.asarray(values).ravel()]
+# The task table, the randomised model fields and the exact-float writer are dmc_reference.py's
+# (this script's folder is on sys.path when it runs).
+from dmc_reference import DOMAIN_TASK, TASK_FIELDS, exact
 
 
 def frame(task, seed, steps, out):
@@ -77,44 +55,16 @@ def frame(task, seed, steps, out):
         f.write(np.ascontiguousarray(physics.render(64, 64, camera_id=1)).tobytes())
 
 
-def bench(task, preset, steps):
-    domain, name = DOMAIN_TASK[task]
-    env = suite.load(domain, name, task_kwargs={"random": 0})
-    physics = env.physics
-    if preset == "fast":
-        physics.model.vis.quality.shadowsize = 0
-        physics.model.vis.quality.offsamples = 0
-        physics.model.mat_reflectance[:] = 0
-    camera_id = 2 if domain == "quadruped" else 0
-    spec = env.action_spec()
-    rng = np.random.RandomState(1)
-    env.reset()
-    physics.render(64, 64, camera_id=camera_id)  # creates the GL context outside the timing
-    start = time.perf_counter()
-    for _ in range(steps):
-        action = rng.uniform(spec.minimum, spec.maximum, size=spec.shape)
-        for _ in range(2):
-            if env.step(action).last():
-                env.reset()
-        physics.render(64, 64, camera_id=camera_id)
-    rate = steps / (time.perf_counter() - start)
-    print(json.dumps({"env": f"dmc/{task}", "preset": preset, "steps_per_second": rate}))
-
-
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("command", choices=["frames", "bench"])
+    p.add_argument("command", choices=["frames"])
     p.add_argument("--tasks", required=True, help="comma-separated")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=40)
-    p.add_argument("--preset", choices=["paper", "fast"], default="paper")
     p.add_argument("--out")
     args = p.parse_args()
     for task in args.tasks.split(","):
-        if args.command == "frames":
-            frame(task, args.seed, args.steps, args.out)
-        else:
-            bench(task, args.preset, args.steps)
+        frame(task, args.seed, args.steps, args.out)
 
 
 if __name__ == "__main__":
