@@ -2,6 +2,7 @@
 //!
 //! - [`env`]: the env interface and the env ids this build hosts.
 //! - [`pipeline`]: the self-driven random-policy actor of the quickstart pipeline.
+//! - [`serve`]: `actor serve`, slots that step under leases from learners.
 //! - [`physics`]: MuJoCo, linked at run time through rpath, with a self-check.
 //! - [`rollout`]: `actor rollout` and `actor bench`, in process.
 //! - [`metrics`]: the actor's Prometheus metrics.
@@ -10,3 +11,4 @@ pub mod metrics;
 pub mod physics;
 pub mod pipeline;
 pub mod rollout;
+pub mod serve;

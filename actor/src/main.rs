@@ -22,6 +22,18 @@ enum Command {
         #[arg(long, default_value = "pipeline")]
         dataset: String,
     },
+    /// Serve leases: slots step only for the learner that leases them (train steps stored into
+    /// the dataset, eval steps never). Runs until SIGINT/SIGTERM; prints a JSON summary.
+    Serve {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Actor name, unique within the experiment.
+        #[arg(long, default_value = "0")]
+        id: String,
+        /// Dataset train-mode steps are stored in.
+        #[arg(long, default_value = "active")]
+        dataset: String,
+    },
     /// Run episodes of one env under a policy in this process and print a JSON summary.
     Rollout {
         /// Env id, e.g. toy/corridor, minatar/breakout, dmc/cheetah_run.
@@ -103,6 +115,16 @@ fn main() -> anyhow::Result<()> {
             let server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.actor_metrics_port, "actor")?;
             server.write_address(&config.experiment.run_dir, &format!("actor-{id}"))?;
             let summary = actor::pipeline::run(&config, &id, &dataset, &metrics)?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Serve { config, id, dataset } => {
+            let config = config.load()?;
+            proto::telemetry::init_tracing(&config.telemetry.log);
+            config.write_resolved(&config.experiment.run_dir, &format!("actor-{id}"))?;
+            let metrics = actor::metrics::ActorMetrics::new();
+            let server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.actor_metrics_port, "actor")?;
+            server.write_address(&config.experiment.run_dir, &format!("actor-{id}"))?;
+            let summary = actor::serve::serve(&config, &id, &dataset, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Rollout { env, obs, policy, episodes, seed, render, json: _ } => {

@@ -1,5 +1,5 @@
 //! The actor's Prometheus metrics (`actor_<name>_<unit>[_total]`).
-use prometheus::{Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
+use prometheus::{Histogram, HistogramOpts, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry};
 use proto::telemetry::metric_name;
 
 pub struct ActorMetrics {
@@ -18,6 +18,13 @@ pub struct ActorMetrics {
     pub resent: IntCounter,
     /// Time one publish waited (backpressure from a slow reader shows here).
     pub publish_wait: Histogram,
+    /// Slots by lease state (label `state`: `idle`, `train`, `eval`).
+    pub lease_slots: IntGaugeVec,
+    /// Leases this actor served to the end, or gave up (label `end`: `done`, `action_timeout`,
+    /// `revoked`).
+    pub leases: IntCounterVec,
+    /// Time a leased slot waited for its next action.
+    pub action_wait: Histogram,
 }
 
 impl ActorMetrics {
@@ -41,7 +48,19 @@ impl ActorMetrics {
         )
         .expect("valid metric");
         registry.register(Box::new(publish_wait.clone())).expect("unique metric");
-        Self { registry, steps, episodes, env_failures, slots, reconnects, resent, publish_wait }
+        let lease_slots = IntGaugeVec::new(Opts::new(metric_name("actor", "lease", "slots", false), "Slots by lease state."), &["state"])
+            .expect("valid metric");
+        registry.register(Box::new(lease_slots.clone())).expect("unique metric");
+        let leases = IntCounterVec::new(Opts::new(metric_name("actor", "lease_end", "leases", true), "Leases ended, by how."), &["end"])
+            .expect("valid metric");
+        registry.register(Box::new(leases.clone())).expect("unique metric");
+        let action_wait = Histogram::with_opts(
+            HistogramOpts::new(metric_name("actor", "action_wait", "seconds", false), "Time a leased slot waited for its action.")
+                .buckets(prometheus::exponential_buckets(1e-5, 4.0, 12).expect("valid buckets")),
+        )
+        .expect("valid metric");
+        registry.register(Box::new(action_wait.clone())).expect("unique metric");
+        Self { registry, steps, episodes, env_failures, slots, reconnects, resent, publish_wait, lease_slots, leases, action_wait }
     }
 }
 

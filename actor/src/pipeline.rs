@@ -60,7 +60,7 @@ pub struct PipelineSummary {
     pub steps_per_second: f64,
 }
 
-const CONTROL_TIMEOUT: Duration = Duration::from_secs(30);
+pub(crate) const CONTROL_TIMEOUT: Duration = Duration::from_secs(30);
 /// How long the actor keeps trying to reach a buffer-server after losing it.
 pub const RECONNECT_TIMEOUT: Duration = Duration::from_secs(120);
 /// Rounds between asking the server which steps are durable (to release retained copies).
@@ -80,7 +80,7 @@ pub fn random_action(spec: &ActionSpec, rng: &mut SplitMix64, out: &mut Vec<f32>
     }
 }
 
-fn action_len(spec: &ActionSpec) -> u32 {
+pub(crate) fn action_len(spec: &ActionSpec) -> u32 {
     match *spec {
         ActionSpec::Discrete { .. } => 1,
         ActionSpec::Continuous { dim, .. } => dim,
@@ -88,23 +88,47 @@ fn action_len(spec: &ActionSpec) -> u32 {
 }
 
 /// Per-slot state of the running episode.
-struct Slot {
-    env: Box<dyn Env>,
-    rng: SplitMix64,
+pub(crate) struct Slot {
+    pub(crate) env: Box<dyn Env>,
+    pub(crate) rng: SplitMix64,
     /// Per-slot sequence number of the next step (continues across actor restarts).
-    seq: u64,
+    pub(crate) seq: u64,
     /// Sequence number this run started at.
-    first_seq: u64,
+    pub(crate) first_seq: u64,
     /// Published steps not yet reported durable: (seq, payload), oldest first.
-    retained: VecDeque<(u64, Vec<u8>)>,
-    episode: u64,
-    step_in_episode: u32,
-    episode_return: f64,
+    pub(crate) retained: VecDeque<(u64, Vec<u8>)>,
+    pub(crate) episode: u64,
+    pub(crate) step_in_episode: u32,
+    pub(crate) episode_return: f64,
 }
 
-/// Encodes and publishes one step of `slot`.
+/// Replaces non-finite observation values and reward of a step by 0 and ends the episode there.
+/// Returns whether the step was bad (an env failure, e.g. NaN physics).
+pub(crate) fn sanitize(step: &mut Step) -> bool {
+    let mut bad = !step.reward.is_finite() || !step.discount.is_finite();
+    if let Observation::Vector(v) = &mut step.obs {
+        for x in v.iter_mut().filter(|x| !x.is_finite()) {
+            *x = 0.0;
+            bad = true;
+        }
+    }
+    if bad {
+        if !step.reward.is_finite() {
+            step.reward = 0.0;
+        }
+        if !step.discount.is_finite() {
+            step.discount = 1.0;
+        }
+        step.is_last = true;
+    }
+    bad
+}
+
+/// Encodes and publishes one step of `slot` under `lease_id` with `extra_flags` (`EVAL`,
+/// `ENV_FAILURE`, or `IS_LAST` for a lease's last step) added. An `EVAL` step is not stored, so it
+/// takes no per-slot sequence number and is not kept for resending. Returns its `stream_seq`.
 #[allow(clippy::too_many_arguments)]
-fn publish_step(
+pub(crate) fn publish_step(
     transport: &Transport,
     writer: &mut StreamWriter,
     metrics: &ActorMetrics,
@@ -113,11 +137,13 @@ fn publish_step(
     step: &Step,
     action: &[f32],
     spec: &ActionSpec,
+    lease_id: u64,
+    extra_flags: u32,
     obs_bytes: &mut Vec<u8>,
     payload: &mut Vec<u8>,
-) -> Result<(), ActorError> {
+) -> Result<u64, ActorError> {
     step.obs.write_bytes(obs_bytes);
-    let mut flags = 0;
+    let mut flags = extra_flags;
     if step.is_first {
         flags |= step_flags::IS_FIRST;
     }
@@ -128,7 +154,7 @@ fn publish_step(
         flags |= step_flags::IS_TERMINAL;
     }
     let meta = StepMeta {
-        lease_id: 0,
+        lease_id,
         episode: slot.episode,
         step_in_episode: slot.step_in_episode,
         slot: index,
@@ -149,36 +175,38 @@ fn publish_step(
     payload.resize(meta.payload_len(), 0);
     wire::encode_step(&meta, obs_bytes, action, payload).expect("payload sized from its meta");
     let t = Instant::now();
-    writer.publish(transport, PayloadKind::Step, slot.seq, payload)?;
+    let stream_seq = writer.publish(transport, PayloadKind::Step, slot.seq, payload)?;
     metrics.publish_wait.observe(t.elapsed().as_secs_f64());
     metrics.steps.inc();
-    if slot.retained.len() >= RETAIN_MAX {
-        slot.retained.pop_front();
+    if flags & step_flags::EVAL == 0 {
+        if slot.retained.len() >= RETAIN_MAX {
+            slot.retained.pop_front();
+        }
+        slot.retained.push_back((slot.seq, payload.clone()));
+        slot.seq += 1;
     }
-    slot.retained.push_back((slot.seq, payload.clone()));
-    slot.seq += 1;
-    Ok(())
+    Ok(stream_seq)
 }
 
 /// The actor's connection to the buffer-server: its step stream and control client.
-struct Link<'a> {
-    transport: &'a Transport,
-    writer: StreamWriter,
-    client: ControlClient,
-    registration: ActorRegistration,
-    metrics: &'a ActorMetrics,
-    next_id: u64,
+pub(crate) struct Link<'a> {
+    pub(crate) transport: &'a Transport,
+    pub(crate) writer: StreamWriter,
+    pub(crate) client: ControlClient,
+    pub(crate) registration: ActorRegistration,
+    pub(crate) metrics: &'a ActorMetrics,
+    pub(crate) next_id: u64,
 }
 
 impl Link<'_> {
-    fn call(&mut self, request: &Request) -> Result<Reply, ActorError> {
+    pub(crate) fn call(&mut self, request: &Request) -> Result<Reply, ActorError> {
         self.next_id += 1;
         call(self.transport, &self.client, self.next_id, request)
     }
 
     /// Registers and waits for the server's reader. Returns the server's per-slot next sequence
     /// numbers (what it holds durably). Retries until `timeout` while no server answers.
-    fn register(&mut self, timeout: Duration) -> Result<Vec<u64>, ActorError> {
+    pub(crate) fn register(&mut self, timeout: Duration) -> Result<Vec<u64>, ActorError> {
         let deadline = Instant::now() + timeout;
         let request = Request::RegisterActor(self.registration.clone());
         loop {
@@ -198,7 +226,7 @@ impl Link<'_> {
     }
 
     /// After losing the server: registers again and republishes what it does not hold.
-    fn recover(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
+    pub(crate) fn recover(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
         tracing::warn!(actor = %self.registration.actor, "lost the buffer-server; registering again");
         self.metrics.reconnects.inc();
         self.writer.forget_readers();
@@ -222,7 +250,7 @@ impl Link<'_> {
     }
 
     /// Releases retained steps the server reports durable; recovers if the server is gone.
-    fn trim(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
+    pub(crate) fn trim(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
         let request = Request::Acknowledged { actor: self.registration.actor.clone() };
         match self.call(&request) {
             Ok(Reply::Acknowledged { acknowledged, .. }) => {
@@ -238,9 +266,35 @@ impl Link<'_> {
             Err(e) => Err(e),
         }
     }
+
+    /// Unregisters once everything published is durable (republishing what a restarted server
+    /// lacks). Returns (published, acknowledged) per slot.
+    pub(crate) fn unregister(&mut self, slots: &mut [Slot]) -> Result<(Vec<u64>, Vec<u64>), ActorError> {
+        self.writer.flush(self.transport);
+        // Per-slot sequence numbers reached: what the buffer-server must hold once we unregister.
+        let published: Vec<u64> = slots.iter().map(|s| s.seq).collect();
+        let unregister = Request::UnregisterActor { actor: self.registration.actor.clone(), published: published.clone() };
+        let mut attempts = 0;
+        let acknowledged = loop {
+            attempts += 1;
+            match self.call(&unregister) {
+                Ok(Reply::Unregistered { acknowledged, .. }) if acknowledged == published || attempts >= 3 => break acknowledged,
+                // The server restarted (or lost steps in flight): republish what it lacks, then ask again.
+                Ok(Reply::Unregistered { .. }) | Ok(Reply::Error(_)) | Err(ActorError::Transport(_)) | Err(ActorError::Rejected(_)) if attempts < 3 => {
+                    self.recover(slots)?;
+                }
+                Ok(other) => return Err(ActorError::Rejected(format!("unexpected reply to UnregisterActor: {other:?}"))),
+                Err(e) => return Err(e),
+            }
+        };
+        if acknowledged != published {
+            return Err(ActorError::Incomplete { published, acknowledged });
+        }
+        Ok((published, acknowledged))
+    }
 }
 
-fn call(transport: &Transport, client: &ControlClient, id: u64, request: &Request) -> Result<Reply, ActorError> {
+pub(crate) fn call(transport: &Transport, client: &ControlClient, id: u64, request: &Request) -> Result<Reply, ActorError> {
     let bytes = client.call(transport, &control::encode(id, request), CONTROL_TIMEOUT)?;
     match control::decode::<Reply>(&bytes)?.body {
         Reply::Error(e) => Err(ActorError::Rejected(format!("{:?}: {}", e.code, e.message))),
@@ -287,6 +341,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         action: action_spec.clone(),
         dataset: dataset.to_owned(),
         render: config.actor.render.to_string(),
+        leasable: false,
     };
     let mut link = Link { transport: &transport, writer, client, registration, metrics, next_id: 0 };
     // A restarted actor continues its slots' sequence numbers where the stored data ends.
@@ -311,7 +366,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
             if slot.seq - slot.first_seq >= target {
                 continue;
             }
-            let (step, act) = if pending_reset[i] {
+            let (mut step, act) = if pending_reset[i] {
                 pending_reset[i] = false;
                 slot.step_in_episode = 0;
                 slot.episode_return = 0.0;
@@ -322,8 +377,14 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
                 slot.step_in_episode += 1;
                 (slot.env.step(&action), &action)
             };
+            let failed = sanitize(&mut step);
+            if failed {
+                metrics.env_failures.inc();
+                tracing::error!(slot = i, episode = slot.episode, step = slot.step_in_episode, "env failure (non-finite physics); episode ended");
+            }
+            let extra = if failed { step_flags::ENV_FAILURE } else { 0 };
             slot.episode_return += step.reward as f64;
-            publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, act, &action_spec, &mut obs_bytes, &mut payload)?;
+            publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, act, &action_spec, 0, extra, &mut obs_bytes, &mut payload)?;
             if step.is_last {
                 returns.push(slot.episode_return);
                 slot.episode += 1;
@@ -347,25 +408,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     let elapsed = started.elapsed().as_secs_f64();
     link.writer.flush(&transport);
 
-    // Per-slot sequence numbers reached: what the buffer-server must hold once we unregister.
-    let published: Vec<u64> = slots.iter().map(|s| s.seq).collect();
-    let unregister = Request::UnregisterActor { actor: actor_id.to_owned(), published: published.clone() };
-    let mut attempts = 0;
-    let acknowledged = loop {
-        attempts += 1;
-        match link.call(&unregister) {
-            Ok(Reply::Unregistered { acknowledged, .. }) if acknowledged == published || attempts >= 3 => break acknowledged,
-            // The server restarted (or lost steps in flight): republish what it lacks, then ask again.
-            Ok(Reply::Unregistered { .. }) | Ok(Reply::Error(_)) | Err(ActorError::Transport(_)) | Err(ActorError::Rejected(_)) if attempts < 3 => {
-                link.recover(&mut slots)?;
-            }
-            Ok(other) => return Err(ActorError::Rejected(format!("unexpected reply to UnregisterActor: {other:?}"))),
-            Err(e) => return Err(e),
-        }
-    };
-    if acknowledged != published {
-        return Err(ActorError::Incomplete { published, acknowledged });
-    }
+    let (published, acknowledged) = link.unregister(&mut slots)?;
     if interrupted {
         tracing::info!("stopped early by a termination request; everything published is durable");
     }

@@ -1,6 +1,7 @@
 //! The buffer-server: the hub that stores every step actors publish.
 //!
 //! - [`server`]: the event loop (control, handshakes, ingest, acknowledgement).
+//! - [`leases`]: the lease book (which actor slots serve which learner, in which mode).
 //! - [`index`]: where every stored step lies; reading steps back through memory maps.
 //! - [`batch`]: cutting a batch straight into its shared-memory slice.
 //! - [`recording`]: batch recordings for Tandem replay.
@@ -13,6 +14,7 @@
 pub mod batch;
 pub mod bench;
 pub mod index;
+pub mod leases;
 pub mod metrics;
 pub mod npz;
 pub mod recording;

@@ -1,5 +1,5 @@
 //! The buffer-server's Prometheus metrics (`buffer_server_<name>_<unit>[_total]`).
-use prometheus::{Histogram, HistogramOpts, IntCounter, IntGauge, IntGaugeVec, Opts, Registry};
+use prometheus::{Histogram, HistogramOpts, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry};
 use proto::telemetry::metric_name;
 
 pub struct BufferMetrics {
@@ -28,6 +28,14 @@ pub struct BufferMetrics {
     pub batches: IntCounter,
     /// Time from a batch request's turn to the batch being in the learner's stream.
     pub batch_seconds: Histogram,
+    /// Leased slots now, by mode (label `mode`: `train` or `eval`).
+    pub leases_held: IntGaugeVec,
+    /// Leases granted.
+    pub lease_grants: IntCounter,
+    /// Lease requests refused for lack of free slots (the learner asks again).
+    pub lease_refusals: IntCounter,
+    /// Leases ended, by reason (label `reason`: `released`, `holder_silent`, `actor_gone`).
+    pub lease_ends: IntCounterVec,
 }
 
 impl BufferMetrics {
@@ -61,6 +69,15 @@ impl BufferMetrics {
         )
         .expect("valid metric");
         registry.register(Box::new(batch_seconds.clone())).expect("unique metric");
+        let leases_held = gauge_vec("leased", "slots", "Actor slots leased now, by mode.", "mode");
+        let lease_grants = counter("lease_grant", "leases", "Leases granted.");
+        let lease_refusals = counter("lease_refusal", "requests", "Lease requests refused for lack of free slots.");
+        let lease_ends = IntCounterVec::new(
+            Opts::new(metric_name("buffer-server", "lease_end", "leases", true), "Leases ended, by reason."),
+            &["reason"],
+        )
+        .expect("valid metric");
+        registry.register(Box::new(lease_ends.clone())).expect("unique metric");
         Self {
             registry,
             received,
@@ -75,6 +92,10 @@ impl BufferMetrics {
             recording_batches,
             batches,
             batch_seconds,
+            leases_held,
+            lease_grants,
+            lease_refusals,
+            lease_ends,
         }
     }
 }

@@ -16,6 +16,7 @@ use proto::transport::{ControlCall, ControlServer, PendingReader, Polled, Stream
 use proto::wire::{self, step_flags, ActionKind, BatchLayout, BatchMeta, ObsKind, PayloadKind, StepView};
 
 use crate::index::{Index, SegmentMaps};
+use crate::leases::{EndReason, LeaseBook, Refusal};
 use crate::metrics::BufferMetrics;
 use crate::recording::{RecordedWindow, Recording, RecordingMeta};
 use crate::sampler::{RatioLimiter, WindowSampler, WindowStart};
@@ -90,6 +91,7 @@ pub struct BufferServer {
     learners: HashMap<String, LearnerBatches>,
     recordings: HashMap<String, Recording>,
     parked: Vec<Parked>,
+    leases: LeaseBook,
     metrics: BufferMetrics,
 }
 
@@ -107,7 +109,6 @@ impl BufferServer {
         let transport = Transport::open(&ns, services::BUFFER_SERVER_PROCESS)?;
         let control = ControlServer::create(&transport, &ns.service(services::BUFFER_CONTROL))?;
         Ok(Self {
-            config,
             transport,
             control,
             datasets: HashMap::new(),
@@ -115,6 +116,8 @@ impl BufferServer {
             learners: HashMap::new(),
             recordings: HashMap::new(),
             parked: Vec::new(),
+            leases: LeaseBook::new(Duration::from_millis(config.buffer.lease_timeout_ms)),
+            config,
             metrics,
         })
     }
@@ -180,6 +183,9 @@ impl BufferServer {
             }
         }
         busy |= self.serve_parked()?;
+        let ended = self.leases.expire(Instant::now());
+        busy |= !ended.is_empty();
+        self.lease_ends(&ended);
         // Actors registered by the requests above are still connecting; unregistered ones are gone.
         for name in &names {
             busy |= self.drain_actor(name, DRAIN_PER_TURN)? > 0;
@@ -187,9 +193,26 @@ impl BufferServer {
         Ok(busy)
     }
 
+    /// Counts and logs leases that ended other than by a release.
+    fn lease_ends(&mut self, ended: &[(u64, EndReason)]) {
+        for (lease, reason) in ended {
+            tracing::warn!(lease, reason = reason.label(), "lease ended");
+            self.metrics.lease_ends.with_label_values(&[reason.label()]).inc();
+        }
+        if !ended.is_empty() {
+            self.update_lease_gauges();
+        }
+    }
+
+    fn update_lease_gauges(&self) {
+        let (train, eval) = self.leases.held_slots();
+        self.metrics.leases_held.with_label_values(&["train"]).set(train as i64);
+        self.metrics.leases_held.with_label_values(&["eval"]).set(eval as i64);
+    }
+
     /// Sends a reply, counting and logging errors.
     fn answer(&mut self, call: ControlCall, id: u64, reply: Reply) -> Result<(), ServerError> {
-        if let Reply::Error(e) = &reply {
+        if let Some(e) = reply.as_error().filter(|e| e.code != ErrorCode::NoSlots) {
             self.metrics.control_errors.inc();
             tracing::warn!(code = ?e.code, message = %e.message, "control request refused");
         }
@@ -202,9 +225,34 @@ impl BufferServer {
             Request::Ping => Reply::Pong,
             Request::RegisterActor(reg) => self.register(reg)?,
             Request::UnregisterActor { actor, published } => self.unregister(&actor, &published)?,
-            Request::Lease(_) | Request::LeaseRelease { .. } | Request::Heartbeat { .. } => {
-                error(ErrorCode::Internal, "leases are not served by this version of the buffer-server yet")
+            Request::Lease(req) => match self.leases.request(&req, Instant::now()) {
+                Ok(grant) => {
+                    self.metrics.lease_grants.inc();
+                    tracing::info!(learner = %req.learner, lease = grant.lease_id, actor = %grant.actor, slots = ?grant.slots, mode = ?req.mode, amount = ?req.amount, "lease granted");
+                    self.update_lease_gauges();
+                    Reply::LeaseGrant(grant)
+                }
+                Err(Refusal::NoSlots(why)) => {
+                    // Not an error worth a warning: the learner asks again.
+                    self.metrics.lease_refusals.inc();
+                    return Ok(Reply::Error(ErrorReply { code: ErrorCode::NoSlots, message: why }));
+                }
+                Err(Refusal::Invalid(why)) => error(ErrorCode::Malformed, format!("lease request of learner {:?}: {why}", req.learner)),
+            },
+            Request::LeaseRelease { lease_id } => {
+                if self.leases.release(lease_id) {
+                    tracing::info!(lease = lease_id, "lease released");
+                    self.metrics.lease_ends.with_label_values(&[EndReason::Released.label()]).inc();
+                    self.update_lease_gauges();
+                }
+                // Releasing twice (holder and actor both) is fine.
+                Reply::LeaseReleased { lease_id }
             }
+            Request::Heartbeat { learner } => Reply::HeartbeatOk { leases: self.leases.heartbeat(&learner, Instant::now()) },
+            Request::ActorPoll { actor } => match self.leases.poll(&actor, Instant::now()) {
+                Some(leases) => Reply::Assignments { leases },
+                None => error(ErrorCode::UnknownActor, format!("actor {actor:?} is not registered as leasable; register (again) with `leasable: true`")),
+            },
             Request::OpenBatches { learner } => self.open_batches(&learner)?,
             Request::Acknowledged { actor } => match self.actors.get(&actor) {
                 Some(a) => Reply::Acknowledged { actor, acknowledged: a.acknowledged.clone() },
@@ -272,7 +320,11 @@ impl BufferServer {
             },
         );
         self.metrics.actors.set(self.actors.len() as i64);
-        tracing::info!(actor = %reg.actor, slots, env = %reg.env, dataset = %dataset, "actor registered");
+        if reg.leasable {
+            let ended = self.leases.add_actor(&reg, Instant::now());
+            self.lease_ends(&ended);
+        }
+        tracing::info!(actor = %reg.actor, slots, env = %reg.env, dataset = %dataset, leasable = reg.leasable, "actor registered");
         Ok(Reply::Registered { actor: reg.actor, dataset, next_seq })
     }
 
@@ -303,6 +355,8 @@ impl BufferServer {
         self.write_chunk(&dataset, sync)?;
         let a = self.actors.remove(actor).expect("checked above");
         self.metrics.actors.set(self.actors.len() as i64);
+        let ended = self.leases.remove_actor(actor);
+        self.lease_ends(&ended);
         if a.acknowledged.as_slice() != published {
             tracing::error!(actor, ?published, acknowledged = ?a.acknowledged, "actor published steps that were not stored");
         }
@@ -328,6 +382,8 @@ impl BufferServer {
                 tracing::error!(actor = name, error = %e, "step stream handshake failed; dropping the actor");
                 self.actors.remove(name);
                 self.metrics.actors.set(self.actors.len() as i64);
+                let ended = self.leases.remove_actor(name);
+                self.lease_ends(&ended);
                 Ok(true)
             }
         }
@@ -344,6 +400,8 @@ impl BufferServer {
                     tracing::error!(actor = name, error = %e, "step stream failed; dropping the actor");
                     self.actors.remove(name);
                     self.metrics.actors.set(self.actors.len() as i64);
+                    let ended = self.leases.remove_actor(name);
+                    self.lease_ends(&ended);
                     return Ok(handled);
                 }
             };

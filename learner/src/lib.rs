@@ -1,5 +1,14 @@
 //! The learner: DreamerV3 on tch. For now the libtorch self-check the test suite and
 //! `learner doctor` run; the agents build on it.
+pub mod episodes;
+pub mod leasing;
+pub mod behavior;
+pub mod expl;
+pub mod nets;
+pub mod optim;
+pub mod preset;
+pub mod returns;
+
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 

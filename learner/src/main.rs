@@ -1,5 +1,6 @@
 //! `learner`: DreamerV3 agents (see the library docs).
 use clap::{Parser, Subcommand};
+use proto::cli::ConfigArgs;
 
 #[derive(Parser)]
 #[command(version, about = "tandem learner: DreamerV3 on libtorch")]
@@ -16,13 +17,61 @@ enum Command {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
+    /// Lease actor slots and run episodes under the random policy (the baseline of every curve);
+    /// prints a JSON summary. `--mode eval` steps are never stored; `train` ones go into `--dataset`.
+    Act {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Learner name, unique within the experiment.
+        #[arg(long, default_value = "random")]
+        id: String,
+        /// Slots to lease (of one actor).
+        #[arg(long, default_value_t = 1)]
+        slots: u32,
+        /// Episodes per slot.
+        #[arg(long, default_value_t = 10)]
+        episodes: u64,
+        #[arg(long, value_parser = ["eval", "train"], default_value = "eval")]
+        mode: String,
+        /// Dataset of `train` steps (the serving actor's).
+        #[arg(long, default_value = "active")]
+        dataset: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 300)]
+        timeout_s: u64,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    proto::telemetry::init_tracing("info");
     match cli.command {
+        Command::Act { config, id, slots, episodes, mode, dataset, seed, timeout_s } => {
+            let config = config.load()?;
+            proto::telemetry::init_tracing(&config.telemetry.log);
+            let ns = config.experiment.namespace();
+            let transport = proto::transport::Transport::open(&ns, &proto::names::services::learner_process(&id))?;
+            let mut client = learner::leasing::LeaseClient::new(&transport, &id)?;
+            let mode = match mode.as_str() {
+                "train" => proto::control::LeaseMode::Train { dataset },
+                _ => proto::control::LeaseMode::Eval,
+            };
+            let mut policy = learner::episodes::RandomPolicy(proto::rng::SplitMix64::new(seed));
+            let summary = learner::episodes::run_episodes(
+                &transport,
+                &mut client,
+                &mut policy,
+                slots,
+                mode,
+                episodes,
+                seed,
+                std::time::Duration::from_secs(timeout_s),
+            )?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
         Command::Doctor { device } => {
+            proto::telemetry::init_tracing("info");
             let report = learner::doctor(&device)?;
             println!("{}", serde_json::to_string(&report)?);
             anyhow::ensure!(report.ok, "libtorch computed a wrong matrix product: {:?}", report.matmul);

@@ -243,6 +243,9 @@ pub struct BufferConfig {
     /// Steps stored before the first batch is handed out. Allowed: 0..=`capacity_steps`.
     /// Default 1024.
     pub min_steps: u64,
+    /// A learner whose heartbeats stop for this long, or a serving actor that stops polling for
+    /// this long, loses its leases (the slots return to the pool). Allowed: >= 100. Default 5000.
+    pub lease_timeout_ms: u64,
 }
 
 impl Default for BufferConfig {
@@ -255,6 +258,7 @@ impl Default for BufferConfig {
             batch_length: 64,
             train_ratio: 512.0,
             min_steps: 1024,
+            lease_timeout_ms: 5000,
         }
     }
 }
@@ -780,6 +784,7 @@ impl BufferConfig {
         check_range("buffer.chunk_steps", self.chunk_steps, 1..=65536)?;
         check_range("buffer.batch_size", self.batch_size, 1..=4096)?;
         check_range("buffer.batch_length", self.batch_length, 1..=4096)?;
+        check_at_least("buffer.lease_timeout_ms", self.lease_timeout_ms, 100)?;
         if !(self.train_ratio.is_finite() && self.train_ratio > 0.0) {
             return Err(invalid(
                 "buffer.train_ratio",

@@ -35,10 +35,15 @@ pub enum Request {
     Acknowledged { actor: String },
     /// A learner asks for actor time.
     Lease(LeaseRequest),
-    /// A learner gives a lease back early.
+    /// A learner gives a lease back early, or an actor reports it finished (its amount is done,
+    /// or the holder stopped sending actions).
     LeaseRelease { lease_id: u64 },
-    /// A learner is alive; leases of learners whose heartbeats stop are revoked.
+    /// A learner is alive; leases of learners whose heartbeats stop are revoked. The reply lists
+    /// the learner's live leases, so it learns of revoked ones.
     Heartbeat { learner: String },
+    /// A leasable actor asks which of its slots are leased (it polls; a poll is also its sign of
+    /// life: an actor that stops polling loses its leases).
+    ActorPoll { actor: String },
     /// A learner asks for its batch stream; it connects to the returned service before asking for
     /// batches.
     OpenBatches { learner: String },
@@ -60,12 +65,25 @@ pub enum Reply {
     Acknowledged { actor: String, acknowledged: Vec<u64> },
     LeaseGrant(LeaseGrant),
     LeaseReleased { lease_id: u64 },
-    HeartbeatOk,
+    /// The learner's live leases.
+    HeartbeatOk { leases: Vec<u64> },
+    /// The actor's live leases.
+    Assignments { leases: Vec<Assignment> },
     /// The learner's batch stream exists; connect a stream reader to `service`.
     BatchesOpen { service: String },
     Batch(BatchReady),
     Pong,
     Error(ErrorReply),
+}
+
+impl Reply {
+    /// The error, if this is one.
+    pub fn as_error(&self) -> Option<&ErrorReply> {
+        match self {
+            Reply::Error(e) => Some(e),
+            _ => None,
+        }
+    }
 }
 
 /// Observation layout of an env.
@@ -99,6 +117,9 @@ pub struct ActorRegistration {
     pub dataset: String,
     /// Render preset of image observations (`paper` or `fast`); recorded with the data.
     pub render: String,
+    /// Whether its slots serve leases (`actor serve`); a self-driven actor's do not.
+    #[serde(default)]
+    pub leasable: bool,
 }
 
 /// Whether leased steps are stored.
@@ -110,7 +131,8 @@ pub enum LeaseMode {
     Eval,
 }
 
-/// How long a lease lasts.
+/// How long a lease lasts, per slot: each of its slots runs this many steps (the last marked
+/// `is_last`, a truncation) or episodes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum LeaseAmount {
     Steps(u64),
@@ -132,6 +154,23 @@ pub struct LeaseGrant {
     pub lease_id: u64,
     pub actor: String,
     pub slots: Vec<u32>,
+    /// What the actor hosts.
+    pub env: String,
+    pub obs: ObsSpec,
+    pub action: ActionSpec,
+}
+
+/// A lease as the actor that serves it sees it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Assignment {
+    pub lease_id: u64,
+    /// The holder; the actor reads its actions from this learner's action stream.
+    pub learner: String,
+    pub slots: Vec<u32>,
+    pub mode: LeaseMode,
+    /// Per slot: each slot runs this many steps (the last one marked `is_last`) or episodes.
+    pub amount: LeaseAmount,
+    pub seed: u64,
 }
 
 /// Where a batch comes from.
@@ -176,6 +215,9 @@ pub enum ErrorCode {
     UnknownDataset,
     UnknownView,
     NoCapacity,
+    /// No actor has the slots free now; ask again later.
+    NoSlots,
+    UnknownLease,
     Timeout,
     Internal,
 }

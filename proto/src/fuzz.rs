@@ -97,6 +97,7 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
                 action: ActionSpec::Continuous { dim: 6, low: -1.0, high: 1.0 },
                 dataset: "d".into(),
                 render: "paper".into(),
+                leasable: true,
             })),
             control::encode(3, &Request::Batch(BatchRequest {
                 learner: "l".into(),

@@ -73,9 +73,15 @@ pub mod services {
         format!("buffer/batches/{learner}")
     }
 
-    /// The action stream a lease holder publishes to an actor.
-    pub fn actor_actions(actor: &str) -> String {
-        format!("actor/{actor}/actions")
+    /// The action stream a learner publishes for the actors whose slots it leases (one writer,
+    /// one reader per serving actor; actions carry the lease id and slot).
+    pub fn learner_actions(learner: &str) -> String {
+        format!("learner/{learner}/actions")
+    }
+
+    /// Process (and inbox) name of learner `id`.
+    pub fn learner_process(id: &str) -> String {
+        format!("learner-{id}")
     }
 }
 

@@ -1,0 +1,151 @@
+//! Running whole episodes on leased slots under a policy: evaluation (`eval` leases) and the
+//! random-policy baseline of `learner act`.
+//!
+//! Each round collects every step that arrived, hands the steps that wait for an action (all but
+//! `is_last`) to the policy as one batch, and publishes its actions. Returns are summed per slot
+//! and episode; an episode counts when its `is_last` step arrives.
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use proto::control::{ActionSpec, LeaseAmount, LeaseMode};
+use proto::rng::SplitMix64;
+use proto::transport::Transport;
+use serde::Serialize;
+
+use crate::leasing::{LeaseClient, LeaseError, LeasedStep};
+
+/// A policy over a batch of steps of leased slots.
+pub trait Policy {
+    /// Actions for `steps` (same order); every step is of a slot that waits for an action. `all`
+    /// holds every step of the round (including `is_last` ones) so recurrent state can be reset.
+    fn act(&mut self, steps: &[&LeasedStep], spec: &ActionSpec) -> Vec<Vec<f32>>;
+}
+
+/// Uniformly random actions.
+pub struct RandomPolicy(pub SplitMix64);
+
+impl Policy for RandomPolicy {
+    fn act(&mut self, steps: &[&LeasedStep], spec: &ActionSpec) -> Vec<Vec<f32>> {
+        steps
+            .iter()
+            .map(|_| match *spec {
+                ActionSpec::Discrete { n } => vec![self.0.below(n as usize) as f32],
+                ActionSpec::Continuous { dim, low, high } => (0..dim).map(|_| low + (high - low) * self.0.unit_f32()).collect(),
+            })
+            .collect()
+    }
+}
+
+/// What a run of episodes gave.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodesSummary {
+    pub env: String,
+    pub mode: String,
+    pub episodes: u64,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub length_mean: f64,
+    pub steps: u64,
+    pub env_failures: u64,
+    pub seconds: f64,
+}
+
+/// Leases `slots` slots in `mode` for `episodes_per_slot` episodes each and runs them under
+/// `policy`. Gives up after `timeout`.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episodes(
+    transport: &Transport,
+    client: &mut LeaseClient,
+    policy: &mut dyn Policy,
+    slots: u32,
+    mode: LeaseMode,
+    episodes_per_slot: u64,
+    seed: u64,
+    timeout: Duration,
+) -> Result<EpisodesSummary, LeaseError> {
+    let started = Instant::now();
+    let held = client.lease(transport, slots, mode.clone(), LeaseAmount::Episodes(episodes_per_slot), seed, timeout)?;
+    let lease = held.grant.lease_id;
+    let spec = held.grant.action.clone();
+    let mut returns = Vec::new();
+    let mut lengths = Vec::new();
+    let mut running: BTreeMap<u32, (f64, u64)> = BTreeMap::new();
+    let mut done: BTreeMap<u32, u64> = BTreeMap::new();
+    let mut steps = 0u64;
+    let mut failures = 0u64;
+    let mut batch = Vec::new();
+    let target = slots as u64 * episodes_per_slot;
+    let mut ended = false;
+    while (returns.len() as u64) < target {
+        if started.elapsed() > timeout || transport.termination_requested() {
+            return Err(LeaseError::NoSlots { waited: started.elapsed(), why: format!("{} of {target} episodes finished in time", returns.len()) });
+        }
+        if client.keep_alive(transport)?.iter().any(|h| h.grant.lease_id == lease) {
+            ended = true;
+        }
+        batch.clear();
+        if client.poll_steps(transport, &mut batch)? == 0 {
+            if ended {
+                // The actor gives the lease back after its last step, so everything is here.
+                return Err(LeaseError::Refused(format!(
+                    "lease {lease} ended (actor restarted, or gave up waiting for actions) after {} of {target} episodes",
+                    returns.len()
+                )));
+            }
+            client.wait(transport, Duration::from_millis(5))?;
+            continue;
+        }
+        let mut waiting = Vec::new();
+        for s in batch.iter().filter(|s| s.lease_id == lease) {
+            steps += 1;
+            let r = running.entry(s.slot).or_insert((0.0, 0));
+            if s.is_first {
+                *r = (0.0, 0);
+            } else {
+                r.0 += s.reward as f64;
+                r.1 += 1;
+            }
+            failures += s.env_failure as u64;
+            if s.is_last {
+                returns.push(r.0);
+                lengths.push(r.1 as f64);
+                *done.entry(s.slot).or_default() += 1;
+            } else {
+                waiting.push(s);
+            }
+        }
+        if !waiting.is_empty() {
+            let actions = policy.act(&waiting, &spec);
+            for (s, a) in waiting.iter().zip(&actions) {
+                client.act(transport, s, &spec, a)?;
+            }
+            client.flush(transport);
+        }
+    }
+    client.forget(lease);
+    let (mean, std) = mean_std(&returns);
+    Ok(EpisodesSummary {
+        env: held.grant.env,
+        mode: match mode {
+            LeaseMode::Train { .. } => "train".into(),
+            LeaseMode::Eval => "eval".into(),
+        },
+        episodes: returns.len() as u64,
+        return_mean: mean,
+        return_std: std,
+        length_mean: mean_std(&lengths).0,
+        steps,
+        env_failures: failures,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Mean and (population) standard deviation.
+pub fn mean_std(xs: &[f64]) -> (f64, f64) {
+    if xs.is_empty() {
+        return (0.0, 0.0);
+    }
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    (mean, (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt())
+}

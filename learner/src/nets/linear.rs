@@ -1,0 +1,144 @@
+//! Dense layers with the reference's `trunc_normal_in` initialisation.
+//!
+//! - init: `W ~ 1.1368 · outscale / sqrt(fan_in) · TruncNormal(0, 1, [−2, 2])`, bias 0. The
+//!   factor 1.1368 undoes the truncation's shrinkage of the standard deviation (0.8796), so
+//!   `Var(W) ≈ outscale² / fan_in` (variance scaling on the fan-in).
+//! - `Linear`: `y = x W + b`, `x [.., in]`, `W [in, out]`, `b [out]`.
+//! - `BlockLinear`: `g` independent blocks, `x [.., in]` seen as `[.., g, in/g]`,
+//!   `W [g, in/g, out/g]`, `y_k = x_k W_k`, flattened to `[.., out]` plus `b [out]`. Its
+//!   fan-in is the whole `in` (the reference counts the block axis as receptive field).
+use tch::{nn, Kind, Tensor};
+
+/// The standard normal's CDF at −2 and 2, bounds of the truncated normal's inverse-CDF draw.
+const PHI_MINUS_2: f64 = 0.022_750_131_948_179_195;
+const PHI_PLUS_2: f64 = 0.977_249_868_051_820_8;
+
+/// Draws `shape` from `1.1368 · outscale / sqrt(fan_in) · TruncNormal(0, 1, [−2, 2])` on the
+/// path's device with tch's RNG (inverse CDF of a uniform draw), and registers it as `name`.
+pub fn trunc_normal_in(path: &nn::Path, name: &str, shape: &[i64], fan_in: i64, outscale: f64) -> Tensor {
+    if outscale == 0.0 {
+        return path.zeros(name, shape);
+    }
+    let u = Tensor::empty(shape, (Kind::Float, path.device())).uniform_(PHI_MINUS_2, PHI_PLUS_2);
+    let z = (u * 2.0 - 1.0).erfinv() * std::f64::consts::SQRT_2;
+    let w = z.clamp(-2.0, 2.0) * (1.1368 * outscale / (fan_in as f64).sqrt());
+    path.var_copy(name, &w)
+}
+
+/// `y = x W + b` with `W [in, out]` under `path / "weight"` and `b [out]` under `path / "bias"`.
+#[derive(Debug)]
+pub struct Linear {
+    /// `W [in, out]`.
+    pub weight: Tensor,
+    /// `b [out]`, absent when built with `bias = false`.
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// A layer `in → out` with trunc-normal fan-in init scaled by `outscale` and a zero bias.
+    pub fn new(path: nn::Path, input: i64, output: i64, outscale: f64, bias: bool) -> Linear {
+        let weight = trunc_normal_in(&path, "weight", &[input, output], input, outscale);
+        let bias = bias.then(|| path.zeros("bias", &[output]));
+        Linear { weight, bias }
+    }
+
+    /// Input width.
+    pub fn input(&self) -> i64 {
+        self.weight.size()[0]
+    }
+
+    /// Output width.
+    pub fn output(&self) -> i64 {
+        self.weight.size()[1]
+    }
+
+    /// Maps `x [.., in]` to `[.., out]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let size = x.size();
+        assert_eq!(size.last().copied(), Some(self.input()), "Linear: expected [.., {}], got {size:?}", self.input());
+        let y = x.matmul(&self.weight);
+        match &self.bias {
+            Some(b) => y + b,
+            None => y,
+        }
+    }
+}
+
+/// Block-diagonal dense layer: `blocks` independent `in/g → out/g` maps side by side.
+#[derive(Debug)]
+pub struct BlockLinear {
+    /// `W [g, in/g, out/g]`.
+    pub weight: Tensor,
+    /// `b [out]`.
+    pub bias: Tensor,
+    /// Number of blocks `g`.
+    pub blocks: i64,
+}
+
+impl BlockLinear {
+    /// `in → out` in `blocks` groups; both widths must divide by `blocks`.
+    pub fn new(path: nn::Path, input: i64, output: i64, blocks: i64, outscale: f64) -> BlockLinear {
+        assert!(
+            input % blocks == 0 && output % blocks == 0,
+            "BlockLinear: in={input} and out={output} must both divide by blocks={blocks}"
+        );
+        let shape = [blocks, input / blocks, output / blocks];
+        let weight = trunc_normal_in(&path, "weight", &shape, input, outscale);
+        let bias = path.zeros("bias", &[output]);
+        BlockLinear { weight, bias, blocks }
+    }
+
+    /// Maps `x [.., in]` (block `k` = features `k·in/g .. (k+1)·in/g`) to `[.., out]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let w = self.weight.size();
+        let (g, i, o) = (w[0], w[1], w[2]);
+        let size = x.size();
+        assert_eq!(size.last().copied(), Some(g * i), "BlockLinear: expected [.., {}], got {size:?}", g * i);
+        let lead = &size[..size.len() - 1];
+        let grouped = x.reshape([-1, g, i]).transpose(0, 1);
+        let y = grouped.bmm(&self.weight).transpose(0, 1);
+        let mut out = lead.to_vec();
+        out.push(g * o);
+        y.reshape(out.as_slice()) + &self.bias
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn trunc_normal_init_has_unit_fan_in_variance_and_stays_within_two_sigma() {
+        // Var(TruncNormal[−2,2]) = 0.7737, so 1.1368² · 0.7737 / fan_in ≈ 1.0 / fan_in.
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let l = Linear::new(vs.root() / "l", 400, 500, 1.0, true);
+        let w = &l.weight * 20.0; // sqrt(400) = 20 → unit variance
+        let var = w.var(true).double_value(&[]);
+        let max = w.abs().max().double_value(&[]);
+        assert!((var - 1.0).abs() < 0.02, "variance {var}");
+        assert!(max <= 2.0 * 1.1368 + 1e-5, "max {max}");
+        assert_eq!(l.bias.unwrap().abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn block_linear_equals_a_block_diagonal_dense_map() {
+        // Two blocks 2→1: W_0 = [1, 2]ᵀ, W_1 = [3, 4]ᵀ; x = [1, 1, 1, −1]
+        // → y = [1·1 + 1·2, 1·3 − 1·4] = [3, −1].
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut l = BlockLinear::new(vs.root() / "b", 4, 2, 2, 1.0);
+        tch::no_grad(|| l.weight.copy_(&Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0]).view([2, 2, 1])));
+        let y = l.forward(&Tensor::from_slice(&[1.0f32, 1.0, 1.0, -1.0]).view([1, 1, 4]));
+        assert_eq!(y.size(), vec![1, 1, 2]);
+        assert_eq!(Vec::<f32>::try_from(y.reshape([-1])).unwrap(), vec![3.0, -1.0]);
+    }
+
+    #[test]
+    fn zero_outscale_gives_a_zero_layer() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let l = Linear::new(vs.root() / "z", 3, 4, 0.0, false);
+        assert_eq!(l.weight.abs().sum(Kind::Float).double_value(&[]), 0.0);
+        assert!(l.bias.is_none());
+    }
+}

@@ -1,0 +1,133 @@
+//! Elementwise squashing and categorical-distribution helpers shared by the world model and
+//! the actor-critic (DreamerV3, Hafner et al. 2023, sections 2 and 3).
+//!
+//! - `symlog(x) = sign(x) · ln(1 + |x|)`, `symexp(x) = sign(x) · (exp(|x|) − 1)`; inverses.
+//! - unimix: `p = (1 − α) · softmax(l) + α / K` over the last axis of `l [.., K]`, α = 0.01.
+//! - `KL(p ‖ q) = Σ_k p_k (ln p_k − ln q_k)` over the last axis, both after unimix.
+//! - straight-through one-hot sample: `onehot(k ~ p) + p − sg(p)`, shape `[.., K]`.
+use tch::{Kind, Tensor};
+
+/// `sign(x) · ln(1 + |x|)`, elementwise.
+pub fn symlog(x: &Tensor) -> Tensor {
+    x.sign() * x.abs().log1p()
+}
+
+/// `sign(x) · (exp(|x|) − 1)`, elementwise; the inverse of [`symlog`].
+pub fn symexp(x: &Tensor) -> Tensor {
+    x.sign() * x.abs().expm1()
+}
+
+/// Probabilities `(1 − mix) · softmax(logits) + mix / K` over the last axis `[.., K]`.
+pub fn unimix_probs(logits: &Tensor, mix: f64) -> Tensor {
+    let probs = logits.to_kind(Kind::Float).softmax(-1, Kind::Float);
+    if mix == 0.0 {
+        return probs;
+    }
+    let classes = *logits.size().last().expect("unimix needs at least one axis") as f64;
+    probs * (1.0 - mix) + mix / classes
+}
+
+/// Log-probabilities `ln((1 − mix) · softmax(logits) + mix / K)` over the last axis `[.., K]`.
+pub fn unimix_logprobs(logits: &Tensor, mix: f64) -> Tensor {
+    if mix == 0.0 {
+        return logits.to_kind(Kind::Float).log_softmax(-1, Kind::Float);
+    }
+    unimix_probs(logits, mix).log()
+}
+
+/// `KL(p ‖ q)` per categorical over the last axis, where `p` and `q` are the unimix
+/// distributions of `lhs` and `rhs` logits `[.., K]`; returns `[..]`.
+pub fn categorical_kl(lhs: &Tensor, rhs: &Tensor, mix: f64) -> Tensor {
+    let logp = unimix_logprobs(lhs, mix);
+    let logq = unimix_logprobs(rhs, mix);
+    (logp.exp() * (logp - logq)).sum_dim_intlist(-1, false, Kind::Float)
+}
+
+/// Entropy `−Σ p ln p` per categorical over the last axis of unimix logits `[.., K]`; `[..]`.
+pub fn categorical_entropy(logits: &Tensor, mix: f64) -> Tensor {
+    let logp = unimix_logprobs(logits, mix);
+    -(logp.exp() * logp).sum_dim_intlist(-1, false, Kind::Float)
+}
+
+/// Draws one class per categorical from `probs [.., K]` with tch's RNG and returns the
+/// one-hot sample with straight-through gradients `onehot + probs − sg(probs)`, `[.., K]`.
+pub fn onehot_straight_through(probs: &Tensor) -> Tensor {
+    let size = probs.size();
+    let classes = *size.last().expect("a categorical needs a class axis");
+    let flat = probs.detach().reshape([-1, classes]);
+    let index = flat.multinomial(1, true);
+    let onehot = flat.zeros_like().scatter_value(1, &index, 1.0).reshape(size.as_slice());
+    onehot + probs - probs.detach()
+}
+
+/// Mode (argmax) of `probs [.., K]` as a one-hot tensor with straight-through gradients.
+pub fn onehot_mode(probs: &Tensor) -> Tensor {
+    let index = probs.detach().argmax(-1, true);
+    let onehot = probs.detach().zeros_like().scatter_value(-1, &index, 1.0);
+    onehot + probs - probs.detach()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vals(t: &Tensor) -> Vec<f64> {
+        Vec::<f64>::try_from(t.to_kind(Kind::Double).reshape([-1])).unwrap()
+    }
+
+    fn close(a: &[f64], b: &[f64], tol: f64) {
+        assert_eq!(a.len(), b.len(), "{a:?} vs {b:?}");
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() <= tol, "{a:?} vs {b:?}");
+        }
+    }
+
+    #[test]
+    fn symlog_and_symexp_match_hand_values_and_invert_each_other() {
+        // symlog(e − 1) = ln(e) = 1; symlog(−(e² − 1)) = −2; symlog(0) = 0; symlog(9) = ln 10.
+        let e = std::f64::consts::E;
+        let x = Tensor::from_slice(&[e - 1.0, -(e * e - 1.0), 0.0, 9.0]);
+        close(&vals(&symlog(&x)), &[1.0, -2.0, 0.0, 10f64.ln()], 1e-12);
+        // symexp(1) = e − 1, symexp(−2) = −(e² − 1).
+        close(&vals(&symexp(&Tensor::from_slice(&[1.0, -2.0]))), &[e - 1.0, -(e * e - 1.0)], 1e-12);
+        let y = Tensor::from_slice(&[-1000.0f64, -3.5, -1e-3, 0.0, 0.25, 7.0, 1e4]);
+        close(&vals(&symexp(&symlog(&y))), &vals(&y), 1e-9);
+    }
+
+    #[test]
+    fn unimix_puts_one_percent_uniform_mass_on_the_softmax() {
+        // logits [0, ln 3] → softmax [1/4, 3/4]; 0.99·[0.25, 0.75] + 0.01/2 = [0.2525, 0.7475].
+        let l = Tensor::from_slice(&[0.0f32, 3f32.ln()]);
+        close(&vals(&unimix_probs(&l, 0.01)), &[0.2525, 0.7475], 1e-6);
+        close(&vals(&unimix_logprobs(&l, 0.01)), &[0.2525f64.ln(), 0.7475f64.ln()], 1e-6);
+    }
+
+    #[test]
+    fn categorical_kl_matches_hand_value() {
+        // Without unimix: p = [1/4, 3/4], q = [1/2, 1/2]:
+        // KL = 0.25·ln(0.5) + 0.75·ln(1.5) = 0.130812035...
+        let p = Tensor::from_slice(&[0.0f32, 3f32.ln()]);
+        let q = Tensor::from_slice(&[0.0f32, 0.0]);
+        let want = 0.25 * 0.5f64.ln() + 0.75 * 1.5f64.ln();
+        close(&vals(&categorical_kl(&p, &q, 0.0)), &[want], 1e-6);
+        // Entropy of [1/4, 3/4] = −(0.25 ln 0.25 + 0.75 ln 0.75) = 0.562335...
+        let h = -(0.25 * 0.25f64.ln() + 0.75 * 0.75f64.ln());
+        close(&vals(&categorical_entropy(&p, 0.0)), &[h], 1e-6);
+    }
+
+    #[test]
+    fn straight_through_samples_are_one_hot_with_the_probabilities_gradient() {
+        tch::manual_seed(0);
+        let logits = Tensor::from_slice(&[0.5f32, -1.0, 2.0, 0.0, 0.0, 0.0]).view([2, 3]).set_requires_grad(true);
+        let probs = unimix_probs(&logits, 0.01);
+        let s = onehot_straight_through(&probs);
+        // Each row sums to one and takes only the values 0 and 1 (up to rounding).
+        close(&vals(&s.sum_dim_intlist(-1, false, Kind::Float)), &[1.0, 1.0], 1e-6);
+        assert!(vals(&s).iter().all(|v| v.abs() < 1e-6 || (v - 1.0).abs() < 1e-6));
+        // d(Σ w·s)/d logits equals d(Σ w·probs)/d logits, the straight-through estimator.
+        let w = Tensor::from_slice(&[1.0f32, 2.0, 3.0, -1.0, 0.5, 4.0]).view([2, 3]);
+        let g1 = Tensor::run_backward(&[(&s * &w).sum(Kind::Float)], &[&logits], true, false);
+        let g2 = Tensor::run_backward(&[(&probs * &w).sum(Kind::Float)], &[&logits], false, false);
+        close(&vals(&g1[0]), &vals(&g2[0]), 1e-6);
+    }
+}

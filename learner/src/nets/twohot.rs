@@ -1,0 +1,141 @@
+//! Two-hot encoding over a fixed grid of bins (DreamerV3, section 3, "Robust predictions").
+//!
+//! A scalar `x` between neighbouring bins `b_k ≤ x < b_{k+1}` becomes the vector with weight
+//! `(b_{k+1} − x)/(b_{k+1} − b_k)` on bin `k` and `(x − b_k)/(b_{k+1} − b_k)` on bin `k + 1`;
+//! outside `[b_0, b_{n−1}]` all weight goes to the nearest end bin. Shapes: `x [..]`,
+//! `bins [n]`, encoding `[.., n]`. Decoding is the expectation `Σ_k p_k b_k`, summed from the
+//! outside in so that symmetric bins with uniform `p` give exactly 0.
+//!
+//! The reward and value heads work in symlog space: bins = `linspace(−20, 20, 255)`, the
+//! target is `twohot(symlog(y))` and the prediction `symexp(Σ p_k b_k)`.
+use tch::{Device, Kind, Tensor};
+
+/// `n` bins evenly spaced over `[lo, hi]` (f32 `[n]`), mirrored so that `bins[i] = −bins[n−1−i]`
+/// exactly whenever `lo = −hi` (and the middle bin of an odd grid is exactly 0).
+pub fn bins(n: i64, lo: f64, hi: f64, device: Device) -> Tensor {
+    assert!(n >= 2 && lo < hi, "bins needs n ≥ 2 and lo < hi, got n={n}, lo={lo}, hi={hi}");
+    let step = (hi - lo) / (n - 1) as f64;
+    let values: Vec<f32> = if lo == -hi {
+        let half: Vec<f64> = (0..(n + 1) / 2).map(|i| lo + step * i as f64).collect();
+        let mut v: Vec<f64> = half.clone();
+        if n % 2 == 1 {
+            *v.last_mut().unwrap() = 0.0;
+        }
+        let mirrored: Vec<f64> = half[..(n / 2) as usize].iter().rev().map(|b| -b).collect();
+        v.extend(mirrored);
+        v.into_iter().map(|b| b as f32).collect()
+    } else {
+        (0..n).map(|i| (lo + step * i as f64) as f32).collect()
+    };
+    Tensor::from_slice(&values).to_device(device)
+}
+
+/// The two-hot encoding of `x [..]` over increasing `bins [n]`: `[.., n]`, each row sums to 1.
+pub fn encode(x: &Tensor, bins: &Tensor) -> Tensor {
+    let n = bins.size()[0];
+    let x = x.to_kind(Kind::Float).detach();
+    let xe = x.unsqueeze(-1);
+    let below = (bins.le_tensor(&xe).to_kind(Kind::Int64).sum_dim_intlist(-1, false, Kind::Int64) - 1)
+        .clamp(0, n - 1);
+    let above = (bins.gt_tensor(&xe).to_kind(Kind::Int64).sum_dim_intlist(-1, false, Kind::Int64).neg() + n)
+        .clamp(0, n - 1);
+    let equal = below.eq_tensor(&above);
+    let shape = below.size();
+    let pick = |idx: &Tensor| bins.index_select(0, &idx.reshape([-1])).reshape(shape.as_slice());
+    let one = x.ones_like();
+    let to_below = one.where_self(&equal, &(pick(&below) - &x).abs());
+    let to_above = one.where_self(&equal, &(pick(&above) - &x).abs());
+    let total = &to_below + &to_above;
+    let w_below = (&to_above / &total).unsqueeze(-1);
+    let w_above = (&to_below / &total).unsqueeze(-1);
+    let mut out_shape = shape.clone();
+    out_shape.push(n);
+    Tensor::zeros(out_shape.as_slice(), (Kind::Float, x.device()))
+        .scatter_add(-1, &below.unsqueeze(-1), &w_below)
+        .scatter_add(-1, &above.unsqueeze(-1), &w_above)
+}
+
+/// The expectation `Σ_k probs_k · bins_k` over the last axis of `probs [.., n]`: `[..]`.
+/// Sums mirrored pairs first, so symmetric bins under uniform probabilities give exactly 0.
+pub fn decode(probs: &Tensor, bins: &Tensor) -> Tensor {
+    let n = bins.size()[0];
+    let weighted = probs.to_kind(Kind::Float) * bins;
+    let m = n / 2;
+    let left = weighted.narrow(-1, 0, m).flip([-1]);
+    let right = weighted.narrow(-1, n - m, m);
+    let paired = (left + right).sum_dim_intlist(-1, false, Kind::Float);
+    if n % 2 == 1 {
+        paired + weighted.select(-1, m)
+    } else {
+        paired
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vals(t: &Tensor) -> Vec<f64> {
+        Vec::<f64>::try_from(t.to_kind(Kind::Double).reshape([-1])).unwrap()
+    }
+
+    fn close(a: &[f64], b: &[f64], tol: f64) {
+        assert_eq!(a.len(), b.len(), "{a:?} vs {b:?}");
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() <= tol, "{a:?} vs {b:?}");
+        }
+    }
+
+    #[test]
+    fn the_critic_bins_span_minus_twenty_to_twenty_symmetrically() {
+        // linspace(−20, 20, 255): step 40/254, middle bin (index 127) exactly 0.
+        let b = vals(&bins(255, -20.0, 20.0, Device::Cpu));
+        assert_eq!(b.len(), 255);
+        assert_eq!((b[0], b[127], b[254]), (-20.0, 0.0, 20.0));
+        close(&[b[128]], &[40.0 / 254.0], 1e-6);
+        assert!((0..255).all(|i| b[i] == -b[254 - i]));
+    }
+
+    #[test]
+    fn two_hot_puts_all_weight_on_a_bin_it_hits_exactly() {
+        // bins [−2, −1, 0, 1, 2]; x = 1 is bin 3 → [0, 0, 0, 1, 0]; x = −2 is bin 0.
+        let b = bins(5, -2.0, 2.0, Device::Cpu);
+        let e = encode(&Tensor::from_slice(&[1.0f32, -2.0, 2.0]), &b);
+        close(
+            &vals(&e),
+            &[0., 0., 0., 1., 0., 1., 0., 0., 0., 0., 0., 0., 0., 0., 1.],
+            1e-6,
+        );
+    }
+
+    #[test]
+    fn two_hot_splits_weight_between_neighbours_by_distance() {
+        // x = 0.25 lies between bins 0 and 1 (indices 2, 3): weights 0.75 and 0.25.
+        // x = −1.9 lies between −2 and −1: weight 0.9 on −2 and 0.1 on −1.
+        let b = bins(5, -2.0, 2.0, Device::Cpu);
+        let e = encode(&Tensor::from_slice(&[0.25f32, -1.9]), &b);
+        close(&vals(&e), &[0., 0., 0.75, 0.25, 0., 0.9, 0.1, 0., 0., 0.], 1e-6);
+    }
+
+    #[test]
+    fn two_hot_clamps_values_outside_the_range_to_the_end_bins() {
+        // x = 7 > 2 → all weight on the last bin; x = −3 < −2 → all on the first.
+        let b = bins(5, -2.0, 2.0, Device::Cpu);
+        let e = encode(&Tensor::from_slice(&[7.0f32, -3.0]), &b);
+        close(&vals(&e), &[0., 0., 0., 0., 1., 1., 0., 0., 0., 0.], 1e-6);
+    }
+
+    #[test]
+    fn decoding_an_encoding_gives_back_the_value_inside_the_range() {
+        let b = bins(255, -20.0, 20.0, Device::Cpu);
+        let x = Tensor::from_slice(&[-19.99f32, -3.3, -0.01, 0.0, 0.07, 1.0, 5.5, 19.5]);
+        close(&vals(&decode(&encode(&x, &b), &b)), &vals(&x), 1e-5);
+    }
+
+    #[test]
+    fn uniform_probabilities_decode_to_exactly_zero() {
+        let b = bins(255, -20.0, 20.0, Device::Cpu);
+        let p = Tensor::full([3, 255], 1.0 / 255.0, (Kind::Float, Device::Cpu));
+        assert_eq!(vals(&decode(&p, &b)), vec![0.0, 0.0, 0.0]);
+    }
+}

@@ -1,0 +1,134 @@
+//! Leases through the real processes: a buffer-server, an `actor serve` and `learner act`
+//! learners, over iceoryx2. Eval steps are never stored, train steps are, every one; a learner that
+//! dies loses its lease and the slots return to the pool; two learners share one actor.
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Duration;
+
+use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+
+struct Experiment {
+    ns: String,
+    run_dir: PathBuf,
+}
+
+impl Experiment {
+    fn new(test: &str) -> Self {
+        let ns = unique_namespace(test);
+        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
+        let _ = std::fs::remove_dir_all(&run_dir);
+        Self { ns, run_dir }
+    }
+
+    fn args(&self, extra: &[&str]) -> Vec<String> {
+        let mut a = vec![
+            "--preset".to_owned(),
+            "ci".to_owned(),
+            "--set".to_owned(),
+            format!("experiment.namespace=\"{}\"", self.ns),
+            "--set".to_owned(),
+            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
+            "--set".to_owned(),
+            "buffer.lease_timeout_ms=3000".to_owned(),
+            "--set".to_owned(),
+            "actor.action_timeout_ms=1500".to_owned(),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    }
+
+    fn server(&self) -> Proc {
+        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])))
+    }
+
+    fn actor(&self, slots: u32) -> Proc {
+        Proc::spawn(
+            "actor serve",
+            Command::new(bin("actor")).args(["serve", "--id", "a0", "--dataset", "active"]).args(self.args(&["--set", &format!("actor.slots={slots}")])),
+        )
+    }
+
+    fn act(&self, id: &str, extra: &[&str]) -> Proc {
+        Proc::spawn("learner act", Command::new(bin("learner")).args(["act", "--id", id, "--timeout-s", "60"]).args(extra).args(self.args(&[])))
+    }
+
+    fn stored(&self, dataset: &str) -> serde_json::Value {
+        let out = Command::new(bin("buffer-server"))
+            .args(["summary", "--dataset", dataset, "--run-dir"])
+            .arg(&self.run_dir)
+            .output()
+            .expect("summary runs");
+        last_json("buffer-server summary", &out)
+    }
+}
+
+impl Drop for Experiment {
+    fn drop(&mut self) {
+        remove_namespace_files(&self.ns);
+        let _ = std::fs::remove_dir_all(&self.run_dir);
+    }
+}
+
+#[test]
+fn eval_leases_store_nothing_train_leases_store_every_step_and_a_dead_holder_frees_its_slots() {
+    let exp = Experiment::new("leases");
+    let server = exp.server();
+    let actor = exp.actor(2);
+
+    // Eval: 2 slots × 3 episodes of the corridor under the random policy.
+    let eval = last_json("learner act eval", &exp.act("l1", &["--slots", "2", "--episodes", "3", "--mode", "eval"]).finish(Duration::from_secs(90)));
+    assert_eq!(eval["episodes"], 6, "{eval}");
+    assert_eq!(eval["mode"], "eval");
+    assert_eq!(eval["env"], "toy/corridor");
+    let len = eval["length_mean"].as_f64().unwrap();
+    assert!((1.0..=20.0).contains(&len), "corridor episodes last 7..=20 steps: {eval}");
+
+    // Train: every step published under the lease is stored (first steps included).
+    let train =
+        last_json("learner act train", &exp.act("l2", &["--slots", "1", "--episodes", "4", "--mode", "train", "--seed", "3"]).finish(Duration::from_secs(90)));
+    assert_eq!(train["episodes"], 4, "{train}");
+    let train_steps = train["steps"].as_u64().unwrap();
+
+    // A holder killed mid-lease: its heartbeats stop, the server ends the lease, and the actor's
+    // slots serve the next learner.
+    let doomed = exp.act("l3", &["--slots", "2", "--episodes", "1000000", "--mode", "eval"]);
+    std::thread::sleep(Duration::from_millis(1500));
+    drop(doomed);
+    let after = last_json("learner act after", &exp.act("l4", &["--slots", "2", "--episodes", "1", "--mode", "eval"]).finish(Duration::from_secs(90)));
+    assert_eq!(after["episodes"], 2, "{after}");
+
+    actor.interrupt();
+    let actor_out = actor.finish(Duration::from_secs(30));
+    let actor_summary = last_json("actor serve", &actor_out);
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+
+    assert_eq!(actor_summary["train_steps"], train_steps, "{actor_summary}");
+    assert!(actor_summary["leases_revoked"].as_u64().unwrap() + actor_summary["leases_action_timeout"].as_u64().unwrap() >= 1, "{actor_summary}");
+    assert_eq!(actor_summary["published"], actor_summary["acknowledged"], "{actor_summary}");
+    let active = exp.stored("active");
+    assert_eq!(active["steps"], train_steps, "only the train lease's steps are stored: {active}");
+    assert_eq!(active["episodes"], 4, "{active}");
+    assert_eq!(active["gaps"], 0);
+    assert_eq!(active["duplicates"], 0);
+}
+
+#[test]
+fn two_learners_share_one_actor_and_a_request_larger_than_any_actor_is_refused() {
+    let exp = Experiment::new("leases2");
+    let server = exp.server();
+    let actor = exp.actor(2);
+    let a = exp.act("la", &["--slots", "1", "--episodes", "5", "--mode", "eval", "--seed", "1"]);
+    let b = exp.act("lb", &["--slots", "1", "--episodes", "5", "--mode", "eval", "--seed", "2"]);
+    let (a, b) = (last_json("la", &a.finish(Duration::from_secs(90))), last_json("lb", &b.finish(Duration::from_secs(90))));
+    assert_eq!((a["episodes"].as_u64(), b["episodes"].as_u64()), (Some(5), Some(5)), "{a} {b}");
+
+    let out = exp.act("big", &["--slots", "3", "--episodes", "1"]).finish(Duration::from_secs(30));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("3 slots asked for") && err.contains("has 2"), "{err}");
+    actor.interrupt();
+    actor.finish(Duration::from_secs(30));
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+}
