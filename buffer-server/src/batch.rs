@@ -4,12 +4,43 @@
 //! row `b` and step `t` of window `(stream, start)` the step at position `start + t` of the
 //! stream is read from the segment maps and its fields are written to index `b·T + t` of each key.
 //! Every byte of the slice is written (padding included), so the slice may start uninitialised.
+//!
+//! The `stream` key holds the stream's index in its dataset, with bit 31 ([`OVERLAY_STREAM_BIT`])
+//! set for streams of the overlay dataset of a `with_overlay` view.
 use std::mem::MaybeUninit;
 
 use proto::wire::{self, BatchLayout, BatchMeta, BATCH_META_BYTES};
 
 use crate::index::{Index, ReadError, SegmentMaps};
 use crate::sampler::WindowStart;
+use crate::store::FrameLoc;
+
+/// Set in the `stream` key for rows cut from the overlay dataset.
+pub const OVERLAY_STREAM_BIT: u32 = 1 << 31;
+
+/// The datasets a batch is cut from: the base and, for `with_overlay`, the overlay.
+pub struct Pool<'a> {
+    pub base: (&'a Index, &'a mut SegmentMaps),
+    pub overlay: Option<(&'a Index, &'a mut SegmentMaps)>,
+}
+
+impl Pool<'_> {
+    fn part(&mut self, overlay: bool) -> (&Index, &mut SegmentMaps) {
+        match (overlay, &mut self.overlay) {
+            (true, Some((index, maps))) => (index, maps),
+            (true, None) => panic!("a window of the overlay was drawn, but the pool has none"),
+            (false, _) => (self.base.0, self.base.1),
+        }
+    }
+
+    /// Step `k` of window `w`, validated: (its location, its sequence number, the step).
+    pub fn step(&mut self, w: &WindowStart, k: u64) -> Result<(FrameLoc, u64, proto::wire::StepView<'_>), ReadError> {
+        let (index, maps) = self.part(w.overlay);
+        let loc = index.loc(w.stream, w.start + k);
+        let (seq, step) = maps.step(loc)?;
+        Ok((loc, seq, step))
+    }
+}
 
 /// Writes into possibly uninitialised memory through raw copies, bounds-checked.
 struct Out<'a> {
@@ -33,8 +64,7 @@ impl Out<'_> {
 /// Fills `buf` (exactly `layout.total` bytes) with the batch of `windows` × `meta.length` steps.
 /// `meta.running_hash` is written as given; see [`finish_hash`].
 pub fn assemble(
-    index: &Index,
-    maps: &mut SegmentMaps,
+    pool: &mut Pool<'_>,
     windows: &[WindowStart],
     meta: &BatchMeta,
     layout: &BatchLayout,
@@ -58,8 +88,7 @@ pub fn assemble(
     for (row, w) in windows.iter().enumerate() {
         for t in 0..t_len {
             let i = row * t_len + t;
-            let loc = index.loc(w.stream, w.start + t as u64);
-            let (seq, step) = maps.step(loc)?;
+            let (loc, seq, step) = pool.step(w, t as u64)?;
             let m = &step.meta;
             if step.obs.len() != obs_bytes || m.action_len as usize * 4 != action_bytes {
                 return Err(ReadError::Corrupt {
@@ -76,7 +105,8 @@ pub fn assemble(
             }
             out.put(layout.reward.start + 4 * i, &m.reward.to_le_bytes());
             out.put(layout.obs.start + obs_bytes * i, step.obs);
-            out.put(layout.stream.start + 4 * i, &(w.stream as u32).to_le_bytes());
+            let stream = w.stream as u32 | if w.overlay { OVERLAY_STREAM_BIT } else { 0 };
+            out.put(layout.stream.start + 4 * i, &stream.to_le_bytes());
             out.put(layout.is_first.start + i, &[m.is_first() as u8]);
             out.put(layout.is_last.start + i, &[m.is_last() as u8]);
             out.put(layout.is_terminal.start + i, &[m.is_terminal() as u8]);

@@ -1,5 +1,11 @@
-//! `buffer-server bench ipc`: our step stream against its baselines, measured in one run.
+//! `buffer-server bench`: our paths against their baselines, each measured in the same run.
 //!
+//! - `bench ipc`: our step stream against raw iceoryx2 and a socket (below);
+//! - `bench ingest`: the server's whole ingest path against a bare iceoryx2 subscriber;
+//! - `bench store`: cutting batches against memcpy, and bytes per stored step;
+//! - `bench` alone: `ingest` and `store`, the three targets, in one JSON.
+//!
+//! `bench ipc`:
 //! Every measurement streams frames from a writer thread to reader threads, each thread with its own
 //! iceoryx2 node (as separate processes would have), for a fixed time, and reports what the readers
 //! received per second. Baselines on the same payloads:
@@ -468,9 +474,7 @@ pub fn store(rounds: usize) -> anyhow::Result<Value> {
     index.add(&writer.write_chunk(true)?);
     let mut maps = SegmentMaps::new(&dir);
     let mut sampler = WindowSampler::new(1);
-    for s in 0..index.streams.len() {
-        sampler.set_range(s, 0, index.stream_len(s));
-    }
+    sampler.set_spans(crate::views::spans(&crate::views::View::Full, "bench", &index, None, u64::MAX, 0));
     let meta = BatchMeta {
         batch_size: b as u32,
         length: t as u32,
@@ -491,7 +495,8 @@ pub fn store(rounds: usize) -> anyhow::Result<Value> {
         let start = Instant::now();
         for _ in 0..n {
             let windows = sampler.sample_batch(b, t as u64).expect("windows");
-            crate::batch::assemble(&index, &mut maps, &windows, &meta, &layout, &mut out)?;
+            let mut pool = crate::batch::Pool { base: (&index, &mut maps), overlay: None };
+            crate::batch::assemble(&mut pool, &windows, &meta, &layout, &mut out)?;
         }
         ours.push(n as f64 * layout.total as f64 / start.elapsed().as_secs_f64() / 1e9);
         let start = Instant::now();
@@ -533,6 +538,168 @@ pub fn store(rounds: usize) -> anyhow::Result<Value> {
             "storage_vs_raw_at_most": 1.1,
             "met": ours_gb / memcpy_gb >= 0.5 && (disk_per_step + index_bytes_per_step) / raw_step as f64 <= 1.1,
         },
-        "note": "storage is the page-cached segment files (read through memory maps) plus the index; ingest vs a bare subscriber is not measured yet",
+        "note": "storage is the page-cached segment files (read through memory maps) plus the index; ingest is `bench ingest`",
+    }))
+}
+
+/// 64×64×3 image steps with 6 continuous actions, as `bench ingest` and `bench store` use.
+const IMAGE_OBS_BYTES: usize = 64 * 64 * 3;
+const IMAGE_ACTION_LEN: usize = 6;
+const INGEST_SLOTS: u32 = 4;
+
+/// One encoded image step of `slot` (the same bytes are republished under rising sequence numbers).
+fn image_step(slot: u32) -> anyhow::Result<Vec<u8>> {
+    use proto::wire::{encode_step, ActionKind, ObsKind, StepMeta};
+    let meta = StepMeta {
+        lease_id: 0,
+        episode: 0,
+        step_in_episode: 1,
+        slot,
+        reward: 1.0,
+        discount: 1.0,
+        flags: 0,
+        obs_kind: ObsKind::U8Image,
+        action_kind: ActionKind::Continuous,
+        obs_len: IMAGE_OBS_BYTES as u32,
+        action_len: IMAGE_ACTION_LEN as u32,
+    };
+    let obs: Vec<u8> = (0..IMAGE_OBS_BYTES).map(|i| (i % 251) as u8).collect();
+    let mut payload = vec![0u8; meta.payload_len()];
+    encode_step(&meta, &obs, &[0.25; IMAGE_ACTION_LEN], &mut payload)?;
+    Ok(payload)
+}
+
+/// Our ingest path end to end: a writer thread acting as an actor (register, handshake, publish
+/// `INGEST_SLOTS` slots round-robin for `duration`, unregister) and the real [`BufferServer`] in
+/// another thread, with its own iceoryx2 node as in separate processes. Steps per second from
+/// the first publish to the `Unregistered` reply, which comes once every step is validated,
+/// sequence-checked, assembled into chunks and written to the segment files. `fsync = "never"`:
+/// this measures the ingest path, not the disk.
+fn ours_ingest(duration: Duration) -> anyhow::Result<Throughput> {
+    use proto::config::{Config, FsyncPolicy};
+    use proto::control::{self, ActionSpec, ActorRegistration, ObsSpec, Reply, Request};
+    use proto::names::services;
+    use proto::transport::ControlClient;
+
+    let ns = bench_namespace("ingest");
+    let run_dir = std::env::temp_dir().join(format!("tandem-bench-ingest-{ns}"));
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let mut config = Config::default();
+    config.experiment.namespace = ns.to_string();
+    config.experiment.run_dir = run_dir.clone();
+    config.buffer.fsync = FsyncPolicy::Never;
+    let stop = Arc::new(AtomicBool::new(false));
+    let server = {
+        let stop = stop.clone();
+        thread::spawn(move || -> anyhow::Result<Vec<crate::summary::DatasetSummary>> {
+            let server = crate::server::BufferServer::open(config, crate::metrics::BufferMetrics::new())?;
+            Ok(server.serve_until(|| stop.load(Ordering::Relaxed))?)
+        })
+    };
+    let payloads: Vec<Vec<u8>> = (0..INGEST_SLOTS).map(image_step).collect::<anyhow::Result<_>>()?;
+    let t = Transport::open(&ns, &services::actor_process("bench"))?;
+    let opts = StreamOptions { max_payload: payloads[0].len(), ..StreamOptions::default() };
+    let mut writer = StreamWriter::create(&t, &ns.service(&services::actor_steps("bench")), opts)?;
+    let client = ControlClient::create(&t, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
+    let call = |id: u64, request: &Request| -> anyhow::Result<Reply> {
+        Ok(control::decode::<Reply>(&client.call(&t, &control::encode(id, request), Duration::from_secs(60))?)?.body)
+    };
+    let registration = ActorRegistration {
+        actor: "bench".into(),
+        slots: INGEST_SLOTS,
+        env: "bench/image".into(),
+        obs: ObsSpec::Image { height: 64, width: 64, channels: 3 },
+        action: ActionSpec::Continuous { dim: IMAGE_ACTION_LEN as u32, low: -1.0, high: 1.0 },
+        dataset: "bench".into(),
+        render: "fast".into(),
+        leasable: false,
+    };
+    match call(1, &Request::RegisterActor(registration))? {
+        Reply::Registered { .. } => {}
+        other => anyhow::bail!("bench ingest: RegisterActor answered {other:?}"),
+    }
+    writer.wait_for_readers(&t, 1, Duration::from_secs(20))?;
+    let mut seq = vec![0u64; INGEST_SLOTS as usize];
+    let start = Instant::now();
+    let until = start + duration;
+    while Instant::now() < until {
+        for i in 0..256 {
+            let slot = i % INGEST_SLOTS as usize;
+            writer.publish(&t, PayloadKind::Step, seq[slot], &payloads[slot])?;
+            seq[slot] += 1;
+        }
+    }
+    writer.flush(&t);
+    let acknowledged = match call(2, &Request::UnregisterActor { actor: "bench".into(), published: seq.clone() })? {
+        Reply::Unregistered { acknowledged, .. } => acknowledged,
+        other => anyhow::bail!("bench ingest: UnregisterActor answered {other:?}"),
+    };
+    let seconds = start.elapsed().as_secs_f64();
+    stop.store(true, Ordering::Relaxed);
+    t.notify(services::BUFFER_SERVER_PROCESS);
+    let summaries = server.join().expect("server thread")?;
+    let total: u64 = seq.iter().sum();
+    anyhow::ensure!(acknowledged == seq, "bench ingest: published {seq:?} per slot but the server acknowledged {acknowledged:?}");
+    let stored = summaries.iter().find(|s| s.dataset == "bench").map_or(0, |s| s.steps);
+    anyhow::ensure!(stored == total && summaries.iter().all(|s| s.gaps == 0 && s.duplicates == 0), "bench ingest: {total} published, stored {summaries:?}");
+    drop(writer);
+    drop(t);
+    let _ = std::fs::remove_dir_all(&run_dir);
+    remove_namespace_files(&ns);
+    Ok(throughput(payloads[0].len(), 1, &[(total, seconds)]))
+}
+
+/// `bench ingest`: 64×64×3 image steps through our transport into the real server ingest path
+/// (see [`ours_ingest`]) against a bare iceoryx2 subscriber receiving frames of the same size from
+/// a raw publisher with the same service settings, in the same run. Rounds alternate the order;
+/// the ratio is the median of per-round ratios, as in `bench ipc`.
+pub fn ingest(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
+    let payload = image_step(0)?.len();
+    let (mut ours, mut raw) = (Vec::new(), Vec::new());
+    for round in 0..rounds.max(1) {
+        for k in 0..2 {
+            if (round + k) % 2 == 0 {
+                ours.push(ours_ingest(duration)?);
+            } else {
+                raw.push(raw_iceoryx2(payload, 1, duration).map_err(anyhow::Error::msg)?);
+            }
+        }
+    }
+    let ratio = median(ours.iter().zip(&raw).map(|(o, r)| o.records_per_s / r.records_per_s).collect());
+    Ok(json!({
+        "bench": "ingest",
+        "step": format!("64x64x3 u8 image + {IMAGE_ACTION_LEN} f32 actions, {INGEST_SLOTS} slots round-robin"),
+        "payload_bytes": payload,
+        "seconds_per_measurement": duration.as_secs_f64(),
+        "rounds": rounds.max(1),
+        "fsync": "never",
+        "ours_steps_per_s": median(ours.iter().map(|t| t.records_per_s).collect()),
+        "raw_iceoryx2_steps_per_s": median(raw.iter().map(|t| t.records_per_s).collect()),
+        "samples_ours_steps_per_s": ours.iter().map(|t| t.records_per_s).collect::<Vec<_>>(),
+        "samples_raw_iceoryx2_steps_per_s": raw.iter().map(|t| t.records_per_s).collect::<Vec<_>>(),
+        "ours_gb_per_s": median(ours.iter().map(|t| t.gb_per_s).collect()),
+        "raw_iceoryx2_gb_per_s": median(raw.iter().map(|t| t.gb_per_s).collect()),
+        "ingest_vs_raw_iceoryx2": ratio,
+        "targets": { "ingest_vs_raw_iceoryx2_at_least": 0.8, "met": ratio >= 0.8 },
+        "note": "the bare subscriber touches no payload byte; ingest copies every step into the segment files' page cache (write(2)), whose page allocation and copy dominate its profile",
+    }))
+}
+
+/// `bench` (no subcommand): the buffer-server's three targets, `ingest` and `store`, in one JSON.
+pub fn targets(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
+    let ingest = ingest(duration, rounds)?;
+    let store = store(rounds)?;
+    let get = |v: &Value, k: &str| v.get(k).cloned().unwrap_or(Value::Null);
+    let met = |v: &Value| v["targets"]["met"].as_bool().unwrap_or(false);
+    Ok(json!({
+        "bench": "targets",
+        "targets": {
+            "ingest_vs_raw_iceoryx2": { "value": get(&ingest, "ingest_vs_raw_iceoryx2"), "at_least": 0.8 },
+            "sampling_vs_memcpy": { "value": get(&store, "sampling_vs_memcpy"), "at_least": 0.5 },
+            "storage_vs_raw": { "value": get(&store, "storage_vs_raw"), "at_most": 1.1 },
+            "met": met(&ingest) && met(&store),
+        },
+        "ingest": ingest,
+        "store": store,
     }))
 }

@@ -23,6 +23,8 @@ pub struct Index {
     global: Vec<Vec<u64>>,
     /// Steps in the dataset.
     pub len: u64,
+    /// Steps that end an episode (`is_last`).
+    pub episodes: u64,
 }
 
 impl Index {
@@ -39,6 +41,7 @@ impl Index {
                         slot: step.meta.slot,
                         seq: r.header.seq,
                         loc: FrameLoc { segment, offset: r.frame_offset, len: r.frame_len },
+                        is_last: step.meta.is_last(),
                     });
                 }
             })?;
@@ -61,6 +64,7 @@ impl Index {
             self.seqs[s].push(r.seq);
             self.global[s].push(self.len);
             self.len += 1;
+            self.episodes += r.is_last as u64;
         }
     }
 

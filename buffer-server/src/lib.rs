@@ -7,6 +7,7 @@
 //! - [`recording`]: batch recordings for Tandem replay.
 //! - [`store`]: append-only segment files of checksummed chunks.
 //! - [`sampler`]: uniform windows over the stored streams, and the train-ratio limiter.
+//! - [`views`]: which stored steps a view (full, halves, uniform_half, with_overlay) and the capacity let batches use.
 //! - [`npz`]: episodes to and from `.npz` files with DreamerV3's replay keys.
 //! - [`summary`]: a dataset's summary and audit, read back from disk.
 //! - [`bench`]: `buffer-server bench ipc`, our stream against raw iceoryx2 and a socket.
@@ -22,3 +23,4 @@ pub mod sampler;
 pub mod server;
 pub mod store;
 pub mod summary;
+pub mod views;

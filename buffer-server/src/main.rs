@@ -55,9 +55,12 @@ enum Command {
         action: String,
     },
     /// Benchmarks: `bench ipc --json` compares our step stream with raw iceoryx2 and a socket;
-    /// `bench store --json` compares cutting image batches with memcpy and sizes stored steps.
+    /// `bench ingest --json` compares the server's ingest of image steps with a bare iceoryx2
+    /// subscriber; `bench store --json` compares cutting image batches with memcpy and sizes stored
+    /// steps; `bench --json` runs ingest and store and prints the three targets together.
     Bench {
-        /// What to measure: `ipc` or `store`.
+        /// What to measure: `targets` (default: ingest + store), `ingest`, `store` or `ipc`.
+        #[arg(default_value = "targets")]
         what: String,
         /// Print JSON (the only format).
         #[arg(long)]
@@ -106,7 +109,17 @@ fn main() -> anyhow::Result<()> {
                 let report = buffer_server::bench::store(rounds)?;
                 println!("{}", serde_json::to_string_pretty(&report)?);
             }
-            other => anyhow::bail!("unknown benchmark {other:?}: available: ipc, store"),
+            "ingest" => {
+                proto::telemetry::init_tracing("warn");
+                let report = buffer_server::bench::ingest(std::time::Duration::from_secs_f64(seconds), rounds)?;
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            }
+            "targets" => {
+                proto::telemetry::init_tracing("warn");
+                let report = buffer_server::bench::targets(std::time::Duration::from_secs_f64(seconds), rounds)?;
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            }
+            other => anyhow::bail!("unknown benchmark {other:?}: available: targets (ingest + store), ingest, store, ipc"),
         },
     }
     Ok(())

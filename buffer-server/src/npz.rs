@@ -284,6 +284,10 @@ pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec
                     action: action.clone(),
                     sources: vec!["import".into()],
                     render: String::new(),
+                    run: crate::store::ProducingRun { namespace: "import".into(), run_dir: from.display().to_string() },
+                    regime: None,
+                    steps: 0,
+                    episodes: 0,
                 };
                 m.save(dir)?;
                 meta = Some(m);
@@ -327,6 +331,10 @@ pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec
         }
     }
     writer.write_chunk(true)?;
+    if let Some(mut m) = meta {
+        (m.steps, m.episodes) = (steps, files.len() as u64);
+        m.save(dir)?;
+    }
     Ok((files.len(), steps))
 }
 

@@ -2,9 +2,10 @@
 //! cut from, so `replay(recording, i)` can cut the byte-identical batch again, live or later.
 //!
 //! `<run_dir>/recordings/<name>.rec`: `b"TDREC\0v1"`, then one fixed-size entry per batch:
-//! `index u64 | rows u32 | length u32 | rows × (source u16 | 0 u16 | slot u32 | first seq u64) | crc32 u32`
-//! (CRC over the entry before it). `<name>.json` holds the dataset, view and shape. Windows are
-//! stored by sequence number, which stays valid however the dataset index is rebuilt.
+//! `index u64 | rows u32 | length u32 | rows × (source u16 | part u16 | slot u32 | first seq u64) | crc32 u32`
+//! (CRC over the entry before it; `part` 0: the base dataset, 1: the overlay of a `with_overlay`
+//! view). `<name>.json` holds the dataset, view and shape. Windows are stored by sequence number,
+//! which stays valid however the dataset index is rebuilt and whatever has been evicted since.
 use std::fs::{self, File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -30,6 +31,8 @@ pub struct RecordingMeta {
 /// One window of a recorded batch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RecordedWindow {
+    /// Whether the window lies in the overlay dataset of the recording's view.
+    pub overlay: bool,
     pub source: u16,
     pub slot: u32,
     pub first_seq: u64,
@@ -101,6 +104,7 @@ impl Recording {
                 .map(|r| {
                     let w = &e[16 + 16 * r..32 + 16 * r];
                     RecordedWindow {
+                        overlay: u16::from_le_bytes([w[2], w[3]]) == 1,
                         source: u16::from_le_bytes([w[0], w[1]]),
                         slot: u32::from_le_bytes(w[4..8].try_into().expect("4 bytes")),
                         first_seq: u64::from_le_bytes(w[8..16].try_into().expect("8 bytes")),
@@ -127,7 +131,7 @@ impl Recording {
         e.extend_from_slice(&self.meta.batch_length.to_le_bytes());
         for w in &windows {
             e.extend_from_slice(&w.source.to_le_bytes());
-            e.extend_from_slice(&0u16.to_le_bytes());
+            e.extend_from_slice(&(w.overlay as u16).to_le_bytes());
             e.extend_from_slice(&w.slot.to_le_bytes());
             e.extend_from_slice(&w.first_seq.to_le_bytes());
         }
@@ -150,7 +154,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("tandem-rec-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
         let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
-        let w = |s: u64| vec![RecordedWindow { source: 0, slot: 1, first_seq: s }, RecordedWindow { source: 1, slot: 0, first_seq: s + 1 }];
+        let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 1, first_seq: s }, RecordedWindow { overlay: true, source: 1, slot: 0, first_seq: s + 1 }];
         let mut rec = Recording::open(&dir, meta.clone()).unwrap();
         assert_eq!(rec.append(w(10)).unwrap(), 0);
         assert_eq!(rec.append(w(20)).unwrap(), 1);

@@ -20,7 +20,9 @@ use crate::leases::{EndReason, LeaseBook, Refusal};
 use crate::metrics::BufferMetrics;
 use crate::recording::{RecordedWindow, Recording, RecordingMeta};
 use crate::sampler::{RatioLimiter, WindowSampler, WindowStart};
-use crate::store::{DatasetMeta, DatasetWriter, StoreError};
+use crate::views::{self, View, VIEW_NAMES};
+use crate::batch::Pool;
+use crate::store::{DatasetMeta, DatasetWriter, ProducingRun, StoreError};
 use crate::summary::{self, DatasetSummary};
 
 /// Why the server stopped.
@@ -45,7 +47,22 @@ struct Dataset {
     /// Where every written step lies, for sampling.
     index: Index,
     maps: SegmentMaps,
+    /// When `meta.json` was last rewritten with the current counts.
+    meta_saved: Instant,
 }
+
+impl Dataset {
+    /// Copies the index's counts into the metadata and rewrites `meta.json`.
+    fn save_meta(&mut self) -> Result<(), StoreError> {
+        self.meta.steps = self.index.len;
+        self.meta.episodes = self.index.episodes;
+        self.meta_saved = Instant::now();
+        self.meta.save(&self.dir)
+    }
+}
+
+/// `meta.json`'s counts are rewritten at most this often while chunks are written.
+const META_SAVE_EVERY: Duration = Duration::from_secs(1);
 
 /// What the server keeps per learner that asks for batches.
 struct LearnerBatches {
@@ -127,9 +144,15 @@ impl BufferServer {
     }
 
     /// Serves until SIGINT/SIGTERM, then makes everything durable and returns the stored summaries.
-    pub fn serve(mut self) -> Result<Vec<DatasetSummary>, ServerError> {
+    pub fn serve(self) -> Result<Vec<DatasetSummary>, ServerError> {
+        self.serve_until(|| false)
+    }
+
+    /// [`Self::serve`], also stopping when `stop` returns true (checked every turn and at least
+    /// every 100 ms): how a benchmark runs the server in a thread.
+    pub fn serve_until(mut self, stop: impl Fn() -> bool) -> Result<Vec<DatasetSummary>, ServerError> {
         tracing::info!(namespace = %self.transport.namespace(), run_dir = %self.config.experiment.run_dir.display(), "buffer-server serving");
-        while !self.transport.termination_requested() {
+        while !self.transport.termination_requested() && !stop() {
             let busy = self.turn()?;
             if !busy {
                 self.transport.wait(Duration::from_millis(100))?;
@@ -277,6 +300,10 @@ impl BufferServer {
                 action: reg.action.clone(),
                 sources: vec![],
                 render: reg.render.clone(),
+                run: ProducingRun { namespace: self.transport.namespace().to_string(), run_dir: self.config.experiment.run_dir.display().to_string() },
+                regime: None,
+                steps: 0,
+                episodes: 0,
             };
             self.open_dataset(&reg.dataset, Some(fresh))?;
         }
@@ -295,7 +322,7 @@ impl BufferServer {
             Some(i) => i,
             None => {
                 ds.meta.sources.push(reg.actor.clone());
-                ds.meta.save(&ds.dir)?;
+                ds.save_meta()?;
                 ds.meta.sources.len() - 1
             }
         } as u16;
@@ -353,6 +380,9 @@ impl BufferServer {
         };
         let sync = self.config.buffer.fsync != FsyncPolicy::Never;
         self.write_chunk(&dataset, sync)?;
+        if let Some(ds) = self.datasets.get_mut(&dataset) {
+            ds.save_meta()?;
+        }
         let a = self.actors.remove(actor).expect("checked above");
         self.metrics.actors.set(self.actors.len() as i64);
         let ended = self.leases.remove_actor(actor);
@@ -466,6 +496,9 @@ impl BufferServer {
         let written = ds.writer.write_chunk(durable)?;
         if !written.is_empty() {
             ds.index.add(&written);
+            if ds.meta_saved.elapsed() >= META_SAVE_EVERY {
+                ds.save_meta()?;
+            }
             self.metrics.acknowledged.inc_by(written.len() as u64);
             self.metrics.dataset_steps.with_label_values(&[dataset]).set(ds.index.len as i64);
             // The written records say which producer slots are now durable up to which seq.
@@ -485,7 +518,7 @@ impl BufferServer {
     /// no `fresh` metadata was given.
     fn open_dataset(&mut self, name: &str, fresh: Option<DatasetMeta>) -> Result<bool, ServerError> {
         let dir = self.datasets_dir().join(name);
-        let meta = match (DatasetMeta::load(&dir)?, fresh) {
+        let mut meta = match (DatasetMeta::load(&dir)?, fresh) {
             (Some(meta), _) => meta,
             (None, Some(fresh)) => fresh,
             (None, None) => return Ok(false),
@@ -502,7 +535,14 @@ impl BufferServer {
         tracing::info!(dataset = name, torn = report.torn_tail_bytes, stored = index.len, "opened dataset");
         let maps = SegmentMaps::new(&dir);
         self.metrics.dataset_steps.with_label_values(&[name]).set(index.len as i64);
-        self.datasets.insert(name.to_owned(), Dataset { dir, meta, writer, next_seq, index, maps });
+        // The segments are the truth: counts a killed server did not get to save are corrected here.
+        let stale = (meta.steps, meta.episodes) != (index.len, index.episodes);
+        (meta.steps, meta.episodes) = (index.len, index.episodes);
+        let mut ds = Dataset { dir, meta, writer, next_seq, index, maps, meta_saved: Instant::now() };
+        if stale {
+            ds.save_meta()?;
+        }
+        self.datasets.insert(name.to_owned(), ds);
         Ok(true)
     }
 
@@ -548,7 +588,7 @@ impl BufferServer {
             return fail(ErrorCode::Malformed, format!("batch {}×{} is invalid: both must be ≥ 1 and their product ≤ 1048576", req.batch_size, req.batch_length));
         }
         // A replay reads the dataset and view its recording was made from.
-        let (dataset, view) = match &req.mode {
+        let (dataset, view_name) = match &req.mode {
             BatchMode::Replay { recording, .. } => match self.recording(recording)? {
                 Some(r) if (r.meta.batch_size, r.meta.batch_length) == (req.batch_size, req.batch_length) => (r.meta.dataset.clone(), r.meta.view.clone()),
                 Some(r) => {
@@ -559,16 +599,27 @@ impl BufferServer {
             },
             _ => (req.dataset.clone(), req.view.clone()),
         };
-        if !self.datasets.contains_key(&dataset) && !self.open_dataset(&dataset, None)? {
-            let mut known: Vec<&String> = self.datasets.keys().collect();
-            known.sort();
-            return fail(ErrorCode::UnknownDataset, format!("no dataset {dataset:?} under {} (open now: {known:?})", self.datasets_dir().display()));
-        }
-        let ds = self.datasets.get_mut(&dataset).expect("opened above");
-        let ranges = match view_ranges(&ds.index, &view) {
-            Some(r) => r,
-            None => return fail(ErrorCode::UnknownView, format!("view {view:?} is not served: use full, first_half or second_half")),
+        let Some(view) = View::parse(&view_name) else {
+            return fail(ErrorCode::UnknownView, format!("view {view_name:?} is not served: use {VIEW_NAMES}"));
         };
+        if !self.datasets.contains_key(&dataset) && !self.open_dataset(&dataset, None)? {
+            let known = self.dataset_names(|_| true)?;
+            return fail(ErrorCode::UnknownDataset, format!("no dataset {dataset:?} under {} (datasets there: {known:?})", self.datasets_dir().display()));
+        }
+        if let Some(overlay) = view.overlay() {
+            if let Some(why) = self.check_overlay(&dataset, overlay)? {
+                return fail(ErrorCode::UnknownDataset, why);
+            }
+        }
+        let capacity = self.config.buffer.capacity_steps;
+        let (ds, mut ov) = match view.overlay() {
+            None => (self.datasets.get_mut(&dataset).expect("opened above"), None),
+            Some(o) => {
+                let [ds, ov] = self.datasets.get_disjoint_mut([dataset.as_str(), o]);
+                (ds.expect("opened above"), Some(ov.expect("checked above")))
+            }
+        };
+        let inserted = ds.index.len + ov.as_ref().map_or(0, |o| o.index.len);
         let t = req.batch_length as u64;
         let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, req.learner.as_bytes());
         let learner = self
@@ -582,7 +633,7 @@ impl BufferServer {
                     batch_steps: req.batch_size as u64 * t,
                     min_steps: self.config.buffer.min_steps,
                 };
-                if !limiter.may_serve(learner.sampled, ds.index.len) {
+                if !limiter.may_serve(learner.sampled, inserted) {
                     return Ok(BatchOutcome::NotYet(format!(
                         "learner {:?} has had {} batches; train ratio {} with {}×{} batches and min_steps {} allows {} after {} env steps",
                         req.learner,
@@ -591,15 +642,17 @@ impl BufferServer {
                         req.batch_size,
                         t,
                         limiter.min_steps,
-                        limiter.allowed(ds.index.len),
-                        ds.index.len
+                        limiter.allowed(inserted),
+                        inserted
                     )));
                 }
-                for (s, (lo, hi)) in ranges.iter().enumerate() {
-                    learner.sampler.set_range(s, *lo, *hi);
-                }
+                let spans = views::spans(&view, &dataset, &ds.index, ov.as_ref().map(|o| &o.index), capacity, self.config.experiment.seed);
+                learner.sampler.set_spans(spans);
                 let Some(windows) = learner.sampler.sample_batch(req.batch_size as usize, t) else {
-                    return fail(ErrorCode::NoCapacity, format!("dataset {dataset:?} view {view:?} holds no window of {t} steps yet ({} steps stored)", ds.index.len));
+                    return fail(
+                        ErrorCode::NoCapacity,
+                        format!("dataset {dataset:?} view {view_name:?} holds no window of {t} steps yet ({inserted} steps stored, capacity {capacity})"),
+                    );
                 };
                 (windows, None)
             }
@@ -608,11 +661,11 @@ impl BufferServer {
                 let Some(entry) = rec.entries.get(*index as usize) else {
                     return Ok(BatchOutcome::NotYet(format!("batch {index} of recording {recording:?} is not recorded ({} are)", rec.entries.len())));
                 };
-                // A recorded window stays valid whatever the view's bounds are now.
-                let all = view_ranges(&ds.index, "full").expect("full is a view");
-                match resolve_windows(&ds.index, entry, &all, t) {
+                // A recorded window stays valid whatever the view's bounds are now (evicted steps
+                // stay on disk and in the index).
+                match resolve_windows(&ds.index, ov.as_ref().map(|o| &o.index), entry, t) {
                     Some(w) => (w, Some(*index)),
-                    None => return fail(ErrorCode::Internal, format!("batch {index} of recording {recording:?} refers to steps this dataset no longer holds")),
+                    None => return fail(ErrorCode::Internal, format!("batch {index} of recording {recording:?} refers to steps dataset {dataset:?} (view {view_name:?}) does not hold")),
                 }
             }
         };
@@ -621,21 +674,26 @@ impl BufferServer {
                 let recorded: Vec<RecordedWindow> = windows
                     .iter()
                     .map(|w| {
-                        let (source, slot) = ds.index.streams[w.stream];
-                        RecordedWindow { source, slot, first_seq: ds.index.seq(w.stream, w.start) }
+                        let part = if w.overlay { &ov.as_ref().expect("overlay windows come from an overlay").index } else { &ds.index };
+                        let (source, slot) = part.streams[w.stream];
+                        RecordedWindow { overlay: w.overlay, source, slot, first_seq: part.seq(w.stream, w.start) }
                     })
                     .collect();
                 let dir = self.config.experiment.run_dir.join("recordings");
                 let rec = match self.recordings.entry(recording.clone()) {
                     std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
                     std::collections::hash_map::Entry::Vacant(v) => {
-                        let meta = RecordingMeta { name: recording.clone(), dataset: dataset.clone(), view: view.clone(), batch_size: req.batch_size, batch_length: req.batch_length, learner: req.learner.clone() };
+                        let meta = RecordingMeta { name: recording.clone(), dataset: dataset.clone(), view: view_name.clone(), batch_size: req.batch_size, batch_length: req.batch_length, learner: req.learner.clone() };
                         match Recording::open(&dir, meta) {
                             Ok(r) => v.insert(r),
                             Err(e) => return fail(ErrorCode::Malformed, e.to_string()),
                         }
                     }
                 };
+                if (rec.meta.dataset.as_str(), rec.meta.view.as_str()) != (dataset.as_str(), view_name.as_str()) {
+                    let (d, v) = (&rec.meta.dataset, &rec.meta.view);
+                    return fail(ErrorCode::Malformed, format!("recording {recording:?} is of dataset {d:?} view {v:?}; the request asks for {dataset:?} view {view_name:?}: use another recording name"));
+                }
                 let i = rec.append(recorded)?;
                 self.metrics.recording_batches.with_label_values(&[recording.as_str()]).set(i as i64 + 1);
                 Some(i)
@@ -661,12 +719,14 @@ impl BufferServer {
             running_hash: 0,
         };
         let layout = BatchLayout::of(&meta).expect("sizes were bounded above");
+        let mut pool = Pool { base: (&ds.index, &mut ds.maps), overlay: ov.as_mut().map(|o| (&o.index, &mut o.maps)) };
         // Validate every step before writing into shared memory, so a corrupt store never yields
         // a half-written batch.
         for w in &windows {
             for k in 0..t {
-                if let Err(e) = ds.maps.step(ds.index.loc(w.stream, w.start + k)) {
-                    return fail(ErrorCode::Internal, format!("dataset {dataset:?}: {e}"));
+                if let Err(e) = pool.step(w, k) {
+                    let name = if w.overlay { view.overlay().unwrap_or_default() } else { dataset.as_str() };
+                    return fail(ErrorCode::Internal, format!("dataset {name:?}: {e}"));
                 }
             }
         }
@@ -680,7 +740,7 @@ impl BufferServer {
         // SAFETY: `assemble` writes every byte of the slice (sections and padding).
         let sent = unsafe {
             writer.publish_in_place(&self.transport, PayloadKind::Batch, meta.index, layout.total, |buf| {
-                if let Err(e) = crate::batch::assemble(&ds.index, &mut ds.maps, &windows, &meta, &layout, buf) {
+                if let Err(e) = crate::batch::assemble(&mut pool, &windows, &meta, &layout, buf) {
                     read_error = Some(e);
                     for b in buf.iter_mut() {
                         b.write(0);
@@ -723,6 +783,47 @@ impl BufferServer {
         Ok(Reply::BatchesOpen { service })
     }
 
+    /// Datasets under the run folder (on disk or open) whose metadata passes `keep`, sorted.
+    fn dataset_names(&self, keep: impl Fn(&DatasetMeta) -> bool) -> Result<Vec<String>, ServerError> {
+        let mut names: Vec<String> = self.datasets.iter().filter(|(_, d)| keep(&d.meta)).map(|(n, _)| n.clone()).collect();
+        if let Ok(entries) = std::fs::read_dir(self.datasets_dir()) {
+            for e in entries.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if !self.datasets.contains_key(&name) && DatasetMeta::load(&e.path()).ok().flatten().is_some_and(|m| keep(&m)) {
+                    names.push(name);
+                }
+            }
+        }
+        names.sort();
+        Ok(names)
+    }
+
+    /// Opens the overlay of a `with_overlay` view on `base`; `Some(why)` if it cannot be one.
+    fn check_overlay(&mut self, base: &str, overlay: &str) -> Result<Option<String>, ServerError> {
+        let base_meta = self.datasets[base].meta.clone();
+        let fits = |m: &DatasetMeta| same_data(m, &base_meta) && m.name != base;
+        if overlay == base {
+            let valid = self.dataset_names(fits)?;
+            return Ok(Some(format!("view \"with_overlay:{overlay}\": the overlay must be another dataset than the base {base:?}; datasets that can overlay it: {valid:?}")));
+        }
+        if !valid_name(overlay) || (!self.datasets.contains_key(overlay) && !self.open_dataset(overlay, None)?) {
+            let valid = self.dataset_names(fits)?;
+            return Ok(Some(format!(
+                "overlay dataset {overlay:?} (view \"with_overlay:{overlay}\") does not exist under {}; datasets that can overlay {base:?} (same env, specs and render): {valid:?}",
+                self.datasets_dir().display()
+            )));
+        }
+        let m = &self.datasets[overlay].meta;
+        if !same_data(m, &base_meta) {
+            let valid = self.dataset_names(fits)?;
+            return Ok(Some(format!(
+                "overlay dataset {overlay:?} holds {} {:?} {:?} (render {:?}) but {base:?} holds {} {:?} {:?} (render {:?}); datasets that can overlay {base:?}: {valid:?}",
+                m.env, m.obs, m.action, m.render, base_meta.env, base_meta.obs, base_meta.action, base_meta.render
+            )));
+        }
+        Ok(None)
+    }
+
     /// The recording `name`, loaded from disk on first use; `None` if it does not exist yet.
     fn recording(&mut self, name: &str) -> Result<Option<&Recording>, ServerError> {
         if !self.recordings.contains_key(name) {
@@ -740,9 +841,17 @@ impl BufferServer {
         for name in names {
             let durable = self.config.buffer.fsync != FsyncPolicy::Never;
             self.write_chunk(&name, durable)?;
+            self.datasets.get_mut(&name).expect("listed above").save_meta()?;
         }
         Ok(())
     }
+}
+
+/// Whether two datasets hold the same kind of data (env, specs and, for images, render preset), so
+/// one can overlay the other.
+fn same_data(a: &DatasetMeta, b: &DatasetMeta) -> bool {
+    let images = matches!(a.obs, ObsSpec::Image { .. });
+    a.env == b.env && a.obs == b.obs && a.action == b.action && (!images || a.render == b.render)
 }
 
 enum BatchOutcome {
@@ -752,28 +861,16 @@ enum BatchOutcome {
     NotYet(String),
 }
 
-/// Per stream, the `[lo, hi)` positions a view covers; `None` for a view not served.
-/// Halves split the dataset by insertion order, i.e. by env step.
-fn view_ranges(index: &Index, view: &str) -> Option<Vec<(u64, u64)>> {
-    let half = index.len / 2;
-    let (from, to) = match view {
-        "full" => (0, u64::MAX),
-        "first_half" => (0, half),
-        "second_half" => (half, u64::MAX),
-        _ => return None,
-    };
-    Some((0..index.streams.len()).map(|s| index.positions_between(s, from, to)).collect())
-}
-
-/// Maps recorded windows back to stream positions; `None` if a step is no longer held.
-fn resolve_windows(index: &Index, entry: &[RecordedWindow], ranges: &[(u64, u64)], length: u64) -> Option<Vec<WindowStart>> {
+/// Maps recorded windows back to stream positions of the base (or overlay) dataset; `None` if a
+/// step is not held.
+fn resolve_windows(base: &Index, overlay: Option<&Index>, entry: &[RecordedWindow], length: u64) -> Option<Vec<WindowStart>> {
     entry
         .iter()
         .map(|w| {
+            let index = if w.overlay { overlay? } else { base };
             let stream = index.streams.iter().position(|k| *k == (w.source, w.slot))?;
             let start = index.position_of_seq(stream, w.first_seq)?;
-            let (lo, hi) = ranges[stream];
-            (start >= lo && start + length <= hi).then_some(WindowStart { stream, start })
+            (start + length <= index.stream_len(stream)).then_some(WindowStart { overlay: w.overlay, stream, start })
         })
         .collect()
 }

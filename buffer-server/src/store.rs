@@ -16,7 +16,7 @@ use std::io::{self, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use proto::config::FsyncPolicy;
-use proto::wire::{FrameHeader, FRAME_HEADER_BYTES};
+use proto::wire::{FrameHeader, StepView, FRAME_HEADER_BYTES};
 use serde::{Deserialize, Serialize};
 
 const SEGMENT_MAGIC: &[u8; 8] = b"TDSEG\0v1";
@@ -44,17 +44,44 @@ fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
 }
 
 /// What a dataset holds, kept in `meta.json` beside its segments.
+///
+/// The segments are the truth; `steps` and `episodes` are a convenience copy, rewritten at most
+/// once a second while chunks are written and whenever an actor unregisters or the server stops
+/// (after a `kill -9` they may lag until the next server opens the dataset and recounts).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetMeta {
     pub name: String,
     pub env: String,
     pub obs: proto::control::ObsSpec,
     pub action: proto::control::ActionSpec,
-    /// Producers, indexed by a record's `source`.
+    /// Producers (actor ids), indexed by a record's `source`.
     pub sources: Vec<String>,
     /// Render preset of image observations (`paper` / `fast`), as the producers reported it.
     #[serde(default)]
     pub render: String,
+    /// The experiment that created the dataset.
+    #[serde(default)]
+    pub run: ProducingRun,
+    /// The training regime of the agent whose steps these are (`active`, `passive`, …). The actor
+    /// registration does not carry it yet, so the server writes `null`; `sources` and `run` say
+    /// who produced the data.
+    #[serde(default)]
+    pub regime: Option<String>,
+    /// Steps stored (every step ever written, evicted ones included).
+    #[serde(default)]
+    pub steps: u64,
+    /// Episodes that ended (`is_last`) in the stored steps.
+    #[serde(default)]
+    pub episodes: u64,
+}
+
+/// Which experiment produced a dataset.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ProducingRun {
+    /// The experiment namespace (`[experiment] namespace`); `import` for `buffer-server import`.
+    pub namespace: String,
+    /// Its run folder (for an import: the folder the `.npz` files came from).
+    pub run_dir: String,
 }
 
 impl DatasetMeta {
@@ -121,6 +148,8 @@ pub struct WrittenRecord {
     pub slot: u32,
     pub seq: u64,
     pub loc: FrameLoc,
+    /// Whether the step ends an episode, for the dataset's episode count.
+    pub is_last: bool,
 }
 
 /// What a scan of one segment found.
@@ -208,8 +237,8 @@ pub struct DatasetWriter {
     chunk_records: u32,
     body: Vec<u8>,
     count: u32,
-    /// (source, slot, seq, offset of the frame within `body`, frame length) of buffered records.
-    pending: Vec<(u16, u32, u64, u32, u32)>,
+    /// (source, slot, seq, offset of the frame within `body`, frame length, is_last) of buffered records.
+    pending: Vec<(u16, u32, u64, u32, u32, bool)>,
 }
 
 impl DatasetWriter {
@@ -261,7 +290,8 @@ impl DatasetWriter {
     /// Buffers one record of `slot`; returns true when the chunk is full and should be written.
     pub fn append(&mut self, source: u16, slot: u32, header: &FrameHeader, payload: &[u8]) -> bool {
         let frame_len = (FRAME_HEADER_BYTES + payload.len()) as u32;
-        self.pending.push((source, slot, header.seq, (self.body.len() + RECORD_PREFIX_BYTES) as u32, frame_len));
+        let is_last = StepView::decode(payload).is_ok_and(|s| s.meta.is_last());
+        self.pending.push((source, slot, header.seq, (self.body.len() + RECORD_PREFIX_BYTES) as u32, frame_len, is_last));
         self.body.extend_from_slice(&source.to_le_bytes());
         self.body.extend_from_slice(&0u16.to_le_bytes());
         self.body.extend_from_slice(&((FRAME_HEADER_BYTES + payload.len()) as u32).to_le_bytes());
@@ -304,7 +334,7 @@ impl DatasetWriter {
         let written = self
             .pending
             .drain(..)
-            .map(|(source, slot, seq, rel, len)| WrittenRecord { source, slot, seq, loc: FrameLoc { segment, offset: body_offset + rel as u64, len } })
+            .map(|(source, slot, seq, rel, len, is_last)| WrittenRecord { source, slot, seq, loc: FrameLoc { segment, offset: body_offset + rel as u64, len }, is_last })
             .collect();
         self.body.clear();
         self.count = 0;

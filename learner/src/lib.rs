@@ -1,13 +1,18 @@
 //! The learner: DreamerV3 on tch. For now the libtorch self-check the test suite and
 //! `learner doctor` run; the agents build on it.
+pub mod batch;
 pub mod episodes;
 pub mod leasing;
+pub mod agent;
 pub mod behavior;
+pub mod bench;
+pub mod checkpoint;
 pub mod expl;
 pub mod nets;
 pub mod optim;
 pub mod preset;
 pub mod returns;
+pub mod run;
 
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};

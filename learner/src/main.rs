@@ -17,6 +17,35 @@ enum Command {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
+    /// Train an agent. `--regime active`: lease actor slots, act, train on recorded batches at the
+    /// configured train ratio, evaluate, checkpoint (resumes from the run folder's checkpoint).
+    /// Runs until SIGINT/SIGTERM or `--max-env-steps`; prints a JSON summary.
+    Run {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// Learner name, unique within the experiment (also its recording's name and folder).
+        #[arg(long, default_value = "active")]
+        id: String,
+        #[arg(long, value_parser = ["active"], default_value = "active")]
+        regime: String,
+        /// Stop after this many env steps (default: run until interrupted).
+        #[arg(long)]
+        max_env_steps: Option<u64>,
+    },
+    /// Time one train step of a preset on the bench input (16×64 batch of a 64×64×3 image and a
+    /// 7-dim vector, 6-dim continuous action) and print the breakdown as JSON.
+    Bench {
+        #[arg(long, default_value = "size1m")]
+        preset: String,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Timed train steps (after one warm-up step).
+        #[arg(long, default_value_t = 3)]
+        steps: usize,
+        /// Print JSON (the only format).
+        #[arg(long)]
+        json: bool,
+    },
     /// Lease actor slots and run episodes under the random policy (the baseline of every curve);
     /// prints a JSON summary. `--mode eval` steps are never stored; `train` ones go into `--dataset`.
     Act {
@@ -47,6 +76,21 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Run { config, id, regime: _, max_env_steps } => {
+            let config = config.load()?;
+            proto::telemetry::init_tracing(&config.telemetry.log);
+            config.write_resolved(&config.experiment.run_dir, &format!("learner-{id}"))?;
+            let metrics = learner::run::LearnerMetrics::new();
+            let server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.learner_metrics_port, "learner")?;
+            server.write_address(&config.experiment.run_dir, &format!("learner-{id}"))?;
+            let summary = learner::run::run_active(&config, &id, max_env_steps, &metrics)?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Bench { preset, device, steps, json: _ } => {
+            proto::telemetry::init_tracing("warn");
+            let report = learner::bench::run(&preset, learner::parse_device(&device)?, steps)?;
+            println!("{}", serde_json::to_string(&report)?);
+        }
         Command::Act { config, id, slots, episodes, mode, dataset, seed, timeout_s } => {
             let config = config.load()?;
             proto::telemetry::init_tracing(&config.telemetry.log);

@@ -277,6 +277,27 @@ pub struct LearnerConfig {
     pub eval_every_env_steps: u64,
     /// Episodes per evaluation. Allowed: 1..=1024. Default 4, as in the paper.
     pub eval_episodes: u32,
+    /// Actor slots an Active learner leases for training (of one actor; batched into one policy
+    /// call). Allowed: 1..=64. Default 4, the paper's parallel envs.
+    pub slots: u32,
+    /// Slots an evaluation leases (each runs `eval_episodes / eval_slots` episodes, rounded up);
+    /// they come from any leasable actor with free slots, so give the actor `slots + eval_slots`
+    /// slots or run a second actor. Allowed: 1..=64. Default 1.
+    pub eval_slots: u32,
+    /// Dataset the Active learner's train steps are stored into (the serving actor's
+    /// `--dataset`). Allowed: 1-64 characters of a-z, A-Z, 0-9, `_`, `-`. Default `"active"`.
+    pub dataset: String,
+    /// Updates between checkpoints (one is also written at a clean stop). Allowed: >= 1.
+    /// Default 1000.
+    pub checkpoint_every_updates: u64,
+    /// Updates between the training-loss lines in `metrics.jsonl`. Allowed: >= 1. Default 100.
+    pub log_every_updates: u64,
+    /// Learning rate of the one LaProp optimiser over all modules. Allowed: a finite number > 0.
+    /// Default 4e-5, DreamerV3's (paper, Appendix A).
+    pub lr: f64,
+    /// Updates over which the learning rate warms up linearly from 0. Allowed: any. Default 1000,
+    /// DreamerV3's.
+    pub warmup_updates: u32,
 }
 
 impl Default for LearnerConfig {
@@ -286,6 +307,13 @@ impl Default for LearnerConfig {
             preset: "size12m".to_owned(),
             eval_every_env_steps: 5000,
             eval_episodes: 4,
+            slots: 4,
+            eval_slots: 1,
+            dataset: "active".to_owned(),
+            checkpoint_every_updates: 1000,
+            log_every_updates: 100,
+            lr: 4e-5,
+            warmup_updates: 1000,
         }
     }
 }
@@ -820,7 +848,21 @@ impl LearnerConfig {
         }
         check_one_of("learner.preset", &self.preset, MODEL_PRESETS)?;
         check_at_least("learner.eval_every_env_steps", self.eval_every_env_steps, 1)?;
-        check_range("learner.eval_episodes", self.eval_episodes, 1..=1024)
+        check_range("learner.eval_episodes", self.eval_episodes, 1..=1024)?;
+        check_range("learner.slots", self.slots, 1..=64)?;
+        check_range("learner.eval_slots", self.eval_slots, 1..=64)?;
+        let name_ok = !self.dataset.is_empty()
+            && self.dataset.len() <= 64
+            && self.dataset.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+        if !name_ok {
+            return Err(invalid("learner.dataset", &self.dataset, "1-64 characters of a-z, A-Z, 0-9, '_', '-'"));
+        }
+        check_at_least("learner.checkpoint_every_updates", self.checkpoint_every_updates, 1)?;
+        check_at_least("learner.log_every_updates", self.log_every_updates, 1)?;
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return Err(invalid("learner.lr", self.lr, "a finite number > 0"));
+        }
+        Ok(())
     }
 }
 

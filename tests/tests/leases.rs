@@ -42,9 +42,15 @@ impl Experiment {
     }
 
     fn actor(&self, slots: u32) -> Proc {
+        self.actor_of("toy/corridor", slots)
+    }
+
+    fn actor_of(&self, env: &str, slots: u32) -> Proc {
         Proc::spawn(
             "actor serve",
-            Command::new(bin("actor")).args(["serve", "--id", "a0", "--dataset", "active"]).args(self.args(&["--set", &format!("actor.slots={slots}")])),
+            Command::new(bin("actor"))
+                .args(["serve", "--id", "a0", "--dataset", "active"])
+                .args(self.args(&["--set", &format!("actor.slots={slots}"), "--set", &format!("actor.env=\"{env}\"")])),
         )
     }
 
@@ -131,4 +137,27 @@ fn two_learners_share_one_actor_and_a_request_larger_than_any_actor_is_refused()
     actor.finish(Duration::from_secs(30));
     server.interrupt();
     server.finish(Duration::from_secs(30));
+}
+
+#[test]
+fn an_env_failure_ends_the_episode_with_a_flag_and_the_actor_keeps_serving() {
+    let exp = Experiment::new("fragile");
+    let server = exp.server();
+    let actor = exp.actor_of("toy/fragile", 1);
+    // Random walks reach the fragile cell often: some of the 30 episodes end there.
+    let out = last_json("learner act", &exp.act("lf", &["--slots", "1", "--episodes", "30", "--mode", "train", "--seed", "5"]).finish(Duration::from_secs(90)));
+    assert_eq!(out["episodes"], 30, "{out}");
+    let failures = out["env_failures"].as_u64().unwrap();
+    assert!(failures > 0, "the learner saw the ENV_FAILURE flag: {out}");
+    // The actor is still serving.
+    let again = last_json("learner act again", &exp.act("lg", &["--slots", "1", "--episodes", "2", "--mode", "eval"]).finish(Duration::from_secs(90)));
+    assert_eq!(again["episodes"], 2, "{again}");
+    actor.interrupt();
+    let summary = last_json("actor serve", &actor.finish(Duration::from_secs(30)));
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+    assert!(summary["env_failures"].as_u64().unwrap() >= failures, "{summary}");
+    let stored = exp.stored("active");
+    assert_eq!(stored["episodes"], 30, "{stored}");
+    assert!(stored["return_mean"].as_f64().is_some_and(f64::is_finite), "no NaN reached the store: {stored}");
 }

@@ -61,9 +61,59 @@ impl Env for Corridor {
     }
 }
 
+/// `toy/fragile`: the corridor whose "physics" blows up in cell [`FRAGILE_CELL`]: the step there
+/// returns NaN in the observation and the reward, as a diverged simulator would. It exists to
+/// exercise the actor's env-failure path (flag, log line, reset, the process goes on) end to end.
+#[derive(Debug, Default, Clone)]
+pub struct Fragile(Corridor);
+
+pub const FRAGILE_CELL: usize = 3;
+
+impl Env for Fragile {
+    fn obs_spec(&self) -> ObsSpec {
+        self.0.obs_spec()
+    }
+
+    fn action_spec(&self) -> ActionSpec {
+        self.0.action_spec()
+    }
+
+    fn reset(&mut self, seed: u64) -> Step {
+        self.0.reset(seed)
+    }
+
+    fn step(&mut self, action: &[f32]) -> Step {
+        let mut s = self.0.step(action);
+        if self.0.cell == FRAGILE_CELL {
+            if let Observation::Vector(v) = &mut s.obs {
+                v[0] = f32::NAN;
+            }
+            s.reward = f32::NAN;
+        }
+        s
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_non_finite_step_is_cleaned_and_ends_the_episode() {
+        let mut env = Fragile::default();
+        env.reset(0);
+        env.step(&[1.0]);
+        env.step(&[1.0]);
+        let mut s = env.step(&[1.0]);
+        assert!(s.reward.is_nan() && !s.is_last);
+        assert!(crate::pipeline::sanitize(&mut s));
+        assert_eq!((s.reward, s.is_last, s.is_terminal), (0.0, true, false));
+        let Observation::Vector(v) = &s.obs else { unreachable!() };
+        assert!(v.iter().all(|x| x.is_finite()));
+        let mut fine = Corridor::default().reset(0);
+        assert!(!crate::pipeline::sanitize(&mut fine));
+        assert!(!fine.is_last);
+    }
 
     #[test]
     fn always_right_arrives_after_seven_steps_with_reward_one_as_terminal() {

@@ -73,7 +73,7 @@ pub enum EnvError {
 
 /// Env ids this build can host.
 pub fn available() -> Vec<&'static str> {
-    let mut ids = vec!["toy/corridor"];
+    let mut ids = vec!["toy/corridor", "toy/fragile"];
     ids.extend_from_slice(minatar::IDS);
     ids.extend_from_slice(dmc::IDS);
     ids
@@ -91,6 +91,10 @@ pub fn make_with(id: &str, obs: ObsMode, render: RenderPreset) -> Result<Box<dyn
     match id.split_once('/') {
         Some(("toy", "corridor")) => match obs {
             ObsMode::Proprio => Ok(Box::new(corridor::Corridor::default())),
+            ObsMode::Vision => Err(EnvError::UnsupportedObs { id: id.into(), mode: obs, supported: "proprio" }),
+        },
+        Some(("toy", "fragile")) => match obs {
+            ObsMode::Proprio => Ok(Box::new(corridor::Fragile::default())),
             ObsMode::Vision => Err(EnvError::UnsupportedObs { id: id.into(), mode: obs, supported: "proprio" }),
         },
         Some(("minatar", name)) => minatar::make(name, obs).unwrap_or_else(|| Err(unknown())),

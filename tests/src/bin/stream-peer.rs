@@ -8,7 +8,10 @@
 //! ```
 //! `batch` is a minimal learner: it connects to its batch stream, asks for COUNT batches, checks
 //! each against its layout and prints `{"batches", "hashes" (per batch, over the data keys),
-//! "running_hash" (its own), "server_hash" (the server's), "rows_consecutive", "first_flags_ok"}`.
+//! "running_hash" (its own), "server_hash" (the server's), "rows_consecutive", "first_flags_ok",
+//! "streams" (distinct `stream` keys seen, sorted), "min_seq", "max_seq", "windows" ([stream, first
+//! seq] of every row, in order)}`; `rows_consecutive`:
+//! every row is consecutive sequence numbers of one stream.
 //! `control` sends one request to the buffer-server's control service (malformed on purpose, or a
 //! ping) and prints the decoded reply as `{"reply": "<debug>"}`.
 //! The writer is process `writer`; it waits for READERS handshakes, then publishes COUNT frames whose
@@ -155,6 +158,8 @@ fn main() -> anyhow::Result<()> {
             )?;
             let (mut hashes, mut running, mut server_hash) = (Vec::new(), HASH_START, 0u64);
             let (mut rows_consecutive, mut first_flags_ok) = (true, true);
+            let (mut streams, mut min_seq, mut max_seq) = (std::collections::BTreeSet::new(), u64::MAX, 0u64);
+            let mut windows = Vec::new();
             for i in 0..count {
                 let mode = match mode.split_once(':') {
                     None if mode == "sample" => BatchMode::Sample,
@@ -187,11 +192,17 @@ fn main() -> anyhow::Result<()> {
                 anyhow::ensure!(v.meta.running_hash == server_hash, "meta hash differs from the reply's");
                 let obs = v.key(&v.layout.obs);
                 let first = v.key(&v.layout.is_first);
+                let stream_key = v.key(&v.layout.stream);
                 let step_obs = v.meta.obs_bytes as usize;
                 for row in 0..b as usize {
+                    let i0 = row * t as usize;
+                    windows.push((u32::from_le_bytes(stream_key[4 * i0..4 * i0 + 4].try_into()?), v.seq(row, 0)));
                     for k in 0..t as usize {
                         let i = row * t as usize + k;
-                        if k > 0 && v.seq(row, k) != v.seq(row, k - 1) + 1 {
+                        streams.insert(u32::from_le_bytes(stream_key[4 * i..4 * i + 4].try_into()?));
+                        (min_seq, max_seq) = (min_seq.min(v.seq(row, k)), max_seq.max(v.seq(row, k)));
+                        let same_stream = k == 0 || stream_key[4 * i..4 * i + 4] == stream_key[4 * (i - 1)..4 * i];
+                        if k > 0 && (v.seq(row, k) != v.seq(row, k - 1) + 1 || !same_stream) {
                             rows_consecutive = false;
                         }
                         // toy/corridor: the last observation value (time left) is 1.0 exactly on is_first.
@@ -212,6 +223,10 @@ fn main() -> anyhow::Result<()> {
                     "server_hash": format!("{server_hash:016x}"),
                     "rows_consecutive": rows_consecutive,
                     "first_flags_ok": first_flags_ok,
+                    "streams": streams,
+                    "min_seq": min_seq,
+                    "max_seq": max_seq,
+                    "windows": windows,
                 })
             );
         }

@@ -1,0 +1,264 @@
+//! `learner bench`: seconds per train step of the agent on the input the reference stacks were
+//! measured with — a batch of 16 sequences × 64 steps of a 64×64×3 u8 image and a 7-dim f32
+//! vector, 6-dim continuous actions — with the parts of one step timed apart:
+//!
+//! - `batch_fetch`: a batch as the buffer-server hands it over (u8 images, f32 vectors, actions
+//!   and rewards, u8 flags, all laid out `[B, T, ..]` in host memory) copied into tensors
+//!   (`Tensor::from_slice`), moved to the device and the flags turned to bool: a [`TrainBatch`].
+//! - `world_model_forward`: the world-model loss, forward only.
+//! - `imagination_forward`: the 15-step imagined rollouts from all `B·T` posterior states
+//!   (no gradients, so forward only).
+//! - `actor_critic_forward`: the policy, critic and replay-critic losses, forward only.
+//! - `backward_and_optimizer_step`: the one backward pass through the summed loss, the LaProp
+//!   update and the slow-critic update.
+//! - `train_update`: the whole `Agent::train` call (the four above and the metric copies).
+//! - `acting_4_slots`: one `Agent::policy` call for 4 slots (host observations in, host actions
+//!   out).
+//! - `total`: `batch_fetch + train_update + acting_4_slots`, one turn of a learner that fetches,
+//!   trains and acts once per update.
+//!
+//! Each value is the median over the measured steps, after one warm-up step. The reference
+//! figures are per-train-step seconds of the 2024 JAX reference and a PyTorch eager port, as
+//! they were handed to us with the task; this binary does not run them.
+use std::time::Instant;
+
+use serde_json::{json, Value};
+use tch::{Device, Kind, Tensor};
+
+use crate::agent::{Agent, AgentConfig, AgentError, PolicyMode, TrainBatch};
+use crate::nets::{ActSpace, ObsSpace};
+use crate::preset::Preset;
+
+/// Why the benchmark could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// The preset name is unknown.
+    #[error("{0}")]
+    Preset(String),
+    /// `steps` was 0.
+    #[error("bench needs at least one measured step, got 0")]
+    NoSteps,
+    /// Building or training the agent failed.
+    #[error(transparent)]
+    Agent(#[from] AgentError),
+}
+
+/// The benchmark input's sizes.
+#[derive(Debug, Clone, Copy)]
+struct Input {
+    batch: i64,
+    length: i64,
+    image: (i64, i64, i64),
+    vector: i64,
+    action: i64,
+}
+
+/// The input the reference stacks were measured with.
+const REFERENCE_INPUT: Input = Input { batch: 16, length: 64, image: (64, 64, 3), vector: 7, action: 6 };
+
+/// A batch in host memory, as the buffer-server delivers it.
+struct RawBatch {
+    image: Vec<u8>,
+    vector: Vec<f32>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    is_first: Vec<u8>,
+    is_last: Vec<u8>,
+    is_terminal: Vec<u8>,
+}
+
+/// SplitMix64, for filling the raw batch.
+fn splitmix(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl RawBatch {
+    /// Random observations and actions; each sequence starts an episode and is cut at its end.
+    fn random(input: &Input, seed: u64) -> RawBatch {
+        let mut s = seed;
+        let (b, t) = (input.batch as usize, input.length as usize);
+        let (h, w, c) = input.image;
+        let image = (0..b * t * (h * w * c) as usize).map(|_| splitmix(&mut s) as u8).collect();
+        let mut uniform = |n: usize| -> Vec<f32> {
+            (0..n).map(|_| (splitmix(&mut s) >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0).collect()
+        };
+        let vector = uniform(b * t * input.vector as usize);
+        let action = uniform(b * t * input.action as usize);
+        let reward = uniform(b * t);
+        let flag = |at: usize| (0..b * t).map(|i| u8::from(i % t == at)).collect::<Vec<u8>>();
+        RawBatch { image, vector, action, reward, is_first: flag(0), is_last: flag(t - 1), is_terminal: vec![0; b * t] }
+    }
+
+    /// The measured conversion into a [`TrainBatch`] on `device`.
+    fn to_train_batch(&self, input: &Input, device: Device) -> TrainBatch {
+        let (b, t) = (input.batch, input.length);
+        let (h, w, c) = input.image;
+        let flag = |x: &[u8]| Tensor::from_slice(x).view([b, t]).to_device(device).to_kind(Kind::Bool);
+        TrainBatch {
+            image: Some(Tensor::from_slice(&self.image).view([b, t, h, w, c]).to_device(device)),
+            vector: Some(Tensor::from_slice(&self.vector).view([b, t, input.vector]).to_device(device)),
+            prev_action: Tensor::from_slice(&self.action).view([b, t, input.action]).to_device(device),
+            reward: Tensor::from_slice(&self.reward).view([b, t]).to_device(device),
+            is_first: flag(&self.is_first),
+            is_last: flag(&self.is_last),
+            is_terminal: flag(&self.is_terminal),
+        }
+    }
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+fn median(xs: &mut [f64]) -> f64 {
+    xs.sort_by(|a, b| a.total_cmp(b));
+    let n = xs.len();
+    if n % 2 == 1 {
+        xs[n / 2]
+    } else {
+        (xs[n / 2 - 1] + xs[n / 2]) / 2.0
+    }
+}
+
+/// Per-train-step seconds of the reference stacks for `preset`, as handed to us: `(jax,
+/// pytorch_eager)`.
+fn reference_seconds(preset: &str) -> Option<(f64, f64)> {
+    match preset {
+        "size1m" => Some((10.0, 3.2)),
+        "size12m" => Some((34.0, 22.5)),
+        _ => None,
+    }
+}
+
+/// Runs `steps` measured train steps (after one warm-up) of `preset` on `device` and reports
+/// the JSON of the module header.
+pub fn run(preset: &str, device: Device, steps: usize) -> Result<Value, BenchError> {
+    measure(preset, device, steps, REFERENCE_INPUT)
+}
+
+const FIELDS: [&str; 8] = [
+    "batch_fetch",
+    "world_model_forward",
+    "imagination_forward",
+    "actor_critic_forward",
+    "backward_and_optimizer_step",
+    "train_update",
+    "acting_4_slots",
+    "total",
+];
+
+fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Result<Value, BenchError> {
+    if steps == 0 {
+        return Err(BenchError::NoSteps);
+    }
+    let preset = Preset::by_name(preset_name).map_err(BenchError::Preset)?;
+    let obs = ObsSpace { image: Some(input.image), vector: Some(input.vector) };
+    let act = ActSpace::Continuous(input.action);
+    let mut agent = Agent::new(AgentConfig { preset, obs, act, device, seed: 0, explore: None })?;
+    let raw = RawBatch::random(&input, 1);
+    let slots = 4usize;
+    let (h, w, c) = input.image;
+    let act_image = Tensor::from_slice(&raw.image[..slots * (h * w * c) as usize]).view([slots as i64, h, w, c]);
+    let act_vector =
+        Tensor::from_slice(&raw.vector[..slots * input.vector as usize]).view([slots as i64, input.vector]);
+    let mut state = agent.initial_state(slots);
+
+    let mut samples: Vec<Vec<f64>> = vec![Vec::new(); FIELDS.len()];
+    for step in 0..=steps {
+        sync(device);
+        let t0 = Instant::now();
+        let batch = raw.to_train_batch(&input, device);
+        sync(device);
+        let fetch = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let m = agent.train(&batch)?;
+        let train = t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let first = vec![step == 0; slots];
+        let _ = agent.policy(Some(&act_image), Some(&act_vector), &first, &mut state, PolicyMode::Explore)?;
+        let acting = t2.elapsed().as_secs_f64();
+        if step == 0 {
+            continue;
+        }
+        let row = [
+            fetch,
+            m["time/world_model"],
+            m["time/imagination"],
+            m["time/actor_critic"],
+            m["time/backward_step"],
+            train,
+            acting,
+            fetch + train + acting,
+        ];
+        for (s, x) in samples.iter_mut().zip(row) {
+            s.push(x);
+        }
+    }
+    let medians: Vec<f64> = samples.iter_mut().map(|s| median(s)).collect();
+    let seconds: serde_json::Map<String, Value> =
+        FIELDS.iter().zip(&medians).map(|(k, v)| (k.to_string(), json!(v))).collect();
+    let total = medians[7];
+    let reference = reference_seconds(preset_name);
+    Ok(json!({
+        "preset": preset_name,
+        "device": format!("{device:?}").to_lowercase(),
+        "threads": tch::get_num_threads(),
+        "input": {
+            "batch": input.batch,
+            "length": input.length,
+            "image": [input.image.0, input.image.1, input.image.2],
+            "vector": input.vector,
+            "action": format!("continuous {}", input.action),
+            "dtype": "f32",
+        },
+        "steps": steps,
+        "warmup_steps": 1,
+        "params": agent.param_counts(),
+        "seconds_per_step_median": seconds,
+        "fetch_plus_acting_fraction": (medians[0] + medians[6]) / total,
+        "reference_seconds_per_step": reference.map(|(jax, pt)| json!({"jax": jax, "pytorch_eager": pt})),
+        "reference_source": "per-train-step seconds of the JAX reference and a PyTorch eager port, as supplied with the task; not measured by this binary",
+        "speedup_vs_pytorch": reference.map(|(_, pt)| pt / total),
+        "speedup_vs_jax": reference.map(|(jax, _)| jax / total),
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_reports_every_part_and_the_reference_ratio_only_where_there_is_a_reference() {
+        // A small input keeps this fast; `run` uses the reference's 16×64 of 64×64×3 + 7.
+        let small = Input { batch: 2, length: 4, image: (16, 16, 3), vector: 7, action: 6 };
+        let v = measure("tiny", Device::Cpu, 2, small).unwrap();
+        let s = &v["seconds_per_step_median"];
+        for field in FIELDS {
+            assert!(s[field].as_f64().is_some_and(|x| x > 0.0), "{field} in {v}");
+        }
+        let parts: f64 = FIELDS[1..5].iter().map(|f| s[*f].as_f64().unwrap()).sum();
+        // Medians of parts need not add up exactly; the parts fit well inside the whole update.
+        assert!(parts <= 1.5 * s["train_update"].as_f64().unwrap(), "{v}");
+        let f = v["fetch_plus_acting_fraction"].as_f64().unwrap();
+        assert!(f > 0.0 && f < 1.0, "{v}");
+        assert!(v["reference_seconds_per_step"].is_null() && v["speedup_vs_pytorch"].is_null());
+        assert_eq!(
+            v["params"]["total"].as_i64().unwrap(),
+            v["params"]
+                .as_object()
+                .unwrap()
+                .iter()
+                .filter(|(k, _)| *k != "total")
+                .map(|(_, n)| n.as_i64().unwrap())
+                .sum::<i64>()
+        );
+        assert_eq!(reference_seconds("size1m"), Some((10.0, 3.2)));
+        assert!(matches!(measure("huge", Device::Cpu, 1, small), Err(BenchError::Preset(_))));
+    }
+}
