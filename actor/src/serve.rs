@@ -181,6 +181,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
     let mut given_back: HashSet<u64> = HashSet::new();
     let mut streams: HashMap<String, ActionStream> = HashMap::new();
     let mut next_poll = Instant::now();
+    let mut last_poll = Instant::now();
     let mut next_trim = Instant::now() + TRIM_EVERY;
     let zero_action = vec![0.0f32; action_len(&action_spec) as usize];
     let mut obs_bytes = Vec::new();
@@ -201,15 +202,32 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
     };
     set_gauges(&runs);
 
+    // Logs a part of the loop that held it up for long (everything here should take µs).
+    let section = |mark: &mut Instant, what: &str| {
+        let took = mark.elapsed();
+        if took > Duration::from_millis(500) {
+            tracing::warn!(ms = took.as_millis() as u64, part = what, "a part of the actor loop took long");
+        }
+        *mark = Instant::now();
+    };
     while !transport.termination_requested() {
         let mut busy = false;
         let now = Instant::now();
+        let mut mark = now;
 
         // 1. Poll the lease book.
         if now >= next_poll {
             let running = runs.iter().any(|r| r.is_some());
             next_poll = now + if running { POLL_BUSY } else { POLL_IDLE };
+            let asked = Instant::now();
             let reply = link.call(&Request::ActorPoll { actor: actor_id.to_owned() });
+            if asked.elapsed() > Duration::from_millis(500) {
+                tracing::warn!(ms = asked.elapsed().as_millis() as u64, "the buffer-server took long to answer a poll");
+            }
+            if now.duration_since(last_poll) > Duration::from_secs(1) {
+                tracing::warn!(ms = now.duration_since(last_poll).as_millis() as u64, "polls were delayed");
+            }
+            last_poll = now;
             let assigned = match reply {
                 Ok(Reply::Assignments { leases }) => Some(leases),
                 Ok(other) => {
@@ -280,6 +298,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
             }
         }
 
+        section(&mut mark, "before 2. Handshakes");
         // 2. Handshakes: learners connecting to our steps, our readers of their actions.
         busy |= link.writer.accept_readers(&transport)? > 0;
         let learners: Vec<String> = streams.keys().cloned().collect();
@@ -315,6 +334,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
             }
         }
 
+        section(&mut mark, "before 3. Resets");
         // 3. Resets of started leases.
         for (i, slot) in slots.iter_mut().enumerate() {
             let Some(run) = runs[i].as_mut() else { continue };
@@ -341,6 +361,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
             busy = true;
         }
 
+        section(&mut mark, "before 4. Actions");
         // 4. Actions.
         let mut stepped = false;
         for stream in streams.values_mut() {
@@ -411,6 +432,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
             busy = true;
         }
 
+        section(&mut mark, "before 5. Holders");
         // 5. Holders that stopped sending actions.
         let now = Instant::now();
         for (i, r) in runs.iter_mut().enumerate() {
@@ -424,6 +446,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
             }
         }
 
+        section(&mut mark, "before 6. Leases done");
         // 6. Leases done on every slot go back.
         let finished: Vec<u64> = leases
             .iter()
@@ -455,13 +478,16 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
             busy = true;
         }
 
+        section(&mut mark, "before flush");
         if busy {
             link.writer.flush(&transport);
         }
+        section(&mut mark, "flush");
         if Instant::now() >= next_trim {
             next_trim = Instant::now() + TRIM_EVERY;
             link.trim(&mut slots)?;
         }
+        section(&mut mark, "trim");
         if !busy {
             let until_poll = next_poll.saturating_duration_since(Instant::now());
             transport.wait(until_poll.min(Duration::from_millis(5)))?;

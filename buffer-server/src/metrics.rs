@@ -28,6 +28,8 @@ pub struct BufferMetrics {
     pub batches: IntCounter,
     /// Time from a batch request's turn to the batch being in the learner's stream.
     pub batch_seconds: Histogram,
+    /// Batch requests answered `Timeout` (the limiter or an unrecorded replay made them wait).
+    pub batch_not_ready: IntCounter,
     /// Leased slots now, by mode (label `mode`: `train` or `eval`).
     pub leases_held: IntGaugeVec,
     /// Leases granted.
@@ -70,6 +72,7 @@ impl BufferMetrics {
         .expect("valid metric");
         registry.register(Box::new(batch_seconds.clone())).expect("unique metric");
         let leases_held = gauge_vec("leased", "slots", "Actor slots leased now, by mode.", "mode");
+        let batch_not_ready = counter("batch_not_ready", "requests", "Batch requests answered Timeout (not ready yet).");
         let lease_grants = counter("lease_grant", "leases", "Leases granted.");
         let lease_refusals = counter("lease_refusal", "requests", "Lease requests refused for lack of free slots.");
         let lease_ends = IntCounterVec::new(
@@ -92,6 +95,7 @@ impl BufferMetrics {
             recording_batches,
             batches,
             batch_seconds,
+            batch_not_ready,
             leases_held,
             lease_grants,
             lease_refusals,

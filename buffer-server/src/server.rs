@@ -570,7 +570,11 @@ impl BufferServer {
                 BatchOutcome::NotYet(why) if Instant::now() >= p.deadline => {
                     served = true;
                     let msg = format!("{why}, still after {} ms", p.request.timeout_ms);
-                    self.answer(p.call, p.id, error(ErrorCode::Timeout, msg))?;
+                    // Not a fault: the limiter (or a replay of a batch not recorded yet) asks the
+                    // learner to come back later.
+                    tracing::debug!(learner = %p.request.learner, %msg, "batch not ready");
+                    self.metrics.batch_not_ready.inc();
+                    p.call.reply(&self.transport, &control::encode(p.id, &error(ErrorCode::Timeout, msg)))?;
                 }
                 BatchOutcome::NotYet(_) => self.parked.push(p),
             }

@@ -52,6 +52,8 @@ pub struct BatchClient {
     next_id: u64,
     /// Running hash over the batches received, to compare with the server's.
     running_hash: u64,
+    /// The next batch may continue a hash this process did not see (a resumed learner).
+    adopt_next: bool,
 }
 
 impl BatchClient {
@@ -67,7 +69,15 @@ impl BatchClient {
             other => return Err(BatchError::Layout("open".into(), format!("unexpected reply {other:?}"))),
         };
         let reader = StreamReader::connect(transport, &service, services::BUFFER_SERVER_PROCESS, &StreamOptions::for_batches(), CONTROL_TIMEOUT)?;
-        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash: wire::HASH_START })
+        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash: wire::HASH_START, adopt_next: false })
+    }
+
+    /// Continues from the running hash a checkpoint recorded. If the server's differs at the next
+    /// batch (batches were served after that checkpoint, to a learner that then crashed), the
+    /// server's is taken over with a warning; from then on any difference is an error.
+    pub fn resume_hash(&mut self, hash: u64) {
+        self.running_hash = hash;
+        self.adopt_next = true;
     }
 
     /// The running hash of the batches received so far.
@@ -114,6 +124,14 @@ impl BatchClient {
             .ok_or_else(|| BatchError::Layout(format!("{:?}", ready.index), "announced but did not arrive on the batch stream".into()))?;
         let view = BatchView::decode(frame.payload())?;
         self.running_hash = wire::batch_hash(self.running_hash, &view.bytes[wire::BATCH_META_BYTES..]);
+        if std::mem::take(&mut self.adopt_next) && self.running_hash != ready.running_hash && view.meta.running_hash == ready.running_hash {
+            tracing::warn!(
+                here = format!("{:016x}", self.running_hash),
+                server = format!("{:016x}", ready.running_hash),
+                "the server's running hash differs from the checkpoint's (batches were served after it); taking the server's"
+            );
+            self.running_hash = ready.running_hash;
+        }
         if view.meta.running_hash != ready.running_hash || self.running_hash != ready.running_hash {
             return Err(BatchError::Layout(
                 format!("{:?}", ready.index),

@@ -9,7 +9,10 @@
 //! 3. train while the train ratio allows it: the learner counts the env steps it received and asks
 //!    for a batch in `record` mode (recording = the learner's name) whenever
 //!    `updates < 1 + (env_steps − min_steps) · train_ratio / (B·T)` (the buffer-server's limiter
-//!    uses the same rule on the steps it has stored, so a batch may have to wait for a chunk);
+//!    uses the same rule on the steps it has stored, so a batch may have to wait for a chunk).
+//!    Training runs in bursts of at most a second between acting rounds, and acting pauses while
+//!    the updates lag the ratio by more than two chunks' worth, so the ratio holds however slow
+//!    an update is (the envs wait for the learner, as in the reference);
 //! 4. every `learner.eval_every_env_steps` env steps start an evaluation of the task policy
 //!    (`learner.eval_episodes` episodes), scored into `metrics.jsonl`; every
 //!    `learner.checkpoint_every_updates` updates write a checkpoint.
@@ -108,6 +111,9 @@ struct RunState {
     env_steps: u64,
     episodes: u64,
     next_eval: u64,
+    /// Running hash of the batches received up to the checkpoint.
+    #[serde(default)]
+    batch_hash: u64,
 }
 
 /// What `learner run` prints when it stops.
@@ -286,6 +292,9 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
     }
     tracing::info!(learner = id, env = %env, slots = ?held.grant.slots, params = ?agent.param_counts(), "Active learner running");
     let mut batches = BatchClient::open(&transport, id)?;
+    if resumed {
+        batches.resume_hash(state.batch_hash);
+    }
     let mut train = Lockstep::new(&agent, held, PolicyMode::Explore);
     let mut eval: Option<Lockstep> = None;
     let (b, t) = (config.buffer.batch_size, config.buffer.batch_length);
@@ -298,11 +307,13 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
             1 + ((env_steps - min) as f64 * config.buffer.train_ratio / batch_steps).floor() as u64
         }
     };
+    let lag_updates = 2 * (config.buffer.chunk_steps as f64 * config.buffer.train_ratio / batch_steps).ceil() as u64 + 2;
     let mut evals = Vec::new();
     let mut train_returns: Vec<f64> = Vec::new();
     let mut sums: BTreeMap<String, (f64, u64)> = BTreeMap::new();
     let mut steps = Vec::new();
-    let save = |agent: &Agent, state: &RunState| -> anyhow::Result<()> {
+    let save = |agent: &Agent, state: &mut RunState, hash: u64| -> anyhow::Result<()> {
+        state.batch_hash = hash;
         agent.save(&checkpoint)?;
         let tmp = state_path.with_extension("json.tmp");
         std::fs::write(&tmp, serde_json::to_vec(state)?)?;
@@ -313,6 +324,7 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
     let mut ended_leases: Vec<Held> = Vec::new();
     // At `max_env_steps` the learner stops acting and training and runs a last evaluation.
     let mut finishing = false;
+    let mut next_fetch = Instant::now();
     let mut final_eval: Option<f64> = None;
     while !transport.termination_requested() {
         let mut busy = false;
@@ -343,7 +355,10 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
                 e.take(step);
             }
         }
-        if !finishing {
+        // Acting waits while training is behind the train ratio by more than the server's
+        // storage lag (it counts steps a chunk at a time), as the reference's ratio limiter
+        // makes the envs wait for the learner.
+        if !finishing && allowed(state.env_steps) <= agent.updates() + lag_updates {
             busy |= train.act(&mut agent, &mut leases, &transport, metrics)?;
         }
         if let Some(e) = eval.as_mut() {
@@ -395,11 +410,22 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
                 }
             }
         }
-        // Train while the ratio allows.
-        while !finishing && agent.updates() < allowed(state.env_steps) && !transport.termination_requested() {
+        // Train while the ratio allows (after a refusal, ask again in a while: the server stores
+        // steps a chunk at a time).
+        // Bursts end after a second, so the leased slots (and an evaluation) are served between.
+        let burst = Instant::now();
+        while !finishing
+            && agent.updates() < allowed(state.env_steps)
+            && Instant::now() >= next_fetch
+            && burst.elapsed() < Duration::from_secs(1)
+            && !transport.termination_requested()
+        {
             let tf = Instant::now();
             let fetched = batches.fetch(&transport, &dataset, "full", BatchMode::Record { recording: id.to_owned() }, (b, t), 0, &obs_spec, &action_spec, device)?;
-            let Some(fetched) = fetched else { break };
+            let Some(fetched) = fetched else {
+                next_fetch = Instant::now() + Duration::from_millis(20);
+                break;
+            };
             metrics.fetch_seconds.observe(tf.elapsed().as_secs_f64());
             let tt = Instant::now();
             let m = agent.train(&fetched.batch)?;
@@ -421,7 +447,7 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
                 append_jsonl(&metrics_path, &line)?;
             }
             if u % config.learner.checkpoint_every_updates == 0 {
-                save(&agent, &state)?;
+                save(&agent, &mut state, batches.running_hash())?;
             }
             // Keep the leases alive through long stretches of training.
             ended_leases.extend(leases.keep_alive(&transport)?);
@@ -431,7 +457,7 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
         }
     }
     tracing::info!(updates = agent.updates(), env_steps = state.env_steps, "stopping: writing a checkpoint and giving the leases back");
-    save(&agent, &state)?;
+    save(&agent, &mut state, batches.running_hash())?;
     let ids: Vec<u64> = leases.held().keys().copied().collect();
     for lease in ids {
         if let Err(e) = leases.release(&transport, lease) {

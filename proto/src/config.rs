@@ -140,8 +140,9 @@ pub struct ActorConfig {
     /// Env slots in this actor, stepped in lockstep. Allowed: 1..=64. Default 4, the paper's
     /// parallel envs (Appendix A, table of environment hyperparameters).
     pub slots: u32,
-    /// How long a slot waits for its next action before it gives up on the lease, in ms.
-    /// Allowed: >= 1. Default 10000.
+    /// How long a slot waits for its next action before it gives up on the lease, in ms: a
+    /// backstop for a holder that is alive (its heartbeats go on) but stuck. A learner's update
+    /// can take seconds on a CPU, and acting waits for it. Allowed: >= 1. Default 120000.
     pub action_timeout_ms: u64,
     /// Steps after which an episode is truncated. Allowed: any `u32`; 0 keeps the env's own limit
     /// (2500 for MinAtar in the paper). Default 0.
@@ -198,7 +199,7 @@ impl Default for ActorConfig {
             env: "toy/corridor".to_owned(),
             obs: ObsMode::Proprio,
             slots: 4,
-            action_timeout_ms: 10_000,
+            action_timeout_ms: 120_000,
             max_episode_steps: 0,
             render: RenderPreset::Paper,
         }
@@ -905,7 +906,7 @@ mod tests {
         // Paper, Appendix A, environment hyperparameters: 4 parallel envs, train ratio 512.
         assert_eq!(config.actor.slots, 4);
         assert_eq!(config.buffer.train_ratio, 512.0);
-        assert_eq!(config.actor.action_timeout_ms, 10_000);
+        assert_eq!(config.actor.action_timeout_ms, 120_000);
         assert_eq!(config.actor.max_episode_steps, 0);
         // Paper, Environment Setup: 1M env steps per task, all of them kept.
         assert_eq!(config.buffer.capacity_steps, 1_000_000);

@@ -37,6 +37,9 @@ use crate::wire::{FrameHeader, PayloadKind, DecodeError};
 type Ipc = ipc::Service;
 type ControlFactory = iceoryx2::service::port_factory::request_response::PortFactory<Ipc, [u8], (), [u8], ()>;
 
+/// Shortest timeout passed to a blocking inbox wait; shorter waits only check.
+const MIN_WAIT: Duration = Duration::from_micros(50);
+
 /// Set once a termination request was seen (iceoryx2 hands each signal out only once).
 static TERMINATION_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 /// The SIGINT / SIGTERM handlers installed before ours (iceoryx2's), and whether they take siginfo.
@@ -194,10 +197,15 @@ impl Transport {
     /// was woken. A termination request does not end the wait early by itself: loops that should stop
     /// on Ctrl-C check [`Transport::termination_requested`], so shutdown paths can still talk.
     pub fn wait(&self, timeout: Duration) -> Result<bool, TransportError> {
-        match self.inbox.timed_wait(|_| {}, timeout) {
+        // The inbox waits in a socket receive with SO_RCVTIMEO, where a timeout that rounds to
+        // zero microseconds means "block until something arrives": never hand it one.
+        let waited = if timeout < MIN_WAIT { self.inbox.try_wait(|_| {}) } else { self.inbox.timed_wait(|_| {}, timeout) };
+        match waited {
             Ok(n) => Ok(n > 0),
             // A signal interrupts the wait; the caller's loop decides what a termination request means.
             Err(_) if self.termination_requested() => Ok(false),
+            // Another signal (a debugger attaching, SIGCHLD, …) interrupted the wait: a spurious wake.
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(false),
             Err(e) => Err(TransportError::Receive { service: self.inbox_name(), detail: format!("{e:?}") }),
         }
     }
@@ -1012,4 +1020,30 @@ fn random_u64() -> u64 {
     }
     let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
     t.as_nanos() as u64 ^ ((std::process::id() as u64) << 32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A zero (or sub-microsecond) wait used to mean "block until woken" in the socket below the
+    /// inbox; an idle process then slept until its next notification (seen as an actor that stopped
+    /// polling for 12 s). It must return at once instead.
+    #[test]
+    fn waits_shorter_than_a_microsecond_do_not_block() {
+        let ns = Namespace::new(&format!("t{}w", std::process::id())).unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let ns2 = ns.clone();
+        std::thread::spawn(move || {
+            let transport = Transport::open(&ns2, "waiter").unwrap();
+            for d in [Duration::ZERO, Duration::from_nanos(500), Duration::from_micros(1), Duration::from_millis(1)] {
+                transport.wait(d).unwrap();
+                tx.send(d).unwrap();
+            }
+        });
+        for _ in 0..4 {
+            let d = rx.recv_timeout(Duration::from_secs(20)).expect("a short wait blocked");
+            assert!(d <= Duration::from_millis(1));
+        }
+    }
 }

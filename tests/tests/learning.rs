@@ -1,0 +1,180 @@
+//! The Active DreamerV3 learner through the real processes: a buffer-server, an `actor serve` and
+//! `learner run --regime active` over iceoryx2, with the `tiny` preset on `toy/corridor`.
+//!
+//! The corridor (8 cells, reward 1 for reaching the end within 20 moves) is solved in 7 moves; a
+//! random policy gets there about a quarter of the time. The learning check asks the learner's
+//! task policy, evaluated in `eval` mode after 2500 env steps, to score at least 0.75 and 0.3 more
+//! than the random policy measured on the same actor. Settings that make it learn within that
+//! budget on 2 cores (measured over 5 seeds: all at 1.0 by 1650 env steps): batches of 8×16, train
+//! ratio 64, learning rate 1e-3 without warm-up (the paper's 4e-5 with 1000 warm-up updates needs
+//! far more updates than a CI test can afford).
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+
+struct Experiment {
+    ns: String,
+    run_dir: PathBuf,
+}
+
+const LEARN: &[&str] = &[
+    "--set",
+    "learner.preset=\"tiny\"",
+    "--set",
+    "buffer.batch_size=8",
+    "--set",
+    "buffer.batch_length=16",
+    "--set",
+    "buffer.train_ratio=64",
+    "--set",
+    "buffer.min_steps=256",
+    "--set",
+    "learner.lr=1e-3",
+    "--set",
+    "learner.warmup_updates=0",
+    "--set",
+    "learner.eval_every_env_steps=500",
+    "--set",
+    "learner.eval_episodes=8",
+    "--set",
+    "learner.eval_slots=2",
+    "--set",
+    "learner.log_every_updates=10",
+];
+
+impl Experiment {
+    fn new(test: &str) -> Self {
+        let ns = unique_namespace(test);
+        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
+        let _ = std::fs::remove_dir_all(&run_dir);
+        Self { ns, run_dir }
+    }
+
+    fn args(&self, extra: &[&str]) -> Vec<String> {
+        let mut a = vec![
+            "--preset".to_owned(),
+            "ci".to_owned(),
+            "--set".to_owned(),
+            format!("experiment.namespace=\"{}\"", self.ns),
+            "--set".to_owned(),
+            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    }
+
+    fn server(&self) -> Proc {
+        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])))
+    }
+
+    fn actor(&self) -> Proc {
+        Proc::spawn("actor serve", Command::new(bin("actor")).args(["serve", "--id", "a0", "--dataset", "active"]).args(self.args(&["--set", "actor.slots=6"])))
+    }
+
+    fn learner(&self, extra: &[&str]) -> Proc {
+        Proc::spawn("learner run", Command::new(bin("learner")).args(["run", "--regime", "active", "--id", "active"]).args(self.args(LEARN)).args(extra))
+    }
+
+    fn metrics(&self) -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(self.run_dir.join("active").join("metrics.jsonl")).unwrap_or_default();
+        text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+    }
+
+    /// The latest (env steps, updates) the learner logged.
+    fn progress(&self) -> (u64, u64) {
+        self.metrics()
+            .iter()
+            .rev()
+            .find(|m| m["kind"] == "train")
+            .map(|m| (m["env_steps"].as_u64().unwrap(), m["updates"].as_u64().unwrap()))
+            .unwrap_or((0, 0))
+    }
+
+    fn wait_for(&self, what: &str, timeout: Duration, done: impl Fn((u64, u64)) -> bool) -> (u64, u64) {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let p = self.progress();
+            if done(p) {
+                return p;
+            }
+            assert!(Instant::now() < deadline, "{what}: the learner got only to {p:?} (env steps, updates) in {timeout:?}");
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+}
+
+impl Drop for Experiment {
+    fn drop(&mut self) {
+        remove_namespace_files(&self.ns);
+        let _ = std::fs::remove_dir_all(&self.run_dir);
+    }
+}
+
+#[test]
+fn the_active_learner_beats_the_random_policy_on_the_corridor() {
+    let exp = Experiment::new("learn");
+    let server = exp.server();
+    let actor = exp.actor();
+    let random = Proc::spawn(
+        "learner act",
+        Command::new(bin("learner")).args(["act", "--id", "random", "--slots", "2", "--episodes", "25", "--mode", "eval"]).args(exp.args(&[])),
+    );
+    let random = last_json("learner act", &random.finish(Duration::from_secs(120)));
+    let random_return = random["return_mean"].as_f64().unwrap();
+
+    let summary = last_json("learner run", &exp.learner(&["--max-env-steps", "2500"]).finish(Duration::from_secs(600)));
+    actor.interrupt();
+    actor.finish(Duration::from_secs(30));
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+
+    let final_eval = summary["final_eval"].as_f64().unwrap_or_else(|| panic!("no final evaluation: {summary}"));
+    assert!(
+        final_eval >= 0.75 && final_eval >= random_return + 0.3,
+        "the trained policy scores {final_eval} against the random policy's {random_return}: {summary}"
+    );
+    assert!(random_return < 0.6, "the corridor is hard for a random policy: {random}");
+    let updates = summary["updates"].as_u64().unwrap();
+    let env_steps = summary["env_steps"].as_u64().unwrap();
+    // Train ratio 64 with 8×16 batches: one update per 2 env steps after the first 256.
+    let expected = 1 + (env_steps - 256) * 64 / 128;
+    assert!(updates + 40 >= expected && updates <= expected, "{updates} updates for {env_steps} env steps, {expected} by the ratio");
+    let evals = exp.metrics().into_iter().filter(|m| m["kind"] == "eval").count();
+    assert!(evals >= 3, "an evaluation every 500 env steps: {evals}");
+    assert!(exp.run_dir.join("recordings").join("active.rec").exists(), "the batches were recorded for a Tandem learner");
+    assert!(exp.run_dir.join("active").join("checkpoint").join("meta.json").exists());
+}
+
+#[test]
+fn the_active_learner_survives_an_actor_restart_stops_on_ctrl_c_and_resumes() {
+    let exp = Experiment::new("resume");
+    let server = exp.server();
+    let actor = exp.actor();
+    let learner = exp.learner(&["--set", "learner.checkpoint_every_updates=20"]);
+    exp.wait_for("first updates", Duration::from_secs(180), |(_, u)| u >= 30);
+
+    // The actor dies and comes back: the learner's lease ends and it leases the new actor.
+    drop(actor);
+    let actor = exp.actor();
+    let (steps_at_restart, _) = exp.progress();
+    exp.wait_for("steps after the actor restart", Duration::from_secs(180), |(s, _)| s >= steps_at_restart + 300);
+
+    learner.interrupt();
+    let out = learner.finish(Duration::from_secs(60));
+    assert!(out.status.success(), "Ctrl-C is a clean stop: {}", String::from_utf8_lossy(&out.stderr));
+    let first = last_json("learner run", &out);
+    assert_eq!(first["resumed"], false);
+    let (steps, updates) = (first["env_steps"].as_u64().unwrap(), first["updates"].as_u64().unwrap());
+
+    let second = exp.learner(&["--max-env-steps", &(steps + 100).to_string()]);
+    let second = last_json("learner run (resumed)", &second.finish(Duration::from_secs(300)));
+    assert_eq!(second["resumed"], true, "{second}");
+    assert!(second["env_steps"].as_u64().unwrap() >= steps + 100, "the env-step clock goes on: {second}");
+    assert!(second["updates"].as_u64().unwrap() > updates, "the updates go on from the checkpoint: {first} → {second}");
+    actor.interrupt();
+    actor.finish(Duration::from_secs(30));
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+}
