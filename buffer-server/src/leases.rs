@@ -302,7 +302,7 @@ mod tests {
     }
 
     fn req(learner: &str, slots: u32) -> LeaseRequest {
-        LeaseRequest { learner: learner.into(), slots, mode: LeaseMode::Train { dataset: "d".into() }, amount: LeaseAmount::Steps(100), seed: 7 }
+        LeaseRequest { learner: learner.into(), slots, mode: LeaseMode::Train { dataset: "d".into() }, amount: LeaseAmount::Steps(100), seed: 7, regime: None }
     }
 
     #[test]

@@ -216,6 +216,21 @@ impl BufferServer {
         Ok(busy)
     }
 
+    /// Writes the producing regime into a dataset's metadata (the first one stays; a second
+    /// regime storing into the same dataset is logged).
+    fn record_regime(&mut self, dataset: &str, regime: &str) -> Result<(), ServerError> {
+        let Some(ds) = self.datasets.get_mut(dataset) else { return Ok(()) };
+        match &ds.meta.regime {
+            None => {
+                ds.meta.regime = Some(regime.to_owned());
+                ds.meta.save(&ds.dir)?;
+            }
+            Some(r) if r != regime => tracing::warn!(dataset, first = %r, now = %regime, "a second regime stores into this dataset; the metadata keeps the first"),
+            Some(_) => {}
+        }
+        Ok(())
+    }
+
     /// Counts and logs leases that ended other than by a release.
     fn lease_ends(&mut self, ended: &[(u64, EndReason)]) {
         for (lease, reason) in ended {
@@ -251,6 +266,9 @@ impl BufferServer {
             Request::Lease(req) => match self.leases.request(&req, Instant::now()) {
                 Ok(grant) => {
                     self.metrics.lease_grants.inc();
+                    if let (proto::control::LeaseMode::Train { dataset }, Some(regime)) = (&req.mode, &req.regime) {
+                        self.record_regime(dataset, regime)?;
+                    }
                     tracing::info!(learner = %req.learner, lease = grant.lease_id, actor = %grant.actor, slots = ?grant.slots, mode = ?req.mode, amount = ?req.amount, "lease granted");
                     self.update_lease_gauges();
                     Reply::LeaseGrant(grant)

@@ -62,8 +62,8 @@ pub struct DatasetMeta {
     /// The experiment that created the dataset.
     #[serde(default)]
     pub run: ProducingRun,
-    /// The training regime of the agent whose steps these are (`active`, `passive`, …). The actor
-    /// registration does not carry it yet, so the server writes `null`; `sources` and `run` say
+    /// The training regime of the agent whose steps these are (`active`, `passive`, …), from the
+    /// first train lease whose request names one (`null` for data of self-driven actors); `sources` and `run` say
     /// who produced the data.
     #[serde(default)]
     pub regime: Option<String>,

@@ -69,6 +69,8 @@ pub struct LeaseClient {
     next_id: u64,
     last_heartbeat: Instant,
     payload: Vec<u8>,
+    /// Recorded in the metadata of the datasets our train leases store into.
+    regime: Option<String>,
     /// Steps read while ending leases (a heartbeat drains the streams before it drops a lease,
     /// so the steps an actor published before giving the lease back are not lost).
     backlog: Vec<LeasedStep>,
@@ -92,7 +94,13 @@ impl LeaseClient {
             last_heartbeat: Instant::now(),
             payload: Vec::new(),
             backlog: Vec::new(),
+            regime: None,
         })
+    }
+
+    /// Names the learner's regime (`active`, …) in its lease requests.
+    pub fn set_regime(&mut self, regime: &str) {
+        self.regime = Some(regime.to_owned());
     }
 
     fn call(&mut self, transport: &Transport, request: &Request) -> Result<Reply, LeaseError> {
@@ -116,7 +124,7 @@ impl LeaseClient {
         timeout: Duration,
     ) -> Result<Held, LeaseError> {
         let started = Instant::now();
-        let request = Request::Lease(LeaseRequest { learner: self.learner.clone(), slots, mode: mode.clone(), amount, seed });
+        let request = Request::Lease(LeaseRequest { learner: self.learner.clone(), slots, mode: mode.clone(), amount, seed, regime: self.regime.clone() });
         let grant = loop {
             match self.call(transport, &request) {
                 Ok(Reply::LeaseGrant(g)) => break g,

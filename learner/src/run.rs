@@ -273,6 +273,7 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
     let state_path = dir.join("state.json");
 
     let mut leases = LeaseClient::new(&transport, id)?;
+    leases.set_regime("active");
     let dataset = config.learner.dataset.clone();
     let train_mode = LeaseMode::Train { dataset: dataset.clone() };
     let seed = config.experiment.seed;

@@ -147,6 +147,10 @@ pub struct LeaseRequest {
     pub amount: LeaseAmount,
     /// Seed for the slots' resets.
     pub seed: u64,
+    /// The learner's regime (`active`, `passive`, …), recorded in the metadata of the dataset a
+    /// train lease stores into.
+    #[serde(default)]
+    pub regime: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -270,6 +274,7 @@ mod tests {
             mode: LeaseMode::Train { dataset: "active".into() },
             amount: LeaseAmount::Steps(5000),
             seed: 3,
+            regime: Some("active".into()),
         });
         let env: Envelope<Request> = decode(&encode(17, &req)).unwrap();
         assert_eq!((env.version, env.id, env.body), (CONTROL_VERSION, 17, req));

@@ -88,6 +88,7 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
                 mode: LeaseMode::Train { dataset: "d".into() },
                 amount: LeaseAmount::Episodes(4),
                 seed: 1,
+                regime: Some("active".into()),
             })),
             control::encode(2, &Request::RegisterActor(ActorRegistration {
                 actor: "a".into(),

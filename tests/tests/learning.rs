@@ -145,6 +145,12 @@ fn the_active_learner_beats_the_random_policy_on_the_corridor() {
     assert!(evals >= 3, "an evaluation every 500 env steps: {evals}");
     assert!(exp.run_dir.join("recordings").join("active.rec").exists(), "the batches were recorded for a Tandem learner");
     assert!(exp.run_dir.join("active").join("checkpoint").join("meta.json").exists());
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(exp.run_dir.join("datasets").join("active").join("meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["regime"], "active", "the dataset names the regime that produced it: {meta}");
+    // Every train step is stored; the last round's steps (≤ 4) may arrive after the learner stopped counting.
+    let stored = meta["steps"].as_u64().unwrap();
+    assert!((env_steps..=env_steps + 4).contains(&stored), "{stored} stored for {env_steps} env steps: {meta}");
 }
 
 #[test]
