@@ -58,6 +58,53 @@ pub struct Held {
     pub amount: LeaseAmount,
 }
 
+/// Sends the learner's heartbeats from a thread of its own (with its own iceoryx2 node), so a
+/// long update (seconds on a CPU for the large presets) never lets the leases lapse. The main
+/// loop's [`LeaseClient::keep_alive`] still learns which leases ended. Stops when dropped.
+pub struct HeartbeatThread {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl HeartbeatThread {
+    pub fn spawn(namespace: &Namespace, learner: &str) -> Self {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (ns, learner, flag) = (namespace.clone(), learner.to_owned(), stop.clone());
+        let handle = std::thread::Builder::new()
+            .name("heartbeat".into())
+            .spawn(move || {
+                let run = || -> Result<(), LeaseError> {
+                    let transport = Transport::open(&ns, &format!("{}-heartbeat", services::learner_process(&learner)))?;
+                    let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
+                    let mut id = 0u64;
+                    while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                        id += 1;
+                        let body = control::encode(id, &Request::Heartbeat { learner: learner.clone() });
+                        if let Err(e) = client.call(&transport, &body, CONTROL_TIMEOUT) {
+                            tracing::warn!(error = %e, "a heartbeat got no answer");
+                        }
+                        std::thread::sleep(HEARTBEAT_EVERY);
+                    }
+                    Ok(())
+                };
+                if let Err(e) = run() {
+                    tracing::error!(error = %e, "the heartbeat thread stopped; leases rely on the main loop's heartbeats");
+                }
+            })
+            .expect("a thread can be spawned");
+        Self { stop, handle: Some(handle) }
+    }
+}
+
+impl Drop for HeartbeatThread {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
 /// The lease client of one learner process.
 pub struct LeaseClient {
     learner: String,

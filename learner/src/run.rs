@@ -274,6 +274,7 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
 
     let mut leases = LeaseClient::new(&transport, id)?;
     leases.set_regime("active");
+    let _heartbeats = crate::leasing::HeartbeatThread::spawn(&ns, id);
     let dataset = config.learner.dataset.clone();
     let train_mode = LeaseMode::Train { dataset: dataset.clone() };
     let seed = config.experiment.seed;
