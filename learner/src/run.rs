@@ -386,7 +386,11 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
         }
         // Leases the server ended (their last steps were read above): the train lease is taken
         // again, an unfinished evaluation is dropped.
-        ended_leases.extend(leases.keep_alive(&transport)?);
+        match leases.keep_alive(&transport) {
+            Ok(ended) => ended_leases.extend(ended),
+            // The server may be restarting (or, at a Ctrl-C of the whole process group, stopping).
+            Err(e) => tracing::warn!(error = %e, "a heartbeat failed"),
+        }
         for ended in std::mem::take(&mut ended_leases) {
             if ended.grant.lease_id == train.held.grant.lease_id {
                 tracing::warn!(actor = %ended.grant.actor, "the train lease ended (actor restarted?); leasing again");
@@ -451,8 +455,11 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
             if u % config.learner.checkpoint_every_updates == 0 {
                 save(&agent, &mut state, batches.running_hash())?;
             }
-            // Keep the leases alive through long stretches of training.
-            ended_leases.extend(leases.keep_alive(&transport)?);
+            // Learn of ended leases during long stretches of training.
+            match leases.keep_alive(&transport) {
+                Ok(ended) => ended_leases.extend(ended),
+                Err(e) => tracing::warn!(error = %e, "a heartbeat failed"),
+            }
         }
         if !busy {
             leases.wait(&transport, Duration::from_millis(5))?;
