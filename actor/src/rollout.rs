@@ -69,8 +69,35 @@ pub struct BenchReport {
     pub steps: u64,
     /// Env steps per second under a random policy (resets included as they come).
     pub env_steps_per_second: f64,
-    /// The bare simulator loop of the same model, where there is one.
+    /// The bare simulator loop of the same model, where there is one (`mj_step`s per second).
     pub bare_physics_steps_per_second: Option<f64>,
+    /// Simulator steps per env step (action repeat × sub-steps), where there is a simulator.
+    pub physics_steps_per_env_step: Option<u32>,
+    /// The bare loop in env steps per second: `bare_physics_steps_per_second / physics_steps_per_env_step`.
+    pub bare_env_steps_per_second: Option<f64>,
+    /// `env_steps_per_second / bare_env_steps_per_second` (target for DMC proprio: ≥ 0.9).
+    pub env_vs_bare_physics: Option<f64>,
+    /// MinAtar: the Python `minatar` package's random-policy steps per second, measured in the
+    /// same run (the bootstrap venv's Python), and our ratio to it (target ≥ 50).
+    pub python_steps_per_second: Option<f64>,
+    pub vs_python: Option<f64>,
+}
+
+/// Steps per second of the Python `minatar` package on `game` under a random policy, timed in
+/// Python (`steps` steps, each reading the observation `state()` as our step builds it; resets
+/// included as they come), with the bootstrap venv's interpreter.
+fn python_minatar_steps_per_second(game: &str, steps: u64, seed: u64) -> Option<f64> {
+    let exe = std::env::current_exe().ok()?;
+    let python = exe.ancestors().map(|d| d.join(".deps/venv/bin/python")).find(|p| p.exists())?;
+    let script = format!(
+        "import time, numpy as np\nfrom minatar import Environment\nenv = Environment('{game}')\nenv.seed({seed})\nrng = np.random.default_rng({seed})\nenv.reset()\nacts = rng.integers(0, 6, size={steps})\nt = time.perf_counter()\nfor a in acts:\n    r, done = env.act(int(a))\n    obs = env.state()\n    if done:\n        env.reset()\nprint({steps} / (time.perf_counter() - t))\n"
+    );
+    let out = std::process::Command::new(python).args(["-c", &script]).output().ok()?;
+    if !out.status.success() {
+        tracing::warn!(stderr = %String::from_utf8_lossy(&out.stderr), "the Python minatar baseline failed");
+        return None;
+    }
+    String::from_utf8_lossy(&out.stdout).trim().parse().ok()
 }
 
 /// Measures `steps` env steps of `id` under a random policy.
@@ -89,8 +116,23 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, seed: u64
         episode_over = env.step(&action).is_last;
     }
     let env_steps_per_second = steps as f64 / start.elapsed().as_secs_f64().max(1e-9);
-    let bare_physics_steps_per_second = env.bare_physics_steps_per_second(steps as usize);
-    Ok(BenchReport { env: id.to_owned(), steps, env_steps_per_second, bare_physics_steps_per_second })
+    let physics_steps_per_env_step = env.physics_steps_per_env_step();
+    // The bare loop runs as many simulator steps as the env steps above took.
+    let bare_physics_steps_per_second =
+        env.bare_physics_steps_per_second(steps as usize * physics_steps_per_env_step.unwrap_or(1) as usize);
+    let bare_env_steps_per_second = bare_physics_steps_per_second.zip(physics_steps_per_env_step).map(|(b, p)| b / p as f64);
+    let python_steps_per_second = id.strip_prefix("minatar/").and_then(|game| python_minatar_steps_per_second(game, steps.min(200_000), seed));
+    Ok(BenchReport {
+        env: id.to_owned(),
+        steps,
+        env_steps_per_second,
+        bare_physics_steps_per_second,
+        physics_steps_per_env_step,
+        env_vs_bare_physics: bare_env_steps_per_second.map(|b| env_steps_per_second / b),
+        bare_env_steps_per_second,
+        vs_python: python_steps_per_second.map(|p| env_steps_per_second / p),
+        python_steps_per_second,
+    })
 }
 
 #[cfg(test)]

@@ -57,6 +57,10 @@ pub trait Env: Send {
     fn bare_physics_steps_per_second(&mut self, _steps: usize) -> Option<f64> {
         None
     }
+    /// For physics-based envs: simulator steps one env step takes (action repeat × sub-steps).
+    fn physics_steps_per_env_step(&self) -> Option<u32> {
+        None
+    }
 }
 
 /// Why an env could not be made.

@@ -597,6 +597,10 @@ impl Env for DmcEnv {
     /// `mj_step` on a second data of the same model, from the env's current state, with a new
     /// uniform random control every control step (as under the random policy `actor bench` uses):
     /// physics steps per second, where one env step is `repeat × n_sub_steps` of them.
+    fn physics_steps_per_env_step(&self) -> Option<u32> {
+        Some(self.repeat * self.sim.n_sub_steps as u32)
+    }
+
     fn bare_physics_steps_per_second(&mut self, steps: usize) -> Option<f64> {
         let mut data = MjData::new(self.sim.model());
         data.qpos_mut().copy_from_slice(self.sim.data.qpos());
