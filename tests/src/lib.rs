@@ -105,3 +105,66 @@ pub fn last_json(name: &str, out: &Output) -> serde_json::Value {
         )
     })
 }
+
+/// One experiment of a test: a unique namespace and a fresh run folder (both removed on drop),
+/// and the config arguments every process of it gets (`--preset ci`, the namespace, the run
+/// folder, then the test's own `--set`s).
+pub struct Experiment {
+    pub ns: String,
+    pub run_dir: PathBuf,
+    sets: Vec<String>,
+}
+
+impl Experiment {
+    pub fn new(test: &str) -> Self {
+        let ns = unique_namespace(test);
+        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
+        let _ = std::fs::remove_dir_all(&run_dir);
+        Self { ns, run_dir, sets: Vec::new() }
+    }
+
+    /// Adds `--set` overrides (`section.key=value`) that every process of the experiment gets.
+    pub fn with_sets(mut self, sets: &[&str]) -> Self {
+        for s in sets {
+            self.sets.extend(["--set".to_owned(), s.to_string()]);
+        }
+        self
+    }
+
+    /// The config arguments, followed by `extra`.
+    pub fn args(&self, extra: &[&str]) -> Vec<String> {
+        let mut a = vec![
+            "--preset".to_owned(),
+            "ci".to_owned(),
+            "--set".to_owned(),
+            format!("experiment.namespace=\"{}\"", self.ns),
+            "--set".to_owned(),
+            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
+        ];
+        a.extend(self.sets.iter().cloned());
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    }
+
+    /// `buffer-server serve` of this experiment.
+    pub fn server(&self) -> Proc {
+        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])))
+    }
+
+    /// The audited summary of a stored dataset, read back from disk.
+    pub fn stored(&self, dataset: &str) -> serde_json::Value {
+        let out = Command::new(bin("buffer-server"))
+            .args(["summary", "--dataset", dataset, "--run-dir"])
+            .arg(&self.run_dir)
+            .output()
+            .expect("buffer-server summary runs");
+        last_json("buffer-server summary", &out)
+    }
+}
+
+impl Drop for Experiment {
+    fn drop(&mut self) {
+        remove_namespace_files(&self.ns);
+        let _ = std::fs::remove_dir_all(&self.run_dir);
+    }
+}

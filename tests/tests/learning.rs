@@ -8,16 +8,10 @@
 //! budget on 2 cores (measured over 5 seeds: all at 1.0 by 1650 env steps): batches of 8×16, train
 //! ratio 64, learning rate 1e-3 without warm-up (the paper's 4e-5 with 1000 warm-up updates needs
 //! far more updates than a CI test can afford).
-use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
-
-struct Experiment {
-    ns: String,
-    run_dir: PathBuf,
-}
+use tests::{bin, last_json, Experiment, Proc};
 
 const LEARN: &[&str] = &[
     "--set",
@@ -44,31 +38,15 @@ const LEARN: &[&str] = &[
     "learner.log_every_updates=10",
 ];
 
-impl Experiment {
-    fn new(test: &str) -> Self {
-        let ns = unique_namespace(test);
-        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
-        let _ = std::fs::remove_dir_all(&run_dir);
-        Self { ns, run_dir }
-    }
+trait Learning {
+    fn actor(&self) -> Proc;
+    fn learner(&self, extra: &[&str]) -> Proc;
+    fn metrics(&self) -> Vec<serde_json::Value>;
+    fn progress(&self) -> (u64, u64);
+    fn wait_for(&self, what: &str, timeout: Duration, done: impl Fn((u64, u64)) -> bool) -> (u64, u64);
+}
 
-    fn args(&self, extra: &[&str]) -> Vec<String> {
-        let mut a = vec![
-            "--preset".to_owned(),
-            "ci".to_owned(),
-            "--set".to_owned(),
-            format!("experiment.namespace=\"{}\"", self.ns),
-            "--set".to_owned(),
-            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
-        ];
-        a.extend(extra.iter().map(|s| s.to_string()));
-        a
-    }
-
-    fn server(&self) -> Proc {
-        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])))
-    }
-
+impl Learning for Experiment {
     fn actor(&self) -> Proc {
         Proc::spawn("actor serve", Command::new(bin("actor")).args(["serve", "--id", "a0", "--dataset", "active"]).args(self.args(&["--set", "actor.slots=6"])))
     }
@@ -102,13 +80,6 @@ impl Experiment {
             assert!(Instant::now() < deadline, "{what}: the learner got only to {p:?} (env steps, updates) in {timeout:?}");
             std::thread::sleep(Duration::from_millis(200));
         }
-    }
-}
-
-impl Drop for Experiment {
-    fn drop(&mut self) {
-        remove_namespace_files(&self.ns);
-        let _ = std::fs::remove_dir_all(&self.run_dir);
     }
 }
 

@@ -1,46 +1,22 @@
 //! Leases through the real processes: a buffer-server, an `actor serve` and `learner act`
 //! learners, over iceoryx2. Eval steps are never stored, train steps are, every one; a learner that
 //! dies loses its lease and the slots return to the pool; two learners share one actor.
-use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
-use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+use tests::{bin, last_json, Experiment, Proc};
 
-struct Experiment {
-    ns: String,
-    run_dir: PathBuf,
+trait Leasing {
+    fn actor(&self, slots: u32) -> Proc;
+    fn actor_of(&self, env: &str, slots: u32) -> Proc;
+    fn act(&self, id: &str, extra: &[&str]) -> Proc;
 }
 
-impl Experiment {
-    fn new(test: &str) -> Self {
-        let ns = unique_namespace(test);
-        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
-        let _ = std::fs::remove_dir_all(&run_dir);
-        Self { ns, run_dir }
-    }
+fn experiment(test: &str) -> Experiment {
+    Experiment::new(test).with_sets(&["buffer.lease_timeout_ms=3000", "actor.action_timeout_ms=1500"])
+}
 
-    fn args(&self, extra: &[&str]) -> Vec<String> {
-        let mut a = vec![
-            "--preset".to_owned(),
-            "ci".to_owned(),
-            "--set".to_owned(),
-            format!("experiment.namespace=\"{}\"", self.ns),
-            "--set".to_owned(),
-            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
-            "--set".to_owned(),
-            "buffer.lease_timeout_ms=3000".to_owned(),
-            "--set".to_owned(),
-            "actor.action_timeout_ms=1500".to_owned(),
-        ];
-        a.extend(extra.iter().map(|s| s.to_string()));
-        a
-    }
-
-    fn server(&self) -> Proc {
-        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])))
-    }
-
+impl Leasing for Experiment {
     fn actor(&self, slots: u32) -> Proc {
         self.actor_of("toy/corridor", slots)
     }
@@ -57,27 +33,11 @@ impl Experiment {
     fn act(&self, id: &str, extra: &[&str]) -> Proc {
         Proc::spawn("learner act", Command::new(bin("learner")).args(["act", "--id", id, "--timeout-s", "60"]).args(extra).args(self.args(&[])))
     }
-
-    fn stored(&self, dataset: &str) -> serde_json::Value {
-        let out = Command::new(bin("buffer-server"))
-            .args(["summary", "--dataset", dataset, "--run-dir"])
-            .arg(&self.run_dir)
-            .output()
-            .expect("summary runs");
-        last_json("buffer-server summary", &out)
-    }
-}
-
-impl Drop for Experiment {
-    fn drop(&mut self) {
-        remove_namespace_files(&self.ns);
-        let _ = std::fs::remove_dir_all(&self.run_dir);
-    }
 }
 
 #[test]
 fn eval_leases_store_nothing_train_leases_store_every_step_and_a_dead_holder_frees_its_slots() {
-    let exp = Experiment::new("leases");
+    let exp = experiment("leases");
     let server = exp.server();
     let actor = exp.actor(2);
 
@@ -121,7 +81,7 @@ fn eval_leases_store_nothing_train_leases_store_every_step_and_a_dead_holder_fre
 
 #[test]
 fn two_learners_share_one_actor_and_a_request_larger_than_any_actor_is_refused() {
-    let exp = Experiment::new("leases2");
+    let exp = experiment("leases2");
     let server = exp.server();
     let actor = exp.actor(2);
     let a = exp.act("la", &["--slots", "1", "--episodes", "5", "--mode", "eval", "--seed", "1"]);
@@ -141,7 +101,7 @@ fn two_learners_share_one_actor_and_a_request_larger_than_any_actor_is_refused()
 
 #[test]
 fn an_env_failure_ends_the_episode_with_a_flag_and_the_actor_keeps_serving() {
-    let exp = Experiment::new("fragile");
+    let exp = experiment("fragile");
     let server = exp.server();
     let actor = exp.actor_of("toy/fragile", 1);
     // Random walks reach the fragile cell often: some of the 30 episodes end there.
