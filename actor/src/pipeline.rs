@@ -302,53 +302,69 @@ pub(crate) fn call(transport: &Transport, client: &ControlClient, id: u64, reque
     }
 }
 
+/// The `config.actor.slots` env slots of an actor; slot i's episode seeds come from `seed(i)`.
+pub(crate) fn make_slots(config: &Config, seed: impl Fn(u32) -> u64) -> Result<Vec<Slot>, ActorError> {
+    (0..config.actor.slots)
+        .map(|i| {
+            Ok(Slot {
+                env: env::make_with(&config.actor.env, config.actor.obs, config.actor.render)?,
+                rng: SplitMix64::new(seed(i)),
+                seq: 0,
+                first_seq: 0,
+                retained: VecDeque::new(),
+                episode: 0,
+                step_in_episode: 0,
+                episode_return: 0.0,
+            })
+        })
+        .collect()
+}
+
+/// Creates the actor's step stream and control client, registers `slots` (leasable or not) and
+/// continues their sequence numbers where the stored data ends (a restarted actor).
+pub(crate) fn connect<'a>(
+    transport: &'a Transport,
+    config: &Config,
+    actor_id: &str,
+    dataset: &str,
+    leasable: bool,
+    metrics: &'a ActorMetrics,
+    slots: &mut [Slot],
+) -> Result<Link<'a>, ActorError> {
+    let ns = transport.namespace();
+    let obs_spec = slots[0].env.obs_spec();
+    let action_spec = slots[0].env.action_spec();
+    metrics.slots.set(slots.len() as i64);
+    let max_payload = wire::max_step_payload(&obs_spec, action_len(&action_spec));
+    let steps_service = ns.service(&services::actor_steps(actor_id));
+    let writer = StreamWriter::create(transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
+    let client = ControlClient::create(transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
+    let registration = ActorRegistration {
+        actor: actor_id.to_owned(),
+        slots: slots.len() as u32,
+        env: config.actor.env.clone(),
+        obs: obs_spec,
+        action: action_spec,
+        dataset: dataset.to_owned(),
+        render: config.actor.render.to_string(),
+        leasable,
+    };
+    let mut link = Link { transport, writer, client, registration, metrics, next_id: 0 };
+    for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {
+        slot.seq = seq;
+        slot.first_seq = seq;
+    }
+    Ok(link)
+}
+
 /// Runs the pipeline actor `actor_id` to completion (or until SIGINT/SIGTERM).
 pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetrics) -> Result<PipelineSummary, ActorError> {
     let ns = config.experiment.namespace();
     let transport = Transport::open(&ns, &services::actor_process(actor_id))?;
     let slots_n = config.actor.slots;
-    let mut slots = Vec::with_capacity(slots_n as usize);
-    for i in 0..slots_n {
-        slots.push(Slot {
-            env: env::make_with(&config.actor.env, config.actor.obs, config.actor.render)?,
-            rng: SplitMix64::new(config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64)),
-            seq: 0,
-            first_seq: 0,
-            retained: VecDeque::new(),
-            episode: 0,
-            step_in_episode: 0,
-            episode_return: 0.0,
-        });
-    }
-    let obs_spec = slots[0].env.obs_spec();
+    let mut slots = make_slots(config, |i| config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64))?;
     let action_spec = slots[0].env.action_spec();
-    metrics.slots.set(slots_n as i64);
-
-    // Largest step payload of this env: meta + observation (padded) + action.
-    let obs_bytes_len = match obs_spec {
-        control::ObsSpec::Vector { dim } => 4 * dim as usize,
-        control::ObsSpec::Image { height, width, channels } => (height * width * channels) as usize,
-    };
-    let max_payload = wire::STEP_META_BYTES + obs_bytes_len.div_ceil(4) * 4 + 4 * action_len(&action_spec) as usize;
-    let steps_service = ns.service(&services::actor_steps(actor_id));
-    let writer = StreamWriter::create(&transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
-    let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
-    let registration = ActorRegistration {
-        actor: actor_id.to_owned(),
-        slots: slots_n,
-        env: config.actor.env.clone(),
-        obs: obs_spec,
-        action: action_spec.clone(),
-        dataset: dataset.to_owned(),
-        render: config.actor.render.to_string(),
-        leasable: false,
-    };
-    let mut link = Link { transport: &transport, writer, client, registration, metrics, next_id: 0 };
-    // A restarted actor continues its slots' sequence numbers where the stored data ends.
-    for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {
-        slot.seq = seq;
-        slot.first_seq = seq;
-    }
+    let mut link = connect(&transport, config, actor_id, dataset, false, metrics, &mut slots)?;
     tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, "registered; publishing steps");
 
     let started = Instant::now();

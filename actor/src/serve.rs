@@ -18,20 +18,20 @@
 //!
 //! Durability is the pipeline actor's: train steps are kept until the server reports them durable,
 //! and republished to a restarted server ([`crate::pipeline`]).
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
 
 use proto::config::Config;
-use proto::control::{ActionSpec, ActorRegistration, Assignment, LeaseAmount, LeaseMode, Reply, Request};
+use proto::control::{ActionSpec, Assignment, LeaseAmount, LeaseMode, Reply, Request};
 use proto::names::services;
 use proto::rng::SplitMix64;
-use proto::transport::{ControlClient, PendingReader, Polled, StreamOptions, StreamReader, StreamWriter, Transport};
-use proto::wire::{self, step_flags, ActionKind, ActionView, PayloadKind};
+use proto::transport::{PendingReader, Polled, StreamOptions, StreamReader, Transport};
+use proto::wire::{step_flags, ActionKind, ActionView, PayloadKind};
 use serde::Serialize;
 
-use crate::env::{self, Step};
+use crate::env::Step;
 use crate::metrics::ActorMetrics;
-use crate::pipeline::{action_len, publish_step, sanitize, ActorError, Link, Slot, CONTROL_TIMEOUT};
+use crate::pipeline::{action_len, connect, make_slots, publish_step, sanitize, ActorError, Slot};
 
 /// Poll interval while no slot runs.
 pub const POLL_IDLE: Duration = Duration::from_millis(25);
@@ -122,41 +122,10 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
     let ns = config.experiment.namespace();
     let transport = Transport::open(&ns, &services::actor_process(actor_id))?;
     let slots_n = config.actor.slots;
-    let mut slots = Vec::with_capacity(slots_n as usize);
-    for _ in 0..slots_n {
-        slots.push(Slot {
-            env: env::make_with(&config.actor.env, config.actor.obs, config.actor.render)?,
-            rng: SplitMix64::new(0),
-            seq: 0,
-            first_seq: 0,
-            retained: VecDeque::new(),
-            episode: 0,
-            step_in_episode: 0,
-            episode_return: 0.0,
-        });
-    }
-    let obs_spec = slots[0].env.obs_spec();
+    // Episode seeds come from each lease's seed.
+    let mut slots = make_slots(config, |_| 0)?;
     let action_spec = slots[0].env.action_spec();
-    metrics.slots.set(slots_n as i64);
-    let max_payload = wire::max_step_payload(&obs_spec, action_len(&action_spec));
-    let steps_service = ns.service(&services::actor_steps(actor_id));
-    let writer = StreamWriter::create(&transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
-    let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
-    let registration = ActorRegistration {
-        actor: actor_id.to_owned(),
-        slots: slots_n,
-        env: config.actor.env.clone(),
-        obs: obs_spec,
-        action: action_spec.clone(),
-        dataset: dataset.to_owned(),
-        render: config.actor.render.to_string(),
-        leasable: true,
-    };
-    let mut link = Link { transport: &transport, writer, client, registration, metrics, next_id: 0 };
-    for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {
-        slot.seq = seq;
-        slot.first_seq = seq;
-    }
+    let mut link = connect(&transport, config, actor_id, dataset, true, metrics, &mut slots)?;
     tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, dataset, "registered; serving leases");
     let action_timeout = Duration::from_millis(config.actor.action_timeout_ms);
 
@@ -522,6 +491,7 @@ fn end_failed(i: usize, slot: &mut Slot, run: &mut Run, metrics: &ActorMetrics, 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proto::wire;
 
     #[test]
     fn lease_seeds_differ_per_slot_and_lease() {
