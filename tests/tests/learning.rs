@@ -38,6 +38,10 @@ const LEARN: &[&str] = &[
     "learner.log_every_updates=10",
 ];
 
+/// The two tests train a learner each; on 2 cores they run one after the other, so neither's
+/// timing depends on the other's.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 trait Learning {
     fn actor(&self) -> Proc;
     fn learner(&self, extra: &[&str]) -> Proc;
@@ -85,6 +89,7 @@ impl Learning for Experiment {
 
 #[test]
 fn the_active_learner_beats_the_random_policy_on_the_corridor() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let exp = Experiment::new("learn");
     let server = exp.server();
     let actor = exp.actor();
@@ -126,6 +131,7 @@ fn the_active_learner_beats_the_random_policy_on_the_corridor() {
 
 #[test]
 fn the_active_learner_survives_an_actor_restart_stops_on_ctrl_c_and_resumes() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let exp = Experiment::new("resume");
     let server = exp.server();
     let actor = exp.actor();
@@ -136,7 +142,7 @@ fn the_active_learner_survives_an_actor_restart_stops_on_ctrl_c_and_resumes() {
     drop(actor);
     let actor = exp.actor();
     let (steps_at_restart, _) = exp.progress();
-    exp.wait_for("steps after the actor restart", Duration::from_secs(180), |(s, _)| s >= steps_at_restart + 300);
+    exp.wait_for("steps after the actor restart", Duration::from_secs(300), |(s, _)| s >= steps_at_restart + 300);
 
     learner.interrupt();
     let out = learner.finish(Duration::from_secs(60));
