@@ -16,8 +16,7 @@ use crate::leasing::{LeaseClient, LeaseError, LeasedStep};
 
 /// A policy over a batch of steps of leased slots.
 pub trait Policy {
-    /// Actions for `steps` (same order); every step is of a slot that waits for an action. `all`
-    /// holds every step of the round (including `is_last` ones) so recurrent state can be reset.
+    /// Actions for `steps` (same order); every step is of a slot that waits for an action.
     fn act(&mut self, steps: &[&LeasedStep], spec: &ActionSpec) -> Vec<Vec<f32>>;
 }
 
