@@ -673,17 +673,7 @@ mod tests {
         // The reset check compares two agents' draws from libtorch's process-wide generator after
         // identical re-seeds; a test in another thread drawing from it in between would break
         // that, so the test runs alone, in a child process of this test binary.
-        const CHILD: &str = "LEARNER_POLICY_RESET_TEST_CHILD";
-        if std::env::var_os(CHILD).is_none() {
-            let name = concat!(module_path!(), "::policy_outputs_have_the_env_shapes_and_ranges_and_is_first_resets_a_slot");
-            let name = name.split_once("::").map(|(_, rest)| rest).unwrap();
-            let out = std::process::Command::new(std::env::current_exe().unwrap())
-                .args([name, "--exact", "--test-threads=1", "--nocapture"])
-                .env(CHILD, "1")
-                .output()
-                .unwrap();
-            let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-            assert!(out.status.success() && text.contains("1 passed"), "child run failed:\n{text}");
+        if crate::testing::ran_alone_in_child("agent::tests::policy_outputs_have_the_env_shapes_and_ranges_and_is_first_resets_a_slot") {
             return;
         }
         for (obs, act) in [(VECTOR, ActSpace::Discrete(3)), (IMAGE_AND_VECTOR, ActSpace::Continuous(2))] {

@@ -264,24 +264,12 @@ mod tests {
         dir
     }
 
-    /// Set in the child process the resume test re-runs itself in.
-    const CHILD: &str = "LEARNER_CHECKPOINT_TEST_CHILD";
-
     #[test]
     fn resuming_from_a_checkpoint_reproduces_the_next_losses_bit_for_bit() {
         // libtorch's generator is process-wide: a test running beside this one in another
         // thread would draw from it between our re-seeds. So the check runs alone, in a child
         // process of this test binary.
-        if std::env::var_os(CHILD).is_none() {
-            let name = concat!(module_path!(), "::resuming_from_a_checkpoint_reproduces_the_next_losses_bit_for_bit");
-            let name = name.split_once("::").map(|(_, rest)| rest).unwrap();
-            let out = std::process::Command::new(std::env::current_exe().unwrap())
-                .args([name, "--exact", "--test-threads=1", "--nocapture"])
-                .env(CHILD, "1")
-                .output()
-                .unwrap();
-            let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-            assert!(out.status.success() && text.contains("1 passed"), "child run failed:\n{text}");
+        if crate::testing::ran_alone_in_child("checkpoint::tests::resuming_from_a_checkpoint_reproduces_the_next_losses_bit_for_bit") {
             return;
         }
         // Expected: the two losses after the save, as the uninterrupted agent computed them;

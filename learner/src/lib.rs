@@ -13,6 +13,8 @@ pub mod optim;
 pub mod preset;
 pub mod returns;
 pub mod run;
+#[cfg(test)]
+mod testing;
 
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
