@@ -209,6 +209,7 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         "preset": preset_name,
         "device": format!("{device:?}").to_lowercase(),
         "threads": tch::get_num_threads(),
+        "allocator": crate::alloc::policy(),
         "input": {
             "batch": input.batch,
             "length": input.length,

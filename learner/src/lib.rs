@@ -4,6 +4,7 @@ pub mod batch;
 pub mod episodes;
 pub mod leasing;
 pub mod agent;
+pub mod alloc;
 pub mod behavior;
 pub mod bench;
 pub mod checkpoint;

@@ -45,6 +45,10 @@ enum Command {
         /// Print JSON (the only format).
         #[arg(long)]
         json: bool,
+        /// Leave glibc malloc at its defaults (every other command keeps freed tensor memory in
+        /// the process; see `learner::alloc`), to measure what that setting is worth.
+        #[arg(long)]
+        default_malloc: bool,
     },
     /// Lease actor slots and run episodes under the random policy (the baseline of every curve);
     /// prints a JSON summary. `--mode eval` steps are never stored; `train` ones go into `--dataset`.
@@ -75,6 +79,9 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Bench { default_malloc: true, .. }) {
+        learner::alloc::keep_freed_memory();
+    }
     match cli.command {
         Command::Run { config, id, regime: _, max_env_steps } => {
             let config = config.load()?;
@@ -86,7 +93,7 @@ fn main() -> anyhow::Result<()> {
             let summary = learner::run::run_active(&config, &id, max_env_steps, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Bench { preset, device, steps, json: _ } => {
+        Command::Bench { preset, device, steps, json: _, default_malloc: _ } => {
             proto::telemetry::init_tracing("warn");
             let report = learner::bench::run(&preset, learner::parse_device(&device)?, steps)?;
             println!("{}", serde_json::to_string(&report)?);

@@ -6,6 +6,8 @@
 //!   `x1 = Linear(silu(norm(Linear(stoch → 2·units)))) [.., u]` seen as `(h, w, c)`;
 //!   `x = silu(norm(x0 + x1))`; then for stages `s−2 … 0`: `x = silu(norm(conv(up₂(x))))` with
 //!   `depth · mults[i]` channels; finally `sigmoid(conv(up₂(x)))` with C channels →
+//!   (`up₂` = repeat each pixel 2×2, as the reference; computed without building `up₂(x)`,
+//!   see `Conv2d::forward_up2_nhwc`)
 //!   `[.., H, W, C]` in `[0, 1]`. Loss: `Σ_{h,w,c} (x̂ − img/255)²`, per step `[..]`.
 //! - vector: `MLP(feat) → Linear → [.., V]` predicting `symlog(v)`; loss `Σ_v (x̂ − symlog(v))²`.
 use super::conv::Conv2d;
@@ -136,9 +138,9 @@ impl Decoder {
             let x1 = d.sp2.forward(&d.sp1norm.forward(&d.sp1.forward(&stoch)).silu()).view([n, h, w, c]);
             let mut x = d.spnorm.forward(&(x0 + x1)).silu();
             for (conv, norm) in &d.convs {
-                x = norm.forward(&conv.forward_nhwc(&upsample2(&x))).silu();
+                x = norm.forward(&conv.forward_up2_nhwc(&x)).silu();
             }
-            let x = d.out.forward_nhwc(&upsample2(&x)).sigmoid();
+            let x = d.out.forward_up2_nhwc(&x).sigmoid();
             let (hh, ww, cc) = d.shape;
             let mut out = lead.clone();
             out.extend([hh, ww, cc]);
@@ -163,12 +165,4 @@ impl Decoder {
         });
         ReconLoss { image, vector }
     }
-}
-
-/// Nearest-neighbour upsampling by 2 of a channels-last `x [N, H, W, C]` (the reference's
-/// `repeat(2)` along both axes).
-fn upsample2(x: &Tensor) -> Tensor {
-    let s = x.size();
-    let (n, h, w, c) = (s[0], s[1], s[2], s[3]);
-    x.view([n, h, 1, w, 1, c]).expand([n, h, 2, w, 2, c], false).reshape([n, 2 * h, 2 * w, c])
 }
