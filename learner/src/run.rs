@@ -283,7 +283,8 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
     let (obs_spec, action_spec, env) = (held.grant.obs.clone(), held.grant.action.clone(), held.grant.env.clone());
     let (obs_space, act_space) = spaces(&obs_spec, &action_spec);
     let opt = crate::optim::LaPropConfig { lr: config.learner.lr, warmup: config.learner.warmup_updates as i64, ..Default::default() };
-    let mut agent = Agent::with_optimizer(AgentConfig { preset, obs: obs_space, act: act_space, device, seed, explore: None }, opt)?;
+    let explore = (config.learner.behavior == "plan2explore").then(|| (1.0 - config.learner.w_expl, config.learner.w_expl));
+    let mut agent = Agent::with_optimizer(AgentConfig { preset, obs: obs_space, act: act_space, device, seed, explore }, opt)?;
     let mut state = RunState { next_eval: config.learner.eval_every_env_steps, ..RunState::default() };
     let resumed = checkpoint.join("meta.json").exists();
     if resumed {

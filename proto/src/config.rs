@@ -46,6 +46,8 @@ const MODEL_PRESETS: &[&str] = &["size12m", "size1m", "tiny"];
 
 /// The behaviours the pipeline demo can act with.
 const PIPELINE_POLICIES: &[&str] = &["random"];
+/// `learner.behavior` values.
+const BEHAVIORS: &[&str] = &["task", "plan2explore"];
 
 /// A whole experiment's configuration, one section per concern.
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq, Default)]
@@ -299,6 +301,16 @@ pub struct LearnerConfig {
     /// Updates over which the learning rate warms up linearly from 0. Allowed: any. Default 1000,
     /// DreamerV3's.
     pub warmup_updates: u32,
+    /// What collects the data. `"task"`: DreamerV3's one actor-critic on the task reward.
+    /// `"plan2explore"` (paper, Sec. 5.1): an ensemble of 8 heads, and two actor-critics on one
+    /// world model — an exploration policy on `(1 − w_expl)·r_task + w_expl·r_disag` collects,
+    /// a task policy on the task reward is evaluated. Allowed: `"task"`, `"plan2explore"`.
+    /// Default `"task"`.
+    pub behavior: String,
+    /// The exploration policy's weight on the disagreement reward under `"plan2explore"`
+    /// (`w_task = 1 − w_expl`; 1 is the paper's pure exploration, 0.5 its mixed reward).
+    /// Allowed: 0..=1. Default 1.
+    pub w_expl: f64,
 }
 
 impl Default for LearnerConfig {
@@ -315,6 +327,8 @@ impl Default for LearnerConfig {
             log_every_updates: 100,
             lr: 4e-5,
             warmup_updates: 1000,
+            behavior: "task".to_owned(),
+            w_expl: 1.0,
         }
     }
 }
@@ -863,6 +877,10 @@ impl LearnerConfig {
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(invalid("learner.lr", self.lr, "a finite number > 0"));
         }
+        check_one_of("learner.behavior", &self.behavior, BEHAVIORS)?;
+        if !(0.0..=1.0).contains(&self.w_expl) {
+            return Err(invalid("learner.w_expl", self.w_expl, "a number in 0..=1 (w_task = 1 - w_expl)"));
+        }
         Ok(())
     }
 }
@@ -987,6 +1005,13 @@ mod tests {
             matches!(&error, ConfigError::Invalid { field, .. } if field == "learner.device"),
             "{error}"
         );
+        for bad in ["learner.w_expl=1.5", "learner.w_expl=-0.1", "learner.behavior=\"p2e\""] {
+            let error = load(None, &[], &strings(&[bad])).unwrap_err();
+            let field = bad.split('=').next().unwrap();
+            assert!(matches!(&error, ConfigError::Invalid { field: f, .. } if f == field), "{bad}: {error}");
+        }
+        let ok = load(None, &[], &strings(&["learner.behavior=\"plan2explore\"", "learner.w_expl=0.5"])).unwrap();
+        assert_eq!((ok.learner.behavior.as_str(), ok.learner.w_expl), ("plan2explore", 0.5));
     }
 
     #[test]

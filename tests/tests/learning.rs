@@ -161,3 +161,28 @@ fn the_active_learner_survives_an_actor_restart_stops_on_ctrl_c_and_resumes() {
     server.interrupt();
     server.finish(Duration::from_secs(30));
 }
+
+#[test]
+fn plan2explore_collects_with_the_exploration_policy_and_evaluates_the_task_policy() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let exp = Experiment::new("p2e");
+    let server = exp.server();
+    let actor = exp.actor();
+    let mixed = ["--set", "learner.behavior=\"plan2explore\"", "--set", "learner.w_expl=0.5", "--max-env-steps", "450"];
+    let summary = last_json("learner run (plan2explore)", &exp.learner(&mixed).finish(Duration::from_secs(600)));
+    actor.interrupt();
+    actor.finish(Duration::from_secs(30));
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+
+    assert!(summary["final_eval"].as_f64().is_some(), "the task policy was evaluated: {summary}");
+    let metrics = exp.metrics();
+    let train = metrics.iter().rev().find(|m| m["kind"] == "train").unwrap_or_else(|| panic!("no train line: {metrics:?}"));
+    assert!(train["loss/ensemble"].as_f64().is_some_and(f64::is_finite), "the ensemble is trained: {train}");
+    // The exploration policy's critics: task reward at w_task = 0.5 and disagreement at w_expl = 0.5;
+    // the task policy's: the task reward alone.
+    for key in ["explore/loss/policy", "explore/ret/extr", "explore/ret/expl", "task/loss/policy", "task/ret/extr"] {
+        assert!(train[key].as_f64().is_some_and(f64::is_finite), "{key} missing or not finite: {train}");
+    }
+    assert!(train.get("task/ret/expl").is_none(), "the task policy sees no exploration reward: {train}");
+}
