@@ -14,14 +14,14 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use proto::config::Config;
-use proto::control::{self, ActionSpec, ActorRegistration, Reply, Request};
+use proto::control::{self, ActionSpec, ActorRegistration, ObsSpec, Reply, Request};
 use proto::names::services;
 use proto::rng::SplitMix64;
 use proto::transport::{ControlClient, StreamOptions, StreamWriter, Transport, TransportError};
 use proto::wire::{self, step_flags, ActionKind, ObsKind, PayloadKind, StepMeta};
 use serde::Serialize;
 
-use crate::env::{self, Env, EnvError, Observation, Step};
+use crate::env::{self, Env, EnvError, StepInfo};
 use crate::metrics::ActorMetrics;
 
 /// Why the pipeline actor stopped early.
@@ -102,29 +102,47 @@ pub(crate) struct Slot {
     pub(crate) episode_return: f64,
 }
 
-/// Replaces non-finite observation values and reward of a step by 0 and ends the episode there.
-/// Returns whether the step was bad (an env failure, e.g. NaN physics).
-pub(crate) fn sanitize(step: &mut Step) -> bool {
-    let mut bad = !step.reward.is_finite() || !step.discount.is_finite();
-    if let Observation::Vector(v) = &mut step.obs {
-        for x in v.iter_mut().filter(|x| !x.is_finite()) {
-            *x = 0.0;
+/// The kind of observation bytes an env of `spec` writes.
+pub(crate) fn obs_kind(spec: &ObsSpec) -> ObsKind {
+    match spec {
+        ObsSpec::Vector { .. } => ObsKind::F32Vector,
+        ObsSpec::Image { .. } => ObsKind::U8Image,
+    }
+}
+
+/// Replaces non-finite observation values (in `obs`, the bytes of a step record of `kind`) and
+/// reward of a step by 0 and ends the episode there. Returns whether the step was bad (an env
+/// failure, e.g. NaN physics).
+pub(crate) fn sanitize(info: &mut StepInfo, obs: &mut [u8], kind: ObsKind) -> bool {
+    let mut bad = !info.reward.is_finite() || !info.discount.is_finite();
+    if kind == ObsKind::F32Vector {
+        // Non-finite: all exponent bits set. One branch-free pass finds whether any value is;
+        // only then are they replaced.
+        const EXPONENT: u32 = 0x7f80_0000;
+        let any = obs.chunks_exact(4).fold(false, |any, b| {
+            any | ((u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & EXPONENT) == EXPONENT)
+        });
+        if any {
+            for b in obs.chunks_exact_mut(4).filter(|b| !f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()) {
+                b.copy_from_slice(&0.0f32.to_le_bytes());
+            }
             bad = true;
         }
     }
     if bad {
-        if !step.reward.is_finite() {
-            step.reward = 0.0;
+        if !info.reward.is_finite() {
+            info.reward = 0.0;
         }
-        if !step.discount.is_finite() {
-            step.discount = 1.0;
+        if !info.discount.is_finite() {
+            info.discount = 1.0;
         }
-        step.is_last = true;
+        info.is_last = true;
     }
     bad
 }
 
-/// Encodes and publishes one step of `slot` under `lease_id` with `extra_flags` (`EVAL`,
+/// Encodes and publishes one step of `slot` (`step` and its observation bytes `obs_bytes` of
+/// `obs_kind`) under `lease_id` with `extra_flags` (`EVAL`,
 /// `ENV_FAILURE`, or `IS_LAST` for a lease's last step) added. An `EVAL` step is not stored, so it
 /// takes no per-slot sequence number and is not kept for resending. Returns its `stream_seq`.
 #[allow(clippy::too_many_arguments)]
@@ -134,15 +152,15 @@ pub(crate) fn publish_step(
     metrics: &ActorMetrics,
     index: u32,
     slot: &mut Slot,
-    step: &Step,
+    step: &StepInfo,
+    obs_kind: ObsKind,
+    obs_bytes: &[u8],
     action: &[f32],
     spec: &ActionSpec,
     lease_id: u64,
     extra_flags: u32,
-    obs_bytes: &mut Vec<u8>,
     payload: &mut Vec<u8>,
 ) -> Result<u64, ActorError> {
-    step.obs.write_bytes(obs_bytes);
     let mut flags = extra_flags;
     if step.is_first {
         flags |= step_flags::IS_FIRST;
@@ -161,10 +179,7 @@ pub(crate) fn publish_step(
         reward: step.reward,
         discount: step.discount,
         flags,
-        obs_kind: match step.obs {
-            Observation::Vector(_) => ObsKind::F32Vector,
-            Observation::Image(_) => ObsKind::U8Image,
-        },
+        obs_kind,
         action_kind: match spec {
             ActionSpec::Discrete { .. } => ActionKind::Discrete,
             ActionSpec::Continuous { .. } => ActionKind::Continuous,
@@ -364,6 +379,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     let slots_n = config.actor.slots;
     let mut slots = make_slots(config, |i| config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64))?;
     let action_spec = slots[0].env.action_spec();
+    let obs_kind = obs_kind(&slots[0].env.obs_spec());
     let mut link = connect(&transport, config, actor_id, dataset, false, metrics, &mut slots)?;
     tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, "registered; publishing steps");
 
@@ -387,20 +403,20 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
                 slot.step_in_episode = 0;
                 slot.episode_return = 0.0;
                 let seed = slot.rng.next_u64();
-                (slot.env.reset(seed), &zero_action)
+                (slot.env.reset_into(seed, &mut obs_bytes), &zero_action)
             } else {
                 random_action(&action_spec, &mut slot.rng, &mut action);
                 slot.step_in_episode += 1;
-                (slot.env.step(&action), &action)
+                (slot.env.step_into(&action, &mut obs_bytes), &action)
             };
-            let failed = sanitize(&mut step);
+            let failed = sanitize(&mut step, &mut obs_bytes, obs_kind);
             if failed {
                 metrics.env_failures.inc();
                 tracing::error!(slot = i, episode = slot.episode, step = slot.step_in_episode, "env failure (non-finite physics); episode ended");
             }
             let extra = if failed { step_flags::ENV_FAILURE } else { 0 };
             slot.episode_return += step.reward as f64;
-            publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, act, &action_spec, 0, extra, &mut obs_bytes, &mut payload)?;
+            publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, obs_kind, &obs_bytes, act, &action_spec, 0, extra, &mut payload)?;
             if step.is_last {
                 returns.push(slot.episode_return);
                 slot.episode += 1;
@@ -441,4 +457,40 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         return_mean: if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
         steps_per_second: total as f64 / elapsed.max(1e-9),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info(reward: f32) -> StepInfo {
+        StepInfo { reward, discount: 1.0, is_first: false, is_last: false, is_terminal: false }
+    }
+
+    fn bytes(values: &[f32]) -> Vec<u8> {
+        values.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+
+    #[test]
+    fn sanitize_zeroes_non_finite_observation_values_and_reward_and_ends_the_episode() {
+        let mut step = info(f32::NAN);
+        let mut obs = bytes(&[1.5, f32::NAN, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::MAX]);
+        assert!(sanitize(&mut step, &mut obs, ObsKind::F32Vector));
+        assert_eq!(obs, bytes(&[1.5, 0.0, -0.0, 0.0, 0.0, f32::MAX]));
+        assert_eq!((step.reward, step.is_last), (0.0, true));
+
+        let mut step = info(2.0);
+        let mut obs = bytes(&[0.25, -3.0, f32::MIN_POSITIVE]);
+        let before = obs.clone();
+        assert!(!sanitize(&mut step, &mut obs, ObsKind::F32Vector));
+        assert_eq!((obs, step), (before, info(2.0)));
+    }
+
+    #[test]
+    fn sanitize_leaves_image_bytes_alone() {
+        let mut step = info(1.0);
+        let mut pixels = vec![0xff; 64];
+        assert!(!sanitize(&mut step, &mut pixels, ObsKind::U8Image));
+        assert_eq!(pixels, vec![0xff; 64]);
+    }
 }

@@ -34,15 +34,16 @@ pub fn rollout(id: &str, obs: ObsMode, render: RenderPreset, episodes: u64, seed
     let spec = env.action_spec();
     let mut rng = SplitMix64::new(seed);
     let mut action = Vec::new();
+    let mut obs = Vec::new();
     let (mut returns, mut lengths) = (Vec::new(), Vec::new());
     let mut steps = 0u64;
     let start = Instant::now();
     for _ in 0..episodes {
-        let mut step = env.reset(rng.next_u64());
+        let mut step = env.reset_into(rng.next_u64(), &mut obs);
         let (mut ret, mut len) = (0.0f64, 0u64);
         while !step.is_last {
             random_action(&spec, &mut rng, &mut action);
-            step = env.step(&action);
+            step = env.step_into(&action, &mut obs);
             ret += step.reward as f64;
             len += 1;
         }
@@ -67,7 +68,8 @@ pub fn rollout(id: &str, obs: ObsMode, render: RenderPreset, episodes: u64, seed
 pub struct BenchReport {
     pub env: String,
     pub steps: u64,
-    /// Env steps per second under a random policy (resets included as they come).
+    /// Env steps per second under a random policy (resets included as they come), each step's
+    /// observation written as the bytes a step record carries (`Env::step_into`, as served).
     pub env_steps_per_second: f64,
     /// The bare simulator loop of the same model, where there is one (`mj_step`s per second).
     pub bare_physics_steps_per_second: Option<f64>,
@@ -105,15 +107,24 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, seed: u64
     let mut env = env::make_with(id, obs, render)?;
     let spec = env.action_spec();
     let mut rng = SplitMix64::new(seed);
+    // The actions are drawn before the clock starts, as the Python baseline draws its own.
     let mut action = Vec::new();
+    let mut actions = Vec::new();
+    for _ in 0..steps {
+        random_action(&spec, &mut rng, &mut action);
+        actions.extend_from_slice(&action);
+    }
+    let dim = action.len().max(1);
+    // The observation bytes of each step, written where the actor writes them before they go
+    // into a step record (`serve`, `pipeline`).
+    let mut obs = Vec::new();
     let start = Instant::now();
     let mut episode_over = true;
-    for _ in 0..steps {
+    for action in actions.chunks_exact(dim) {
         if episode_over {
-            env.reset(rng.next_u64());
+            env.reset_into(rng.next_u64(), &mut obs);
         }
-        random_action(&spec, &mut rng, &mut action);
-        episode_over = env.step(&action).is_last;
+        episode_over = env.step_into(action, &mut obs).is_last;
     }
     let env_steps_per_second = steps as f64 / start.elapsed().as_secs_f64().max(1e-9);
     let physics_steps_per_env_step = env.physics_steps_per_env_step();

@@ -29,9 +29,8 @@ use proto::transport::{PendingReader, Polled, StreamOptions, StreamReader, Trans
 use proto::wire::{step_flags, ActionKind, ActionView, PayloadKind};
 use serde::Serialize;
 
-use crate::env::Step;
 use crate::metrics::ActorMetrics;
-use crate::pipeline::{action_len, connect, make_slots, publish_step, sanitize, ActorError, Slot};
+use crate::pipeline::{action_len, connect, make_slots, obs_kind, publish_step, sanitize, ActorError, Slot};
 
 /// Poll interval while no slot runs.
 pub const POLL_IDLE: Duration = Duration::from_millis(25);
@@ -125,6 +124,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
     // Episode seeds come from each lease's seed.
     let mut slots = make_slots(config, |_| 0)?;
     let action_spec = slots[0].env.action_spec();
+    let obs_kind = obs_kind(&slots[0].env.obs_spec());
     let mut link = connect(&transport, config, actor_id, dataset, true, metrics, &mut slots)?;
     tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, dataset, "registered; serving leases");
     let action_timeout = Duration::from_millis(config.actor.action_timeout_ms);
@@ -313,10 +313,10 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
             run.needs_reset = false;
             slot.step_in_episode = 0;
             slot.episode_return = 0.0;
-            let mut step = slot.env.reset(run.rng.next_u64());
-            let failed = sanitize(&mut step);
+            let mut step = slot.env.reset_into(run.rng.next_u64(), &mut obs_bytes);
+            let failed = sanitize(&mut step, &mut obs_bytes, obs_kind);
             let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 };
-            let s = publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, &zero_action, &action_spec, run.lease_id, flags, &mut obs_bytes, &mut payload)?;
+            let s = publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, obs_kind, &obs_bytes, &zero_action, &action_spec, run.lease_id, flags, &mut payload)?;
             if run.eval {
                 summary.eval_steps += 1;
             } else {
@@ -357,9 +357,9 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                 metrics.action_wait.observe(since.elapsed().as_secs_f64());
                 let slot = &mut slots[i];
                 slot.step_in_episode += 1;
-                let mut step: Step = slot.env.step(&action);
+                let mut step = slot.env.step_into(&action, &mut obs_bytes);
                 run.steps += 1;
-                let failed = sanitize(&mut step);
+                let failed = sanitize(&mut step, &mut obs_bytes, obs_kind);
                 let mut flags = if run.eval { step_flags::EVAL } else { 0 };
                 if failed {
                     flags |= step_flags::ENV_FAILURE;
@@ -373,7 +373,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                     step.is_last = true;
                 }
                 slot.episode_return += step.reward as f64;
-                let s = publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, &action, &action_spec, run.lease_id, flags, &mut obs_bytes, &mut payload)?;
+                let s = publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, obs_kind, &obs_bytes, &action, &action_spec, run.lease_id, flags, &mut payload)?;
                 if run.eval {
                     summary.eval_steps += 1;
                 } else {

@@ -96,6 +96,8 @@ impl Env for Fragile {
 
 #[cfg(test)]
 mod tests {
+    use proto::wire::ObsKind;
+
     use super::*;
 
     #[test]
@@ -104,14 +106,14 @@ mod tests {
         env.reset(0);
         env.step(&[1.0]);
         env.step(&[1.0]);
-        let mut s = env.step(&[1.0]);
+        let mut obs = Vec::new();
+        let mut s = env.step_into(&[1.0], &mut obs);
         assert!(s.reward.is_nan() && !s.is_last);
-        assert!(crate::pipeline::sanitize(&mut s));
+        assert!(crate::pipeline::sanitize(&mut s, &mut obs, ObsKind::F32Vector));
         assert_eq!((s.reward, s.is_last, s.is_terminal), (0.0, true, false));
-        let Observation::Vector(v) = &s.obs else { unreachable!() };
-        assert!(v.iter().all(|x| x.is_finite()));
-        let mut fine = Corridor::default().reset(0);
-        assert!(!crate::pipeline::sanitize(&mut fine));
+        assert!(obs.chunks_exact(4).all(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()));
+        let mut fine = Corridor::default().reset_into(0, &mut obs);
+        assert!(!crate::pipeline::sanitize(&mut fine, &mut obs, ObsKind::F32Vector));
         assert!(!fine.is_last);
     }
 

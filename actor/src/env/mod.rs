@@ -44,6 +44,42 @@ pub struct Step {
     pub is_terminal: bool,
 }
 
+impl Step {
+    /// The step without its observation.
+    pub fn info(&self) -> StepInfo {
+        StepInfo {
+            reward: self.reward,
+            discount: self.discount,
+            is_first: self.is_first,
+            is_last: self.is_last,
+            is_terminal: self.is_terminal,
+        }
+    }
+}
+
+/// A [`Step`] without its observation: what [`Env::step_into`] returns beside the observation
+/// bytes it writes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepInfo {
+    pub reward: f32,
+    /// 0 at a terminal state, 1 otherwise.
+    pub discount: f32,
+    /// First step after `reset`.
+    pub is_first: bool,
+    /// Episode ends here (terminal or truncated).
+    pub is_last: bool,
+    /// The end is a true terminal state (not a time limit).
+    pub is_terminal: bool,
+}
+
+impl StepInfo {
+    /// The step with its observation.
+    pub fn with_obs(self, obs: Observation) -> Step {
+        let StepInfo { reward, discount, is_first, is_last, is_terminal } = self;
+        Step { obs, reward, discount, is_first, is_last, is_terminal }
+    }
+}
+
 /// An environment slot.
 pub trait Env: Send {
     fn obs_spec(&self) -> ObsSpec;
@@ -52,6 +88,20 @@ pub trait Env: Send {
     fn reset(&mut self, seed: u64) -> Step;
     /// Applies an action (discrete: one value holding the index; continuous: the vector).
     fn step(&mut self, action: &[f32]) -> Step;
+    /// [`Env::reset`] with the observation written into `obs` as a step record carries it
+    /// ([`Observation::write_bytes`]): the path the actor serves through. Envs override it to
+    /// skip the per-step observation vector; the bytes must equal `reset`'s.
+    fn reset_into(&mut self, seed: u64, obs: &mut Vec<u8>) -> StepInfo {
+        let step = self.reset(seed);
+        step.obs.write_bytes(obs);
+        step.info()
+    }
+    /// [`Env::step`] with the observation written into `obs` (see [`Env::reset_into`]).
+    fn step_into(&mut self, action: &[f32], obs: &mut Vec<u8>) -> StepInfo {
+        let step = self.step(action);
+        step.obs.write_bytes(obs);
+        step.info()
+    }
     /// For physics-based envs: bare simulator steps per second of the same model, measured over
     /// `steps` steps, as the baseline of `actor bench`. `None` where there is no simulator.
     fn bare_physics_steps_per_second(&mut self, _steps: usize) -> Option<f64> {

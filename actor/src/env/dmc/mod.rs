@@ -36,7 +36,7 @@ use proto::config::ObsMode;
 use proto::control::{ActionSpec, ObsSpec};
 use proto::rng::SplitMix64;
 
-use super::{Env, EnvError, Observation, Step};
+use super::{Env, EnvError, Observation, Step, StepInfo};
 pub use render::RenderPreset;
 use render::{Camera, IMAGE_SIZE};
 
@@ -464,6 +464,16 @@ impl DmcEnv {
         }
     }
 
+    /// `reset` but for the step record.
+    fn start(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
+        self.sim.reset();
+        self.task.initialize_episode(&mut self.sim, &mut self.rng);
+        self.sim.after_reset();
+        self.control_steps = 0;
+        self.observe();
+    }
+
     /// `vision`: the current frame (`IMAGE_SIZE`² × 3 RGB bytes, top row first); `None` under
     /// `proprio`.
     pub fn frame(&self) -> Option<&[u8]> {
@@ -484,6 +494,22 @@ impl DmcEnv {
     /// whether the episode's 1000 control steps are done.
     pub fn step_f64(&mut self, action: &[f64]) -> (f64, bool) {
         self.ctrl.iter_mut().zip(action).for_each(|(c, a)| *c = *a);
+        self.control_steps_with_ctrl()
+    }
+
+    /// The agent's action in [−1, 1] mapped onto the controls (see `ctrl_range`); controls past
+    /// the action's length keep their values.
+    fn set_ctrl(&mut self, action: &[f32]) {
+        for ((c, &a), &(lo, hi)) in self.ctrl.iter_mut().zip(action).zip(&self.ctrl_range) {
+            *c = match (lo, hi) {
+                (-1.0, 1.0) => a as f64,
+                _ => (a as f64 + 1.0) / 2.0 * (hi - lo) + lo,
+            };
+        }
+    }
+
+    /// `step_f64` once `ctrl` holds the action.
+    fn control_steps_with_ctrl(&mut self) -> (f64, bool) {
         let mut reward = 0.0;
         let mut last = false;
         for _ in 0..self.repeat {
@@ -542,19 +568,31 @@ impl DmcEnv {
         Ok(())
     }
 
+    /// The observation as the bytes of a step record, into `out` (equal to
+    /// `self.step_record(..).obs.write_bytes(out)`).
+    fn write_observation(&self, out: &mut Vec<u8>) {
+        out.clear();
+        match self.camera {
+            None => {
+                out.resize(4 * self.obs.len(), 0);
+                for (b, &x) in out.chunks_exact_mut(4).zip(&self.obs) {
+                    b.copy_from_slice(&(x as f32).to_le_bytes());
+                }
+            }
+            Some(_) => out.extend_from_slice(&self.frame),
+        }
+    }
+
+    fn step_info(reward: f64, is_first: bool, is_last: bool) -> StepInfo {
+        StepInfo { reward: reward as f32, discount: 1.0, is_first, is_last, is_terminal: false }
+    }
+
     fn step_record(&self, reward: f64, is_first: bool, is_last: bool) -> Step {
         let obs = match self.camera {
             None => Observation::Vector(self.obs.iter().map(|&x| x as f32).collect()),
             Some(_) => Observation::Image(self.frame.clone()),
         };
-        Step {
-            obs,
-            reward: reward as f32,
-            discount: 1.0,
-            is_first,
-            is_last,
-            is_terminal: false,
-        }
+        Self::step_info(reward, is_first, is_last).with_obs(obs)
     }
 }
 
@@ -572,26 +610,27 @@ impl Env for DmcEnv {
     }
 
     fn reset(&mut self, seed: u64) -> Step {
-        self.rng = Rng::new(seed);
-        self.sim.reset();
-        self.task.initialize_episode(&mut self.sim, &mut self.rng);
-        self.sim.after_reset();
-        self.control_steps = 0;
-        self.observe();
+        self.start(seed);
         self.step_record(0.0, true, false)
     }
 
     fn step(&mut self, action: &[f32]) -> Step {
-        let action: Vec<f64> = action
-            .iter()
-            .zip(&self.ctrl_range)
-            .map(|(&a, &(lo, hi))| match (lo, hi) {
-                (-1.0, 1.0) => a as f64,
-                _ => (a as f64 + 1.0) / 2.0 * (hi - lo) + lo,
-            })
-            .collect();
-        let (reward, last) = self.step_f64(&action);
+        self.set_ctrl(action);
+        let (reward, last) = self.control_steps_with_ctrl();
         self.step_record(reward, false, last)
+    }
+
+    fn reset_into(&mut self, seed: u64, obs: &mut Vec<u8>) -> StepInfo {
+        self.start(seed);
+        self.write_observation(obs);
+        Self::step_info(0.0, true, false)
+    }
+
+    fn step_into(&mut self, action: &[f32], obs: &mut Vec<u8>) -> StepInfo {
+        self.set_ctrl(action);
+        let (reward, last) = self.control_steps_with_ctrl();
+        self.write_observation(obs);
+        Self::step_info(reward, false, last)
     }
 
     /// `mj_step` on a second data of the same model, from the env's current state, with a new

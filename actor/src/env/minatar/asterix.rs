@@ -16,7 +16,7 @@
 //! - Ramping: every 102 frames (a 100-frame countdown that triggers when it has passed zero) the spawn
 //!   interval shrinks by one frame, and on every second ramp the move interval too, both down to 1;
 //!   the first spawn comes at frame 11 and the first moves at frame 6.
-use super::{Action, Dice, Game, Grid, GRID};
+use super::{Action, Canvas, Dice, Game, GRID};
 
 const LAST: i32 = GRID as i32 - 1;
 const LANES: usize = 8;
@@ -66,11 +66,15 @@ impl Asterix {
     fn spawn(&mut self, dice: &mut Dice) {
         let rightward = dice.chance(0.5);
         let gold = dice.chance(1.0 / 3.0);
-        let free: Vec<usize> = (0..LANES).filter(|&i| self.lanes[i].is_none()).collect();
-        if free.is_empty() {
+        let (mut free, mut n) = ([0; LANES], 0);
+        for i in (0..LANES).filter(|&i| self.lanes[i].is_none()) {
+            free[n] = i;
+            n += 1;
+        }
+        if n == 0 {
             return;
         }
-        let lane = free[dice.below(free.len())];
+        let lane = free[dice.below(n)];
         self.lanes[lane] = Some(Entity { col: if rightward { 0 } else { LAST }, rightward, gold });
     }
 }
@@ -142,7 +146,7 @@ impl Game for Asterix {
         (reward, over)
     }
 
-    fn draw(&self, grid: &mut Grid) {
+    fn draw(&self, grid: &mut impl Canvas) {
         grid.set(self.player.1, self.player.0, 0);
         for (i, lane) in self.lanes.iter().enumerate() {
             if let Some(e) = lane {
@@ -157,6 +161,7 @@ impl Game for Asterix {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::env::minatar::Grid;
 
     fn game() -> (Asterix, Dice) {
         let mut dice = Dice::new(0);

@@ -18,7 +18,7 @@
 //!     the ball's column before the step, the ball bounces straight back up (vertical flip); else if
 //!     the paddle is in the target column, the ball goes back the way it came (both flip); either way
 //!     the ball stays in its row. Otherwise the ball lands on the bottom row and the game is over.
-use super::{Action, Dice, Game, Grid, GRID};
+use super::{Action, Canvas, Dice, Game, GRID};
 
 const LAST: i32 = GRID as i32 - 1;
 const BRICK_ROWS: std::ops::RangeInclusive<usize> = 1..=3;
@@ -126,15 +126,13 @@ impl Game for Breakout {
         (reward, over)
     }
 
-    fn draw(&self, grid: &mut Grid) {
+    fn draw(&self, grid: &mut impl Canvas) {
         grid.set(LAST, self.paddle, 0);
         grid.set(self.ball.1, self.ball.0, 1);
         grid.set(self.trail.1, self.trail.0, 2);
         for (row, cols) in self.bricks.iter().enumerate() {
-            for (col, &brick) in cols.iter().enumerate() {
-                if brick {
-                    grid.set(row as i32, col as i32, 3);
-                }
+            if cols.contains(&true) {
+                grid.mark_row(row, 3, cols);
             }
         }
     }
@@ -143,6 +141,7 @@ impl Game for Breakout {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::env::minatar::Grid;
 
     fn game() -> (Breakout, Dice) {
         let mut dice = Dice::new(0);

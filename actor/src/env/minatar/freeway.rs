@@ -16,7 +16,7 @@
 //!   frame it goes below zero, the 2501st (the package's episode length). There is no other end.
 //!   (The README says cars move "from once every frame to once every 5 frames"; the package moves
 //!   them every 2 to 6 frames, as here.)
-use super::{Action, Dice, Game, Grid, GRID};
+use super::{Action, Canvas, Dice, Game, GRID};
 
 const LAST: i32 = GRID as i32 - 1;
 const CHICKEN_COL: i32 = 4;
@@ -109,7 +109,7 @@ impl Game for Freeway {
         (reward, self.clock < 0)
     }
 
-    fn draw(&self, grid: &mut Grid) {
+    fn draw(&self, grid: &mut impl Canvas) {
         grid.set(self.chicken, CHICKEN_COL, 0);
         for (i, car) in self.cars.iter().enumerate() {
             let row = i as i32 + 1;
@@ -123,6 +123,7 @@ impl Game for Freeway {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::env::minatar::Grid;
 
     /// A game whose cars all start in column 0 heading left at speed 5: none reaches the chicken's
     /// column before frame 36.

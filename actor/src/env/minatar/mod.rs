@@ -55,7 +55,7 @@ use proto::config::ObsMode;
 use proto::control::{ActionSpec, ObsSpec};
 use proto::rng::SplitMix64;
 
-use super::{Env, EnvError, Observation, Step};
+use super::{Env, EnvError, Observation, Step, StepInfo};
 
 mod asterix;
 mod breakout;
@@ -138,8 +138,19 @@ impl Action {
         if i.is_nan() {
             return Action::Noop;
         }
-        Action::ALL[(i.round().clamp(0.0, 5.0)) as usize]
+        Action::ALL[round_clamped(i)]
     }
+}
+
+/// `i.round().clamp(0.0, 5.0) as usize` for a non-NaN `i`, without the libm call `round` is on
+/// baseline x86-64 (a per-step cost): `i as i32` truncates (exact for |i| < 2³¹; larger values
+/// saturate and clamp the same way) and `i − trunc(i)` is exact, so rounding half away from zero
+/// is a comparison of that fraction with ±0.5. Equal to the `round` form on every f32 (checked on
+/// all 2³² bit patterns when written; `the_fast_rounding_equals_round_then_clamp` keeps a sample).
+fn round_clamped(i: f32) -> usize {
+    let t = i as i32;
+    let frac = i - t as f32;
+    t.saturating_add((frac >= 0.5) as i32 - (frac <= -0.5) as i32).clamp(0, 5) as usize
 }
 
 /// How a MinAtar env behaves beyond its game rules; `Default` is the reference's (and the paper's).
@@ -211,6 +222,22 @@ impl Dice {
     }
 }
 
+/// Where a game draws itself: 10×10 cells of C channels, H, W, C order.
+pub trait Canvas {
+    /// Marks `(row, col)` in `channel`; cells off the grid are ignored (callers draw trails
+    /// that may fall off it).
+    fn set(&mut self, row: i32, col: i32, channel: usize);
+
+    /// Marks, in `channel`, the cells of `row` whose flag in `cells` is set.
+    fn mark_row(&mut self, row: usize, channel: usize, cells: &[bool; GRID]) {
+        for (col, &on) in cells.iter().enumerate() {
+            if on {
+                self.set(row as i32, col as i32, channel);
+            }
+        }
+    }
+}
+
 /// The 10×10×C boolean grid a game draws itself on, H, W, C order.
 pub struct Grid {
     channels: usize,
@@ -224,14 +251,6 @@ impl Grid {
 
     pub(crate) fn clear(&mut self) {
         self.cells.fill(false);
-    }
-
-    /// Marks `(row, col)` in `channel`; cells off the grid are ignored (callers draw trails
-    /// that may fall off it).
-    pub(crate) fn set(&mut self, row: i32, col: i32, channel: usize) {
-        if (0..GRID as i32).contains(&row) && (0..GRID as i32).contains(&col) {
-            self.cells[(row as usize * GRID + col as usize) * self.channels + channel] = true;
-        }
     }
 
     pub fn get(&self, row: usize, col: usize, channel: usize) -> bool {
@@ -269,6 +288,42 @@ impl Grid {
     }
 }
 
+impl Canvas for Grid {
+    fn set(&mut self, row: i32, col: i32, channel: usize) {
+        if (0..GRID as i32).contains(&row) && (0..GRID as i32).contains(&col) {
+            self.cells[(row as usize * GRID + col as usize) * self.channels + channel] = true;
+        }
+    }
+}
+
+/// The `proprio` observation drawn straight into the bytes of a step record: the grid as f32
+/// 0/1 little-endian, H, W, C order, each marked cell written as 1.0 over zeros (what
+/// [`Observation::write_bytes`] makes of the grid's vector, without the vector).
+struct ObsBytes<'a> {
+    channels: usize,
+    bytes: &'a mut [u8],
+}
+
+impl Canvas for ObsBytes<'_> {
+    fn set(&mut self, row: i32, col: i32, channel: usize) {
+        if (0..GRID as i32).contains(&row) && (0..GRID as i32).contains(&col) {
+            let i = (row as usize * GRID + col as usize) * self.channels + channel;
+            self.bytes[4 * i..4 * i + 4].copy_from_slice(&1.0f32.to_le_bytes());
+        }
+    }
+
+    /// Without a branch per cell: each flag ORs 1.0 or 0.0 into its value (all values are 0.0
+    /// or 1.0, so the OR is a mark).
+    fn mark_row(&mut self, row: usize, channel: usize, cells: &[bool; GRID]) {
+        let stride = 4 * self.channels;
+        let row_bytes = &mut self.bytes[row * GRID * stride..(row + 1) * GRID * stride];
+        for (cell, &on) in row_bytes.chunks_exact_mut(stride).zip(cells) {
+            let value: &mut [u8; 4] = (&mut cell[4 * channel..4 * channel + 4]).try_into().expect("4 bytes");
+            *value = (u32::from_le_bytes(*value) | (on as u32 * 1.0f32.to_bits())).to_le_bytes();
+        }
+    }
+}
+
 /// One MinAtar game: its state and rules, without sticky actions or time limits.
 pub trait Game: Send + Sized + 'static {
     /// Channel names in the reference order (`env.env.channels`).
@@ -280,7 +335,7 @@ pub trait Game: Send + Sized + 'static {
     /// One frame under `action`: the reward, and whether the game is over.
     fn act(&mut self, action: Action, dice: &mut Dice) -> (u32, bool);
     /// Marks the game's objects on `grid` (cleared by the caller).
-    fn draw(&self, grid: &mut Grid);
+    fn draw(&self, grid: &mut impl Canvas);
 }
 
 /// A MinAtar game as an [`Env`]: sticky actions, the time limit and the observation.
@@ -331,6 +386,25 @@ impl<G: Game> MinAtar<G> {
         &self.game
     }
 
+    /// The observation as the bytes of a step record, into `out` (equal to
+    /// `self.observation().write_bytes(out)`).
+    #[inline]
+    fn write_observation(&mut self, out: &mut Vec<u8>) {
+        match self.obs {
+            ObsMode::Proprio => {
+                let channels = G::CHANNELS.len();
+                out.clear();
+                out.resize(GRID * GRID * channels * 4, 0);
+                self.game.draw(&mut ObsBytes { channels, bytes: out });
+            }
+            ObsMode::Vision => {
+                self.grid.clear();
+                self.game.draw(&mut self.grid);
+                self.grid.render(G::DRAW_ORDER, out);
+            }
+        }
+    }
+
     fn observation(&mut self) -> Observation {
         self.grid.clear();
         self.game.draw(&mut self.grid);
@@ -341,6 +415,48 @@ impl<G: Game> MinAtar<G> {
                 self.grid.render(G::DRAW_ORDER, &mut pixels);
                 Observation::Image(pixels)
             }
+        }
+    }
+
+    /// `reset` but for the observation.
+    fn start(&mut self, seed: u64) -> StepInfo {
+        let mut seeds = SplitMix64::new(seed);
+        #[cfg(test)]
+        let logging = self.dice.log.is_some();
+        self.dice = Dice::new(seeds.next_u64());
+        self.sticky = Dice::new(seeds.next_u64());
+        #[cfg(test)]
+        if logging {
+            self.dice.log = Some(Vec::new());
+        }
+        self.game = G::new(self.settings.difficulty_ramping, &mut self.dice);
+        self.steps = 0;
+        self.ended = None;
+        StepInfo { reward: 0.0, discount: 1.0, is_first: true, is_last: false, is_terminal: false }
+    }
+
+    /// `step` but for the observation.
+    #[inline]
+    fn advance(&mut self, action: &[f32]) -> StepInfo {
+        if let Some(terminal) = self.ended {
+            let discount = if terminal { 0.0 } else { 1.0 };
+            return StepInfo { reward: 0.0, discount, is_first: false, is_last: true, is_terminal: terminal };
+        }
+        let chosen = Action::from_env_action(action);
+        let action = if self.sticky.chance(self.settings.sticky_action_prob) { self.last_action } else { chosen };
+        self.last_action = action;
+        let (reward, over) = self.game.act(action, &mut self.dice);
+        self.steps += 1;
+        let truncated = !over && self.settings.time_limit.is_some_and(|limit| self.steps >= limit);
+        if over || truncated {
+            self.ended = Some(over);
+        }
+        StepInfo {
+            reward: reward as f32,
+            discount: if over { 0.0 } else { 1.0 },
+            is_first: false,
+            is_last: over || truncated,
+            is_terminal: over,
         }
     }
 }
@@ -358,50 +474,25 @@ impl<G: Game> Env for MinAtar<G> {
     }
 
     fn reset(&mut self, seed: u64) -> Step {
-        let mut seeds = SplitMix64::new(seed);
-        #[cfg(test)]
-        let logging = self.dice.log.is_some();
-        self.dice = Dice::new(seeds.next_u64());
-        self.sticky = Dice::new(seeds.next_u64());
-        #[cfg(test)]
-        if logging {
-            self.dice.log = Some(Vec::new());
-        }
-        self.game = G::new(self.settings.difficulty_ramping, &mut self.dice);
-        self.steps = 0;
-        self.ended = None;
-        Step { obs: self.observation(), reward: 0.0, discount: 1.0, is_first: true, is_last: false, is_terminal: false }
+        let info = self.start(seed);
+        info.with_obs(self.observation())
     }
 
     fn step(&mut self, action: &[f32]) -> Step {
-        if let Some(terminal) = self.ended {
-            let discount = if terminal { 0.0 } else { 1.0 };
-            return Step {
-                obs: self.observation(),
-                reward: 0.0,
-                discount,
-                is_first: false,
-                is_last: true,
-                is_terminal: terminal,
-            };
-        }
-        let chosen = Action::from_env_action(action);
-        let action = if self.sticky.chance(self.settings.sticky_action_prob) { self.last_action } else { chosen };
-        self.last_action = action;
-        let (reward, over) = self.game.act(action, &mut self.dice);
-        self.steps += 1;
-        let truncated = !over && self.settings.time_limit.is_some_and(|limit| self.steps >= limit);
-        if over || truncated {
-            self.ended = Some(over);
-        }
-        Step {
-            obs: self.observation(),
-            reward: reward as f32,
-            discount: if over { 0.0 } else { 1.0 },
-            is_first: false,
-            is_last: over || truncated,
-            is_terminal: over,
-        }
+        let info = self.advance(action);
+        info.with_obs(self.observation())
+    }
+
+    fn reset_into(&mut self, seed: u64, obs: &mut Vec<u8>) -> StepInfo {
+        let info = self.start(seed);
+        self.write_observation(obs);
+        info
+    }
+
+    fn step_into(&mut self, action: &[f32], obs: &mut Vec<u8>) -> StepInfo {
+        let info = self.advance(action);
+        self.write_observation(obs);
+        info
     }
 }
 
@@ -441,6 +532,50 @@ mod tests {
         assert_eq!(Action::from_env_action(&[-3.0]), Action::Noop);
         assert_eq!(Action::from_env_action(&[f32::NAN]), Action::Noop);
         assert_eq!(Action::from_env_action(&[]), Action::Noop);
+    }
+
+    #[test]
+    fn step_into_writes_the_bytes_of_step_s_observation_in_every_game_and_mode() {
+        fn check<G: Game>(obs: ObsMode) {
+            let mut by_value = MinAtar::<G>::new(Settings::default(), obs);
+            let mut into = MinAtar::<G>::new(Settings::default(), obs);
+            let (mut rng, mut bytes, mut expected) = (SplitMix64::new(5), Vec::new(), Vec::new());
+            let mut last = true;
+            for t in 0..4000 {
+                let (step, info) = if last {
+                    let seed = rng.next_u64();
+                    (by_value.reset(seed), into.reset_into(seed, &mut bytes))
+                } else {
+                    let action = [rng.below(6) as f32];
+                    (by_value.step(&action), into.step_into(&action, &mut bytes))
+                };
+                step.obs.write_bytes(&mut expected);
+                assert_eq!((info, &bytes), (step.info(), &expected), "{:?} {obs:?} step {t}", G::CHANNELS);
+                // Now and then a step after the end, which repeats the last observation.
+                last = step.is_last && t % 3 != 0;
+            }
+        }
+        for obs in [ObsMode::Proprio, ObsMode::Vision] {
+            check::<Asterix>(obs);
+            check::<Breakout>(obs);
+            check::<Freeway>(obs);
+            check::<Seaquest>(obs);
+            check::<SpaceInvaders>(obs);
+        }
+    }
+
+    #[test]
+    fn the_fast_rounding_equals_round_then_clamp() {
+        let mut xs: Vec<f32> = (-400..=400).map(|k| k as f32 / 16.0).collect();
+        xs.extend([f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN, f32::MIN_POSITIVE, -0.0]);
+        xs.extend([2147483648.0, -2147483904.0, 8388609.0, 4194304.5, -4194304.5]);
+        for k in -8..=8 {
+            let half = k as f32 + 0.5;
+            xs.extend([half, f32::from_bits(half.to_bits() + 1), f32::from_bits(half.to_bits() - 1)]);
+        }
+        for x in xs {
+            assert_eq!(round_clamped(x), x.round().clamp(0.0, 5.0) as usize, "{x:e}");
+        }
     }
 
     #[test]

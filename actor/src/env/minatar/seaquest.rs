@@ -36,7 +36,7 @@
 //! - The oxygen bar is on the bottom row from column 0, one cell per 20 oxygen (rounded down); the
 //!   diver bar is on the bottom row ending at column 8, one cell per diver held (none if the count
 //!   is 0 or below).
-use super::{Action, Dice, Game, Grid, GRID};
+use super::{Action, Canvas, Dice, Game, GRID};
 
 const LAST: i32 = GRID as i32 - 1;
 const LOWEST_ROW: i32 = GRID as i32 - 2;
@@ -390,7 +390,7 @@ impl Game for Seaquest {
         (reward, over)
     }
 
-    fn draw(&self, grid: &mut Grid) {
+    fn draw(&self, grid: &mut impl Canvas) {
         let (col, row) = self.sub;
         grid.set(row, col, 0);
         grid.set(row, if self.facing_right { col - 1 } else { col + 1 }, 1);
@@ -419,6 +419,7 @@ impl Game for Seaquest {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::env::minatar::Grid;
 
     /// A game with no spawns.
     fn calm() -> (Seaquest, Dice) {

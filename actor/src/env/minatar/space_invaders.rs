@@ -18,7 +18,7 @@
 //!   shot: reward 1 each, both removed.
 //! - When a wave is cleared a new one starts at once; with ramping its march interval is one frame
 //!   shorter than the last (down to 6).
-use super::{Action, Dice, Game, Grid, GRID};
+use super::{Action, Canvas, Dice, Game, GRID};
 
 const LAST: i32 = GRID as i32 - 1;
 const SHOT_COOLDOWN: u32 = 5;
@@ -158,7 +158,7 @@ impl Game for SpaceInvaders {
         (reward, over)
     }
 
-    fn draw(&self, grid: &mut Grid) {
+    fn draw(&self, grid: &mut impl Canvas) {
         grid.set(LAST, self.cannon, 0);
         let direction_channel = if self.direction < 0 { 2 } else { 3 };
         for row in 0..GRID {
