@@ -358,10 +358,15 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
                 e.take(step);
             }
         }
+        // An evaluation pauses training and the train slots until its episodes are done, as the
+        // reference's evaluation does: every episode is scored with the policy of the env step
+        // the evaluation started at, and it finishes in seconds instead of trickling along one
+        // step per train burst.
+        let evaluating = eval.is_some();
         // Acting waits while training is behind the train ratio by more than the server's
         // storage lag (it counts steps a chunk at a time), as the reference's ratio limiter
         // makes the envs wait for the learner.
-        if !finishing && allowed(state.env_steps) <= agent.updates() + lag_updates {
+        if !finishing && !evaluating && allowed(state.env_steps) <= agent.updates() + lag_updates {
             busy |= train.act(&mut agent, &mut leases, &transport, metrics)?;
         }
         if let Some(e) = eval.as_mut() {
@@ -422,6 +427,7 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
         // Bursts end after a second, so the leased slots (and an evaluation) are served between.
         let burst = Instant::now();
         while !finishing
+            && eval.is_none()
             && agent.updates() < allowed(state.env_steps)
             && Instant::now() >= next_fetch
             && burst.elapsed() < Duration::from_secs(1)

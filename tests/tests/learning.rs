@@ -117,8 +117,16 @@ fn the_active_learner_beats_the_random_policy_on_the_corridor() {
     // Train ratio 64 with 8×16 batches: one update per 2 env steps after the first 256.
     let expected = 1 + (env_steps - 256) * 64 / 128;
     assert!(updates + 40 >= expected && updates <= expected, "{updates} updates for {env_steps} env steps, {expected} by the ratio");
-    let evals = exp.metrics().into_iter().filter(|m| m["kind"] == "eval").count();
-    assert!(evals >= 3, "an evaluation every 500 env steps: {evals}");
+    let evals: Vec<u64> = exp.metrics().iter().filter(|m| m["kind"] == "eval").map(|m| m["env_steps"].as_u64().unwrap()).collect();
+    assert!(evals.len() >= 3, "an evaluation every 500 env steps: {evals:?}");
+    // Training and the train slots pause during an evaluation, so the env-step clock moves only
+    // by the steps in flight when it began (≤ 4, one per train slot); the next one is due 500 env
+    // steps after the last one's start and starts within a round (≤ 3 steps) of that: the lines
+    // (written at the end) lie 496..=507 apart.
+    let regular = &evals[..evals.len() - 1];
+    for pair in regular.windows(2) {
+        assert!((496..=507).contains(&(pair[1] - pair[0])), "evaluations at {evals:?} env steps");
+    }
     assert!(exp.run_dir.join("recordings").join("active.rec").exists(), "the batches were recorded for a Tandem learner");
     assert!(exp.run_dir.join("active").join("checkpoint").join("meta.json").exists());
     let meta: serde_json::Value =
