@@ -77,8 +77,16 @@ pub struct BenchReport {
     pub physics_steps_per_env_step: Option<u32>,
     /// The bare loop in env steps per second: `bare_physics_steps_per_second / physics_steps_per_env_step`.
     pub bare_env_steps_per_second: Option<f64>,
-    /// `env_steps_per_second / bare_env_steps_per_second` (target for DMC proprio: ≥ 0.9).
+    /// `env_steps_per_second / bare_env_steps_per_second`: the env against as many bare physics
+    /// steps as its env steps take, so episode starts' extra physics (e.g. cheetah's 200 settling
+    /// steps per reset) count against the env.
     pub env_vs_bare_physics: Option<f64>,
+    /// Physics steps the env took in the timed loop, episode starts' settling included.
+    pub physics_steps_in_env: Option<u64>,
+    /// The same work on both sides: `physics_steps_in_env` per second of the env loop over the
+    /// bare loop's physics steps per second — what reward, observation, action mapping and resets
+    /// cost beyond the physics (the target for DMC proprio: ≥ 0.9).
+    pub env_vs_bare_same_physics: Option<f64>,
     /// MinAtar: the Python `minatar` package's random-policy steps per second, measured in the
     /// same run (the bootstrap venv's Python), and our ratio to it (target ≥ 50).
     pub python_steps_per_second: Option<f64>,
@@ -118,6 +126,7 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, seed: u64
     // The observation bytes of each step, written where the actor writes them before they go
     // into a step record (`serve`, `pipeline`).
     let mut obs = Vec::new();
+    let physics_before = env.physics_steps_taken();
     let start = Instant::now();
     let mut episode_over = true;
     for action in actions.chunks_exact(dim) {
@@ -126,7 +135,9 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, seed: u64
         }
         episode_over = env.step_into(action, &mut obs).is_last;
     }
-    let env_steps_per_second = steps as f64 / start.elapsed().as_secs_f64().max(1e-9);
+    let seconds = start.elapsed().as_secs_f64().max(1e-9);
+    let env_steps_per_second = steps as f64 / seconds;
+    let physics_steps_in_env = env.physics_steps_taken().zip(physics_before).map(|(after, before)| after - before);
     let physics_steps_per_env_step = env.physics_steps_per_env_step();
     // The bare loop runs as many simulator steps as the env steps above took.
     let bare_physics_steps_per_second =
@@ -140,6 +151,8 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, seed: u64
         bare_physics_steps_per_second,
         physics_steps_per_env_step,
         env_vs_bare_physics: bare_env_steps_per_second.map(|b| env_steps_per_second / b),
+        physics_steps_in_env,
+        env_vs_bare_same_physics: physics_steps_in_env.zip(bare_physics_steps_per_second).map(|(p, b)| p as f64 / seconds / b),
         bare_env_steps_per_second,
         vs_python: python_steps_per_second.map(|p| env_steps_per_second / p),
         python_steps_per_second,

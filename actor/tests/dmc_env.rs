@@ -79,3 +79,26 @@ fn without_dm_control_the_error_names_the_path_and_the_bootstrap() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("/nonexistent/dm_control/suite") && err.contains("deploy/bootstrap"), "{err}");
 }
+
+#[test]
+fn the_physics_step_count_includes_each_episode_start_s_settling() {
+    // dm_control's cheetah settles the model for 200 physics steps at every episode start; a
+    // control step is 1 physics step (timestep 0.01 s), an agent step 2 of them (action repeat 2).
+    // walker starts without settling; its control step is 10 physics steps (0.025 s / 0.0025 s).
+    for (id, start, per_agent_step) in [("dmc/cheetah_run", 200, 2), ("dmc/walker_walk", 0, 20)] {
+        let mut env = env::make(id, ObsMode::Proprio).unwrap();
+        let dim = match env.action_spec() {
+            ActionSpec::Continuous { dim, .. } => dim as usize,
+            other => panic!("{other:?}"),
+        };
+        let before = env.physics_steps_taken().unwrap();
+        env.reset(1);
+        let reset = env.physics_steps_taken().unwrap() - before;
+        assert_eq!(reset, start, "{id}: physics steps of a reset");
+        for _ in 0..3 {
+            env.step(&vec![0.1; dim]);
+        }
+        assert_eq!(env.physics_steps_taken().unwrap() - before, start + 3 * per_agent_step, "{id}");
+        assert_eq!(env.physics_steps_per_env_step(), Some(per_agent_step as u32), "{id}");
+    }
+}

@@ -107,6 +107,11 @@ pub trait Env: Send {
     fn bare_physics_steps_per_second(&mut self, _steps: usize) -> Option<f64> {
         None
     }
+    /// For physics-based envs: simulator steps taken since the env was made, episode starts
+    /// included (some tasks settle the model for hundreds of steps before the first observation).
+    fn physics_steps_taken(&self) -> Option<u64> {
+        None
+    }
     /// For physics-based envs: simulator steps one env step takes (action repeat × sub-steps).
     fn physics_steps_per_env_step(&self) -> Option<u32> {
         None

@@ -210,11 +210,13 @@ pub(crate) struct Sim {
     pub(crate) data: MjData<Box<MjModel>>,
     /// Physics steps per control step.
     pub(crate) n_sub_steps: usize,
+    /// Physics steps taken since the data was made (episode starts' settling included).
+    pub(crate) physics_steps: u64,
 }
 
 impl Sim {
     pub(crate) fn new(model: MjModel, n_sub_steps: usize) -> Self {
-        Self { data: MjData::new(Box::new(model)), n_sub_steps }
+        Self { data: MjData::new(Box::new(model)), n_sub_steps, physics_steps: 0 }
     }
 
     pub(crate) fn load(path: &Path, n_sub_steps: usize) -> Result<Self, String> {
@@ -266,6 +268,7 @@ impl Sim {
             self.data.step();
         }
         unsafe { mj_step1(self.data.model().ffi(), self.data.ffi_mut()) };
+        self.physics_steps += self.n_sub_steps as u64;
     }
 
     /// Sets `field` of the named element (replay's task parameters; the tasks' randomisation).
@@ -638,6 +641,10 @@ impl Env for DmcEnv {
     /// physics steps per second, where one env step is `repeat × n_sub_steps` of them.
     fn physics_steps_per_env_step(&self) -> Option<u32> {
         Some(self.repeat * self.sim.n_sub_steps as u32)
+    }
+
+    fn physics_steps_taken(&self) -> Option<u64> {
+        Some(self.sim.physics_steps)
     }
 
     fn bare_physics_steps_per_second(&mut self, steps: usize) -> Option<f64> {
