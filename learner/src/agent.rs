@@ -592,15 +592,13 @@ pub(crate) fn synthetic_batch(b: i64, t: i64, obs: &ObsSpace, act: &ActSpace, de
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::vals;
 
     fn tiny(obs: ObsSpace, act: ActSpace, explore: Option<(f64, f64)>) -> Agent {
         let cfg = AgentConfig { preset: Preset::tiny(), obs, act, device: Device::Cpu, seed: 7, explore };
         Agent::with_optimizer(cfg, LaPropConfig { lr: 1e-3, warmup: 0, ..LaPropConfig::default() }).unwrap()
     }
 
-    fn vals(t: &Tensor) -> Vec<f64> {
-        Vec::<f64>::try_from(t.to_kind(Kind::Double).reshape([-1])).unwrap()
-    }
 
     /// Compiles only while an agent can move to another thread (the learner's train loop).
     #[allow(dead_code)]

@@ -650,18 +650,12 @@ pub(crate) fn host_metrics(metrics: Vec<(String, Tensor)>) -> BTreeMap<String, f
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::{close, vals};
     use crate::nets::ObsSpace;
     use crate::optim::{LaProp, LaPropConfig};
     use tch::Device;
 
-    fn vals(t: &Tensor) -> Vec<f64> {
-        Vec::<f64>::try_from(t.to_kind(Kind::Double).reshape([-1])).unwrap()
-    }
 
-    fn close(a: &[f64], b: &[f64], tol: f64) {
-        assert_eq!(a.len(), b.len(), "{a:?} vs {b:?}");
-        assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol), "{a:?} vs {b:?}");
-    }
 
     #[test]
     fn categorical_policy_with_unimix_has_the_hand_computed_log_prob_and_entropy() {

@@ -222,14 +222,12 @@ impl Plan2Explore {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::vals;
     use crate::behavior::RewardKind;
     use crate::nets::{ObsSpace, WmInputs};
     use crate::optim::{LaProp, LaPropConfig};
     use tch::Device;
 
-    fn vals(t: &Tensor) -> Vec<f64> {
-        Vec::<f64>::try_from(t.to_kind(Kind::Double).reshape([-1])).unwrap()
-    }
 
     #[test]
     fn disagreement_is_the_population_std_across_heads_averaged_over_dims() {

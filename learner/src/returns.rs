@@ -331,15 +331,9 @@ impl SlowCopy {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::{close, vals};
 
-    fn vals(t: &Tensor) -> Vec<f64> {
-        Vec::<f64>::try_from(t.to_kind(Kind::Double).reshape([-1])).unwrap()
-    }
 
-    fn close(a: &[f64], b: &[f64], tol: f64) {
-        assert_eq!(a.len(), b.len(), "{a:?} vs {b:?}");
-        assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol), "{a:?} vs {b:?}");
-    }
 
     fn row(v: &[f32]) -> Tensor {
         Tensor::from_slice(v).view([1, -1])

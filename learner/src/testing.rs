@@ -18,3 +18,14 @@ pub(crate) fn ran_alone_in_child(path: &str) -> bool {
     assert!(out.status.success() && text.contains("1 passed"), "child run of {path} failed:\n{text}");
     true
 }
+
+/// The values of `t`, flattened, as f64.
+pub(crate) fn vals(t: &tch::Tensor) -> Vec<f64> {
+    Vec::<f64>::try_from(t.to_kind(tch::Kind::Double).reshape([-1])).unwrap()
+}
+
+/// Asserts that `a` and `b` have equal lengths and agree element-wise within `tol`.
+pub(crate) fn close(a: &[f64], b: &[f64], tol: f64) {
+    assert_eq!(a.len(), b.len(), "{a:?} vs {b:?}");
+    assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() <= tol), "{a:?} vs {b:?}");
+}
