@@ -91,6 +91,14 @@ pub(crate) fn action_len(spec: &ActionSpec) -> u32 {
 pub(crate) struct Slot {
     pub(crate) env: Box<dyn Env>,
     pub(crate) rng: SplitMix64,
+    pub(crate) episode_return: f64,
+    /// Where the slot's step stream and episode stand: apart from `env`, so that a step is
+    /// published while its observation bytes, borrowed from the env, are still held.
+    pub(crate) stream: SlotStream,
+}
+
+/// What [`publish_step`] reads and advances for a slot.
+pub(crate) struct SlotStream {
     /// Per-slot sequence number of the next step (continues across actor restarts).
     pub(crate) seq: u64,
     /// Sequence number this run started at.
@@ -99,7 +107,6 @@ pub(crate) struct Slot {
     pub(crate) retained: VecDeque<(u64, Vec<u8>)>,
     pub(crate) episode: u64,
     pub(crate) step_in_episode: u32,
-    pub(crate) episode_return: f64,
 }
 
 /// The kind of observation bytes an env of `spec` writes.
@@ -110,22 +117,28 @@ pub(crate) fn obs_kind(spec: &ObsSpec) -> ObsKind {
     }
 }
 
-/// Replaces non-finite observation values (in `obs`, the bytes of a step record of `kind`) and
-/// reward of a step by 0 and ends the episode there. Returns whether the step was bad (an env
-/// failure, e.g. NaN physics).
-pub(crate) fn sanitize(info: &mut StepInfo, obs: &mut [u8], kind: ObsKind) -> bool {
+/// Checks a step for non-finite values (an env failure, e.g. NaN physics): its reward and
+/// discount, and the observation values of `obs` (the bytes of a step record of `kind`). A bad
+/// step's non-finite reward and discount are replaced (by 0 and 1) and it ends the episode.
+/// Returns whether the step was bad and the observation bytes to publish: `obs` itself, or,
+/// where it holds non-finite values, a copy of it in `repaired` with those values 0.
+pub(crate) fn sanitize<'a>(info: &mut StepInfo, obs: &'a [u8], kind: ObsKind, repaired: &'a mut Vec<u8>) -> (bool, &'a [u8]) {
     let mut bad = !info.reward.is_finite() || !info.discount.is_finite();
+    let mut publish = obs;
     if kind == ObsKind::F32Vector {
-        // Non-finite: all exponent bits set. One branch-free pass finds whether any value is;
-        // only then are they replaced.
+        // Non-finite: all exponent bits set. One branch-free read-only pass finds whether any
+        // value is; only then are the bytes copied and fixed.
         const EXPONENT: u32 = 0x7f80_0000;
         let any = obs.chunks_exact(4).fold(false, |any, b| {
             any | ((u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & EXPONENT) == EXPONENT)
         });
         if any {
-            for b in obs.chunks_exact_mut(4).filter(|b| !f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()) {
+            repaired.clear();
+            repaired.extend_from_slice(obs);
+            for b in repaired.chunks_exact_mut(4).filter(|b| !f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()) {
                 b.copy_from_slice(&0.0f32.to_le_bytes());
             }
+            publish = repaired;
             bad = true;
         }
     }
@@ -138,10 +151,10 @@ pub(crate) fn sanitize(info: &mut StepInfo, obs: &mut [u8], kind: ObsKind) -> bo
         }
         info.is_last = true;
     }
-    bad
+    (bad, publish)
 }
 
-/// Encodes and publishes one step of `slot` (`step` and its observation bytes `obs_bytes` of
+/// Encodes and publishes one step of slot `index` (`step` and its observation bytes `obs_bytes` of
 /// `obs_kind`) under `lease_id` with `extra_flags` (`EVAL`,
 /// `ENV_FAILURE`, or `IS_LAST` for a lease's last step) added. An `EVAL` step is not stored, so it
 /// takes no per-slot sequence number and is not kept for resending. Returns its `stream_seq`.
@@ -151,7 +164,7 @@ pub(crate) fn publish_step(
     writer: &mut StreamWriter,
     metrics: &ActorMetrics,
     index: u32,
-    slot: &mut Slot,
+    stream: &mut SlotStream,
     step: &StepInfo,
     obs_kind: ObsKind,
     obs_bytes: &[u8],
@@ -173,8 +186,8 @@ pub(crate) fn publish_step(
     }
     let meta = StepMeta {
         lease_id,
-        episode: slot.episode,
-        step_in_episode: slot.step_in_episode,
+        episode: stream.episode,
+        step_in_episode: stream.step_in_episode,
         slot: index,
         reward: step.reward,
         discount: step.discount,
@@ -190,15 +203,15 @@ pub(crate) fn publish_step(
     payload.resize(meta.payload_len(), 0);
     wire::encode_step(&meta, obs_bytes, action, payload).expect("payload sized from its meta");
     let t = Instant::now();
-    let stream_seq = writer.publish(transport, PayloadKind::Step, slot.seq, payload)?;
+    let stream_seq = writer.publish(transport, PayloadKind::Step, stream.seq, payload)?;
     metrics.publish_wait.observe(t.elapsed().as_secs_f64());
     metrics.steps.inc();
     if flags & step_flags::EVAL == 0 {
-        if slot.retained.len() >= RETAIN_MAX {
-            slot.retained.pop_front();
+        if stream.retained.len() >= RETAIN_MAX {
+            stream.retained.pop_front();
         }
-        slot.retained.push_back((slot.seq, payload.clone()));
-        slot.seq += 1;
+        stream.retained.push_back((stream.seq, payload.clone()));
+        stream.seq += 1;
     }
     Ok(stream_seq)
 }
@@ -248,13 +261,13 @@ impl Link<'_> {
         let next_seq = self.register(RECONNECT_TIMEOUT)?;
         let mut payload = Vec::new();
         for (slot, durable) in slots.iter_mut().zip(next_seq) {
-            slot.retained.retain(|(seq, _)| *seq >= durable);
-            if let Some((oldest, _)) = slot.retained.front() {
+            slot.stream.retained.retain(|(seq, _)| *seq >= durable);
+            if let Some((oldest, _)) = slot.stream.retained.front() {
                 if *oldest > durable {
                     tracing::error!(durable, oldest, "steps lost: the server holds fewer than the actor still retains");
                 }
             }
-            for (seq, bytes) in &slot.retained {
+            for (seq, bytes) in &slot.stream.retained {
                 payload.clone_from(bytes);
                 self.writer.publish(self.transport, PayloadKind::Step, *seq, &payload)?;
                 self.metrics.resent.inc();
@@ -270,8 +283,8 @@ impl Link<'_> {
         match self.call(&request) {
             Ok(Reply::Acknowledged { acknowledged, .. }) => {
                 for (slot, durable) in slots.iter_mut().zip(acknowledged) {
-                    while slot.retained.front().is_some_and(|(seq, _)| *seq < durable) {
-                        slot.retained.pop_front();
+                    while slot.stream.retained.front().is_some_and(|(seq, _)| *seq < durable) {
+                        slot.stream.retained.pop_front();
                     }
                 }
                 Ok(())
@@ -287,7 +300,7 @@ impl Link<'_> {
     pub(crate) fn unregister(&mut self, slots: &mut [Slot]) -> Result<(Vec<u64>, Vec<u64>), ActorError> {
         self.writer.flush(self.transport);
         // Per-slot sequence numbers reached: what the buffer-server must hold once we unregister.
-        let published: Vec<u64> = slots.iter().map(|s| s.seq).collect();
+        let published: Vec<u64> = slots.iter().map(|s| s.stream.seq).collect();
         let unregister = Request::UnregisterActor { actor: self.registration.actor.clone(), published: published.clone() };
         let mut attempts = 0;
         let acknowledged = loop {
@@ -324,12 +337,8 @@ pub(crate) fn make_slots(config: &Config, seed: impl Fn(u32) -> u64) -> Result<V
             Ok(Slot {
                 env: env::make_with(&config.actor.env, config.actor.obs, config.actor.render)?,
                 rng: SplitMix64::new(seed(i)),
-                seq: 0,
-                first_seq: 0,
-                retained: VecDeque::new(),
-                episode: 0,
-                step_in_episode: 0,
                 episode_return: 0.0,
+                stream: SlotStream { seq: 0, first_seq: 0, retained: VecDeque::new(), episode: 0, step_in_episode: 0 },
             })
         })
         .collect()
@@ -366,8 +375,8 @@ pub(crate) fn connect<'a>(
     };
     let mut link = Link { transport, writer, client, registration, metrics, next_id: 0 };
     for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {
-        slot.seq = seq;
-        slot.first_seq = seq;
+        slot.stream.seq = seq;
+        slot.stream.first_seq = seq;
     }
     Ok(link)
 }
@@ -385,7 +394,9 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
 
     let started = Instant::now();
     let target = config.pipeline.steps_per_slot;
-    let mut obs_bytes = Vec::new();
+    // Where envs that do not keep their own observation bytes write them, and where a step's
+    // non-finite values are fixed (see `sanitize`).
+    let (mut scratch, mut repaired) = (Vec::new(), Vec::new());
     let mut payload = Vec::new();
     let mut action = Vec::new();
     let zero_action = vec![0.0f32; action_len(&action_spec) as usize];
@@ -393,33 +404,33 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     let mut pending_reset = vec![true; slots_n as usize];
     let mut interrupted = false;
     let mut round = 0u64;
-    while slots.iter().any(|s| s.seq - s.first_seq < target) {
+    while slots.iter().any(|s| s.stream.seq - s.stream.first_seq < target) {
         for (i, slot) in slots.iter_mut().enumerate() {
-            if slot.seq - slot.first_seq >= target {
+            if slot.stream.seq - slot.stream.first_seq >= target {
                 continue;
             }
-            let (mut step, act) = if pending_reset[i] {
+            let ((mut step, obs), act) = if pending_reset[i] {
                 pending_reset[i] = false;
-                slot.step_in_episode = 0;
+                slot.stream.step_in_episode = 0;
                 slot.episode_return = 0.0;
                 let seed = slot.rng.next_u64();
-                (slot.env.reset_into(seed, &mut obs_bytes), &zero_action)
+                (slot.env.reset_into(seed, &mut scratch), &zero_action)
             } else {
                 random_action(&action_spec, &mut slot.rng, &mut action);
-                slot.step_in_episode += 1;
-                (slot.env.step_into(&action, &mut obs_bytes), &action)
+                slot.stream.step_in_episode += 1;
+                (slot.env.step_into(&action, &mut scratch), &action)
             };
-            let failed = sanitize(&mut step, &mut obs_bytes, obs_kind);
+            let (failed, obs) = sanitize(&mut step, obs, obs_kind, &mut repaired);
             if failed {
                 metrics.env_failures.inc();
-                tracing::error!(slot = i, episode = slot.episode, step = slot.step_in_episode, "env failure (non-finite physics); episode ended");
+                tracing::error!(slot = i, episode = slot.stream.episode, step = slot.stream.step_in_episode, "env failure (non-finite physics); episode ended");
             }
             let extra = if failed { step_flags::ENV_FAILURE } else { 0 };
             slot.episode_return += step.reward as f64;
-            publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, obs_kind, &obs_bytes, act, &action_spec, 0, extra, &mut payload)?;
+            publish_step(&transport, &mut link.writer, metrics, i as u32, &mut slot.stream, &step, obs_kind, obs, act, &action_spec, 0, extra, &mut payload)?;
             if step.is_last {
                 returns.push(slot.episode_return);
-                slot.episode += 1;
+                slot.stream.episode += 1;
                 metrics.episodes.inc();
                 pending_reset[i] = true;
             }
@@ -444,7 +455,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     if interrupted {
         tracing::info!("stopped early by a termination request; everything published is durable");
     }
-    let total: u64 = slots.iter().map(|s| s.seq - s.first_seq).sum();
+    let total: u64 = slots.iter().map(|s| s.stream.seq - s.stream.first_seq).sum();
     Ok(PipelineSummary {
         actor: actor_id.to_owned(),
         env: config.actor.env.clone(),
@@ -472,25 +483,31 @@ mod tests {
     }
 
     #[test]
-    fn sanitize_zeroes_non_finite_observation_values_and_reward_and_ends_the_episode() {
+    fn sanitize_publishes_a_copy_with_non_finite_values_zeroed_and_ends_the_episode() {
         let mut step = info(f32::NAN);
-        let mut obs = bytes(&[1.5, f32::NAN, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::MAX]);
-        assert!(sanitize(&mut step, &mut obs, ObsKind::F32Vector));
-        assert_eq!(obs, bytes(&[1.5, 0.0, -0.0, 0.0, 0.0, f32::MAX]));
+        let obs = bytes(&[1.5, f32::NAN, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::MAX]);
+        let mut repaired = Vec::new();
+        let (bad, published) = sanitize(&mut step, &obs, ObsKind::F32Vector, &mut repaired);
+        assert!(bad);
+        assert_eq!(published, bytes(&[1.5, 0.0, -0.0, 0.0, 0.0, f32::MAX]));
         assert_eq!((step.reward, step.is_last), (0.0, true));
 
         let mut step = info(2.0);
-        let mut obs = bytes(&[0.25, -3.0, f32::MIN_POSITIVE]);
-        let before = obs.clone();
-        assert!(!sanitize(&mut step, &mut obs, ObsKind::F32Vector));
-        assert_eq!((obs, step), (before, info(2.0)));
+        let obs = bytes(&[0.25, -3.0, f32::MIN_POSITIVE]);
+        let mut repaired = vec![7; 3];
+        let (bad, published) = sanitize(&mut step, &obs, ObsKind::F32Vector, &mut repaired);
+        assert!(!bad);
+        assert_eq!((published, step), (&obs[..], info(2.0)));
+        assert_eq!(repaired, vec![7; 3], "a good step is published as it is, without a copy");
     }
 
     #[test]
     fn sanitize_leaves_image_bytes_alone() {
         let mut step = info(1.0);
-        let mut pixels = vec![0xff; 64];
-        assert!(!sanitize(&mut step, &mut pixels, ObsKind::U8Image));
-        assert_eq!(pixels, vec![0xff; 64]);
+        let pixels = vec![0xff; 64];
+        let mut repaired = Vec::new();
+        let (bad, published) = sanitize(&mut step, &pixels, ObsKind::U8Image, &mut repaired);
+        assert!(!bad);
+        assert_eq!(published, &pixels[..]);
     }
 }

@@ -34,16 +34,16 @@ pub fn rollout(id: &str, obs: ObsMode, render: RenderPreset, episodes: u64, seed
     let spec = env.action_spec();
     let mut rng = SplitMix64::new(seed);
     let mut action = Vec::new();
-    let mut obs = Vec::new();
+    let mut scratch = Vec::new();
     let (mut returns, mut lengths) = (Vec::new(), Vec::new());
     let mut steps = 0u64;
     let start = Instant::now();
     for _ in 0..episodes {
-        let mut step = env.reset_into(rng.next_u64(), &mut obs);
+        let (mut step, _) = env.reset_into(rng.next_u64(), &mut scratch);
         let (mut ret, mut len) = (0.0f64, 0u64);
         while !step.is_last {
             random_action(&spec, &mut rng, &mut action);
-            step = env.step_into(&action, &mut obs);
+            (step, _) = env.step_into(&action, &mut scratch);
             ret += step.reward as f64;
             len += 1;
         }
@@ -69,7 +69,7 @@ pub struct BenchReport {
     pub env: String,
     pub steps: u64,
     /// Env steps per second under a random policy (resets included as they come), each step's
-    /// observation written as the bytes a step record carries (`Env::step_into`, as served).
+    /// observation's bytes ready for a step record (`Env::step_into`, as served).
     pub env_steps_per_second: f64,
     /// The bare simulator loop of the same model, where there is one (`mj_step`s per second).
     pub bare_physics_steps_per_second: Option<f64>,
@@ -123,19 +123,24 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, seed: u64
         actions.extend_from_slice(&action);
     }
     let dim = action.len().max(1);
-    // The observation bytes of each step, written where the actor writes them before they go
-    // into a step record (`serve`, `pipeline`).
-    let mut obs = Vec::new();
+    // Each step's observation bytes come as the actor gets them for its step record (`serve`,
+    // `pipeline`): the env's own, or written into this scratch buffer. Each is read (its length
+    // summed) so that the work of making it cannot be left out.
+    let mut scratch = Vec::new();
+    let mut obs_bytes = 0usize;
     let physics_before = env.physics_steps_taken();
     let start = Instant::now();
     let mut episode_over = true;
     for action in actions.chunks_exact(dim) {
         if episode_over {
-            env.reset_into(rng.next_u64(), &mut obs);
+            obs_bytes += env.reset_into(rng.next_u64(), &mut scratch).1.len();
         }
-        episode_over = env.step_into(action, &mut obs).is_last;
+        let (step, obs) = env.step_into(action, &mut scratch);
+        obs_bytes += obs.len();
+        episode_over = step.is_last;
     }
     let seconds = start.elapsed().as_secs_f64().max(1e-9);
+    std::hint::black_box(obs_bytes);
     let env_steps_per_second = steps as f64 / seconds;
     let physics_steps_in_env = env.physics_steps_taken().zip(physics_before).map(|(after, before)| after - before);
     let physics_steps_per_env_step = env.physics_steps_per_env_step();

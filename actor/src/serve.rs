@@ -153,7 +153,9 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
     let mut last_poll = Instant::now();
     let mut next_trim = Instant::now() + TRIM_EVERY;
     let zero_action = vec![0.0f32; action_len(&action_spec) as usize];
-    let mut obs_bytes = Vec::new();
+    // Where envs that do not keep their own observation bytes write them, and where a step's
+    // non-finite values are fixed (see `sanitize`).
+    let (mut scratch, mut repaired) = (Vec::new(), Vec::new());
     let mut payload = Vec::new();
     let mut action = Vec::new();
     let set_gauges = |runs: &[Option<Run>]| {
@@ -311,12 +313,12 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                 continue;
             }
             run.needs_reset = false;
-            slot.step_in_episode = 0;
+            slot.stream.step_in_episode = 0;
             slot.episode_return = 0.0;
-            let mut step = slot.env.reset_into(run.rng.next_u64(), &mut obs_bytes);
-            let failed = sanitize(&mut step, &mut obs_bytes, obs_kind);
+            let (mut step, obs) = slot.env.reset_into(run.rng.next_u64(), &mut scratch);
+            let (failed, obs) = sanitize(&mut step, obs, obs_kind, &mut repaired);
             let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 };
-            let s = publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, obs_kind, &obs_bytes, &zero_action, &action_spec, run.lease_id, flags, &mut payload)?;
+            let s = publish_step(&transport, &mut link.writer, metrics, i as u32, &mut slot.stream, &step, obs_kind, obs, &zero_action, &action_spec, run.lease_id, flags, &mut payload)?;
             if run.eval {
                 summary.eval_steps += 1;
             } else {
@@ -356,10 +358,10 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                 let (_, since) = run.awaiting.take().expect("checked above");
                 metrics.action_wait.observe(since.elapsed().as_secs_f64());
                 let slot = &mut slots[i];
-                slot.step_in_episode += 1;
-                let mut step = slot.env.step_into(&action, &mut obs_bytes);
+                slot.stream.step_in_episode += 1;
+                let (mut step, obs) = slot.env.step_into(&action, &mut scratch);
                 run.steps += 1;
-                let failed = sanitize(&mut step, &mut obs_bytes, obs_kind);
+                let (failed, obs) = sanitize(&mut step, obs, obs_kind, &mut repaired);
                 let mut flags = if run.eval { step_flags::EVAL } else { 0 };
                 if failed {
                     flags |= step_flags::ENV_FAILURE;
@@ -373,7 +375,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                     step.is_last = true;
                 }
                 slot.episode_return += step.reward as f64;
-                let s = publish_step(&transport, &mut link.writer, metrics, i as u32, slot, &step, obs_kind, &obs_bytes, &action, &action_spec, run.lease_id, flags, &mut payload)?;
+                let s = publish_step(&transport, &mut link.writer, metrics, i as u32, &mut slot.stream, &step, obs_kind, obs, &action, &action_spec, run.lease_id, flags, &mut payload)?;
                 if run.eval {
                     summary.eval_steps += 1;
                 } else {
@@ -385,7 +387,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                 }
                 if step.is_last {
                     run.episodes += 1;
-                    slot.episode += 1;
+                    slot.stream.episode += 1;
                     summary.episodes += 1;
                     metrics.episodes.inc();
                     run.needs_reset = true;
@@ -483,7 +485,7 @@ impl Run {
 
 fn end_failed(i: usize, slot: &mut Slot, run: &mut Run, metrics: &ActorMetrics, _summary: &mut ServeSummary) {
     metrics.env_failures.inc();
-    tracing::error!(slot = i, lease = run.lease_id, episode = slot.episode, step = slot.step_in_episode, "env failure (non-finite physics); episode ended");
+    tracing::error!(slot = i, lease = run.lease_id, episode = slot.stream.episode, step = slot.stream.step_in_episode, "env failure (non-finite physics); episode ended");
     run.needs_reset = true;
     run.awaiting = None;
 }

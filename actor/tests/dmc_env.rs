@@ -44,22 +44,22 @@ fn agent_actions_in_the_unit_box_span_each_quadruped_actuator_s_control_range() 
 }
 
 #[test]
-fn step_into_writes_the_bytes_of_step_s_observation_on_every_task() {
+fn step_into_gives_the_bytes_of_step_s_observation_on_every_task() {
     let check = |id: &str, obs: ObsMode, steps: usize| {
         let mut by_value = env::make(id, obs).unwrap();
         let mut into = env::make(id, obs).unwrap();
         let ActionSpec::Continuous { dim, .. } = by_value.action_spec() else { panic!("continuous") };
-        let (mut rng, mut bytes, mut expected) = (SplitMix64::new(11), Vec::new(), Vec::new());
+        let (mut rng, mut scratch, mut expected) = (SplitMix64::new(11), Vec::new(), Vec::new());
         for t in 0..steps {
-            let (step, info) = if t % 40 == 0 {
+            let (step, (info, bytes)) = if t % 40 == 0 {
                 let seed = rng.next_u64();
-                (by_value.reset(seed), into.reset_into(seed, &mut bytes))
+                (by_value.reset(seed), into.reset_into(seed, &mut scratch))
             } else {
                 let action: Vec<f32> = (0..dim).map(|_| 2.0 * rng.unit_f32() - 1.0).collect();
-                (by_value.step(&action), into.step_into(&action, &mut bytes))
+                (by_value.step(&action), into.step_into(&action, &mut scratch))
             };
             step.obs.write_bytes(&mut expected);
-            assert_eq!((info, &bytes), (step.info(), &expected), "{id} {obs:?} step {t}");
+            assert_eq!((info, bytes), (step.info(), &expected[..]), "{id} {obs:?} step {t}");
         }
     };
     for id in env::dmc::IDS {

@@ -106,14 +106,16 @@ mod tests {
         env.reset(0);
         env.step(&[1.0]);
         env.step(&[1.0]);
-        let mut obs = Vec::new();
-        let mut s = env.step_into(&[1.0], &mut obs);
+        let (mut scratch, mut repaired) = (Vec::new(), Vec::new());
+        let (mut s, obs) = env.step_into(&[1.0], &mut scratch);
         assert!(s.reward.is_nan() && !s.is_last);
-        assert!(crate::pipeline::sanitize(&mut s, &mut obs, ObsKind::F32Vector));
+        let (bad, obs) = crate::pipeline::sanitize(&mut s, obs, ObsKind::F32Vector, &mut repaired);
+        assert!(bad);
         assert_eq!((s.reward, s.is_last, s.is_terminal), (0.0, true, false));
         assert!(obs.chunks_exact(4).all(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()));
-        let mut fine = Corridor::default().reset_into(0, &mut obs);
-        assert!(!crate::pipeline::sanitize(&mut fine, &mut obs, ObsKind::F32Vector));
+        let mut corridor = Corridor::default();
+        let (mut fine, obs) = corridor.reset_into(0, &mut scratch);
+        assert!(!crate::pipeline::sanitize(&mut fine, obs, ObsKind::F32Vector, &mut repaired).0);
         assert!(!fine.is_last);
     }
 

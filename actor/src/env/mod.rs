@@ -58,7 +58,7 @@ impl Step {
 }
 
 /// A [`Step`] without its observation: what [`Env::step_into`] returns beside the observation
-/// bytes it writes.
+/// bytes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepInfo {
     pub reward: f32,
@@ -88,19 +88,23 @@ pub trait Env: Send {
     fn reset(&mut self, seed: u64) -> Step;
     /// Applies an action (discrete: one value holding the index; continuous: the vector).
     fn step(&mut self, action: &[f32]) -> Step;
-    /// [`Env::reset`] with the observation written into `obs` as a step record carries it
-    /// ([`Observation::write_bytes`]): the path the actor serves through. Envs override it to
-    /// skip the per-step observation vector; the bytes must equal `reset`'s.
-    fn reset_into(&mut self, seed: u64, obs: &mut Vec<u8>) -> StepInfo {
+    /// [`Env::reset`] with the observation as the bytes a step record carries
+    /// ([`Observation::write_bytes`]): the path the actor serves through. Returns the step and
+    /// its observation bytes, which are either written into `scratch` (the default) or the env's
+    /// own (an env that keeps its observation bytes between steps updates them in place instead
+    /// of writing every byte again). `scratch` need not hold anything from an earlier call. The
+    /// bytes must equal `reset`'s.
+    fn reset_into<'a>(&'a mut self, seed: u64, scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         let step = self.reset(seed);
-        step.obs.write_bytes(obs);
-        step.info()
+        step.obs.write_bytes(scratch);
+        (step.info(), scratch)
     }
-    /// [`Env::step`] with the observation written into `obs` (see [`Env::reset_into`]).
-    fn step_into(&mut self, action: &[f32], obs: &mut Vec<u8>) -> StepInfo {
+    /// [`Env::step`] with the observation as the bytes a step record carries (see
+    /// [`Env::reset_into`]).
+    fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         let step = self.step(action);
-        step.obs.write_bytes(obs);
-        step.info()
+        step.obs.write_bytes(scratch);
+        (step.info(), scratch)
     }
     /// For physics-based envs: bare simulator steps per second of the same model, measured over
     /// `steps` steps, as the baseline of `actor bench`. `None` where there is no simulator.

@@ -623,17 +623,17 @@ impl Env for DmcEnv {
         self.step_record(reward, false, last)
     }
 
-    fn reset_into(&mut self, seed: u64, obs: &mut Vec<u8>) -> StepInfo {
+    fn reset_into<'a>(&'a mut self, seed: u64, scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         self.start(seed);
-        self.write_observation(obs);
-        Self::step_info(0.0, true, false)
+        self.write_observation(scratch);
+        (Self::step_info(0.0, true, false), scratch)
     }
 
-    fn step_into(&mut self, action: &[f32], obs: &mut Vec<u8>) -> StepInfo {
+    fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         self.set_ctrl(action);
         let (reward, last) = self.control_steps_with_ctrl();
-        self.write_observation(obs);
-        Self::step_info(reward, false, last)
+        self.write_observation(scratch);
+        (Self::step_info(reward, false, last), scratch)
     }
 
     /// `mj_step` on a second data of the same model, from the env's current state, with a new

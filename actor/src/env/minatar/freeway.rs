@@ -109,6 +109,7 @@ impl Game for Freeway {
         (reward, self.clock < 0)
     }
 
+    #[inline]
     fn draw(&self, grid: &mut impl Canvas) {
         grid.set(self.chicken, CHICKEN_COL, 0);
         for (i, car) in self.cars.iter().enumerate() {

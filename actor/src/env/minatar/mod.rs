@@ -236,6 +236,15 @@ pub trait Canvas {
             }
         }
     }
+
+    /// Marks, in `channel`, the cells of `row` whose bit in `cols` is set (bit c: column c).
+    fn mark_bits(&mut self, row: usize, channel: usize, cols: u16) {
+        for col in 0..GRID {
+            if cols & (1 << col) != 0 {
+                self.set(row as i32, col as i32, channel);
+            }
+        }
+    }
 }
 
 /// The 10×10×C boolean grid a game draws itself on, H, W, C order.
@@ -296,31 +305,123 @@ impl Canvas for Grid {
     }
 }
 
-/// The `proprio` observation drawn straight into the bytes of a step record: the grid as f32
-/// 0/1 little-endian, H, W, C order, each marked cell written as 1.0 over zeros (what
-/// [`Observation::write_bytes`] makes of the grid's vector, without the vector).
-struct ObsBytes<'a> {
-    channels: usize,
-    bytes: &'a mut [u8],
+/// The `proprio` observation kept as the bytes of a step record: the grid as f32 0/1
+/// little-endian, H, W, C order (what [`Observation::write_bytes`] makes of the grid's vector,
+/// without the vector). Redrawn in place each step: what was marked last time is cleared and
+/// the new marks set, so a step touches what it draws, not all 4·100·C bytes.
+struct ProprioBytes {
+    /// The observation; 0.0 everywhere but at the first `marks` entries of `marked` and in the
+    /// rows of `rows`.
+    bytes: Vec<u8>,
+    /// Value indices (into `bytes` / 4) that [`Canvas::set`] made 1.0, each once. One slot more
+    /// than there are values, so that a branch-free mark can always write its index before
+    /// deciding whether to count it.
+    marked: Box<[u16]>,
+    marks: usize,
+    /// Bit r: grid row r was drawn by a whole-row mark ([`Canvas::mark_row`],
+    /// [`Canvas::mark_bits`]: bricks, alien rows); cleared as a whole row.
+    rows: u16,
 }
 
-impl Canvas for ObsBytes<'_> {
+impl ProprioBytes {
+    fn new(channels: usize) -> Self {
+        let values = GRID * GRID * channels;
+        assert!(values < u16::MAX as usize, "value indices fit in u16");
+        Self { bytes: vec![0; 4 * values], marked: vec![0; values + 1].into_boxed_slice(), marks: 0, rows: 0 }
+    }
+
+    /// Clears the last drawing and draws `game`. Grids of at most [`WHOLE_CLEAR_CHANNELS`]
+    /// channels (1600 bytes) are cleared whole and drawn without a record: measured side by side,
+    /// that is cheaper for asterix and breakout than keeping the record, and dearer for the
+    /// larger grids of freeway, seaquest and space_invaders.
+    #[inline]
+    fn redraw<G: Game>(&mut self, game: &G) {
+        let channels = G::CHANNELS.len();
+        if channels <= WHOLE_CLEAR_CHANNELS {
+            self.bytes.fill(0);
+            let mut marker = Marker::<false> { channels, bytes: &mut self.bytes, marked: &mut self.marked, marks: 0, rows: 0 };
+            game.draw(&mut marker);
+            return;
+        }
+        let row_bytes = 4 * GRID * channels;
+        let mut rows = self.rows;
+        while rows != 0 {
+            let row = rows.trailing_zeros() as usize;
+            rows &= rows - 1;
+            self.bytes[row * row_bytes..(row + 1) * row_bytes].fill(0);
+        }
+        for &i in &self.marked[..self.marks] {
+            let i = i as usize;
+            self.bytes[4 * i..4 * i + 4].copy_from_slice(&[0; 4]);
+        }
+        // The record is a local while the game draws, so that marks do not wait on one another
+        // through memory.
+        let mut marker = Marker::<true> { channels, bytes: &mut self.bytes, marked: &mut self.marked, marks: 0, rows: 0 };
+        game.draw(&mut marker);
+        (self.marks, self.rows) = (marker.marks, marker.rows);
+    }
+}
+
+/// Grids with at most this many channels are cleared whole at every redraw (see
+/// [`ProprioBytes::redraw`]).
+const WHOLE_CLEAR_CHANNELS: usize = 4;
+
+/// The [`Canvas`] of a [`ProprioBytes`] redraw; `RECORD`: note what is marked, for the next
+/// redraw to clear.
+struct Marker<'a, const RECORD: bool> {
+    channels: usize,
+    bytes: &'a mut [u8],
+    marked: &'a mut [u16],
+    marks: usize,
+    rows: u16,
+}
+
+impl<const RECORD: bool> Marker<'_, RECORD> {
+    /// ORs 1.0 (`on`) or 0.0 into value `col` of `channel` in `row` (all values are 0.0 or 1.0,
+    /// so the OR is a mark), without a branch.
+    #[inline(always)]
+    fn or_mark(&mut self, row: usize, col: usize, channel: usize, on: bool) {
+        let i = (row * GRID + col) * self.channels + channel;
+        let value: &mut [u8; 4] = (&mut self.bytes[4 * i..4 * i + 4]).try_into().expect("4 bytes");
+        *value = (u32::from_le_bytes(*value) | (on as u32 * 1.0f32.to_bits())).to_le_bytes();
+    }
+}
+
+impl<const RECORD: bool> Canvas for Marker<'_, RECORD> {
+    /// Without a branch on the value: the index is written at the end of the list either way
+    /// and counted only if the value was 0.0.
+    #[inline(always)]
     fn set(&mut self, row: i32, col: i32, channel: usize) {
         if (0..GRID as i32).contains(&row) && (0..GRID as i32).contains(&col) {
             let i = (row as usize * GRID + col as usize) * self.channels + channel;
-            self.bytes[4 * i..4 * i + 4].copy_from_slice(&1.0f32.to_le_bytes());
+            let value: &mut [u8; 4] = (&mut self.bytes[4 * i..4 * i + 4]).try_into().expect("4 bytes");
+            let old = u32::from_le_bytes(*value);
+            *value = 1.0f32.to_le_bytes();
+            if RECORD {
+                self.marked[self.marks] = i as u16;
+                self.marks += (old == 0) as usize;
+            }
         }
     }
 
-    /// Without a branch per cell: each flag ORs 1.0 or 0.0 into its value (all values are 0.0
-    /// or 1.0, so the OR is a mark).
+    #[inline(always)]
     fn mark_row(&mut self, row: usize, channel: usize, cells: &[bool; GRID]) {
-        let stride = 4 * self.channels;
-        let row_bytes = &mut self.bytes[row * GRID * stride..(row + 1) * GRID * stride];
-        for (cell, &on) in row_bytes.chunks_exact_mut(stride).zip(cells) {
-            let value: &mut [u8; 4] = (&mut cell[4 * channel..4 * channel + 4]).try_into().expect("4 bytes");
-            *value = (u32::from_le_bytes(*value) | (on as u32 * 1.0f32.to_bits())).to_le_bytes();
+        for (col, &on) in cells.iter().enumerate() {
+            self.or_mark(row, col, channel, on);
         }
+        self.rows |= 1 << row;
+    }
+
+    /// As `mark_row`; a row with no bit set is skipped.
+    #[inline(always)]
+    fn mark_bits(&mut self, row: usize, channel: usize, cols: u16) {
+        if cols == 0 {
+            return;
+        }
+        for col in 0..GRID {
+            self.or_mark(row, col, channel, (cols >> col) & 1 != 0);
+        }
+        self.rows |= 1 << row;
     }
 }
 
@@ -355,6 +456,8 @@ pub struct MinAtar<G: Game> {
     /// `Some(terminal)` once the episode has ended.
     ended: Option<bool>,
     grid: Grid,
+    /// The `proprio` observation bytes [`Env::step_into`] returns, kept between steps.
+    proprio: ProprioBytes,
 }
 
 impl<G: Game> MinAtar<G> {
@@ -371,6 +474,7 @@ impl<G: Game> MinAtar<G> {
             steps: 0,
             ended: None,
             grid: Grid::new(G::CHANNELS.len()),
+            proprio: ProprioBytes::new(G::CHANNELS.len()),
         }
     }
 
@@ -386,21 +490,20 @@ impl<G: Game> MinAtar<G> {
         &self.game
     }
 
-    /// The observation as the bytes of a step record, into `out` (equal to
-    /// `self.observation().write_bytes(out)`).
+    /// The observation as the bytes of a step record (equal to `self.observation().write_bytes`):
+    /// `proprio` redrawn in the env's own bytes, `vision` rendered into `scratch`.
     #[inline]
-    fn write_observation(&mut self, out: &mut Vec<u8>) {
+    fn observation_bytes<'a>(&'a mut self, scratch: &'a mut Vec<u8>) -> &'a [u8] {
         match self.obs {
             ObsMode::Proprio => {
-                let channels = G::CHANNELS.len();
-                out.clear();
-                out.resize(GRID * GRID * channels * 4, 0);
-                self.game.draw(&mut ObsBytes { channels, bytes: out });
+                self.proprio.redraw(&self.game);
+                &self.proprio.bytes
             }
             ObsMode::Vision => {
                 self.grid.clear();
                 self.game.draw(&mut self.grid);
-                self.grid.render(G::DRAW_ORDER, out);
+                self.grid.render(G::DRAW_ORDER, scratch);
+                scratch
             }
         }
     }
@@ -483,16 +586,14 @@ impl<G: Game> Env for MinAtar<G> {
         info.with_obs(self.observation())
     }
 
-    fn reset_into(&mut self, seed: u64, obs: &mut Vec<u8>) -> StepInfo {
+    fn reset_into<'a>(&'a mut self, seed: u64, scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         let info = self.start(seed);
-        self.write_observation(obs);
-        info
+        (info, self.observation_bytes(scratch))
     }
 
-    fn step_into(&mut self, action: &[f32], obs: &mut Vec<u8>) -> StepInfo {
+    fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         let info = self.advance(action);
-        self.write_observation(obs);
-        info
+        (info, self.observation_bytes(scratch))
     }
 }
 
@@ -535,25 +636,42 @@ mod tests {
     }
 
     #[test]
-    fn step_into_writes_the_bytes_of_step_s_observation_in_every_game_and_mode() {
+    fn step_into_gives_the_bytes_of_step_s_observation_in_every_game_and_mode_across_episodes() {
         fn check<G: Game>(obs: ObsMode) {
             let mut by_value = MinAtar::<G>::new(Settings::default(), obs);
             let mut into = MinAtar::<G>::new(Settings::default(), obs);
-            let (mut rng, mut bytes, mut expected) = (SplitMix64::new(5), Vec::new(), Vec::new());
-            let mut last = true;
-            for t in 0..4000 {
-                let (step, info) = if last {
+            let (mut rng, mut expected) = (SplitMix64::new(5), Vec::new());
+            let (mut last, mut episodes, mut ends_seen, mut after_end) = (true, 0, 0, 0);
+            for t in 0..6000 {
+                // The scratch buffer holds no earlier output: fresh, or garbage of any length.
+                let mut scratch = vec![0xab; rng.below(5000)];
+                let (step, info, bytes) = if last {
                     let seed = rng.next_u64();
-                    (by_value.reset(seed), into.reset_into(seed, &mut bytes))
+                    episodes += 1;
+                    ends_seen = 0;
+                    let (info, bytes) = into.reset_into(seed, &mut scratch);
+                    (by_value.reset(seed), info, bytes.to_vec())
                 } else {
                     let action = [rng.below(6) as f32];
-                    (by_value.step(&action), into.step_into(&action, &mut bytes))
+                    after_end += by_value.ended.is_some() as u32;
+                    if t % 7 == 0 {
+                        // A by-value step between fast ones leaves the fast path's bytes right.
+                        let step = into.step(&action);
+                        let mut bytes = Vec::new();
+                        step.obs.write_bytes(&mut bytes);
+                        (by_value.step(&action), step.info(), bytes)
+                    } else {
+                        let (info, bytes) = into.step_into(&action, &mut scratch);
+                        (by_value.step(&action), info, bytes.to_vec())
+                    }
                 };
                 step.obs.write_bytes(&mut expected);
                 assert_eq!((info, &bytes), (step.info(), &expected), "{:?} {obs:?} step {t}", G::CHANNELS);
-                // Now and then a step after the end, which repeats the last observation.
-                last = step.is_last && t % 3 != 0;
+                // Every other episode, a step after its end, which repeats the last observation.
+                ends_seen += step.is_last as u32;
+                last = ends_seen > episodes % 2;
             }
+            assert!(episodes >= 3 && after_end >= 1, "{:?}: {episodes} episodes, {after_end} steps after an end", G::CHANNELS);
         }
         for obs in [ObsMode::Proprio, ObsMode::Vision] {
             check::<Asterix>(obs);
@@ -562,6 +680,19 @@ mod tests {
             check::<Seaquest>(obs);
             check::<SpaceInvaders>(obs);
         }
+    }
+
+    #[test]
+    fn proprio_step_into_gives_the_env_s_own_bytes_and_leaves_the_scratch_alone() {
+        let mut env = MinAtar::<Seaquest>::new(Settings::default(), ObsMode::Proprio);
+        let mut scratch = Vec::new();
+        let (_, bytes) = env.reset_into(0, &mut scratch);
+        assert_eq!(bytes.len(), 4000);
+        for t in 0..100 {
+            let (_, bytes) = env.step_into(&[(t % 6) as f32], &mut scratch);
+            assert_eq!(bytes.len(), 4000);
+        }
+        assert!(scratch.is_empty());
     }
 
     #[test]

@@ -390,6 +390,7 @@ impl Game for Seaquest {
         (reward, over)
     }
 
+    #[inline]
     fn draw(&self, grid: &mut impl Canvas) {
         let (col, row) = self.sub;
         grid.set(row, col, 0);

@@ -158,23 +158,15 @@ impl Game for SpaceInvaders {
         (reward, over)
     }
 
+    #[inline]
     fn draw(&self, grid: &mut impl Canvas) {
         grid.set(LAST, self.cannon, 0);
         let direction_channel = if self.direction < 0 { 2 } else { 3 };
         for row in 0..GRID {
-            for col in 0..GRID as i32 {
-                let r = row as i32;
-                if self.aliens[row] & bit(col) != 0 {
-                    grid.set(r, col, 1);
-                    grid.set(r, col, direction_channel);
-                }
-                if self.friendly_bullets[row] & bit(col) != 0 {
-                    grid.set(r, col, 4);
-                }
-                if self.enemy_bullets[row] & bit(col) != 0 {
-                    grid.set(r, col, 5);
-                }
-            }
+            grid.mark_bits(row, 1, self.aliens[row]);
+            grid.mark_bits(row, direction_channel, self.aliens[row]);
+            grid.mark_bits(row, 4, self.friendly_bullets[row]);
+            grid.mark_bits(row, 5, self.enemy_bullets[row]);
         }
     }
 }
