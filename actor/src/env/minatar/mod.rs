@@ -385,6 +385,19 @@ impl<const RECORD: bool> Marker<'_, RECORD> {
         let value: &mut [u8; 4] = (&mut self.bytes[4 * i..4 * i + 4]).try_into().expect("4 bytes");
         *value = (u32::from_le_bytes(*value) | (on as u32 * 1.0f32.to_bits())).to_le_bytes();
     }
+
+    /// ORs 1.0 (`on(col)`) or 0.0 into every value of `channel` in `row` (all values are 0.0 or
+    /// 1.0, so the OR is a mark), without a branch or an index check per cell.
+    #[inline(always)]
+    fn or_row(&mut self, row: usize, channel: usize, on: impl Fn(usize) -> bool) {
+        let stride = 4 * self.channels;
+        let cells = &mut self.bytes[row * GRID * stride..(row + 1) * GRID * stride];
+        for (col, cell) in cells.chunks_exact_mut(stride).enumerate() {
+            let value: &mut [u8; 4] = (&mut cell[4 * channel..4 * channel + 4]).try_into().expect("4 bytes");
+            *value = (u32::from_le_bytes(*value) | (on(col) as u32 * 1.0f32.to_bits())).to_le_bytes();
+        }
+        self.rows |= 1 << row;
+    }
 }
 
 impl<const RECORD: bool> Canvas for Marker<'_, RECORD> {
@@ -406,10 +419,7 @@ impl<const RECORD: bool> Canvas for Marker<'_, RECORD> {
 
     #[inline(always)]
     fn mark_row(&mut self, row: usize, channel: usize, cells: &[bool; GRID]) {
-        for (col, &on) in cells.iter().enumerate() {
-            self.or_mark(row, col, channel, on);
-        }
-        self.rows |= 1 << row;
+        self.or_row(row, channel, |col| cells[col]);
     }
 
     /// As `mark_row`; a row with no bit set is skipped.
@@ -418,6 +428,7 @@ impl<const RECORD: bool> Canvas for Marker<'_, RECORD> {
         if cols == 0 {
             return;
         }
+        // Per cell through `or_mark` (measured faster here than `or_row`).
         for col in 0..GRID {
             self.or_mark(row, col, channel, (cols >> col) & 1 != 0);
         }
