@@ -38,9 +38,17 @@ const LEARN: &[&str] = &[
     "learner.log_every_updates=10",
 ];
 
-/// The two tests train a learner each; on 2 cores they run one after the other, so neither's
-/// timing depends on the other's.
+/// The tests train a learner each; on 2 cores they run one after the other, so no test's
+/// timing depends on another's.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Ctrl-C to the actor (it hands its last steps over), then to the server.
+fn stop(actor: Proc, server: Proc) {
+    actor.interrupt();
+    actor.finish(Duration::from_secs(30));
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+}
 
 trait Learning {
     fn actor(&self) -> Proc;
@@ -101,10 +109,7 @@ fn the_active_learner_beats_the_random_policy_on_the_corridor() {
     let random_return = random["return_mean"].as_f64().unwrap();
 
     let summary = last_json("learner run", &exp.learner(&["--max-env-steps", "2500"]).finish(Duration::from_secs(600)));
-    actor.interrupt();
-    actor.finish(Duration::from_secs(30));
-    server.interrupt();
-    server.finish(Duration::from_secs(30));
+    stop(actor, server);
 
     let final_eval = summary["final_eval"].as_f64().unwrap_or_else(|| panic!("no final evaluation: {summary}"));
     assert!(
@@ -164,10 +169,7 @@ fn the_active_learner_survives_an_actor_restart_stops_on_ctrl_c_and_resumes() {
     assert_eq!(second["resumed"], true, "{second}");
     assert!(second["env_steps"].as_u64().unwrap() >= steps + 100, "the env-step clock goes on: {second}");
     assert!(second["updates"].as_u64().unwrap() > updates, "the updates go on from the checkpoint: {first} → {second}");
-    actor.interrupt();
-    actor.finish(Duration::from_secs(30));
-    server.interrupt();
-    server.finish(Duration::from_secs(30));
+    stop(actor, server);
 }
 
 #[test]
@@ -178,10 +180,7 @@ fn plan2explore_collects_with_the_exploration_policy_and_evaluates_the_task_poli
     let actor = exp.actor();
     let mixed = ["--set", "learner.behavior=\"plan2explore\"", "--set", "learner.w_expl=0.5", "--max-env-steps", "450"];
     let summary = last_json("learner run (plan2explore)", &exp.learner(&mixed).finish(Duration::from_secs(600)));
-    actor.interrupt();
-    actor.finish(Duration::from_secs(30));
-    server.interrupt();
-    server.finish(Duration::from_secs(30));
+    stop(actor, server);
 
     assert!(summary["final_eval"].as_f64().is_some(), "the task policy was evaluated: {summary}");
     let metrics = exp.metrics();
