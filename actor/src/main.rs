@@ -61,8 +61,13 @@ enum Command {
         env: String,
         #[arg(long, value_enum, default_value = "proprio")]
         obs: ObsArg,
-        #[arg(long, default_value_t = 20_000)]
-        steps: u64,
+        /// Env steps per round [default: 1000000 for MinAtar (tens of nanoseconds a step), 20000
+        /// otherwise].
+        #[arg(long)]
+        steps: Option<u64>,
+        /// Rounds, each timing our env and then its baseline; the report gives their medians.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
         /// Render preset of vision frames: paper (dm_control's visuals) or fast.
         #[arg(long, default_value = "fast")]
         render: proto::config::RenderPreset,
@@ -132,8 +137,9 @@ fn main() -> anyhow::Result<()> {
             let summary = actor::rollout::rollout(&env, obs.into(), render, episodes, seed)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Bench { env, obs, steps, render, json: _ } => {
-            let report = actor::rollout::bench(&env, obs.into(), render, steps, 0)?;
+        Command::Bench { env, obs, steps, rounds, render, json: _ } => {
+            let steps = steps.unwrap_or(if env.starts_with("minatar/") { 1_000_000 } else { 20_000 });
+            let report = actor::rollout::bench(&env, obs.into(), render, steps, rounds, 0)?;
             println!("{}", serde_json::to_string(&report)?);
         }
         Command::Replay { env, state, actions, action_repeat } => {

@@ -67,7 +67,12 @@ pub fn rollout(id: &str, obs: ObsMode, render: RenderPreset, episodes: u64, seed
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
     pub env: String,
+    /// Env steps timed per round.
     pub steps: u64,
+    /// Rounds: each times our env, then its baseline (the bare physics loop or the Python
+    /// package), so that the two sides of a ratio are measured minutes, not hours, apart and this
+    /// host's drifting speed hits both. The figures below are medians over the rounds.
+    pub rounds: usize,
     /// Env steps per second under a random policy (resets included as they come), each step's
     /// observation's bytes ready for a step record (`Env::step_into`, as served).
     pub env_steps_per_second: f64,
@@ -77,30 +82,49 @@ pub struct BenchReport {
     pub physics_steps_per_env_step: Option<u32>,
     /// The bare loop in env steps per second: `bare_physics_steps_per_second / physics_steps_per_env_step`.
     pub bare_env_steps_per_second: Option<f64>,
-    /// `env_steps_per_second / bare_env_steps_per_second`: the env against as many bare physics
-    /// steps as its env steps take, so episode starts' extra physics (e.g. cheetah's 200 settling
-    /// steps per reset) count against the env.
+    /// `env_steps_per_second / bare_env_steps_per_second` (the median of the rounds' ratios): the
+    /// env against as many bare physics steps as its env steps take, so episode starts' extra
+    /// physics (e.g. cheetah's 200 settling steps per reset) count against the env.
     pub env_vs_bare_physics: Option<f64>,
-    /// Physics steps the env took in the timed loop, episode starts' settling included.
+    /// Physics steps the env took in the timed loops (all rounds), episode starts' settling included.
     pub physics_steps_in_env: Option<u64>,
-    /// The same work on both sides: `physics_steps_in_env` per second of the env loop over the
-    /// bare loop's physics steps per second — what reward, observation, action mapping and resets
-    /// cost beyond the physics (the target for DMC proprio: ≥ 0.9).
+    /// The same work on both sides (the median of the rounds' ratios): the env's physics steps per
+    /// second of its loop over the bare loop's physics steps per second — what reward,
+    /// observation, action mapping and resets cost beyond the physics (the target for DMC
+    /// proprio: ≥ 0.9).
     pub env_vs_bare_same_physics: Option<f64>,
     /// MinAtar: the Python `minatar` package's random-policy steps per second, measured in the
-    /// same run (the bootstrap venv's Python), and our ratio to it (target ≥ 50).
+    /// same run (the bootstrap venv's Python), and our ratio to it (the median of the rounds'
+    /// ratios; target ≥ 50).
     pub python_steps_per_second: Option<f64>,
     pub vs_python: Option<f64>,
+    /// Each round's figures, in order, to show the spread.
+    pub per_round: Vec<BenchRound>,
 }
 
+/// One round of [`bench`]: our env, then its baseline.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchRound {
+    /// Our env's timed loop.
+    pub seconds: f64,
+    pub env_steps_per_second: f64,
+    pub bare_physics_steps_per_second: Option<f64>,
+    pub physics_steps_in_env: Option<u64>,
+    pub python_steps_per_second: Option<f64>,
+}
+
+/// Python steps per round of the MinAtar baseline, at most (a round also ends after about a second).
+const PYTHON_STEPS: u64 = 200_000;
+
 /// Steps per second of the Python `minatar` package on `game` under a random policy, timed in
-/// Python (`steps` steps, each reading the observation `state()` as our step builds it; resets
-/// included as they come), with the bootstrap venv's interpreter.
+/// Python (up to `steps` steps or about a second, whichever comes first; each step reads the
+/// observation `state()` as our step builds it; resets included as they come), with the bootstrap
+/// venv's interpreter.
 fn python_minatar_steps_per_second(game: &str, steps: u64, seed: u64) -> Option<f64> {
     let exe = std::env::current_exe().ok()?;
     let python = exe.ancestors().map(|d| d.join(".deps/venv/bin/python")).find(|p| p.exists())?;
     let script = format!(
-        "import time, numpy as np\nfrom minatar import Environment\nenv = Environment('{game}')\nenv.seed({seed})\nrng = np.random.default_rng({seed})\nenv.reset()\nacts = rng.integers(0, 6, size={steps})\nt = time.perf_counter()\nfor a in acts:\n    r, done = env.act(int(a))\n    obs = env.state()\n    if done:\n        env.reset()\nprint({steps} / (time.perf_counter() - t))\n"
+        "import time, numpy as np\nfrom minatar import Environment\nenv = Environment('{game}')\nenv.seed({seed})\nrng = np.random.default_rng({seed})\nenv.reset()\nacts = rng.integers(0, 6, size={steps}).tolist()\nn = 0\nt = time.perf_counter()\nwhile n < {steps}:\n    for a in acts[n:n + 1000]:\n        r, done = env.act(a)\n        obs = env.state()\n        if done:\n            env.reset()\n    n += len(acts[n:n + 1000])\n    if time.perf_counter() - t > 1.0:\n        break\nprint(n / (time.perf_counter() - t))\n"
     );
     let out = std::process::Command::new(python).args(["-c", &script]).output().ok()?;
     if !out.status.success() {
@@ -110,63 +134,110 @@ fn python_minatar_steps_per_second(game: &str, steps: u64, seed: u64) -> Option<
     String::from_utf8_lossy(&out.stdout).trim().parse().ok()
 }
 
-/// Measures `steps` env steps of `id` under a random policy.
-pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, seed: u64) -> Result<BenchReport, EnvError> {
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 })
+}
+
+/// Measures `rounds` rounds of `steps` env steps of `id` under a random policy, each followed by
+/// its baseline.
+pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, rounds: usize, seed: u64) -> Result<BenchReport, EnvError> {
     let mut env = env::make_with(id, obs, render)?;
     let spec = env.action_spec();
     let mut rng = SplitMix64::new(seed);
-    // The actions are drawn before the clock starts, as the Python baseline draws its own.
-    let mut action = Vec::new();
-    let mut actions = Vec::new();
-    for _ in 0..steps {
-        random_action(&spec, &mut rng, &mut action);
-        actions.extend_from_slice(&action);
-    }
-    let dim = action.len().max(1);
+    let (mut action, mut actions) = (Vec::new(), Vec::new());
     // Each step's observation bytes come as the actor gets them for its step record (`serve`,
     // `pipeline`): the env's own, or written into this scratch buffer. Each is read (its length
     // summed) so that the work of making it cannot be left out.
     let mut scratch = Vec::new();
     let mut obs_bytes = 0usize;
-    let physics_before = env.physics_steps_taken();
-    let start = Instant::now();
     let mut episode_over = true;
-    for action in actions.chunks_exact(dim) {
-        if episode_over {
-            obs_bytes += env.reset_into(rng.next_u64(), &mut scratch).1.len();
-        }
-        let (step, obs) = env.step_into(action, &mut scratch);
-        obs_bytes += obs.len();
-        episode_over = step.is_last;
-    }
-    let seconds = start.elapsed().as_secs_f64().max(1e-9);
-    std::hint::black_box(obs_bytes);
-    let env_steps_per_second = steps as f64 / seconds;
-    let physics_steps_in_env = env.physics_steps_taken().zip(physics_before).map(|(after, before)| after - before);
     let physics_steps_per_env_step = env.physics_steps_per_env_step();
-    // The bare loop runs as many simulator steps as the env steps above took.
-    let bare_physics_steps_per_second =
-        env.bare_physics_steps_per_second(steps as usize * physics_steps_per_env_step.unwrap_or(1) as usize);
-    let bare_env_steps_per_second = bare_physics_steps_per_second.zip(physics_steps_per_env_step).map(|(b, p)| b / p as f64);
-    let python_steps_per_second = id.strip_prefix("minatar/").and_then(|game| python_minatar_steps_per_second(game, steps.min(200_000), seed));
+    let python_game = id.strip_prefix("minatar/");
+    let mut per_round = Vec::new();
+    for round in 0..rounds.max(1) {
+        // The actions are drawn before the clock starts, as the Python baseline draws its own.
+        actions.clear();
+        for _ in 0..steps {
+            random_action(&spec, &mut rng, &mut action);
+            actions.extend_from_slice(&action);
+        }
+        let dim = action.len().max(1);
+        let physics_before = env.physics_steps_taken();
+        let start = Instant::now();
+        for action in actions.chunks_exact(dim) {
+            if episode_over {
+                obs_bytes += env.reset_into(rng.next_u64(), &mut scratch).1.len();
+            }
+            let (step, obs) = env.step_into(action, &mut scratch);
+            obs_bytes += obs.len();
+            episode_over = step.is_last;
+        }
+        let seconds = start.elapsed().as_secs_f64().max(1e-9);
+        let physics_steps_in_env = env.physics_steps_taken().zip(physics_before).map(|(after, before)| after - before);
+        // The bare loop runs as many simulator steps as the env steps above would take without
+        // episode starts' settling.
+        let bare = env.bare_physics_steps_per_second(steps as usize * physics_steps_per_env_step.unwrap_or(1) as usize);
+        let python = python_game.and_then(|game| python_minatar_steps_per_second(game, steps.min(PYTHON_STEPS), seed + round as u64));
+        per_round.push(BenchRound {
+            seconds,
+            env_steps_per_second: steps as f64 / seconds,
+            bare_physics_steps_per_second: bare,
+            physics_steps_in_env,
+            python_steps_per_second: python,
+        });
+    }
+    std::hint::black_box(obs_bytes);
+    // A median over the rounds of `f(round)`, if every round has it.
+    let over_rounds = |f: &dyn Fn(&BenchRound) -> Option<f64>| -> Option<f64> {
+        per_round.iter().map(f).collect::<Option<Vec<f64>>>().and_then(median)
+    };
+    let per_env_step = physics_steps_per_env_step.map(f64::from);
     Ok(BenchReport {
         env: id.to_owned(),
         steps,
-        env_steps_per_second,
-        bare_physics_steps_per_second,
+        rounds: per_round.len(),
+        env_steps_per_second: over_rounds(&|r| Some(r.env_steps_per_second)).unwrap_or(0.0),
+        bare_physics_steps_per_second: over_rounds(&|r| r.bare_physics_steps_per_second),
         physics_steps_per_env_step,
-        env_vs_bare_physics: bare_env_steps_per_second.map(|b| env_steps_per_second / b),
-        physics_steps_in_env,
-        env_vs_bare_same_physics: physics_steps_in_env.zip(bare_physics_steps_per_second).map(|(p, b)| p as f64 / seconds / b),
-        bare_env_steps_per_second,
-        vs_python: python_steps_per_second.map(|p| env_steps_per_second / p),
-        python_steps_per_second,
+        bare_env_steps_per_second: over_rounds(&|r| Some(r.bare_physics_steps_per_second? / per_env_step?)),
+        env_vs_bare_physics: over_rounds(&|r| Some(r.env_steps_per_second * per_env_step? / r.bare_physics_steps_per_second?)),
+        physics_steps_in_env: per_round.iter().map(|r| r.physics_steps_in_env).sum(),
+        env_vs_bare_same_physics: over_rounds(&|r| {
+            Some(r.physics_steps_in_env? as f64 / r.seconds / r.bare_physics_steps_per_second?)
+        }),
+        python_steps_per_second: over_rounds(&|r| r.python_steps_per_second),
+        vs_python: over_rounds(&|r| Some(r.env_steps_per_second / r.python_steps_per_second?)),
+        per_round,
     })
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_median_is_the_middle_value_or_the_mean_of_the_middle_two() {
+        assert_eq!(median(vec![]), None);
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), Some(2.5));
+        assert_eq!(median(vec![5.0, 5.0, 1.0, 9.0, 9.0]), Some(5.0));
+    }
+
+    #[test]
+    fn the_bench_reports_every_round_and_the_median_of_their_rates() {
+        let r = bench("toy/corridor", ObsMode::Proprio, RenderPreset::Fast, 5000, 3, 0).unwrap();
+        assert_eq!((r.rounds, r.per_round.len(), r.steps), (3, 3, 5000));
+        let rates: Vec<f64> = r.per_round.iter().map(|round| round.env_steps_per_second).collect();
+        assert!(rates.iter().all(|&rate| rate > 0.0));
+        assert_eq!(Some(r.env_steps_per_second), median(rates));
+        // No simulator and no Python package behind the corridor: no baseline, no ratio.
+        assert!(r.bare_physics_steps_per_second.is_none() && r.env_vs_bare_physics.is_none());
+        assert!(r.python_steps_per_second.is_none() && r.vs_python.is_none());
+    }
 
     #[test]
     fn always_truncated_or_arrived_corridor_episodes_have_lengths_within_the_time_limit() {

@@ -52,15 +52,18 @@ impl Asterix {
     fn meet(&mut self, reward: &mut u32) -> bool {
         let (col, row) = self.player;
         let lane = &mut self.lanes[(row - 1) as usize];
-        match *lane {
-            Some(e) if e.col == col && e.gold => {
-                *lane = None;
-                *reward += 1;
-                false
-            }
-            Some(e) if e.col == col => true,
-            _ => false,
+        // Whether the lane holds an entity is a coin flip to a branch predictor; whether one is in
+        // the player's cell is rare: test the latter only.
+        let here = lane.map_or(-1, |e| e.col) == col;
+        if !here {
+            return false;
         }
+        let gold = lane.is_some_and(|e| e.gold);
+        if gold {
+            *lane = None;
+            *reward += 1;
+        }
+        !gold
     }
 
     fn spawn(&mut self, dice: &mut Dice) {
@@ -105,14 +108,8 @@ impl Game for Asterix {
             self.spawn(dice);
             self.spawn_timer = self.spawn_interval;
         }
-        let (col, row) = &mut self.player;
-        match action {
-            Action::Left => *col = (*col - 1).max(0),
-            Action::Right => *col = (*col + 1).min(LAST),
-            Action::Up => *row = (*row - 1).max(1),
-            Action::Down => *row = (*row + 1).min(LANES as i32),
-            _ => {}
-        }
+        let ((col, row), (dcol, drow)) = (self.player, action.offset());
+        self.player = ((col + dcol).clamp(0, LAST), (row + drow).clamp(1, LANES as i32));
         // Every lane is checked in the package, but only the player's lane can hold its cell.
         over |= self.meet(&mut reward);
         if self.move_timer == 0 {
@@ -146,6 +143,7 @@ impl Game for Asterix {
         (reward, over)
     }
 
+    #[inline]
     fn draw(&self, grid: &mut impl Canvas) {
         grid.set(self.player.1, self.player.0, 0);
         for (i, lane) in self.lanes.iter().enumerate() {

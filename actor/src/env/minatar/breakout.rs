@@ -18,7 +18,7 @@
 //!     the ball's column before the step, the ball bounces straight back up (vertical flip); else if
 //!     the paddle is in the target column, the ball goes back the way it came (both flip); either way
 //!     the ball stays in its row. Otherwise the ball lands on the bottom row and the game is over.
-use super::{Action, Canvas, Dice, Game, GRID};
+use super::{Action, Canvas, Dice, Game, GRID, ROW_BITS};
 
 const LAST: i32 = GRID as i32 - 1;
 const BRICK_ROWS: std::ops::RangeInclusive<usize> = 1..=3;
@@ -32,8 +32,8 @@ pub struct Breakout {
     velocity: (i32, i32),
     /// Where the ball was a frame ago (the trail channel).
     trail: (i32, i32),
-    /// `bricks[row][col]`.
-    bricks: [[bool; GRID]; GRID],
+    /// `bricks[row]`: bit c is the brick in column c.
+    bricks: [u16; GRID],
     /// The ball broke a brick in the previous frame.
     struck: bool,
 }
@@ -51,12 +51,12 @@ impl Breakout {
 
     fn refill(&mut self) {
         for row in BRICK_ROWS {
-            self.bricks[row] = [true; GRID];
+            self.bricks[row] = ROW_BITS;
         }
     }
 
-    fn brick(&mut self, col: i32, row: i32) -> &mut bool {
-        &mut self.bricks[row as usize][col as usize]
+    fn brick(&self, col: i32, row: i32) -> bool {
+        self.bricks[row as usize] & (1 << col) != 0
     }
 }
 
@@ -72,7 +72,7 @@ impl Game for Breakout {
             ball: (col, 3),
             velocity: (if col == 0 { 1 } else { -1 }, 1),
             trail: (col, 3),
-            bricks: [[false; GRID]; GRID],
+            bricks: [0; GRID],
             struck: false,
         };
         game.refill();
@@ -80,11 +80,8 @@ impl Game for Breakout {
     }
 
     fn act(&mut self, action: Action, _dice: &mut Dice) -> (u32, bool) {
-        match action {
-            Action::Left => self.paddle = (self.paddle - 1).max(0),
-            Action::Right => self.paddle = (self.paddle + 1).min(LAST),
-            _ => {}
-        }
+        // Up and down move nothing: the paddle stays on its row.
+        self.paddle = (self.paddle + action.offset().0).clamp(0, LAST);
         let (col, row) = self.ball;
         let (mut dx, mut dy) = self.velocity;
         let (mut next_col, mut next_row) = (col + dx, row + dy);
@@ -96,16 +93,16 @@ impl Game for Breakout {
         if next_row < 0 {
             next_row = 0;
             dy = -dy;
-        } else if *self.brick(next_col, next_row) {
+        } else if self.brick(next_col, next_row) {
             hit = true;
             if !self.struck {
                 reward = 1;
-                *self.brick(next_col, next_row) = false;
+                self.bricks[next_row as usize] &= !(1 << next_col);
                 next_row = row;
                 dy = -dy;
             }
         } else if next_row == LAST {
-            if self.bricks.iter().flatten().all(|&b| !b) {
+            if self.bricks.iter().all(|&row| row == 0) {
                 self.refill();
             }
             if col == self.paddle {
@@ -130,10 +127,8 @@ impl Game for Breakout {
         grid.set(LAST, self.paddle, 0);
         grid.set(self.ball.1, self.ball.0, 1);
         grid.set(self.trail.1, self.trail.0, 2);
-        for (row, cols) in self.bricks.iter().enumerate() {
-            if cols.contains(&true) {
-                grid.mark_row(row, 3, cols);
-            }
+        for (row, &cols) in self.bricks.iter().enumerate() {
+            grid.mark_bits(row, 3, cols);
         }
     }
 }
@@ -151,9 +146,9 @@ mod tests {
     /// A board with only the given bricks and the ball at `ball` heading `velocity`.
     fn board(ball: (i32, i32), velocity: (i32, i32), bricks: &[(usize, usize)]) -> (Breakout, Dice) {
         let (mut g, dice) = game();
-        g.bricks = [[false; GRID]; GRID];
+        g.bricks = [0; GRID];
         for &(row, col) in bricks {
-            g.bricks[row][col] = true;
+            g.bricks[row] |= 1 << col;
         }
         g.ball = ball;
         g.trail = ball;
@@ -168,8 +163,7 @@ mod tests {
             let g = Breakout::new(true, &mut Dice::new(seed));
             starts.insert((g.ball, g.velocity));
             assert_eq!((g.paddle, g.trail, g.struck), (4, g.ball, false));
-            assert_eq!(g.bricks.iter().flatten().filter(|&&b| b).count(), 30);
-            assert!(g.bricks[1..=3].iter().all(|row| row.iter().all(|&b| b)));
+            assert_eq!(g.bricks, [0, ROW_BITS, ROW_BITS, ROW_BITS, 0, 0, 0, 0, 0, 0]);
         }
         assert_eq!(starts.into_iter().collect::<Vec<_>>(), vec![((0, 3), (1, 1)), ((9, 3), (-1, 1))]);
     }
@@ -195,7 +189,7 @@ mod tests {
         // Ball at (col 4, row 4) heading up-right: its target (5, 3) is a brick.
         let (mut g, mut dice) = board((4, 4), (1, -1), &[(3, 5)]);
         assert_eq!(g.act(Action::Noop, &mut dice), (1, false));
-        assert!(!g.bricks[3][5]);
+        assert!(!g.brick(5, 3));
         assert_eq!((g.ball, g.velocity, g.trail), ((5, 4), (1, 1), (4, 4)));
     }
 
@@ -207,7 +201,7 @@ mod tests {
         assert_eq!(g.act(Action::Noop, &mut dice), (1, false));
         assert_eq!((g.ball, g.velocity), ((5, 2), (1, 1)));
         assert_eq!(g.act(Action::Noop, &mut dice), (0, false));
-        assert_eq!((g.ball, g.bricks[3][6]), ((6, 3), true));
+        assert_eq!((g.ball, g.brick(6, 3)), ((6, 3), true));
         assert_eq!(g.act(Action::Noop, &mut dice), (0, false));
         assert_eq!((g.ball, g.struck), ((7, 4), false));
     }
@@ -241,7 +235,7 @@ mod tests {
         let (mut g, mut dice) = board((3, 8), (1, 1), &[]);
         g.paddle = 6;
         assert_eq!(g.act(Action::Noop, &mut dice), (0, true));
-        assert_eq!(g.bricks.iter().flatten().filter(|&&b| b).count(), 30);
+        assert_eq!(g.bricks.iter().map(|row| row.count_ones()).sum::<u32>(), 30);
     }
 
     #[test]

@@ -132,6 +132,15 @@ pub enum Action {
 impl Action {
     pub const ALL: [Action; 6] = [Action::Noop, Action::Left, Action::Up, Action::Right, Action::Down, Action::Fire];
 
+    /// The move as (columns, rows), rows growing downwards: one cell for left, right, up and
+    /// down, none otherwise. A table, so that games move without a branch on the action (a
+    /// random policy's action is a branch no predictor learns).
+    #[inline(always)]
+    pub(crate) fn offset(self) -> (i32, i32) {
+        const OFFSETS: [(i32, i32); 6] = [(0, 0), (-1, 0), (0, -1), (1, 0), (0, 1), (0, 0)];
+        OFFSETS[self as usize]
+    }
+
     /// The action of index `action[0]`, rounded and clamped into `0..=5` (NaN or empty: no-op).
     pub fn from_env_action(action: &[f32]) -> Action {
         let i = action.first().copied().unwrap_or(0.0);
@@ -228,15 +237,6 @@ pub trait Canvas {
     /// that may fall off it).
     fn set(&mut self, row: i32, col: i32, channel: usize);
 
-    /// Marks, in `channel`, the cells of `row` whose flag in `cells` is set.
-    fn mark_row(&mut self, row: usize, channel: usize, cells: &[bool; GRID]) {
-        for (col, &on) in cells.iter().enumerate() {
-            if on {
-                self.set(row as i32, col as i32, channel);
-            }
-        }
-    }
-
     /// Marks, in `channel`, the cells of `row` whose bit in `cols` is set (bit c: column c).
     fn mark_bits(&mut self, row: usize, channel: usize, cols: u16) {
         for col in 0..GRID {
@@ -307,134 +307,76 @@ impl Canvas for Grid {
 
 /// The `proprio` observation kept as the bytes of a step record: the grid as f32 0/1
 /// little-endian, H, W, C order (what [`Observation::write_bytes`] makes of the grid's vector,
-/// without the vector). Redrawn in place each step: what was marked last time is cleared and
-/// the new marks set, so a step touches what it draws, not all 4·100·C bytes.
+/// without the vector). A step draws the game as bit planes ([`Planes`]: 100 bits per channel)
+/// and rewrites only the values whose bit changed since the bytes were last written, so a step
+/// touches the cells that changed, not all 4·100·C bytes.
 struct ProprioBytes {
-    /// The observation; 0.0 everywhere but at the first `marks` entries of `marked` and in the
-    /// rows of `rows`.
+    /// The observation; always the values of `shown`.
     bytes: Vec<u8>,
-    /// Value indices (into `bytes` / 4) that [`Canvas::set`] made 1.0, each once. One slot more
-    /// than there are values, so that a branch-free mark can always write its index before
-    /// deciding whether to count it.
-    marked: Box<[u16]>,
-    marks: usize,
-    /// Bit r: grid row r was drawn by a whole-row mark ([`Canvas::mark_row`],
-    /// [`Canvas::mark_bits`]: bricks, alien rows); cleared as a whole row.
-    rows: u16,
+    /// What `bytes` shows, as bit planes.
+    shown: Planes,
 }
 
 impl ProprioBytes {
     fn new(channels: usize) -> Self {
-        let values = GRID * GRID * channels;
-        assert!(values < u16::MAX as usize, "value indices fit in u16");
-        Self { bytes: vec![0; 4 * values], marked: vec![0; values + 1].into_boxed_slice(), marks: 0, rows: 0 }
+        assert!(channels <= MAX_CHANNELS, "a MinAtar grid has at most {MAX_CHANNELS} channels");
+        Self { bytes: vec![0; 4 * GRID * GRID * channels], shown: Planes::default() }
     }
 
-    /// Clears the last drawing and draws `game`. Grids of at most [`WHOLE_CLEAR_CHANNELS`]
-    /// channels (1600 bytes) are cleared whole and drawn without a record: measured side by side,
-    /// that is cheaper for asterix and breakout than keeping the record, and dearer for the
-    /// larger grids of freeway, seaquest and space_invaders.
+    /// Draws `game` and brings the bytes up to date with the drawing.
     #[inline]
     fn redraw<G: Game>(&mut self, game: &G) {
         let channels = G::CHANNELS.len();
-        if channels <= WHOLE_CLEAR_CHANNELS {
-            self.bytes.fill(0);
-            let mut marker = Marker::<false> { channels, bytes: &mut self.bytes, marked: &mut self.marked, marks: 0, rows: 0 };
-            game.draw(&mut marker);
-            return;
-        }
-        let row_bytes = 4 * GRID * channels;
-        let mut rows = self.rows;
-        while rows != 0 {
-            let row = rows.trailing_zeros() as usize;
-            rows &= rows - 1;
-            self.bytes[row * row_bytes..(row + 1) * row_bytes].fill(0);
-        }
-        for &i in &self.marked[..self.marks] {
-            let i = i as usize;
-            self.bytes[4 * i..4 * i + 4].copy_from_slice(&[0; 4]);
-        }
-        // The record is a local while the game draws, so that marks do not wait on one another
-        // through memory.
-        let mut marker = Marker::<true> { channels, bytes: &mut self.bytes, marked: &mut self.marked, marks: 0, rows: 0 };
-        game.draw(&mut marker);
-        (self.marks, self.rows) = (marker.marks, marker.rows);
-    }
-}
-
-/// Grids with at most this many channels are cleared whole at every redraw (see
-/// [`ProprioBytes::redraw`]).
-const WHOLE_CLEAR_CHANNELS: usize = 4;
-
-/// The [`Canvas`] of a [`ProprioBytes`] redraw; `RECORD`: note what is marked, for the next
-/// redraw to clear.
-struct Marker<'a, const RECORD: bool> {
-    channels: usize,
-    bytes: &'a mut [u8],
-    marked: &'a mut [u16],
-    marks: usize,
-    rows: u16,
-}
-
-impl<const RECORD: bool> Marker<'_, RECORD> {
-    /// ORs 1.0 (`on`) or 0.0 into value `col` of `channel` in `row` (all values are 0.0 or 1.0,
-    /// so the OR is a mark), without a branch.
-    #[inline(always)]
-    fn or_mark(&mut self, row: usize, col: usize, channel: usize, on: bool) {
-        let i = (row * GRID + col) * self.channels + channel;
-        let value: &mut [u8; 4] = (&mut self.bytes[4 * i..4 * i + 4]).try_into().expect("4 bytes");
-        *value = (u32::from_le_bytes(*value) | (on as u32 * 1.0f32.to_bits())).to_le_bytes();
-    }
-
-    /// ORs 1.0 (`on(col)`) or 0.0 into every value of `channel` in `row` (all values are 0.0 or
-    /// 1.0, so the OR is a mark), without a branch or an index check per cell.
-    #[inline(always)]
-    fn or_row(&mut self, row: usize, channel: usize, on: impl Fn(usize) -> bool) {
-        let stride = 4 * self.channels;
-        let cells = &mut self.bytes[row * GRID * stride..(row + 1) * GRID * stride];
-        for (col, cell) in cells.chunks_exact_mut(stride).enumerate() {
-            let value: &mut [u8; 4] = (&mut cell[4 * channel..4 * channel + 4]).try_into().expect("4 bytes");
-            *value = (u32::from_le_bytes(*value) | (on(col) as u32 * 1.0f32.to_bits())).to_le_bytes();
-        }
-        self.rows |= 1 << row;
-    }
-}
-
-impl<const RECORD: bool> Canvas for Marker<'_, RECORD> {
-    /// Without a branch on the value: the index is written at the end of the list either way
-    /// and counted only if the value was 0.0.
-    #[inline(always)]
-    fn set(&mut self, row: i32, col: i32, channel: usize) {
-        if (0..GRID as i32).contains(&row) && (0..GRID as i32).contains(&col) {
-            let i = (row as usize * GRID + col as usize) * self.channels + channel;
-            let value: &mut [u8; 4] = (&mut self.bytes[4 * i..4 * i + 4]).try_into().expect("4 bytes");
-            let old = u32::from_le_bytes(*value);
-            *value = 1.0f32.to_le_bytes();
-            if RECORD {
-                self.marked[self.marks] = i as u16;
-                self.marks += (old == 0) as usize;
+        let mut now = Planes::default();
+        game.draw(&mut now);
+        for (channel, (now, shown)) in now.0.iter().zip(&mut self.shown.0).enumerate().take(channels) {
+            for (word, (&now, shown)) in now.iter().zip(shown).enumerate() {
+                let mut changed = now ^ *shown;
+                while changed != 0 {
+                    let bit = changed.trailing_zeros();
+                    changed &= changed - 1;
+                    let value = 4 * ((64 * word + bit as usize) * channels + channel);
+                    let on = (now >> bit) as u32 & 1;
+                    self.bytes[value..value + 4].copy_from_slice(&(on * 1.0f32.to_bits()).to_le_bytes());
+                }
+                *shown = now;
             }
         }
     }
+}
 
+/// The most channels a MinAtar game has (seaquest's 10).
+const MAX_CHANNELS: usize = 10;
+
+/// A drawing as one bit plane per channel: cell (row, col) of channel `c` is bit `i % 64` of
+/// word `i / 64` of plane `c`, `i = row * GRID + col` (two 64-bit words, not one `u128`, so that a
+/// mark is one OR into one word).
+#[derive(Default, Clone, Copy)]
+struct Planes([[u64; 2]; MAX_CHANNELS]);
+
+impl Canvas for Planes {
     #[inline(always)]
-    fn mark_row(&mut self, row: usize, channel: usize, cells: &[bool; GRID]) {
-        self.or_row(row, channel, |col| cells[col]);
+    fn set(&mut self, row: i32, col: i32, channel: usize) {
+        if (0..GRID as i32).contains(&row) && (0..GRID as i32).contains(&col) {
+            let cell = row as usize * GRID + col as usize;
+            self.0[channel][cell / 64] |= 1 << (cell % 64);
+        }
     }
 
-    /// As `mark_row`; a row with no bit set is skipped.
     #[inline(always)]
     fn mark_bits(&mut self, row: usize, channel: usize, cols: u16) {
-        if cols == 0 {
-            return;
+        if row < GRID {
+            // A row's 10 bits may straddle the two words.
+            let bits = ((cols & ROW_BITS) as u128) << (row * GRID);
+            let plane = &mut self.0[channel];
+            plane[0] |= bits as u64;
+            plane[1] |= (bits >> 64) as u64;
         }
-        // Per cell through `or_mark` (measured faster here than `or_row`).
-        for col in 0..GRID {
-            self.or_mark(row, col, channel, (cols >> col) & 1 != 0);
-        }
-        self.rows |= 1 << row;
     }
 }
+
+/// The bits of a row's columns in a [`Canvas::mark_bits`] mask.
+pub(crate) const ROW_BITS: u16 = (1 << GRID) - 1;
 
 /// One MinAtar game: its state and rules, without sticky actions or time limits.
 pub trait Game: Send + Sized + 'static {

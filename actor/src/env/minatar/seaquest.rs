@@ -408,12 +408,12 @@ impl Game for Seaquest {
                 grid.set(s.row, s.col + if s.rightward { -1 } else { 1 }, 3);
             }
         }
-        for c in 0..self.oxygen.max(0) * 10 / MAX_OXYGEN {
-            grid.set(LAST, c, 7);
-        }
-        for c in LAST - self.divers_held..LAST {
-            grid.set(LAST, c, 8);
-        }
+        // The gauges on the bottom row as row masks: oxygen fills columns 0.., the divers held the
+        // columns left of the last one (none for the package's count of -1).
+        let oxygen = (self.oxygen.clamp(0, MAX_OXYGEN) * 10 / MAX_OXYGEN) as u32;
+        grid.mark_bits(LAST as usize, 7, ((1u32 << oxygen) - 1) as u16);
+        let held = self.divers_held.clamp(0, LAST) as u32;
+        grid.mark_bits(LAST as usize, 8, (((1u32 << held) - 1) << (LAST as u32 - held)) as u16);
     }
 }
 
