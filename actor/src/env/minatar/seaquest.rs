@@ -345,26 +345,15 @@ impl Game for Seaquest {
             self.spawn_diver(dice);
             self.diver_spawn_timer = DIVER_SPAWN_INTERVAL;
         }
-        let (col, row) = &mut self.sub;
-        match action {
-            Action::Fire => {
-                if self.cooldown == 0 {
-                    self.friendly_bullets.push(Bullet { col: *col, row: *row, rightward: self.facing_right });
-                    self.cooldown = SHOT_COOLDOWN;
-                }
-            }
-            Action::Left => {
-                *col = (*col - 1).max(0);
-                self.facing_right = false;
-            }
-            Action::Right => {
-                *col = (*col + 1).min(LAST);
-                self.facing_right = true;
-            }
-            Action::Up => *row = (*row - 1).max(0),
-            Action::Down => *row = (*row + 1).min(LOWEST_ROW),
-            Action::Noop => {}
+        if action == Action::Fire && self.cooldown == 0 {
+            let (col, row) = self.sub;
+            self.friendly_bullets.push(Bullet { col, row, rightward: self.facing_right });
+            self.cooldown = SHOT_COOLDOWN;
         }
+        // Moves without a branch on the action; left and right also turn the submarine.
+        let ((col, row), (dcol, drow)) = (self.sub, action.offset());
+        self.sub = ((col + dcol).clamp(0, LAST), (row + drow).clamp(0, LOWEST_ROW));
+        self.facing_right = if dcol == 0 { self.facing_right } else { dcol > 0 };
         let mut reward = self.update_friendly_bullets();
         self.update_divers();
         let (r, mut over) = self.update_enemy_subs();
