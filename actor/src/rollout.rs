@@ -69,9 +69,9 @@ pub struct BenchReport {
     pub env: String,
     /// Env steps timed per round.
     pub steps: u64,
-    /// Rounds: each times our env, then its baseline (the bare physics loop or the Python
-    /// package), so that the two sides of a ratio are measured minutes, not hours, apart and this
-    /// host's drifting speed hits both. The figures below are medians over the rounds.
+    /// Rounds: each times our env and its baseline — the bare physics loop in slices alternating
+    /// with the env's, the Python package after the env — so that this host's drifting speed hits
+    /// both sides of a ratio. The figures below are medians over the rounds.
     pub rounds: usize,
     /// Env steps per second under a random policy (resets included as they come), each step's
     /// observation's bytes ready for a step record (`Env::step_into`, as served).
@@ -112,6 +112,9 @@ pub struct BenchRound {
     pub physics_steps_in_env: Option<u64>,
     pub python_steps_per_second: Option<f64>,
 }
+
+/// Slices per round, alternating our env and the bare physics loop.
+const SLICES: u64 = 10;
 
 /// Python steps per round of the MinAtar baseline, at most (a round also ends after about a second).
 const PYTHON_STEPS: u64 = 200_000;
@@ -167,21 +170,30 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, rounds: u
             actions.extend_from_slice(&action);
         }
         let dim = action.len().max(1);
+        // The round alternates slices of our env with slices of the bare loop (as many physics
+        // steps as the env slice would take without episode starts' settling), so that the two
+        // sides of the DMC ratio share the host's moments of speed and slowness.
+        let slice_steps = steps.div_ceil(SLICES).max(1) as usize;
+        let (mut seconds, mut bare_seconds, mut bare_steps) = (0.0, Some(0.0), 0usize);
         let physics_before = env.physics_steps_taken();
-        let start = Instant::now();
-        for action in actions.chunks_exact(dim) {
-            if episode_over {
-                obs_bytes += env.reset_into(rng.next_u64(), &mut scratch).1.len();
+        for slice in actions.chunks(dim * slice_steps) {
+            let start = Instant::now();
+            for action in slice.chunks_exact(dim) {
+                if episode_over {
+                    obs_bytes += env.reset_into(rng.next_u64(), &mut scratch).1.len();
+                }
+                let (step, obs) = env.step_into(action, &mut scratch);
+                obs_bytes += obs.len();
+                episode_over = step.is_last;
             }
-            let (step, obs) = env.step_into(action, &mut scratch);
-            obs_bytes += obs.len();
-            episode_over = step.is_last;
+            seconds += start.elapsed().as_secs_f64();
+            let physics = slice.len() / dim * physics_steps_per_env_step.unwrap_or(1) as usize;
+            bare_seconds = bare_seconds.zip(env.bare_physics_steps_per_second(physics)).map(|(t, rate)| t + physics as f64 / rate);
+            bare_steps += physics;
         }
-        let seconds = start.elapsed().as_secs_f64().max(1e-9);
+        let seconds = f64::max(seconds, 1e-9);
         let physics_steps_in_env = env.physics_steps_taken().zip(physics_before).map(|(after, before)| after - before);
-        // The bare loop runs as many simulator steps as the env steps above would take without
-        // episode starts' settling.
-        let bare = env.bare_physics_steps_per_second(steps as usize * physics_steps_per_env_step.unwrap_or(1) as usize);
+        let bare = bare_seconds.map(|t| bare_steps as f64 / t.max(1e-9));
         let python = python_game.and_then(|game| python_minatar_steps_per_second(game, steps.min(PYTHON_STEPS), seed + round as u64));
         per_round.push(BenchRound {
             seconds,
