@@ -148,7 +148,18 @@ impl Experiment {
 
     /// `buffer-server serve` of this experiment.
     pub fn server(&self) -> Proc {
-        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])))
+        self.server_with(&[])
+    }
+
+    /// `buffer-server serve` of this experiment with `--set` overrides of its own.
+    pub fn server_with(&self, sets: &[&str]) -> Proc {
+        let sets = sets.iter().flat_map(|s| ["--set", s]);
+        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])).args(sets))
+    }
+
+    /// The self-driven pipeline actor (`actor run`) of this experiment, with `extra` arguments.
+    pub fn pipeline_actor(&self, extra: &[&str]) -> Proc {
+        Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(self.args(extra)))
     }
 
     /// The audited summary of a stored dataset, read back from disk.

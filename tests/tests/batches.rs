@@ -1,49 +1,29 @@
 //! Batches through the real buffer-server: an Active learner records the windows of every batch it
 //! trains on; a Tandem learner replays them and must see byte-identical batches in the same order
 //! (invariant 2 of the design), whether it runs after the Active learner or beside it.
-use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
-use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+use tests::{last_json, Experiment, Proc};
 
-struct Experiment {
-    ns: String,
-    run_dir: PathBuf,
+/// A running buffer-server of one experiment that holds the `pipeline` dataset of one actor run
+/// (ci preset: 2 slots × 100 steps); stopped with Ctrl-C when dropped. Derefs to the experiment.
+struct WithData {
+    exp: Experiment,
     server: Option<Proc>,
 }
 
-impl Experiment {
-    /// A buffer-server holding the `pipeline` dataset of one actor run (ci preset: 2 slots × 100 steps).
-    fn with_data(test: &str) -> Self {
-        Self::with_data_and(test, &[])
+impl WithData {
+    fn new(test: &str) -> Self {
+        Self::with_server_sets(test, &[])
     }
 
-    fn with_data_and(test: &str, server_sets: &[&str]) -> Self {
-        let ns = unique_namespace(test);
-        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
-        let _ = std::fs::remove_dir_all(&run_dir);
-        let mut exp = Self { ns, run_dir, server: None };
-        let mut server_args = exp.args();
-        for set in server_sets {
-            server_args.extend(["--set".to_owned(), set.to_string()]);
-        }
-        exp.server = Some(Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(server_args)));
-        let actor = Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(exp.args()));
-        let summary = last_json("actor", &actor.finish(Duration::from_secs(60)));
+    fn with_server_sets(test: &str, server_sets: &[&str]) -> Self {
+        let exp = Experiment::new(test);
+        let server = Some(exp.server_with(server_sets));
+        let summary = last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
         assert_eq!(summary["acknowledged"], serde_json::json!([100, 100]), "{summary}");
-        exp
-    }
-
-    fn args(&self) -> Vec<String> {
-        vec![
-            "--preset".into(),
-            "ci".into(),
-            "--set".into(),
-            format!("experiment.namespace=\"{}\"", self.ns),
-            "--set".into(),
-            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
-        ]
+        Self { exp, server }
     }
 
     /// A minimal learner process asking for `count` batches of 4×16.
@@ -55,14 +35,20 @@ impl Experiment {
     }
 }
 
-impl Drop for Experiment {
+impl std::ops::Deref for WithData {
+    type Target = Experiment;
+
+    fn deref(&self) -> &Experiment {
+        &self.exp
+    }
+}
+
+impl Drop for WithData {
     fn drop(&mut self) {
         if let Some(s) = self.server.take() {
             s.interrupt();
             let _ = s.finish(Duration::from_secs(30));
         }
-        remove_namespace_files(&self.ns);
-        let _ = std::fs::remove_dir_all(&self.run_dir);
     }
 }
 
@@ -75,7 +61,7 @@ fn check_batches(name: &str, v: &serde_json::Value, count: usize) {
 
 #[test]
 fn a_tandem_learner_sees_the_same_batches_as_active() {
-    let exp = Experiment::with_data("tandemafter");
+    let exp = WithData::new("tandemafter");
     let active = last_json("active", &exp.learner("active", "full", "record:run1", 6).finish(Duration::from_secs(60)));
     let tandem = last_json("tandem", &exp.learner("tandem", "full", "replay:run1", 6).finish(Duration::from_secs(60)));
     check_batches("active", &active, 6);
@@ -104,7 +90,7 @@ fn http_get(addr: &str) -> String {
 
 #[test]
 fn a_tandem_learner_started_first_waits_for_each_batch_to_be_recorded() {
-    let exp = Experiment::with_data("tandemlive");
+    let exp = WithData::new("tandemlive");
     let tandem = exp.learner("tandem", "full", "replay:live", 4);
     std::thread::sleep(Duration::from_millis(300));
     let active = last_json("active", &exp.learner("active", "full", "record:live", 4).finish(Duration::from_secs(60)));
@@ -115,7 +101,7 @@ fn a_tandem_learner_started_first_waits_for_each_batch_to_be_recorded() {
 
 #[test]
 fn two_learners_sampling_the_same_data_get_different_but_valid_batches() {
-    let exp = Experiment::with_data("sampling");
+    let exp = WithData::new("sampling");
     let a = last_json("a", &exp.learner("a", "second_half", "sample", 3).finish(Duration::from_secs(60)));
     let b = last_json("b", &exp.learner("b", "first_half", "sample", 3).finish(Duration::from_secs(60)));
     check_batches("a", &a, 3);
@@ -125,7 +111,7 @@ fn two_learners_sampling_the_same_data_get_different_but_valid_batches() {
 
 #[test]
 fn an_unknown_view_or_dataset_is_refused_by_name_and_the_server_keeps_serving() {
-    let exp = Experiment::with_data("badbatch");
+    let exp = WithData::new("badbatch");
     let out = exp.learner("x", "no_such_view", "sample", 1).finish(Duration::from_secs(60));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("UnknownView") && err.contains("no_such_view"), "{err}");
@@ -143,7 +129,7 @@ fn an_unknown_view_or_dataset_is_refused_by_name_and_the_server_keeps_serving() 
 fn a_learner_ahead_of_its_train_ratio_waits_and_is_told_why() {
     // Train ratio 0.5 replayed steps per env step, 4×16 batches, min_steps 64 (ci): after the 200
     // stored steps, 1 + ⌊(200 − 64)·0.5 / 64⌋ = 2 batches are allowed; the third must wait.
-    let exp = Experiment::with_data_and("ratio", &["buffer.train_ratio=0.5"]);
+    let exp = WithData::with_server_sets("ratio", &["buffer.train_ratio=0.5"]);
     let two = exp.learner("paced", "full", "sample", 2);
     check_batches("paced", &last_json("paced", &two.finish(Duration::from_secs(60))), 2);
     let out = Proc::spawn(

@@ -2,46 +2,18 @@
 //! processes talking over iceoryx2, with durable storage audited from disk.
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+use tests::{bin, last_json, Experiment};
 
-struct Experiment {
-    ns: String,
-    run_dir: PathBuf,
+trait Pipeline {
+    /// The audited summary of every stored dataset, read back from disk.
+    fn stored_summary(&self) -> serde_json::Value;
 }
 
-impl Experiment {
-    fn new(test: &str) -> Self {
-        let ns = unique_namespace(test);
-        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
-        let _ = std::fs::remove_dir_all(&run_dir);
-        Self { ns, run_dir }
-    }
-
-    fn args(&self, extra: &[&str]) -> Vec<String> {
-        let mut a = vec![
-            "--preset".to_owned(),
-            "ci".to_owned(),
-            "--set".to_owned(),
-            format!("experiment.namespace=\"{}\"", self.ns),
-            "--set".to_owned(),
-            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
-        ];
-        a.extend(extra.iter().map(|s| s.to_string()));
-        a
-    }
-
-    fn server(&self) -> Proc {
-        Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(self.args(&[])))
-    }
-
-    fn actor(&self, extra: &[&str]) -> Proc {
-        Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(self.args(extra)))
-    }
-
+impl Pipeline for Experiment {
     fn stored_summary(&self) -> serde_json::Value {
         let out = Command::new(bin("buffer-server"))
             .args(["summary", "--run-dir"])
@@ -49,13 +21,6 @@ impl Experiment {
             .output()
             .expect("buffer-server summary runs");
         last_json("buffer-server summary", &out)
-    }
-}
-
-impl Drop for Experiment {
-    fn drop(&mut self) {
-        remove_namespace_files(&self.ns);
-        let _ = std::fs::remove_dir_all(&self.run_dir);
     }
 }
 
@@ -88,7 +53,7 @@ fn metric(text: &str, name: &str) -> Option<f64> {
 fn the_buffer_server_stores_every_step_the_actor_published_and_reports_it() {
     let exp = Experiment::new("pipeline");
     let server = exp.server();
-    let actor = last_json("actor", &exp.actor(&[]).finish(Duration::from_secs(60)));
+    let actor = last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
     // ci preset: 2 slots × 100 steps.
     assert_eq!(actor["published"], serde_json::json!([100, 100]), "{actor}");
     assert_eq!(actor["acknowledged"], actor["published"]);
@@ -122,8 +87,8 @@ fn the_buffer_server_stores_every_step_the_actor_published_and_reports_it() {
 fn an_actor_that_runs_again_continues_its_sequence_numbers_without_duplicates() {
     let exp = Experiment::new("restart");
     let server = exp.server();
-    let first = last_json("actor", &exp.actor(&[]).finish(Duration::from_secs(60)));
-    let second = last_json("actor", &exp.actor(&[]).finish(Duration::from_secs(60)));
+    let first = last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
+    let second = last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
     assert_eq!(first["published"], serde_json::json!([100, 100]));
     assert_eq!(second["published"], serde_json::json!([200, 200]), "{second}");
     assert_eq!(second["acknowledged"], second["published"]);
@@ -139,7 +104,7 @@ fn an_actor_that_runs_again_continues_its_sequence_numbers_without_duplicates() 
 fn ctrl_c_stops_the_actor_cleanly_with_everything_it_published_stored() {
     let exp = Experiment::new("ctrlc");
     let server = exp.server();
-    let actor = exp.actor(&["--set", "pipeline.steps_per_slot=1000000000"]);
+    let actor = exp.pipeline_actor(&["--set", "pipeline.steps_per_slot=1000000000"]);
     wait_for_file(&exp.run_dir.join("metrics-actor-0.addr"), Duration::from_secs(10));
     std::thread::sleep(Duration::from_millis(500));
     actor.interrupt();
@@ -169,7 +134,7 @@ fn a_malformed_control_request_gets_an_error_and_the_server_keeps_serving() {
     let old = peer("old-version");
     assert!(old.contains("Malformed") && old.contains("version 0"), "{old}");
     assert_eq!(peer("ping"), "Pong");
-    let actor = last_json("actor", &exp.actor(&[]).finish(Duration::from_secs(60)));
+    let actor = last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
     assert_eq!(actor["acknowledged"], serde_json::json!([100, 100]));
     let addr = wait_for_file(&exp.run_dir.join("metrics-buffer-server.addr"), Duration::from_secs(5));
     assert_eq!(metric(&http_get(&addr, "/metrics"), "buffer_server_control_error_requests_total"), Some(2.0));

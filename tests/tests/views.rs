@@ -3,41 +3,35 @@
 //! either replay byte-identically, FIFO eviction keeps old steps out of new batches but not out of
 //! old recordings, and `meta.json` names its run and counts what it holds.
 use std::collections::HashSet;
-use std::path::PathBuf;
 use std::process::{Command, Output};
 use std::time::Duration;
 
 use serde_json::Value;
-use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
+use tests::{bin, last_json, Experiment, Proc};
 
 /// `uniform_half`'s block size (`buffer_server::views::UNIFORM_HALF_BLOCK`).
 const BLOCK: u64 = 1024;
 /// Set in the batch's `stream` key for rows of the overlay dataset.
 const OVERLAY_BIT: u64 = 1 << 31;
 
-struct Experiment {
-    ns: String,
-    run_dir: PathBuf,
+/// One experiment with its buffer-server running (with the test's `--set`s; stopped with Ctrl-C
+/// when dropped). Derefs to the experiment.
+struct Served {
+    exp: Experiment,
     server_sets: Vec<String>,
     server: Option<Proc>,
 }
 
-impl Experiment {
+impl Served {
     fn new(test: &str, server_sets: &[&str]) -> Self {
-        let ns = unique_namespace(test);
-        let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
-        let _ = std::fs::remove_dir_all(&run_dir);
-        let mut exp = Self { ns, run_dir, server_sets: server_sets.iter().map(|s| s.to_string()).collect(), server: None };
+        let mut exp = Self { exp: Experiment::new(test), server_sets: server_sets.iter().map(|s| s.to_string()).collect(), server: None };
         exp.start_server();
         exp
     }
 
     fn start_server(&mut self) {
-        let mut args = self.args();
-        for set in &self.server_sets {
-            args.extend(["--set".to_owned(), set.clone()]);
-        }
-        self.server = Some(Proc::spawn("buffer-server", Command::new(bin("buffer-server")).arg("serve").args(args)));
+        let sets: Vec<&str> = self.server_sets.iter().map(String::as_str).collect();
+        self.server = Some(self.exp.server_with(&sets));
     }
 
     fn restart_server(&mut self) {
@@ -48,28 +42,12 @@ impl Experiment {
         self.start_server();
     }
 
-    fn args(&self) -> Vec<String> {
-        vec![
-            "--preset".into(),
-            "ci".into(),
-            "--set".into(),
-            format!("experiment.namespace=\"{}\"", self.ns),
-            "--set".into(),
-            format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
-        ]
-    }
-
     /// Runs actor `id` to completion: `steps` per slot (2 slots) into `dataset`.
     fn actor(&self, id: &str, dataset: &str, steps: u64, extra: &[&str]) {
-        let actor = Proc::spawn(
-            "actor",
-            Command::new(bin("actor"))
-                .args(["run", "--id", id, "--dataset", dataset])
-                .args(self.args())
-                .args(["--set", &format!("pipeline.steps_per_slot={steps}")])
-                .args(extra),
-        );
-        let summary = last_json("actor", &actor.finish(Duration::from_secs(120)));
+        let steps_set = format!("pipeline.steps_per_slot={steps}");
+        let mut args = vec!["--id", id, "--dataset", dataset, "--set", &steps_set];
+        args.extend_from_slice(extra);
+        let summary = last_json("actor", &self.exp.pipeline_actor(&args).finish(Duration::from_secs(120)));
         assert_eq!(summary["acknowledged"], serde_json::json!([steps, steps]), "{summary}");
     }
 
@@ -99,14 +77,20 @@ impl Experiment {
     }
 }
 
-impl Drop for Experiment {
+impl std::ops::Deref for Served {
+    type Target = Experiment;
+
+    fn deref(&self) -> &Experiment {
+        &self.exp
+    }
+}
+
+impl Drop for Served {
     fn drop(&mut self) {
         if let Some(s) = self.server.take() {
             s.interrupt();
             let _ = s.finish(Duration::from_secs(30));
         }
-        remove_namespace_files(&self.ns);
-        let _ = std::fs::remove_dir_all(&self.run_dir);
     }
 }
 
@@ -118,7 +102,7 @@ fn windows(v: &Value) -> Vec<(u64, u64)> {
 #[test]
 fn uniform_half_draws_from_one_block_of_every_pair_and_its_recording_replays_byte_identically() {
     // 2 slots × 3000 steps: per slot blocks 0 and 1 (one pair) and most of block 2.
-    let exp = Experiment::new("uniformhalf", &[]);
+    let exp = Served::new("uniformhalf", &[]);
     exp.actor("0", "pipeline", 3000, &[]);
     let active = exp.batches("active", "pipeline", "uniform_half", "record:mixed", 30);
     let mut touched: HashSet<(u64, u64)> = HashSet::new();
@@ -142,7 +126,7 @@ fn uniform_half_draws_from_one_block_of_every_pair_and_its_recording_replays_byt
 
 #[test]
 fn with_overlay_pools_two_datasets_without_crossing_and_unfit_overlays_or_views_are_named() {
-    let exp = Experiment::new("overlay", &[]);
+    let exp = Served::new("overlay", &[]);
     exp.actor("0", "pipeline", 100, &[]);
     exp.actor("1", "passive", 100, &[]);
     exp.actor("2", "other", 100, &["--set", "actor.env=\"minatar/breakout\""]);
@@ -167,7 +151,7 @@ fn with_overlay_pools_two_datasets_without_crossing_and_unfit_overlays_or_views_
 fn beyond_capacity_batches_come_from_the_newest_steps_and_an_older_recording_still_replays() {
     // Capacity 100 steps. Actor 0 stores 2 × 40; a recording is made; actor 1 then stores 2 × 100
     // more (280 in all), so only insertions 180..280 are held: actor 1's seqs 50..99 (streams 2, 3).
-    let mut exp = Experiment::new("capacity", &["buffer.capacity_steps=100"]);
+    let mut exp = Served::new("capacity", &["buffer.capacity_steps=100"]);
     exp.actor("0", "pipeline", 40, &[]);
     let early = exp.batches("active", "pipeline", "full", "record:early", 3);
     exp.actor("1", "pipeline", 100, &[]);
@@ -184,7 +168,7 @@ fn beyond_capacity_batches_come_from_the_newest_steps_and_an_older_recording_sti
 
 #[test]
 fn meta_json_names_the_producing_run_and_counts_steps_and_episodes() {
-    let exp = Experiment::new("metajson", &[]);
+    let exp = Served::new("metajson", &[]);
     exp.actor("0", "pipeline", 100, &[]);
     exp.actor("1", "pipeline", 50, &[]);
     let meta: Value = serde_json::from_slice(&std::fs::read(exp.run_dir.join("datasets/pipeline/meta.json")).unwrap()).unwrap();
