@@ -23,8 +23,10 @@ pub struct ActorMetrics {
     /// Leases this actor served to the end, or gave up (label `end`: `done`, `action_timeout`,
     /// `revoked`).
     pub leases: IntCounterVec,
-    /// Time a leased slot waited for its next action.
+    /// Time a leased slot waited for its next action (since the step, or its last hold).
     pub action_wait: Histogram,
+    /// Holds received: a lease holder kept a step waiting and restarted its action timeout.
+    pub action_holds: IntCounter,
 }
 
 impl ActorMetrics {
@@ -40,6 +42,7 @@ impl ActorMetrics {
         let env_failures = counter("env_failure", "episodes", "Episodes cut short by an env failure.");
         let reconnects = counter("reconnect", "", "Re-registrations after losing the buffer-server.");
         let resent = counter("resent", "steps", "Steps published again after a reconnect.");
+        let action_holds = counter("action_hold", "", "Holds received: steps a lease holder kept waiting.");
         let slots = IntGauge::new(metric_name("actor", "hosted", "slots", false), "Env slots hosted.").expect("valid metric");
         registry.register(Box::new(slots.clone())).expect("unique metric");
         let publish_wait = Histogram::with_opts(
@@ -60,7 +63,7 @@ impl ActorMetrics {
         )
         .expect("valid metric");
         registry.register(Box::new(action_wait.clone())).expect("unique metric");
-        Self { registry, steps, episodes, env_failures, slots, reconnects, resent, publish_wait, lease_slots, leases, action_wait }
+        Self { registry, steps, episodes, env_failures, slots, reconnects, resent, publish_wait, lease_slots, leases, action_wait, action_holds }
     }
 }
 

@@ -11,7 +11,8 @@
 //!
 //! A lease ends when its amount is done on every slot (`Steps(n)`: the n-th step after the reset
 //! is marked `is_last`, a truncation; `Episodes(n)`: after n episodes), when the holder sends no
-//! action for `actor.action_timeout_ms` (the actor gives the lease back and logs it), or when the
+//! action for `actor.action_timeout_ms` (the actor gives the lease back and logs it; a *hold*, an
+//! action payload with the `HOLD` flag, keeps a step waiting and restarts its timeout), or when the
 //! buffer-server revokes it (the holder's heartbeats stopped). Its slots then go idle and the next
 //! lease resets them. An env failure (a non-finite reward or observation, e.g. NaN physics) ends
 //! the episode with the `ENV_FAILURE` flag and a log line; the slot resets and the lease goes on.
@@ -49,6 +50,8 @@ pub struct ServeSummary {
     pub leases_done: u64,
     pub leases_action_timeout: u64,
     pub leases_revoked: u64,
+    /// Holds received: steps a lease holder kept waiting, restarting their action timeout.
+    pub action_holds: u64,
     /// Steps published under train leases (stored) and eval leases (not stored).
     pub train_steps: u64,
     pub eval_steps: u64,
@@ -136,6 +139,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
         leases_done: 0,
         leases_action_timeout: 0,
         leases_revoked: 0,
+        action_holds: 0,
         train_steps: 0,
         eval_steps: 0,
         episodes: 0,
@@ -351,6 +355,13 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                     // An action of an ended lease, or for a step already answered.
                     continue;
                 }
+                if view.meta.hold {
+                    // The holder keeps the step waiting: its action timeout starts again.
+                    run.awaiting = Some((view.meta.responds_to_seq, Instant::now()));
+                    metrics.action_holds.inc();
+                    summary.action_holds += 1;
+                    continue;
+                }
                 if let Err(why) = checked_action(&action_spec, &view, &mut action) {
                     tracing::warn!(lease = run.lease_id, slot = i, %why, "dropped an invalid action; the slot keeps waiting");
                     continue;
@@ -505,7 +516,7 @@ mod tests {
     #[test]
     fn actions_are_checked_against_the_spec() {
         let encode = |kind: ActionKind, values: &[f32]| {
-            let meta = wire::ActionMeta { lease_id: 1, responds_to_seq: 0, slot: 0, action_kind: kind, action_len: values.len() as u32 };
+            let meta = wire::ActionMeta { lease_id: 1, responds_to_seq: 0, slot: 0, action_kind: kind, action_len: values.len() as u32, hold: false };
             let mut buf = vec![0u8; wire::ACTION_META_BYTES + 4 * values.len()];
             wire::encode_action(&meta, values, &mut buf).unwrap();
             buf

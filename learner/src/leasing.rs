@@ -258,6 +258,16 @@ impl LeaseClient {
 
     /// Publishes the action answering `step` (call [`LeaseClient::flush`] after a round).
     pub fn act(&mut self, transport: &Transport, step: &LeasedStep, spec: &ActionSpec, values: &[f32]) -> Result<(), LeaseError> {
+        self.publish_action(transport, step, spec, values, false)
+    }
+
+    /// Publishes a hold for `step`: no action yet, and the actor restarts its action timeout
+    /// for the step (call [`LeaseClient::flush`] after a round).
+    pub fn hold(&mut self, transport: &Transport, step: &LeasedStep, spec: &ActionSpec) -> Result<(), LeaseError> {
+        self.publish_action(transport, step, spec, &[], true)
+    }
+
+    fn publish_action(&mut self, transport: &Transport, step: &LeasedStep, spec: &ActionSpec, values: &[f32], hold: bool) -> Result<(), LeaseError> {
         let meta = ActionMeta {
             lease_id: step.lease_id,
             responds_to_seq: step.stream_seq,
@@ -267,6 +277,7 @@ impl LeaseClient {
                 ActionSpec::Continuous { .. } => ActionKind::Continuous,
             },
             action_len: values.len() as u32,
+            hold,
         };
         self.payload.resize(wire::ACTION_META_BYTES + 4 * values.len(), 0);
         wire::encode_action(&meta, values, &mut self.payload).map_err(|e| LeaseError::Unexpected(e.to_string()))?;

@@ -14,8 +14,13 @@
 //!    the updates lag the ratio by more than two chunks' worth, so the ratio holds however slow
 //!    an update is (the envs wait for the learner, as in the reference);
 //! 4. every `learner.eval_every_env_steps` env steps start an evaluation of the task policy
-//!    (`learner.eval_episodes` episodes), scored into `metrics.jsonl`; every
+//!    (`learner.eval_episodes` episodes), scored into `metrics.jsonl` (with its duration,
+//!    `eval_seconds`); training and the train slots pause until it is done; every
 //!    `learner.checkpoint_every_updates` updates write a checkpoint.
+//!
+//! Train steps left waiting (while evaluating, while training catches up with the ratio) are
+//! *held* four times per `actor.action_timeout_ms` (at most every 10 s), so that the actor keeps
+//! the lease instead of taking the pause for a stuck learner.
 //!
 //! Env steps are agent steps received under the train lease (resets included), the x-axis of the
 //! paper's curves. The run folder of learner `<id>` is `<run_dir>/<id>/`: `metrics.jsonl`,
@@ -185,6 +190,10 @@ struct Lockstep {
     /// Episodes per slot after which the actor stops the slot (eval leases).
     per_slot: Option<u64>,
     done: BTreeMap<u32, u64>,
+    /// When the waiting steps were last answered or held.
+    answered: Instant,
+    /// When the lease was taken.
+    started: Instant,
 }
 
 impl Lockstep {
@@ -194,7 +203,23 @@ impl Lockstep {
             LeaseAmount::Episodes(n) => Some(n),
             LeaseAmount::Steps(_) => None,
         };
-        Self { held, state, pending: BTreeMap::new(), mode, running: BTreeMap::new(), finished: Vec::new(), per_slot, done: BTreeMap::new() }
+        Self { held, state, pending: BTreeMap::new(), mode, running: BTreeMap::new(), finished: Vec::new(), per_slot, done: BTreeMap::new(), answered: Instant::now(), started: Instant::now() }
+    }
+
+    /// Holds the steps waiting for an action if nothing answered them for `every`: the actor
+    /// restarts its action timeout instead of giving the lease back while this learner
+    /// evaluates or trains to catch up with its train ratio.
+    fn hold(&mut self, client: &mut LeaseClient, transport: &Transport, every: Duration) -> anyhow::Result<()> {
+        if self.pending.is_empty() || self.answered.elapsed() < every {
+            return Ok(());
+        }
+        for step in self.pending.values() {
+            client.hold(transport, step, &self.held.grant.action)?;
+        }
+        client.flush(transport);
+        self.answered = Instant::now();
+        tracing::debug!(slots = self.pending.len(), "held the waiting train steps");
+        Ok(())
     }
 
     /// Whether a slot still runs episodes.
@@ -249,6 +274,7 @@ impl Lockstep {
         }
         client.flush(transport);
         self.pending.clear();
+        self.answered = Instant::now();
         Ok(true)
     }
 }
@@ -310,6 +336,8 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
             1 + ((env_steps - min) as f64 * config.buffer.train_ratio / batch_steps).floor() as u64
         }
     };
+    // Waiting train steps are held four times per `actor.action_timeout_ms` (at most every 10 s).
+    let hold_every = Duration::from_millis((config.actor.action_timeout_ms / 4).clamp(1, 10_000));
     let lag_updates = 2 * (config.buffer.chunk_steps as f64 * config.buffer.train_ratio / batch_steps).ceil() as u64 + 2;
     let mut evals = Vec::new();
     let mut train_returns: Vec<f64> = Vec::new();
@@ -369,6 +397,7 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
         if !finishing && !evaluating && allowed(state.env_steps) <= agent.updates() + lag_updates {
             busy |= train.act(&mut agent, &mut leases, &transport, metrics)?;
         }
+        train.hold(&mut leases, &transport, hold_every)?;
         if let Some(e) = eval.as_mut() {
             busy |= e.act(&mut agent, &mut leases, &transport, metrics)?;
             if e.all_done() {
@@ -384,7 +413,8 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
                 append_jsonl(
                     &metrics_path,
                     &serde_json::json!({"kind": "eval", "env_steps": state.env_steps, "updates": agent.updates(), "episodes": rets.len(),
-                        "return_mean": mean, "return_std": std, "length_mean": crate::episodes::mean_std(&lens).0, "seconds": started.elapsed().as_secs_f64()}),
+                        "return_mean": mean, "return_std": std, "length_mean": crate::episodes::mean_std(&lens).0, "seconds": started.elapsed().as_secs_f64(),
+                        "eval_seconds": e.started.elapsed().as_secs_f64()}),
                 )?;
                 leases.forget(e.held.grant.lease_id);
                 eval = None;
@@ -462,7 +492,9 @@ pub fn run_active(config: &Config, id: &str, max_env_steps: Option<u64>, metrics
             if u % config.learner.checkpoint_every_updates == 0 {
                 save(&agent, &mut state, batches.running_hash())?;
             }
-            // Learn of ended leases during long stretches of training.
+            // Learn of ended leases during long stretches of training, and keep the waiting
+            // train steps from timing out.
+            train.hold(&mut leases, &transport, hold_every)?;
             match leases.keep_alive(&transport) {
                 Ok(ended) => ended_leases.extend(ended),
                 Err(e) => tracing::warn!(error = %e, "a heartbeat failed"),

@@ -59,7 +59,7 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
             vec![b, c]
         }
         Decoder::Action => {
-            let meta = ActionMeta { lease_id: 1, responds_to_seq: 2, slot: 0, action_kind: ActionKind::Continuous, action_len: 3 };
+            let meta = ActionMeta { lease_id: 1, responds_to_seq: 2, slot: 0, action_kind: ActionKind::Continuous, action_len: 3, hold: false };
             let mut b = vec![0u8; 64];
             let n = wire::encode_action(&meta, &[1.0, 2.0, 3.0], &mut b).expect("seed encodes");
             b.truncate(n);
