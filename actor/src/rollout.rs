@@ -93,9 +93,9 @@ pub struct BenchReport {
     /// observation, action mapping and resets cost beyond the physics (the target for DMC
     /// proprio: ≥ 0.9).
     pub env_vs_bare_same_physics: Option<f64>,
-    /// MinAtar: the Python `minatar` package's random-policy steps per second, measured in the
-    /// same run (the bootstrap venv's Python), and our ratio to it (the median of the rounds'
-    /// ratios; target ≥ 50).
+    /// MinAtar `proprio`: the Python `minatar` package's random-policy steps per second, measured
+    /// in the same run (the bootstrap venv's Python), and our ratio to it (the median of the
+    /// rounds' ratios; target ≥ 50).
     pub python_steps_per_second: Option<f64>,
     pub vs_python: Option<f64>,
     /// Each round's figures, in order, to show the spread.
@@ -160,7 +160,8 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, rounds: u
     let mut obs_bytes = 0usize;
     let mut episode_over = true;
     let physics_steps_per_env_step = env.physics_steps_per_env_step();
-    let python_game = id.strip_prefix("minatar/");
+    // The package has no image observation: the baseline is for `proprio` (its `state()`) only.
+    let python_game = id.strip_prefix("minatar/").filter(|_| obs == ObsMode::Proprio);
     let mut per_round = Vec::new();
     for round in 0..rounds.max(1) {
         // The actions are drawn before the clock starts, as the Python baseline draws its own.
