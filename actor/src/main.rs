@@ -63,11 +63,11 @@ enum Command {
         obs: ObsArg,
         /// Env steps per round [default: 1000000 for MinAtar (tens of nanoseconds a step), 20000
         /// otherwise].
-        #[arg(long)]
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         steps: Option<u64>,
         /// Rounds, each timing our env and then its baseline; the report gives their medians.
-        #[arg(long, default_value_t = 5)]
-        rounds: usize,
+        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
+        rounds: u64,
         /// Render preset of vision frames: paper (dm_control's visuals) or fast.
         #[arg(long, default_value = "fast")]
         render: proto::config::RenderPreset,
@@ -139,7 +139,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Bench { env, obs, steps, rounds, render, json: _ } => {
             let steps = steps.unwrap_or(if env.starts_with("minatar/") { 1_000_000 } else { 20_000 });
-            let report = actor::rollout::bench(&env, obs.into(), render, steps, rounds, 0)?;
+            let report = actor::rollout::bench(&env, obs.into(), render, steps, rounds as usize, 0)?;
             println!("{}", serde_json::to_string(&report)?);
         }
         Command::Replay { env, state, actions, action_repeat } => {
