@@ -136,11 +136,21 @@ pub struct MetricsServer {
 
 impl MetricsServer {
     /// Writes `127.0.0.1:<port>` to `<dir>/metrics-<process>.addr`, so scrapers and tests can find
-    /// an endpoint whose port was picked at random (port 0).
+    /// an endpoint whose port was picked at random (port 0), and the same endpoint as a Prometheus
+    /// file-based service-discovery target to `<dir>/metrics-<process>.targets.json`, labelled
+    /// with `process` and `run` (the run folder's name): `deploy/prometheus.yml` scrapes every
+    /// process of every run under `runs/` through these files.
     pub fn write_address(&self, dir: &std::path::Path, process: &str) -> std::io::Result<std::path::PathBuf> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join(format!("metrics-{process}.addr"));
         std::fs::write(&path, self.local_addr().to_string())?;
+        let run = std::fs::canonicalize(dir)?.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let targets = serde_json::json!([{"targets": [self.local_addr().to_string()], "labels": {"process": process, "run": run}}]);
+        // Written whole and renamed into place: Prometheus watches these files.
+        let targets_path = dir.join(format!("metrics-{process}.targets.json"));
+        let tmp = dir.join(format!(".metrics-{process}.targets.json.tmp"));
+        std::fs::write(&tmp, targets.to_string())?;
+        std::fs::rename(&tmp, &targets_path)?;
         Ok(path)
     }
 
@@ -380,6 +390,22 @@ mod tests {
             head.contains(&format!("Content-Length: {}\r\n", body.len())),
             "{response}"
         );
+    }
+
+    #[test]
+    fn the_address_files_name_the_endpoint_for_tests_and_for_prometheus() {
+        let dir = std::env::temp_dir().join(format!("tandem-telemetry-{}", std::process::id())).join("run-7");
+        let server = serve_metrics(Registry::new(), 0, "test").unwrap();
+        let addr = server.write_address(&dir, "learner-active").unwrap();
+        assert_eq!(std::fs::read_to_string(&addr).unwrap(), server.local_addr().to_string());
+        let targets: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("metrics-learner-active.targets.json")).unwrap()).unwrap();
+        assert_eq!(
+            targets,
+            serde_json::json!([{"targets": [server.local_addr().to_string()], "labels": {"process": "learner-active", "run": "run-7"}}])
+        );
+        assert!(!dir.join(".metrics-learner-active.targets.json.tmp").exists());
+        let _ = std::fs::remove_dir_all(dir.parent().unwrap());
     }
 
     #[test]

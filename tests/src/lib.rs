@@ -93,6 +93,17 @@ impl Drop for Proc {
     }
 }
 
+/// `GET path` from `addr` (HTTP/1.1, connection closed by the server): the whole response.
+pub fn http_get(addr: &str, path: &str) -> String {
+    use std::io::{Read, Write};
+    let addr = addr.trim();
+    let mut s = std::net::TcpStream::connect(addr).unwrap_or_else(|e| panic!("{addr} accepts connections: {e}"));
+    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
+}
+
 /// Parses the last non-empty stdout line of a finished process as JSON, with its stderr on failure.
 pub fn last_json(name: &str, out: &Output) -> serde_json::Value {
     let stdout = String::from_utf8_lossy(&out.stdout);

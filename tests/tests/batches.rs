@@ -4,7 +4,7 @@
 use std::process::Command;
 use std::time::Duration;
 
-use tests::{last_json, Experiment, Proc};
+use tests::{http_get, last_json, Experiment, Proc};
 
 /// A running buffer-server of one experiment that holds the `pipeline` dataset of one actor run
 /// (ci preset: 2 slots × 100 steps); stopped with Ctrl-C when dropped. Derefs to the experiment.
@@ -72,20 +72,11 @@ fn a_tandem_learner_sees_the_same_batches_as_active() {
     assert!(distinct.len() > 1, "sampled batches should differ from one another: {active}");
     assert!(exp.run_dir.join("recordings/run1.rec").exists());
     let addr = std::fs::read_to_string(exp.run_dir.join("metrics-buffer-server.addr")).unwrap();
-    let metrics = http_get(&addr);
+    let metrics = http_get(&addr, "/metrics");
     assert!(metrics.contains("buffer_server_served_batches_total 12"), "{metrics}");
     assert!(metrics.contains("buffer_server_recording_batches{recording=\"run1\"} 6"), "{metrics}");
     assert!(metrics.contains("buffer_server_dataset_steps{dataset=\"pipeline\"} 200"), "{metrics}");
     assert!(metrics.contains("buffer_server_batch_seconds_count 12"), "{metrics}");
-}
-
-fn http_get(addr: &str) -> String {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(addr.trim()).unwrap();
-    write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    out
 }
 
 #[test]

@@ -8,10 +8,11 @@
 //! budget on 2 cores (measured over 5 seeds: all at 1.0 by 1650 env steps): batches of 8×16, train
 //! ratio 64, learning rate 1e-3 without warm-up (the paper's 4e-5 with 1000 warm-up updates needs
 //! far more updates than a CI test can afford).
+use std::collections::BTreeSet;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use tests::{bin, last_json, Experiment, Proc};
+use tests::{bin, http_get, last_json, Experiment, Proc};
 
 const LEARN: &[&str] = &[
     "--set",
@@ -225,4 +226,84 @@ fn an_evaluation_longer_than_the_action_timeout_holds_the_train_slots_instead_of
     assert_eq!(served["leases_action_timeout"], 0, "the train lease was lost to the action timeout: {served}");
     assert!(served["action_holds"].as_u64().unwrap() > 0, "{served}");
     assert!(summary["env_steps"].as_u64().unwrap() >= 650, "{summary}");
+}
+
+/// A metric's family name: a histogram's `_bucket`, `_sum` and `_count` series are its own.
+fn family(series: &str) -> &str {
+    ["_bucket", "_sum", "_count"].iter().find_map(|s| series.strip_suffix(s)).unwrap_or(series)
+}
+
+/// The metric families every process of the run exports now, scraped through the Prometheus
+/// targets they wrote (`metrics-<process>.targets.json`), by process.
+fn scrape_targets(run_dir: &std::path::Path) -> Vec<(String, BTreeSet<String>)> {
+    let mut scraped = Vec::new();
+    for entry in std::fs::read_dir(run_dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        let Some(process) = name.strip_prefix("metrics-").and_then(|n| n.strip_suffix(".targets.json")) else { continue };
+        let targets: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let target = targets[0]["targets"][0].as_str().unwrap().to_owned();
+        assert_eq!(targets[0]["labels"]["process"], process, "{name}: {targets}");
+        assert_eq!(targets[0]["labels"]["run"], run_dir.file_name().unwrap().to_string_lossy().as_ref(), "{name}: {targets}");
+        let addr = std::fs::read_to_string(run_dir.join(format!("metrics-{process}.addr"))).unwrap();
+        assert_eq!(target, addr, "{name} and the .addr file name the same endpoint");
+        let response = http_get(&target, "/metrics");
+        assert!(response.starts_with("HTTP/1.1 200"), "{process}: {response}");
+        let body = response.split_once("\r\n\r\n").unwrap().1;
+        let families = body
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.is_empty())
+            .map(|l| family(l.split(['{', ' ']).next().unwrap()).to_owned())
+            .collect();
+        scraped.push((process.to_owned(), families));
+    }
+    scraped.sort();
+    scraped
+}
+
+/// The metric families the Grafana dashboard's queries use.
+fn dashboard_metrics() -> BTreeSet<String> {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/grafana/tandem.json");
+    let dashboard: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut exprs = Vec::new();
+    for panel in dashboard["panels"].as_array().unwrap() {
+        for target in panel["targets"].as_array().into_iter().flatten() {
+            exprs.push(target["expr"].as_str().unwrap().to_owned());
+        }
+    }
+    assert!(exprs.len() >= 20, "{} queries in {}", exprs.len(), path.display());
+    exprs
+        .iter()
+        .flat_map(|e| e.split(|c: char| !(c.is_ascii_alphanumeric() || c == '_')).map(str::to_owned).collect::<Vec<_>>())
+        .filter(|t| ["actor_", "learner_", "buffer_server_"].iter().any(|p| t.starts_with(p)))
+        .map(|t| family(&t).to_owned())
+        .collect()
+}
+
+#[test]
+fn every_process_is_a_prometheus_target_and_the_dashboard_plots_only_what_they_export() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let exp = Experiment::new("dashboard");
+    let server = exp.server();
+    let actor = exp.actor();
+    let learner = exp.learner(&["--set", "learner.eval_every_env_steps=300", "--max-env-steps", "450"]);
+    // After the first evaluation every labelled series has appeared (leases granted and ended).
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !exp.metrics().iter().any(|m| m["kind"] == "eval") {
+        assert!(Instant::now() < deadline, "no evaluation within 300 s");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let scraped = scrape_targets(&exp.run_dir);
+    let processes: Vec<&str> = scraped.iter().map(|(p, _)| p.as_str()).collect();
+    assert_eq!(processes, ["actor-a0", "buffer-server", "learner-active"]);
+    last_json("learner run", &learner.finish(Duration::from_secs(600)));
+    stop(actor, server);
+
+    let exported: BTreeSet<String> = scraped.into_iter().flat_map(|(_, f)| f).collect();
+    let plotted = dashboard_metrics();
+    let missing: Vec<&String> = plotted.difference(&exported).collect();
+    assert!(missing.is_empty(), "deploy/grafana/tandem.json plots metrics no process exports: {missing:?}\nexported: {exported:?}");
+    for process in ["actor_", "learner_", "buffer_server_"] {
+        assert!(plotted.iter().any(|m| m.starts_with(process)), "the dashboard shows no {process}* metric");
+    }
 }

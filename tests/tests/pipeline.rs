@@ -1,12 +1,10 @@
 //! The quickstart pipeline through the real binaries: an actor and a buffer-server as separate
 //! processes talking over iceoryx2, with durable storage audited from disk.
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use tests::{bin, last_json, Experiment};
+use tests::{bin, http_get, last_json, Experiment};
 
 trait Pipeline {
     /// The audited summary of every stored dataset, read back from disk.
@@ -35,14 +33,6 @@ fn wait_for_file(path: &Path, timeout: Duration) -> String {
         assert!(Instant::now() < deadline, "{} did not appear", path.display());
         std::thread::sleep(Duration::from_millis(20));
     }
-}
-
-fn http_get(addr: &str, path: &str) -> String {
-    let mut s = TcpStream::connect(addr).expect("metrics endpoint accepts connections");
-    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    out
 }
 
 fn metric(text: &str, name: &str) -> Option<f64> {
