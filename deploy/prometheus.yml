@@ -1,7 +1,7 @@
 # Prometheus scrape config for tandem runs. Every process writes its endpoint as a file-based
-# service-discovery target, <run_dir>/metrics-<process>.targets.json (labels: process, run), next
-# to its .addr file; this config scrapes every process of every run under runs/ (runs that ended
-# show as down). From the repository root:
+# service-discovery target, runs/prometheus/<run>.<process>.json (labels: process, run; the folder
+# is [telemetry] prometheus_targets), and removes it when it exits: this config scrapes every
+# running process of every run. From the repository root:
 #
 #   prometheus --config.file=deploy/prometheus.yml
 #
@@ -13,5 +13,5 @@ scrape_configs:
   - job_name: tandem
     file_sd_configs:
       # Relative to this file's folder.
-      - files: ["../runs/*/metrics-*.targets.json"]
+      - files: ["../runs/prometheus/*.json"]
         refresh_interval: 10s

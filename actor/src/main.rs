@@ -117,8 +117,8 @@ fn main() -> anyhow::Result<()> {
             proto::telemetry::init_tracing(&config.telemetry.log);
             config.write_resolved(&config.experiment.run_dir, &format!("actor-{id}"))?;
             let metrics = actor::metrics::ActorMetrics::new();
-            let server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.actor_metrics_port, "actor")?;
-            server.write_address(&config.experiment.run_dir, &format!("actor-{id}"))?;
+            let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.actor_metrics_port, "actor")?;
+            server.write_address(&config.experiment.run_dir, &format!("actor-{id}"), &config.telemetry.prometheus_targets)?;
             let summary = actor::pipeline::run(&config, &id, &dataset, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
@@ -127,8 +127,8 @@ fn main() -> anyhow::Result<()> {
             proto::telemetry::init_tracing(&config.telemetry.log);
             config.write_resolved(&config.experiment.run_dir, &format!("actor-{id}"))?;
             let metrics = actor::metrics::ActorMetrics::new();
-            let server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.actor_metrics_port, "actor")?;
-            server.write_address(&config.experiment.run_dir, &format!("actor-{id}"))?;
+            let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.actor_metrics_port, "actor")?;
+            server.write_address(&config.experiment.run_dir, &format!("actor-{id}"), &config.telemetry.prometheus_targets)?;
             let summary = actor::serve::serve(&config, &id, &dataset, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }

@@ -81,8 +81,8 @@ fn main() -> anyhow::Result<()> {
             proto::telemetry::init_tracing(&config.telemetry.log);
             config.write_resolved(&config.experiment.run_dir, "buffer-server")?;
             let metrics = buffer_server::metrics::BufferMetrics::new();
-            let server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.buffer_metrics_port, "buffer-server")?;
-            server.write_address(&config.experiment.run_dir, "buffer-server")?;
+            let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.buffer_metrics_port, "buffer-server")?;
+            server.write_address(&config.experiment.run_dir, "buffer-server", &config.telemetry.prometheus_targets)?;
             let summaries = buffer_server::server::BufferServer::open(config, metrics)?.serve()?;
             println!("{}", serde_json::json!({ "datasets": summaries }));
         }

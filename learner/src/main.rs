@@ -88,8 +88,8 @@ fn main() -> anyhow::Result<()> {
             proto::telemetry::init_tracing(&config.telemetry.log);
             config.write_resolved(&config.experiment.run_dir, &format!("learner-{id}"))?;
             let metrics = learner::run::LearnerMetrics::new();
-            let server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.learner_metrics_port, "learner")?;
-            server.write_address(&config.experiment.run_dir, &format!("learner-{id}"))?;
+            let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.learner_metrics_port, "learner")?;
+            server.write_address(&config.experiment.run_dir, &format!("learner-{id}"), &config.telemetry.prometheus_targets)?;
             let summary = learner::run::run_active(&config, &id, max_env_steps, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }

@@ -107,6 +107,11 @@ pub struct TelemetryConfig {
     pub buffer_metrics_port: u16,
     /// The learner's Prometheus port on 127.0.0.1. Allowed as for `actor_metrics_port`. Default 0.
     pub learner_metrics_port: u16,
+    /// Folder where each process writes its endpoint as a Prometheus file-based service-discovery
+    /// target, `<run>.<process>.json` (labels `process`, `run`: the run folder's name), removed
+    /// when the process exits; `deploy/prometheus.yml` reads `runs/prometheus/*.json`. Relative
+    /// paths are from the working directory; empty: no target files. Default `"runs/prometheus"`.
+    pub prometheus_targets: PathBuf,
 }
 
 impl Default for TelemetryConfig {
@@ -116,6 +121,7 @@ impl Default for TelemetryConfig {
             actor_metrics_port: 0,
             buffer_metrics_port: 0,
             learner_metrics_port: 0,
+            prometheus_targets: PathBuf::from("runs/prometheus"),
         }
     }
 }

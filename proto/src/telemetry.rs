@@ -132,25 +132,32 @@ pub struct MetricsServer {
     stop: Option<oneshot::Sender<()>>,
     /// The server thread, joined on shutdown so the port is free when shutdown returns.
     thread: Option<JoinHandle<()>>,
+    /// The Prometheus target file written for this endpoint, removed on shutdown.
+    targets_file: Option<std::path::PathBuf>,
 }
 
 impl MetricsServer {
     /// Writes `127.0.0.1:<port>` to `<dir>/metrics-<process>.addr`, so scrapers and tests can find
-    /// an endpoint whose port was picked at random (port 0), and the same endpoint as a Prometheus
-    /// file-based service-discovery target to `<dir>/metrics-<process>.targets.json`, labelled
-    /// with `process` and `run` (the run folder's name): `deploy/prometheus.yml` scrapes every
-    /// process of every run under `runs/` through these files.
-    pub fn write_address(&self, dir: &std::path::Path, process: &str) -> std::io::Result<std::path::PathBuf> {
+    /// an endpoint whose port was picked at random (port 0), and, unless `targets` is empty, the
+    /// same endpoint as a Prometheus file-based service-discovery target to
+    /// `<targets>/<run>.<process>.json`, labelled with `process` and `run` (the name of `dir`, the
+    /// run folder). Prometheus globs only file names, so the targets of all runs share one folder
+    /// (`deploy/prometheus.yml` reads `runs/prometheus/*.json`); the file goes when the server does.
+    pub fn write_address(&mut self, dir: &std::path::Path, process: &str, targets: &std::path::Path) -> std::io::Result<std::path::PathBuf> {
         std::fs::create_dir_all(dir)?;
         let path = dir.join(format!("metrics-{process}.addr"));
         std::fs::write(&path, self.local_addr().to_string())?;
-        let run = std::fs::canonicalize(dir)?.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let targets = serde_json::json!([{"targets": [self.local_addr().to_string()], "labels": {"process": process, "run": run}}]);
-        // Written whole and renamed into place: Prometheus watches these files.
-        let targets_path = dir.join(format!("metrics-{process}.targets.json"));
-        let tmp = dir.join(format!(".metrics-{process}.targets.json.tmp"));
-        std::fs::write(&tmp, targets.to_string())?;
-        std::fs::rename(&tmp, &targets_path)?;
+        if !targets.as_os_str().is_empty() {
+            let run = std::fs::canonicalize(dir)?.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let entry = serde_json::json!([{"targets": [self.local_addr().to_string()], "labels": {"process": process, "run": run}}]);
+            std::fs::create_dir_all(targets)?;
+            // Written whole and renamed into place: Prometheus watches the folder.
+            let file = targets.join(format!("{run}.{process}.json"));
+            let tmp = targets.join(format!(".{run}.{process}.json.tmp"));
+            std::fs::write(&tmp, entry.to_string())?;
+            std::fs::rename(&tmp, &file)?;
+            self.targets_file = Some(file);
+        }
         Ok(path)
     }
 
@@ -165,6 +172,9 @@ impl MetricsServer {
     }
 
     fn stop_and_join(&mut self) {
+        if let Some(file) = self.targets_file.take() {
+            let _ = std::fs::remove_file(file);
+        }
         if let Some(stop) = self.stop.take() {
             // An error means the loop already ended, which is what we want.
             let _ = stop.send(());
@@ -218,6 +228,7 @@ pub fn serve_metrics(
         local_addr,
         stop: Some(stop),
         thread: Some(thread),
+        targets_file: None,
     })
 }
 
@@ -393,19 +404,25 @@ mod tests {
     }
 
     #[test]
-    fn the_address_files_name_the_endpoint_for_tests_and_for_prometheus() {
-        let dir = std::env::temp_dir().join(format!("tandem-telemetry-{}", std::process::id())).join("run-7");
-        let server = serve_metrics(Registry::new(), 0, "test").unwrap();
-        let addr = server.write_address(&dir, "learner-active").unwrap();
+    fn the_address_files_name_the_endpoint_for_tests_and_for_prometheus_until_it_stops() {
+        let root = std::env::temp_dir().join(format!("tandem-telemetry-{}", std::process::id()));
+        let (dir, targets) = (root.join("run-7"), root.join("prometheus"));
+        let mut server = serve_metrics(Registry::new(), 0, "test").unwrap();
+        let addr = server.write_address(&dir, "learner-active", &targets).unwrap();
         assert_eq!(std::fs::read_to_string(&addr).unwrap(), server.local_addr().to_string());
-        let targets: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("metrics-learner-active.targets.json")).unwrap()).unwrap();
+        let file = targets.join("run-7.learner-active.json");
+        let entry: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
         assert_eq!(
-            targets,
+            entry,
             serde_json::json!([{"targets": [server.local_addr().to_string()], "labels": {"process": "learner-active", "run": "run-7"}}])
         );
-        assert!(!dir.join(".metrics-learner-active.targets.json.tmp").exists());
-        let _ = std::fs::remove_dir_all(dir.parent().unwrap());
+        assert_eq!(std::fs::read_dir(&targets).unwrap().count(), 1, "no temporary file is left");
+        server.shutdown();
+        assert!(!file.exists(), "the target goes with the endpoint");
+        let mut quiet = serve_metrics(Registry::new(), 0, "test").unwrap();
+        quiet.write_address(&dir, "actor-a0", std::path::Path::new("")).unwrap();
+        assert_eq!(std::fs::read_dir(&targets).unwrap().count(), 0, "an empty targets folder writes none");
+        let _ = std::fs::remove_dir_all(&root);
     }
 
     #[test]

@@ -151,10 +151,18 @@ impl Experiment {
             format!("experiment.namespace=\"{}\"", self.ns),
             "--set".to_owned(),
             format!("experiment.run_dir=\"{}\"", self.run_dir.display()),
+            // Prometheus targets inside the run folder, not in the shared `runs/prometheus`.
+            "--set".to_owned(),
+            format!("telemetry.prometheus_targets=\"{}\"", self.targets_dir().display()),
         ];
         a.extend(self.sets.iter().cloned());
         a.extend(extra.iter().map(|s| s.to_string()));
         a
+    }
+
+    /// Where this experiment's processes write their Prometheus targets.
+    pub fn targets_dir(&self) -> PathBuf {
+        self.run_dir.join("prometheus")
     }
 
     /// `buffer-server serve` of this experiment.

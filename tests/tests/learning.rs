@@ -233,19 +233,19 @@ fn family(series: &str) -> &str {
     ["_bucket", "_sum", "_count"].iter().find_map(|s| series.strip_suffix(s)).unwrap_or(series)
 }
 
-/// The metric families every process of the run exports now, scraped through the Prometheus
-/// targets they wrote (`metrics-<process>.targets.json`), by process.
-fn scrape_targets(run_dir: &std::path::Path) -> Vec<(String, BTreeSet<String>)> {
+/// The metric families every process of the experiment exports now, scraped through the
+/// Prometheus targets they wrote (`<targets>/<run>.<process>.json`), by process.
+fn scrape_targets(exp: &Experiment) -> Vec<(String, BTreeSet<String>)> {
+    let run = exp.run_dir.file_name().unwrap().to_string_lossy().into_owned();
     let mut scraped = Vec::new();
-    for entry in std::fs::read_dir(run_dir).unwrap() {
+    for entry in std::fs::read_dir(exp.targets_dir()).unwrap() {
         let path = entry.unwrap().path();
         let name = path.file_name().unwrap().to_string_lossy().into_owned();
-        let Some(process) = name.strip_prefix("metrics-").and_then(|n| n.strip_suffix(".targets.json")) else { continue };
+        let process = name.strip_prefix(&format!("{run}.")).and_then(|n| n.strip_suffix(".json")).unwrap_or_else(|| panic!("{name}"));
         let targets: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
         let target = targets[0]["targets"][0].as_str().unwrap().to_owned();
-        assert_eq!(targets[0]["labels"]["process"], process, "{name}: {targets}");
-        assert_eq!(targets[0]["labels"]["run"], run_dir.file_name().unwrap().to_string_lossy().as_ref(), "{name}: {targets}");
-        let addr = std::fs::read_to_string(run_dir.join(format!("metrics-{process}.addr"))).unwrap();
+        assert_eq!(targets[0]["labels"], serde_json::json!({"process": process, "run": run}), "{name}: {targets}");
+        let addr = std::fs::read_to_string(exp.run_dir.join(format!("metrics-{process}.addr"))).unwrap();
         assert_eq!(target, addr, "{name} and the .addr file name the same endpoint");
         let response = http_get(&target, "/metrics");
         assert!(response.starts_with("HTTP/1.1 200"), "{process}: {response}");
@@ -293,11 +293,13 @@ fn every_process_is_a_prometheus_target_and_the_dashboard_plots_only_what_they_e
         assert!(Instant::now() < deadline, "no evaluation within 300 s");
         std::thread::sleep(Duration::from_millis(200));
     }
-    let scraped = scrape_targets(&exp.run_dir);
+    let scraped = scrape_targets(&exp);
     let processes: Vec<&str> = scraped.iter().map(|(p, _)| p.as_str()).collect();
     assert_eq!(processes, ["actor-a0", "buffer-server", "learner-active"]);
     last_json("learner run", &learner.finish(Duration::from_secs(600)));
     stop(actor, server);
+    let left: Vec<_> = std::fs::read_dir(exp.targets_dir()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "targets of stopped processes must go: {left:?}");
 
     let exported: BTreeSet<String> = scraped.into_iter().flat_map(|(_, f)| f).collect();
     let plotted = dashboard_metrics();
