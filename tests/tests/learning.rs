@@ -286,7 +286,8 @@ fn every_process_is_a_prometheus_target_and_the_dashboard_plots_only_what_they_e
     let exp = Experiment::new("dashboard");
     let server = exp.server();
     let actor = exp.actor();
-    let learner = exp.learner(&["--set", "learner.eval_every_env_steps=300", "--max-env-steps", "450"]);
+    // Long enough after the first evaluation (300 env steps) for the scrape below to find the learner running.
+    let learner = exp.learner(&["--set", "learner.eval_every_env_steps=300", "--max-env-steps", "700"]);
     // After the first evaluation every labelled series has appeared (leases granted and ended).
     let deadline = Instant::now() + Duration::from_secs(300);
     while !exp.metrics().iter().any(|m| m["kind"] == "eval") {
