@@ -439,7 +439,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         round += 1;
         if link.writer.last_recipients() == 0 {
             link.recover(&mut slots)?;
-        } else if round % ACK_EVERY_ROUNDS == 0 {
+        } else if round.is_multiple_of(ACK_EVERY_ROUNDS) {
             link.trim(&mut slots)?;
         }
         if transport.termination_requested() {

@@ -16,7 +16,7 @@ use crate::sampler::WindowStart;
 use crate::store::FrameLoc;
 
 /// Set in the `stream` key for rows cut from the overlay dataset.
-pub const OVERLAY_STREAM_BIT: u32 = 1 << 31;
+pub use proto::regime::OVERLAY_STREAM_BIT;
 
 /// The datasets a batch is cut from: the base and, for `with_overlay`, the overlay.
 pub struct Pool<'a> {

@@ -93,33 +93,8 @@ impl WindowSampler {
     }
 }
 
-/// Keeps an online learner at the configured train ratio: replayed steps per inserted env step.
-///
-/// With `r = train_ratio`, `B·T = batch_steps` and `m = min_steps`, after `n` inserted steps the
-/// learner may have had `0` batches while `n < m`, and `1 + ⌊(n − m)·r / (B·T)⌋` from then on:
-/// the first batch as soon as the buffer holds `m` steps, then one batch per `B·T / r` env steps
-/// (with the paper's 512 and 16×64: one train step per 2 env steps).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RatioLimiter {
-    pub train_ratio: f64,
-    pub batch_steps: u64,
-    pub min_steps: u64,
-}
-
-impl RatioLimiter {
-    /// Total batches allowed after `inserted` env steps.
-    pub fn allowed(&self, inserted: u64) -> u64 {
-        if inserted < self.min_steps {
-            return 0;
-        }
-        1 + ((inserted - self.min_steps) as f64 * self.train_ratio / self.batch_steps as f64).floor() as u64
-    }
-
-    /// Whether batch number `served` (0-based) may be handed out after `inserted` env steps.
-    pub fn may_serve(&self, served: u64, inserted: u64) -> bool {
-        served < self.allowed(inserted)
-    }
-}
+/// The train-ratio limiter: the one rule of `proto::regime`.
+pub use proto::regime::TrainRatio as RatioLimiter;
 
 #[cfg(test)]
 mod tests {

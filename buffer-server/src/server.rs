@@ -323,7 +323,11 @@ impl BufferServer {
                 steps: 0,
                 episodes: 0,
             };
-            self.open_dataset(&reg.dataset, Some(fresh))?;
+            if let Err(e) = self.open_dataset(&reg.dataset, Some(fresh)) {
+                // A damaged dataset is refused to its producer; the server serves on.
+                tracing::error!(dataset = %reg.dataset, actor = %reg.actor, error = %e, "cannot open the dataset");
+                return Ok(error(ErrorCode::UnknownDataset, format!("dataset {:?}: {e}", reg.dataset)));
+            }
         }
         let ds = self.datasets.get_mut(&reg.dataset).expect("inserted above");
         let images = matches!(reg.obs, ObsSpec::Image { .. });
@@ -538,8 +542,27 @@ impl BufferServer {
         let dir = self.datasets_dir().join(name);
         let mut meta = match (DatasetMeta::load(&dir)?, fresh) {
             (Some(meta), _) => meta,
-            (None, Some(fresh)) => fresh,
-            (None, None) => return Ok(false),
+            (None, fresh) => {
+                match crate::store::orphaned_segments(&dir)? {
+                    Some(records) if records > 0 => {
+                        return Err(StoreError::Meta {
+                            path: dir.join("meta.json"),
+                            detail: format!(
+                                "missing, but the folder's segments hold {records} records: the dataset is damaged and is not used; \
+                                 restore its meta.json (e.g. from a backup), or move the folder out of {} to start a new dataset of that name",
+                                self.datasets_dir().display()
+                            ),
+                        }
+                        .into());
+                    }
+                    // A folder an older version left half-created holds no records.
+                    Some(_) => std::fs::remove_dir_all(&dir).map_err(|source| StoreError::Io { path: dir.clone(), source })?,
+                    None => {}
+                }
+                let Some(fresh) = fresh else { return Ok(false) };
+                crate::store::create_dataset(&dir, &fresh)?;
+                fresh
+            }
         };
         let (writer, report) = DatasetWriter::open(&dir, self.config.buffer.chunk_steps, self.config.buffer.fsync)?;
         let index = Index::load(&dir)?;
@@ -811,7 +834,7 @@ impl BufferServer {
         if let Ok(entries) = std::fs::read_dir(self.datasets_dir()) {
             for e in entries.flatten() {
                 let name = e.file_name().to_string_lossy().into_owned();
-                if !self.datasets.contains_key(&name) && DatasetMeta::load(&e.path()).ok().flatten().is_some_and(|m| keep(&m)) {
+                if valid_name(&name) && !self.datasets.contains_key(&name) && DatasetMeta::load(&e.path()).ok().flatten().is_some_and(|m| keep(&m)) {
                     names.push(name);
                 }
             }

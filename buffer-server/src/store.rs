@@ -108,6 +108,46 @@ impl DatasetMeta {
     }
 }
 
+/// Creates the dataset folder `dir` with `meta` and an empty first segment as one step: both are
+/// written into a hidden sibling folder (`.<name>.creating`), synced, and renamed into place, so a
+/// crash at any point leaves either no dataset or a whole one (never a folder without metadata).
+/// A leftover hidden folder of an earlier crash is removed first (it never held acknowledged data).
+pub fn create_dataset(dir: &Path, meta: &DatasetMeta) -> Result<(), StoreError> {
+    let parent = dir.parent().ok_or_else(|| StoreError::Meta { path: dir.to_owned(), detail: "a dataset folder needs a parent folder".into() })?;
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    fs::create_dir_all(parent).map_err(io_err(parent))?;
+    let tmp = parent.join(format!(".{name}.creating"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    fs::create_dir(&tmp).map_err(io_err(&tmp))?;
+    meta.save(&tmp)?;
+    let segment = segment_path(&tmp, 0);
+    let mut file = File::create(&segment).map_err(io_err(&segment))?;
+    file.write_all(SEGMENT_MAGIC).and_then(|_| file.sync_all()).map_err(io_err(&segment))?;
+    sync_dir(&tmp)?;
+    fs::rename(&tmp, dir).map_err(io_err(dir))?;
+    sync_dir(parent)
+}
+
+/// `Some(records)` if `dir` exists but holds no `meta.json`: with 0 records an unfinished creation
+/// of an older version (safe to create anew), damage otherwise.
+pub fn orphaned_segments(dir: &Path) -> Result<Option<u64>, StoreError> {
+    if !dir.exists() || dir.join("meta.json").exists() {
+        return Ok(None);
+    }
+    let mut records = 0u64;
+    for seg in segments(dir)? {
+        // A segment that cannot be read, or holds bytes past its magic, counts as holding data.
+        records += scan_segment(&seg, |_| {}).map(|r| r.records + (r.torn_tail_bytes > 0) as u64).unwrap_or(1);
+    }
+    Ok(Some(records))
+}
+
+fn sync_dir(dir: &Path) -> Result<(), StoreError> {
+    File::open(dir).and_then(|f| f.sync_all()).map_err(io_err(dir))
+}
+
 fn segment_path(dir: &Path, index: u32) -> PathBuf {
     dir.join(format!("segment-{index:06}.tds"))
 }
@@ -467,6 +507,50 @@ mod tests {
         let report = scan_segment(&seg, |_| {}).unwrap();
         assert_eq!((report.chunks, report.records), (1, 1));
         assert!(report.torn_tail_bytes > 0);
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    fn meta(name: &str) -> DatasetMeta {
+        DatasetMeta {
+            name: name.into(),
+            env: "toy/corridor".into(),
+            obs: proto::control::ObsSpec::Vector { dim: 2 },
+            action: proto::control::ActionSpec::Discrete { n: 2 },
+            sources: vec![],
+            render: String::new(),
+            run: ProducingRun::default(),
+            regime: None,
+            steps: 0,
+            episodes: 0,
+        }
+    }
+
+    #[test]
+    fn a_dataset_is_created_whole_and_a_crashed_creation_leaves_no_dataset_folder() {
+        let root = tmpdir("create");
+        let dir = root.join("d");
+        // A creation that crashed half-way left only its hidden folder behind.
+        fs::create_dir_all(root.join(".d.creating")).unwrap();
+        fs::write(root.join(".d.creating").join("segment-000000.tds"), SEGMENT_MAGIC).unwrap();
+        assert!(!dir.exists());
+        create_dataset(&dir, &meta("d")).unwrap();
+        assert_eq!(DatasetMeta::load(&dir).unwrap(), Some(meta("d")));
+        assert_eq!(segments(&dir).unwrap().len(), 1);
+        assert!(!root.join(".d.creating").exists());
+        assert_eq!(orphaned_segments(&dir).unwrap(), None, "a whole dataset has its metadata");
+        let _ = fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn segments_without_metadata_are_told_apart_from_an_empty_leftover_folder() {
+        let dir = tmpdir("orphan");
+        let (mut w, _) = DatasetWriter::open(&dir, 1, FsyncPolicy::Never).unwrap();
+        assert_eq!(orphaned_segments(&dir).unwrap(), Some(0), "only the segment magic: nothing stored");
+        w.append(0, 0, &header(0, 1), &[1]);
+        w.write_chunk(false).unwrap();
+        assert_eq!(orphaned_segments(&dir).unwrap(), Some(1));
+        meta("orphan").save(&dir).unwrap();
+        assert_eq!(orphaned_segments(&dir).unwrap(), None);
         let _ = fs::remove_dir_all(&dir);
     }
 }

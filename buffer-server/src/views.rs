@@ -34,46 +34,7 @@ use crate::sampler::Span;
 /// Steps per `uniform_half` block, per stream.
 pub const UNIFORM_HALF_BLOCK: u64 = 1024;
 
-/// The views a batch request may name, for error messages.
-pub const VIEW_NAMES: &str = "full, first_half, second_half, uniform_half[:<seed>], with_overlay:<dataset>";
-
-/// A parsed view name.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum View {
-    Full,
-    FirstHalf,
-    SecondHalf,
-    /// A seeded half in blocks; `None`: the experiment seed.
-    UniformHalf { seed: Option<u64> },
-    /// This dataset and the named one as one pool.
-    WithOverlay { overlay: String },
-}
-
-impl View {
-    /// Parses a view name; `None` for a name that is not a view.
-    pub fn parse(name: &str) -> Option<Self> {
-        Some(match name.split_once(':') {
-            None => match name {
-                "full" => View::Full,
-                "first_half" => View::FirstHalf,
-                "second_half" => View::SecondHalf,
-                "uniform_half" => View::UniformHalf { seed: None },
-                _ => return None,
-            },
-            Some(("uniform_half", seed)) => View::UniformHalf { seed: Some(seed.parse().ok()?) },
-            Some(("with_overlay", overlay)) if !overlay.is_empty() => View::WithOverlay { overlay: overlay.to_owned() },
-            Some(_) => return None,
-        })
-    }
-
-    /// The overlay dataset this view reads besides the base, if any.
-    pub fn overlay(&self) -> Option<&str> {
-        match self {
-            View::WithOverlay { overlay } => Some(overlay),
-            _ => None,
-        }
-    }
-}
+pub use proto::regime::{View, VIEW_NAMES};
 
 /// The first insertion index the sampler may draw from: FIFO eviction beyond `capacity` steps.
 pub fn held_from(index: &Index, capacity: u64) -> u64 {

@@ -273,6 +273,12 @@ impl Agent {
         &self.cfg
     }
 
+    /// Seeds the random draws of the updates and policy calls from here on (an offline learner
+    /// that starts from another agent's weights keeps its own seed).
+    pub fn set_seed(&mut self, seed: u64) {
+        self.cfg.seed = seed;
+    }
+
     /// Updates done so far.
     pub fn updates(&self) -> u64 {
         self.updates

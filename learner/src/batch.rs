@@ -54,6 +54,9 @@ pub struct BatchClient {
     running_hash: u64,
     /// The next batch may continue a hash this process did not see (a resumed learner).
     adopt_next: bool,
+    /// The running hash of exactly the batches this learner trained on since its start (from
+    /// its checkpoint's on resume): never taken over from the server.
+    own_hash: u64,
 }
 
 impl BatchClient {
@@ -69,7 +72,7 @@ impl BatchClient {
             other => return Err(BatchError::Layout("open".into(), format!("unexpected reply {other:?}"))),
         };
         let reader = StreamReader::connect(transport, &service, services::BUFFER_SERVER_PROCESS, &StreamOptions::for_batches(), CONTROL_TIMEOUT)?;
-        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash: wire::HASH_START, adopt_next: false })
+        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash: wire::HASH_START, adopt_next: false, own_hash: wire::HASH_START })
     }
 
     /// Continues from the running hash a checkpoint recorded. If the server's differs at the next
@@ -77,7 +80,14 @@ impl BatchClient {
     /// server's is taken over with a warning; from then on any difference is an error.
     pub fn resume_hash(&mut self, hash: u64) {
         self.running_hash = hash;
+        self.own_hash = hash;
         self.adopt_next = true;
+    }
+
+    /// The running hash of the batches this learner received (continued from the checkpoint's,
+    /// never the server's): what a Tandem learner compares with its Active twin's.
+    pub fn own_hash(&self) -> u64 {
+        self.own_hash
     }
 
     /// The running hash of the batches received so far.
@@ -124,6 +134,7 @@ impl BatchClient {
             .ok_or_else(|| BatchError::Layout(format!("{:?}", ready.index), "announced but did not arrive on the batch stream".into()))?;
         let view = BatchView::decode(frame.payload())?;
         self.running_hash = wire::batch_hash(self.running_hash, &view.bytes[wire::BATCH_META_BYTES..]);
+        self.own_hash = wire::batch_hash(self.own_hash, &view.bytes[wire::BATCH_META_BYTES..]);
         if std::mem::take(&mut self.adopt_next) && self.running_hash != ready.running_hash && view.meta.running_hash == ready.running_hash {
             tracing::warn!(
                 here = format!("{:016x}", self.running_hash),

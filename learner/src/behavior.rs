@@ -405,6 +405,11 @@ impl Behavior {
         self.policy.dist(feat)
     }
 
+    /// The first critic's value `[..]` of features `feat [.., F]` (the task critic, `extr`).
+    pub fn value(&self, feat: &Tensor) -> Tensor {
+        self.critics[0].value.mean(feat)
+    }
+
     /// Whether some critic needs an [`IntrinsicReward`].
     pub fn needs_intrinsic(&self) -> bool {
         self.critics.iter().any(|c| c.cfg.reward == RewardKind::Intrinsic)

@@ -1,10 +1,9 @@
 //! Running whole episodes on leased slots under a policy: evaluation (`eval` leases) and the
 //! random-policy baseline of `learner act`.
 //!
-//! Each round collects every step that arrived, hands the steps that wait for an action (all but
-//! `is_last`) to the policy as one batch, and publishes its actions. Returns are summed per slot
+//! Each round collects every step that arrived; once every running slot waits for an action the
+//! policy answers them as one batch (the lockstep the learners use). Returns are summed per slot
 //! and episode; an episode counts when its `is_last` step arrives.
-use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use proto::control::{ActionSpec, LeaseAmount, LeaseMode};
@@ -13,6 +12,7 @@ use proto::transport::Transport;
 use serde::Serialize;
 
 use crate::leasing::{LeaseClient, LeaseError, LeasedStep};
+use crate::regime::lockstep::Lockstep;
 
 /// A policy over a batch of steps of leased slots.
 pub trait Policy {
@@ -50,7 +50,7 @@ pub struct EpisodesSummary {
 }
 
 /// Leases `slots` slots in `mode` for `episodes_per_slot` episodes each and runs them under
-/// `policy`. Gives up after `timeout`.
+/// `policy`, in lockstep (the learner's own loop, `regime::lockstep`). Gives up after `timeout`.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episodes(
     transport: &Transport,
@@ -66,18 +66,19 @@ pub fn run_episodes(
     let held = client.lease(transport, slots, mode.clone(), LeaseAmount::Episodes(episodes_per_slot), seed, timeout)?;
     let lease = held.grant.lease_id;
     let spec = held.grant.action.clone();
-    let mut returns = Vec::new();
-    let mut lengths = Vec::new();
-    let mut running: BTreeMap<u32, (f64, u64)> = BTreeMap::new();
-    let mut done: BTreeMap<u32, u64> = BTreeMap::new();
-    let mut steps = 0u64;
+    let env = held.grant.env.clone();
+    let mut lockstep = Lockstep::new(held, None, crate::agent::PolicyMode::Eval, false);
     let mut failures = 0u64;
     let mut batch = Vec::new();
     let target = slots as u64 * episodes_per_slot;
     let mut ended = false;
-    while (returns.len() as u64) < target {
-        if started.elapsed() > timeout || transport.termination_requested() {
-            return Err(LeaseError::NoSlots { waited: started.elapsed(), why: format!("{} of {target} episodes finished in time", returns.len()) });
+    while !lockstep.all_done() {
+        let finished = lockstep.finished.len();
+        if transport.termination_requested() {
+            return Err(LeaseError::Interrupted(format!("{finished} of {target} episodes had finished")));
+        }
+        if started.elapsed() > timeout {
+            return Err(LeaseError::TimedOut { waited: started.elapsed(), why: format!("{finished} of {target} episodes finished in time") });
         }
         if client.keep_alive(transport)?.iter().any(|h| h.grant.lease_id == lease) {
             ended = true;
@@ -87,44 +88,27 @@ pub fn run_episodes(
             if ended {
                 // The actor gives the lease back after its last step, so everything is here.
                 return Err(LeaseError::Refused(format!(
-                    "lease {lease} ended (actor restarted, or gave up waiting for actions) after {} of {target} episodes",
-                    returns.len()
+                    "lease {lease} ended (actor restarted, or gave up waiting for actions) after {finished} of {target} episodes"
                 )));
             }
             client.wait(transport, Duration::from_millis(5))?;
             continue;
         }
-        let mut waiting = Vec::new();
-        for s in batch.iter().filter(|s| s.lease_id == lease) {
-            steps += 1;
-            let r = running.entry(s.slot).or_insert((0.0, 0));
-            if s.is_first {
-                *r = (0.0, 0);
-            } else {
-                r.0 += s.reward as f64;
-                r.1 += 1;
-            }
+        for s in batch.drain(..).filter(|s| s.lease_id == lease) {
             failures += s.env_failure as u64;
-            if s.is_last {
-                returns.push(r.0);
-                lengths.push(r.1 as f64);
-                *done.entry(s.slot).or_default() += 1;
-            } else {
-                waiting.push(s);
-            }
+            lockstep.take(s);
         }
-        if !waiting.is_empty() {
-            let actions = policy.act(&waiting, &spec);
-            for (s, a) in waiting.iter().zip(&actions) {
-                client.act(transport, s, &spec, a)?;
-            }
-            client.flush(transport);
+        if let Some(steps) = lockstep.ready() {
+            let actions = policy.act(&steps, &spec);
+            lockstep.answer(client, transport, &actions)?;
         }
     }
     client.forget(lease);
+    let returns: Vec<f64> = lockstep.finished.iter().map(|f| f.ret).collect();
+    let lengths: Vec<f64> = lockstep.finished.iter().map(|f| f.len as f64).collect();
     let (mean, std) = mean_std(&returns);
     Ok(EpisodesSummary {
-        env: held.grant.env,
+        env,
         mode: match mode {
             LeaseMode::Train { .. } => "train".into(),
             LeaseMode::Eval => "eval".into(),
@@ -133,7 +117,7 @@ pub fn run_episodes(
         return_mean: mean,
         return_std: std,
         length_mean: mean_std(&lengths).0,
-        steps,
+        steps: lockstep.received,
         env_failures: failures,
         seconds: started.elapsed().as_secs_f64(),
     })

@@ -32,6 +32,12 @@ pub enum LeaseError {
     NoSlots { waited: Duration, why: String },
     #[error("unexpected reply from the buffer-server: {0}")]
     Unexpected(String),
+    /// The episodes of a lease did not finish in time.
+    #[error("the episodes did not finish within {waited:?}: {why}")]
+    TimedOut { waited: Duration, why: String },
+    /// Ctrl-C (SIGINT/SIGTERM) arrived while waiting.
+    #[error("interrupted (SIGINT/SIGTERM): {0}")]
+    Interrupted(String),
 }
 
 /// One step of a leased slot, copied out of shared memory.

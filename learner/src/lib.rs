@@ -1,5 +1,6 @@
-//! The learner: DreamerV3 on tch. For now the libtorch self-check the test suite and
-//! `learner doctor` run; the agents build on it.
+//! The learner: DreamerV3 on tch (`agent`, `nets/`, `behavior`, `expl`, `optim`, `returns`,
+//! `checkpoint`), the online side (`leasing`, `batch`, `episodes`), the regimes on one training
+//! loop (`regime/`), the evaluation metrics and OOD ratio (`ood`), `bench` and `learner doctor`.
 pub mod batch;
 pub mod episodes;
 pub mod leasing;
@@ -10,8 +11,10 @@ pub mod bench;
 pub mod checkpoint;
 pub mod expl;
 pub mod nets;
+pub mod ood;
 pub mod optim;
 pub mod preset;
+pub mod regime;
 pub mod returns;
 pub mod run;
 #[cfg(test)]

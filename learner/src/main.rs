@@ -17,20 +17,49 @@ enum Command {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
-    /// Train an agent. `--regime active`: lease actor slots, act, train on recorded batches at the
-    /// configured train ratio, evaluate, checkpoint (resumes from the run folder's checkpoint).
-    /// Runs until SIGINT/SIGTERM or `--max-env-steps`; prints a JSON summary.
+    /// Train an agent in a regime (paper Sec. 2.2, 5.2). `active`: lease actor slots, act, train
+    /// on recorded batches at the train ratio. `passive`: train from scratch on a finished dataset
+    /// of an Active run (as many updates as the Active made). `tandem`: replay the Active's
+    /// recorded batches one by one, live beside it or later. Every regime evaluates on `eval`
+    /// leases, checkpoints and resumes from its folder; prints a JSON summary at the end or on
+    /// SIGINT/SIGTERM.
     Run {
         #[command(flatten)]
         config: ConfigArgs,
         /// Learner name, unique within the experiment (also its recording's name and folder).
         #[arg(long, default_value = "active")]
         id: String,
-        #[arg(long, value_parser = ["active"], default_value = "active")]
-        regime: String,
-        /// Stop after this many env steps (default: run until interrupted).
+        /// active, passive or tandem.
+        #[arg(long, default_value = "active")]
+        regime: proto::regime::Regime,
+        /// Active: stop after this many env steps (default: run until interrupted).
         #[arg(long)]
         max_env_steps: Option<u64>,
+        /// Offline: the Active learner's folder (default `<run_dir>/active`): its dataset,
+        /// update count, recording, batch hashes and update-0 weights.
+        #[arg(long)]
+        from_run: Option<std::path::PathBuf>,
+        /// Passive: the dataset to train on (default: the Active's `learner.dataset`).
+        #[arg(long)]
+        dataset: Option<String>,
+        /// Passive: its view: full, second_half ("expert"), first_half ("suboptimal"),
+        /// uniform_half[:<seed>] ("mixed").
+        #[arg(long, default_value = "full")]
+        view: proto::regime::View,
+        /// Offline: updates to run (default: as many as the Active made).
+        #[arg(long)]
+        max_updates: Option<u64>,
+        /// Offline: `own` initial weights (own seed), or `same` as the Active's update-0 weights.
+        #[arg(long, default_value = "own", value_parser = ["own", "same"])]
+        init: String,
+        /// Passive: collect `learner.collect_steps` steps of its own policy into dataset `<id>`:
+        /// never, fixed:<every N env steps>, ood:<OOD-ratio threshold> (checked at each evaluation).
+        #[arg(long, default_value = "never")]
+        interact: proto::regime::Interaction,
+        /// The agent's seed (default: the experiment's for the Active; offline learners mix it
+        /// with their name, so they are initialised independently).
+        #[arg(long)]
+        seed: Option<u64>,
     },
     /// Time one train step of a preset on the bench input (16×64 batch of a 64×64×3 image and a
     /// 7-dim vector, 6-dim continuous action) and print the breakdown as JSON.
@@ -83,14 +112,15 @@ fn main() -> anyhow::Result<()> {
         learner::alloc::keep_freed_memory();
     }
     match cli.command {
-        Command::Run { config, id, regime: _, max_env_steps } => {
+        Command::Run { config, id, regime, max_env_steps, from_run, dataset, view, max_updates, init, interact, seed } => {
             let config = config.load()?;
             proto::telemetry::init_tracing(&config.telemetry.log);
             config.write_resolved(&config.experiment.run_dir, &format!("learner-{id}"))?;
             let metrics = learner::run::LearnerMetrics::new();
             let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.learner_metrics_port, "learner")?;
             server.write_address(&config.experiment.run_dir, &format!("learner-{id}"), &config.telemetry.prometheus_targets)?;
-            let summary = learner::run::run_active(&config, &id, max_env_steps, &metrics)?;
+            let opts = learner::regime::Options { regime, from_run, dataset, view, max_updates, init_same: init == "same", interact, seed, max_env_steps };
+            let summary = learner::regime::run(&config, &id, opts, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Bench { preset, device, steps, json: _, default_malloc: _ } => {

@@ -317,6 +317,10 @@ pub struct LearnerConfig {
     /// (`w_task = 1 − w_expl`; 1 is the paper's pure exploration, 0.5 its mixed reward).
     /// Allowed: 0..=1. Default 1.
     pub w_expl: f64,
+    /// Env steps an offline learner collects with its own policy each time its interaction
+    /// schedule asks (`learner run --interact fixed:N|ood:T`; paper Sec. 5.2: 2K), spread over
+    /// `slots` slots. Allowed: >= 1. Default 2000.
+    pub collect_steps: u64,
 }
 
 impl Default for LearnerConfig {
@@ -335,6 +339,7 @@ impl Default for LearnerConfig {
             warmup_updates: 1000,
             behavior: "task".to_owned(),
             w_expl: 1.0,
+            collect_steps: 2000,
         }
     }
 }
@@ -886,6 +891,9 @@ impl LearnerConfig {
         check_one_of("learner.behavior", &self.behavior, BEHAVIORS)?;
         if !(0.0..=1.0).contains(&self.w_expl) {
             return Err(invalid("learner.w_expl", self.w_expl, "a number in 0..=1 (w_task = 1 - w_expl)"));
+        }
+        if self.collect_steps == 0 {
+            return Err(invalid("learner.collect_steps", self.collect_steps, ">= 1"));
         }
         Ok(())
     }

@@ -4,6 +4,7 @@
 //!   [`wire::FrameHeader`], and their validating decoders.
 //! - [`control`]: control messages (leases, batch requests, errors) in msgpack.
 //! - [`names`]: experiment namespaces and the service names derived from them.
+//! - [`regime`]: regimes, interaction schedules, view names and the train-ratio rule.
 //! - [`transport`]: the thin layer over iceoryx2 that every process uses.
 //! - [`cli`]: the config arguments every binary shares.
 //! - [`rng`]: a small seedable generator.
@@ -15,6 +16,7 @@ pub mod config;
 pub mod control;
 pub mod fuzz;
 pub mod names;
+pub mod regime;
 pub mod rng;
 pub mod telemetry;
 pub mod transport;

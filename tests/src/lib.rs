@@ -38,24 +38,44 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
-/// A child process that is killed when dropped, so a failing test leaves no orphans.
+/// A child process that is killed when dropped, so a failing test leaves no orphans. Its stdout
+/// and stderr are read while it runs (by one thread each), so a chatty child (`RUST_LOG=debug`)
+/// never blocks on a full pipe.
 pub struct Proc {
     pub name: String,
     child: Option<Child>,
+    stdout: Option<std::thread::JoinHandle<Vec<u8>>>,
+    stderr: Option<std::thread::JoinHandle<Vec<u8>>>,
+}
+
+fn drain(mut pipe: impl std::io::Read + Send + 'static) -> std::thread::JoinHandle<Vec<u8>> {
+    std::thread::spawn(move || {
+        let mut out = Vec::new();
+        let _ = pipe.read_to_end(&mut out);
+        out
+    })
 }
 
 impl Proc {
     pub fn spawn(name: &str, cmd: &mut Command) -> Self {
-        let child = cmd
+        let mut child = cmd
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
-        Self { name: name.to_owned(), child: Some(child) }
+        let stdout = child.stdout.take().map(drain);
+        let stderr = child.stderr.take().map(drain);
+        Self { name: name.to_owned(), child: Some(child), stdout, stderr }
     }
 
     pub fn pid(&self) -> u32 {
         self.child.as_ref().expect("running").id()
+    }
+
+    /// The output read so far is complete once the child exited and closed its pipes.
+    fn output(&mut self, status: std::process::ExitStatus) -> Output {
+        let take = |h: Option<std::thread::JoinHandle<Vec<u8>>>| h.map(|h| h.join().unwrap_or_default()).unwrap_or_default();
+        Output { status, stdout: take(self.stdout.take()), stderr: take(self.stderr.take()) }
     }
 
     /// Waits for exit (killing it after `timeout`) and returns its output.
@@ -63,13 +83,14 @@ impl Proc {
         let mut child = self.child.take().expect("running");
         let deadline = Instant::now() + timeout;
         while Instant::now() < deadline {
-            if child.try_wait().expect("try_wait").is_some() {
-                return child.wait_with_output().expect("output");
+            if let Some(status) = child.try_wait().expect("try_wait") {
+                return self.output(status);
             }
             std::thread::sleep(Duration::from_millis(20));
         }
         let _ = child.kill();
-        let out = child.wait_with_output().expect("output");
+        let status = child.wait().expect("wait");
+        let out = self.output(status);
         panic!(
             "{} did not exit within {timeout:?}; stderr:\n{}",
             self.name,

@@ -21,27 +21,32 @@ fn args(ns: &str, run_dir: &Path, extra: &[&str]) -> Vec<String> {
 }
 
 /// The acknowledged-steps counter of the running server (whose address file the test removed
-/// before starting it, so a stale file of its predecessor is never read).
-fn acknowledged_metric(run_dir: &Path) -> u64 {
+/// before starting it, so a stale file of its predecessor is never read), once it reaches
+/// `at_least`: kill points follow the server's progress, not the clock, so a slow or busy
+/// machine moves them in time but not in what they test.
+fn acknowledged_at_least(run_dir: &Path, at_least: u64) -> u64 {
     let path = run_dir.join("metrics-buffer-server.addr");
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let mut last = None;
     loop {
-        if path.exists() {
-            if let Ok(addr) = std::fs::read_to_string(&path) {
-                if let Ok(mut s) = std::net::TcpStream::connect(addr.trim()) {
-                    use std::io::{Read, Write};
-                    let _ = write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
-                    let mut text = String::new();
-                    let _ = s.read_to_string(&mut text);
-                    if let Some(v) = text.lines().find_map(|l| l.strip_prefix("buffer_server_acknowledged_steps_total ")) {
-                        return v.trim().parse().unwrap();
-                    }
-                }
+        if let Some(v) = std::fs::read_to_string(&path).ok().and_then(|addr| acknowledged_metric(&addr)) {
+            if v >= at_least {
+                return v;
             }
+            last = Some(v);
         }
-        assert!(Instant::now() < deadline, "the buffer-server's metrics did not come up");
-        std::thread::sleep(Duration::from_millis(20));
+        assert!(Instant::now() < deadline, "the buffer-server acknowledged {last:?} steps in 120 s, not {at_least}");
+        std::thread::sleep(Duration::from_millis(5));
     }
+}
+
+fn acknowledged_metric(addr: &str) -> Option<u64> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr.trim()).ok()?;
+    write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    text.lines().find_map(|l| l.strip_prefix("buffer_server_acknowledged_steps_total ")).and_then(|v| v.trim().parse().ok())
 }
 
 fn stored(run_dir: &PathBuf) -> serde_json::Value {
@@ -62,9 +67,10 @@ fn the_buffer_server_killed_repeatedly_during_ingest_keeps_every_acknowledged_st
     // 2 slots × 400 000 steps, every 64-step chunk fsynced: long enough to be killed mid-stream.
     let actor = Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(args(&ns, &run_dir, &["--set", "pipeline.steps_per_slot=400000"])));
     let mut held_before = 0u64;
-    for kill in 0..4 {
-        std::thread::sleep(Duration::from_millis(300 + 150 * kill));
-        let acked = acknowledged_metric(&run_dir);
+    // Kill points in acknowledged steps of each server instance: right after the first chunk
+    // (the dataset was just created), then deeper into the stream.
+    for (kill, at_least) in [1u64, 3_000, 20_000, 60_000].into_iter().enumerate() {
+        let acked = acknowledged_at_least(&run_dir, at_least);
         let _ = Command::new("kill").args(["-KILL", &server.pid().to_string()]).status();
         let _ = server.finish(Duration::from_secs(10));
         let s = stored(&run_dir);

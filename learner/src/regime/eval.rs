@@ -1,0 +1,135 @@
+//! Scoring a finished evaluation with the paper's metrics (Sec. 3.2, App. A.7; formulas in
+//! `ood.rs`): episode score; world-model loss on each episode's last ≤ 500 steps, per episode and
+//! then averaged, total and per term; the same loss on as many windows of the same length sampled
+//! from the agent's own view (a batch stream of its own, `<learner>-ref`, so the agent's training
+//! batches and its recording are untouched); their ratio; the value of each window's first state
+//! against the discounted return from there. The world model is not updated. Evaluations of more
+//! than [`METRIC_EPISODES`] episodes score all of them but compute the world-model metrics on the
+//! first [`METRIC_EPISODES`] that finished.
+use std::collections::BTreeMap;
+
+use proto::config::Config;
+use proto::control::BatchMode;
+use proto::transport::Transport;
+
+use crate::agent::Agent;
+use crate::batch::BatchClient;
+use crate::ood;
+use crate::regime::folder::RunInfo;
+use crate::regime::lockstep::Lockstep;
+
+/// Episodes whose windows the world-model metrics use (the first to finish): the paper's 4, and
+/// a bound on the scoring time of larger evaluations (the train slots wait meanwhile).
+pub const METRIC_EPISODES: usize = 16;
+
+pub struct Evaluator {
+    reference: BatchClient,
+    info: RunInfo,
+    gamma: f64,
+}
+
+/// One evaluation's numbers.
+#[derive(Debug, Clone)]
+pub struct EvalReport {
+    pub episodes: usize,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub length_mean: f64,
+    pub eval_seconds: f64,
+    /// Mean world-model losses on the evaluation windows (`loss/<term>`, `loss/model`).
+    pub eval_loss: BTreeMap<String, f64>,
+    /// The same on training-data windows (empty if none could be sampled).
+    pub train_loss: BTreeMap<String, f64>,
+    pub ood_ratio: Option<f64>,
+    /// Episodes and mean steps of the windows the world-model metrics used.
+    pub metric_episodes: usize,
+    pub window_steps: usize,
+    pub value: f64,
+    pub mc_return: f64,
+}
+
+impl Evaluator {
+    pub fn open(transport: &Transport, learner: &str, config: &Config, info: &RunInfo) -> anyhow::Result<Self> {
+        let reference = BatchClient::open(transport, &format!("{learner}-ref"))?;
+        let horizon = crate::preset::Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?.horizon;
+        Ok(Self { reference, info: info.clone(), gamma: 1.0 - 1.0 / horizon })
+    }
+
+    /// Scores the finished evaluation `e`; the training-data windows come from `dataset`/`view`.
+    pub fn score(&mut self, transport: &Transport, agent: &Agent, e: &Lockstep, dataset: &str, view: &str) -> anyhow::Result<EvalReport> {
+        let rets: Vec<f64> = e.finished.iter().map(|f| f.ret).collect();
+        let lens: Vec<f64> = e.finished.iter().map(|f| f.len as f64).collect();
+        let (return_mean, return_std) = crate::episodes::mean_std(&rets);
+        let device = agent.config().device;
+        let windows: Vec<_> = e.finished.iter().map(|f| &f.window).filter(|w| w.len() >= 2).take(METRIC_EPISODES).collect();
+        let mut reports = Vec::new();
+        let (mut values, mut returns) = (Vec::new(), Vec::new());
+        for w in &windows {
+            let r = ood::report(agent, &ood::window_batch(w, &self.info.obs, &self.info.action, device))?;
+            values.push(r.first_values[0]);
+            returns.push(ood::discounted_return(w, self.gamma));
+            reports.push(r);
+        }
+        let eval_loss = ood::mean_losses(&reports);
+        let window_steps = (windows.iter().map(|w| w.len()).sum::<usize>() as f64 / windows.len().max(1) as f64).round() as usize;
+        let train_loss = self.train_loss(transport, agent, dataset, view, windows.len() as u32, window_steps as u32);
+        let ood_ratio = ood::ood_ratio(&eval_loss, &train_loss);
+        Ok(EvalReport {
+            episodes: rets.len(),
+            return_mean,
+            return_std,
+            length_mean: crate::episodes::mean_std(&lens).0,
+            eval_seconds: e.started.elapsed().as_secs_f64(),
+            eval_loss,
+            train_loss,
+            ood_ratio,
+            metric_episodes: windows.len(),
+            window_steps,
+            value: crate::episodes::mean_std(&values).0,
+            mc_return: crate::episodes::mean_std(&returns).0,
+        })
+    }
+
+    /// The world-model loss on `rows` training windows of `length` steps (none if the view holds
+    /// no such window yet, with a warning: the OOD ratio is then missing from the line).
+    fn train_loss(&mut self, transport: &Transport, agent: &Agent, dataset: &str, view: &str, rows: u32, length: u32) -> BTreeMap<String, f64> {
+        if rows == 0 || length < 2 {
+            return BTreeMap::new();
+        }
+        let fetched = self.reference.fetch(transport, dataset, view, BatchMode::Sample, (rows, length), 0, &self.info.obs, &self.info.action, agent.config().device);
+        match fetched {
+            Ok(Some(f)) => match ood::report(agent, &f.batch) {
+                Ok(r) => ood::mean_losses(&[r]),
+                Err(e) => {
+                    tracing::warn!(error = %e, "the world model failed on the training windows");
+                    BTreeMap::new()
+                }
+            },
+            Ok(None) => BTreeMap::new(),
+            Err(e) => {
+                tracing::warn!(error = %e, dataset, view, rows, length, "no training windows for the OOD ratio");
+                BTreeMap::new()
+            }
+        }
+    }
+}
+
+impl EvalReport {
+    /// The `eval` line of `metrics.jsonl` (keys in docs/ARCHITECTURE.md).
+    pub fn line(&self, env_steps: u64, updates: u64, seconds: f64) -> serde_json::Value {
+        let mut line = serde_json::json!({
+            "kind": "eval", "env_steps": env_steps, "updates": updates, "episodes": self.episodes,
+            "return_mean": self.return_mean, "return_std": self.return_std, "length_mean": self.length_mean,
+            "seconds": seconds, "eval_seconds": self.eval_seconds, "metric_episodes": self.metric_episodes, "window_steps": self.window_steps,
+            "ood_ratio": self.ood_ratio, "value": self.value, "mc_return": self.mc_return, "value_error": self.value - self.mc_return,
+        });
+        for (prefix, losses) in [("eval_wm", &self.eval_loss), ("train_wm", &self.train_loss)] {
+            for (k, v) in losses {
+                let term = k.strip_prefix("loss/").unwrap_or(k);
+                let key = if term == "model" { prefix.to_owned() } else { format!("{prefix}/{term}") };
+                line[key] = serde_json::json!(v);
+            }
+        }
+        line
+    }
+}

@@ -1,0 +1,168 @@
+//! A learner's run folder `<run_dir>/<id>/` and what other learners read from it.
+//!
+//! ```text
+//! metrics.jsonl       episode, train and eval lines (keys in docs/ARCHITECTURE.md)
+//! checkpoint/         the agent (atomic, see checkpoint.rs)
+//! state.json          counters a resumed run continues from
+//! run.json            what this learner trains on: regime, env specs, dataset, recording, shape
+//! init/               the Active's update-0 weights (`--init same` of offline learners)
+//! batch_hashes.bin    the Active's running batch hash after each update (u64 LE; Tandem checks)
+//! summary.json        written at every stop, removed at start (offline learners see a finished Active)
+//! ```
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use proto::control::{ActionSpec, ObsSpec};
+use proto::regime::Regime;
+use serde::{Deserialize, Serialize};
+
+/// What a learner trains on, written at its start (`run.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    pub learner: String,
+    pub regime: Regime,
+    pub env: String,
+    pub obs: ObsSpec,
+    pub action: ActionSpec,
+    /// The dataset its batches come from (the Active's: the one it fills).
+    pub dataset: String,
+    /// Its recording (Active: named after the learner).
+    pub recording: Option<String>,
+    pub batch_size: u32,
+    pub batch_length: u32,
+    pub seed: u64,
+}
+
+/// The paths of one learner folder.
+#[derive(Debug, Clone)]
+pub struct Folder {
+    pub dir: PathBuf,
+}
+
+impl Folder {
+    pub fn new(dir: PathBuf) -> Self {
+        Self { dir }
+    }
+
+    pub fn metrics(&self) -> PathBuf {
+        self.dir.join("metrics.jsonl")
+    }
+    pub fn checkpoint(&self) -> PathBuf {
+        self.dir.join("checkpoint")
+    }
+    pub fn state(&self) -> PathBuf {
+        self.dir.join("state.json")
+    }
+    pub fn init(&self) -> PathBuf {
+        self.dir.join("init")
+    }
+    pub fn hashes(&self) -> PathBuf {
+        self.dir.join("batch_hashes.bin")
+    }
+    pub fn summary(&self) -> PathBuf {
+        self.dir.join("summary.json")
+    }
+    pub fn run_info(&self) -> PathBuf {
+        self.dir.join("run.json")
+    }
+
+    /// The learner's name: the folder's.
+    pub fn learner(&self) -> String {
+        self.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    }
+
+    pub fn write_json(path: &Path, value: &impl Serialize) -> anyhow::Result<()> {
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_vec_pretty(value)?).with_context(|| format!("cannot write {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+    }
+
+    /// `run.json` of this folder, waiting up to `wait` for it (an Active started beside this
+    /// learner writes it once it has its lease).
+    pub fn wait_run_info(&self, wait: Duration, stop: impl Fn() -> bool) -> anyhow::Result<RunInfo> {
+        anyhow::ensure!(
+            self.dir.is_dir(),
+            "{} does not exist: --from-run names the Active learner's folder (<run_dir>/<learner id>)",
+            self.dir.display()
+        );
+        let path = self.run_info();
+        let started = Instant::now();
+        while !path.exists() {
+            anyhow::ensure!(
+                started.elapsed() < wait && !stop(),
+                "{} did not appear within {wait:?}: is {} the folder of a learner that ran (or runs) with this version?",
+                path.display(),
+                self.dir.display()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let text = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        serde_json::from_slice(&text).with_context(|| format!("{} is not a learner's run.json", path.display()))
+    }
+
+    /// The updates of a stopped learner (`summary.json`), or `None` while it runs.
+    pub fn finished_updates(&self) -> anyhow::Result<Option<u64>> {
+        let path = self.summary();
+        match std::fs::read(&path) {
+            Ok(text) => {
+                let v: serde_json::Value = serde_json::from_slice(&text).with_context(|| format!("{} is not a run summary", path.display()))?;
+                Ok(Some(v["updates"].as_u64().with_context(|| format!("{} has no `updates`", path.display()))?))
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
+        }
+    }
+}
+
+/// The Active's running batch hashes, one u64 per update, appended as it trains.
+pub struct HashLog {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl HashLog {
+    /// Opens the log for appending after `updates` entries (a resumed learner drops entries of
+    /// updates its checkpoint does not hold).
+    pub fn append_after(path: PathBuf, updates: u64) -> anyhow::Result<Self> {
+        let file = std::fs::OpenOptions::new().create(true).read(true).write(true).truncate(false).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let len = file.metadata()?.len();
+        if len > updates * 8 {
+            file.set_len(updates * 8)?;
+        } else if len < updates * 8 {
+            tracing::warn!(path = %path.display(), entries = len / 8, updates, "the batch-hash log is shorter than the checkpoint's updates; a Tandem twin cannot check the missing ones");
+            file.set_len(updates * 8)?;
+        }
+        let mut log = Self { file, path };
+        log.file.seek(SeekFrom::End(0))?;
+        Ok(log)
+    }
+
+    pub fn push(&mut self, hash: u64) -> anyhow::Result<()> {
+        self.file.write_all(&hash.to_le_bytes()).with_context(|| format!("cannot append to {}", self.path.display()))
+    }
+
+    /// Entry `index` of the log at `path`, if written.
+    pub fn read(path: &Path, index: u64) -> anyhow::Result<Option<u64>> {
+        let mut f = match std::fs::File::open(path) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+        };
+        if f.metadata()?.len() < (index + 1) * 8 {
+            return Ok(None);
+        }
+        f.seek(SeekFrom::Start(index * 8))?;
+        let mut b = [0u8; 8];
+        f.read_exact(&mut b)?;
+        Ok(Some(u64::from_le_bytes(b)).filter(|&h| h != 0))
+    }
+}
+
+/// Appends one JSON line.
+pub fn append_jsonl(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
+    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("cannot append to {}", path.display()))?;
+    writeln!(f, "{value}")?;
+    Ok(())
+}

@@ -1,0 +1,681 @@
+//! `learner run --regime active|passive|tandem`: every regime on one training loop.
+//!
+//! The loop ([`Run::run`]) is the same for all: each turn it receives the leased slots' steps,
+//! acts in lockstep, finishes an evaluation, takes back ended leases, starts what is due (an
+//! evaluation, a collection) and trains in bursts of at most a second. A regime supplies only
+//! what differs (see [`Parts`]): its batch source (`source`), its clock and interaction policy
+//! (`schedule`). Shared parts: run set-up, resume, checkpoint and stop (`folder`, [`Run::open`],
+//! [`Run::stop`]); lockstep acting (`lockstep`); evaluation with the paper's metrics (`eval`).
+//!
+//! Active: leases `learner.slots` train slots for the whole run, counts the env steps it
+//! receives, and trains while `updates < allowed(env_steps)` on batches it records. Acting
+//! pauses while updates lag the ratio by more than two chunks' worth (the server stores steps a
+//! chunk at a time), so the envs wait for a slow learner as in the reference; train steps left
+//! waiting are *held* four times per `actor.action_timeout_ms` (at most every 10 s).
+//!
+//! Offline (Passive, Tandem): no train lease (except while collecting), virtual env steps, as
+//! many updates as the Active made. Every regime evaluates every `learner.eval_every_env_steps`
+//! env steps (`learner.eval_episodes` episodes on `learner.eval_slots` eval slots; training
+//! pauses until they are done) and writes `metrics.jsonl`.
+pub mod eval;
+pub mod folder;
+pub mod lockstep;
+pub mod schedule;
+pub mod source;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use proto::config::Config;
+use proto::control::{ActionSpec, LeaseAmount, LeaseMode, ObsSpec};
+use proto::names::services;
+use proto::regime::{Interaction, Regime, TrainRatio, View};
+use proto::transport::Transport;
+use serde::{Deserialize, Serialize};
+
+use crate::agent::{Agent, AgentConfig, PolicyMode};
+use crate::batch::BatchClient;
+use crate::leasing::{HeartbeatThread, Held, LeaseClient};
+use crate::preset::Preset;
+use crate::run::{spaces, LearnerMetrics, RunSummary};
+use folder::{append_jsonl, Folder, HashLog, RunInfo};
+use lockstep::Lockstep;
+use schedule::{Collections, Schedule};
+use source::BatchSource;
+
+/// How long the learner waits for free slots when it (re)leases.
+const LEASE_WAIT: Duration = Duration::from_secs(120);
+
+/// What `learner run` was asked for.
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub regime: Regime,
+    /// The Active learner's folder (offline regimes); default `<run_dir>/active`.
+    pub from_run: Option<PathBuf>,
+    /// Passive: the dataset to train on (default: the Active's).
+    pub dataset: Option<String>,
+    /// Passive: the view of that dataset.
+    pub view: View,
+    /// Offline: the update budget (default: the Active's updates when it stopped).
+    pub max_updates: Option<u64>,
+    /// Offline: start from the Active's update-0 weights (`--init same`).
+    pub init_same: bool,
+    /// Passive: when to collect data of its own.
+    pub interact: Interaction,
+    /// The agent's seed (default: the experiment's for the Active, a mix of it and the learner
+    /// name for offline learners, so they are initialised independently).
+    pub seed: Option<u64>,
+    /// Active: stop after this many env steps.
+    pub max_env_steps: Option<u64>,
+}
+
+/// Counters a resumed learner continues from (`state.json`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct RunState {
+    #[serde(default)]
+    regime: Option<Regime>,
+    env_steps: u64,
+    episodes: u64,
+    next_eval: u64,
+    /// Running hash of the batches received up to the checkpoint.
+    #[serde(default)]
+    batch_hash: u64,
+    #[serde(default)]
+    collections: Collections,
+}
+
+/// What differs between regimes, resolved from the options before the loop starts.
+struct Parts {
+    info: RunInfo,
+    source: BatchSource,
+    schedule: Schedule,
+    max_updates: Option<u64>,
+    /// The Active's folder, for a Tandem that follows a running Active.
+    active: Option<Folder>,
+    /// The dataset collections go into (Passive with interaction): the learner's own.
+    collect_dataset: Option<String>,
+}
+
+pub struct Run<'a> {
+    config: &'a Config,
+    id: String,
+    metrics: &'a LearnerMetrics,
+    transport: Transport,
+    leases: LeaseClient,
+    _heartbeats: HeartbeatThread,
+    batches: BatchClient,
+    agent: Agent,
+    folder: Folder,
+    state: RunState,
+    parts: Parts,
+    hash_log: Option<HashLog>,
+    eval: eval::Evaluator,
+    /// The train lease: the Active's for the whole run, an offline learner's while it collects.
+    train: Option<Lockstep>,
+    evaluating: Option<Lockstep>,
+    /// At the end (`--max-env-steps`, the update budget): a last evaluation, then stop.
+    finishing: bool,
+    final_eval: Option<f64>,
+    evals: Vec<(u64, f64)>,
+    train_returns: Vec<f64>,
+    sums: BTreeMap<String, (f64, u64)>,
+    next_fetch: Instant,
+    started: Instant,
+    resumed: bool,
+    hold_every: Duration,
+    lag_updates: u64,
+    max_env_steps: Option<u64>,
+}
+
+/// Runs learner `id` in the regime of `opts` until SIGINT/SIGTERM or its end.
+pub fn run(config: &Config, id: &str, opts: Options, metrics: &LearnerMetrics) -> anyhow::Result<RunSummary> {
+    Run::open(config, id, opts, metrics)?.run()
+}
+
+impl<'a> Run<'a> {
+    /// Set-up: the regime's parts, the agent (fresh, `--init same`, or resumed), the leases.
+    pub fn open(config: &'a Config, id: &str, opts: Options, metrics: &'a LearnerMetrics) -> anyhow::Result<Self> {
+        let started = Instant::now();
+        let ns = config.experiment.namespace();
+        let transport = Transport::open(&ns, &services::learner_process(id))?;
+        let folder = Folder::new(config.experiment.run_dir.join(id));
+        let mut leases = LeaseClient::new(&transport, id)?;
+        leases.set_regime(opts.regime.as_str());
+        let heartbeats = HeartbeatThread::spawn(&ns, id);
+        let (parts, train_held) = Self::parts(config, id, &opts, &transport, &mut leases)?;
+        let state_exists = folder.checkpoint().join("meta.json").exists();
+        let mut agent = Self::agent(config, &opts, &parts.info, state_exists)?;
+        // Only a learner whose inputs all check out gets a folder.
+        std::fs::create_dir_all(&folder.dir).with_context(|| format!("cannot create the learner folder {}", folder.dir.display()))?;
+        let mut state = RunState { regime: Some(opts.regime), next_eval: config.learner.eval_every_env_steps, ..RunState::default() };
+        if state_exists {
+            agent.load(&folder.checkpoint()).with_context(|| format!("cannot resume from {}", folder.checkpoint().display()))?;
+            let path = folder.state();
+            state = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("checkpoint without {}", path.display()))?)
+                .with_context(|| format!("{} is not a learner state file", path.display()))?;
+            let was = state.regime.unwrap_or(Regime::Active);
+            anyhow::ensure!(was == opts.regime, "{} holds a {was} learner; this is --regime {}: use another --id", folder.dir.display(), opts.regime);
+            tracing::info!(updates = agent.updates(), env_steps = state.env_steps, "resumed from the checkpoint");
+        } else if opts.regime == Regime::Active {
+            agent.save(&folder.init()).context("cannot keep the update-0 weights (init/)")?;
+        }
+        Folder::write_json(&folder.run_info(), &parts.info)?;
+        let _ = std::fs::remove_file(folder.summary());
+        let mut batches = BatchClient::open(&transport, id)?;
+        if state_exists {
+            batches.resume_hash(state.batch_hash);
+        }
+        let hash_log = match opts.regime {
+            Regime::Active => Some(HashLog::append_after(folder.hashes(), agent.updates())?),
+            _ => None,
+        };
+        let eval = eval::Evaluator::open(&transport, id, config, &parts.info)?;
+        let train = train_held.map(|held| Lockstep::for_agent(&agent, held, PolicyMode::Explore, false));
+        metrics.leased_slots.set(train.as_ref().map_or(0, |t| t.held.grant.slots.len() as i64));
+        tracing::info!(learner = id, regime = %opts.regime, env = %parts.info.env, dataset = %parts.info.dataset, seed = parts.info.seed,
+            max_updates = ?parts.max_updates, params = ?agent.param_counts(), "learner running");
+        let batch_steps = (config.buffer.batch_size as u64 * config.buffer.batch_length as u64) as f64;
+        Ok(Self {
+            config,
+            id: id.to_owned(),
+            metrics,
+            transport,
+            leases,
+            _heartbeats: heartbeats,
+            batches,
+            agent,
+            folder,
+            state,
+            parts,
+            hash_log,
+            eval,
+            train,
+            evaluating: None,
+            finishing: false,
+            final_eval: None,
+            evals: Vec::new(),
+            train_returns: Vec::new(),
+            sums: BTreeMap::new(),
+            next_fetch: Instant::now(),
+            started,
+            resumed: state_exists,
+            hold_every: Duration::from_millis((config.actor.action_timeout_ms / 4).clamp(1, 10_000)),
+            lag_updates: 2 * (config.buffer.chunk_steps as f64 * config.buffer.train_ratio / batch_steps).ceil() as u64 + 2,
+            max_env_steps: opts.max_env_steps,
+        })
+    }
+
+    /// The regime's batch source, clock and interaction, and (Active) its train lease.
+    fn parts(config: &Config, id: &str, opts: &Options, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Option<Held>)> {
+        let (b, t) = (config.buffer.batch_size, config.buffer.batch_length);
+        let ratio = TrainRatio { train_ratio: config.buffer.train_ratio, batch_steps: b as u64 * t as u64, min_steps: config.buffer.min_steps };
+        let schedule = |online, interaction| Schedule { ratio, online, interaction, collect_steps: config.learner.collect_steps };
+        let offline_seed = opts.seed.unwrap_or_else(|| config.experiment.seed ^ proto::wire::batch_hash(proto::wire::HASH_START, id.as_bytes()));
+        let active_folder = || Folder::new(opts.from_run.clone().unwrap_or_else(|| config.experiment.run_dir.join("active")));
+        anyhow::ensure!(opts.regime == Regime::Passive || opts.interact == Interaction::Never, "--interact {} is for --regime passive", opts.interact);
+        anyhow::ensure!(opts.regime == Regime::Passive || opts.view == View::Full, "--view {} is for --regime passive (Tandem replays the Active's batches)", opts.view);
+        anyhow::ensure!(opts.view.overlay().is_none(), "--view {}: overlays are added by --interact, not named", opts.view);
+        match opts.regime {
+            Regime::Active => {
+                anyhow::ensure!(opts.from_run.is_none() && !opts.init_same && opts.max_updates.is_none(), "--from-run, --init and --max-updates are for offline regimes");
+                let dataset = config.learner.dataset.clone();
+                let seed = opts.seed.unwrap_or(config.experiment.seed);
+                let held = leases.lease(transport, config.learner.slots, LeaseMode::Train { dataset: dataset.clone() }, LeaseAmount::Steps(u64::MAX), seed, LEASE_WAIT)?;
+                let g = &held.grant;
+                let info = RunInfo {
+                    learner: id.to_owned(),
+                    regime: Regime::Active,
+                    env: g.env.clone(),
+                    obs: g.obs.clone(),
+                    action: g.action.clone(),
+                    dataset: dataset.clone(),
+                    recording: Some(id.to_owned()),
+                    batch_size: b,
+                    batch_length: t,
+                    seed,
+                };
+                let source = BatchSource::Record { dataset, recording: id.to_owned() };
+                Ok((Parts { info, source, schedule: schedule(true, Interaction::Never), max_updates: None, active: None, collect_dataset: None }, Some(held)))
+            }
+            Regime::Passive => {
+                let active = active_folder();
+                let dataset = match &opts.dataset {
+                    Some(d) => d.clone(),
+                    None => active.wait_run_info(Duration::ZERO, || false)?.dataset,
+                };
+                let meta = dataset_meta(&config.experiment.run_dir, &dataset)?;
+                let max_updates = match opts.max_updates {
+                    Some(m) => m,
+                    None => active.finished_updates()?.with_context(|| {
+                        format!("the Active in {} has not stopped (no summary.json): give --max-updates, or wait for it to finish", active.dir.display())
+                    })?,
+                };
+                let info = RunInfo {
+                    learner: id.to_owned(),
+                    regime: Regime::Passive,
+                    env: meta.env,
+                    obs: meta.obs,
+                    action: meta.action,
+                    dataset: dataset.clone(),
+                    recording: None,
+                    batch_size: b,
+                    batch_length: t,
+                    seed: offline_seed,
+                };
+                let collect_dataset = (opts.interact != Interaction::Never).then(|| id.to_owned());
+                let overlay = collect_dataset.as_ref().filter(|d| config.experiment.run_dir.join("datasets").join(d).join("meta.json").exists()).cloned();
+                let source = BatchSource::Sample { dataset, view: opts.view.clone(), overlay };
+                Ok((Parts { info, source, schedule: schedule(false, opts.interact), max_updates: Some(max_updates), active: Some(active), collect_dataset }, None))
+            }
+            Regime::Tandem => {
+                let active = active_folder();
+                let twin = active.wait_run_info(LEASE_WAIT, || transport.termination_requested())?;
+                anyhow::ensure!(twin.regime == Regime::Active, "{} is a {} learner's folder; Tandem follows an Active one", active.dir.display(), twin.regime);
+                anyhow::ensure!(
+                    (twin.batch_size, twin.batch_length) == (b, t),
+                    "the Active trained on {}×{} batches; this learner's buffer.batch_size × batch_length is {b}×{t}",
+                    twin.batch_size,
+                    twin.batch_length
+                );
+                let recording = twin.recording.clone().context("the Active recorded no batches")?;
+                let finished = active.finished_updates()?;
+                if let (Some(want), Some(have)) = (opts.max_updates, finished) {
+                    anyhow::ensure!(want <= have, "--max-updates {want}: the Active's recording {recording:?} holds {have} batches and the Active has stopped");
+                }
+                let info = RunInfo { learner: id.to_owned(), regime: Regime::Tandem, recording: Some(recording.clone()), seed: offline_seed, ..twin.clone() };
+                let source = BatchSource::Replay { recording, dataset: twin.dataset, hashes: active.hashes() };
+                let max_updates = opts.max_updates.or(finished);
+                Ok((Parts { info, source, schedule: schedule(false, Interaction::Never), max_updates, active: Some(active), collect_dataset: None }, None))
+            }
+        }
+    }
+
+    /// A fresh agent for the run's specs, or the Active's update-0 weights with `--init same`.
+    fn agent(config: &Config, opts: &Options, info: &RunInfo, resuming: bool) -> anyhow::Result<Agent> {
+        let device = crate::parse_device(&config.learner.device)?;
+        let preset = Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?;
+        let (obs, act) = spaces(&info.obs, &info.action);
+        let opt = crate::optim::LaPropConfig { lr: config.learner.lr, warmup: config.learner.warmup_updates as i64, ..Default::default() };
+        let explore = (config.learner.behavior == "plan2explore").then_some((1.0 - config.learner.w_expl, config.learner.w_expl));
+        let mut agent = Agent::with_optimizer(AgentConfig { preset, obs, act, device, seed: info.seed, explore }, opt)?;
+        if opts.init_same && !resuming {
+            let active = opts.from_run.clone().unwrap_or_else(|| config.experiment.run_dir.join("active"));
+            let init = Folder::new(active).init();
+            anyhow::ensure!(init.join("meta.json").exists(), "--init same: {} holds no update-0 weights of the Active (init/meta.json); it is written when an Active starts fresh", init.display());
+            agent.load(&init).with_context(|| format!("--init same: cannot load {}", init.display()))?;
+            agent.set_seed(info.seed);
+            tracing::info!(from = %init.display(), "starting from the Active's update-0 weights");
+        }
+        Ok(agent)
+    }
+
+    /// The loop (module header).
+    pub fn run(mut self) -> anyhow::Result<RunSummary> {
+        while !self.transport.termination_requested() {
+            if self.at_end() {
+                break;
+            }
+            let mut busy = self.receive()?;
+            busy |= self.act()?;
+            busy |= self.finish_evaluation()?;
+            self.take_back_ended()?;
+            self.start_due()?;
+            busy |= self.train_burst()?;
+            if !busy {
+                self.leases.wait(&self.transport, Duration::from_millis(5))?;
+            }
+        }
+        self.stop()
+    }
+
+    /// An offline learner holds a train lease only while it collects.
+    fn collecting(&self) -> bool {
+        !self.parts.schedule.online && self.train.is_some()
+    }
+
+    fn allowed(&self) -> u64 {
+        self.parts.schedule.allowed(self.state.env_steps, self.collecting(), self.parts.max_updates)
+    }
+
+    /// At `--max-env-steps` or the update budget: one last evaluation, then stop.
+    fn at_end(&mut self) -> bool {
+        let reached = match self.parts.schedule.online {
+            true => self.max_env_steps.is_some_and(|m| self.state.env_steps >= m),
+            false => self.parts.max_updates.is_some_and(|m| self.agent.updates() >= m) && !self.collecting(),
+        };
+        if !self.finishing && reached {
+            self.finishing = true;
+            tracing::info!(env_steps = self.state.env_steps, updates = self.agent.updates(), "reached the end: a last evaluation, then stop");
+            if self.evaluating.is_none() {
+                self.state.next_eval = self.state.env_steps;
+            }
+        }
+        self.finishing && self.evaluating.is_none() && self.state.next_eval > self.state.env_steps
+    }
+
+    /// Reads the leased slots' steps: train steps move the clock (and, offline, count as
+    /// self-generated data); evaluation steps go to the evaluation.
+    fn receive(&mut self) -> anyhow::Result<bool> {
+        let mut steps = Vec::new();
+        self.leases.poll_steps(&self.transport, &mut steps)?;
+        let busy = !steps.is_empty();
+        for step in steps {
+            if let Some(train) = self.train.as_mut().filter(|t| t.lease_id() == step.lease_id) {
+                self.state.env_steps += 1;
+                self.metrics.env_steps.inc();
+                if !self.parts.schedule.online {
+                    self.state.collections.added_steps += 1;
+                }
+                if let Some(f) = train.take(step) {
+                    let (ret, len) = (f.ret, f.len);
+                    self.state.episodes += 1;
+                    self.metrics.episodes.inc();
+                    self.train_returns.push(ret);
+                    let line = serde_json::json!({"kind": "episode", "env_steps": self.state.env_steps, "updates": self.agent.updates(), "return": ret, "length": len});
+                    append_jsonl(&self.folder.metrics(), &line)?;
+                }
+            } else if let Some(e) = self.evaluating.as_mut().filter(|e| e.lease_id() == step.lease_id) {
+                e.take(step);
+            }
+        }
+        Ok(busy)
+    }
+
+    /// One lockstep round of the train slots (paused while evaluating, at the end, and while
+    /// training lags the ratio) and of the evaluation's slots.
+    fn act(&mut self) -> anyhow::Result<bool> {
+        let mut busy = false;
+        let may_act = !self.finishing && self.evaluating.is_none() && self.allowed() <= self.agent.updates() + self.lag_updates;
+        if let Some(train) = self.train.as_mut() {
+            if may_act {
+                busy |= train.act_with(&mut self.agent, &mut self.leases, &self.transport, self.metrics)?;
+            }
+            train.hold(&mut self.leases, &self.transport, self.hold_every)?;
+        }
+        if let Some(e) = self.evaluating.as_mut() {
+            busy |= e.act_with(&mut self.agent, &mut self.leases, &self.transport, self.metrics)?;
+        }
+        Ok(busy)
+    }
+
+    /// An evaluation whose episodes are all done: its metrics line, and the OOD trigger.
+    fn finish_evaluation(&mut self) -> anyhow::Result<bool> {
+        if !self.evaluating.as_ref().is_some_and(|e| e.all_done()) {
+            return Ok(false);
+        }
+        let e = self.evaluating.take().expect("checked above");
+        self.leases.forget(e.lease_id());
+        if let Some(train) = self.train.as_mut() {
+            // Scoring takes a moment; the waiting train steps get a fresh action timeout first.
+            train.hold(&mut self.leases, &self.transport, Duration::ZERO)?;
+        }
+        let (dataset, view) = self.parts.source.view();
+        let report = self.eval.score(&self.transport, &self.agent, &e, &dataset, &view)?;
+        self.metrics.eval_return.set(report.return_mean);
+        self.evals.push((self.state.env_steps, report.return_mean));
+        if self.finishing {
+            self.final_eval = Some(report.return_mean);
+        }
+        // One collection at a time (with the paper's 5K between evaluations and 2K per
+        // collection they never overlap).
+        let decide = !self.finishing && self.train.is_none() && self.parts.schedule.ood_due(report.ood_ratio);
+        let mut line = report.line(self.state.env_steps, self.agent.updates(), self.started.elapsed().as_secs_f64());
+        self.add_collection_keys(&mut line);
+        if let Interaction::Ood { threshold } = self.parts.schedule.interaction {
+            line["ood_threshold"] = serde_json::json!(if threshold.is_finite() { Some(threshold) } else { None });
+            line["collect"] = serde_json::json!(decide);
+        }
+        tracing::info!(env_steps = self.state.env_steps, updates = self.agent.updates(), return_mean = report.return_mean, ood_ratio = ?report.ood_ratio, "evaluation");
+        append_jsonl(&self.folder.metrics(), &line)?;
+        if decide {
+            self.start_collection("the OOD ratio is above the threshold")?;
+        }
+        Ok(true)
+    }
+
+    fn add_collection_keys(&self, line: &mut serde_json::Value) {
+        let c = &self.state.collections;
+        line["self_generated_steps"] = serde_json::json!(c.added_steps);
+        line["collections"] = serde_json::json!(c.started);
+        let base = dataset_meta(&self.config.experiment.run_dir, &self.parts.info.dataset).map(|m| m.steps).unwrap_or(0);
+        line["self_generated_pct"] = serde_json::json!(if base > 0 { Some(100.0 * c.added_steps as f64 / base as f64) } else { None });
+    }
+
+    /// Leases the server ended: the Active takes its train lease again; a collection that ended
+    /// is done (its data is overlaid from then on); an unfinished evaluation is dropped.
+    fn take_back_ended(&mut self) -> anyhow::Result<()> {
+        let ended = match self.leases.keep_alive(&self.transport) {
+            Ok(ended) => ended,
+            // The server may be restarting (or, at a Ctrl-C of the whole process group, stopping).
+            Err(e) => {
+                tracing::warn!(error = %e, "a heartbeat failed");
+                Vec::new()
+            }
+        };
+        for ended in ended {
+            let id = ended.grant.lease_id;
+            if self.train.as_ref().is_some_and(|t| t.lease_id() == id) {
+                if self.parts.schedule.online {
+                    tracing::warn!(actor = %ended.grant.actor, "the train lease ended (actor restarted?); leasing again");
+                    let seed = self.parts.info.seed ^ self.state.env_steps;
+                    let dataset = self.parts.info.dataset.clone();
+                    let held = self.leases.lease(&self.transport, self.config.learner.slots, LeaseMode::Train { dataset }, LeaseAmount::Steps(u64::MAX), seed, LEASE_WAIT)?;
+                    self.check_specs(&held)?;
+                    self.train = Some(Lockstep::for_agent(&self.agent, held, PolicyMode::Explore, false));
+                } else {
+                    self.train = None;
+                    self.metrics.leased_slots.set(0);
+                    self.state.env_steps = self.parts.schedule.env_steps_after_update(self.state.env_steps, self.agent.updates(), false);
+                    if let (BatchSource::Sample { overlay, .. }, Some(own)) = (&mut self.parts.source, &self.parts.collect_dataset) {
+                        *overlay = Some(own.clone());
+                    }
+                    tracing::info!(added = self.state.collections.added_steps, env_steps = self.state.env_steps, "collection done; its data is sampled with the dataset from now on");
+                }
+            } else if self.evaluating.as_ref().is_some_and(|e| e.lease_id() == id && !e.all_done()) {
+                tracing::warn!("the eval lease ended before its episodes finished; the evaluation is dropped");
+                self.evaluating = None;
+            }
+        }
+        Ok(())
+    }
+
+    fn check_specs(&self, held: &Held) -> anyhow::Result<()> {
+        let (g, i) = (&held.grant, &self.parts.info);
+        anyhow::ensure!(
+            g.obs == i.obs && g.action == i.action,
+            "actor {:?} serves {} ({:?}, {:?}); this learner trains on {} ({:?}, {:?}) from dataset {:?}: point it at an actor of that env",
+            g.actor, g.env, g.obs, g.action, i.env, i.obs, i.action, i.dataset
+        );
+        Ok(())
+    }
+
+    /// Starts an evaluation when one is due (skipped with a warning if no slots are free), and a
+    /// `fixed:N` collection.
+    fn start_due(&mut self) -> anyhow::Result<()> {
+        if self.evaluating.is_none() && self.state.env_steps >= self.state.next_eval {
+            self.state.next_eval = self.state.env_steps + self.config.learner.eval_every_env_steps;
+            let l = &self.config.learner;
+            let per_slot = l.eval_episodes.div_ceil(l.eval_slots) as u64;
+            let seed = self.parts.info.seed ^ 0xE7A1 ^ self.state.env_steps;
+            match self.leases.lease(&self.transport, l.eval_slots, LeaseMode::Eval, LeaseAmount::Episodes(per_slot), seed, Duration::from_secs(2)) {
+                Ok(held) => {
+                    self.check_specs(&held)?;
+                    self.evaluating = Some(Lockstep::for_agent(&self.agent, held, PolicyMode::Eval, true));
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "no slots for an evaluation (give the actor learner.slots + learner.eval_slots slots); skipped");
+                    if self.finishing {
+                        self.state.next_eval = self.state.env_steps + 1;
+                    }
+                }
+            }
+        }
+        if !self.finishing && self.train.is_none() && !self.parts.schedule.online && self.parts.schedule.fixed_due(&mut self.state.collections, self.state.env_steps) {
+            self.start_collection("the fixed schedule")?;
+        }
+        Ok(())
+    }
+
+    /// An offline learner leases train slots for `learner.collect_steps` steps of its own policy
+    /// into its own dataset (paper Alg. 3).
+    fn start_collection(&mut self, why: &str) -> anyhow::Result<()> {
+        let Some(dataset) = self.parts.collect_dataset.clone() else { return Ok(()) };
+        let slots = self.config.learner.slots;
+        let per_slot = self.parts.schedule.collect_steps.div_ceil(slots as u64);
+        let seed = self.parts.info.seed ^ 0xC011 ^ self.state.env_steps;
+        match self.leases.lease(&self.transport, slots, LeaseMode::Train { dataset: dataset.clone() }, LeaseAmount::Steps(per_slot), seed, LEASE_WAIT) {
+            Ok(held) => {
+                self.check_specs(&held)?;
+                self.state.collections.started += 1;
+                self.metrics.leased_slots.set(held.grant.slots.len() as i64);
+                tracing::info!(why, dataset = %dataset, steps = per_slot * slots as u64, env_steps = self.state.env_steps, "collecting data of its own policy");
+                self.train = Some(Lockstep::for_agent(&self.agent, held, PolicyMode::Explore, false));
+            }
+            Err(e) => tracing::warn!(error = %e, dataset = %dataset, "no train slots for a collection (start an `actor serve --dataset {dataset}`); skipped"),
+        }
+        Ok(())
+    }
+
+    /// Trains while the clock allows, in a burst of at most a second.
+    fn train_burst(&mut self) -> anyhow::Result<bool> {
+        let burst = Instant::now();
+        let mut busy = false;
+        while !self.finishing
+            && self.evaluating.is_none()
+            && self.agent.updates() < self.allowed()
+            && Instant::now() >= self.next_fetch
+            && burst.elapsed() < Duration::from_secs(1)
+            && !self.transport.termination_requested()
+        {
+            if !self.update()? {
+                self.next_fetch = Instant::now() + Duration::from_millis(20);
+                break;
+            }
+            busy = true;
+            // Learn of ended leases during long stretches of training, and keep the waiting
+            // train steps from timing out.
+            if let Some(train) = self.train.as_mut() {
+                train.hold(&mut self.leases, &self.transport, self.hold_every)?;
+            }
+            self.take_back_ended()?;
+        }
+        Ok(busy)
+    }
+
+    /// One update; false when the source has no batch yet.
+    fn update(&mut self) -> anyhow::Result<bool> {
+        let tf = Instant::now();
+        let (b, t) = (self.config.buffer.batch_size, self.config.buffer.batch_length);
+        let device = self.agent.config().device;
+        let transport = &self.transport;
+        let stop = || transport.termination_requested();
+        let fetched = self.parts.source.fetch(&mut self.batches, transport, self.agent.updates(), (b, t), &self.parts.info.obs, &self.parts.info.action, device, &stop)?;
+        let Some(fetched) = fetched else {
+            self.follow_active()?;
+            return Ok(false);
+        };
+        self.metrics.fetch_seconds.observe(tf.elapsed().as_secs_f64());
+        let tt = Instant::now();
+        let m = self.agent.train(&fetched.batch)?;
+        self.metrics.train_seconds.observe(tt.elapsed().as_secs_f64());
+        self.metrics.updates.inc();
+        if let Some(log) = self.hash_log.as_mut() {
+            log.push(self.batches.own_hash())?;
+        }
+        let u = self.agent.updates();
+        self.state.env_steps = self.parts.schedule.env_steps_after_update(self.state.env_steps, u, self.collecting());
+        for (k, v) in m {
+            let e = self.sums.entry(k).or_insert((0.0, 0));
+            e.0 += v;
+            e.1 += 1;
+        }
+        if u.is_multiple_of(self.config.learner.log_every_updates) {
+            let mut line = serde_json::json!({"kind": "train", "env_steps": self.state.env_steps, "updates": u, "seconds": self.started.elapsed().as_secs_f64()});
+            for (k, (s, n)) in std::mem::take(&mut self.sums) {
+                line[k] = serde_json::json!(s / n as f64);
+            }
+            append_jsonl(&self.folder.metrics(), &line)?;
+        }
+        if u.is_multiple_of(self.config.learner.checkpoint_every_updates) {
+            self.save()?;
+        }
+        Ok(true)
+    }
+
+    /// A Tandem without an update budget learns it when its Active stops.
+    fn follow_active(&mut self) -> anyhow::Result<()> {
+        if self.parts.max_updates.is_none() {
+            if let Some(active) = &self.parts.active {
+                if let Some(u) = active.finished_updates()? {
+                    tracing::info!(updates = u, "the Active has stopped; replaying up to its last update");
+                    self.parts.max_updates = Some(u);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn save(&mut self) -> anyhow::Result<()> {
+        self.state.batch_hash = self.batches.own_hash();
+        self.agent.save(&self.folder.checkpoint())?;
+        Folder::write_json(&self.folder.state(), &self.state)
+    }
+
+    /// Ctrl-C or the end: a last checkpoint, the leases given back, the summary.
+    fn stop(mut self) -> anyhow::Result<RunSummary> {
+        tracing::info!(updates = self.agent.updates(), env_steps = self.state.env_steps, "stopping: writing a checkpoint and giving the leases back");
+        self.save()?;
+        let ids: Vec<u64> = self.leases.held().keys().copied().collect();
+        for lease in ids {
+            if let Err(e) = self.leases.release(&self.transport, lease) {
+                tracing::warn!(lease, error = %e, "could not give a lease back (the server ends it when our heartbeats stop)");
+            }
+        }
+        let last: Vec<f64> = self.train_returns.iter().rev().take(20).copied().collect();
+        let c = &self.state.collections;
+        let summary = RunSummary {
+            learner: self.id.clone(),
+            regime: self.parts.info.regime,
+            env: self.parts.info.env.clone(),
+            dataset: self.parts.info.dataset.clone(),
+            seed: self.parts.info.seed,
+            env_steps: self.state.env_steps,
+            updates: self.agent.updates(),
+            train_episodes: self.state.episodes,
+            evals: self.evals,
+            final_eval: self.final_eval,
+            train_return_mean_last_20: crate::episodes::mean_std(&last).0,
+            running_hash: format!("{:016x}", self.batches.own_hash()),
+            collections: c.started,
+            self_generated_steps: c.added_steps,
+            resumed: self.resumed,
+            seconds: self.started.elapsed().as_secs_f64(),
+        };
+        Folder::write_json(&self.folder.summary(), &summary)?;
+        Ok(summary)
+    }
+}
+
+/// What `meta.json` of a stored dataset says (the buffer-server writes it).
+#[derive(Debug, Clone, Deserialize)]
+struct DatasetInfo {
+    env: String,
+    obs: ObsSpec,
+    action: ActionSpec,
+    #[serde(default)]
+    steps: u64,
+}
+
+fn dataset_meta(run_dir: &std::path::Path, name: &str) -> anyhow::Result<DatasetInfo> {
+    let root = run_dir.join("datasets");
+    let path = root.join(name).join("meta.json");
+    let text = std::fs::read(&path).map_err(|e| {
+        let known: Vec<String> = std::fs::read_dir(&root)
+            .map(|d| d.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| !n.starts_with('.')).collect())
+            .unwrap_or_default();
+        anyhow::anyhow!("no dataset {name:?} in {} ({e}); datasets there: {known:?}", root.display())
+    })?;
+    serde_json::from_slice(&text).with_context(|| format!("{} is not a dataset's metadata", path.display()))
+}

@@ -1,0 +1,88 @@
+//! Where a regime's batches come from (paper App. A.5, Alg. 1):
+//!
+//! - Active: sampled uniformly from its own dataset and recorded (`record` into the recording
+//!   named after the learner);
+//! - Passive: sampled from a view of a finished dataset (and, once it collected data of its
+//!   own, from `with_overlay:<its dataset>`);
+//! - Tandem: batch `i` of the Active's recording at update `i`, byte-identical; its running hash
+//!   must equal the Active's after the same update (`batch_hashes.bin`), or the run stops.
+use std::path::PathBuf;
+use std::time::Duration;
+
+use proto::control::{ActionSpec, BatchMode, ObsSpec};
+use proto::regime::View;
+use proto::transport::Transport;
+use tch::Device;
+
+use crate::batch::{BatchClient, Fetched};
+use crate::regime::folder::HashLog;
+
+/// How long a Tandem learner waits for the Active's hash of a batch it already replayed (the
+/// Active writes it right after receiving the batch).
+const HASH_WAIT: Duration = Duration::from_secs(60);
+
+pub enum BatchSource {
+    Record { dataset: String, recording: String },
+    Sample { dataset: String, view: View, overlay: Option<String> },
+    Replay { recording: String, dataset: String, hashes: PathBuf },
+}
+
+impl BatchSource {
+    /// The dataset and view the agent samples from now, as the server names them (also the
+    /// training data of the OOD ratio's reference loss).
+    pub fn view(&self) -> (String, String) {
+        match self {
+            BatchSource::Record { dataset, .. } | BatchSource::Replay { dataset, .. } => (dataset.clone(), View::Full.to_string()),
+            BatchSource::Sample { dataset, view, overlay: None } => (dataset.clone(), view.to_string()),
+            BatchSource::Sample { dataset, overlay: Some(o), .. } => (dataset.clone(), View::WithOverlay { overlay: o.clone() }.to_string()),
+        }
+    }
+
+    /// The batch of update `update`; `None` when the server has none yet (train-ratio limiter,
+    /// or a Tandem's batch the Active has not recorded yet).
+    #[allow(clippy::too_many_arguments)]
+    pub fn fetch(
+        &self,
+        client: &mut BatchClient,
+        transport: &Transport,
+        update: u64,
+        shape: (u32, u32),
+        obs: &ObsSpec,
+        action: &ActionSpec,
+        device: Device,
+        stop: &dyn Fn() -> bool,
+    ) -> anyhow::Result<Option<Fetched>> {
+        let (dataset, view) = self.view();
+        let (mode, timeout_ms) = match self {
+            BatchSource::Record { recording, .. } => (BatchMode::Record { recording: recording.clone() }, 0),
+            BatchSource::Sample { .. } => (BatchMode::Sample, 0),
+            BatchSource::Replay { recording, .. } => (BatchMode::Replay { recording: recording.clone(), index: update }, 500),
+        };
+        let Some(fetched) = client.fetch(transport, &dataset, &view, mode, shape, timeout_ms, obs, action, device)? else {
+            return Ok(None);
+        };
+        if let BatchSource::Replay { hashes, recording, .. } = self {
+            anyhow::ensure!(fetched.index == Some(update), "replay of batch {update} of recording {recording:?} came back as batch {:?}", fetched.index);
+            let started = std::time::Instant::now();
+            let active = loop {
+                if let Some(h) = HashLog::read(hashes, update)? {
+                    break h;
+                }
+                anyhow::ensure!(
+                    started.elapsed() < HASH_WAIT && !stop(),
+                    "the Active's hash of batch {update} is not in {} after {HASH_WAIT:?}: the Active did not train on the batch it recorded (it crashed after recording it?)",
+                    hashes.display()
+                );
+                std::thread::sleep(Duration::from_millis(5));
+            };
+            anyhow::ensure!(
+                active == client.own_hash(),
+                "Tandem diverged from its Active twin at batch {update} of recording {recording:?}: running batch hash {:016x} here, {active:016x} in {}; \
+                 the recording and the Active's training no longer match (was the Active resumed after a crash, or the recording damaged?)",
+                client.own_hash(),
+                hashes.display()
+            );
+        }
+        Ok(Some(fetched))
+    }
+}

@@ -1,0 +1,242 @@
+//! The offline regimes through the real processes (buffer-server, `actor serve`, `learner run`),
+//! `tiny` preset on `toy/corridor`: an Active run, then Tandem (later, and killed and resumed),
+//! Passive, and Passive with interaction (`ood:0`, `ood:inf`, `fixed:N`) on its data; a Tandem
+//! live beside a running Active; and the bad inputs each regime must refuse by name.
+use std::path::Path;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use tests::{bin, last_json, Experiment, Proc};
+
+/// The learning test's fast settings (tests/tests/learning.rs explains them), smaller evaluations.
+const LEARN: &[&str] = &[
+    "--set",
+    "learner.preset=\"tiny\"",
+    "--set",
+    "buffer.batch_size=8",
+    "--set",
+    "buffer.batch_length=16",
+    "--set",
+    "buffer.train_ratio=64",
+    "--set",
+    "buffer.min_steps=256",
+    "--set",
+    "learner.lr=1e-3",
+    "--set",
+    "learner.warmup_updates=0",
+    "--set",
+    "learner.eval_every_env_steps=300",
+    "--set",
+    "learner.eval_episodes=4",
+    "--set",
+    "learner.eval_slots=2",
+    "--set",
+    "learner.log_every_updates=10",
+    "--set",
+    "learner.checkpoint_every_updates=50",
+    "--set",
+    "learner.collect_steps=200",
+];
+
+/// Every key an evaluation line carries (docs/ARCHITECTURE.md, "metrics.jsonl").
+const EVAL_KEYS: &[&str] = &[
+    "env_steps", "updates", "episodes", "return_mean", "return_std", "length_mean", "eval_seconds", "metric_episodes", "window_steps",
+    "eval_wm", "eval_wm/vector", "eval_wm/rew", "eval_wm/con", "eval_wm/dyn", "eval_wm/rep",
+    "train_wm", "train_wm/vector", "train_wm/rew", "train_wm/con", "train_wm/dyn", "train_wm/rep",
+    "ood_ratio", "value", "mc_return", "value_error", "self_generated_steps", "self_generated_pct", "collections",
+];
+
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn actor(exp: &Experiment, id: &str, dataset: &str, slots: u32) -> Proc {
+    let slots = format!("actor.slots={slots}");
+    Proc::spawn(&format!("actor serve {id}"), Command::new(bin("actor")).args(["serve", "--id", id, "--dataset", dataset]).args(exp.args(&["--set", &slots])))
+}
+
+fn learner(exp: &Experiment, id: &str, regime: &str, extra: &[&str]) -> Proc {
+    Proc::spawn(&format!("learner {id}"), Command::new(bin("learner")).args(["run", "--regime", regime, "--id", id]).args(exp.args(LEARN)).args(extra))
+}
+
+fn finish(p: Proc, timeout: Duration) -> serde_json::Value {
+    let name = p.name.clone();
+    let out = p.finish(timeout);
+    assert!(out.status.success(), "{name} failed: {}", String::from_utf8_lossy(&out.stderr));
+    last_json(&name, &out)
+}
+
+/// A learner that must refuse to start: its error text.
+fn refused(exp: &Experiment, id: &str, regime: &str, extra: &[&str]) -> String {
+    let out = learner(exp, id, regime, extra).finish(Duration::from_secs(60));
+    assert!(!out.status.success(), "learner {id} {extra:?} should have failed: {}", String::from_utf8_lossy(&out.stdout));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn metrics(exp: &Experiment, id: &str) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(exp.run_dir.join(id).join("metrics.jsonl")).unwrap_or_default();
+    text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+}
+
+fn evals(exp: &Experiment, id: &str) -> Vec<serde_json::Value> {
+    metrics(exp, id).into_iter().filter(|m| m["kind"] == "eval").collect()
+}
+
+fn stop(p: Proc) -> serde_json::Value {
+    p.interrupt();
+    finish(p, Duration::from_secs(30))
+}
+
+fn dataset_steps(exp: &Experiment, name: &str) -> Option<u64> {
+    let meta = std::fs::read_to_string(exp.run_dir.join("datasets").join(name).join("meta.json")).ok()?;
+    serde_json::from_str::<serde_json::Value>(&meta).unwrap()["steps"].as_u64()
+}
+
+fn datasets(exp: &Experiment) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(exp.run_dir.join("datasets")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    names
+}
+
+fn assert_eval_lines(exp: &Experiment, id: &str) -> Vec<serde_json::Value> {
+    let lines = evals(exp, id);
+    assert!(lines.len() >= 2, "{id}: evaluations every 300 env steps: {lines:?}");
+    for line in &lines {
+        for key in EVAL_KEYS {
+            assert!(line.get(*key).is_some(), "{id}: eval line without {key}: {line}");
+        }
+        let ratio = line["ood_ratio"].as_f64().unwrap_or_else(|| panic!("{id}: no OOD ratio: {line}"));
+        assert!(ratio.is_finite() && ratio > 0.0, "{id}: {line}");
+        assert_eq!(line["episodes"], 4, "{line}");
+    }
+    lines
+}
+
+#[test]
+fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let exp = Experiment::new("regimes");
+    let server = exp.server();
+    let a0 = actor(&exp, "a0", "active", 6);
+    let active = finish(learner(&exp, "active", "active", &["--max-env-steps", "1000"]), Duration::from_secs(600));
+    let a0 = stop(a0);
+    let (updates, env_steps) = (active["updates"].as_u64().unwrap(), active["env_steps"].as_u64().unwrap());
+    let stored = dataset_steps(&exp, "active").unwrap();
+    assert_eq!(a0["train_steps"].as_u64().unwrap(), stored, "{a0}");
+    assert_eval_lines(&exp, "active");
+    assert!(exp.run_dir.join("active/init/meta.json").exists(), "the Active keeps its update-0 weights");
+    assert_eq!(std::fs::metadata(exp.run_dir.join("active/batch_hashes.bin")).unwrap().len(), 8 * updates);
+
+    // From here on an actor that serves only evaluations: its train steps must stay 0.
+    let ev = actor(&exp, "ev", "evalonly", 2);
+
+    // Tandem, later: every batch of the recording, each running hash checked against the
+    // Active's at the same index; killed (-9) mid-run, it resumes at its checkpoint's index.
+    let tandem = learner(&exp, "tandem", "tandem", &[]);
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !metrics(&exp, "tandem").iter().any(|m| m["kind"] == "train" && m["updates"].as_u64().unwrap() >= 120) {
+        assert!(Instant::now() < deadline, "the Tandem learner made no 120 updates in 300 s");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let _ = Command::new("kill").args(["-KILL", &tandem.pid().to_string()]).status();
+    let _ = tandem.finish(Duration::from_secs(10));
+    let t = finish(learner(&exp, "tandem", "tandem", &[]), Duration::from_secs(600));
+    assert_eq!(t["resumed"], true, "{t}");
+    assert_eq!((t["updates"].as_u64(), t["running_hash"].as_str()), (Some(updates), active["running_hash"].as_str()), "Tandem replays the Active's batches: {t} vs {active}");
+    let tandem_evals = assert_eval_lines(&exp, "tandem");
+    let last = tandem_evals.last().unwrap();
+    // The Active may stop up to 40 updates (80 env steps) behind its ratio; the virtual clock
+    // counts the updates made, 256 + 2·updates.
+    assert_eq!(last["env_steps"].as_u64().unwrap(), 256 + 2 * updates, "{last}");
+    assert!(last["env_steps"].as_u64().unwrap().abs_diff(env_steps) <= 84, "the virtual clock ends where the Active's did: {last} vs {active}");
+
+    // Passive: as many updates as the Active, sampled from its finished dataset.
+    let p = finish(learner(&exp, "passive", "passive", &["--view", "second_half"]), Duration::from_secs(600));
+    assert_eq!(p["updates"].as_u64(), Some(updates), "{p}");
+    assert_eq!((p["collections"].as_u64(), p["self_generated_steps"].as_u64()), (Some(0), Some(0)), "{p}");
+    assert_eval_lines(&exp, "passive");
+    for id in ["tandem", "passive"] {
+        assert_eq!(dataset_steps(&exp, id), None, "offline learners store nothing: {:?}", datasets(&exp));
+    }
+    assert_eq!(dataset_steps(&exp, "evalonly"), Some(0), "eval steps are never stored");
+    assert_eq!(dataset_steps(&exp, "active"), Some(stored), "eval steps are never stored");
+
+    // Passive with interaction: ood:0 collects after every evaluation but the last, ood:inf
+    // never; each collection is learner.collect_steps = 200 steps, stored in its own dataset.
+    for (id, interact) in [("pood0", "ood:0"), ("poodinf", "ood:inf"), ("pfixed", "fixed:400")] {
+        let own = actor(&exp, &format!("a-{id}"), id, 4);
+        let s = finish(learner(&exp, id, "passive", &["--interact", interact]), Duration::from_secs(600));
+        let own = stop(own);
+        let lines = assert_eval_lines(&exp, id);
+        let collections = s["collections"].as_u64().unwrap();
+        assert_eq!(s["self_generated_steps"].as_u64(), Some(200 * collections), "{id}: {s}");
+        assert_eq!(own["train_steps"].as_u64(), Some(200 * collections), "{id}: only collections use train slots: {own}");
+        assert_eq!(dataset_steps(&exp, id).unwrap_or(0), 200 * collections, "{id}: collections go into its own dataset");
+        assert_eq!(s["updates"].as_u64(), Some(updates), "{id}: {s}");
+        match interact {
+            "ood:0" => {
+                assert_eq!(collections as usize, lines.len() - 1, "{id}: a collection after every evaluation but the final one: {lines:?}");
+                assert!(lines[..lines.len() - 1].iter().all(|l| l["collect"] == true), "{lines:?}");
+                let pct = lines.last().unwrap()["self_generated_pct"].as_f64().unwrap();
+                assert!((pct - 100.0 * (200 * collections) as f64 / stored as f64).abs() < 1e-9, "{pct}");
+            }
+            "ood:inf" => assert_eq!(collections, 0, "{id}: {lines:?}"),
+            _ => assert!(collections >= 1, "{id}: {s}"),
+        }
+    }
+    let ev = stop(ev);
+    assert_eq!(ev["train_steps"], 0, "offline learners hold no train lease outside collections: {ev}");
+    assert!(ev["eval_steps"].as_u64().unwrap() > 0, "{ev}");
+
+    // A Tandem whose Active's hashes say otherwise stops at that batch, naming it.
+    let fake = exp.run_dir.join("fake");
+    std::fs::create_dir_all(&fake).unwrap();
+    for f in ["run.json", "summary.json"] {
+        std::fs::copy(exp.run_dir.join("active").join(f), fake.join(f)).unwrap();
+    }
+    let mut hashes = std::fs::read(exp.run_dir.join("active/batch_hashes.bin")).unwrap();
+    hashes[5 * 8] ^= 1;
+    std::fs::write(fake.join("batch_hashes.bin"), hashes).unwrap();
+    let ev = actor(&exp, "ev2", "evalonly", 2);
+    let err = refused(&exp, "tandem2", "tandem", &["--from-run", &fake.display().to_string()]);
+    assert!(err.contains("diverged") && err.contains("batch 5"), "{err}");
+    bad_inputs(&exp, &exp.run_dir);
+    stop(ev);
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+}
+
+/// Each a clear error naming the thing, nothing written.
+fn bad_inputs(exp: &Experiment, run_dir: &Path) {
+    let nowhere = run_dir.join("no-such-learner").display().to_string();
+    let err = refused(exp, "bad1", "tandem", &["--from-run", &nowhere]);
+    assert!(err.contains("no-such-learner") && err.contains("does not exist"), "{err}");
+    let err = refused(exp, "bad2", "passive", &["--dataset", "nope"]);
+    assert!(err.contains("\"nope\"") && err.contains("active"), "the error lists the datasets: {err}");
+    let err = refused(exp, "bad3", "passive", &["--init", "same", "--from-run", &run_dir.join("fake").display().to_string()]);
+    assert!(err.contains("init") && err.contains("update-0"), "{err}");
+    let err = refused(exp, "bad4", "tandem", &["--max-updates", "100000"]);
+    assert!(err.contains("100000") && err.contains("holds"), "{err}");
+    let err = refused(exp, "bad5", "passive", &["--view", "best_half"]);
+    assert!(err.contains("best_half") && err.contains("second_half"), "{err}");
+    let err = refused(exp, "bad6", "pasive", &[]);
+    assert!(err.contains("pasive") && err.contains("passive"), "{err}");
+    for id in ["bad1", "bad2", "bad3", "bad4", "bad5", "bad6"] {
+        assert!(!run_dir.join(id).exists(), "{id} made a learner folder");
+    }
+}
+
+#[test]
+fn a_tandem_learner_beside_a_running_active_replays_every_batch_as_it_is_recorded() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let exp = Experiment::new("livetandem");
+    let server = exp.server();
+    let a0 = actor(&exp, "a0", "active", 8);
+    let active = learner(&exp, "active", "active", &["--max-env-steps", "700"]);
+    let tandem = learner(&exp, "tandem", "tandem", &[]);
+    let active = finish(active, Duration::from_secs(600));
+    let tandem = finish(tandem, Duration::from_secs(600));
+    assert_eq!((tandem["updates"].as_u64(), tandem["running_hash"].as_str()), (active["updates"].as_u64(), active["running_hash"].as_str()), "{tandem} vs {active}");
+    assert_eval_lines(&exp, "tandem");
+    stop(a0);
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+}
