@@ -317,9 +317,10 @@ pub struct LearnerConfig {
     /// (`w_task = 1 − w_expl`; 1 is the paper's pure exploration, 0.5 its mixed reward).
     /// Allowed: 0..=1. Default 1.
     pub w_expl: f64,
-    /// Env steps an offline learner collects with its own policy each time its interaction
+    /// Env actions an offline learner takes with its own policy each time its interaction
     /// schedule asks (`learner run --interact fixed:N|ood:T`; paper Sec. 5.2: 2K), spread over
-    /// `slots` slots. Allowed: >= 1. Default 2000.
+    /// `slots` slots; the steps stored are these and the episode starts among them (all counted
+    /// as self-generated data). Allowed: >= 1. Default 2000.
     pub collect_steps: u64,
 }
 

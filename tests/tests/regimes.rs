@@ -167,16 +167,20 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
         let own = stop(own);
         let lines = assert_eval_lines(&exp, id);
         let collections = s["collections"].as_u64().unwrap();
-        assert_eq!(s["self_generated_steps"].as_u64(), Some(200 * collections), "{id}: {s}");
-        assert_eq!(own["train_steps"].as_u64(), Some(200 * collections), "{id}: only collections use train slots: {own}");
-        assert_eq!(dataset_steps(&exp, id).unwrap_or(0), 200 * collections, "{id}: collections go into its own dataset");
+        // A collection is 200 env actions (50 per slot); the steps it stores add the episode
+        // starts: the first of each slot and one after each episode end (a corridor episode
+        // takes at least 7 actions: at most 1 + 7 per slot).
+        let added = s["self_generated_steps"].as_u64().unwrap();
+        assert!((204 * collections..=232 * collections).contains(&added), "{id}: {s}");
+        assert_eq!(own["train_steps"].as_u64(), Some(added), "{id}: only collections use train slots: {own}");
+        assert_eq!(dataset_steps(&exp, id).unwrap_or(0), added, "{id}: collections go into its own dataset");
         assert_eq!(s["updates"].as_u64(), Some(updates), "{id}: {s}");
         match interact {
             "ood:0" => {
                 assert_eq!(collections as usize, lines.len() - 1, "{id}: a collection after every evaluation but the final one: {lines:?}");
                 assert!(lines[..lines.len() - 1].iter().all(|l| l["collect"] == true), "{lines:?}");
                 let pct = lines.last().unwrap()["self_generated_pct"].as_f64().unwrap();
-                assert!((pct - 100.0 * (200 * collections) as f64 / stored as f64).abs() < 1e-9, "{pct}");
+                assert!((pct - 100.0 * added as f64 / stored as f64).abs() < 1e-9, "{pct}");
             }
             "ood:inf" => assert_eq!(collections, 0, "{id}: {lines:?}"),
             _ => assert!(collections >= 1, "{id}: {s}"),
@@ -207,7 +211,7 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
 /// Each a clear error naming the thing, nothing written.
 fn bad_inputs(exp: &Experiment, run_dir: &Path) {
     let nowhere = run_dir.join("no-such-learner").display().to_string();
-    let err = refused(exp, "bad1", "tandem", &["--from-run", &nowhere]);
+    let err = refused(exp, "bad1", "passive", &["--from-run", &nowhere]);
     assert!(err.contains("no-such-learner") && err.contains("does not exist"), "{err}");
     let err = refused(exp, "bad2", "passive", &["--dataset", "nope"]);
     assert!(err.contains("\"nope\"") && err.contains("active"), "the error lists the datasets: {err}");

@@ -50,7 +50,10 @@ pub struct EvalReport {
 
 impl Evaluator {
     pub fn open(transport: &Transport, learner: &str, config: &Config, info: &RunInfo) -> anyhow::Result<Self> {
-        let reference = BatchClient::open(transport, &format!("{learner}-ref"))?;
+        let mut reference = BatchClient::open(transport, &format!("{learner}-ref"))?;
+        // Its batches are only scored, never trained on: a restarted learner's reference stream
+        // continues the server's running hash of its predecessor's instead of failing on it.
+        reference.resume_hash(proto::wire::HASH_START);
         let horizon = crate::preset::Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?.horizon;
         Ok(Self { reference, info: info.clone(), gamma: 1.0 - 1.0 / horizon })
     }

@@ -80,19 +80,22 @@ impl Folder {
     }
 
     /// `run.json` of this folder, waiting up to `wait` for it (an Active started beside this
-    /// learner writes it once it has its lease).
+    /// learner writes it once it has its lease); with no wait, a missing folder is an error at once.
     pub fn wait_run_info(&self, wait: Duration, stop: impl Fn() -> bool) -> anyhow::Result<RunInfo> {
-        anyhow::ensure!(
-            self.dir.is_dir(),
-            "{} does not exist: --from-run names the Active learner's folder (<run_dir>/<learner id>)",
-            self.dir.display()
-        );
         let path = self.run_info();
         let started = Instant::now();
+        if !path.exists() && !wait.is_zero() {
+            tracing::info!(path = %path.display(), "waiting for the Active learner to start");
+        }
         while !path.exists() {
             anyhow::ensure!(
+                self.dir.is_dir() || !wait.is_zero(),
+                "{} does not exist: --from-run names the Active learner's folder (<run_dir>/<learner id>)",
+                self.dir.display()
+            );
+            anyhow::ensure!(
                 started.elapsed() < wait && !stop(),
-                "{} did not appear within {wait:?}: is {} the folder of a learner that ran (or runs) with this version?",
+                "{} did not appear within {wait:?}: is {} the folder of an Active learner that ran (or runs) with this version?",
                 path.display(),
                 self.dir.display()
             );

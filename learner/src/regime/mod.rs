@@ -17,11 +17,14 @@
 //! many updates as the Active made. Every regime evaluates every `learner.eval_every_env_steps`
 //! env steps (`learner.eval_episodes` episodes on `learner.eval_slots` eval slots; training
 //! pauses until they are done) and writes `metrics.jsonl`.
+mod active;
 pub mod eval;
 pub mod folder;
 pub mod lockstep;
+mod passive;
 pub mod schedule;
 pub mod source;
+mod tandem;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -96,6 +99,37 @@ struct Parts {
     active: Option<Folder>,
     /// The dataset collections go into (Passive with interaction): the learner's own.
     collect_dataset: Option<String>,
+}
+
+/// What every regime's set-up reads.
+struct Setup<'a> {
+    config: &'a Config,
+    id: &'a str,
+    opts: &'a Options,
+}
+
+impl Setup<'_> {
+    /// The batch shape, B × T.
+    fn shape(&self) -> (u32, u32) {
+        (self.config.buffer.batch_size, self.config.buffer.batch_length)
+    }
+
+    fn schedule(&self, online: bool, interaction: Interaction) -> Schedule {
+        let (b, t) = self.shape();
+        let c = self.config;
+        let ratio = TrainRatio { train_ratio: c.buffer.train_ratio, batch_steps: b as u64 * t as u64, min_steps: c.buffer.min_steps };
+        Schedule { ratio, online, interaction, collect_steps: c.learner.collect_steps }
+    }
+
+    /// An offline learner's seed: given, or the experiment's mixed with its name.
+    fn offline_seed(&self) -> u64 {
+        self.opts.seed.unwrap_or_else(|| self.config.experiment.seed ^ proto::wire::batch_hash(proto::wire::HASH_START, self.id.as_bytes()))
+    }
+
+    /// The Active learner's folder an offline learner reads.
+    fn active_folder(&self) -> Folder {
+        Folder::new(self.opts.from_run.clone().unwrap_or_else(|| self.config.experiment.run_dir.join("active")))
+    }
 }
 
 pub struct Run<'a> {
@@ -209,87 +243,18 @@ impl<'a> Run<'a> {
 
     /// The regime's batch source, clock and interaction, and (Active) its train lease.
     fn parts(config: &Config, id: &str, opts: &Options, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Option<Held>)> {
-        let (b, t) = (config.buffer.batch_size, config.buffer.batch_length);
-        let ratio = TrainRatio { train_ratio: config.buffer.train_ratio, batch_steps: b as u64 * t as u64, min_steps: config.buffer.min_steps };
-        let schedule = |online, interaction| Schedule { ratio, online, interaction, collect_steps: config.learner.collect_steps };
-        let offline_seed = opts.seed.unwrap_or_else(|| config.experiment.seed ^ proto::wire::batch_hash(proto::wire::HASH_START, id.as_bytes()));
-        let active_folder = || Folder::new(opts.from_run.clone().unwrap_or_else(|| config.experiment.run_dir.join("active")));
         anyhow::ensure!(opts.regime == Regime::Passive || opts.interact == Interaction::Never, "--interact {} is for --regime passive", opts.interact);
         anyhow::ensure!(opts.regime == Regime::Passive || opts.view == View::Full, "--view {} is for --regime passive (Tandem replays the Active's batches)", opts.view);
         anyhow::ensure!(opts.view.overlay().is_none(), "--view {}: overlays are added by --interact, not named", opts.view);
-        match opts.regime {
+        let setup = Setup { config, id, opts };
+        Ok(match opts.regime {
             Regime::Active => {
-                anyhow::ensure!(opts.from_run.is_none() && !opts.init_same && opts.max_updates.is_none(), "--from-run, --init and --max-updates are for offline regimes");
-                let dataset = config.learner.dataset.clone();
-                let seed = opts.seed.unwrap_or(config.experiment.seed);
-                let held = leases.lease(transport, config.learner.slots, LeaseMode::Train { dataset: dataset.clone() }, LeaseAmount::Steps(u64::MAX), seed, LEASE_WAIT)?;
-                let g = &held.grant;
-                let info = RunInfo {
-                    learner: id.to_owned(),
-                    regime: Regime::Active,
-                    env: g.env.clone(),
-                    obs: g.obs.clone(),
-                    action: g.action.clone(),
-                    dataset: dataset.clone(),
-                    recording: Some(id.to_owned()),
-                    batch_size: b,
-                    batch_length: t,
-                    seed,
-                };
-                let source = BatchSource::Record { dataset, recording: id.to_owned() };
-                Ok((Parts { info, source, schedule: schedule(true, Interaction::Never), max_updates: None, active: None, collect_dataset: None }, Some(held)))
+                let (parts, held) = active::parts(&setup, transport, leases)?;
+                (parts, Some(held))
             }
-            Regime::Passive => {
-                let active = active_folder();
-                let dataset = match &opts.dataset {
-                    Some(d) => d.clone(),
-                    None => active.wait_run_info(Duration::ZERO, || false)?.dataset,
-                };
-                let meta = dataset_meta(&config.experiment.run_dir, &dataset)?;
-                let max_updates = match opts.max_updates {
-                    Some(m) => m,
-                    None => active.finished_updates()?.with_context(|| {
-                        format!("the Active in {} has not stopped (no summary.json): give --max-updates, or wait for it to finish", active.dir.display())
-                    })?,
-                };
-                let info = RunInfo {
-                    learner: id.to_owned(),
-                    regime: Regime::Passive,
-                    env: meta.env,
-                    obs: meta.obs,
-                    action: meta.action,
-                    dataset: dataset.clone(),
-                    recording: None,
-                    batch_size: b,
-                    batch_length: t,
-                    seed: offline_seed,
-                };
-                let collect_dataset = (opts.interact != Interaction::Never).then(|| id.to_owned());
-                let overlay = collect_dataset.as_ref().filter(|d| config.experiment.run_dir.join("datasets").join(d).join("meta.json").exists()).cloned();
-                let source = BatchSource::Sample { dataset, view: opts.view.clone(), overlay };
-                Ok((Parts { info, source, schedule: schedule(false, opts.interact), max_updates: Some(max_updates), active: Some(active), collect_dataset }, None))
-            }
-            Regime::Tandem => {
-                let active = active_folder();
-                let twin = active.wait_run_info(LEASE_WAIT, || transport.termination_requested())?;
-                anyhow::ensure!(twin.regime == Regime::Active, "{} is a {} learner's folder; Tandem follows an Active one", active.dir.display(), twin.regime);
-                anyhow::ensure!(
-                    (twin.batch_size, twin.batch_length) == (b, t),
-                    "the Active trained on {}×{} batches; this learner's buffer.batch_size × batch_length is {b}×{t}",
-                    twin.batch_size,
-                    twin.batch_length
-                );
-                let recording = twin.recording.clone().context("the Active recorded no batches")?;
-                let finished = active.finished_updates()?;
-                if let (Some(want), Some(have)) = (opts.max_updates, finished) {
-                    anyhow::ensure!(want <= have, "--max-updates {want}: the Active's recording {recording:?} holds {have} batches and the Active has stopped");
-                }
-                let info = RunInfo { learner: id.to_owned(), regime: Regime::Tandem, recording: Some(recording.clone()), seed: offline_seed, ..twin.clone() };
-                let source = BatchSource::Replay { recording, dataset: twin.dataset, hashes: active.hashes() };
-                let max_updates = opts.max_updates.or(finished);
-                Ok((Parts { info, source, schedule: schedule(false, Interaction::Never), max_updates, active: Some(active), collect_dataset: None }, None))
-            }
-        }
+            Regime::Passive => (passive::parts(&setup)?, None),
+            Regime::Tandem => (tandem::parts(&setup, transport)?, None),
+        })
     }
 
     /// A fresh agent for the run's specs, or the Active's update-0 weights with `--init same`.
@@ -518,8 +483,9 @@ impl<'a> Run<'a> {
         Ok(())
     }
 
-    /// An offline learner leases train slots for `learner.collect_steps` steps of its own policy
-    /// into its own dataset (paper Alg. 3).
+    /// An offline learner leases train slots for `learner.collect_steps` env actions of its own
+    /// policy into its own dataset (paper Alg. 3); every step they store (episode starts too)
+    /// counts as self-generated and moves the clock, as the Active's steps do.
     fn start_collection(&mut self, why: &str) -> anyhow::Result<()> {
         let Some(dataset) = self.parts.collect_dataset.clone() else { return Ok(()) };
         let slots = self.config.learner.slots;

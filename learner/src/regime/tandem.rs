@@ -1,0 +1,32 @@
+//! The Tandem agent (paper Alg. 1): its own seed (or `--init same`), and at update `i` batch `i`
+//! of the Active's recording, byte-identical — live beside a running Active (each replay waits
+//! for the batch to be recorded) or later. Without `--max-updates` it replays until the Active
+//! has stopped and every batch it trained on is replayed.
+use anyhow::Context;
+use proto::regime::{Interaction, Regime};
+use proto::transport::Transport;
+
+use super::source::BatchSource;
+use super::{Parts, Setup, LEASE_WAIT};
+
+pub(super) fn parts(s: &Setup, transport: &Transport) -> anyhow::Result<Parts> {
+    let active = s.active_folder();
+    let twin = active.wait_run_info(LEASE_WAIT, || transport.termination_requested())?;
+    anyhow::ensure!(twin.regime == Regime::Active, "{} is a {} learner's folder; Tandem follows an Active one", active.dir.display(), twin.regime);
+    let (b, t) = s.shape();
+    anyhow::ensure!(
+        (twin.batch_size, twin.batch_length) == (b, t),
+        "the Active trained on {}×{} batches; this learner's buffer.batch_size × batch_length is {b}×{t}",
+        twin.batch_size,
+        twin.batch_length
+    );
+    let recording = twin.recording.clone().context("the Active recorded no batches")?;
+    let finished = active.finished_updates()?;
+    if let (Some(want), Some(have)) = (s.opts.max_updates, finished) {
+        anyhow::ensure!(want <= have, "--max-updates {want}: the Active's recording {recording:?} holds {have} batches and the Active has stopped");
+    }
+    let info = super::folder::RunInfo { learner: s.id.to_owned(), regime: Regime::Tandem, recording: Some(recording.clone()), seed: s.offline_seed(), ..twin.clone() };
+    let source = BatchSource::Replay { recording, dataset: twin.dataset, hashes: active.hashes() };
+    let max_updates = s.opts.max_updates.or(finished);
+    Ok(Parts { info, source, schedule: s.schedule(false, Interaction::Never), max_updates, active: Some(active), collect_dataset: None })
+}
