@@ -158,6 +158,8 @@ pub struct Agent {
     pub(crate) updates: u64,
     /// Policy calls done.
     pub(crate) policy_calls: u64,
+    /// The world model is not trained (Passive_sameWM): updates train the actor-critic only.
+    pub(crate) wm_frozen: bool,
 }
 
 /// Serialises agent calls that re-seed and draw from libtorch's global generator.
@@ -265,12 +267,48 @@ impl Agent {
             }
         };
         let opt = LaProp::new(vs.trainable_variables(), opt_cfg);
-        Ok(Agent { cfg, opt_cfg, vs, wm, beh, opt, updates: 0, policy_calls: 0 })
+        Ok(Agent { cfg, opt_cfg, vs, wm, beh, opt, updates: 0, policy_calls: 0, wm_frozen: false })
     }
 
     /// The configuration it was built with (the seed is the checkpoint's after [`Agent::load`]).
     pub fn config(&self) -> &AgentConfig {
         &self.cfg
+    }
+
+    /// Module prefixes of the world model's variables (encoder, RSSM, decoder, reward and
+    /// continue heads).
+    const WORLD_MODEL: [&'static str; 5] = ["enc.", "rssm.", "dec.", "rew.", "con."];
+
+    /// Copies the world model's weights of `other` (an agent of the same preset and spaces) into
+    /// this one; the actor-critic stays this agent's own.
+    pub fn copy_world_model_from(&mut self, other: &Agent) -> Result<(), AgentError> {
+        let theirs = other.vs.variables();
+        let mut copied = 0;
+        tch::no_grad(|| -> Result<(), AgentError> {
+            for (name, mut mine) in self.vs.variables() {
+                if !Self::WORLD_MODEL.iter().any(|p| name.starts_with(p)) {
+                    continue;
+                }
+                let src = theirs.get(&name).ok_or_else(|| shape_err(&format!("world-model variable {name}"), "present in both agents", "missing"))?;
+                if src.size() != mine.size() {
+                    return Err(shape_err(&format!("world-model variable {name}"), mine.size(), src.size()));
+                }
+                mine.f_copy_(src)?;
+                copied += 1;
+            }
+            Ok(())
+        })?;
+        if copied == 0 {
+            return Err(AgentError::Config("no world-model variables to copy".into()));
+        }
+        Ok(())
+    }
+
+    /// Freezes the world model: from now on updates compute its loss for the metrics (without
+    /// gradients) and train the actor-critic only. Its weights never change: no gradient reaches
+    /// them, and LaProp's step of a parameter whose gradient was always zero is zero.
+    pub fn freeze_world_model(&mut self) {
+        self.wm_frozen = true;
     }
 
     /// Seeds the random draws of the updates and policy calls from here on (an offline learner
@@ -331,7 +369,7 @@ impl Agent {
             is_first: &batch.is_first,
             is_terminal: &batch.is_terminal,
         };
-        let (wm_loss, mut metrics, post) = self.wm.loss(&inputs);
+        let (wm_loss, mut metrics, post) = if self.wm_frozen { tch::no_grad(|| self.wm.loss(&inputs)) } else { self.wm.loss(&inputs) };
         let t_wm = clock.lap();
         let replay =
             Replay { post: &post, reward: &batch.reward, is_last: &batch.is_last, is_terminal: &batch.is_terminal };
@@ -353,7 +391,7 @@ impl Agent {
                 (ens + explore + task, mets)
             }
         };
-        let total = wm_loss + ac_loss;
+        let total = if self.wm_frozen { ac_loss } else { wm_loss + ac_loss };
         let stats = self.opt.step(&total);
         match &mut self.beh {
             Behaviors::Single(beh) => beh.update_slow(),
@@ -615,6 +653,34 @@ mod tests {
     }
 
     const VECTOR: ObsSpace = ObsSpace { image: None, vector: Some(5) };
+
+    /// The sum of every variable under `prefixes` (a cheap fingerprint of their values).
+    fn weight_sum(agent: &Agent, prefixes: &[&str]) -> f64 {
+        agent.vs.variables().iter().filter(|(n, _)| prefixes.iter().any(|p| n.starts_with(p))).map(|(_, t)| vals(t).iter().sum::<f64>()).sum()
+    }
+
+    #[test]
+    fn a_frozen_world_model_is_copied_exactly_and_never_changes_while_the_policy_trains() {
+        let act = ActSpace::Discrete(3);
+        let batch = synthetic_batch(3, 8, &VECTOR, &act, Device::Cpu);
+        let mut trained = tiny(VECTOR, act, None);
+        for _ in 0..3 {
+            trained.train(&batch).unwrap();
+        }
+        let mut frozen = tiny(VECTOR, act, None);
+        frozen.set_seed(99);
+        frozen.copy_world_model_from(&trained).unwrap();
+        let wm = Agent::WORLD_MODEL;
+        assert_eq!(weight_sum(&frozen, &wm), weight_sum(&trained, &wm), "copied exactly");
+        frozen.freeze_world_model();
+        let policy_before = weight_sum(&frozen, &["pol."]);
+        for _ in 0..3 {
+            let m = frozen.train(&batch).unwrap();
+            assert!(m["loss/model"].is_finite(), "the world model's loss is still reported");
+        }
+        assert_eq!(weight_sum(&frozen, &wm), weight_sum(&trained, &wm), "the frozen world model did not move");
+        assert_ne!(weight_sum(&frozen, &["pol."]), policy_before, "the policy trained");
+    }
     const IMAGE_AND_VECTOR: ObsSpace = ObsSpace { image: Some((16, 16, 3)), vector: Some(4) };
 
     #[test]

@@ -17,10 +17,13 @@ pub enum Regime {
     Passive,
     /// Offline: replays the Active learner's recorded batches, batch by batch.
     Tandem,
+    /// Offline (Sec. 4.3.1, Alg. 2 "Passive_sameWM (frozen)"): the Active's final world model,
+    /// frozen; only the actor-critic trains, on the Active's final dataset.
+    PassiveSameWm,
 }
 
 /// Every regime, for error messages and tests.
-pub const REGIMES: [Regime; 3] = [Regime::Active, Regime::Passive, Regime::Tandem];
+pub const REGIMES: [Regime; 4] = [Regime::Active, Regime::Passive, Regime::Tandem, Regime::PassiveSameWm];
 
 impl Regime {
     pub fn as_str(self) -> &'static str {
@@ -28,6 +31,7 @@ impl Regime {
             Regime::Active => "active",
             Regime::Passive => "passive",
             Regime::Tandem => "tandem",
+            Regime::PassiveSameWm => "passive_same_wm",
         }
     }
 
@@ -224,7 +228,7 @@ mod tests {
             assert_eq!(r.as_str().parse::<Regime>().unwrap(), r);
         }
         let e = "passiv".parse::<Regime>().unwrap_err();
-        assert!(e.to_string().contains("active, passive, tandem"), "{e}");
+        assert!(e.to_string().contains("active, passive, tandem, passive_same_wm"), "{e}");
         for v in ["full", "first_half", "second_half", "uniform_half", "uniform_half:7", "with_overlay:own"] {
             assert_eq!(v.parse::<View>().unwrap().to_string(), v);
         }

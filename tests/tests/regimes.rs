@@ -159,6 +159,16 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     assert_eq!(dataset_steps(&exp, "evalonly"), Some(0), "eval steps are never stored");
     assert_eq!(dataset_steps(&exp, "active"), Some(stored), "eval steps are never stored");
 
+    // Passive_sameWM (frozen): the Active's final world model, bit for bit, after all its updates.
+    let same = finish(learner(&exp, "psame", "passive_same_wm", &[]), Duration::from_secs(600));
+    assert_eq!(same["updates"].as_u64(), Some(updates), "{same}");
+    assert_eval_lines(&exp, "psame");
+    let (theirs, ours) = (world_model(&exp.run_dir.join("active/checkpoint")), world_model(&exp.run_dir.join("psame/checkpoint")));
+    assert!(theirs.len() >= 10, "{:?}", theirs.keys());
+    assert_eq!(theirs, ours, "the frozen world model is the Active's final one");
+    let (theirs, ours) = (tensors(&exp.run_dir.join("active/checkpoint"), "pol."), tensors(&exp.run_dir.join("psame/checkpoint"), "pol."));
+    assert_ne!(theirs, ours, "the policy is its own");
+
     // Passive with interaction: ood:0 collects after every evaluation but the last, ood:inf
     // never; each collection is learner.collect_steps = 200 steps, stored in its own dataset.
     for (id, interact) in [("pood0", "ood:0"), ("poodinf", "ood:inf"), ("pfixed", "fixed:400")] {
@@ -206,6 +216,29 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     stop(ev);
     server.interrupt();
     server.finish(Duration::from_secs(30));
+}
+
+/// The bytes of every tensor whose name starts with `prefix` in a checkpoint's
+/// `weights.safetensors` (8-byte header length, JSON header, data).
+fn tensors(checkpoint: &Path, prefix: &str) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let bytes = std::fs::read(checkpoint.join("weights.safetensors")).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let data = &bytes[8 + n..];
+    header
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(k, _)| k.starts_with(prefix))
+        .map(|(k, v)| {
+            let (a, b) = (v["data_offsets"][0].as_u64().unwrap() as usize, v["data_offsets"][1].as_u64().unwrap() as usize);
+            (k.clone(), data[a..b].to_vec())
+        })
+        .collect()
+}
+
+fn world_model(checkpoint: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    ["enc.", "rssm.", "dec.", "rew.", "con."].iter().flat_map(|p| tensors(checkpoint, p)).collect()
 }
 
 /// Each a clear error naming the thing, nothing written.

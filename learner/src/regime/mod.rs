@@ -244,7 +244,7 @@ impl<'a> Run<'a> {
     /// The regime's batch source, clock and interaction, and (Active) its train lease.
     fn parts(config: &Config, id: &str, opts: &Options, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Option<Held>)> {
         anyhow::ensure!(opts.regime == Regime::Passive || opts.interact == Interaction::Never, "--interact {} is for --regime passive", opts.interact);
-        anyhow::ensure!(opts.regime == Regime::Passive || opts.view == View::Full, "--view {} is for --regime passive (Tandem replays the Active's batches)", opts.view);
+        anyhow::ensure!(matches!(opts.regime, Regime::Passive | Regime::PassiveSameWm) || opts.view == View::Full, "--view {} is for --regime passive (Tandem replays the Active's batches)", opts.view);
         anyhow::ensure!(opts.view.overlay().is_none(), "--view {}: overlays are added by --interact, not named", opts.view);
         let setup = Setup { config, id, opts };
         Ok(match opts.regime {
@@ -252,7 +252,7 @@ impl<'a> Run<'a> {
                 let (parts, held) = active::parts(&setup, transport, leases)?;
                 (parts, Some(held))
             }
-            Regime::Passive => (passive::parts(&setup)?, None),
+            Regime::Passive | Regime::PassiveSameWm => (passive::parts(&setup)?, None),
             Regime::Tandem => (tandem::parts(&setup, transport)?, None),
         })
     }
@@ -265,13 +265,23 @@ impl<'a> Run<'a> {
         let opt = crate::optim::LaPropConfig { lr: config.learner.lr, warmup: config.learner.warmup_updates as i64, ..Default::default() };
         let explore = (config.learner.behavior == "plan2explore").then_some((1.0 - config.learner.w_expl, config.learner.w_expl));
         let mut agent = Agent::with_optimizer(AgentConfig { preset, obs, act, device, seed: info.seed, explore }, opt)?;
+        let active_dir = opts.from_run.clone().unwrap_or_else(|| config.experiment.run_dir.join("active"));
         if opts.init_same && !resuming {
-            let active = opts.from_run.clone().unwrap_or_else(|| config.experiment.run_dir.join("active"));
-            let init = Folder::new(active).init();
+            let init = Folder::new(active_dir.clone()).init();
             anyhow::ensure!(init.join("meta.json").exists(), "--init same: {} holds no update-0 weights of the Active (init/meta.json); it is written when an Active starts fresh", init.display());
             agent.load(&init).with_context(|| format!("--init same: cannot load {}", init.display()))?;
             agent.set_seed(info.seed);
             tracing::info!(from = %init.display(), "starting from the Active's update-0 weights");
+        }
+        if opts.regime == Regime::PassiveSameWm {
+            if !resuming {
+                let final_wm = active_dir.join("checkpoint");
+                let mut active = Agent::with_optimizer(agent.config().clone(), opt)?;
+                active.load(&final_wm).with_context(|| format!("passive_same_wm: cannot load the Active's final world model from {}", final_wm.display()))?;
+                agent.copy_world_model_from(&active)?;
+                tracing::info!(from = %final_wm.display(), "the Active's final world model, frozen");
+            }
+            agent.freeze_world_model();
         }
         Ok(agent)
     }
@@ -419,6 +429,11 @@ impl<'a> Run<'a> {
                 Vec::new()
             }
         };
+        if !ended.is_empty() {
+            // The holder learns of an end from the server, maybe before it read the lease's last
+            // steps (published before the actor gave the lease back): read them first.
+            self.receive()?;
+        }
         for ended in ended {
             let id = ended.grant.lease_id;
             if self.train.as_ref().is_some_and(|t| t.lease_id() == id) {

@@ -2,8 +2,9 @@
 //! dataset (by default the Active's, through any view), as many updates as the Active made. With
 //! `--interact fixed:N|ood:T` it collects data of its own policy into the dataset named after it,
 //! sampled together with the original (`with_overlay`) from the first collection on.
+//! `passive_same_wm` is the same with the Active's final world model, frozen (paper Alg. 2).
 use anyhow::Context;
-use proto::regime::{Interaction, Regime};
+use proto::regime::Interaction;
 use std::time::Duration;
 
 use super::folder::RunInfo;
@@ -26,7 +27,7 @@ pub(super) fn parts(s: &Setup) -> anyhow::Result<Parts> {
     let (batch_size, batch_length) = s.shape();
     let info = RunInfo {
         learner: s.id.to_owned(),
-        regime: Regime::Passive,
+        regime: s.opts.regime,
         env: meta.env,
         obs: meta.obs,
         action: meta.action,
