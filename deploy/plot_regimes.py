@@ -13,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-LEARNERS = [("active", "Active"), ("tandem", "Tandem"), ("passive", "Passive"), ("pauto", "Passive+auto")]
+FIXED = [("active", "Active"), ("tandem", "Tandem"), ("passive", "Passive")]
 PANELS = [("return_mean", "episode score"), ("eval_wm", "world-model loss (eval)"), ("ood_ratio", "OOD ratio")]
 
 
@@ -22,11 +22,27 @@ def evals(path):
     return [l for l in lines if l.get("kind") == "eval"]
 
 
+def learners(seeds):
+    """The fixed regimes, then each Passive-with-interaction learner (pauto, pauto2, …) labelled
+    by its schedule (`<id>.interact.json`, written by deploy/regimes)."""
+    found = list(FIXED)
+    ids = sorted({p.name for s in seeds for p in s.glob("pauto*") if p.is_dir()})
+    for i in ids:
+        label = "Passive+auto (ood:1.35)" if i == "pauto" else i
+        for s in seeds:
+            f = s / f"{i}.interact.json"
+            if f.exists():
+                sched = json.loads(f.read_text())[i]
+                label = f"Passive+auto ({sched})" if sched.startswith("ood") else f"Passive+fixed ({sched})"
+        found.append((i, label))
+    return found
+
+
 def main(run_dir):
     seeds = sorted(p for p in run_dir.glob("seed*") if p.is_dir())
     fig, axes = plt.subplots(1, len(PANELS), figsize=(15, 4))
     table = {}
-    for learner, label in LEARNERS:
+    for learner, label in learners(seeds):
         runs = [evals(s / learner / "metrics.jsonl") for s in seeds if (s / learner / "metrics.jsonl").exists()]
         if not runs:
             continue
@@ -48,6 +64,7 @@ def main(run_dir):
             "final_eval_wm": [f.get("eval_wm") for f in finals],
             "final_ood_ratio": [f.get("ood_ratio") for f in finals],
             "updates": [s["updates"] for s in summaries],
+            "final_env_steps": [f["env_steps"] for f in finals],
             "collections": [s["collections"] for s in summaries],
             "self_generated_pct": [f.get("self_generated_pct") for f in finals],
             "eval_time_share": eval_share,

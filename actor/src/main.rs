@@ -16,10 +16,10 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
         /// Actor name, unique within the experiment.
-        #[arg(long, default_value = "0")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "0")]
         id: String,
         /// Dataset the steps are stored in.
-        #[arg(long, default_value = "pipeline")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "pipeline")]
         dataset: String,
     },
     /// Serve leases: slots step only for the learner that leases them (train steps stored into
@@ -28,10 +28,10 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
         /// Actor name, unique within the experiment.
-        #[arg(long, default_value = "0")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "0")]
         id: String,
         /// Dataset train-mode steps are stored in.
-        #[arg(long, default_value = "active")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "active")]
         dataset: String,
     },
     /// Run episodes of one env under a policy in this process and print a JSON summary.
@@ -44,7 +44,8 @@ enum Command {
         /// Only `random` for now.
         #[arg(long, default_value = "random")]
         policy: String,
-        #[arg(long, default_value_t = 10)]
+        /// Episodes to run (at least 1).
+        #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
         episodes: u64,
         #[arg(long, default_value_t = 0)]
         seed: u64,

@@ -81,6 +81,14 @@ fn without_dm_control_the_error_names_the_path_and_the_bootstrap() {
 }
 
 #[test]
+fn a_rollout_of_zero_episodes_is_refused_naming_the_flag() {
+    let out = Command::new(env!("CARGO_BIN_EXE_actor")).args(["rollout", "--env", "toy/corridor", "--episodes", "0", "--json"]).output().unwrap();
+    assert!(!out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--episodes") && err.contains('0'), "{err}");
+}
+
+#[test]
 fn the_physics_step_count_includes_each_episode_start_s_settling() {
     // dm_control's cheetah settles the model for 200 physics steps at every episode start; a
     // control step is 1 physics step (timestep 0.01 s), an agent step 2 of them (action repeat 2).

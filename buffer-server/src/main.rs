@@ -24,14 +24,14 @@ enum Command {
         #[arg(long)]
         run_dir: PathBuf,
         /// Dataset name.
-        #[arg(long, default_value = "pipeline")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "pipeline")]
         dataset: String,
     },
     /// Export a dataset's episodes as `.npz` files with DreamerV3's replay keys.
     Export {
         #[arg(long)]
         run_dir: PathBuf,
-        #[arg(long, default_value = "pipeline")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "pipeline")]
         dataset: String,
         /// Folder for the .npz files (created).
         #[arg(long)]
@@ -42,7 +42,7 @@ enum Command {
         #[arg(long)]
         run_dir: PathBuf,
         /// Name of the new dataset.
-        #[arg(long)]
+        #[arg(long, value_parser = proto::cli::name)]
         dataset: String,
         /// Folder holding the .npz files.
         #[arg(long)]

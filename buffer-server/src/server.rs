@@ -112,9 +112,7 @@ pub struct BufferServer {
     metrics: BufferMetrics,
 }
 
-fn valid_name(s: &str) -> bool {
-    !s.is_empty() && s.len() <= 64 && s.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
-}
+use proto::names::valid_name;
 
 fn error(code: ErrorCode, message: impl Into<String>) -> Reply {
     Reply::Error(ErrorReply { code, message: message.into() })
@@ -294,7 +292,7 @@ impl BufferServer {
                 Some(leases) => Reply::Assignments { leases },
                 None => error(ErrorCode::UnknownActor, format!("actor {actor:?} is not registered as leasable; register (again) with `leasable: true`")),
             },
-            Request::OpenBatches { learner } => self.open_batches(&learner)?,
+            Request::OpenBatches { learner, running_hash } => self.open_batches(&learner, running_hash)?,
             Request::Acknowledged { actor } => match self.actors.get(&actor) {
                 Some(a) => Reply::Acknowledged { actor, acknowledged: a.acknowledged.clone() },
                 None => error(ErrorCode::UnknownActor, format!("actor {actor:?} is not registered")),
@@ -776,7 +774,7 @@ impl BufferServer {
             }
         }
         let Some(writer) = learner.writer.as_mut().filter(|w| !w.readers().is_empty()) else {
-            return fail(ErrorCode::Malformed, format!("learner {:?} has no connected batch stream: send OpenBatches and connect to the service it names first", req.learner));
+            return fail(ErrorCode::NoBatchStream, format!("learner {:?} has no connected batch stream: send OpenBatches and connect to the service it names first", req.learner));
         };
         let service = writer.service().to_owned();
         let prev = learner.running_hash;
@@ -812,7 +810,7 @@ impl BufferServer {
     }
 
     /// Creates the batch stream of `learner` (once); the learner then connects a reader to it.
-    fn open_batches(&mut self, learner: &str) -> Result<Reply, ServerError> {
+    fn open_batches(&mut self, learner: &str, running_hash: Option<u64>) -> Result<Reply, ServerError> {
         if !valid_name(learner) {
             return Ok(error(ErrorCode::Malformed, format!("learner {learner:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'")));
         }
@@ -824,6 +822,9 @@ impl BufferServer {
             .or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START, sampled: 0 });
         if entry.writer.is_none() {
             entry.writer = Some(StreamWriter::create(&self.transport, &service, StreamOptions::for_batches())?);
+        }
+        if let Some(hash) = running_hash {
+            entry.running_hash = hash;
         }
         Ok(Reply::BatchesOpen { service })
     }

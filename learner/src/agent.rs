@@ -48,7 +48,7 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::behavior::{host_metrics, Behavior, BehaviorConfig, Dist, IntrinsicReward, Replay};
 use crate::expl::{Plan2Explore, Plan2ExploreConfig};
-use crate::nets::{ActSpace, ObsSpace, RssmState, WmInputs, WorldModel};
+use crate::nets::{ActSpace, ObsSpace, PolicyInputAutoencoder, RssmState, WmInputs, WorldModel};
 use crate::optim::{LaProp, LaPropConfig, OptimError};
 use crate::preset::Preset;
 use crate::returns::StateError;
@@ -153,6 +153,8 @@ pub struct Agent {
     pub(crate) vs: nn::VarStore,
     pub(crate) wm: WorldModel,
     pub(crate) beh: Behaviors,
+    /// The policy-input autoencoder (OOD detector of the actor's inputs, paper App. A.8).
+    pub(crate) pae: PolicyInputAutoencoder,
     pub(crate) opt: LaProp,
     /// Updates done.
     pub(crate) updates: u64,
@@ -266,8 +268,10 @@ impl Agent {
                 Behaviors::Explore(Plan2Explore::new(&root, &cfg.preset, cfg.act, base, &p2e))
             }
         };
+        // Built last, so the other modules' initial weights do not depend on it.
+        let pae = PolicyInputAutoencoder::new(&root / "pae", wm.rssm.feat_dim(), cfg.preset.units, cfg.preset.policy_layers);
         let opt = LaProp::new(vs.trainable_variables(), opt_cfg);
-        Ok(Agent { cfg, opt_cfg, vs, wm, beh, opt, updates: 0, policy_calls: 0, wm_frozen: false })
+        Ok(Agent { cfg, opt_cfg, vs, wm, beh, pae, opt, updates: 0, policy_calls: 0, wm_frozen: false })
     }
 
     /// The configuration it was built with (the seed is the checkpoint's after [`Agent::load`]).
@@ -275,9 +279,10 @@ impl Agent {
         &self.cfg
     }
 
-    /// Module prefixes of the world model's variables (encoder, RSSM, decoder, reward and
-    /// continue heads).
-    const WORLD_MODEL: [&'static str; 5] = ["enc.", "rssm.", "dec.", "rew.", "con."];
+    /// Whether variable `name` belongs to the world model ([`crate::nets::WORLD_MODEL_MODULES`]).
+    fn in_world_model(name: &str) -> bool {
+        name.split('.').next().is_some_and(|m| crate::nets::WORLD_MODEL_MODULES.contains(&m))
+    }
 
     /// Copies the world model's weights of `other` (an agent of the same preset and spaces) into
     /// this one; the actor-critic stays this agent's own.
@@ -286,7 +291,7 @@ impl Agent {
         let mut copied = 0;
         tch::no_grad(|| -> Result<(), AgentError> {
             for (name, mut mine) in self.vs.variables() {
-                if !Self::WORLD_MODEL.iter().any(|p| name.starts_with(p)) {
+                if !Self::in_world_model(&name) {
                     continue;
                 }
                 let src = theirs.get(&name).ok_or_else(|| shape_err(&format!("world-model variable {name}"), "present in both agents", "missing"))?;
@@ -391,7 +396,8 @@ impl Agent {
                 (ens + explore + task, mets)
             }
         };
-        let total = if self.wm_frozen { ac_loss } else { wm_loss + ac_loss };
+        let pae_loss = self.pae.loss(&self.wm.rssm.feat(&post)).mean(Kind::Float);
+        let total = if self.wm_frozen { ac_loss } else { wm_loss + ac_loss } + &pae_loss;
         let stats = self.opt.step(&total);
         match &mut self.beh {
             Behaviors::Single(beh) => beh.update_slow(),
@@ -400,6 +406,7 @@ impl Agent {
         let t_step = clock.lap();
         let mut tensors = ac_metrics;
         tensors.push(("loss/total".to_owned(), total.detach()));
+        tensors.push(("loss/policy_input".to_owned(), pae_loss.detach()));
         metrics.extend(host_metrics(tensors));
         metrics.extend(stats.metrics("opt"));
         self.updates += 1;
@@ -502,8 +509,8 @@ impl Agent {
     }
 
     /// Trained parameters per module: `enc`, `rssm`, `dec`, `rew`, `con`, `policy`, `value`
-    /// (the task behaviour's under Plan2Explore), and with Plan2Explore `expl_ensemble`,
-    /// `expl_policy`, `expl_value`; plus `total`. Slow critics are copies and not counted.
+    /// (the task behaviour's under Plan2Explore), `pae` (the policy-input autoencoder), and with
+    /// Plan2Explore `expl_ensemble`, `expl_policy`, `expl_value`; plus `total`. Slow critics are copies and not counted.
     pub fn param_counts(&self) -> BTreeMap<String, i64> {
         let mut counts = BTreeMap::new();
         for (name, t) in self.vs.variables() {
@@ -655,8 +662,8 @@ mod tests {
     const VECTOR: ObsSpace = ObsSpace { image: None, vector: Some(5) };
 
     /// The sum of every variable under `prefixes` (a cheap fingerprint of their values).
-    fn weight_sum(agent: &Agent, prefixes: &[&str]) -> f64 {
-        agent.vs.variables().iter().filter(|(n, _)| prefixes.iter().any(|p| n.starts_with(p))).map(|(_, t)| vals(t).iter().sum::<f64>()).sum()
+    fn weight_sum(agent: &Agent, keep: impl Fn(&str) -> bool) -> f64 {
+        agent.vs.variables().iter().filter(|(n, _)| keep(n)).map(|(_, t)| vals(t).iter().sum::<f64>()).sum()
     }
 
     #[test]
@@ -670,16 +677,17 @@ mod tests {
         let mut frozen = tiny(VECTOR, act, None);
         frozen.set_seed(99);
         frozen.copy_world_model_from(&trained).unwrap();
-        let wm = Agent::WORLD_MODEL;
-        assert_eq!(weight_sum(&frozen, &wm), weight_sum(&trained, &wm), "copied exactly");
+        let wm = Agent::in_world_model;
+        let pol = |n: &str| n.starts_with("pol.");
+        assert_eq!(weight_sum(&frozen, wm), weight_sum(&trained, wm), "copied exactly");
         frozen.freeze_world_model();
-        let policy_before = weight_sum(&frozen, &["pol."]);
+        let policy_before = weight_sum(&frozen, pol);
         for _ in 0..3 {
             let m = frozen.train(&batch).unwrap();
             assert!(m["loss/model"].is_finite(), "the world model's loss is still reported");
         }
-        assert_eq!(weight_sum(&frozen, &wm), weight_sum(&trained, &wm), "the frozen world model did not move");
-        assert_ne!(weight_sum(&frozen, &["pol."]), policy_before, "the policy trained");
+        assert_eq!(weight_sum(&frozen, wm), weight_sum(&trained, wm), "the frozen world model did not move");
+        assert_ne!(weight_sum(&frozen, pol), policy_before, "the policy trained");
     }
     const IMAGE_AND_VECTOR: ObsSpace = ObsSpace { image: Some((16, 16, 3)), vector: Some(4) };
 

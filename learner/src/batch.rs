@@ -1,6 +1,7 @@
 //! Batches from the buffer-server, as tensors.
 //!
-//! The learner opens its batch stream once (`OpenBatches`), then asks for one batch at a time
+//! The learner opens its batch stream once (`OpenBatches`, naming the running hash to continue
+//! from; again if a restarted server no longer knows it), then asks for one batch at a time
 //! (`sample`, `record` into a recording, or `replay` batch i of a recording). The batch arrives as
 //! one shared-memory slice laid out per key ([`proto::wire::BatchLayout`]); each key is copied once,
 //! straight from the slice, into a tensor of its shape — no parsing per element:
@@ -50,44 +51,33 @@ pub struct BatchClient {
     client: ControlClient,
     reader: StreamReader,
     next_id: u64,
-    /// Running hash over the batches received, to compare with the server's.
+    /// Running hash over the batches this learner received (from its checkpoint's on resume),
+    /// compared with the server's at every batch.
     running_hash: u64,
-    /// The next batch may continue a hash this process did not see (a resumed learner).
-    adopt_next: bool,
-    /// The running hash of exactly the batches this learner trained on since its start (from
-    /// its checkpoint's on resume): never taken over from the server.
-    own_hash: u64,
 }
 
 impl BatchClient {
     /// Opens the batch stream of `learner` (the transport's process must be
-    /// [`services::learner_process`]`(learner)`).
-    pub fn open(transport: &Transport, learner: &str) -> Result<Self, BatchError> {
+    /// [`services::learner_process`]`(learner)`); the running hash continues from `running_hash`
+    /// (`wire::HASH_START` for a fresh learner, its checkpoint's when it resumes), at the server
+    /// too.
+    pub fn open(transport: &Transport, learner: &str, running_hash: u64) -> Result<Self, BatchError> {
         let ns = transport.namespace().clone();
         let client = ControlClient::create(transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
-        let reply = client.call(transport, &control::encode(0, &Request::OpenBatches { learner: learner.to_owned() }), CONTROL_TIMEOUT)?;
+        let reader = Self::connect(transport, &client, learner, running_hash)?;
+        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash })
+    }
+
+    /// `OpenBatches` and a reader of the stream it names.
+    fn connect(transport: &Transport, client: &ControlClient, learner: &str, running_hash: u64) -> Result<StreamReader, BatchError> {
+        let request = Request::OpenBatches { learner: learner.to_owned(), running_hash: Some(running_hash) };
+        let reply = client.call(transport, &control::encode(0, &request), CONTROL_TIMEOUT)?;
         let service = match control::decode::<Reply>(&reply)?.body {
             Reply::BatchesOpen { service } => service,
             Reply::Error(e) => return Err(BatchError::Refused { code: e.code, message: e.message }),
             other => return Err(BatchError::Layout("open".into(), format!("unexpected reply {other:?}"))),
         };
-        let reader = StreamReader::connect(transport, &service, services::BUFFER_SERVER_PROCESS, &StreamOptions::for_batches(), CONTROL_TIMEOUT)?;
-        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash: wire::HASH_START, adopt_next: false, own_hash: wire::HASH_START })
-    }
-
-    /// Continues from the running hash a checkpoint recorded. If the server's differs at the next
-    /// batch (batches were served after that checkpoint, to a learner that then crashed), the
-    /// server's is taken over with a warning; from then on any difference is an error.
-    pub fn resume_hash(&mut self, hash: u64) {
-        self.running_hash = hash;
-        self.own_hash = hash;
-        self.adopt_next = true;
-    }
-
-    /// The running hash of the batches this learner received (continued from the checkpoint's,
-    /// never the server's): what a Tandem learner compares with its Active twin's.
-    pub fn own_hash(&self) -> u64 {
-        self.own_hash
+        Ok(StreamReader::connect(transport, &service, services::BUFFER_SERVER_PROCESS, &StreamOptions::for_batches(), CONTROL_TIMEOUT)?)
     }
 
     /// The running hash of the batches received so far.
@@ -121,12 +111,21 @@ impl BatchClient {
             timeout_ms,
         });
         let wait = CONTROL_TIMEOUT + Duration::from_millis(timeout_ms);
-        let reply = self.client.call(transport, &control::encode(self.next_id, &request), wait)?;
-        let ready = match control::decode::<Reply>(&reply)?.body {
-            Reply::Batch(r) => r,
-            Reply::Error(e) if e.code == ErrorCode::Timeout => return Ok(None),
-            Reply::Error(e) => return Err(BatchError::Refused { code: e.code, message: e.message }),
-            other => return Err(BatchError::Layout("reply".into(), format!("unexpected {other:?}"))),
+        let mut reopened = false;
+        let ready = loop {
+            let reply = self.client.call(transport, &control::encode(self.next_id, &request), wait)?;
+            match control::decode::<Reply>(&reply)?.body {
+                Reply::Batch(r) => break r,
+                Reply::Error(e) if e.code == ErrorCode::Timeout => return Ok(None),
+                // A restarted server knows no stream of ours: open it again, continuing our hash.
+                Reply::Error(e) if e.code == ErrorCode::NoBatchStream && !reopened => {
+                    tracing::warn!(learner = %self.learner, "the buffer-server has no batch stream of ours (it restarted?); opening it again");
+                    self.reader = Self::connect(transport, &self.client, &self.learner, self.running_hash)?;
+                    reopened = true;
+                }
+                Reply::Error(e) => return Err(BatchError::Refused { code: e.code, message: e.message }),
+                other => return Err(BatchError::Layout("reply".into(), format!("unexpected {other:?}"))),
+            }
         };
         let frame = self
             .reader
@@ -134,15 +133,6 @@ impl BatchClient {
             .ok_or_else(|| BatchError::Layout(format!("{:?}", ready.index), "announced but did not arrive on the batch stream".into()))?;
         let view = BatchView::decode(frame.payload())?;
         self.running_hash = wire::batch_hash(self.running_hash, &view.bytes[wire::BATCH_META_BYTES..]);
-        self.own_hash = wire::batch_hash(self.own_hash, &view.bytes[wire::BATCH_META_BYTES..]);
-        if std::mem::take(&mut self.adopt_next) && self.running_hash != ready.running_hash && view.meta.running_hash == ready.running_hash {
-            tracing::warn!(
-                here = format!("{:016x}", self.running_hash),
-                server = format!("{:016x}", ready.running_hash),
-                "the server's running hash differs from the checkpoint's (batches were served after it); taking the server's"
-            );
-            self.running_hash = ready.running_hash;
-        }
         if view.meta.running_hash != ready.running_hash || self.running_hash != ready.running_hash {
             return Err(BatchError::Layout(
                 format!("{:?}", ready.index),

@@ -27,7 +27,7 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
         /// Learner name, unique within the experiment (also its recording's name and folder).
-        #[arg(long, default_value = "active")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "active")]
         id: String,
         /// active, passive or tandem.
         #[arg(long, default_value = "active")]
@@ -40,7 +40,7 @@ enum Command {
         #[arg(long)]
         from_run: Option<std::path::PathBuf>,
         /// Passive: the dataset to train on (default: the Active's `learner.dataset`).
-        #[arg(long)]
+        #[arg(long, value_parser = proto::cli::name)]
         dataset: Option<String>,
         /// Passive: its view: full, second_half ("expert"), first_half ("suboptimal"),
         /// uniform_half[:<seed>] ("mixed").
@@ -85,7 +85,7 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
         /// Learner name, unique within the experiment.
-        #[arg(long, default_value = "random")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "random")]
         id: String,
         /// Slots to lease (of one actor).
         #[arg(long, default_value_t = 1)]
@@ -96,7 +96,7 @@ enum Command {
         #[arg(long, value_parser = ["eval", "train"], default_value = "eval")]
         mode: String,
         /// Dataset of `train` steps (the serving actor's).
-        #[arg(long, default_value = "active")]
+        #[arg(long, value_parser = proto::cli::name, default_value = "active")]
         dataset: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,

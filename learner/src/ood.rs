@@ -11,6 +11,9 @@
 //! view, and `ood_ratio = ℓ_eval / ℓ_train` (total loss, `loss/model`): ≈ 1 where the policy visits
 //! what the model was trained on, above 1 where it leaves it (the paper's trigger: 1.35).
 //!
+//! Policy-input reconstruction loss: the autoencoder of the actor's inputs (`nets/autoencoder.rs`)
+//! on the same windows' posterior states, evaluation and training windows alike.
+//!
 //! Value error: the task critic's value of the window's first state against the discounted
 //! return from there, `G = Σ_{k=1}^{L−1} γ^{k−1} r_k` with `γ = 1 − 1/horizon` (the window's
 //! rewards until the episode ends; an episode truncated by its time limit cuts `G` short there).
@@ -24,7 +27,8 @@ use crate::nets::WmInputs;
 use crate::regime::lockstep::WindowStep;
 
 /// The world model's report on one batch: every `loss/<term>` (unscaled), `loss/model` (the
-/// scaled total), and the task value at each row's first step.
+/// scaled total), `policy_input` (the policy-input autoencoder's reconstruction loss on the
+/// posterior states, App. A.8), and the task value at each row's first step.
 #[derive(Debug, Clone)]
 pub struct WmReport {
     pub losses: BTreeMap<String, f64>,
@@ -44,8 +48,10 @@ pub fn report(agent: &Agent, batch: &TrainBatch) -> Result<WmReport, tch::TchErr
             is_terminal: &batch.is_terminal,
         };
         let (_, metrics, post) = agent.wm.loss(&inputs);
-        let losses = metrics.into_iter().filter(|(k, _)| k.starts_with("loss/")).collect();
-        let feat = agent.wm.rssm.feat(&post).select(1, 0);
+        let mut losses: BTreeMap<String, f64> = metrics.into_iter().filter(|(k, _)| k.starts_with("loss/")).collect();
+        let feats = agent.wm.rssm.feat(&post);
+        losses.insert("policy_input".into(), agent.pae.loss(&feats).mean(Kind::Float).double_value(&[]));
+        let feat = feats.select(1, 0);
         let task = match &agent.beh {
             Behaviors::Single(b) => b,
             Behaviors::Explore(p) => &p.task,

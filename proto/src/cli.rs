@@ -22,3 +22,8 @@ impl ConfigArgs {
         config::load(self.config.as_deref(), &self.presets, &self.sets)
     }
 }
+
+/// A clap value parser for ids and dataset names: the one rule of [`crate::names::NAME_RULE`].
+pub fn name(s: &str) -> Result<String, String> {
+    crate::names::check_name("the name", s).map(|()| s.to_owned())
+}

@@ -878,11 +878,8 @@ impl LearnerConfig {
         check_range("learner.eval_episodes", self.eval_episodes, 1..=1024)?;
         check_range("learner.slots", self.slots, 1..=64)?;
         check_range("learner.eval_slots", self.eval_slots, 1..=64)?;
-        let name_ok = !self.dataset.is_empty()
-            && self.dataset.len() <= 64
-            && self.dataset.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-        if !name_ok {
-            return Err(invalid("learner.dataset", &self.dataset, "1-64 characters of a-z, A-Z, 0-9, '_', '-'"));
+        if !crate::names::valid_name(&self.dataset) {
+            return Err(invalid("learner.dataset", &self.dataset, crate::names::NAME_RULE));
         }
         check_at_least("learner.checkpoint_every_updates", self.checkpoint_every_updates, 1)?;
         check_at_least("learner.log_every_updates", self.log_every_updates, 1)?;

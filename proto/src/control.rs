@@ -45,8 +45,14 @@ pub enum Request {
     /// life: an actor that stops polling loses its leases).
     ActorPoll { actor: String },
     /// A learner asks for its batch stream; it connects to the returned service before asking for
-    /// batches.
-    OpenBatches { learner: String },
+    /// batches. `running_hash` (when given) is where the server's running hash of the learner's
+    /// batches continues from: the hash of the batches the learner trained on (its checkpoint's
+    /// when it resumes), so a restarted learner or a restarted server never disagree about history.
+    OpenBatches {
+        learner: String,
+        #[serde(default)]
+        running_hash: Option<u64>,
+    },
     /// A learner asks for a batch.
     Batch(BatchRequest),
     /// Liveness probe.
@@ -224,6 +230,9 @@ pub enum ErrorCode {
     UnknownLease,
     Timeout,
     Internal,
+    /// The learner has no connected batch stream at this server (the server restarted?): send
+    /// `OpenBatches` again.
+    NoBatchStream,
 }
 
 /// An error answer: a code to act on and a message for the human.

@@ -5,6 +5,25 @@
 //! namespaces share nothing, not even iceoryx2's management files.
 use std::fmt;
 
+/// The rule for every name of an experiment's parts — actor and learner ids, dataset and
+/// recording names: 1–64 characters of `a-z A-Z 0-9 _ -`. They become file and folder names and
+/// parts of service names, so nothing else (no `/`, no `..`, no space) may pass.
+pub const NAME_RULE: &str = "1-64 characters of a-z, A-Z, 0-9, '_' or '-'";
+
+/// Whether `s` follows [`NAME_RULE`].
+pub fn valid_name(s: &str) -> bool {
+    !s.is_empty() && s.len() <= 64 && s.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+/// `Ok` if `s` follows [`NAME_RULE`], else an error naming `what` and the value.
+pub fn check_name(what: &str, s: &str) -> Result<(), String> {
+    if valid_name(s) {
+        Ok(())
+    } else {
+        Err(format!("{what} {s:?} is not a valid name: use {NAME_RULE}"))
+    }
+}
+
 /// A validated experiment namespace: 1–32 characters of `[a-z0-9_-]`, starting with a letter or digit.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Namespace(String);

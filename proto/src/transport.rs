@@ -1003,6 +1003,11 @@ impl ControlClient {
                     // A server that died still counts as connected until its node is cleaned up.
                     transport.cleanup_dead_nodes();
                     if pending.number_of_server_connections() == 0 {
+                        // Waiting for a server that is not there: Ctrl-C ends the wait at once
+                        // (a call to a live server, e.g. a lease given back at shutdown, goes on).
+                        if transport.termination_requested() {
+                            return Err(TransportError::Terminated);
+                        }
                         continue 'send;
                     }
                 }

@@ -174,6 +174,27 @@ fn the_active_learner_survives_an_actor_restart_stops_on_ctrl_c_and_resumes() {
 }
 
 #[test]
+fn the_active_learner_goes_on_when_the_buffer_server_is_killed_and_started_again() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let exp = Experiment::new("srvrestart");
+    let server = exp.server();
+    let actor = exp.actor();
+    let learner = exp.learner(&[]);
+    let (_, before) = exp.wait_for("first updates", Duration::from_secs(180), |(_, u)| u >= 30);
+    let _ = Command::new("kill").args(["-KILL", &server.pid().to_string()]).status();
+    let _ = server.finish(Duration::from_secs(10));
+    let server = exp.server();
+    // The learner leases the re-registered actor again and re-opens its batch stream.
+    exp.wait_for("updates after the server restart", Duration::from_secs(300), |(_, u)| u >= before + 60);
+    learner.interrupt();
+    let out = learner.finish(Duration::from_secs(60));
+    assert!(out.status.success(), "the learner survived the restart: {}", String::from_utf8_lossy(&out.stderr));
+    let summary = last_json("learner run", &out);
+    assert!(summary["updates"].as_u64().unwrap() >= before + 60, "{summary}");
+    stop(actor, server);
+}
+
+#[test]
 fn plan2explore_collects_with_the_exploration_policy_and_evaluates_the_task_policy() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let exp = Experiment::new("p2e");

@@ -198,3 +198,36 @@ fn last_json_object(out: &std::process::Output) -> serde_json::Value {
         panic!("bench printed no JSON ({e}): {}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
     })
 }
+
+#[test]
+fn ids_and_dataset_names_follow_one_rule_in_every_binary() {
+    let runs = [
+        ("actor", vec!["run", "--id", "a/b"]),
+        ("actor", vec!["serve", "--id", ""]),
+        ("actor", vec!["serve", "--dataset", "bad name!"]),
+        ("learner", vec!["run", "--id", "x y"]),
+        ("learner", vec!["run", "--regime", "passive", "--dataset", "../d"]),
+        ("buffer-server", vec!["import", "--run-dir", "/tmp", "--dataset", "../../escape", "--from", "/tmp", "--env", "toy/corridor", "--action", "discrete:2"]),
+        ("buffer-server", vec!["summary", "--run-dir", "/tmp", "--dataset", "a/b"]),
+    ];
+    for (binary, args) in runs {
+        let out = Command::new(bin(binary)).args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("is not a valid name") && err.contains("a-z, A-Z, 0-9"), "{binary} {args:?}: {err}");
+    }
+}
+
+#[test]
+fn ctrl_c_ends_a_wait_for_a_missing_server_within_seconds() {
+    let exp = Experiment::new("nosrvctrlc");
+    for (name, args) in [("actor", vec!["run"]), ("learner", vec!["act", "--episodes", "1"]), ("learner", vec!["run"])] {
+        let p = tests::Proc::spawn(name, Command::new(bin(name)).args(&args).args(exp.args(&[])));
+        std::thread::sleep(Duration::from_millis(1500));
+        p.interrupt();
+        let started = Instant::now();
+        let out = p.finish(Duration::from_secs(20));
+        let took = started.elapsed();
+        assert!(took < Duration::from_secs(3), "{name} {args:?} took {took:?} to stop after SIGINT: {}", String::from_utf8_lossy(&out.stderr));
+    }
+}
+

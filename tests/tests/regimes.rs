@@ -43,6 +43,7 @@ const EVAL_KEYS: &[&str] = &[
     "env_steps", "updates", "episodes", "return_mean", "return_std", "length_mean", "eval_seconds", "metric_episodes", "window_steps",
     "eval_wm", "eval_wm/vector", "eval_wm/rew", "eval_wm/con", "eval_wm/dyn", "eval_wm/rep",
     "train_wm", "train_wm/vector", "train_wm/rew", "train_wm/con", "train_wm/dyn", "train_wm/rep",
+    "eval_policy_input", "train_policy_input",
     "ood_ratio", "value", "mc_return", "value_error", "self_generated_steps", "self_generated_pct", "collections",
 ];
 

@@ -2,6 +2,7 @@
 //! actor-critic reuses. Every module is built from an `nn::Path`, so one `nn::VarStore` holds
 //! all parameters. Tensors are f32; images enter as u8.
 #![warn(missing_docs)]
+pub mod autoencoder;
 pub mod conv;
 pub mod decoder;
 pub mod encoder;
@@ -14,6 +15,7 @@ pub mod rssm;
 pub mod twohot;
 pub mod world_model;
 
+pub use autoencoder::PolicyInputAutoencoder;
 pub use conv::Conv2d;
 pub use decoder::{Decoder, Recon, ReconLoss};
 pub use encoder::Encoder;

@@ -50,10 +50,7 @@ pub struct EvalReport {
 
 impl Evaluator {
     pub fn open(transport: &Transport, learner: &str, config: &Config, info: &RunInfo) -> anyhow::Result<Self> {
-        let mut reference = BatchClient::open(transport, &format!("{learner}-ref"))?;
-        // Its batches are only scored, never trained on: a restarted learner's reference stream
-        // continues the server's running hash of its predecessor's instead of failing on it.
-        reference.resume_hash(proto::wire::HASH_START);
+        let reference = BatchClient::open(transport, &format!("{learner}-ref"), proto::wire::HASH_START)?;
         let horizon = crate::preset::Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?.horizon;
         Ok(Self { reference, info: info.clone(), gamma: 1.0 - 1.0 / horizon })
     }
@@ -126,10 +123,13 @@ impl EvalReport {
             "seconds": seconds, "eval_seconds": self.eval_seconds, "metric_episodes": self.metric_episodes, "window_steps": self.window_steps,
             "ood_ratio": self.ood_ratio, "value": self.value, "mc_return": self.mc_return, "value_error": self.value - self.mc_return,
         });
-        for (prefix, losses) in [("eval_wm", &self.eval_loss), ("train_wm", &self.train_loss)] {
+        for (prefix, losses) in [("eval", &self.eval_loss), ("train", &self.train_loss)] {
             for (k, v) in losses {
-                let term = k.strip_prefix("loss/").unwrap_or(k);
-                let key = if term == "model" { prefix.to_owned() } else { format!("{prefix}/{term}") };
+                let key = match k.strip_prefix("loss/") {
+                    Some("model") => format!("{prefix}_wm"),
+                    Some(term) => format!("{prefix}_wm/{term}"),
+                    None => format!("{prefix}_{k}"),
+                };
                 line[key] = serde_json::json!(v);
             }
         }

@@ -172,6 +172,7 @@ impl<'a> Run<'a> {
     /// Set-up: the regime's parts, the agent (fresh, `--init same`, or resumed), the leases.
     pub fn open(config: &'a Config, id: &str, opts: Options, metrics: &'a LearnerMetrics) -> anyhow::Result<Self> {
         let started = Instant::now();
+        anyhow::ensure!(id.len() <= 60, "learner id {id:?} is too long: at most 60 characters (its evaluation stream is named <id>-ref)");
         let ns = config.experiment.namespace();
         let transport = Transport::open(&ns, &services::learner_process(id))?;
         let folder = Folder::new(config.experiment.run_dir.join(id));
@@ -197,10 +198,7 @@ impl<'a> Run<'a> {
         }
         Folder::write_json(&folder.run_info(), &parts.info)?;
         let _ = std::fs::remove_file(folder.summary());
-        let mut batches = BatchClient::open(&transport, id)?;
-        if state_exists {
-            batches.resume_hash(state.batch_hash);
-        }
+        let batches = BatchClient::open(&transport, id, if state_exists { state.batch_hash } else { proto::wire::HASH_START })?;
         let hash_log = match opts.regime {
             Regime::Active => Some(HashLog::append_after(folder.hashes(), agent.updates())?),
             _ => None,
@@ -563,7 +561,7 @@ impl<'a> Run<'a> {
         self.metrics.train_seconds.observe(tt.elapsed().as_secs_f64());
         self.metrics.updates.inc();
         if let Some(log) = self.hash_log.as_mut() {
-            log.push(self.batches.own_hash())?;
+            log.push(self.batches.running_hash())?;
         }
         let u = self.agent.updates();
         self.state.env_steps = self.parts.schedule.env_steps_after_update(self.state.env_steps, u, self.collecting());
@@ -599,7 +597,7 @@ impl<'a> Run<'a> {
     }
 
     fn save(&mut self) -> anyhow::Result<()> {
-        self.state.batch_hash = self.batches.own_hash();
+        self.state.batch_hash = self.batches.running_hash();
         self.agent.save(&self.folder.checkpoint())?;
         Folder::write_json(&self.folder.state(), &self.state)
     }
@@ -628,7 +626,7 @@ impl<'a> Run<'a> {
             evals: self.evals,
             final_eval: self.final_eval,
             train_return_mean_last_20: crate::episodes::mean_std(&last).0,
-            running_hash: format!("{:016x}", self.batches.own_hash()),
+            running_hash: format!("{:016x}", self.batches.running_hash()),
             collections: c.started,
             self_generated_steps: c.added_steps,
             resumed: self.resumed,

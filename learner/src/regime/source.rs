@@ -76,10 +76,10 @@ impl BatchSource {
                 std::thread::sleep(Duration::from_millis(5));
             };
             anyhow::ensure!(
-                active == client.own_hash(),
+                active == client.running_hash(),
                 "Tandem diverged from its Active twin at batch {update} of recording {recording:?}: running batch hash {:016x} here, {active:016x} in {}; \
                  the recording and the Active's training no longer match (was the Active resumed after a crash, or the recording damaged?)",
-                client.own_hash(),
+                client.running_hash(),
                 hashes.display()
             );
         }

@@ -144,7 +144,7 @@ fn main() -> anyhow::Result<()> {
                 &ns.service(proto::names::services::BUFFER_CONTROL),
                 proto::names::services::BUFFER_SERVER_PROCESS,
             )?;
-            let open = control.call(&transport, &proto::control::encode(0, &Request::OpenBatches { learner: learner.clone() }), Duration::from_secs(30))?;
+            let open = control.call(&transport, &proto::control::encode(0, &Request::OpenBatches { learner: learner.clone(), running_hash: None }), Duration::from_secs(30))?;
             let service = match proto::control::decode::<Reply>(&open)?.body {
                 Reply::BatchesOpen { service } => service,
                 other => anyhow::bail!("OpenBatches: {other:?}"),
