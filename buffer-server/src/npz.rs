@@ -232,11 +232,32 @@ fn write_episode(path: &Path, meta: &DatasetMeta, ep: Episode) -> Result<(), Npz
 }
 
 /// Imports every `.npz` file of `from` into a new dataset folder `dir` (which must not exist), for
-/// env `env` with the given action spec. Returns (episodes, steps).
+/// env `env` with the given action spec. Returns (episodes, steps). The dataset is written into a
+/// hidden sibling folder (`.<name>.importing`) and renamed into place only when every file was
+/// read: a failed import leaves nothing behind, and the same command can simply run again.
 pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec) -> Result<(usize, u64), NpzError> {
-    if dir.join("meta.json").exists() {
+    if dir.exists() {
         return Err(format_err(dir, "a dataset already exists here; import into a new dataset name"));
     }
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(io(parent))?;
+    let tmp = parent.join(format!(".{name}.importing"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    match import_into(from, &tmp, name, env, action) {
+        Ok(counts) => {
+            std::fs::rename(&tmp, dir).map_err(io(dir))?;
+            Ok(counts)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            Err(e)
+        }
+    }
+}
+
+fn import_into(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec) -> Result<(usize, u64), NpzError> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(from)
         .map_err(io(from))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -353,5 +374,32 @@ mod tests {
         let one = Array::new("|b1", vec![4], vec![1, 0, 0, 1]);
         assert!(String::from_utf8_lossy(&one.to_npy()).contains("'shape': (4,)"));
         assert!(Array::from_npy(&bytes[..bytes.len() - 1]).is_err());
+    }
+
+    #[test]
+    fn a_failed_import_leaves_no_dataset_and_the_retry_succeeds() {
+        let root = std::env::temp_dir().join(format!("tandem-npz-import-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let (from, dir) = (root.join("from"), root.join("datasets").join("d"));
+        std::fs::create_dir_all(&from).unwrap();
+        let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let flag = |v: [u8; 3]| Array::new("|b1", vec![3], v.to_vec());
+        let episode = [
+            ("vector", Array::new("<f4", vec![3, 2], f32s(&[0.0, 1.0, 2.0, 3.0, 4.0, 5.0]))),
+            ("action", Array::new("<i4", vec![3], [0i32, 1, 0].iter().flat_map(|a| a.to_le_bytes()).collect())),
+            ("reward", Array::new("<f4", vec![3], f32s(&[0.0, 0.0, 1.0]))),
+            ("is_first", flag([1, 0, 0])),
+            ("is_last", flag([0, 0, 1])),
+            ("is_terminal", flag([0, 0, 1])),
+        ];
+        write_npz(&from.join("a.npz"), &episode).unwrap();
+        std::fs::write(from.join("b.npz"), b"not a zip file").unwrap();
+        let spec = ActionSpec::Discrete { n: 2 };
+        assert!(import(&from, &dir, "d", "toy/corridor", spec.clone()).is_err());
+        assert!(!dir.exists() && !root.join("datasets").join(".d.importing").exists(), "nothing is left behind");
+        std::fs::remove_file(from.join("b.npz")).unwrap();
+        assert_eq!(import(&from, &dir, "d", "toy/corridor", spec).unwrap(), (1, 3));
+        assert_eq!(DatasetMeta::load(&dir).unwrap().unwrap().steps, 3);
+        let _ = std::fs::remove_dir_all(&root);
     }
 }

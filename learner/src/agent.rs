@@ -73,6 +73,20 @@ pub struct TrainBatch {
     pub is_terminal: Tensor,
 }
 
+impl TrainBatch {
+    /// The keys the world model reads.
+    pub fn wm_inputs(&self) -> WmInputs<'_> {
+        WmInputs {
+            image: self.image.as_ref(),
+            vector: self.vector.as_ref(),
+            prev_action: &self.prev_action,
+            reward: &self.reward,
+            is_first: &self.is_first,
+            is_terminal: &self.is_terminal,
+        }
+    }
+}
+
 /// What an [`Agent`] is built from.
 #[derive(Debug, Clone)]
 pub struct AgentConfig {
@@ -366,14 +380,7 @@ impl Agent {
         reseed(self.cfg.seed, STREAM_TRAIN, self.updates);
         let start = Instant::now();
         let mut clock = Clock::new(self.cfg.device);
-        let inputs = WmInputs {
-            image: batch.image.as_ref(),
-            vector: batch.vector.as_ref(),
-            prev_action: &batch.prev_action,
-            reward: &batch.reward,
-            is_first: &batch.is_first,
-            is_terminal: &batch.is_terminal,
-        };
+        let inputs = batch.wm_inputs();
         let (wm_loss, mut metrics, post) = if self.wm_frozen { tch::no_grad(|| self.wm.loss(&inputs)) } else { self.wm.loss(&inputs) };
         let t_wm = clock.lap();
         let replay =

@@ -23,7 +23,6 @@ use proto::control::{ActionSpec, ObsSpec};
 use tch::{Device, Kind, Tensor};
 
 use crate::agent::{Agent, Behaviors, TrainBatch};
-use crate::nets::WmInputs;
 use crate::regime::lockstep::WindowStep;
 
 /// The world model's report on one batch: every `loss/<term>` (unscaled), `loss/model` (the
@@ -39,15 +38,7 @@ pub struct WmReport {
 /// Evaluates the world model (and the task critic) on `batch` without gradients or updates.
 pub fn report(agent: &Agent, batch: &TrainBatch) -> Result<WmReport, tch::TchError> {
     tch::no_grad(|| {
-        let inputs = WmInputs {
-            image: batch.image.as_ref(),
-            vector: batch.vector.as_ref(),
-            prev_action: &batch.prev_action,
-            reward: &batch.reward,
-            is_first: &batch.is_first,
-            is_terminal: &batch.is_terminal,
-        };
-        let (_, metrics, post) = agent.wm.loss(&inputs);
+        let (_, metrics, post) = agent.wm.loss(&batch.wm_inputs());
         let mut losses: BTreeMap<String, f64> = metrics.into_iter().filter(|(k, _)| k.starts_with("loss/")).collect();
         let feats = agent.wm.rssm.feat(&post);
         losses.insert("policy_input".into(), agent.pae.loss(&feats).mean(Kind::Float).double_value(&[]));

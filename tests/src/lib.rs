@@ -3,6 +3,27 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+/// Learner settings that make the `tiny` agent solve `toy/corridor` within a CI test's budget on
+/// 2 cores (measured over 5 seeds: all at the optimum by 1650 env steps): batches of 8×16, train
+/// ratio 64 (one update per 2 env steps after the first 256), learning rate 1e-3 without warm-up
+/// (the paper's 4e-5 with 1000 warm-up updates needs far more updates than a test can afford).
+pub const FAST_LEARNER: &[&str] = &[
+    "--set",
+    "learner.preset=\"tiny\"",
+    "--set",
+    "buffer.batch_size=8",
+    "--set",
+    "buffer.batch_length=16",
+    "--set",
+    "buffer.train_ratio=64",
+    "--set",
+    "buffer.min_steps=256",
+    "--set",
+    "learner.lr=1e-3",
+    "--set",
+    "learner.warmup_updates=0",
+];
+
 /// A unique namespace per test, so parallel tests never share iceoryx2 services.
 pub fn unique_namespace(test: &str) -> String {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();

@@ -14,21 +14,8 @@ use std::time::{Duration, Instant};
 
 use tests::{bin, http_get, last_json, Experiment, Proc};
 
+/// [`tests::FAST_LEARNER`] and this file's evaluations.
 const LEARN: &[&str] = &[
-    "--set",
-    "learner.preset=\"tiny\"",
-    "--set",
-    "buffer.batch_size=8",
-    "--set",
-    "buffer.batch_length=16",
-    "--set",
-    "buffer.train_ratio=64",
-    "--set",
-    "buffer.min_steps=256",
-    "--set",
-    "learner.lr=1e-3",
-    "--set",
-    "learner.warmup_updates=0",
     "--set",
     "learner.eval_every_env_steps=500",
     "--set",
@@ -38,7 +25,6 @@ const LEARN: &[&str] = &[
     "--set",
     "learner.log_every_updates=10",
 ];
-
 /// The tests train a learner each; on 2 cores they run one after the other, so no test's
 /// timing depends on another's.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -65,7 +51,7 @@ impl Learning for Experiment {
     }
 
     fn learner(&self, extra: &[&str]) -> Proc {
-        Proc::spawn("learner run", Command::new(bin("learner")).args(["run", "--regime", "active", "--id", "active"]).args(self.args(LEARN)).args(extra))
+        Proc::spawn("learner run", Command::new(bin("learner")).args(["run", "--regime", "active", "--id", "active"]).args(self.args(tests::FAST_LEARNER)).args(LEARN).args(extra))
     }
 
     fn metrics(&self) -> Vec<serde_json::Value> {
@@ -120,9 +106,11 @@ fn the_active_learner_beats_the_random_policy_on_the_corridor() {
     assert!(random_return < 0.6, "the corridor is hard for a random policy: {random}");
     let updates = summary["updates"].as_u64().unwrap();
     let env_steps = summary["env_steps"].as_u64().unwrap();
-    // Train ratio 64 with 8×16 batches: one update per 2 env steps after the first 256.
+    // Train ratio 64 with 8×16 batches: one update per 2 env steps after the first 256. A slow
+    // (or busy) machine lets updates fall behind by at most the learner's acting slack, two
+    // 64-step chunks' worth (2·32 + 2 = 66 updates), and one round of 4 steps (2 updates).
     let expected = 1 + (env_steps - 256) * 64 / 128;
-    assert!(updates + 40 >= expected && updates <= expected, "{updates} updates for {env_steps} env steps, {expected} by the ratio");
+    assert!(updates + 68 >= expected && updates <= expected, "{updates} updates for {env_steps} env steps, {expected} by the ratio");
     let evals: Vec<u64> = exp.metrics().iter().filter(|m| m["kind"] == "eval").map(|m| m["env_steps"].as_u64().unwrap()).collect();
     assert!(evals.len() >= 3, "an evaluation every 500 env steps: {evals:?}");
     // Training and the train slots pause during an evaluation, so the env-step clock moves only

@@ -8,22 +8,8 @@ use std::time::{Duration, Instant};
 
 use tests::{bin, last_json, Experiment, Proc};
 
-/// The learning test's fast settings (tests/tests/learning.rs explains them), smaller evaluations.
+/// [`tests::FAST_LEARNER`] and this file's evaluations, checkpoints and collections.
 const LEARN: &[&str] = &[
-    "--set",
-    "learner.preset=\"tiny\"",
-    "--set",
-    "buffer.batch_size=8",
-    "--set",
-    "buffer.batch_length=16",
-    "--set",
-    "buffer.train_ratio=64",
-    "--set",
-    "buffer.min_steps=256",
-    "--set",
-    "learner.lr=1e-3",
-    "--set",
-    "learner.warmup_updates=0",
     "--set",
     "learner.eval_every_env_steps=300",
     "--set",
@@ -37,7 +23,6 @@ const LEARN: &[&str] = &[
     "--set",
     "learner.collect_steps=200",
 ];
-
 /// Every key an evaluation line carries (docs/ARCHITECTURE.md, "metrics.jsonl").
 const EVAL_KEYS: &[&str] = &[
     "env_steps", "updates", "episodes", "return_mean", "return_std", "length_mean", "eval_seconds", "metric_episodes", "window_steps",
@@ -55,7 +40,7 @@ fn actor(exp: &Experiment, id: &str, dataset: &str, slots: u32) -> Proc {
 }
 
 fn learner(exp: &Experiment, id: &str, regime: &str, extra: &[&str]) -> Proc {
-    Proc::spawn(&format!("learner {id}"), Command::new(bin("learner")).args(["run", "--regime", regime, "--id", id]).args(exp.args(LEARN)).args(extra))
+    Proc::spawn(&format!("learner {id}"), Command::new(bin("learner")).args(["run", "--regime", regime, "--id", id]).args(exp.args(tests::FAST_LEARNER)).args(LEARN).args(extra))
 }
 
 fn finish(p: Proc, timeout: Duration) -> serde_json::Value {
