@@ -208,8 +208,9 @@ fn plan2explore_collects_with_the_exploration_policy_and_evaluates_the_task_poli
 fn an_evaluation_longer_than_the_action_timeout_holds_the_train_slots_instead_of_losing_them() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // The train slots wait while an evaluation runs; its episodes on one eval slot take
-    // seconds (400 corridor episodes: ~4 s), far beyond this action timeout of 1 s.
-    let exp = Experiment::new("hold").with_sets(&["actor.action_timeout_ms=1000"]);
+    // seconds (400 corridor episodes: ~4 s), beyond this action timeout of 2 s (1 s was too short
+    // for a policy answer on a machine busy with other work: leases timed out while acting).
+    let exp = Experiment::new("hold").with_sets(&["actor.action_timeout_ms=2000"]);
     let server = exp.server();
     let actor = exp.actor();
     let long_eval = [
@@ -231,7 +232,7 @@ fn an_evaluation_longer_than_the_action_timeout_holds_the_train_slots_instead_of
     let evals: Vec<serde_json::Value> = exp.metrics().into_iter().filter(|m| m["kind"] == "eval").collect();
     assert!(evals.len() >= 2 && evals.iter().all(|e| e["episodes"] == 400), "{evals:?}");
     let longest = evals.iter().map(|e| e["eval_seconds"].as_f64().unwrap()).fold(0.0, f64::max);
-    assert!(longest > 2.0, "an evaluation must outlast the action timeout for this test to mean anything: {evals:?}");
+    assert!(longest > 2.0, "an evaluation must outlast the action timeout (2 s) for this test to mean anything: {evals:?}");
     assert_eq!(served["leases_action_timeout"], 0, "the train lease was lost to the action timeout: {served}");
     assert!(served["action_holds"].as_u64().unwrap() > 0, "{served}");
     assert!(summary["env_steps"].as_u64().unwrap() >= 650, "{summary}");
