@@ -298,6 +298,14 @@ impl Agent {
         name.split('.').next().is_some_and(|m| crate::nets::WORLD_MODEL_MODULES.contains(&m))
     }
 
+    /// The world model's variables, sorted by name (they share storage with the agent's: a
+    /// copy into one under `no_grad` changes the agent).
+    pub(crate) fn world_model_variables(&self) -> Vec<(String, Tensor)> {
+        let mut vars: Vec<(String, Tensor)> = self.vs.variables().into_iter().filter(|(name, _)| Self::in_world_model(name)).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars
+    }
+
     /// Copies the world model's weights of `other` (an agent of the same preset and spaces) into
     /// this one; the actor-critic stays this agent's own.
     pub fn copy_world_model_from(&mut self, other: &Agent) -> Result<(), AgentError> {

@@ -20,7 +20,10 @@ enum Command {
     /// Train an agent in a regime (paper Sec. 2.2, 5.2). `active`: lease actor slots, act, train
     /// on recorded batches at the train ratio. `passive`: train from scratch on a finished dataset
     /// of an Active run (as many updates as the Active made). `tandem`: replay the Active's
-    /// recorded batches one by one, live beside it or later. Every regime evaluates on `eval`
+    /// recorded batches one by one, live beside it or later. `passive_same_wm`: Passive with the
+    /// Active's final world model, frozen. `tandem_same_wm`: Tandem, live beside an Active started
+    /// with `--set learner.world_model_readers=1`, taking its world model before every update.
+    /// Every regime evaluates on `eval`
     /// leases, checkpoints and resumes from its folder; prints a JSON summary at the end or on
     /// SIGINT/SIGTERM.
     Run {
@@ -29,7 +32,7 @@ enum Command {
         /// Learner name, unique within the experiment (also its recording's name and folder).
         #[arg(long, value_parser = proto::cli::name, default_value = "active")]
         id: String,
-        /// active, passive or tandem.
+        /// active, passive, tandem, passive_same_wm or tandem_same_wm.
         #[arg(long, default_value = "active")]
         regime: proto::regime::Regime,
         /// Active: stop after this many env steps (default: run until interrupted).

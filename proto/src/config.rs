@@ -322,6 +322,10 @@ pub struct LearnerConfig {
     /// `slots` slots; the steps stored are these and the episode starts among them (all counted
     /// as self-generated data). Allowed: >= 1. Default 2000.
     pub collect_steps: u64,
+    /// `tandem_same_wm` learners an Active learner streams its world model to (paper Alg. 2):
+    /// it waits for that many before its first update and publishes its world-model weights
+    /// after every update, waiting for a slower reader. 0: no stream. Allowed: 0..=4. Default 0.
+    pub world_model_readers: u32,
 }
 
 impl Default for LearnerConfig {
@@ -341,6 +345,7 @@ impl Default for LearnerConfig {
             behavior: "task".to_owned(),
             w_expl: 1.0,
             collect_steps: 2000,
+            world_model_readers: 0,
         }
     }
 }
@@ -893,6 +898,7 @@ impl LearnerConfig {
         if self.collect_steps == 0 {
             return Err(invalid("learner.collect_steps", self.collect_steps, ">= 1"));
         }
+        check_range("learner.world_model_readers", self.world_model_readers, 0..=4)?;
         Ok(())
     }
 }

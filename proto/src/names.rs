@@ -98,6 +98,12 @@ pub mod services {
         format!("learner/{learner}/actions")
     }
 
+    /// The world-model weights an Active learner publishes after each update for its
+    /// `tandem_same_wm` twins (one writer, `learner.world_model_readers` readers).
+    pub fn learner_world_model(learner: &str) -> String {
+        format!("learner/{learner}/world_model")
+    }
+
     /// Process (and inbox) name of learner `id`.
     pub fn learner_process(id: &str) -> String {
         format!("learner-{id}")

@@ -20,10 +20,14 @@ pub enum Regime {
     /// Offline (Sec. 4.3.1, Alg. 2 "Passive_sameWM (frozen)"): the Active's final world model,
     /// frozen; only the actor-critic trains, on the Active's final dataset.
     PassiveSameWm,
+    /// Offline (Sec. 4.3.1, Alg. 2 "Tandem_sameWM"): replays the Active's batches as Tandem does
+    /// and, before each update, takes the Active's world model of that same update (streamed
+    /// live); only the actor-critic trains.
+    TandemSameWm,
 }
 
 /// Every regime, for error messages and tests.
-pub const REGIMES: [Regime; 4] = [Regime::Active, Regime::Passive, Regime::Tandem, Regime::PassiveSameWm];
+pub const REGIMES: [Regime; 5] = [Regime::Active, Regime::Passive, Regime::Tandem, Regime::PassiveSameWm, Regime::TandemSameWm];
 
 impl Regime {
     pub fn as_str(self) -> &'static str {
@@ -32,6 +36,7 @@ impl Regime {
             Regime::Passive => "passive",
             Regime::Tandem => "tandem",
             Regime::PassiveSameWm => "passive_same_wm",
+            Regime::TandemSameWm => "tandem_same_wm",
         }
     }
 

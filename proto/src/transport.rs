@@ -100,6 +100,10 @@ pub enum TransportError {
     /// A send failed for a reason other than backpressure.
     #[error("sending on {service:?} failed: {detail}")]
     Send { service: String, detail: String },
+    /// A reader did not take a frame within the stream's `give_up_after` (the frame was not
+    /// sent to it; publishing the frame again resends it, and readers that have it drop the copy).
+    #[error("a reader of {service:?} has not taken a frame for {waited:?}")]
+    Stalled { service: String, waited: Duration },
     /// A receive failed.
     #[error("receiving on {service:?} failed: {detail}")]
     Receive { service: String, detail: String },
@@ -312,6 +316,25 @@ impl StreamOptions {
             notify_every: 1,
             stall_timeout: Duration::from_millis(500),
             give_up_after: Some(Duration::from_secs(10)),
+        }
+    }
+}
+
+impl StreamOptions {
+    /// An Active learner's world-model stream to its `tandem_same_wm` twins: one frame per
+    /// update (memory grows with the model), at most two in flight per reader (back-pressure, no
+    /// update skipped). A send that a reader has not taken within `stall_timeout` returns
+    /// [`TransportError::Stalled`], so the writer can keep its other duties while it waits and
+    /// publish the frame again.
+    pub fn for_world_models() -> Self {
+        Self {
+            max_payload: 1 << 20,
+            growable: true,
+            reader_buffer: 2,
+            max_readers: 4,
+            notify_every: 1,
+            stall_timeout: Duration::from_millis(500),
+            give_up_after: Some(Duration::ZERO),
         }
     }
 }
@@ -563,10 +586,7 @@ impl StreamWriter {
                     // The first failure came after one stall_timeout already.
                     let since = *stalled_since.get_or_insert_with(|| Instant::now() - self.opts.stall_timeout);
                     if self.opts.give_up_after.is_some_and(|limit| since.elapsed() > limit) {
-                        return Err(TransportError::Send {
-                            service: self.service.clone(),
-                            detail: format!("a reader has not taken the frame for {:?}; giving up on it", since.elapsed()),
-                        });
+                        return Err(TransportError::Stalled { service: self.service.clone(), waited: since.elapsed() });
                     }
                     tracing::debug!(service = %self.service, cleaned, "reader stalled; resending");
                 }

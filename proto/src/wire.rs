@@ -40,6 +40,8 @@ pub enum PayloadKind {
     Action = 2,
     /// A [`BatchMeta`]-led training batch.
     Batch = 3,
+    /// A learner's world-model weights after some update (the learner's own layout).
+    WorldModel = 4,
 }
 
 impl PayloadKind {
@@ -49,6 +51,7 @@ impl PayloadKind {
             1 => Some(Self::Step),
             2 => Some(Self::Action),
             3 => Some(Self::Batch),
+            4 => Some(Self::WorldModel),
             _ => None,
         }
     }

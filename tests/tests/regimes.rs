@@ -1,7 +1,8 @@
 //! The offline regimes through the real processes (buffer-server, `actor serve`, `learner run`),
 //! `tiny` preset on `toy/corridor`: an Active run, then Tandem (later, and killed and resumed),
 //! Passive, and Passive with interaction (`ood:0`, `ood:inf`, `fixed:N`) on its data; a Tandem
-//! live beside a running Active; and the bad inputs each regime must refuse by name.
+//! and a Tandem_sameWM live beside a running Active; and the bad inputs each regime must refuse
+//! by name.
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -248,17 +249,33 @@ fn bad_inputs(exp: &Experiment, run_dir: &Path) {
 }
 
 #[test]
-fn a_tandem_learner_beside_a_running_active_replays_every_batch_as_it_is_recorded() {
+fn tandem_and_tandem_same_wm_beside_a_running_active_replay_every_batch_as_it_is_recorded() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let exp = Experiment::new("livetandem");
     let server = exp.server();
-    let a0 = actor(&exp, "a0", "active", 8);
-    let active = learner(&exp, "active", "active", &["--max-env-steps", "700"]);
+    // Train slots of the Active (4) and the evaluations of all three learners (2 each).
+    let a0 = actor(&exp, "a0", "active", 10);
+    let active = learner(&exp, "active", "active", &["--max-env-steps", "500", "--set", "learner.world_model_readers=1"]);
     let tandem = learner(&exp, "tandem", "tandem", &[]);
+    let same = learner(&exp, "tsame", "tandem_same_wm", &[]);
     let active = finish(active, Duration::from_secs(600));
     let tandem = finish(tandem, Duration::from_secs(600));
-    assert_eq!((tandem["updates"].as_u64(), tandem["running_hash"].as_str()), (active["updates"].as_u64(), active["running_hash"].as_str()), "{tandem} vs {active}");
+    let same = finish(same, Duration::from_secs(600));
+    for twin in [&tandem, &same] {
+        assert_eq!((twin["updates"].as_u64(), twin["running_hash"].as_str()), (active["updates"].as_u64(), active["running_hash"].as_str()), "{twin} vs {active}");
+    }
     assert_eval_lines(&exp, "tandem");
+    assert_eval_lines(&exp, "tsame");
+    // Tandem_sameWM holds the Active's world model of the same update, bit for bit: at the end
+    // the Active's final one; its policy is its own.
+    let (theirs, ours) = (world_model(&exp.run_dir.join("active/checkpoint")), world_model(&exp.run_dir.join("tsame/checkpoint")));
+    assert!(theirs.len() >= 10, "{:?}", theirs.keys());
+    assert_eq!(theirs, ours, "tandem_same_wm ends with the Active's final world model");
+    assert_ne!(tensors(&exp.run_dir.join("active/checkpoint"), "pol."), tensors(&exp.run_dir.join("tsame/checkpoint"), "pol."), "the policy is its own");
+    let train: Vec<_> = metrics(&exp, "active").into_iter().filter(|m| m["kind"] == "train").collect();
+    assert!(!train.is_empty() && train.iter().all(|m| m["time/wm_publish"].as_f64().is_some_and(|t| t >= 0.0)), "the Active times its world-model publishing: {train:?}");
+    let err = refused(&exp, "tsame2", "tandem_same_wm", &[]);
+    assert!(err.contains("has stopped") && err.contains("live"), "{err}");
     stop(a0);
     server.interrupt();
     server.finish(Duration::from_secs(30));

@@ -29,7 +29,8 @@ pub(super) fn parts(s: &Setup, transport: &Transport, leases: &mut LeaseClient) 
         batch_size,
         batch_length,
         seed,
+        world_model_readers: s.config.learner.world_model_readers,
     };
     let source = BatchSource::Record { dataset, recording: s.id.to_owned() };
-    Ok((Parts { info, source, schedule: s.schedule(true, Interaction::Never), max_updates: None, active: None, collect_dataset: None }, held))
+    Ok((Parts { info, source, schedule: s.schedule(true, Interaction::Never), max_updates: None, active: None, collect_dataset: None, twin: None }, held))
 }

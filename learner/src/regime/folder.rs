@@ -33,6 +33,9 @@ pub struct RunInfo {
     pub batch_size: u32,
     pub batch_length: u32,
     pub seed: u64,
+    /// Active: the `tandem_same_wm` learners it streams its world model to.
+    #[serde(default)]
+    pub world_model_readers: u32,
 }
 
 /// The paths of one learner folder.

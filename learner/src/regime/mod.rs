@@ -25,6 +25,7 @@ mod passive;
 pub mod schedule;
 pub mod source;
 mod tandem;
+pub mod wm_stream;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -47,6 +48,7 @@ use folder::{append_jsonl, Folder, HashLog, RunInfo};
 use lockstep::Lockstep;
 use schedule::{Collections, Schedule};
 use source::BatchSource;
+use wm_stream::{WmFollower, WmPublisher};
 
 /// How long the learner waits for free slots when it (re)leases.
 const LEASE_WAIT: Duration = Duration::from_secs(120);
@@ -99,6 +101,8 @@ struct Parts {
     active: Option<Folder>,
     /// The dataset collections go into (Passive with interaction): the learner's own.
     collect_dataset: Option<String>,
+    /// Tandem_sameWM: the Active learner whose world model it takes.
+    twin: Option<String>,
 }
 
 /// What every regime's set-up reads.
@@ -145,6 +149,10 @@ pub struct Run<'a> {
     state: RunState,
     parts: Parts,
     hash_log: Option<HashLog>,
+    /// Active with `learner.world_model_readers > 0`: its world model after every update.
+    wm_publisher: Option<WmPublisher>,
+    /// Tandem_sameWM: the Active's world model before each update.
+    wm_follower: Option<WmFollower>,
     eval: eval::Evaluator,
     /// The train lease: the Active's for the whole run, an offline learner's while it collects.
     train: Option<Lockstep>,
@@ -203,6 +211,14 @@ impl<'a> Run<'a> {
             Regime::Active => Some(HashLog::append_after(folder.hashes(), agent.updates())?),
             _ => None,
         };
+        let wm_publisher = match (opts.regime, config.learner.world_model_readers) {
+            (Regime::Active, n) if n > 0 => Some(WmPublisher::create(&transport, id, n, &agent)?),
+            _ => None,
+        };
+        let wm_follower = match (&parts.twin, &parts.active) {
+            (Some(twin), Some(active)) => Some(WmFollower::connect(&transport, twin, active.clone(), &agent)?),
+            _ => None,
+        };
         let eval = eval::Evaluator::open(&transport, id, config, &parts.info)?;
         let train = train_held.map(|held| Lockstep::for_agent(&agent, held, PolicyMode::Explore, false));
         metrics.leased_slots.set(train.as_ref().map_or(0, |t| t.held.grant.slots.len() as i64));
@@ -222,6 +238,8 @@ impl<'a> Run<'a> {
             state,
             parts,
             hash_log,
+            wm_publisher,
+            wm_follower,
             eval,
             train,
             evaluating: None,
@@ -251,7 +269,7 @@ impl<'a> Run<'a> {
                 (parts, Some(held))
             }
             Regime::Passive | Regime::PassiveSameWm => (passive::parts(&setup)?, None),
-            Regime::Tandem => (tandem::parts(&setup, transport)?, None),
+            Regime::Tandem | Regime::TandemSameWm => (tandem::parts(&setup, transport)?, None),
         })
     }
 
@@ -270,6 +288,10 @@ impl<'a> Run<'a> {
             agent.load(&init).with_context(|| format!("--init same: cannot load {}", init.display()))?;
             agent.set_seed(info.seed);
             tracing::info!(from = %init.display(), "starting from the Active's update-0 weights");
+        }
+        if opts.regime == Regime::TandemSameWm {
+            // Its world model is the Active's of each update (wm_stream), never trained here.
+            agent.freeze_world_model();
         }
         if opts.regime == Regime::PassiveSameWm {
             if !resuming {
@@ -473,6 +495,12 @@ impl<'a> Run<'a> {
     /// `fixed:N` collection.
     fn start_due(&mut self) -> anyhow::Result<()> {
         if self.evaluating.is_none() && self.state.env_steps >= self.state.next_eval {
+            // Tandem_sameWM evaluates with the Active's world model of the same update count.
+            if let Some(f) = self.wm_follower.as_mut() {
+                if !f.take(&self.transport, &mut self.agent)? {
+                    return Ok(());
+                }
+            }
             self.state.next_eval = self.state.env_steps + self.config.learner.eval_every_env_steps;
             let l = &self.config.learner;
             let per_slot = l.eval_episodes.div_ceil(l.eval_slots) as u64;
@@ -524,6 +552,7 @@ impl<'a> Run<'a> {
         while !self.finishing
             && self.evaluating.is_none()
             && self.agent.updates() < self.allowed()
+            && self.wm_readers_ready()?
             && Instant::now() >= self.next_fetch
             && burst.elapsed() < Duration::from_secs(1)
             && !self.transport.termination_requested()
@@ -543,8 +572,23 @@ impl<'a> Run<'a> {
         Ok(busy)
     }
 
+    /// An Active that streams its world model trains once its readers are connected.
+    fn wm_readers_ready(&mut self) -> anyhow::Result<bool> {
+        match self.wm_publisher.as_mut() {
+            Some(p) => p.ready(&self.transport, &self.agent),
+            None => Ok(true),
+        }
+    }
+
     /// One update; false when the source has no batch yet.
     fn update(&mut self) -> anyhow::Result<bool> {
+        // Tandem_sameWM: the Active's world model before its update of this index (published
+        // before the Active fetched this batch: waiting here cannot deadlock).
+        if let Some(f) = self.wm_follower.as_mut() {
+            if !f.take(&self.transport, &mut self.agent)? {
+                return Ok(false);
+            }
+        }
         let tf = Instant::now();
         let (b, t) = (self.config.buffer.batch_size, self.config.buffer.batch_length);
         let device = self.agent.config().device;
@@ -557,8 +601,14 @@ impl<'a> Run<'a> {
         };
         self.metrics.fetch_seconds.observe(tf.elapsed().as_secs_f64());
         let tt = Instant::now();
-        let m = self.agent.train(&fetched.batch)?;
+        let mut m = self.agent.train(&fetched.batch)?;
         self.metrics.train_seconds.observe(tt.elapsed().as_secs_f64());
+        if let Some(p) = self.wm_publisher.as_mut() {
+            let (train, leases, transport, hold_every) = (&mut self.train, &mut self.leases, &self.transport, self.hold_every);
+            // While a slower twin holds us up, the waiting train steps are held as in a burst.
+            let hold = || train.as_mut().map_or(Ok(()), |t| t.hold(leases, transport, hold_every).map_err(Into::into));
+            m.insert("time/wm_publish".into(), p.publish(transport, &self.agent, hold)?);
+        }
         self.metrics.updates.inc();
         if let Some(log) = self.hash_log.as_mut() {
             log.push(self.batches.running_hash())?;

@@ -36,10 +36,11 @@ pub(super) fn parts(s: &Setup) -> anyhow::Result<Parts> {
         batch_size,
         batch_length,
         seed: s.offline_seed(),
+        world_model_readers: 0,
     };
     let collect_dataset = (s.opts.interact != Interaction::Never).then(|| s.id.to_owned());
     // A resumed learner's earlier collections are overlaid at once.
     let overlay = collect_dataset.as_ref().filter(|d| s.config.experiment.run_dir.join("datasets").join(d).join("meta.json").exists()).cloned();
     let source = BatchSource::Sample { dataset, view: s.opts.view.clone(), overlay };
-    Ok(Parts { info, source, schedule: s.schedule(false, s.opts.interact), max_updates: Some(max_updates), active: Some(active), collect_dataset })
+    Ok(Parts { info, source, schedule: s.schedule(false, s.opts.interact), max_updates: Some(max_updates), active: Some(active), collect_dataset, twin: None })
 }
