@@ -17,6 +17,10 @@
 //! - `total`: `batch_fetch + train_update + acting_4_slots`, one turn of a learner that fetches,
 //!   trains and acts once per update.
 //!
+//! `world_model_stream`: what `learner.world_model_readers` costs (Tandem_sameWM): the bytes one
+//! update's world model takes, the Active's seconds to publish it into shared memory (and that
+//! as a share of `train_update`), and the twin's seconds to copy it into its world model.
+//!
 //! Each value is the median over the measured steps, after one warm-up step. The reference
 //! figures are per-train-step seconds of the 2024 JAX reference and a PyTorch eager port, as
 //! they were handed to us with the task; this binary does not run them.
@@ -41,6 +45,9 @@ pub enum BenchError {
     /// Building or training the agent failed.
     #[error(transparent)]
     Agent(#[from] AgentError),
+    /// The world-model stream could not be measured.
+    #[error("world-model stream: {0:#}")]
+    Stream(anyhow::Error),
 }
 
 /// The benchmark input's sizes.
@@ -205,6 +212,9 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         FIELDS.iter().zip(&medians).map(|(k, v)| (k.to_string(), json!(v))).collect();
     let total = medians[7];
     let reference = reference_seconds(preset_name);
+    let mut twin = Agent::new(agent.config().clone())?;
+    let mut stream = crate::regime::wm_stream::bench(&agent, &mut twin, steps).map_err(BenchError::Stream)?;
+    stream["publish_share_of_train_update"] = json!(stream["publish_seconds"].as_f64().unwrap_or(0.0) / medians[5]);
     Ok(json!({
         "preset": preset_name,
         "device": format!("{device:?}").to_lowercase(),
@@ -223,6 +233,7 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         "params": agent.param_counts(),
         "seconds_per_step_median": seconds,
         "fetch_plus_acting_fraction": (medians[0] + medians[6]) / total,
+        "world_model_stream": stream,
         "reference_seconds_per_step": reference.map(|(jax, pt)| json!({"jax": jax, "pytorch_eager": pt})),
         "reference_source": "per-train-step seconds of the JAX reference and a PyTorch eager port, as supplied with the task; not measured by this binary",
         "speedup_vs_pytorch": reference.map(|(_, pt)| pt / total),
@@ -246,6 +257,8 @@ mod tests {
         let parts: f64 = FIELDS[1..5].iter().map(|f| s[*f].as_f64().unwrap()).sum();
         // Medians of parts need not add up exactly; the parts fit well inside the whole update.
         assert!(parts <= 1.5 * s["train_update"].as_f64().unwrap(), "{v}");
+        let w = &v["world_model_stream"];
+        assert!(w["bytes_per_update"].as_u64().unwrap() > 16 && w["publish_seconds"].as_f64().unwrap() > 0.0, "{w}");
         let f = v["fetch_plus_acting_fraction"].as_f64().unwrap();
         assert!(f > 0.0 && f < 1.0, "{v}");
         assert!(v["reference_seconds_per_step"].is_null() && v["speedup_vs_pytorch"].is_null());

@@ -108,22 +108,11 @@ impl WmPublisher {
         let (hash, len) = (self.layout.hash, self.frame_bytes());
         let Some(writer) = self.writer.as_mut() else { return Ok(0.0) };
         let updates = agent.updates();
-        let vars: Vec<Tensor> = agent
-            .world_model_variables()
-            .into_iter()
-            .map(|(_, t)| if t.device() == Device::Cpu { t.contiguous() } else { t.to_device(Device::Cpu).contiguous() })
-            .collect();
+        let vars = host_variables(agent);
         let fill = |out: &mut [std::mem::MaybeUninit<u8>]| {
-            // SAFETY: MaybeUninit<u8> and u8 have one layout; every byte is written below.
+            // SAFETY: MaybeUninit<u8> and u8 have one layout; `write_frame` writes every byte.
             let out = unsafe { std::slice::from_raw_parts_mut(out.as_mut_ptr().cast::<u8>(), out.len()) };
-            out[..8].copy_from_slice(&hash.to_le_bytes());
-            out[8..16].copy_from_slice(&updates.to_le_bytes());
-            let mut at = PREFIX;
-            for t in &vars {
-                let n = t.numel();
-                t.copy_data_u8(&mut out[at..at + 4 * n], n);
-                at += 4 * n;
-            }
+            write_frame(out, hash, updates, &vars);
         };
         let mut logged = Instant::now();
         loop {
@@ -147,6 +136,75 @@ impl WmPublisher {
         }
         Ok(start.elapsed().as_secs_f64())
     }
+}
+
+/// The world model's variables in name order, on the host.
+fn host_variables(agent: &Agent) -> Vec<Tensor> {
+    agent
+        .world_model_variables()
+        .into_iter()
+        .map(|(_, t)| if t.device() == Device::Cpu { t.contiguous() } else { t.to_device(Device::Cpu).contiguous() })
+        .collect()
+}
+
+/// Writes a frame (module header) into `out`, exactly `PREFIX + layout.bytes` long.
+fn write_frame(out: &mut [u8], hash: u64, updates: u64, vars: &[Tensor]) {
+    out[..8].copy_from_slice(&hash.to_le_bytes());
+    out[8..16].copy_from_slice(&updates.to_le_bytes());
+    let mut at = PREFIX;
+    for t in vars {
+        let n = t.numel();
+        t.copy_data_u8(&mut out[at..at + 4 * n], n);
+        at += 4 * n;
+    }
+}
+
+/// Copies a frame's variable data into the agent's world model.
+fn copy_in(agent: &mut Agent, layout: &Layout, data: &[u8]) -> anyhow::Result<()> {
+    let mut at = 0;
+    tch::no_grad(|| -> anyhow::Result<()> {
+        for ((name, mut var), (_, shape)) in agent.world_model_variables().into_iter().zip(&layout.shapes) {
+            let n = 4 * shape.iter().product::<i64>() as usize;
+            let src = Tensor::f_from_data_size(&data[at..at + n], shape, Kind::Float).with_context(|| format!("world-model variable {name}"))?;
+            var.f_copy_(&src).with_context(|| format!("world-model variable {name}"))?;
+            at += n;
+        }
+        Ok(())
+    })
+}
+
+/// `learner bench`'s figures of the stream: bytes per update, the Active's cost of publishing
+/// one frame (copying the weights into shared memory; delivering it is a pointer hand-off per
+/// reader), and the twin's cost of taking one (copying them into its world model). Medians of
+/// `steps` rounds, after one warm-up. `twin` is an agent of the same preset and spaces.
+pub fn bench(agent: &Agent, twin: &mut Agent, steps: usize) -> anyhow::Result<serde_json::Value> {
+    let ns = proto::names::Namespace::new(&format!("bench{}", std::process::id()))?;
+    let transport = Transport::open(&ns, "learner-bench")?;
+    let mut publisher = WmPublisher::create(&transport, "bench", 1, agent)?;
+    let layout = Layout::of(agent)?;
+    let mut frame = vec![0u8; publisher.frame_bytes()];
+    let (mut publish, mut take) = (Vec::new(), Vec::new());
+    for step in 0..=steps {
+        let p = publisher.publish(&transport, agent, || Ok(()))?;
+        write_frame(&mut frame, layout.hash, 0, &host_variables(agent));
+        let t = Instant::now();
+        copy_in(twin, &layout, &frame[PREFIX..])?;
+        let t = t.elapsed().as_secs_f64();
+        if step > 0 {
+            publish.push(p);
+            take.push(t);
+        }
+    }
+    let median = |xs: &mut Vec<f64>| {
+        xs.sort_by(f64::total_cmp);
+        xs[xs.len() / 2]
+    };
+    Ok(serde_json::json!({
+        "bytes_per_update": publisher.frame_bytes(),
+        "variables": layout.shapes.len(),
+        "publish_seconds": median(&mut publish),
+        "take_seconds": median(&mut take),
+    }))
 }
 
 /// The Tandem_sameWM's side: the Active's stream and the update whose weights it holds.
@@ -206,22 +264,60 @@ impl WmFollower {
             }
             anyhow::ensure!(theirs == update,
                 "the Active's world model of update {update} went by before this learner was there (the stream is at update {theirs}): a tandem_same_wm learner must run from the Active's first update on (or from the update both resumed at)");
-            self.copy_in(agent, &p[PREFIX..])?;
+            copy_in(agent, &self.layout, &p[PREFIX..])?;
             self.loaded = Some(update);
             return Ok(true);
         }
     }
+}
 
-    fn copy_in(&self, agent: &mut Agent, data: &[u8]) -> anyhow::Result<()> {
-        let mut at = 0;
-        tch::no_grad(|| -> anyhow::Result<()> {
-            for ((name, mut var), (_, shape)) in agent.world_model_variables().into_iter().zip(&self.layout.shapes) {
-                let n = 4 * shape.iter().product::<i64>() as usize;
-                let src = Tensor::f_from_data_size(&data[at..at + n], shape, Kind::Float).with_context(|| format!("world-model variable {name}"))?;
-                var.f_copy_(&src).with_context(|| format!("world-model variable {name}"))?;
-                at += n;
-            }
-            Ok(())
-        })
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agent::AgentConfig;
+    use crate::nets::{ActSpace, ObsSpace};
+    use crate::preset::Preset;
+
+    fn agent(seed: u64) -> Agent {
+        let cfg = AgentConfig {
+            preset: Preset::by_name("tiny").unwrap(),
+            obs: ObsSpace { image: None, vector: Some(3) },
+            act: ActSpace::Discrete(2),
+            device: Device::Cpu,
+            seed,
+            explore: None,
+        };
+        Agent::new(cfg).unwrap()
+    }
+
+    fn weights(agent: &Agent) -> Vec<(String, Vec<f32>)> {
+        agent.world_model_variables().into_iter().map(|(n, t)| (n, Vec::<f32>::try_from(t.reshape([-1])).unwrap())).collect()
+    }
+
+    #[test]
+    fn a_follower_takes_the_publishers_world_model_bit_for_bit_through_shared_memory() {
+        let ns = proto::names::Namespace::new(&format!("wm{}", std::process::id())).unwrap();
+        let transport = Transport::open(&ns, "learner-active").unwrap();
+        let active = agent(1);
+        let mut publisher = WmPublisher::create(&transport, "active", 1, &active).unwrap();
+        let want = weights(&active);
+        let folder = std::env::temp_dir().join(format!("wm-follower-{}", std::process::id()));
+        let twin = std::thread::spawn(move || {
+            let transport = Transport::open(&ns, "learner-twin").unwrap();
+            let mut twin = agent(2);
+            let before = weights(&twin);
+            let mut follower = WmFollower::connect(&transport, "active", Folder::new(folder), &twin).unwrap();
+            assert!(follower.take(&transport, &mut twin).unwrap());
+            (before, weights(&twin))
+        });
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !publisher.ready(&transport, &active).unwrap() {
+            assert!(Instant::now() < deadline, "the follower never connected");
+            transport.wait(Duration::from_millis(10)).unwrap();
+        }
+        let (before, after) = twin.join().unwrap();
+        assert_ne!(before, want, "two seeds, two world models");
+        assert_eq!(after, want, "the twin holds the Active's world model, bit for bit");
+        assert!(publisher.frame_bytes() == 16 + 4 * want.iter().map(|(_, v)| v.len()).sum::<usize>());
     }
 }
