@@ -6,7 +6,7 @@
 //! actor's dataset; `eval`: steps carry the `EVAL` flag and are never stored), the amount per slot
 //! and a seed. For each new lease the actor connects to the holder's action stream and waits until
 //! the holder reads its step stream; then it resets the lease's slots (episode seeds drawn from the
-//! lease seed and the slot) and publishes the first step of each. From then on every step waits
+//! lease seed and the slot's position in the lease) and publishes the first step of each. From then on every step waits
 //! for the holder's action that answers it (matched by lease, slot and the step's `stream_seq`).
 //!
 //! A lease ends when its amount is done on every slot (`Steps(n)`: the n-th step after the reset
@@ -252,12 +252,14 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                         streams.insert(a.learner.clone(), ActionStream::Connecting(pending));
                     }
                     let eval = matches!(a.mode, LeaseMode::Eval);
-                    for &s in &a.slots {
+                    // Seeded by the slot's position in the lease, not by which slot it got: the
+                    // same lease seed gives the same episodes on any free slot (`learner analyze`).
+                    for (k, &s) in a.slots.iter().enumerate() {
                         runs[s as usize] = Some(Run {
                             lease_id: a.lease_id,
                             eval,
                             amount: a.amount,
-                            rng: SplitMix64::new(lease_seed(a.seed, s)),
+                            rng: SplitMix64::new(lease_seed(a.seed, k as u32)),
                             steps: 0,
                             episodes: 0,
                             needs_reset: true,

@@ -88,15 +88,8 @@ pub fn assemble(
     for (row, w) in windows.iter().enumerate() {
         for t in 0..t_len {
             let i = row * t_len + t;
-            let (loc, seq, step) = pool.step(w, t as u64)?;
+            let (seq, step) = check_step(pool, w, t as u64, meta)?;
             let m = &step.meta;
-            if step.obs.len() != obs_bytes || m.action_len as usize * 4 != action_bytes {
-                return Err(ReadError::Corrupt {
-                    segment: loc.segment,
-                    offset: loc.offset,
-                    source: wire::DecodeError::LengthMismatch { what: "stored step vs dataset spec", declared: obs_bytes, available: step.obs.len() },
-                });
-            }
             out.put(layout.seq.start + 8 * i, &seq.to_le_bytes());
             let mut a = layout.action.start + action_bytes * i;
             for v in step.action() {
@@ -113,6 +106,21 @@ pub fn assemble(
         }
     }
     Ok(())
+}
+
+/// Reads step `k` of window `w` and checks that it has the batch's observation and action sizes
+/// (a stored step of other sizes is corruption: `meta.json` and the segments disagree).
+pub fn check_step<'p>(pool: &'p mut Pool<'_>, w: &WindowStart, k: u64, meta: &BatchMeta) -> Result<(u64, wire::StepView<'p>), ReadError> {
+    let (loc, seq, step) = pool.step(w, k)?;
+    let (obs_bytes, action_len) = (meta.obs_bytes as usize, meta.action_len as usize);
+    let corrupt = |what, declared, available| ReadError::Corrupt { segment: loc.segment, offset: loc.offset, source: wire::DecodeError::LengthMismatch { what, declared, available } };
+    if step.obs.len() != obs_bytes {
+        return Err(corrupt("observation bytes of a stored step vs the dataset's meta.json", obs_bytes, step.obs.len()));
+    }
+    if step.meta.action_len as usize != action_len {
+        return Err(corrupt("action values of a stored step vs the dataset's meta.json", action_len, step.meta.action_len as usize));
+    }
+    Ok((seq, step))
 }
 
 /// Offset of `running_hash` inside the batch meta.

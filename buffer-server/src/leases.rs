@@ -207,7 +207,7 @@ impl LeaseBook {
         };
         self.leases.insert(lease_id, Lease { assignment, actor: actor.clone() });
         let a = &self.actors[&actor];
-        Ok(LeaseGrant { lease_id, slots, env: a.env.clone(), obs: a.obs.clone(), action: a.action.clone(), actor })
+        Ok(LeaseGrant { lease_id, slots, env: a.env.clone(), obs: a.obs.clone(), action: a.action.clone(), actor, dataset_steps: None })
     }
 
     fn wait(&mut self, req: &LeaseRequest, now: Instant, why: String) -> Refusal {

@@ -262,10 +262,13 @@ impl BufferServer {
             Request::RegisterActor(reg) => self.register(reg)?,
             Request::UnregisterActor { actor, published } => self.unregister(&actor, &published)?,
             Request::Lease(req) => match self.leases.request(&req, Instant::now()) {
-                Ok(grant) => {
+                Ok(mut grant) => {
                     self.metrics.lease_grants.inc();
                     if let (proto::control::LeaseMode::Train { dataset }, Some(regime)) = (&req.mode, &req.regime) {
                         self.record_regime(dataset, regime)?;
+                    }
+                    if let proto::control::LeaseMode::Train { dataset } = &req.mode {
+                        grant.dataset_steps = self.datasets.get(dataset).map(|d| d.index.len);
                     }
                     tracing::info!(learner = %req.learner, lease = grant.lease_id, actor = %grant.actor, slots = ?grant.slots, mode = ?req.mode, amount = ?req.amount, "lease granted");
                     self.update_lease_gauges();
@@ -712,6 +715,13 @@ impl BufferServer {
                 }
             }
         };
+        // Nothing is recorded for a learner that cannot receive the batch.
+        if learner.writer.as_ref().is_none_or(|w| w.readers().is_empty()) {
+            return fail(ErrorCode::NoBatchStream, format!("learner {:?} has no connected batch stream: send OpenBatches and connect to the service it names first", req.learner));
+        }
+        // Record: the windows go into the recording only once the batch is delivered, so a
+        // Tandem never replays a batch its Active did not get.
+        let mut to_record = None;
         let index = match &req.mode {
             BatchMode::Record { recording } => {
                 let recorded: Vec<RecordedWindow> = windows
@@ -737,8 +747,8 @@ impl BufferServer {
                     let (d, v) = (&rec.meta.dataset, &rec.meta.view);
                     return fail(ErrorCode::Malformed, format!("recording {recording:?} is of dataset {d:?} view {v:?}; the request asks for {dataset:?} view {view_name:?}: use another recording name"));
                 }
-                let i = rec.append(recorded)?;
-                self.metrics.recording_batches.with_label_values(&[recording.as_str()]).set(i as i64 + 1);
+                let i = rec.entries.len() as u64;
+                to_record = Some((recording.clone(), recorded));
                 Some(i)
             }
             _ => index,
@@ -763,19 +773,17 @@ impl BufferServer {
         };
         let layout = BatchLayout::of(&meta).expect("sizes were bounded above");
         let mut pool = Pool { base: (&ds.index, &mut ds.maps), overlay: ov.as_mut().map(|o| (&o.index, &mut o.maps)) };
-        // Validate every step before writing into shared memory, so a corrupt store never yields
-        // a half-written batch.
+        // Validate every step (readable, and of the dataset's sizes) before writing into shared
+        // memory, so a damaged store never yields a half-written or zero-filled batch.
         for w in &windows {
             for k in 0..t {
-                if let Err(e) = pool.step(w, k) {
+                if let Err(e) = crate::batch::check_step(&mut pool, w, k, &meta) {
                     let name = if w.overlay { view.overlay().unwrap_or_default() } else { dataset.as_str() };
                     return fail(ErrorCode::Internal, format!("dataset {name:?}: {e}"));
                 }
             }
         }
-        let Some(writer) = learner.writer.as_mut().filter(|w| !w.readers().is_empty()) else {
-            return fail(ErrorCode::NoBatchStream, format!("learner {:?} has no connected batch stream: send OpenBatches and connect to the service it names first", req.learner));
-        };
+        let writer = learner.writer.as_mut().expect("checked above");
         let service = writer.service().to_owned();
         let prev = learner.running_hash;
         let mut hash = prev;
@@ -798,7 +806,20 @@ impl BufferServer {
             return fail(ErrorCode::Timeout, format!("could not deliver the batch to learner {:?}: {e}", req.learner));
         }
         if let Some(e) = read_error {
-            tracing::error!(error = %e, "a step failed to read after validation");
+            // Delivered zero-filled: close the stream so the frame is never read (the learner gets
+            // this error, not the batch; it reopens its stream) and record nothing.
+            tracing::error!(error = %e, learner = %req.learner, "a step failed to read after validation; the batch is withheld");
+            self.learners.remove(&req.learner);
+            return fail(ErrorCode::Internal, format!("dataset {dataset:?}: {e} (read after validation; the batch was withheld and the learner's batch stream closed)"));
+        }
+        if let Some((recording, windows)) = to_record {
+            let rec = self.recordings.get_mut(&recording).expect("opened above");
+            if let Err(e) = rec.append(windows) {
+                tracing::error!(error = %e, recording = %recording, "a delivered batch could not be recorded; withheld");
+                self.learners.remove(&req.learner);
+                return fail(ErrorCode::Internal, format!("recording {recording:?} could not take batch {}: {e} (the batch was withheld and the learner's batch stream closed)", rec.entries.len()));
+            }
+            self.metrics.recording_batches.with_label_values(&[recording.as_str()]).set(rec.entries.len() as i64);
         }
         learner.running_hash = hash;
         if !matches!(req.mode, BatchMode::Replay { .. }) {

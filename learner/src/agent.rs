@@ -553,6 +553,11 @@ impl Agent {
         crate::checkpoint::save(self, dir).map_err(AgentError::from)
     }
 
+    /// [`Agent::save`] with side files in the same atomic unit (`checkpoint::save_with`).
+    pub fn save_with(&self, dir: &Path, side: &[(&str, Vec<u8>)]) -> Result<(), AgentError> {
+        crate::checkpoint::save_with(self, dir, side).map_err(AgentError::from)
+    }
+
     /// Restores a checkpoint written by [`Agent::save`] of an agent with the same preset,
     /// spaces, behaviour and optimiser settings; the seed and counters become the checkpoint's.
     pub fn load(&mut self, dir: &Path) -> Result<(), AgentError> {

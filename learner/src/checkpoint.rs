@@ -6,6 +6,8 @@
 //!                             optimiser settings, seed, updates, policy calls
 //! <dir>/weights.safetensors   the VarStore: world model, policy, critics
 //! <dir>/state.safetensors     opt/laprop/{step, nu/i, mu/i}; beh/… slow critics, normalisers
+//! <dir>/<side files>          what the caller saves with the agent ([`save_with`]: a learner
+//!                             run's counters and batch hash, so they never pair with other weights)
 //! ```
 //!
 //! Written atomically: everything goes into the sibling `.<name>.partial`, each file is synced,
@@ -133,6 +135,11 @@ fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
 
 /// Writes `agent` into `dir` atomically (module header).
 pub fn save(agent: &Agent, dir: &Path) -> Result<(), CheckpointError> {
+    save_with(agent, dir, &[])
+}
+
+/// [`save`], with side files `(name, bytes)` written into the same atomic unit.
+pub fn save_with(agent: &Agent, dir: &Path, side: &[(&str, Vec<u8>)]) -> Result<(), CheckpointError> {
     let partial = sibling(dir, "partial")?;
     let previous = sibling(dir, "previous")?;
     if let Some(parent) = dir.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -161,6 +168,11 @@ pub fn save(agent: &Agent, dir: &Path) -> Result<(), CheckpointError> {
     fs::write(&meta_path, json).map_err(io(&meta_path))?;
     for f in [&weights, &state_path, &meta_path] {
         sync_file(f)?;
+    }
+    for (name, bytes) in side {
+        let path = partial.join(name);
+        fs::write(&path, bytes).map_err(io(&path))?;
+        sync_file(&path)?;
     }
     sync_dir(&partial)?;
 
@@ -215,20 +227,20 @@ fn json<T: Serialize>(value: &T) -> String {
     serde_json::to_string(value).unwrap_or_else(|e| format!("<{e}>"))
 }
 
+/// The complete checkpoint saved under `dir`: `dir` itself, or after a crash between the renames
+/// of [`save`] `.<name>.previous`; `None` if there is none (a fresh start).
+pub fn complete(dir: &Path) -> Option<PathBuf> {
+    if dir.join(META).exists() {
+        return Some(dir.to_owned());
+    }
+    sibling(dir, "previous").ok().filter(|p| p.join(META).exists())
+}
+
 /// Restores `agent` from `dir` (or, after a crash between the renames of [`save`], from
 /// `.<name>.previous`). The settings are compared before anything is overwritten; if a tensor
 /// file then turns out unreadable or short, the agent may be partly loaded and should be rebuilt.
 pub fn load(agent: &mut Agent, dir: &Path) -> Result<(), CheckpointError> {
-    let dir = if !dir.join(META).exists() {
-        let previous = sibling(dir, "previous")?;
-        if previous.join(META).exists() {
-            previous
-        } else {
-            dir.to_owned()
-        }
-    } else {
-        dir.to_owned()
-    };
+    let dir = complete(dir).unwrap_or_else(|| dir.to_owned());
     let saved = read_meta(&dir)?;
     compare(&dir, &saved, &meta_of(agent))?;
     let state_path = dir.join(STATE);
@@ -262,6 +274,32 @@ mod tests {
         let _ = fs::remove_dir_all(&dir);
         fs::create_dir_all(&dir).unwrap();
         dir
+    }
+
+    #[test]
+    fn side_files_stay_with_their_weights_and_a_crash_between_the_renames_leaves_the_previous_pair() {
+        let dir = scratch("side");
+        let ckpt = dir.join("checkpoint");
+        assert_eq!(complete(&ckpt), None, "nothing saved yet");
+        let a = agent(Preset::tiny(), OBS, ACT, 1);
+        save_with(&a, &ckpt, &[("run_state.json", b"first".to_vec())]).unwrap();
+        assert_eq!(complete(&ckpt), Some(ckpt.clone()));
+        assert_eq!(fs::read(ckpt.join("run_state.json")).unwrap(), b"first");
+        // A crash after the old checkpoint was moved aside and before the new one took its place.
+        let previous = dir.join(".checkpoint.previous");
+        fs::rename(&ckpt, &previous).unwrap();
+        fs::create_dir(dir.join(".checkpoint.partial")).unwrap();
+        let found = complete(&ckpt).expect("the previous checkpoint is found");
+        assert_eq!(found, previous);
+        assert_eq!(fs::read(found.join("run_state.json")).unwrap(), b"first", "its own side file");
+        let mut b = agent(Preset::tiny(), OBS, ACT, 2);
+        b.load(&ckpt).unwrap();
+        assert_eq!(b.config().seed, 1, "loaded from the previous checkpoint");
+        // The next save replaces both, and the pair moves together.
+        save_with(&b, &ckpt, &[("run_state.json", b"second".to_vec())]).unwrap();
+        assert_eq!(complete(&ckpt), Some(ckpt.clone()));
+        assert_eq!(fs::read(ckpt.join("run_state.json")).unwrap(), b"second");
+        assert!(!previous.exists() && !dir.join(".checkpoint.partial").exists());
     }
 
     #[test]

@@ -5,6 +5,7 @@ pub mod batch;
 pub mod episodes;
 pub mod leasing;
 pub mod agent;
+pub mod analyze;
 pub mod alloc;
 pub mod behavior;
 pub mod bench;

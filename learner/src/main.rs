@@ -107,6 +107,26 @@ enum Command {
         #[arg(long, default_value_t = 300)]
         timeout_s: u64,
     },
+    /// Per-step analysis from identical starts (paper App. B.2): the final policy of each learner
+    /// plays one eval episode from the same start (a one-slot lease of seed `--seed`); writes per
+    /// step the reward, the world-model loss (total and per term), the policy-input
+    /// reconstruction loss and (dmc/point_mass_maze) the position as JSON lines; prints a summary.
+    Analyze {
+        #[command(flatten)]
+        config: ConfigArgs,
+        /// The learners (folders in the run folder), comma-separated, e.g. `active,tandem,passive`.
+        #[arg(long, value_delimiter = ',', value_parser = proto::cli::name, required = true)]
+        learners: Vec<String>,
+        /// The lease seed every episode starts from.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The per-step lines (default `<run_dir>/analyze-seed<seed>.jsonl`).
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+        /// This process's learner name.
+        #[arg(long, value_parser = proto::cli::name, default_value = "analyze")]
+        id: String,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -129,6 +149,12 @@ fn main() -> anyhow::Result<()> {
         Command::Bench { preset, device, steps, json: _, default_malloc: _ } => {
             proto::telemetry::init_tracing("warn");
             let report = learner::bench::run(&preset, learner::parse_device(&device)?, steps)?;
+            println!("{}", serde_json::to_string(&report)?);
+        }
+        Command::Analyze { config, learners, seed, out, id } => {
+            let config = config.load()?;
+            proto::telemetry::init_tracing(&config.telemetry.log);
+            let report = learner::analyze::run(&config, &learner::analyze::Options { id, learners, seed, out })?;
             println!("{}", serde_json::to_string(&report)?);
         }
         Command::Act { config, id, slots, episodes, mode, dataset, seed, timeout_s } => {

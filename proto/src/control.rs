@@ -168,6 +168,10 @@ pub struct LeaseGrant {
     pub env: String,
     pub obs: ObsSpec,
     pub action: ActionSpec,
+    /// Train leases: the steps the dataset they store into holds at the grant (what the server
+    /// has indexed, acknowledged or not yet), so a learner that collects knows what is there.
+    #[serde(default)]
+    pub dataset_steps: Option<u64>,
 }
 
 /// A lease as the actor that serves it sees it.

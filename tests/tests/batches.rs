@@ -132,3 +132,38 @@ fn a_learner_ahead_of_its_train_ratio_waits_and_is_told_why() {
     assert!(!out.status.success(), "the third batch must not be served");
     assert!(err.contains("batch 2") && err.contains("train ratio 0.5") && err.contains("allows 2 after 200 env steps"), "{err}");
 }
+
+#[test]
+fn nothing_is_recorded_for_a_learner_that_cannot_receive_the_batch() {
+    let exp = WithData::new("recnostream");
+    let out = exp.learner("lonely", "full", "unopened-record:lonely", 1).finish(Duration::from_secs(60));
+    let v = last_json("lonely", &out);
+    assert!(v["reply"].as_str().unwrap().contains("NoBatchStream"), "{v}");
+    assert!(!exp.run_dir.join("recordings/lonely.rec").exists(), "a batch nobody received was recorded");
+}
+
+#[test]
+fn a_stored_step_of_other_sizes_than_the_datasets_meta_is_an_error_not_a_zero_filled_batch() {
+    // The pipeline dataset, its meta.json changed to claim one more observation value per step.
+    let mut exp = WithData::new("sizemismatch");
+    let first = exp.server.take().unwrap();
+    first.interrupt();
+    first.finish(Duration::from_secs(30));
+    let meta_path = exp.run_dir.join("datasets/pipeline/meta.json");
+    let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&meta_path).unwrap()).unwrap();
+    let dim = meta["obs"]["Vector"]["dim"].as_u64().expect("a vector dataset");
+    meta["obs"]["Vector"]["dim"] = serde_json::json!(dim + 1);
+    std::fs::write(&meta_path, serde_json::to_vec(&meta).unwrap()).unwrap();
+    let server = exp.server();
+    let out = exp.learner("reader", "full", "record:r1", 1).finish(Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a batch came back: {}", String::from_utf8_lossy(&out.stdout));
+    assert!(err.contains("pipeline") && err.contains("meta.json"), "the error names the dataset and what disagrees: {err}");
+    let rec = exp.run_dir.join("recordings/r1.rec");
+    assert!(std::fs::metadata(&rec).map_or(0, |m| m.len()) <= 8, "a withheld batch was recorded");
+    // The server serves on.
+    let err = String::from_utf8_lossy(&exp.learner("other", "nope", "sample", 1).finish(Duration::from_secs(60)).stderr).into_owned();
+    assert!(err.contains("nope"), "{err}");
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+}

@@ -117,14 +117,7 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
 
     // Tandem, later: every batch of the recording, each running hash checked against the
     // Active's at the same index; killed (-9) mid-run, it resumes at its checkpoint's index.
-    let tandem = learner(&exp, "tandem", "tandem", &[]);
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while !metrics(&exp, "tandem").iter().any(|m| m["kind"] == "train" && m["updates"].as_u64().unwrap() >= 120) {
-        assert!(Instant::now() < deadline, "the Tandem learner made no 120 updates in 300 s");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let _ = Command::new("kill").args(["-KILL", &tandem.pid().to_string()]).status();
-    let _ = tandem.finish(Duration::from_secs(10));
+    kill_after(&exp, learner(&exp, "tandem", "tandem", &[]), 120);
     let t = finish(learner(&exp, "tandem", "tandem", &[]), Duration::from_secs(600));
     assert_eq!(t["resumed"], true, "{t}");
     assert_eq!((t["updates"].as_u64(), t["running_hash"].as_str()), (Some(updates), active["running_hash"].as_str()), "Tandem replays the Active's batches: {t} vs {active}");
@@ -146,8 +139,11 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     assert_eq!(dataset_steps(&exp, "evalonly"), Some(0), "eval steps are never stored");
     assert_eq!(dataset_steps(&exp, "active"), Some(stored), "eval steps are never stored");
 
-    // Passive_sameWM (frozen): the Active's final world model, bit for bit, after all its updates.
+    // Passive_sameWM (frozen): the Active's final world model, bit for bit, after all its updates
+    // (and after a kill -9 and a resume).
+    kill_after(&exp, learner(&exp, "psame", "passive_same_wm", &[]), 120);
     let same = finish(learner(&exp, "psame", "passive_same_wm", &[]), Duration::from_secs(600));
+    assert_eq!(same["resumed"], true, "{same}");
     assert_eq!(same["updates"].as_u64(), Some(updates), "{same}");
     assert_eval_lines(&exp, "psame");
     let (theirs, ours) = (world_model(&exp.run_dir.join("active/checkpoint")), world_model(&exp.run_dir.join("psame/checkpoint")));
@@ -158,9 +154,14 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
 
     // Passive with interaction: ood:0 collects after every evaluation but the last, ood:inf
     // never; each collection is learner.collect_steps = 200 steps, stored in its own dataset.
+    // fixed:400 is killed (-9) mid-run and resumed: what it stored counts.
     for (id, interact) in [("pood0", "ood:0"), ("poodinf", "ood:inf"), ("pfixed", "fixed:400")] {
         let own = actor(&exp, &format!("a-{id}"), id, 4);
+        if id == "pfixed" {
+            kill_after(&exp, learner(&exp, id, "passive", &["--interact", interact]), 120);
+        }
         let s = finish(learner(&exp, id, "passive", &["--interact", interact]), Duration::from_secs(600));
+        assert_eq!(s["resumed"], id == "pfixed", "{s}");
         let own = stop(own);
         let lines = assert_eval_lines(&exp, id);
         let collections = s["collections"].as_u64().unwrap();
@@ -168,7 +169,9 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
         // starts: the first of each slot and one after each episode end (a corridor episode
         // takes at least 7 actions: at most 1 + 7 per slot).
         let added = s["self_generated_steps"].as_u64().unwrap();
-        assert!((204 * collections..=232 * collections).contains(&added), "{id}: {s}");
+        // A collection cut short by the kill counts its stored steps, and is started again.
+        let most = 232 * (collections + u64::from(id == "pfixed"));
+        assert!((204 * collections..=most).contains(&added), "{id}: {s}");
         assert_eq!(own["train_steps"].as_u64(), Some(added), "{id}: only collections use train slots: {own}");
         assert_eq!(dataset_steps(&exp, id).unwrap_or(0), added, "{id}: collections go into its own dataset");
         assert_eq!(s["updates"].as_u64(), Some(updates), "{id}: {s}");
@@ -203,6 +206,19 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     stop(ev);
     server.interrupt();
     server.finish(Duration::from_secs(30));
+}
+
+/// Kills learner `p` (-9) once its metrics show `updates` updates (its checkpoint is at a
+/// multiple of 50 before that).
+fn kill_after(exp: &Experiment, p: Proc, updates: u64) {
+    let id = p.name.trim_start_matches("learner ").to_owned();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !metrics(exp, &id).iter().any(|m| m["kind"] == "train" && m["updates"].as_u64().unwrap() >= updates) {
+        assert!(Instant::now() < deadline, "learner {id} made no {updates} updates in 300 s");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let _ = Command::new("kill").args(["-KILL", &p.pid().to_string()]).status();
+    let _ = p.finish(Duration::from_secs(10));
 }
 
 /// The bytes of every tensor whose name starts with `prefix` in a checkpoint's

@@ -73,6 +73,36 @@ impl WorldModel {
     /// `dyn_ent`, `rep_ent`, `loss/model` the scaled total), and the posterior states `[B, T]`
     /// (with gradient history; detach them for imagination starts).
     pub fn loss(&self, batch: &WmInputs) -> (Tensor, BTreeMap<String, f64>, RssmState) {
+        let (terms, post, prior) = self.step_terms(batch);
+        let terms: Vec<(&str, Tensor, f64)> = terms.into_iter().map(|(n, l, k)| (n, l.mean(Kind::Float), k)).collect();
+        let total = terms.iter().map(|(_, l, k)| l * *k).reduce(|a, b| a + b).expect("at least one loss term");
+
+        let mut names: Vec<String> = terms.iter().map(|(n, _, _)| format!("loss/{n}")).collect();
+        let mut values: Vec<Tensor> = terms.iter().map(|(_, l, _)| l.detach()).collect();
+        names.extend(["loss/model".to_owned(), "dyn_ent".to_owned(), "rep_ent".to_owned()]);
+        values.push(total.detach());
+        values.push(self.rssm.entropy(&prior.logits.detach()).mean(Kind::Float));
+        values.push(self.rssm.entropy(&post.logits.detach()).mean(Kind::Float));
+        // One device-to-host copy for all metrics.
+        let host = Vec::<f64>::try_from(Tensor::stack(&values, 0).to_kind(Kind::Double).to_device(tch::Device::Cpu))
+            .expect("metrics are finite floats");
+        let metrics = names.into_iter().zip(host).collect();
+        (total, metrics, post)
+    }
+
+    /// The loss of every step (`[B, T]`, unscaled) per term (`image`/`vector`, `rew`, `con`,
+    /// `dyn`, `rep`) and `model`, their scaled sum; and the posterior states. Their means over
+    /// the batch are [`WorldModel::loss`]'s metrics.
+    pub fn step_losses(&self, batch: &WmInputs) -> (BTreeMap<String, Tensor>, RssmState) {
+        let (terms, post, _) = self.step_terms(batch);
+        let total = terms.iter().map(|(_, l, k)| l * *k).reduce(|a, b| a + b).expect("at least one loss term");
+        let mut out: BTreeMap<String, Tensor> = terms.into_iter().map(|(n, l, _)| (n.to_owned(), l)).collect();
+        out.insert("model".to_owned(), total);
+        (out, post)
+    }
+
+    /// Each term's per-step loss `[B, T]` with its scale, the posterior and the prior.
+    fn step_terms(&self, batch: &WmInputs) -> (Vec<(&'static str, Tensor, f64)>, RssmState, RssmState) {
         let size = batch.is_first.size();
         assert_eq!(size.len(), 2, "WorldModel::loss: expected is_first [B, T], got {size:?}");
         let (b, t) = (size[0], size[1]);
@@ -93,30 +123,18 @@ impl WorldModel {
         let con = self.cont.loss(&feat, &con_target);
 
         let s = &self.preset.scales;
-        let mut terms: Vec<(&str, Tensor, f64)> = Vec::new();
+        let mut terms: Vec<(&'static str, Tensor, f64)> = Vec::new();
         if let Some(l) = rec.image {
-            terms.push(("image", l.mean(Kind::Float), s.rec));
+            terms.push(("image", l, s.rec));
         }
         if let Some(l) = rec.vector {
-            terms.push(("vector", l.mean(Kind::Float), s.rec));
+            terms.push(("vector", l, s.rec));
         }
-        terms.push(("rew", rew.mean(Kind::Float), s.rew));
-        terms.push(("con", con.mean(Kind::Float), s.con));
-        terms.push(("dyn", dyn_.mean(Kind::Float), s.dyn_));
-        terms.push(("rep", rep.mean(Kind::Float), s.rep));
-        let total = terms.iter().map(|(_, l, k)| l * *k).reduce(|a, b| a + b).expect("at least one loss term");
-
-        let mut names: Vec<String> = terms.iter().map(|(n, _, _)| format!("loss/{n}")).collect();
-        let mut values: Vec<Tensor> = terms.iter().map(|(_, l, _)| l.detach()).collect();
-        names.extend(["loss/model".to_owned(), "dyn_ent".to_owned(), "rep_ent".to_owned()]);
-        values.push(total.detach());
-        values.push(self.rssm.entropy(&prior.logits.detach()).mean(Kind::Float));
-        values.push(self.rssm.entropy(&post.logits.detach()).mean(Kind::Float));
-        // One device-to-host copy for all metrics.
-        let host = Vec::<f64>::try_from(Tensor::stack(&values, 0).to_kind(Kind::Double).to_device(tch::Device::Cpu))
-            .expect("metrics are finite floats");
-        let metrics = names.into_iter().zip(host).collect();
-        (total, metrics, post)
+        terms.push(("rew", rew, s.rew));
+        terms.push(("con", con, s.con));
+        terms.push(("dyn", dyn_, s.dyn_));
+        terms.push(("rep", rep, s.rep));
+        (terms, post, prior)
     }
 }
 

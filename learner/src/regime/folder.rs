@@ -2,8 +2,8 @@
 //!
 //! ```text
 //! metrics.jsonl       episode, train and eval lines (keys in docs/ARCHITECTURE.md)
-//! checkpoint/         the agent (atomic, see checkpoint.rs)
-//! state.json          counters a resumed run continues from
+//! checkpoint/         the agent and run_state.json, the counters a resumed run continues from
+//!                     (one atomic unit, see checkpoint.rs)
 //! run.json            what this learner trains on: regime, env specs, dataset, recording, shape
 //! init/               the Active's update-0 weights (`--init same` of offline learners)
 //! batch_hashes.bin    the Active's running batch hash after each update (u64 LE; Tandem checks)
@@ -55,6 +55,7 @@ impl Folder {
     pub fn checkpoint(&self) -> PathBuf {
         self.dir.join("checkpoint")
     }
+    /// Where folders of earlier versions kept the run's counters (now `checkpoint/run_state.json`).
     pub fn state(&self) -> PathBuf {
         self.dir.join("state.json")
     }

@@ -50,6 +50,8 @@ pub struct Lockstep {
     running: BTreeMap<u32, (f64, u64)>,
     /// Per slot: the episode's last steps, when windows are kept.
     windows: Option<BTreeMap<u32, VecDeque<WindowStep>>>,
+    /// Most steps a window keeps ([`WINDOW_STEPS`] unless [`Lockstep::with_window_cap`]).
+    window_cap: usize,
     /// Per slot: the action answered last (the `action` of its next step).
     last_action: BTreeMap<u32, Vec<f32>>,
     pub finished: Vec<Finished>,
@@ -78,6 +80,7 @@ impl Lockstep {
             pending: BTreeMap::new(),
             running: BTreeMap::new(),
             windows: keep_windows.then(BTreeMap::new),
+            window_cap: WINDOW_STEPS,
             last_action: BTreeMap::new(),
             finished: Vec::new(),
             per_slot,
@@ -92,6 +95,12 @@ impl Lockstep {
     pub fn for_agent(agent: &Agent, held: Held, mode: PolicyMode, keep_windows: bool) -> Self {
         let state = agent.initial_state(held.grant.slots.len());
         Self::new(held, Some(state), mode, keep_windows)
+    }
+
+    /// Keeps up to `cap` last steps per episode instead of [`WINDOW_STEPS`] (`usize::MAX`: all).
+    pub fn with_window_cap(mut self, cap: usize) -> Self {
+        self.window_cap = cap.max(1);
+        self
     }
 
     pub fn lease_id(&self) -> u64 {
@@ -124,7 +133,7 @@ impl Lockstep {
             if step.is_first {
                 w.clear();
             }
-            if w.len() == WINDOW_STEPS {
+            if w.len() >= self.window_cap {
                 w.pop_front();
             }
             let action = if step.is_first { Vec::new() } else { self.last_action.get(&step.slot).cloned().unwrap_or_default() };

@@ -76,7 +76,10 @@ pub struct Options {
     pub max_env_steps: Option<u64>,
 }
 
-/// Counters a resumed learner continues from (`state.json`).
+/// The side file of a learner's checkpoint with its [`RunState`].
+const RUN_STATE: &str = "run_state.json";
+
+/// Counters a resumed learner continues from (`checkpoint/run_state.json`).
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 struct RunState {
     #[serde(default)]
@@ -188,14 +191,17 @@ impl<'a> Run<'a> {
         leases.set_regime(opts.regime.as_str());
         let heartbeats = HeartbeatThread::spawn(&ns, id);
         let (parts, train_held) = Self::parts(config, id, &opts, &transport, &mut leases)?;
-        let state_exists = folder.checkpoint().join("meta.json").exists();
+        // The complete checkpoint: `checkpoint/`, or its `.previous` after a crash mid-save.
+        let resume_from = crate::checkpoint::complete(&folder.checkpoint());
+        let state_exists = resume_from.is_some();
         let mut agent = Self::agent(config, &opts, &parts.info, state_exists)?;
         // Only a learner whose inputs all check out gets a folder.
         std::fs::create_dir_all(&folder.dir).with_context(|| format!("cannot create the learner folder {}", folder.dir.display()))?;
         let mut state = RunState { regime: Some(opts.regime), next_eval: config.learner.eval_every_env_steps, ..RunState::default() };
-        if state_exists {
-            agent.load(&folder.checkpoint()).with_context(|| format!("cannot resume from {}", folder.checkpoint().display()))?;
-            let path = folder.state();
+        if let Some(dir) = &resume_from {
+            agent.load(dir).with_context(|| format!("cannot resume from {}", dir.display()))?;
+            // The counters saved with these weights (older folders kept them in state.json).
+            let path = Some(dir.join(RUN_STATE)).filter(|p| p.exists()).unwrap_or_else(|| folder.state());
             state = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("checkpoint without {}", path.display()))?)
                 .with_context(|| format!("{} is not a learner state file", path.display()))?;
             let was = state.regime.unwrap_or(Regime::Active);
@@ -275,12 +281,8 @@ impl<'a> Run<'a> {
 
     /// A fresh agent for the run's specs, or the Active's update-0 weights with `--init same`.
     fn agent(config: &Config, opts: &Options, info: &RunInfo, resuming: bool) -> anyhow::Result<Agent> {
-        let device = crate::parse_device(&config.learner.device)?;
-        let preset = Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?;
-        let (obs, act) = spaces(&info.obs, &info.action);
-        let opt = crate::optim::LaPropConfig { lr: config.learner.lr, warmup: config.learner.warmup_updates as i64, ..Default::default() };
-        let explore = (config.learner.behavior == "plan2explore").then_some((1.0 - config.learner.w_expl, config.learner.w_expl));
-        let mut agent = Agent::with_optimizer(AgentConfig { preset, obs, act, device, seed: info.seed, explore }, opt)?;
+        let mut agent = fresh_agent(config, info)?;
+        let opt = optimizer(config);
         let active_dir = opts.from_run.clone().unwrap_or_else(|| config.experiment.run_dir.join("active"));
         if opts.init_same && !resuming {
             let init = Folder::new(active_dir.clone()).init();
@@ -535,6 +537,12 @@ impl<'a> Run<'a> {
         match self.leases.lease(&self.transport, slots, LeaseMode::Train { dataset: dataset.clone() }, LeaseAmount::Steps(per_slot), seed, LEASE_WAIT) {
             Ok(held) => {
                 self.check_specs(&held)?;
+                // What its dataset holds is what it generated so far: this also counts the steps
+                // a collection cut short by a kill stored after the checkpoint it resumed from.
+                if let Some(stored) = held.grant.dataset_steps.filter(|&n| n != self.state.collections.added_steps) {
+                    tracing::info!(stored, counted = self.state.collections.added_steps, dataset = %dataset, "self-generated steps: counting what the dataset holds");
+                    self.state.collections.added_steps = stored;
+                }
                 self.state.collections.started += 1;
                 self.metrics.leased_slots.set(held.grant.slots.len() as i64);
                 tracing::info!(why, dataset = %dataset, steps = per_slot * slots as u64, env_steps = self.state.env_steps, "collecting data of its own policy");
@@ -646,10 +654,11 @@ impl<'a> Run<'a> {
         Ok(())
     }
 
+    /// The checkpoint: weights and the counters and batch hash they belong to, one atomic unit.
     fn save(&mut self) -> anyhow::Result<()> {
         self.state.batch_hash = self.batches.running_hash();
-        self.agent.save(&self.folder.checkpoint())?;
-        Folder::write_json(&self.folder.state(), &self.state)
+        let state = serde_json::to_vec_pretty(&self.state)?;
+        Ok(self.agent.save_with(&self.folder.checkpoint(), &[(RUN_STATE, state)])?)
     }
 
     /// Ctrl-C or the end: a last checkpoint, the leases given back, the summary.
@@ -685,6 +694,20 @@ impl<'a> Run<'a> {
         Folder::write_json(&self.folder.summary(), &summary)?;
         Ok(summary)
     }
+}
+
+fn optimizer(config: &Config) -> crate::optim::LaPropConfig {
+    crate::optim::LaPropConfig { lr: config.learner.lr, warmup: config.learner.warmup_updates as i64, ..Default::default() }
+}
+
+/// A fresh agent of the config's preset, device and behaviour for a learner of `info`'s specs
+/// and seed (what a checkpoint of that learner loads into).
+pub(crate) fn fresh_agent(config: &Config, info: &RunInfo) -> anyhow::Result<Agent> {
+    let device = crate::parse_device(&config.learner.device)?;
+    let preset = Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?;
+    let (obs, act) = spaces(&info.obs, &info.action);
+    let explore = (config.learner.behavior == "plan2explore").then_some((1.0 - config.learner.w_expl, config.learner.w_expl));
+    Ok(Agent::with_optimizer(AgentConfig { preset, obs, act, device, seed: info.seed, explore }, optimizer(config))?)
 }
 
 /// What `meta.json` of a stored dataset says (the buffer-server writes it).

@@ -144,6 +144,21 @@ fn main() -> anyhow::Result<()> {
                 &ns.service(proto::names::services::BUFFER_CONTROL),
                 proto::names::services::BUFFER_SERVER_PROCESS,
             )?;
+            if let Some(recording) = mode.strip_prefix("unopened-record:") {
+                // One Record request without OpenBatches: the reply, as debug text.
+                let req = Request::Batch(BatchRequest {
+                    learner: learner.clone(),
+                    dataset: dataset.clone(),
+                    view: view.clone(),
+                    mode: BatchMode::Record { recording: recording.into() },
+                    batch_size: b,
+                    batch_length: t,
+                    timeout_ms,
+                });
+                let reply = control.call(&transport, &proto::control::encode(0, &req), Duration::from_secs(60))?;
+                println!("{}", serde_json::json!({ "reply": format!("{:?}", proto::control::decode::<Reply>(&reply)?.body) }));
+                return Ok(());
+            }
             let open = control.call(&transport, &proto::control::encode(0, &Request::OpenBatches { learner: learner.clone(), running_hash: None }), Duration::from_secs(30))?;
             let service = match proto::control::decode::<Reply>(&open)?.body {
                 Reply::BatchesOpen { service } => service,
