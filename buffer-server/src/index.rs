@@ -30,11 +30,17 @@ pub struct Index {
 impl Index {
     /// Builds the index of the dataset folder `dir` from its segments.
     pub fn load(dir: &Path) -> Result<Self, StoreError> {
+        Ok(Self::load_checked(dir)?.0)
+    }
+
+    /// [`Index::load`], also returning the damaged stretches found, by segment file.
+    pub fn load_checked(dir: &Path) -> Result<(Self, Vec<(std::path::PathBuf, Vec<store::Damage>)>), StoreError> {
         let mut index = Self::default();
+        let mut damaged = Vec::new();
         for (i, seg) in store::segments(dir)?.iter().enumerate() {
             let segment = segment_number(seg).unwrap_or(i as u32);
             let mut records = Vec::new();
-            store::scan_segment(seg, |r| {
+            let report = store::scan_segment(seg, |r| {
                 if let Ok(step) = StepView::decode(r.payload) {
                     records.push(WrittenRecord {
                         source: r.source,
@@ -46,8 +52,11 @@ impl Index {
                 }
             })?;
             index.add(&records);
+            if !report.damaged.is_empty() {
+                damaged.push((seg.clone(), report.damaged));
+            }
         }
-        Ok(index)
+        Ok((index, damaged))
     }
 
     /// Adds records in the order they were stored.

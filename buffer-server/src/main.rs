@@ -18,7 +18,9 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
     },
-    /// Print the summary of a stored dataset as JSON (read and audited from disk).
+    /// Print the summary of a stored dataset as JSON (read and audited from disk). Exits 3 when
+    /// the data is damaged (a bad stretch inside a segment, or fewer steps than meta.json counted);
+    /// a torn tail (a write that never finished) is reported, not an error.
     Summary {
         /// The experiment's run folder.
         #[arg(long)]
@@ -89,6 +91,16 @@ fn main() -> anyhow::Result<()> {
         Command::Summary { run_dir, dataset } => {
             let s = buffer_server::summary::summarize(&run_dir.join("datasets").join(&dataset))?;
             println!("{}", serde_json::to_string(&s)?);
+            if s.damaged() {
+                // The JSON above says where; the exit code says that the audit failed.
+                for d in &s.damaged {
+                    eprintln!("buffer-server summary: dataset {dataset:?}: segment {} is damaged: {} bytes at offset {} (valid chunks follow)", d.segment, d.bytes, d.offset);
+                }
+                if s.missing_steps > 0 {
+                    eprintln!("buffer-server summary: dataset {dataset:?}: meta.json counted {} steps, the segments hold {} ({} missing)", s.meta_steps, s.steps, s.missing_steps);
+                }
+                std::process::exit(3);
+            }
         }
         Command::Export { run_dir, dataset, out } => {
             let files = buffer_server::npz::export(&run_dir.join("datasets").join(&dataset), &out)?;

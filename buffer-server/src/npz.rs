@@ -309,6 +309,7 @@ fn import_into(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpe
                     regime: None,
                     steps: 0,
                     episodes: 0,
+                    next_seq: Default::default(),
                 };
                 m.save(dir)?;
                 meta = Some(m);

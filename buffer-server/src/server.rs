@@ -56,6 +56,14 @@ impl Dataset {
     fn save_meta(&mut self) -> Result<(), StoreError> {
         self.meta.steps = self.index.len;
         self.meta.episodes = self.index.episodes;
+        for (s, &(source, slot)) in self.index.streams.iter().enumerate() {
+            let n = self.index.stream_len(s);
+            if n > 0 {
+                let next = self.index.seq(s, n - 1) + 1;
+                let e = self.meta.next_seq.entry(crate::store::slot_key(source, slot)).or_insert(0);
+                *e = (*e).max(next);
+            }
+        }
         self.meta_saved = Instant::now();
         self.meta.save(&self.dir)
     }
@@ -268,7 +276,7 @@ impl BufferServer {
                         self.record_regime(dataset, regime)?;
                     }
                     if let proto::control::LeaseMode::Train { dataset } = &req.mode {
-                        grant.dataset_steps = self.datasets.get(dataset).map(|d| d.index.len);
+                        grant.dataset_steps = self.datasets.get(dataset).map(|d| d.index.len + d.writer.buffered() as u64);
                     }
                     tracing::info!(learner = %req.learner, lease = grant.lease_id, actor = %grant.actor, slots = ?grant.slots, mode = ?req.mode, amount = ?req.amount, "lease granted");
                     self.update_lease_gauges();
@@ -323,6 +331,7 @@ impl BufferServer {
                 regime: None,
                 steps: 0,
                 episodes: 0,
+                next_seq: Default::default(),
             };
             if let Err(e) = self.open_dataset(&reg.dataset, Some(fresh)) {
                 // A damaged dataset is refused to its producer; the server serves on.
@@ -565,13 +574,45 @@ impl BufferServer {
                 fresh
             }
         };
-        let (writer, report) = DatasetWriter::open(&dir, self.config.buffer.chunk_steps, self.config.buffer.fsync)?;
-        let index = Index::load(&dir)?;
+        let new_segment = self.config.buffer.on_damage == "new_segment";
+        let (index, damaged) = Index::load_checked(&dir)?;
+        if let Some((path, damage)) = damaged.first().filter(|_| !new_segment) {
+            return Err(StoreError::Damaged { path: path.clone(), detail: crate::store::describe_damage(damage) }.into());
+        }
+        if index.len < meta.steps {
+            // Steps its meta.json counted are not in the segments (a segment deleted or emptied, or
+            // damaged): loss is never taken for a clean dataset.
+            let detail = format!(
+                "meta.json counted {} steps, the segments hold {} ({} missing: a segment deleted, emptied or damaged)",
+                meta.steps,
+                index.len,
+                meta.steps - index.len
+            );
+            if !new_segment {
+                return Err(StoreError::Meta {
+                    path: dir.join("meta.json"),
+                    detail: format!("{detail}; the dataset is not used: restore the segments, or set buffer.on_damage = \"new_segment\" to go on with what is there"),
+                }
+                .into());
+            }
+            tracing::error!(dataset = name, %detail, "going on with what the segments hold (buffer.on_damage = new_segment)");
+        }
+        // Nothing is written before the checks above: a refused dataset stays as it was.
+        let (writer, report) = DatasetWriter::open_with(&dir, self.config.buffer.chunk_steps, self.config.buffer.fsync, new_segment)?;
         let mut next_seq = HashMap::new();
         for (s, key) in index.streams.iter().enumerate() {
             let n = index.stream_len(s);
             if n > 0 {
                 next_seq.insert(*key, index.seq(s, n - 1) + 1);
+            }
+        }
+        // Never below what was stored before (steps lost from the segments become a gap).
+        for (key, &high) in &meta.next_seq {
+            let Some((source, slot)) = key.split_once('/').and_then(|(a, b)| Some((a.parse::<u16>().ok()?, b.parse::<u32>().ok()?))) else { continue };
+            let e = next_seq.entry((source, slot)).or_insert(0);
+            if *e < high {
+                tracing::warn!(dataset = name, source, slot, stored = *e, before = high, "slot continues from its earlier high-water mark: steps are missing");
+                *e = high;
             }
         }
         tracing::info!(dataset = name, torn = report.torn_tail_bytes, stored = index.len, "opened dataset");

@@ -8,11 +8,13 @@
 //! record       : source u16 | reserved u16 | frame_len u32 | FrameHeader (40 B) | payload
 //! ```
 //!
-//! A chunk is either whole and matching its CRC, or it is a torn tail: opening a segment for
-//! append truncates everything from the first bad chunk on. `source` indexes the dataset's
-//! `meta.json` list of producers (actor ids). Records are appended in arrival order.
+//! A chunk is whole and matching its CRC, or damaged. Bad bytes with no valid chunk after them
+//! are a torn tail (a write that did not finish; opening the segment for append truncates it);
+//! bad bytes *followed* by a valid chunk are damage: the scan reports them (offset, length) and
+//! reads on from the next valid chunk, and nothing there is truncated. `source` indexes the
+//! dataset's `meta.json` list of producers (actor ids). Records are appended in arrival order.
 use std::fs::{self, File, OpenOptions};
-use std::io::{self, Read, Seek, SeekFrom, Write};
+use std::io::{self, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use proto::config::FsyncPolicy;
@@ -37,6 +39,15 @@ pub enum StoreError {
     NotASegment { path: PathBuf },
     #[error("{path}: {detail}")]
     Meta { path: PathBuf, detail: String },
+    /// The newest segment has damage in the middle (valid chunks after it).
+    #[error("segment {path} is damaged: {detail}; its valid chunks stay readable, but nothing is appended to it: set buffer.on_damage = \"new_segment\" to append into a new segment (the damaged file is kept as it is), or restore the file from a backup")]
+    Damaged { path: PathBuf, detail: String },
+}
+
+/// `offset +bytes, …` of damaged stretches, for messages.
+pub fn describe_damage(damage: &[Damage]) -> String {
+    let parts: Vec<String> = damage.iter().map(|d| format!("{} bytes at offset {}", d.bytes, d.offset)).collect();
+    format!("{} hold no valid chunk and valid chunks follow (corruption, not a torn write)", parts.join(", "))
 }
 
 fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
@@ -73,6 +84,16 @@ pub struct DatasetMeta {
     /// Episodes that ended (`is_last`) in the stored steps.
     #[serde(default)]
     pub episodes: u64,
+    /// Per producer slot (`"<source>/<slot>"`): one past the highest sequence number stored, as
+    /// of the last save. A reopened dataset continues each slot from at least this, so steps
+    /// lost from the segments show as a gap, and sequence numbers are never handed out twice.
+    #[serde(default)]
+    pub next_seq: std::collections::BTreeMap<String, u64>,
+}
+
+/// The key of a producer slot in [`DatasetMeta::next_seq`].
+pub fn slot_key(source: u16, slot: u32) -> String {
+    format!("{source}/{slot}")
 }
 
 /// Which experiment produced a dataset.
@@ -193,14 +214,23 @@ pub struct WrittenRecord {
 }
 
 /// What a scan of one segment found.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Default, Clone, PartialEq, Eq, Serialize)]
 pub struct ScanReport {
     pub chunks: u64,
     pub records: u64,
-    /// Bytes after the last good chunk (a torn write, or corruption).
+    /// Bytes after the last good chunk, with no valid chunk after them (a torn write).
     pub torn_tail_bytes: u64,
     /// Byte offset where the good data ends.
     pub valid_end: u64,
+    /// Damaged stretches with valid chunks after them (corruption, not a torn tail).
+    pub damaged: Vec<Damage>,
+}
+
+/// Bytes of a segment that hold no valid chunk, with valid chunks after them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Damage {
+    pub offset: u64,
+    pub bytes: u64,
 }
 
 /// `body_offset` is the file offset of the chunk body, so records know where their frames lie.
@@ -223,45 +253,70 @@ fn parse_chunk_records<'a>(body: &'a [u8], body_offset: u64, count: u32, mut eac
     pos == body.len()
 }
 
-/// Reads a segment, calling `each` for every record of every good chunk, and stops at the first
-/// bad one (reported as the torn tail).
-pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Result<ScanReport, StoreError> {
-    let mut f = File::open(path).map_err(io_err(path))?;
-    let len = f.metadata().map_err(io_err(path))?.len();
-    let mut magic = [0u8; 8];
-    if len < 8 || f.read_exact(&mut magic).is_err() || &magic != SEGMENT_MAGIC {
-        if len == 0 {
-            return Ok(ScanReport::default());
+/// The valid chunk at `pos` of `data`: its record count and where it ends.
+fn chunk_at(data: &[u8], pos: usize) -> Option<(u32, usize)> {
+    let h = data.get(pos..pos.checked_add(CHUNK_HEADER_BYTES)?)?;
+    let word = |i: usize| u32::from_le_bytes([h[i], h[i + 1], h[i + 2], h[i + 3]]);
+    let (magic, count, body_len, crc) = (word(0), word(4), word(8) as usize, word(12));
+    if magic != CHUNK_MAGIC || body_len > MAX_CHUNK_BYTES {
+        return None;
+    }
+    let start = pos + CHUNK_HEADER_BYTES;
+    let body = data.get(start..start + body_len)?;
+    // The whole chunk is checked before any of its records is handed out.
+    (crc32fast::hash(body) == crc && parse_chunk_records(body, start as u64, count, |_| {})).then_some((count, start + body_len))
+}
+
+/// The first valid chunk at or after `from`.
+fn next_chunk(data: &[u8], from: usize) -> Option<usize> {
+    let magic = CHUNK_MAGIC.to_le_bytes();
+    let mut at = from;
+    while at + CHUNK_HEADER_BYTES <= data.len() {
+        let found = data[at..].windows(4).position(|w| w == magic)?;
+        at += found;
+        if chunk_at(data, at).is_some() {
+            return Some(at);
         }
+        at += 1;
+    }
+    None
+}
+
+/// Reads a segment, calling `each` for every record of every valid chunk in file order. A bad
+/// stretch followed by a valid chunk is reported as damage and skipped; one at the end is the
+/// torn tail (module header).
+pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Result<ScanReport, StoreError> {
+    let f = File::open(path).map_err(io_err(path))?;
+    let len = f.metadata().map_err(io_err(path))?.len();
+    if len == 0 {
+        return Ok(ScanReport::default());
+    }
+    // SAFETY: segments are only appended to (by this process's writer, after the scan) or
+    // truncated past what was scanned; the map is read-only and dropped before we return.
+    let data = unsafe { memmap2::Mmap::map(&f) }.map_err(io_err(path))?;
+    if len < 8 || &data[..8] != SEGMENT_MAGIC {
         return Err(StoreError::NotASegment { path: path.to_owned() });
     }
     let mut report = ScanReport { valid_end: 8, ..Default::default() };
-    let mut pos = 8u64;
-    let mut body = Vec::new();
-    loop {
-        let mut h = [0u8; CHUNK_HEADER_BYTES];
-        if f.read_exact(&mut h).is_err() {
-            break;
-        }
-        let word = |i: usize| u32::from_le_bytes([h[i], h[i + 1], h[i + 2], h[i + 3]]);
-        let (magic, count, body_len, crc) = (word(0), word(4), word(8) as usize, word(12));
-        if magic != CHUNK_MAGIC || body_len > MAX_CHUNK_BYTES || pos + (CHUNK_HEADER_BYTES + body_len) as u64 > len {
-            break;
-        }
-        body.resize(body_len, 0);
-        if f.read_exact(&mut body).is_err() || crc32fast::hash(&body) != crc {
-            break;
-        }
-        let body_offset = pos + CHUNK_HEADER_BYTES as u64;
-        // Validate the whole chunk before handing out any of its records.
-        if !parse_chunk_records(&body, body_offset, count, |_| {}) {
-            break;
-        }
-        parse_chunk_records(&body, body_offset, count, &mut each);
+    let mut pos = 8usize;
+    while pos < data.len() {
+        let Some((count, end)) = chunk_at(&data, pos) else {
+            match next_chunk(&data, pos + 1) {
+                Some(next) => {
+                    tracing::error!(segment = %path.display(), offset = pos, bytes = next - pos, "damaged bytes inside a segment; reading on from the next valid chunk");
+                    report.damaged.push(Damage { offset: pos as u64, bytes: (next - pos) as u64 });
+                    pos = next;
+                    continue;
+                }
+                None => break,
+            }
+        };
+        let body_offset = pos + CHUNK_HEADER_BYTES;
+        parse_chunk_records(&data[body_offset..end], body_offset as u64, count, &mut each);
         report.chunks += 1;
         report.records += count as u64;
-        pos += (CHUNK_HEADER_BYTES + body_len) as u64;
-        report.valid_end = pos;
+        pos = end;
+        report.valid_end = pos as u64;
     }
     report.torn_tail_bytes = len - report.valid_end;
     Ok(report)
@@ -282,8 +337,15 @@ pub struct DatasetWriter {
 }
 
 impl DatasetWriter {
-    /// Opens the dataset folder for appending, truncating a torn tail of its last segment.
+    /// Opens the dataset folder for appending, truncating a torn tail of its last segment; a last
+    /// segment damaged in the middle is refused ([`StoreError::Damaged`]).
     pub fn open(dir: &Path, chunk_records: u32, fsync: FsyncPolicy) -> Result<(Self, ScanReport), StoreError> {
+        Self::open_with(dir, chunk_records, fsync, false)
+    }
+
+    /// [`DatasetWriter::open`]; with `new_segment_on_damage` a last segment damaged in the middle
+    /// is left as it is and appending goes into a new segment.
+    pub fn open_with(dir: &Path, chunk_records: u32, fsync: FsyncPolicy, new_segment_on_damage: bool) -> Result<(Self, ScanReport), StoreError> {
         fs::create_dir_all(dir).map_err(io_err(dir))?;
         let existing = segments(dir)?;
         let (index, report) = match existing.last() {
@@ -297,6 +359,16 @@ impl DatasetWriter {
                 (index, scan_segment(last, |_| {})?)
             }
             None => (0, ScanReport::default()),
+        };
+        let (index, report) = if report.damaged.is_empty() {
+            (index, report)
+        } else {
+            let damaged = segment_path(dir, index);
+            if !new_segment_on_damage {
+                return Err(StoreError::Damaged { path: damaged, detail: describe_damage(&report.damaged) });
+            }
+            tracing::warn!(segment = %damaged.display(), damage = %describe_damage(&report.damaged), "damaged segment kept as it is; appending into a new segment");
+            (index + 1, ScanReport::default())
         };
         let path = segment_path(dir, index);
         let mut file = OpenOptions::new().create(true).read(true).write(true).truncate(false).open(&path).map_err(io_err(&path))?;
@@ -490,9 +562,11 @@ mod tests {
         let _ = fs::remove_dir_all(&dir);
     }
 
-    #[test]
-    fn a_flipped_bit_ends_the_scan_at_the_damaged_chunk() {
-        let dir = tmpdir("crc");
+    /// A segment of three one-record chunks (payload 4 bytes each), seqs 0, 1, 2, with one bit
+    /// flipped in the body of chunk `bad`; returns the dataset folder, the segment and the
+    /// offset where chunk `bad` starts.
+    fn three_chunks_one_flipped(name: &str, bad: usize) -> (PathBuf, PathBuf, u64) {
+        let dir = tmpdir(name);
         let (mut w, _) = DatasetWriter::open(&dir, 1, FsyncPolicy::Never).unwrap();
         for i in 0..3u64 {
             w.append(0, 0, &header(i, 4), &[1, 2, 3, 4]);
@@ -501,12 +575,47 @@ mod tests {
         drop(w);
         let seg = segments(&dir).unwrap().pop().unwrap();
         let mut bytes = fs::read(&seg).unwrap();
-        let second_chunk_body = 8 + (16 + 8 + 40 + 4) + 16 + 10;
-        bytes[second_chunk_body] ^= 0x10;
+        let chunk = 16 + 8 + 40 + 4;
+        let start = 8 + bad * chunk;
+        bytes[start + 16 + 10] ^= 0x10;
         fs::write(&seg, &bytes).unwrap();
+        (dir, seg, start as u64)
+    }
+
+    #[test]
+    fn a_bad_chunk_in_the_middle_is_damage_and_the_chunks_after_it_stay_readable() {
+        let (dir, seg, at) = three_chunks_one_flipped("crcmid", 1);
+        let mut seqs = Vec::new();
+        let report = scan_segment(&seg, |r| seqs.push(r.header.seq)).unwrap();
+        assert_eq!(seqs, vec![0, 2], "the chunk after the damage is read");
+        assert_eq!((report.chunks, report.torn_tail_bytes), (2, 0));
+        assert_eq!(report.damaged, vec![Damage { offset: at, bytes: 16 + 8 + 40 + 4 }]);
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_bad_last_chunk_is_a_torn_tail() {
+        let (dir, seg, _) = three_chunks_one_flipped("crclast", 2);
         let report = scan_segment(&seg, |_| {}).unwrap();
-        assert_eq!((report.chunks, report.records), (1, 1));
-        assert!(report.torn_tail_bytes > 0);
+        assert_eq!((report.chunks, report.records), (2, 2));
+        assert!(report.damaged.is_empty() && report.torn_tail_bytes == 16 + 8 + 40 + 4, "{report:?}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_damaged_segment_is_never_truncated_and_is_appended_to_only_in_a_new_segment_when_told() {
+        let (dir, seg, at) = three_chunks_one_flipped("crcopen", 1);
+        let before = fs::read(&seg).unwrap();
+        let err = DatasetWriter::open(&dir, 1, FsyncPolicy::Chunk).err().expect("refused").to_string();
+        assert!(err.contains(&seg.display().to_string()) && err.contains(&format!("offset {at}")) && err.contains("on_damage"), "{err}");
+        assert_eq!(fs::read(&seg).unwrap(), before, "nothing truncated");
+        let (mut w, _) = DatasetWriter::open_with(&dir, 1, FsyncPolicy::Chunk, true).unwrap();
+        w.append(0, 0, &header(3, 4), &[1, 2, 3, 4]);
+        w.write_chunk(true).unwrap();
+        drop(w);
+        assert_eq!(fs::read(&seg).unwrap(), before, "the damaged file is kept as it is");
+        assert_eq!(segments(&dir).unwrap().len(), 2);
+        assert_eq!(read_all(&dir).iter().map(|r| r.1).collect::<Vec<_>>(), vec![0, 2, 3]);
         let _ = fs::remove_dir_all(&dir);
     }
 
@@ -522,6 +631,7 @@ mod tests {
             regime: None,
             steps: 0,
             episodes: 0,
+            next_seq: Default::default(),
         }
     }
 

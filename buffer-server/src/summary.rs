@@ -31,6 +31,28 @@ pub struct DatasetSummary {
     /// Records that were not valid steps.
     pub invalid: u64,
     pub torn_tail_bytes: u64,
+    /// Damaged stretches inside segments (valid chunks after them): corruption, by file.
+    pub damaged: Vec<SegmentDamage>,
+    /// Steps `meta.json` counted (saved from time to time while serving: never more than the
+    /// segments held then).
+    pub meta_steps: u64,
+    /// `meta_steps − steps` when positive: steps the segments lost (deleted, emptied, damaged).
+    pub missing_steps: u64,
+}
+
+/// One damaged stretch of one segment file.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct SegmentDamage {
+    pub segment: String,
+    pub offset: u64,
+    pub bytes: u64,
+}
+
+impl DatasetSummary {
+    /// Whether anything was lost or damaged (a torn tail is not: it was never acknowledged).
+    pub fn damaged(&self) -> bool {
+        !self.damaged.is_empty() || self.missing_steps > 0
+    }
 }
 
 /// Scans the dataset folder `dir`.
@@ -58,6 +80,9 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
         duplicates: 0,
         invalid: 0,
         torn_tail_bytes: 0,
+        damaged: Vec::new(),
+        meta_steps: meta.steps,
+        missing_steps: 0,
     };
     for seg in store::segments(dir)? {
         s.segments += 1;
@@ -98,7 +123,10 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
         })?;
         s.chunks += report.chunks;
         s.torn_tail_bytes += report.torn_tail_bytes;
+        let name = seg.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        s.damaged.extend(report.damaged.iter().map(|d| SegmentDamage { segment: name.clone(), offset: d.offset, bytes: d.bytes }));
     }
+    s.missing_steps = s.meta_steps.saturating_sub(s.steps);
     if !returns.is_empty() {
         s.return_mean = returns.iter().sum::<f64>() / returns.len() as f64;
     }

@@ -255,7 +255,16 @@ pub struct BufferConfig {
     /// A learner whose heartbeats stop for this long, or a serving actor that stops polling for
     /// this long, loses its leases (the slots return to the pool). Allowed: >= 100. Default 5000.
     pub lease_timeout_ms: u64,
+    /// What the server does with a dataset whose newest segment is damaged in the middle (a bad
+    /// chunk with valid ones after it) or whose segments hold fewer steps than its `meta.json`
+    /// counted: `"refuse"` to use it (the error names the files and offsets), or `"new_segment"`:
+    /// keep the damaged file as it is, read every valid chunk, and append into a new segment.
+    /// Nothing acknowledged is ever truncated either way. Default `"refuse"`.
+    pub on_damage: String,
 }
+
+/// Allowed values of `buffer.on_damage`.
+pub const ON_DAMAGE: &[&str] = &["refuse", "new_segment"];
 
 impl Default for BufferConfig {
     fn default() -> Self {
@@ -268,6 +277,7 @@ impl Default for BufferConfig {
             train_ratio: 512.0,
             min_steps: 1024,
             lease_timeout_ms: 5000,
+            on_damage: "refuse".to_owned(),
         }
     }
 }
@@ -845,6 +855,7 @@ impl BufferConfig {
         check_range("buffer.batch_size", self.batch_size, 1..=4096)?;
         check_range("buffer.batch_length", self.batch_length, 1..=4096)?;
         check_at_least("buffer.lease_timeout_ms", self.lease_timeout_ms, 100)?;
+        check_one_of("buffer.on_damage", &self.on_damage, ON_DAMAGE)?;
         if !(self.train_ratio.is_finite() && self.train_ratio > 0.0) {
             return Err(invalid(
                 "buffer.train_ratio",

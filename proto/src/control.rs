@@ -168,8 +168,8 @@ pub struct LeaseGrant {
     pub env: String,
     pub obs: ObsSpec,
     pub action: ActionSpec,
-    /// Train leases: the steps the dataset they store into holds at the grant (what the server
-    /// has indexed, acknowledged or not yet), so a learner that collects knows what is there.
+    /// Train leases: the steps the dataset they store into holds at the grant (written or in the
+    /// chunk being filled), so a learner that collects knows what is there.
     #[serde(default)]
     pub dataset_steps: Option<u64>,
 }

@@ -537,9 +537,10 @@ impl<'a> Run<'a> {
         match self.leases.lease(&self.transport, slots, LeaseMode::Train { dataset: dataset.clone() }, LeaseAmount::Steps(per_slot), seed, LEASE_WAIT) {
             Ok(held) => {
                 self.check_specs(&held)?;
-                // What its dataset holds is what it generated so far: this also counts the steps
-                // a collection cut short by a kill stored after the checkpoint it resumed from.
-                if let Some(stored) = held.grant.dataset_steps.filter(|&n| n != self.state.collections.added_steps) {
+                // Its dataset holds what it generated so far: more than it counted when a kill cut
+                // a collection short after the checkpoint it resumed from (the server may not have
+                // taken in the last steps of the previous collection yet: never count down).
+                if let Some(stored) = held.grant.dataset_steps.filter(|&n| n > self.state.collections.added_steps) {
                     tracing::info!(stored, counted = self.state.collections.added_steps, dataset = %dataset, "self-generated steps: counting what the dataset holds");
                     self.state.collections.added_steps = stored;
                 }
