@@ -27,6 +27,9 @@ pub struct Index {
     pub episodes: u64,
 }
 
+/// A segment file and its damaged stretches.
+pub type SegmentDamage = (std::path::PathBuf, Vec<store::Damage>);
+
 impl Index {
     /// Builds the index of the dataset folder `dir` from its segments.
     pub fn load(dir: &Path) -> Result<Self, StoreError> {
@@ -34,7 +37,7 @@ impl Index {
     }
 
     /// [`Index::load`], also returning the damaged stretches found, by segment file.
-    pub fn load_checked(dir: &Path) -> Result<(Self, Vec<(std::path::PathBuf, Vec<store::Damage>)>), StoreError> {
+    pub fn load_checked(dir: &Path) -> Result<(Self, Vec<SegmentDamage>), StoreError> {
         let mut index = Self::default();
         let mut damaged = Vec::new();
         for (i, seg) in store::segments(dir)?.iter().enumerate() {
