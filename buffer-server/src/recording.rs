@@ -79,7 +79,9 @@ impl Recording {
         Ok(Self { meta, path, file, entries: Vec::new() })
     }
 
-    /// Loads an existing recording (for replay), dropping a torn last entry.
+    /// Loads an existing recording (for replay), dropping a torn last entry (an incomplete one,
+    /// or a last one that fails its checksum: nothing valid after it). A bad entry *followed* by
+    /// valid ones is damage: an error naming the entry; nothing is truncated.
     pub fn load(dir: &Path, name: &str) -> Result<Self, StoreError> {
         let path = dir.join(format!("{name}.rec"));
         let meta_path = dir.join(format!("{name}.json"));
@@ -93,13 +95,30 @@ impl Recording {
         let size = entry_bytes(meta.batch_size);
         let mut entries = Vec::new();
         let mut pos = MAGIC.len();
-        while pos + size <= bytes.len() {
-            let e = &bytes[pos..pos + size];
+        let valid = |at: usize, i: usize| {
+            let e = &bytes[at..at + size];
             let crc = u32::from_le_bytes(e[size - 4..].try_into().expect("4 bytes"));
-            let index = u64::from_le_bytes(e[0..8].try_into().expect("8 bytes"));
-            if crc32fast::hash(&e[..size - 4]) != crc || index != entries.len() as u64 {
+            crc32fast::hash(&e[..size - 4]) == crc && u64::from_le_bytes(e[0..8].try_into().expect("8 bytes")) == i as u64
+        };
+        while pos + size <= bytes.len() {
+            if !valid(pos, entries.len()) {
+                let after = (pos + size..).step_by(size).take_while(|at| at + size <= bytes.len()).enumerate().filter(|&(k, at)| valid(at, entries.len() + 1 + k)).count();
+                if after > 0 {
+                    return Err(StoreError::Damaged {
+                        path,
+                        detail: format!(
+                            "entry {} (bytes {}..{}) fails its checksum and {after} valid entries follow: batches 0..{} replay, batch {} and later cannot; restore the file, or record anew under another name",
+                            entries.len(),
+                            pos,
+                            pos + size,
+                            entries.len(),
+                            entries.len()
+                        ),
+                    });
+                }
                 break;
             }
+            let e = &bytes[pos..pos + size];
             let windows = (0..meta.batch_size as usize)
                 .map(|r| {
                     let w = &e[16 + 16 * r..32 + 16 * r];
@@ -168,6 +187,33 @@ mod tests {
         assert_eq!(Recording::load(&dir, "r").unwrap().entries.len(), 3);
         let other = RecordingMeta { view: "first_half".into(), ..meta };
         assert!(Recording::open(&dir, other).is_err(), "a recording of another view must not be reused");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_bad_entry_with_valid_ones_after_it_is_an_error_naming_it_and_nothing_is_cut() {
+        let dir = std::env::temp_dir().join(format!("tandem-rec-bad-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
+        let mut rec = Recording::open(&dir, meta).unwrap();
+        for i in 0..5 {
+            rec.append(vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: i }; 2]).unwrap();
+        }
+        drop(rec);
+        let path = dir.join("r.rec");
+        let good = fs::read(&path).unwrap();
+        let size = entry_bytes(2);
+        let mut bad = good.clone();
+        bad[MAGIC.len() + 2 * size + 20] ^= 1;
+        fs::write(&path, &bad).unwrap();
+        let err = Recording::load(&dir, "r").err().expect("damage is an error").to_string();
+        assert!(err.contains("entry 2") && err.contains("r.rec"), "{err}");
+        assert_eq!(fs::read(&path).unwrap(), bad, "nothing cut");
+        // The same flip in the last entry is a torn tail: nothing valid after it.
+        let mut last = good.clone();
+        last[MAGIC.len() + 4 * size + 20] ^= 1;
+        fs::write(&path, &last).unwrap();
+        assert_eq!(Recording::load(&dir, "r").unwrap().entries.len(), 4);
         let _ = fs::remove_dir_all(&dir);
     }
 }

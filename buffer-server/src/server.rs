@@ -630,8 +630,20 @@ impl BufferServer {
     }
 
     /// Answers a batch request now, or parks a replay of a batch not yet recorded.
+    /// [`BufferServer::try_batch`], with damaged storage (a dataset, a recording) answered as an error
+    /// naming it: the server serves on.
+    fn batch_outcome(&mut self, req: &BatchRequest) -> Result<BatchOutcome, ServerError> {
+        match self.try_batch(req) {
+            Err(ServerError::Store(e)) => {
+                tracing::error!(learner = %req.learner, error = %e, "a batch request met damaged storage");
+                Ok(BatchOutcome::Ready(error(ErrorCode::Internal, e.to_string())))
+            }
+            other => other,
+        }
+    }
+
     fn batch(&mut self, call: ControlCall, id: u64, request: BatchRequest) -> Result<(), ServerError> {
-        match self.try_batch(&request)? {
+        match self.batch_outcome(&request)? {
             BatchOutcome::Ready(reply) => self.answer(call, id, reply),
             BatchOutcome::NotYet(_) => {
                 let deadline = Instant::now() + Duration::from_millis(request.timeout_ms);
@@ -645,7 +657,7 @@ impl BufferServer {
     fn serve_parked(&mut self) -> Result<bool, ServerError> {
         let mut served = false;
         for p in std::mem::take(&mut self.parked) {
-            match self.try_batch(&p.request)? {
+            match self.batch_outcome(&p.request)? {
                 BatchOutcome::Ready(reply) => {
                     served = true;
                     self.answer(p.call, p.id, reply)?;

@@ -167,3 +167,25 @@ fn a_stored_step_of_other_sizes_than_the_datasets_meta_is_an_error_not_a_zero_fi
     server.interrupt();
     server.finish(Duration::from_secs(30));
 }
+
+#[test]
+fn a_damaged_recording_entry_is_an_error_naming_it_and_the_server_serves_on() {
+    let mut exp = WithData::new("recdamage");
+    let active = last_json("active", &exp.learner("active", "full", "record:run1", 6).finish(Duration::from_secs(60)));
+    check_batches("active", &active, 6);
+    let first = exp.server.take().unwrap();
+    first.interrupt();
+    first.finish(Duration::from_secs(30));
+    // Entry 2 of 6 (8-byte magic, then 16 + 16·B + 4 bytes per entry, B = 4).
+    let path = exp.run_dir.join("recordings/run1.rec");
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes[8 + 2 * (16 + 16 * 4 + 4) + 20] ^= 1;
+    std::fs::write(&path, &bytes).unwrap();
+    exp.server = Some(exp.server());
+    let out = exp.learner("tandem", "full", "replay:run1", 3).finish(Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("entry 2") && err.contains("run1.rec"), "{err}");
+    assert_eq!(std::fs::read(&path).unwrap(), bytes, "the recording is not cut");
+    let other = last_json("sampler", &exp.learner("sampler", "full", "sample", 2).finish(Duration::from_secs(60)));
+    check_batches("sampler", &other, 2);
+}

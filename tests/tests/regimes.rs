@@ -169,9 +169,10 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
         // starts: the first of each slot and one after each episode end (a corridor episode
         // takes at least 7 actions: at most 1 + 7 per slot).
         let added = s["self_generated_steps"].as_u64().unwrap();
-        // A collection cut short by the kill counts its stored steps, and is started again.
-        let most = 232 * (collections + u64::from(id == "pfixed"));
-        assert!((204 * collections..=most).contains(&added), "{id}: {s}");
+        // pfixed: a collection the kill cut short counts the steps it stored (and is not taken
+        // again after the resume), so one collection may be short.
+        let least = 204 * (collections - u64::from(id == "pfixed" && collections > 0));
+        assert!((least..=232 * collections).contains(&added), "{id}: {s}");
         assert_eq!(own["train_steps"].as_u64(), Some(added), "{id}: only collections use train slots: {own}");
         assert_eq!(dataset_steps(&exp, id).unwrap_or(0), added, "{id}: collections go into its own dataset");
         assert_eq!(s["updates"].as_u64(), Some(updates), "{id}: {s}");
