@@ -629,7 +629,6 @@ impl BufferServer {
         Ok(true)
     }
 
-    /// Answers a batch request now, or parks a replay of a batch not yet recorded.
     /// [`BufferServer::try_batch`], with damaged storage (a dataset, a recording) answered as an error
     /// naming it: the server serves on.
     fn batch_outcome(&mut self, req: &BatchRequest) -> Result<BatchOutcome, ServerError> {
@@ -642,6 +641,7 @@ impl BufferServer {
         }
     }
 
+    /// Answers a batch request now, or parks a replay of a batch not yet recorded.
     fn batch(&mut self, call: ControlCall, id: u64, request: BatchRequest) -> Result<(), ServerError> {
         match self.batch_outcome(&request)? {
             BatchOutcome::Ready(reply) => self.answer(call, id, reply),
