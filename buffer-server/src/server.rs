@@ -677,161 +677,54 @@ impl BufferServer {
         Ok(served)
     }
 
+    /// A batch request in phases: where its windows come from ([`BufferServer::batch_source`]),
+    /// which windows ([`choose_windows`]), the recording entry they will be ([`record_entry`]),
+    /// every step checked, then the batch written into the learner's stream and, once it is
+    /// delivered, recorded.
     fn try_batch(&mut self, req: &BatchRequest) -> Result<BatchOutcome, ServerError> {
         let started = Instant::now();
         let fail = |code, msg: String| Ok(BatchOutcome::Ready(error(code, msg)));
-        if !valid_name(&req.learner) || !valid_name(&req.dataset) {
-            return fail(ErrorCode::Malformed, format!("learner {:?} / dataset {:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'", req.learner, req.dataset));
-        }
-        if req.batch_size == 0 || req.batch_length == 0 || req.batch_size as u64 * req.batch_length as u64 > 1 << 20 {
-            return fail(ErrorCode::Malformed, format!("batch {}×{} is invalid: both must be ≥ 1 and their product ≤ 1048576", req.batch_size, req.batch_length));
-        }
-        // A replay reads the dataset and view its recording was made from.
-        let (dataset, view_name) = match &req.mode {
-            BatchMode::Replay { recording, .. } => match self.recording(recording)? {
-                Some(r) if (r.meta.batch_size, r.meta.batch_length) == (req.batch_size, req.batch_length) => (r.meta.dataset.clone(), r.meta.view.clone()),
-                Some(r) => {
-                    let (b, t) = (r.meta.batch_size, r.meta.batch_length);
-                    return fail(ErrorCode::Malformed, format!("recording {recording:?} holds {b}×{t} batches; the request asks for {}×{}", req.batch_size, req.batch_length));
-                }
-                None => return Ok(BatchOutcome::NotYet(format!("recording {recording:?} does not exist"))),
-            },
-            _ => (req.dataset.clone(), req.view.clone()),
+        let src = match self.batch_source(req)? {
+            Ok(src) => src,
+            Err(now) => return Ok(now),
         };
-        let Some(view) = View::parse(&view_name) else {
-            return fail(ErrorCode::UnknownView, format!("view {view_name:?} is not served: use {VIEW_NAMES}"));
-        };
-        if !self.datasets.contains_key(&dataset) && !self.open_dataset(&dataset, None)? {
-            let known = self.dataset_names(|_| true)?;
-            return fail(ErrorCode::UnknownDataset, format!("no dataset {dataset:?} under {} (datasets there: {known:?})", self.datasets_dir().display()));
-        }
-        if let Some(overlay) = view.overlay() {
-            if let Some(why) = self.check_overlay(&dataset, overlay)? {
-                return fail(ErrorCode::UnknownDataset, why);
-            }
-        }
-        let capacity = self.config.buffer.capacity_steps;
-        let (ds, mut ov) = match view.overlay() {
-            None => (self.datasets.get_mut(&dataset).expect("opened above"), None),
+        let (ds, mut ov) = match src.view.overlay() {
+            None => (self.datasets.get_mut(&src.dataset).expect("opened by batch_source"), None),
             Some(o) => {
-                let [ds, ov] = self.datasets.get_disjoint_mut([dataset.as_str(), o]);
-                (ds.expect("opened above"), Some(ov.expect("checked above")))
+                let [ds, ov] = self.datasets.get_disjoint_mut([src.dataset.as_str(), o]);
+                (ds.expect("opened by batch_source"), Some(ov.expect("checked by batch_source")))
             }
         };
-        let inserted = ds.index.len + ov.as_ref().map_or(0, |o| o.index.len);
-        let t = req.batch_length as u64;
         let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, req.learner.as_bytes());
         let learner = self
             .learners
             .entry(req.learner.clone())
             .or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START, sampled: 0 });
-        let (windows, index) = match &req.mode {
-            BatchMode::Sample | BatchMode::Record { .. } => {
-                let limiter = RatioLimiter {
-                    train_ratio: self.config.buffer.train_ratio,
-                    batch_steps: req.batch_size as u64 * t,
-                    min_steps: self.config.buffer.min_steps,
-                };
-                if !limiter.may_serve(learner.sampled, inserted) {
-                    return Ok(BatchOutcome::NotYet(format!(
-                        "learner {:?} has had {} batches; train ratio {} with {}×{} batches and min_steps {} allows {} after {} env steps",
-                        req.learner,
-                        learner.sampled,
-                        limiter.train_ratio,
-                        req.batch_size,
-                        t,
-                        limiter.min_steps,
-                        limiter.allowed(inserted),
-                        inserted
-                    )));
-                }
-                let spans = views::spans(&view, &dataset, &ds.index, ov.as_ref().map(|o| &o.index), capacity, self.config.experiment.seed);
-                learner.sampler.set_spans(spans);
-                let Some(windows) = learner.sampler.sample_batch(req.batch_size as usize, t) else {
-                    return fail(
-                        ErrorCode::NoCapacity,
-                        format!("dataset {dataset:?} view {view_name:?} holds no window of {t} steps yet ({inserted} steps stored, capacity {capacity})"),
-                    );
-                };
-                (windows, None)
-            }
-            BatchMode::Replay { recording, index } => {
-                let rec = self.recordings.get(recording).expect("loaded above");
-                let Some(entry) = rec.entries.get(*index as usize) else {
-                    return Ok(BatchOutcome::NotYet(format!("batch {index} of recording {recording:?} is not recorded ({} are)", rec.entries.len())));
-                };
-                // A recorded window stays valid whatever the view's bounds are now (evicted steps
-                // stay on disk and in the index).
-                match resolve_windows(&ds.index, ov.as_ref().map(|o| &o.index), entry, t) {
-                    Some(w) => (w, Some(*index)),
-                    None => return fail(ErrorCode::Internal, format!("batch {index} of recording {recording:?} refers to steps dataset {dataset:?} (view {view_name:?}) does not hold")),
-                }
-            }
+        let windows = match choose_windows(&self.config, &self.recordings, learner, req, &src, ds, ov.as_deref()) {
+            Ok(w) => w,
+            Err(now) => return Ok(now),
         };
         // Nothing is recorded for a learner that cannot receive the batch.
         if learner.writer.as_ref().is_none_or(|w| w.readers().is_empty()) {
             return fail(ErrorCode::NoBatchStream, format!("learner {:?} has no connected batch stream: send OpenBatches and connect to the service it names first", req.learner));
         }
-        // Record: the windows go into the recording only once the batch is delivered, so a
-        // Tandem never replays a batch its Active did not get.
-        let mut to_record = None;
-        let index = match &req.mode {
-            BatchMode::Record { recording } => {
-                let recorded: Vec<RecordedWindow> = windows
-                    .iter()
-                    .map(|w| {
-                        let part = if w.overlay { &ov.as_ref().expect("overlay windows come from an overlay").index } else { &ds.index };
-                        let (source, slot) = part.streams[w.stream];
-                        RecordedWindow { overlay: w.overlay, source, slot, first_seq: part.seq(w.stream, w.start) }
-                    })
-                    .collect();
-                let dir = self.config.experiment.run_dir.join("recordings");
-                let rec = match self.recordings.entry(recording.clone()) {
-                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                    std::collections::hash_map::Entry::Vacant(v) => {
-                        let meta = RecordingMeta { name: recording.clone(), dataset: dataset.clone(), view: view_name.clone(), batch_size: req.batch_size, batch_length: req.batch_length, learner: req.learner.clone() };
-                        match Recording::open(&dir, meta) {
-                            Ok(r) => v.insert(r),
-                            Err(e) => return fail(ErrorCode::Malformed, e.to_string()),
-                        }
-                    }
-                };
-                if (rec.meta.dataset.as_str(), rec.meta.view.as_str()) != (dataset.as_str(), view_name.as_str()) {
-                    let (d, v) = (&rec.meta.dataset, &rec.meta.view);
-                    return fail(ErrorCode::Malformed, format!("recording {recording:?} is of dataset {d:?} view {v:?}; the request asks for {dataset:?} view {view_name:?}: use another recording name"));
-                }
-                let i = rec.entries.len() as u64;
-                to_record = Some((recording.clone(), recorded));
-                Some(i)
-            }
-            _ => index,
+        let (index, to_record) = match &req.mode {
+            BatchMode::Replay { index, .. } => (Some(*index), None),
+            BatchMode::Sample => (None, None),
+            BatchMode::Record { recording } => match record_entry(&self.config, &mut self.recordings, recording, req, &src, ds, ov.as_deref(), &windows) {
+                Ok((i, entry)) => (Some(i), Some((recording.clone(), entry))),
+                Err(now) => return Ok(now),
+            },
         };
-        let (obs_kind, obs_bytes) = match ds.meta.obs {
-            ObsSpec::Vector { dim } => (ObsKind::F32Vector, 4 * dim),
-            ObsSpec::Image { height, width, channels } => (ObsKind::U8Image, height * width * channels),
-        };
-        let (action_kind, action_len) = match ds.meta.action {
-            ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1),
-            ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim),
-        };
-        let meta = BatchMeta {
-            batch_size: req.batch_size,
-            length: req.batch_length,
-            obs_kind,
-            action_kind,
-            obs_bytes,
-            action_len,
-            index: index.unwrap_or(u64::MAX),
-            running_hash: 0,
-        };
-        let layout = BatchLayout::of(&meta).expect("sizes were bounded above");
+        let meta = batch_meta(req, &ds.meta, index);
+        let layout = BatchLayout::of(&meta).expect("sizes were bounded by batch_source");
         let mut pool = Pool { base: (&ds.index, &mut ds.maps), overlay: ov.as_mut().map(|o| (&o.index, &mut o.maps)) };
         // Validate every step (readable, and of the dataset's sizes) before writing into shared
         // memory, so a damaged store never yields a half-written or zero-filled batch.
         for w in &windows {
-            for k in 0..t {
+            for k in 0..req.batch_length as u64 {
                 if let Err(e) = crate::batch::check_step(&mut pool, w, k, &meta) {
-                    let name = if w.overlay { view.overlay().unwrap_or_default() } else { dataset.as_str() };
+                    let name = if w.overlay { src.view.overlay().unwrap_or_default() } else { src.dataset.as_str() };
                     return fail(ErrorCode::Internal, format!("dataset {name:?}: {e}"));
                 }
             }
@@ -863,11 +756,11 @@ impl BufferServer {
             // this error, not the batch; it reopens its stream) and record nothing.
             tracing::error!(error = %e, learner = %req.learner, "a step failed to read after validation; the batch is withheld");
             self.learners.remove(&req.learner);
-            return fail(ErrorCode::Internal, format!("dataset {dataset:?}: {e} (read after validation; the batch was withheld and the learner's batch stream closed)"));
+            return fail(ErrorCode::Internal, format!("dataset {:?}: {e} (read after validation; the batch was withheld and the learner's batch stream closed)", src.dataset));
         }
-        if let Some((recording, windows)) = to_record {
-            let rec = self.recordings.get_mut(&recording).expect("opened above");
-            if let Err(e) = rec.append(windows) {
+        if let Some((recording, entry)) = to_record {
+            let rec = self.recordings.get_mut(&recording).expect("opened by record_entry");
+            if let Err(e) = rec.append(entry) {
                 tracing::error!(error = %e, recording = %recording, "a delivered batch could not be recorded; withheld");
                 self.learners.remove(&req.learner);
                 return fail(ErrorCode::Internal, format!("recording {recording:?} could not take batch {}: {e} (the batch was withheld and the learner's batch stream closed)", rec.entries.len()));
@@ -881,6 +774,45 @@ impl BufferServer {
         self.metrics.batches.inc();
         self.metrics.batch_seconds.observe(started.elapsed().as_secs_f64());
         Ok(BatchOutcome::Ready(Reply::Batch(BatchReady { index, service, running_hash: hash })))
+    }
+
+    /// The dataset and view a batch request reads (a replay: its recording's), opened and
+    /// checked; or the answer to give now (a malformed request, an unknown view or dataset, a
+    /// recording that does not exist yet).
+    #[allow(clippy::result_large_err)]
+    fn batch_source(&mut self, req: &BatchRequest) -> Result<Result<BatchSource, BatchOutcome>, ServerError> {
+        let fail = |code, msg: String| Ok(Err(BatchOutcome::Ready(error(code, msg))));
+        if !valid_name(&req.learner) || !valid_name(&req.dataset) {
+            return fail(ErrorCode::Malformed, format!("learner {:?} / dataset {:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'", req.learner, req.dataset));
+        }
+        if req.batch_size == 0 || req.batch_length == 0 || req.batch_size as u64 * req.batch_length as u64 > 1 << 20 {
+            return fail(ErrorCode::Malformed, format!("batch {}×{} is invalid: both must be ≥ 1 and their product ≤ 1048576", req.batch_size, req.batch_length));
+        }
+        // A replay reads the dataset and view its recording was made from.
+        let (dataset, view_name) = match &req.mode {
+            BatchMode::Replay { recording, .. } => match self.recording(recording)? {
+                Some(r) if (r.meta.batch_size, r.meta.batch_length) == (req.batch_size, req.batch_length) => (r.meta.dataset.clone(), r.meta.view.clone()),
+                Some(r) => {
+                    let (b, t) = (r.meta.batch_size, r.meta.batch_length);
+                    return fail(ErrorCode::Malformed, format!("recording {recording:?} holds {b}×{t} batches; the request asks for {}×{}", req.batch_size, req.batch_length));
+                }
+                None => return Ok(Err(BatchOutcome::NotYet(format!("recording {recording:?} does not exist")))),
+            },
+            _ => (req.dataset.clone(), req.view.clone()),
+        };
+        let Some(view) = View::parse(&view_name) else {
+            return fail(ErrorCode::UnknownView, format!("view {view_name:?} is not served: use {VIEW_NAMES}"));
+        };
+        if !self.datasets.contains_key(&dataset) && !self.open_dataset(&dataset, None)? {
+            let known = self.dataset_names(|_| true)?;
+            return fail(ErrorCode::UnknownDataset, format!("no dataset {dataset:?} under {} (datasets there: {known:?})", self.datasets_dir().display()));
+        }
+        if let Some(overlay) = view.overlay() {
+            if let Some(why) = self.check_overlay(&dataset, overlay)? {
+                return fail(ErrorCode::UnknownDataset, why);
+            }
+        }
+        Ok(Ok(BatchSource { dataset, view_name, view }))
     }
 
     /// Creates the batch stream of `learner` (once); the learner then connects a reader to it.
@@ -972,6 +904,124 @@ impl BufferServer {
 fn same_data(a: &DatasetMeta, b: &DatasetMeta) -> bool {
     let images = matches!(a.obs, ObsSpec::Image { .. });
     a.env == b.env && a.obs == b.obs && a.action == b.action && (!images || a.render == b.render)
+}
+
+/// Where a batch request's windows come from.
+struct BatchSource {
+    dataset: String,
+    view_name: String,
+    view: View,
+}
+
+/// The windows of a batch: sampled from the view within the train ratio (`Sample`, `Record`),
+/// or those of the recorded entry (`Replay`); or the answer to give now (one per request: its
+/// size does not matter, hence the `allow`).
+#[allow(clippy::result_large_err)]
+fn choose_windows(
+    config: &Config,
+    recordings: &HashMap<String, Recording>,
+    learner: &mut LearnerBatches,
+    req: &BatchRequest,
+    src: &BatchSource,
+    ds: &Dataset,
+    ov: Option<&Dataset>,
+) -> Result<Vec<WindowStart>, BatchOutcome> {
+    let fail = |code, msg: String| Err(BatchOutcome::Ready(error(code, msg)));
+    let (dataset, view_name) = (&src.dataset, &src.view_name);
+    let t = req.batch_length as u64;
+    match &req.mode {
+        BatchMode::Sample | BatchMode::Record { .. } => {
+            let inserted = ds.index.len + ov.map_or(0, |o| o.index.len);
+            let limiter = RatioLimiter { train_ratio: config.buffer.train_ratio, batch_steps: req.batch_size as u64 * t, min_steps: config.buffer.min_steps };
+            if !limiter.may_serve(learner.sampled, inserted) {
+                return Err(BatchOutcome::NotYet(format!(
+                    "learner {:?} has had {} batches; train ratio {} with {}×{} batches and min_steps {} allows {} after {} env steps",
+                    req.learner,
+                    learner.sampled,
+                    limiter.train_ratio,
+                    req.batch_size,
+                    t,
+                    limiter.min_steps,
+                    limiter.allowed(inserted),
+                    inserted
+                )));
+            }
+            let capacity = config.buffer.capacity_steps;
+            let spans = views::spans(&src.view, dataset, &ds.index, ov.map(|o| &o.index), capacity, config.experiment.seed);
+            learner.sampler.set_spans(spans);
+            match learner.sampler.sample_batch(req.batch_size as usize, t) {
+                Some(windows) => Ok(windows),
+                None => fail(ErrorCode::NoCapacity, format!("dataset {dataset:?} view {view_name:?} holds no window of {t} steps yet ({inserted} steps stored, capacity {capacity})")),
+            }
+        }
+        BatchMode::Replay { recording, index } => {
+            let rec = recordings.get(recording).expect("loaded by batch_source");
+            let Some(entry) = rec.entries.get(*index as usize) else {
+                return Err(BatchOutcome::NotYet(format!("batch {index} of recording {recording:?} is not recorded ({} are)", rec.entries.len())));
+            };
+            // A recorded window stays valid whatever the view's bounds are now (evicted steps
+            // stay on disk and in the index).
+            match resolve_windows(&ds.index, ov.map(|o| &o.index), entry, t) {
+                Some(w) => Ok(w),
+                None => fail(ErrorCode::Internal, format!("batch {index} of recording {recording:?} refers to steps dataset {dataset:?} (view {view_name:?}) does not hold")),
+            }
+        }
+    }
+}
+
+/// The entry `windows` will be in `recording` (opened or created for this dataset and view), and
+/// its index; it is appended only once the batch is delivered, so a Tandem never replays a batch
+/// its Active did not get. Or the answer to give now.
+#[allow(clippy::too_many_arguments, clippy::result_large_err)]
+fn record_entry(
+    config: &Config,
+    recordings: &mut HashMap<String, Recording>,
+    recording: &str,
+    req: &BatchRequest,
+    src: &BatchSource,
+    ds: &Dataset,
+    ov: Option<&Dataset>,
+    windows: &[WindowStart],
+) -> Result<(u64, Vec<RecordedWindow>), BatchOutcome> {
+    let fail = |code, msg: String| Err(BatchOutcome::Ready(error(code, msg)));
+    let (dataset, view_name) = (&src.dataset, &src.view_name);
+    let entry: Vec<RecordedWindow> = windows
+        .iter()
+        .map(|w| {
+            let part = if w.overlay { &ov.expect("overlay windows come from an overlay").index } else { &ds.index };
+            let (source, slot) = part.streams[w.stream];
+            RecordedWindow { overlay: w.overlay, source, slot, first_seq: part.seq(w.stream, w.start) }
+        })
+        .collect();
+    let dir = config.experiment.run_dir.join("recordings");
+    let rec = match recordings.entry(recording.to_owned()) {
+        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+        std::collections::hash_map::Entry::Vacant(v) => {
+            let meta = RecordingMeta { name: recording.to_owned(), dataset: dataset.clone(), view: view_name.clone(), batch_size: req.batch_size, batch_length: req.batch_length, learner: req.learner.clone() };
+            match Recording::open(&dir, meta) {
+                Ok(r) => v.insert(r),
+                Err(e) => return fail(ErrorCode::Malformed, e.to_string()),
+            }
+        }
+    };
+    if (rec.meta.dataset.as_str(), rec.meta.view.as_str()) != (dataset.as_str(), view_name.as_str()) {
+        let (d, v) = (&rec.meta.dataset, &rec.meta.view);
+        return fail(ErrorCode::Malformed, format!("recording {recording:?} is of dataset {d:?} view {v:?}; the request asks for {dataset:?} view {view_name:?}: use another recording name"));
+    }
+    Ok((rec.entries.len() as u64, entry))
+}
+
+/// The batch header of a request on a dataset of `meta`'s specs (`index`: its recording index).
+fn batch_meta(req: &BatchRequest, meta: &DatasetMeta, index: Option<u64>) -> BatchMeta {
+    let (obs_kind, obs_bytes) = match meta.obs {
+        ObsSpec::Vector { dim } => (ObsKind::F32Vector, 4 * dim),
+        ObsSpec::Image { height, width, channels } => (ObsKind::U8Image, height * width * channels),
+    };
+    let (action_kind, action_len) = match meta.action {
+        ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1),
+        ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim),
+    };
+    BatchMeta { batch_size: req.batch_size, length: req.batch_length, obs_kind, action_kind, obs_bytes, action_len, index: index.unwrap_or(u64::MAX), running_hash: 0 }
 }
 
 enum BatchOutcome {
