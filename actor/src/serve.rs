@@ -4,8 +4,9 @@
 //! (every [`POLL_IDLE`], or [`POLL_BUSY`] while slots run; the poll is also its sign of life). A
 //! lease names its holder (a learner), the slots, the mode (`train`: steps are stored into the
 //! actor's dataset; `eval`: steps carry the `EVAL` flag and are never stored), the amount per slot
-//! and a seed. For each new lease the actor connects to the holder's action stream and waits until
-//! the holder reads its step stream; then it resets the lease's slots (episode seeds drawn from the
+//! and a seed. For each new lease the actor connects to the holder's action stream (anew once all
+//! the holder's leases ended: it may have restarted) and waits until the holder — the same process
+//! incarnation, not a killed predecessor of its name — reads its step stream; then it resets the lease's slots (episode seeds drawn from the
 //! lease seed and the slot's position in the lease) and publishes the first step of each. From then on every step waits
 //! for the holder's action that answers it (matched by lease, slot and the step's `stream_seq`).
 //!
@@ -231,6 +232,10 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                         runs[s as usize] = None;
                     }
                 }
+                // Streams of learners we no longer serve are dropped, before new leases are read:
+                // a learner restarted under its name (revoked and granted again between two polls)
+                // gets a new action stream, not the one of its dead predecessor.
+                streams.retain(|learner, _| leases.values().any(|l| &l.assignment.learner == learner));
                 for a in assigned {
                     if leases.contains_key(&a.lease_id) || given_back.contains(&a.lease_id) {
                         continue;
@@ -269,8 +274,6 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                     }
                     leases.insert(a.lease_id, LeaseState { assignment: a, started: false, since: now });
                 }
-                // Streams of learners we no longer serve are dropped.
-                streams.retain(|learner, _| leases.values().any(|l| &l.assignment.learner == learner));
                 set_gauges(&runs);
             }
         }
@@ -295,11 +298,16 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                 }
             }
         }
-        let readers = link.writer.readers().to_vec();
         for l in leases.values_mut().filter(|l| !l.started) {
             let holder = services::learner_process(&l.assignment.learner);
-            let reading = matches!(streams.get(&l.assignment.learner), Some(ActionStream::Reading(_)));
-            if reading && readers.iter().any(|r| r == &holder) {
+            // The process whose actions we read must be the one that reads our steps: a reader of
+            // the holder's name from before a restart (killed, never unsubscribed) does not count,
+            // or the first steps would go to nobody and the lease would hang until its timeout.
+            let writer = match streams.get(&l.assignment.learner) {
+                Some(ActionStream::Reading(r)) => Some(r.writer_incarnation()),
+                _ => None,
+            };
+            if writer.is_some() && link.writer.reader_incarnation(&holder) == writer {
                 l.started = true;
             } else if now.duration_since(l.since) > action_timeout {
                 tracing::warn!(lease = l.assignment.lease_id, learner = %l.assignment.learner, "the holder never connected; giving the lease back");

@@ -138,6 +138,9 @@ pub struct Transport {
     inbox: Listener<Ipc>,
     /// Notifiers to other processes' inboxes, opened on first use.
     peers: std::cell::RefCell<HashMap<String, Notifier<Ipc>>>,
+    /// Random per opened transport: tells a restarted process from its dead predecessor of the
+    /// same name (stream handshakes carry it).
+    incarnation: u64,
 }
 
 impl Transport {
@@ -186,7 +189,7 @@ impl Transport {
             .open_or_create()
             .map_err(|e| setup("inbox service", &inbox_name, e))?;
         let inbox = inbox_service.listener_builder().create().map_err(|e| setup("inbox listener", &inbox_name, e))?;
-        Ok(Self { node, namespace: namespace.clone(), process: process.to_owned(), inbox, peers: Default::default() })
+        Ok(Self { node, namespace: namespace.clone(), process: process.to_owned(), inbox, peers: Default::default(), incarnation: random_u64() })
     }
 
     pub fn namespace(&self) -> &Namespace {
@@ -195,6 +198,12 @@ impl Transport {
 
     pub fn process(&self) -> &str {
         &self.process
+    }
+
+    /// This process's incarnation: random per [`Transport::open`], so a process restarted under the
+    /// same name is told from the one before it.
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
     }
 
     /// Waits until something notifies this process's inbox, or `timeout` passes. Returns whether it
@@ -344,6 +353,8 @@ impl StreamOptions {
 #[repr(C)]
 #[type_name("tandem::StreamHello")]
 pub struct StreamHello {
+    /// The reader process's [`Transport::incarnation`].
+    pub incarnation: u64,
     pub inbox_len: u32,
     pub inbox: [u8; 64],
 }
@@ -355,6 +366,8 @@ pub struct StreamHello {
 pub struct StreamWelcome {
     pub epoch: u64,
     pub first_stream_seq: u64,
+    /// The writer process's [`Transport::incarnation`].
+    pub writer_incarnation: u64,
 }
 
 fn stream_service(
@@ -401,6 +414,11 @@ pub struct StreamWriter {
     hello: Server<Ipc, StreamHello, (), StreamWelcome, ()>,
     /// Inboxes of the readers that completed the handshake.
     readers: Vec<String>,
+    /// The incarnation of each reader's latest handshake: a reader that died stays in `readers`
+    /// until a process of its name says hello again.
+    reader_incarnations: HashMap<String, u64>,
+    /// This process's incarnation, sent in welcomes.
+    incarnation: u64,
     epoch: u64,
     next_stream_seq: u64,
     since_notify: u32,
@@ -439,6 +457,8 @@ impl StreamWriter {
             publisher,
             hello,
             readers: Vec::new(),
+            reader_incarnations: HashMap::new(),
+            incarnation: transport.incarnation(),
             epoch: random_u64(),
             next_stream_seq: 0,
             since_notify: 0,
@@ -456,6 +476,13 @@ impl StreamWriter {
         &self.readers
     }
 
+    /// The incarnation of the process `inbox` at its latest handshake (see
+    /// [`Transport::incarnation`]): whether the reader of that name is the process now running, or
+    /// a predecessor that died.
+    pub fn reader_incarnation(&self, inbox: &str) -> Option<u64> {
+        self.reader_incarnations.get(inbox).copied()
+    }
+
     /// How many readers the last published frame reached. 0 after a handshake means every reader
     /// is gone (e.g. the buffer-server died): what was published since is not promised to anyone.
     pub fn last_recipients(&self) -> usize {
@@ -466,6 +493,7 @@ impl StreamWriter {
     /// for new ones (after the old ones died).
     pub fn forget_readers(&mut self) {
         self.readers.clear();
+        self.reader_incarnations.clear();
     }
 
     /// The `stream_seq` the next frame will get.
@@ -492,11 +520,12 @@ impl StreamWriter {
             self.publisher
                 .update_connections()
                 .map_err(|e| setup("stream connection", &self.service, e))?;
-            let welcome = StreamWelcome { epoch: self.epoch, first_stream_seq: self.next_stream_seq };
+            let welcome = StreamWelcome { epoch: self.epoch, first_stream_seq: self.next_stream_seq, writer_incarnation: self.incarnation };
             if request.send_copy(welcome).is_err() {
                 continue;
             }
             transport.notify(&inbox);
+            self.reader_incarnations.insert(inbox.clone(), hello.incarnation);
             if !self.readers.contains(&inbox) {
                 self.readers.push(inbox);
             }
@@ -655,6 +684,8 @@ pub struct StreamReader {
     service: String,
     subscriber: Subscriber<Ipc, [u8], FrameHeader>,
     epoch: u64,
+    /// The writer process's incarnation at the handshake.
+    writer_incarnation: u64,
     first_promised: u64,
     next_expected: u64,
     stats: ReaderStats,
@@ -684,6 +715,11 @@ impl StreamReader {
 
     pub fn service(&self) -> &str {
         &self.service
+    }
+
+    /// The writer process's [`Transport::incarnation`] at the handshake.
+    pub fn writer_incarnation(&self) -> u64 {
+        self.writer_incarnation
     }
 
     /// The first `stream_seq` the writer promised to this reader.
@@ -815,7 +851,7 @@ impl PendingReader {
             .client_builder()
             .create()
             .map_err(|e| setup("stream hello client", service, e))?;
-        let mut hello = StreamHello { inbox_len: 0, inbox: [0; 64] };
+        let mut hello = StreamHello { incarnation: transport.incarnation(), inbox_len: 0, inbox: [0; 64] };
         let name = transport.process().as_bytes();
         if name.len() > hello.inbox.len() {
             return Err(setup("stream reader", service, format!("process name {:?} is longer than 64 bytes", transport.process())));
@@ -854,6 +890,7 @@ impl PendingReader {
                     service: self.service,
                     subscriber: self.subscriber,
                     epoch: welcome.epoch,
+                    writer_incarnation: welcome.writer_incarnation,
                     first_promised: welcome.first_stream_seq,
                     next_expected: welcome.first_stream_seq,
                     stats: ReaderStats::default(),
@@ -1070,5 +1107,40 @@ mod tests {
             let d = rx.recv_timeout(Duration::from_secs(20)).expect("a short wait blocked");
             assert!(d <= Duration::from_millis(1));
         }
+    }
+
+    fn handshake(writer: &mut StreamWriter, w: &Transport, r: &Transport) -> StreamReader {
+        let mut pending = PendingReader::start(r, "t/s", "w", &StreamOptions::default(), Duration::from_secs(10)).unwrap();
+        loop {
+            pending = match pending.poll(r).unwrap() {
+                Polled::Ready(reader) => return reader,
+                Polled::Pending(p) => p,
+            };
+            writer.accept_readers(w).unwrap();
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// A reader process killed and started again under its name is a new incarnation: the writer
+    /// tells the two apart (the actor starts a lease only for the holder that reads it now).
+    #[test]
+    fn handshakes_name_each_sides_incarnation_and_a_restarted_reader_replaces_its_predecessor() {
+        let ns = Namespace::new(&format!("t{}i", std::process::id())).unwrap();
+        let w = Transport::open(&ns, "w").unwrap();
+        let mut writer = StreamWriter::create(&w, "t/s", StreamOptions::default()).unwrap();
+        let first = Transport::open(&ns, "r").unwrap();
+        let reader = handshake(&mut writer, &w, &first);
+        assert_eq!(reader.writer_incarnation(), w.incarnation());
+        assert_eq!(writer.reader_incarnation("r"), Some(first.incarnation()));
+        let old = first.incarnation();
+        drop(reader);
+        drop(first);
+        assert_eq!(writer.readers(), ["r"], "a dead reader stays listed until its name says hello again");
+        let again = Transport::open(&ns, "r").unwrap();
+        assert_ne!(again.incarnation(), old);
+        assert_eq!(writer.reader_incarnation("r"), Some(old), "no hello yet: still the predecessor's");
+        let _reader = handshake(&mut writer, &w, &again);
+        assert_eq!(writer.reader_incarnation("r"), Some(again.incarnation()));
+        assert_eq!(writer.readers(), ["r"]);
     }
 }

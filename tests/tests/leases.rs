@@ -79,6 +79,32 @@ fn eval_leases_store_nothing_train_leases_store_every_step_and_a_dead_holder_fre
     assert_eq!(active["duplicates"], 0);
 }
 
+/// A holder killed mid-lease and started again under its id (as a resumed learner is) gets its
+/// next lease served: the actor reads the new process's actions, not its dead predecessor's stream,
+/// and starts the slots only once that new process reads its steps.
+#[test]
+fn a_holder_restarted_under_its_id_is_served_by_a_fresh_handshake() {
+    let exp = experiment("leases3");
+    let server = exp.server();
+    let actor = exp.actor(2);
+    for round in 0..3 {
+        let doomed = exp.act("same", &["--slots", "2", "--episodes", "1000000", "--mode", "eval"]);
+        std::thread::sleep(Duration::from_millis(1500));
+        drop(doomed);
+        let again = last_json("learner act again", &exp.act("same", &["--slots", "2", "--episodes", "1", "--mode", "eval"]).finish(Duration::from_secs(90)));
+        assert_eq!(again["episodes"], 2, "round {round}: {again}");
+    }
+    actor.interrupt();
+    let out = actor.finish(Duration::from_secs(30));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(!log.contains("stream writer restarted"), "the actor read a restarted holder through its predecessor's stream:\n{log}");
+    assert!(!log.contains("never connected"), "{log}");
+    let summary = last_json("actor serve", &out);
+    assert_eq!(summary["leases_done"], 3, "{summary}");
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+}
+
 #[test]
 fn two_learners_share_one_actor_and_a_request_larger_than_any_actor_is_refused() {
     let exp = experiment("leases2");
