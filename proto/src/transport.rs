@@ -426,6 +426,8 @@ pub struct StreamWriter {
     last_recipients: usize,
     /// Number of resends after a stalled reader (diagnostics).
     pub resends: u64,
+    /// Whether `publish` answers pending hellos itself (see [`StreamWriter::accept_only_when_asked`]).
+    auto_accept: bool,
 }
 
 impl StreamWriter {
@@ -464,6 +466,7 @@ impl StreamWriter {
             since_notify: 0,
             last_recipients: 0,
             resends: 0,
+            auto_accept: true,
         })
     }
 
@@ -494,6 +497,13 @@ impl StreamWriter {
     pub fn forget_readers(&mut self) {
         self.readers.clear();
         self.reader_incarnations.clear();
+    }
+
+    /// Readers are accepted only by [`StreamWriter::accept_readers`], never inside `publish`: the
+    /// writer then decides what a new reader gets first (the world-model stream resends its kept
+    /// frames to a restarted twin before the next one).
+    pub fn accept_only_when_asked(&mut self) {
+        self.auto_accept = false;
     }
 
     /// The `stream_seq` the next frame will get.
@@ -580,7 +590,7 @@ impl StreamWriter {
                 detail: format!("payload of {len} bytes exceeds the stream's max_payload {}", self.opts.max_payload),
             });
         }
-        if self.since_notify == 0 {
+        if self.since_notify == 0 && self.auto_accept {
             self.accept_readers(transport)?;
         }
         let mut header = FrameHeader::new(kind, len as u32);

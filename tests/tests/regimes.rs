@@ -274,10 +274,14 @@ fn tandem_and_tandem_same_wm_beside_a_running_active_replay_every_batch_as_it_is
     let a0 = actor(&exp, "a0", "active", 10);
     let active = learner(&exp, "active", "active", &["--max-env-steps", "500", "--set", "learner.world_model_readers=1"]);
     let tandem = learner(&exp, "tandem", "tandem", &[]);
+    // Tandem_sameWM killed (-9) mid-run: the Active waits for it, and the restarted twin resumes
+    // at its checkpoint from the world models the Active kept.
+    kill_after(&exp, learner(&exp, "tsame", "tandem_same_wm", &[]), 40);
     let same = learner(&exp, "tsame", "tandem_same_wm", &[]);
     let active = finish(active, Duration::from_secs(600));
     let tandem = finish(tandem, Duration::from_secs(600));
     let same = finish(same, Duration::from_secs(600));
+    assert_eq!(same["resumed"], true, "{same}");
     for twin in [&tandem, &same] {
         assert_eq!((twin["updates"].as_u64(), twin["running_hash"].as_str()), (active["updates"].as_u64(), active["running_hash"].as_str()), "{twin} vs {active}");
     }

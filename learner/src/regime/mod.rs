@@ -581,12 +581,20 @@ impl<'a> Run<'a> {
         Ok(busy)
     }
 
-    /// An Active that streams its world model trains once its readers are connected.
+    /// An Active that streams its world model trains once its readers are connected (and, after
+    /// one was killed, once it is back).
     fn wm_readers_ready(&mut self) -> anyhow::Result<bool> {
-        match self.wm_publisher.as_mut() {
-            Some(p) => p.ready(&self.transport, &self.agent),
-            None => Ok(true),
-        }
+        let Some(p) = self.wm_publisher.as_mut() else { return Ok(true) };
+        let (train, leases, transport, hold_every) = (&mut self.train, &mut self.leases, &self.transport, self.hold_every);
+        let hold = || train.as_mut().map_or(Ok(()), |t| t.hold(leases, transport, hold_every).map_err(Into::into));
+        p.ready(transport, &self.agent, hold)
+    }
+
+    /// Updates between checkpoints: a Tandem_sameWM's at most [`wm_stream::TWIN_CHECKPOINT_EVERY`],
+    /// so a restarted twin resumes within the frames its Active keeps.
+    fn checkpoint_every(&self) -> u64 {
+        let every = self.config.learner.checkpoint_every_updates;
+        if self.wm_follower.is_some() { every.min(wm_stream::TWIN_CHECKPOINT_EVERY) } else { every }
     }
 
     /// One update; false when the source has no batch yet.
@@ -636,7 +644,7 @@ impl<'a> Run<'a> {
             }
             append_jsonl(&self.folder.metrics(), &line)?;
         }
-        if u.is_multiple_of(self.config.learner.checkpoint_every_updates) {
+        if u.is_multiple_of(self.checkpoint_every()) {
             self.save()?;
         }
         Ok(true)

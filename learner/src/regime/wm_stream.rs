@@ -10,6 +10,15 @@
 //! Active waits for a slower twin (keeping its leased env steps alive meanwhile) and no update is
 //! skipped; a twin that has not read for [`GIVE_UP`] (stopped, hung) is given up on: the Active
 //! trains on and says so, the twin then stops with an error naming the update it missed.
+//!
+//! Resume: a twin checkpoints every [`TWIN_CHECKPOINT_EVERY`] updates, and the Active keeps its
+//! last [`KEEP`] frames. When a twin is killed its reader vanishes (its node is cleaned up after a
+//! stall); the Active then trains no further until as many readers have said hello again (or
+//! [`GIVE_UP`] passed), and resends the kept frames. The restarted twin, back at its checkpoint
+//! `k`, skips the frames before `k`: the Active is at most two frames past the twin's progress
+//! (back-pressure), and the twin's complete checkpoint at most two cadences behind it (one if the
+//! kill cut a save short), so the frame of update `k` is among the kept ones.
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -25,6 +34,12 @@ use crate::agent::Agent;
 /// (longer than any evaluation of the twin, during which it reads no frames).
 pub const GIVE_UP: Duration = Duration::from_secs(600);
 const PREFIX: usize = 16;
+/// A Tandem_sameWM checkpoints at least this often (in updates), so a restarted twin finds the
+/// frame it resumes from among the Active's kept ones.
+pub const TWIN_CHECKPOINT_EVERY: u64 = 10;
+/// Frames the Active keeps for twins that restart: two checkpoint cadences, the two frames in
+/// flight and the current one, plus one. (`size12m`: 24 × 39 MB of host memory.)
+pub const KEEP: usize = 2 * TWIN_CHECKPOINT_EVERY as usize + 4;
 
 /// Names and shapes of the world model's variables, and their hash.
 struct Layout {
@@ -65,14 +80,19 @@ pub struct WmPublisher {
     readers: usize,
     ready: bool,
     waiting_since: Instant,
+    /// The last [`KEEP`] frames (oldest first), resent to twins that restart.
+    kept: VecDeque<Vec<u8>>,
+    /// Readers that vanished (killed twins) and have not said hello again, since when.
+    lost: Option<(usize, Instant)>,
 }
 
 impl WmPublisher {
     pub fn create(transport: &Transport, learner: &str, readers: u32, agent: &Agent) -> anyhow::Result<Self> {
         let layout = Layout::of(agent)?;
-        let writer = StreamWriter::create(transport, &service(transport, learner), StreamOptions::for_world_models())?;
+        let mut writer = StreamWriter::create(transport, &service(transport, learner), StreamOptions::for_world_models())?;
+        writer.accept_only_when_asked();
         tracing::info!(readers, bytes_per_update = layout.bytes + PREFIX, variables = layout.shapes.len(), "streaming the world model to tandem_same_wm learners");
-        Ok(Self { writer: Some(writer), layout, readers: readers as usize, ready: false, waiting_since: Instant::now() })
+        Ok(Self { writer: Some(writer), layout, readers: readers as usize, ready: false, waiting_since: Instant::now(), kept: VecDeque::new(), lost: None })
     }
 
     /// Bytes of one frame: what each update adds to shared memory traffic per reader.
@@ -81,9 +101,30 @@ impl WmPublisher {
     }
 
     /// Whether every reader has connected; the first time they have, the current weights go out
-    /// (a reader's update 0 — or the update a resumed Active continues from).
-    pub fn ready(&mut self, transport: &Transport, agent: &Agent) -> anyhow::Result<bool> {
+    /// (a reader's update 0 — or the update a resumed Active continues from). After a reader
+    /// vanished: whether as many have connected again (then the kept frames go out), or
+    /// [`GIVE_UP`] passed (then the Active trains on without them). `on_stall` as in `publish`.
+    pub fn ready(&mut self, transport: &Transport, agent: &Agent, on_stall: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<bool> {
         if self.ready {
+            return Ok(true);
+        }
+        let mut on_stall = on_stall;
+        if let Some((missing, since)) = self.lost {
+            let back = self.welcome(transport, &mut on_stall)?;
+            if back < missing && since.elapsed() < GIVE_UP {
+                self.lost = Some((missing - back, since));
+                if self.waiting_since.elapsed() > Duration::from_secs(30) {
+                    tracing::info!(missing = missing - back, waited_s = since.elapsed().as_secs(), "waiting for a restarted tandem_same_wm learner before the next update");
+                    self.waiting_since = Instant::now();
+                }
+                return Ok(false);
+            }
+            if back < missing {
+                tracing::error!(missing = missing - back, "a tandem_same_wm learner did not come back within 10 minutes; training on without it (it cannot follow any more)");
+                self.readers -= missing - back;
+            }
+            self.lost = None;
+            self.ready = true;
             return Ok(true);
         }
         let Some(writer) = self.writer.as_mut() else { return Ok(true) };
@@ -96,28 +137,60 @@ impl WmPublisher {
             return Ok(false);
         }
         self.ready = true;
-        self.publish(transport, agent, || Ok(()))?;
+        self.publish(transport, agent, on_stall)?;
         Ok(true)
     }
 
-    /// Publishes the weights after `agent.updates()` updates; returns the seconds it took. While
-    /// a reader is slower it waits, calling `on_stall` every half second; a reader that stopped
-    /// reading closes the stream (logged), it does not stop the Active.
+    /// Answers pending hellos. A reader that connects after the first frame is a restarted twin:
+    /// it gets the kept frames, oldest first, before any new one (readers that have them skip them
+    /// by update). Returns how many connected.
+    fn welcome(&mut self, transport: &Transport, on_stall: &mut impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<usize> {
+        let Some(writer) = self.writer.as_mut() else { return Ok(0) };
+        let before: Vec<(String, Option<u64>)> = writer.readers().iter().map(|r| (r.clone(), writer.reader_incarnation(r))).collect();
+        if writer.accept_readers(transport)? == 0 {
+            return Ok(0);
+        }
+        // New processes (a hello resent before its answer arrived counts once).
+        let n = writer.readers().iter().filter(|r| !before.contains(&((*r).clone(), writer.reader_incarnation(r)))).count();
+        if n > 0 && !self.kept.is_empty() {
+            tracing::info!(readers = n, frames = self.kept.len(), "a tandem_same_wm learner (re)connected: resending the kept world models");
+            let kept = std::mem::take(&mut self.kept);
+            let sent = kept.iter().try_for_each(|frame| {
+                let updates = u64::from_le_bytes(frame[8..16].try_into().expect("a frame has its prefix"));
+                self.deliver(transport, updates, frame, on_stall)
+            });
+            self.kept = kept;
+            sent?;
+        }
+        Ok(n)
+    }
+
+    /// Publishes the weights after `agent.updates()` updates (and keeps them); returns the
+    /// seconds it took. While a reader is slower it waits, calling `on_stall` every half second; a
+    /// reader that stopped reading closes the stream (logged), it does not stop the Active; one
+    /// that vanished (killed) makes [`WmPublisher::ready`] wait for its restart.
     pub fn publish(&mut self, transport: &Transport, agent: &Agent, mut on_stall: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
         let start = Instant::now();
-        let (hash, len) = (self.layout.hash, self.frame_bytes());
-        let Some(writer) = self.writer.as_mut() else { return Ok(0.0) };
+        if self.writer.is_none() {
+            return Ok(0.0);
+        }
         let updates = agent.updates();
-        let vars = host_variables(agent);
-        let fill = |out: &mut [std::mem::MaybeUninit<u8>]| {
-            // SAFETY: MaybeUninit<u8> and u8 have one layout; `write_frame` writes every byte.
-            let out = unsafe { std::slice::from_raw_parts_mut(out.as_mut_ptr().cast::<u8>(), out.len()) };
-            write_frame(out, hash, updates, &vars);
-        };
+        let mut frame = if self.kept.len() >= KEEP { self.kept.pop_front().expect("full") } else { Vec::new() };
+        frame.resize(self.frame_bytes(), 0);
+        write_frame(&mut frame, self.layout.hash, updates, &host_variables(agent));
+        self.welcome(transport, &mut on_stall)?;
+        self.deliver(transport, updates, &frame, &mut on_stall)?;
+        self.kept.push_back(frame);
+        Ok(start.elapsed().as_secs_f64())
+    }
+
+    /// Sends one frame to every reader, waiting on slower ones; notes readers that vanished.
+    fn deliver(&mut self, transport: &Transport, updates: u64, frame: &[u8], on_stall: &mut impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<()> {
+        let start = Instant::now();
+        let Some(writer) = self.writer.as_mut() else { return Ok(()) };
         let mut logged = Instant::now();
         loop {
-            // SAFETY: `fill` writes all `len` bytes (the layout's variables, checked at creation).
-            match unsafe { writer.publish_in_place(transport, PayloadKind::WorldModel, updates, len, &fill) } {
+            match writer.publish(transport, PayloadKind::WorldModel, updates, frame) {
                 Ok(_) => break,
                 Err(TransportError::Stalled { .. }) if start.elapsed() < GIVE_UP => {
                     if logged.elapsed() > Duration::from_secs(30) {
@@ -130,11 +203,17 @@ impl WmPublisher {
                 Err(e) => {
                     tracing::error!(error = %e, updates, "a tandem_same_wm learner stopped reading the world-model stream; it is closed (that learner cannot follow any more)");
                     self.writer = None;
-                    break;
+                    return Ok(());
                 }
             }
         }
-        Ok(start.elapsed().as_secs_f64())
+        let reached = writer.last_recipients();
+        if reached < self.readers && self.lost.is_none() {
+            tracing::warn!(reached, readers = self.readers, updates, "a tandem_same_wm learner vanished (killed?): no further update until it is back (restart it on its folder: it resumes at its checkpoint)");
+            self.lost = Some((self.readers - reached, Instant::now()));
+            self.ready = false;
+        }
+        Ok(())
     }
 }
 
@@ -311,7 +390,7 @@ mod tests {
             (before, weights(&twin))
         });
         let deadline = Instant::now() + Duration::from_secs(30);
-        while !publisher.ready(&transport, &active).unwrap() {
+        while !publisher.ready(&transport, &active, || Ok(())).unwrap() {
             assert!(Instant::now() < deadline, "the follower never connected");
             transport.wait(Duration::from_millis(10)).unwrap();
         }
@@ -319,5 +398,64 @@ mod tests {
         assert_ne!(before, want, "two seeds, two world models");
         assert_eq!(after, want, "the twin holds the Active's world model, bit for bit");
         assert!(publisher.frame_bytes() == 16 + 4 * want.iter().map(|(_, v)| v.len()).sum::<usize>());
+    }
+
+    /// The Active's weights after `i` updates, made distinct per update.
+    fn at_update(active: &mut Agent, i: u64) {
+        active.updates = i;
+        tch::no_grad(|| {
+            for (_, mut t) in active.world_model_variables() {
+                let _ = t.f_add_scalar_(1.0).unwrap();
+            }
+        });
+    }
+
+    #[test]
+    fn a_twin_that_vanished_and_restarted_resumes_from_the_frames_the_active_kept() {
+        let ns = proto::names::Namespace::new(&format!("wr{}", std::process::id())).unwrap();
+        let transport = Transport::open(&ns, "learner-active").unwrap();
+        let mut active = agent(1);
+        let mut publisher = WmPublisher::create(&transport, "active", 1, &active).unwrap();
+        let folder = std::env::temp_dir().join(format!("wm-resume-{}", std::process::id()));
+        // A twin that takes updates `from..=to`, then vanishes; returns the weights it took.
+        let twin = |from: u64, to: u64| {
+            let (ns, folder) = (ns.clone(), folder.clone());
+            std::thread::spawn(move || {
+                let transport = Transport::open(&ns, "learner-twin").unwrap();
+                let mut twin = agent(2);
+                let mut follower = WmFollower::connect(&transport, "active", Folder::new(folder), &twin).unwrap();
+                (from..=to)
+                    .map(|i| {
+                        twin.updates = i;
+                        assert!(follower.take(&transport, &mut twin).unwrap());
+                        weights(&twin)
+                    })
+                    .collect::<Vec<_>>()
+            })
+        };
+        let first = twin(0, 2);
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !publisher.ready(&transport, &active, || Ok(())).unwrap() {
+            assert!(Instant::now() < deadline, "the twin never connected");
+            transport.wait(Duration::from_millis(10)).unwrap();
+        }
+        let mut want = vec![weights(&active)];
+        for i in 1..=5 {
+            at_update(&mut active, i);
+            want.push(weights(&active));
+            publisher.publish(&transport, &active, || Ok(())).unwrap();
+        }
+        assert_eq!(first.join().unwrap(), want[..=2], "the first twin took updates 0..=2");
+        assert!(!publisher.ready(&transport, &active, || Ok(())).unwrap(), "no update while the twin is gone");
+        // Restarted at its checkpoint of update 1: the kept frames carry it on to the Active's 5.
+        let again = twin(1, 5);
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !publisher.ready(&transport, &active, || Ok(())).unwrap() {
+            assert!(Instant::now() < deadline, "the restarted twin was not taken back");
+            transport.wait(Duration::from_millis(10)).unwrap();
+        }
+        assert_eq!(again.join().unwrap(), want[1..=5], "the restarted twin took the Active's weights of updates 1..=5, bit for bit");
+        at_update(&mut active, 6);
+        assert!(publisher.publish(&transport, &active, || Ok(())).is_ok());
     }
 }
