@@ -75,6 +75,8 @@ struct Run {
     episodes: u64,
     /// Next thing to publish is a reset.
     needs_reset: bool,
+    /// The state the slot's first episode starts at (DMC; the lease's `start`), until used.
+    start: Option<String>,
     /// The published step that waits for its action: (stream_seq, since).
     awaiting: Option<(u64, Instant)>,
     done: bool,
@@ -268,6 +270,7 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
                             steps: 0,
                             episodes: 0,
                             needs_reset: true,
+                            start: a.start.clone(),
                             awaiting: None,
                             done: false,
                         });
@@ -329,7 +332,18 @@ pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetr
             run.needs_reset = false;
             slot.stream.step_in_episode = 0;
             slot.episode_return = 0.0;
-            let (mut step, obs) = slot.env.reset_into(run.rng.next_u64(), &mut scratch);
+            let seed = run.rng.next_u64();
+            let (mut step, obs) = match run.start.take() {
+                None => slot.env.reset_into(seed, &mut scratch),
+                Some(start) => match slot.env.reset_at_into(seed, &start, &mut scratch) {
+                    Ok(s) => s,
+                    Err(why) => {
+                        tracing::error!(lease = run.lease_id, learner = %leases.get(&run.lease_id).map_or("?", |l| l.assignment.learner.as_str()), slot = i, %why, "the lease's start state does not fit this env; giving the lease back");
+                        run.done = true;
+                        continue;
+                    }
+                },
+            };
             let (failed, obs) = sanitize(&mut step, obs, obs_kind, &mut repaired);
             let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 };
             let s = publish_step(&transport, &mut link.writer, metrics, i as u32, &mut slot.stream, &step, obs_kind, obs, &zero_action, &action_spec, run.lease_id, flags, &mut payload)?;

@@ -25,6 +25,8 @@ pub enum EndReason {
     Released,
     /// The holder's heartbeats stopped.
     HolderSilent,
+    /// The holder restarted: a new process under its id asked for leases or sent a heartbeat.
+    HolderRestarted,
     /// The actor stopped polling, restarted or left.
     ActorGone,
 }
@@ -34,6 +36,7 @@ impl EndReason {
         match self {
             EndReason::Released => "released",
             EndReason::HolderSilent => "holder_silent",
+            EndReason::HolderRestarted => "holder_restarted",
             EndReason::ActorGone => "actor_gone",
         }
     }
@@ -78,12 +81,14 @@ pub struct LeaseBook {
     actors: BTreeMap<String, ActorEntry>,
     leases: BTreeMap<u64, Lease>,
     learners: HashMap<String, Instant>,
+    /// Each learner's process instance, as its requests and heartbeats name it.
+    instances: HashMap<String, u64>,
     waiting: Vec<Waiting>,
 }
 
 impl LeaseBook {
     pub fn new(timeout: Duration) -> Self {
-        Self { timeout, next_id: 1, actors: BTreeMap::new(), leases: BTreeMap::new(), learners: HashMap::new(), waiting: Vec::new() }
+        Self { timeout, next_id: 1, actors: BTreeMap::new(), leases: BTreeMap::new(), learners: HashMap::new(), instances: HashMap::new(), waiting: Vec::new() }
     }
 
     /// A leasable actor (re)registered: any leases it held are over (it restarted).
@@ -112,6 +117,25 @@ impl LeaseBook {
         let entry = self.actors.get_mut(actor)?;
         entry.last_seen = now;
         Some(self.leases.values().filter(|l| l.actor == actor).map(|l| l.assignment.clone()).collect())
+    }
+
+    /// Notes the process instance of `learner` (0: unknown, ignored). A new instance under a known
+    /// id is a restart: the predecessor's leases end now (its actors would wait for actions that
+    /// never come, and its liveness would otherwise be refreshed by the successor's requests).
+    pub fn instance(&mut self, learner: &str, instance: u64) -> Vec<(u64, EndReason)> {
+        if instance == 0 {
+            return vec![];
+        }
+        match self.instances.insert(learner.to_owned(), instance) {
+            Some(before) if before != instance => {
+                let ended = self.end_where(|l| l.assignment.learner == learner, EndReason::HolderRestarted);
+                if !ended.is_empty() {
+                    tracing::warn!(learner, leases = ?ended.iter().map(|e| e.0).collect::<Vec<_>>(), "the learner restarted: its predecessor's leases end");
+                }
+                ended
+            }
+            _ => vec![],
+        }
     }
 
     /// A heartbeat of `learner`; returns its live leases.
@@ -204,6 +228,7 @@ impl LeaseBook {
             mode: req.mode.clone(),
             amount: req.amount,
             seed: req.seed,
+            start: req.start.clone(),
         };
         self.leases.insert(lease_id, Lease { assignment, actor: actor.clone() });
         let a = &self.actors[&actor];
@@ -302,7 +327,7 @@ mod tests {
     }
 
     fn req(learner: &str, slots: u32) -> LeaseRequest {
-        LeaseRequest { learner: learner.into(), slots, mode: LeaseMode::Train { dataset: "d".into() }, amount: LeaseAmount::Steps(100), seed: 7, regime: None }
+        LeaseRequest { learner: learner.into(), slots, mode: LeaseMode::Train { dataset: "d".into() }, amount: LeaseAmount::Steps(100), seed: 7, regime: None, start: None, instance: 0 }
     }
 
     #[test]
@@ -385,5 +410,25 @@ mod tests {
         assert_eq!(g3.actor, "b");
         assert_eq!(add(&mut book, &g3.actor, 2, "d", s(12)), vec![(g3.lease_id, EndReason::ActorGone)]);
         assert!(book.heartbeat("alive", s(12)).is_empty());
+    }
+
+    /// Issue 12 item 7: a learner restarted at once under its id used to keep its predecessor's
+    /// lease alive with its own requests (the slots never came free).
+    #[test]
+    fn a_learner_restarted_under_its_id_ends_its_predecessors_leases() {
+        let t = Instant::now();
+        let mut book = LeaseBook::new(Duration::from_secs(5));
+        add(&mut book, "a", 2, "d", t);
+        let first = LeaseRequest { instance: 11, ..req("l", 2) };
+        let g = book.request(&first, t).unwrap();
+        assert!(book.instance("l", 11).is_empty(), "the same process: nothing ends");
+        assert!(book.instance("l", 0).is_empty(), "an unknown instance ends nothing");
+        assert!(book.instance("other", 12).is_empty(), "a new learner id ends nothing");
+        let again = LeaseRequest { instance: 12, ..req("l", 2) };
+        assert!(matches!(book.request(&again, t), Err(Refusal::NoSlots(_))), "the predecessor holds the slots until told");
+        assert_eq!(book.instance("l", 12), vec![(g.lease_id, EndReason::HolderRestarted)]);
+        assert!(book.heartbeat("l", t).is_empty());
+        assert!(book.request(&again, t).is_ok(), "the restarted learner gets the slots at once");
+        assert!(book.instance("l", 12).is_empty());
     }
 }

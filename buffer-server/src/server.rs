@@ -248,6 +248,13 @@ impl BufferServer {
         }
     }
 
+    /// A lease request: a learner restarted under its id first loses its predecessor's leases.
+    fn lease_request(&mut self, req: &proto::control::LeaseRequest) -> Result<proto::control::LeaseGrant, Refusal> {
+        let ended = self.leases.instance(&req.learner, req.instance);
+        self.lease_ends(&ended);
+        self.leases.request(req, Instant::now())
+    }
+
     fn update_lease_gauges(&self) {
         let (train, eval) = self.leases.held_slots();
         self.metrics.leases_held.with_label_values(&["train"]).set(train as i64);
@@ -269,7 +276,7 @@ impl BufferServer {
             Request::Ping => Reply::Pong,
             Request::RegisterActor(reg) => self.register(reg)?,
             Request::UnregisterActor { actor, published } => self.unregister(&actor, &published)?,
-            Request::Lease(req) => match self.leases.request(&req, Instant::now()) {
+            Request::Lease(req) => match self.lease_request(&req) {
                 Ok(mut grant) => {
                     self.metrics.lease_grants.inc();
                     if let (proto::control::LeaseMode::Train { dataset }, Some(regime)) = (&req.mode, &req.regime) {
@@ -298,7 +305,11 @@ impl BufferServer {
                 // Releasing twice (holder and actor both) is fine.
                 Reply::LeaseReleased { lease_id }
             }
-            Request::Heartbeat { learner } => Reply::HeartbeatOk { leases: self.leases.heartbeat(&learner, Instant::now()) },
+            Request::Heartbeat { learner, instance } => {
+                let ended = self.leases.instance(&learner, instance);
+                self.lease_ends(&ended);
+                Reply::HeartbeatOk { leases: self.leases.heartbeat(&learner, Instant::now()) }
+            }
             Request::ActorPoll { actor } => match self.leases.poll(&actor, Instant::now()) {
                 Some(leases) => Reply::Assignments { leases },
                 None => error(ErrorCode::UnknownActor, format!("actor {actor:?} is not registered as leasable; register (again) with `leasable: true`")),

@@ -7,8 +7,9 @@
 //!
 //! Identical starts: each episode runs on a one-slot `eval` lease with the same seed, and the
 //! actor seeds an episode from the lease seed and the slot's position in the lease, so every
-//! learner starts from the same state (for DMC that is a start drawn from the seed, as the env's
-//! reset draws it; starting from an `actor replay` state file through a lease is not built).
+//! learner starts from the same state (drawn from the seed as the env's reset draws it). On DMC,
+//! `--start S.json` (an `actor replay` state file: qpos, qvel, act, qacc_warmstart, time, task
+//! fields) starts every episode at that state instead: the lease carries it to the actor.
 //!
 //! Output: one JSON line per step in `--out` (keys `learner`, `t`, `reward`, `wm`, `wm/<term>`,
 //! `policy_input`, `position`), and a JSON summary per learner on stdout.
@@ -42,6 +43,8 @@ pub struct Options {
     pub seed: u64,
     /// The per-step JSON lines (default `<run_dir>/analyze-seed<seed>.jsonl`).
     pub out: Option<PathBuf>,
+    /// DMC: the state file every episode starts at (else the start the seed draws).
+    pub start: Option<PathBuf>,
 }
 
 /// Runs the analysis; returns the per-learner summaries.
@@ -66,6 +69,17 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
         }
         agents.push((info, agent));
     }
+    let start = match &opts.start {
+        None => None,
+        Some(path) => {
+            let env = &agents[0].0.env;
+            anyhow::ensure!(env.starts_with("dmc/"), "--start {}: only dmc/<task> envs start from a state file; these learners trained on {env} (use --seed)", path.display());
+            let text = std::fs::read_to_string(path).with_context(|| format!("--start: cannot read {}", path.display()))?;
+            serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(&text)
+                .with_context(|| format!("--start {}: not a JSON object (an `actor replay` state file: qpos, qvel, act, qacc_warmstart, time, task)", path.display()))?;
+            Some(text)
+        }
+    };
     let ns = config.experiment.namespace();
     let transport = Transport::open(&ns, &services::learner_process(&opts.id))?;
     let mut leases = LeaseClient::new(&transport, &opts.id)?;
@@ -76,7 +90,10 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
     let mut summaries = Vec::new();
     for (id, (info, agent)) in opts.learners.iter().zip(agents.iter_mut()) {
         let started = Instant::now();
-        let episode = play(&transport, &mut leases, agent, info, opts.seed, &metrics)?;
+        let episode = play(&transport, &mut leases, agent, info, opts.seed, start.clone(), &metrics).with_context(|| match &opts.start {
+            Some(p) => format!("learner {id:?}: the episode from {} (the actor's log says whether that state fits {})", p.display(), info.env),
+            None => format!("learner {id:?}: the episode of seed {}", opts.seed),
+        })?;
         let rows = score(agent, info, &episode)?;
         for (t, row) in rows.iter().enumerate() {
             let mut line = row.clone();
@@ -89,7 +106,7 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
         let summary = serde_json::json!({
             "learner": id, "regime": info.regime, "return": episode.ret, "length": episode.len,
             "wm_mean": mean("wm"), "policy_input_mean": mean("policy_input"),
-            "start_obs_hash": format!("{start:016x}"), "seconds": started.elapsed().as_secs_f64(),
+            "start_obs_hash": format!("{start:016x}"), "start": opts.start, "seconds": started.elapsed().as_secs_f64(),
         });
         tracing::info!(learner = %id, ret = episode.ret, len = episode.len, "analysed");
         summaries.push(summary);
@@ -100,8 +117,8 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
 
 /// One episode of `agent`'s evaluation policy on a fresh one-slot eval lease seeded `seed`,
 /// every step kept.
-fn play(transport: &Transport, leases: &mut LeaseClient, agent: &mut Agent, info: &RunInfo, seed: u64, metrics: &LearnerMetrics) -> anyhow::Result<Finished> {
-    let held = leases.lease(transport, 1, LeaseMode::Eval, LeaseAmount::Episodes(1), seed, Duration::from_secs(120))?;
+fn play(transport: &Transport, leases: &mut LeaseClient, agent: &mut Agent, info: &RunInfo, seed: u64, start: Option<String>, metrics: &LearnerMetrics) -> anyhow::Result<Finished> {
+    let held = leases.lease_from(transport, 1, LeaseMode::Eval, LeaseAmount::Episodes(1), seed, start, Duration::from_secs(120))?;
     let g = &held.grant;
     anyhow::ensure!(
         (&g.obs, &g.action) == (&info.obs, &info.action),
@@ -111,9 +128,19 @@ fn play(transport: &Transport, leases: &mut LeaseClient, agent: &mut Agent, info
     let mut lock = Lockstep::for_agent(agent, held, PolicyMode::Eval, true).with_window_cap(usize::MAX);
     let started = Instant::now();
     let mut steps = Vec::new();
+    // When the server says the lease is over: its last steps may still be on their way.
+    let mut ended: Option<Instant> = None;
     while !lock.all_done() {
         anyhow::ensure!(!transport.termination_requested(), "interrupted");
         anyhow::ensure!(started.elapsed() < EPISODE_TIMEOUT, "the episode did not end within {EPISODE_TIMEOUT:?}");
+        if leases.keep_alive(transport)?.iter().any(|h| h.grant.lease_id == lock.lease_id()) {
+            ended = Some(Instant::now());
+        }
+        anyhow::ensure!(
+            ended.is_none_or(|t| t.elapsed() < Duration::from_secs(2)),
+            "actor {:?} gave the lease back before the episode ended (its log says why)",
+            lock.held.grant.actor
+        );
         leases.poll_steps(transport, &mut steps)?;
         let busy = !steps.is_empty();
         for step in steps.drain(..) {

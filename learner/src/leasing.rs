@@ -85,7 +85,7 @@ impl HeartbeatThread {
                     let mut id = 0u64;
                     while !flag.load(std::sync::atomic::Ordering::Relaxed) {
                         id += 1;
-                        let body = control::encode(id, &Request::Heartbeat { learner: learner.clone() });
+                        let body = control::encode(id, &Request::Heartbeat { learner: learner.clone(), instance: proto::transport::process_instance() });
                         if let Err(e) = client.call(&transport, &body, CONTROL_TIMEOUT) {
                             tracing::warn!(error = %e, "a heartbeat got no answer");
                         }
@@ -176,8 +176,24 @@ impl LeaseClient {
         seed: u64,
         timeout: Duration,
     ) -> Result<Held, LeaseError> {
+        self.lease_from(transport, slots, mode, amount, seed, None, timeout)
+    }
+
+    /// [`LeaseClient::lease`] whose slots start their first episode at a DMC start state (the JSON
+    /// of an `actor replay` state file), when `start` is given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn lease_from(
+        &mut self,
+        transport: &Transport,
+        slots: u32,
+        mode: LeaseMode,
+        amount: LeaseAmount,
+        seed: u64,
+        start: Option<String>,
+        timeout: Duration,
+    ) -> Result<Held, LeaseError> {
         let started = Instant::now();
-        let request = Request::Lease(LeaseRequest { learner: self.learner.clone(), slots, mode: mode.clone(), amount, seed, regime: self.regime.clone() });
+        let request = Request::Lease(LeaseRequest { learner: self.learner.clone(), slots, mode: mode.clone(), amount, seed, regime: self.regime.clone(), start, instance: proto::transport::process_instance() });
         let grant = loop {
             match self.call(transport, &request) {
                 Ok(Reply::LeaseGrant(g)) => break g,
@@ -307,7 +323,7 @@ impl LeaseClient {
     /// Sends a heartbeat now; returns the leases the server ended (they are dropped here).
     pub fn heartbeat(&mut self, transport: &Transport) -> Result<Vec<Held>, LeaseError> {
         self.last_heartbeat = Instant::now();
-        let live = match self.call(transport, &Request::Heartbeat { learner: self.learner.clone() })? {
+        let live = match self.call(transport, &Request::Heartbeat { learner: self.learner.clone(), instance: proto::transport::process_instance() })? {
             Reply::HeartbeatOk { leases } => leases,
             other => return Err(LeaseError::Unexpected(format!("{other:?}"))),
         };

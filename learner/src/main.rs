@@ -123,6 +123,10 @@ enum Command {
         /// The per-step lines (default `<run_dir>/analyze-seed<seed>.jsonl`).
         #[arg(long)]
         out: Option<std::path::PathBuf>,
+        /// DMC: start every episode at this state (an `actor replay` state file) instead of the
+        /// start the seed draws.
+        #[arg(long)]
+        start: Option<std::path::PathBuf>,
         /// This process's learner name.
         #[arg(long, value_parser = proto::cli::name, default_value = "analyze")]
         id: String,
@@ -151,10 +155,10 @@ fn main() -> anyhow::Result<()> {
             let report = learner::bench::run(&preset, learner::parse_device(&device)?, steps)?;
             println!("{}", serde_json::to_string(&report)?);
         }
-        Command::Analyze { config, learners, seed, out, id } => {
+        Command::Analyze { config, learners, seed, out, start, id } => {
             let config = config.load()?;
             proto::telemetry::init_tracing(&config.telemetry.log);
-            let report = learner::analyze::run(&config, &learner::analyze::Options { id, learners, seed, out })?;
+            let report = learner::analyze::run(&config, &learner::analyze::Options { id, learners, seed, out, start })?;
             println!("{}", serde_json::to_string(&report)?);
         }
         Command::Act { config, id, slots, episodes, mode, dataset, seed, timeout_s } => {

@@ -40,7 +40,12 @@ pub enum Request {
     LeaseRelease { lease_id: u64 },
     /// A learner is alive; leases of learners whose heartbeats stop are revoked. The reply lists
     /// the learner's live leases, so it learns of revoked ones.
-    Heartbeat { learner: String },
+    /// `instance`: the learner process's [`crate::transport::process_instance`] (0: unknown).
+    Heartbeat {
+        learner: String,
+        #[serde(default)]
+        instance: u64,
+    },
     /// A leasable actor asks which of its slots are leased (it polls; a poll is also its sign of
     /// life: an actor that stops polling loses its leases).
     ActorPoll { actor: String },
@@ -157,6 +162,14 @@ pub struct LeaseRequest {
     /// train lease stores into.
     #[serde(default)]
     pub regime: Option<String>,
+    /// A DMC start state (the JSON of an `actor replay` state file): each slot's first episode
+    /// starts there instead of at a reset drawn from the seed (`learner analyze --start`).
+    #[serde(default)]
+    pub start: Option<String>,
+    /// The learner process's [`crate::transport::process_instance`] (0: unknown): a new one under
+    /// a known id is a restart, and the predecessor's leases end.
+    #[serde(default)]
+    pub instance: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -185,6 +198,9 @@ pub struct Assignment {
     /// Per slot: each slot runs this many steps (the last one marked `is_last`) or episodes.
     pub amount: LeaseAmount,
     pub seed: u64,
+    /// The lease's start state ([`LeaseRequest::start`]).
+    #[serde(default)]
+    pub start: Option<String>,
 }
 
 /// Where a batch comes from.
@@ -288,6 +304,8 @@ mod tests {
             amount: LeaseAmount::Steps(5000),
             seed: 3,
             regime: Some("active".into()),
+            start: None,
+            instance: 9,
         });
         let env: Envelope<Request> = decode(&encode(17, &req)).unwrap();
         assert_eq!((env.version, env.id, env.body), (CONTROL_VERSION, 17, req));

@@ -89,6 +89,8 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
                 amount: LeaseAmount::Episodes(4),
                 seed: 1,
                 regime: Some("active".into()),
+                start: None,
+                instance: 1,
             })),
             control::encode(2, &Request::RegisterActor(ActorRegistration {
                 actor: "a".into(),

@@ -1084,6 +1084,14 @@ impl ControlClient {
     }
 }
 
+/// This process's instance: random, drawn once per process. A learner sends it with its lease
+/// requests and heartbeats, so the buffer-server tells a learner restarted under its id from the
+/// one before it (and ends the predecessor's leases at once).
+pub fn process_instance() -> u64 {
+    static INSTANCE: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    *INSTANCE.get_or_init(|| random_u64().max(1))
+}
+
 /// A random u64 from the OS, for writer epochs.
 fn random_u64() -> u64 {
     let mut buf = [0u8; 8];

@@ -57,13 +57,37 @@ fn final_policies_play_from_the_same_start_and_every_step_is_scored() {
     let v8 = ok("analyze", &run(&exp, "analyze", &["analyze", "--learners", "active", "--seed", "8", "--out", &exp.run_dir.join("seed8.jsonl").display().to_string()]));
     assert_ne!(v8["learners"][0]["start_obs_hash"], learners[0]["start_obs_hash"], "{v8}");
 
+    // From a state file (`actor replay`'s S.json): every learner starts exactly there, whatever
+    // the seed; the position the first step shows is the file's qpos (as f32).
+    let state = exp.run_dir.join("start.json");
+    std::fs::write(&state, r#"{"qpos": [0.21, -0.17], "qvel": [0.5, 0.0], "act": [], "qacc_warmstart": [0.0, 0.0], "time": 0.0, "task": {}}"#).unwrap();
+    let state_s = state.display().to_string();
+    let from = exp.run_dir.join("from-state.jsonl");
+    let vs = ok("analyze", &run(&exp, "analyze", &["analyze", "--learners", "active,passive", "--seed", "7", "--start", &state_s, "--out", &from.display().to_string()]));
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(&from).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    for id in ["active", "passive"] {
+        let first = rows.iter().find(|r| r["learner"] == id).unwrap();
+        assert_eq!(first["t"], 0);
+        let pos: Vec<f32> = first["position"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+        assert_eq!(pos, [0.21f32, -0.17f32], "{id} starts at the file's qpos: {first}");
+    }
+    assert_eq!(vs["learners"][0]["start_obs_hash"], vs["learners"][1]["start_obs_hash"], "{vs}");
+    assert_ne!(vs["learners"][0]["start_obs_hash"], learners[0]["start_obs_hash"], "not the seed's start: {vs}");
+    // A state that does not fit the env (3 qpos values) is named, by the actor and in the error.
+    std::fs::write(&state, r#"{"qpos": [0.1, 0.1, 0.1], "qvel": [0.0, 0.0], "act": [], "qacc_warmstart": [0.0, 0.0], "time": 0.0}"#).unwrap();
+    let bad = run(&exp, "analyze", &["analyze", "--learners", "active", "--start", &state_s]);
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("start.json") && err.contains("dmc/point_mass_maze"), "{err}");
+
     // A learner that does not exist is named, and nothing is leased for the others.
     let bad = run(&exp, "analyze", &["analyze", "--learners", "active,nosuch"]);
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && err.contains("nosuch"), "{err}");
 
     a0.interrupt();
-    a0.finish(Duration::from_secs(30));
+    let log = a0.finish(Duration::from_secs(30));
+    let log = String::from_utf8_lossy(&log.stderr);
+    assert!(log.contains("start state does not fit") && log.contains("qpos has 3 values"), "the actor says why: {log}");
     server.interrupt();
     server.finish(Duration::from_secs(30));
 }

@@ -79,17 +79,32 @@ fn eval_leases_store_nothing_train_leases_store_every_step_and_a_dead_holder_fre
     assert_eq!(active["duplicates"], 0);
 }
 
-/// A holder killed mid-lease and started again under its id (as a resumed learner is) gets its
-/// next lease served: the actor reads the new process's actions, not its dead predecessor's stream,
-/// and starts the slots only once that new process reads its steps.
+/// A holder killed mid-lease and started again at once under its id (as a resumed learner is)
+/// gets its next lease served: the server ends the predecessor's lease at the new process's first
+/// word (not after a timeout: both are long here), and the actor reads the new process's actions,
+/// not its dead predecessor's stream, and starts the slots only once that new process reads its
+/// steps.
+/// The buffer-server's metric line of eval slots leased now.
+fn eval_slots_leased(exp: &Experiment) -> String {
+    let Ok(addr) = std::fs::read_to_string(exp.run_dir.join("metrics-buffer-server.addr")) else { return String::new() };
+    let metrics = tests::http_get(&addr, "/metrics");
+    metrics.lines().find(|l| l.starts_with("buffer_server_leased") && l.contains("mode=\"eval\"")).unwrap_or("").to_owned()
+}
+
 #[test]
 fn a_holder_restarted_under_its_id_is_served_by_a_fresh_handshake() {
-    let exp = experiment("leases3");
+    let exp = Experiment::new("leases3").with_sets(&["buffer.lease_timeout_ms=20000", "actor.action_timeout_ms=20000"]);
     let server = exp.server();
     let actor = exp.actor(2);
     for round in 0..3 {
         let doomed = exp.act("same", &["--slots", "2", "--episodes", "1000000", "--mode", "eval"]);
-        std::thread::sleep(Duration::from_millis(1500));
+        // Killed once it holds its lease (the server's gauge of leased eval slots says 2).
+        let deadline = std::time::Instant::now() + Duration::from_secs(60);
+        while !eval_slots_leased(&exp).contains("} 2") {
+            assert!(std::time::Instant::now() < deadline, "round {round}: the holder got no lease: {}", eval_slots_leased(&exp));
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        std::thread::sleep(Duration::from_millis(300));
         drop(doomed);
         let again = last_json("learner act again", &exp.act("same", &["--slots", "2", "--episodes", "1", "--mode", "eval"]).finish(Duration::from_secs(90)));
         assert_eq!(again["episodes"], 2, "round {round}: {again}");
@@ -101,8 +116,11 @@ fn a_holder_restarted_under_its_id_is_served_by_a_fresh_handshake() {
     assert!(!log.contains("never connected"), "{log}");
     let summary = last_json("actor serve", &out);
     assert_eq!(summary["leases_done"], 3, "{summary}");
+    assert_eq!((summary["leases_revoked"].as_u64(), summary["leases_action_timeout"].as_u64()), (Some(3), Some(0)), "{summary}");
     server.interrupt();
-    server.finish(Duration::from_secs(30));
+    let log = server.finish(Duration::from_secs(30));
+    let log = String::from_utf8_lossy(&log.stderr);
+    assert_eq!(log.matches("its predecessor's leases end").count(), 3, "{log}");
 }
 
 #[test]

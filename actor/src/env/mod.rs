@@ -99,6 +99,12 @@ pub trait Env: Send {
         step.obs.write_bytes(scratch);
         (step.info(), scratch)
     }
+    /// [`Env::reset_into`] at a given state instead of one drawn from the seed: `start` is the
+    /// JSON of an `actor replay` state file (`seed` seeds what the episode draws later). Only DMC
+    /// envs have one; an error says why the state does not fit.
+    fn reset_at_into<'a>(&'a mut self, _seed: u64, _start: &str, _scratch: &'a mut Vec<u8>) -> Result<(StepInfo, &'a [u8]), String> {
+        Err("only dmc/<task> envs start from a state file".into())
+    }
     /// [`Env::step`] with the observation as the bytes a step record carries (see
     /// [`Env::reset_into`]).
     fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {

@@ -629,6 +629,14 @@ impl Env for DmcEnv {
         (Self::step_info(0.0, true, false), scratch)
     }
 
+    fn reset_at_into<'a>(&'a mut self, seed: u64, start: &str, scratch: &'a mut Vec<u8>) -> Result<(StepInfo, &'a [u8]), String> {
+        let state: replay::StartState = serde_json::from_str(start).map_err(|e| format!("not a valid start state (an `actor replay` S.json): {e}"))?;
+        self.rng = Rng::new(seed);
+        self.set_start(&state)?;
+        self.write_observation(scratch);
+        Ok((Self::step_info(0.0, true, false), scratch))
+    }
+
     fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         self.set_ctrl(action);
         let (reward, last) = self.control_steps_with_ctrl();
