@@ -141,6 +141,19 @@ impl Recording {
         Ok(Self { meta, path, file, entries })
     }
 
+    /// Keeps batches `..at` only: the file as it was is copied to `<name>.rec.from-<at>` first
+    /// (nothing recorded is deleted), then cut to `at` entries. Returns the copy's path.
+    pub fn set_aside_from(&mut self, at: u64) -> Result<PathBuf, StoreError> {
+        let name = self.path.file_name().expect("a recording file").to_string_lossy().into_owned();
+        let copy = self.path.with_file_name(format!("{name}.from-{at}"));
+        fs::copy(&self.path, &copy).map_err(io(&copy))?;
+        File::open(&copy).and_then(|f| f.sync_all()).map_err(io(&copy))?;
+        let len = MAGIC.len() + at as usize * entry_bytes(self.meta.batch_size);
+        self.file.set_len(len as u64).and_then(|_| self.file.sync_data()).map_err(io(&self.path))?;
+        self.entries.truncate(at as usize);
+        Ok(copy)
+    }
+
     /// Appends batch `entries.len()` and makes it durable. Returns its index.
     pub fn append(&mut self, windows: Vec<RecordedWindow>) -> Result<u64, StoreError> {
         let index = self.entries.len() as u64;
@@ -214,6 +227,26 @@ mod tests {
         last[MAGIC.len() + 4 * size + 20] ^= 1;
         fs::write(&path, &last).unwrap();
         assert_eq!(Recording::load(&dir, "r").unwrap().entries.len(), 4);
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn batches_set_aside_from_an_index_are_copied_first_and_recording_goes_on_from_there() {
+        let dir = std::env::temp_dir().join(format!("tandem-rec-aside-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 1, batch_length: 4, learner: "a".into() };
+        let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: s }];
+        let mut rec = Recording::open(&dir, meta).unwrap();
+        for i in 0..5 {
+            rec.append(w(i)).unwrap();
+        }
+        let before = fs::read(dir.join("r.rec")).unwrap();
+        let copy = rec.set_aside_from(3).unwrap();
+        assert_eq!(copy, dir.join("r.rec.from-3"));
+        assert_eq!(fs::read(&copy).unwrap(), before, "the copy is the file as it was");
+        assert_eq!(rec.entries, vec![w(0), w(1), w(2)]);
+        assert_eq!(rec.append(w(30)).unwrap(), 3);
+        assert_eq!(Recording::load(&dir, "r").unwrap().entries, vec![w(0), w(1), w(2), w(30)], "on disk too");
         let _ = fs::remove_dir_all(&dir);
     }
 }

@@ -722,7 +722,7 @@ impl BufferServer {
         let (index, to_record) = match &req.mode {
             BatchMode::Replay { index, .. } => (Some(*index), None),
             BatchMode::Sample => (None, None),
-            BatchMode::Record { recording } => match record_entry(&self.config, &mut self.recordings, recording, req, &src, ds, ov.as_deref(), &windows) {
+            BatchMode::Record { recording, .. } => match record_entry(&self.config, &mut self.recordings, recording, req, &src, ds, ov.as_deref(), &windows) {
                 Ok((i, entry)) => (Some(i), Some((recording.clone(), entry))),
                 Err(now) => return Ok(now),
             },
@@ -1018,6 +1018,18 @@ fn record_entry(
     if (rec.meta.dataset.as_str(), rec.meta.view.as_str()) != (dataset.as_str(), view_name.as_str()) {
         let (d, v) = (&rec.meta.dataset, &rec.meta.view);
         return fail(ErrorCode::Malformed, format!("recording {recording:?} is of dataset {d:?} view {v:?}; the request asks for {dataset:?} view {view_name:?}: use another recording name"));
+    }
+    if let BatchMode::Record { at: Some(at), .. } = req.mode {
+        let len = rec.entries.len() as u64;
+        if at > len {
+            return fail(ErrorCode::Malformed, format!("learner {:?} is at batch {at}, but recording {recording:?} holds {len}: batches {len}..{at} are missing (another learner's folder, or a recording restored from elsewhere?)", req.learner));
+        }
+        if at < len {
+            match rec.set_aside_from(at) {
+                Ok(kept) => tracing::warn!(recording, learner = %req.learner, at, set_aside = len - at, copy = %kept.display(), "the learner resumed at batch {at} (killed after its checkpoint): the recorded batches of the updates it lost are set aside; recording from {at} on"),
+                Err(e) => return fail(ErrorCode::Internal, format!("recording {recording:?}: {e}")),
+            }
+        }
     }
     Ok((rec.entries.len() as u64, entry))
 }

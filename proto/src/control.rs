@@ -208,8 +208,15 @@ pub struct Assignment {
 pub enum BatchMode {
     /// Sample uniformly; not recorded.
     Sample,
-    /// Sample and append the windows to the named recording.
-    Record { recording: String },
+    /// Sample and append the windows to the named recording. `at`: the batch index the learner
+    /// is at (its update count). A recording longer than that holds batches of updates the learner
+    /// lost (killed after its checkpoint): the server sets them aside and records from `at` on; a
+    /// shorter one is an error.
+    Record {
+        recording: String,
+        #[serde(default)]
+        at: Option<u64>,
+    },
     /// Return batch `index` of the named recording, byte-identical.
     Replay { recording: String, index: u64 },
 }

@@ -94,6 +94,9 @@ fn assert_eval_lines(exp: &Experiment, id: &str) -> Vec<serde_json::Value> {
         assert!(ratio.is_finite() && ratio > 0.0, "{id}: {line}");
         assert_eq!(line["episodes"], 4, "{line}");
     }
+    // A resumed learner's curve goes on from its checkpoint once: what a killed run wrote after
+    // it is set aside.
+    assert!(lines.windows(2).all(|w| w[0]["env_steps"].as_u64() < w[1]["env_steps"].as_u64()), "{id}: one evaluation per point: {lines:?}");
     lines
 }
 
@@ -103,7 +106,13 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     let exp = Experiment::new("regimes");
     let server = exp.server();
     let a0 = actor(&exp, "a0", "active", 6);
+    // The Active killed (-9) mid-run and resumed: its recording is cut back to its checkpoint (the
+    // batches of the updates it lost set aside), so the Tandem below still replays every batch.
+    kill_after(&exp, learner(&exp, "active", "active", &["--max-env-steps", "1000"]), 130);
     let active = finish(learner(&exp, "active", "active", &["--max-env-steps", "1000"]), Duration::from_secs(600));
+    assert_eq!(active["resumed"], true, "{active}");
+    let set_aside = std::fs::read_dir(exp.run_dir.join("recordings")).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("active.rec.from-")).count();
+    assert_eq!(set_aside, 1, "the lost updates' batches are kept aside: {:?}", std::fs::read_dir(exp.run_dir.join("recordings")).unwrap().collect::<Vec<_>>());
     let a0 = stop(a0);
     let (updates, env_steps) = (active["updates"].as_u64().unwrap(), active["env_steps"].as_u64().unwrap());
     let stored = dataset_steps(&exp, "active").unwrap();
@@ -297,6 +306,35 @@ fn tandem_and_tandem_same_wm_beside_a_running_active_replay_every_batch_as_it_is
     assert!(!train.is_empty() && train.iter().all(|m| m["time/wm_publish"].as_f64().is_some_and(|t| t >= 0.0)), "the Active times its world-model publishing: {train:?}");
     let err = refused(&exp, "tsame2", "tandem_same_wm", &[]);
     assert!(err.contains("has stopped") && err.contains("live"), "{err}");
+    stop(a0);
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+}
+
+/// Issue 12 item 8: an Active killed (-9) before its first checkpoint starts again from update 0
+/// on its folder: its first curve and its recording are set aside (kept), one curve follows, and
+/// a Tandem replays every batch of the run that finished.
+#[test]
+fn an_active_killed_before_its_first_checkpoint_starts_again_clean_on_its_folder() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let exp = Experiment::new("nockpt");
+    let server = exp.server();
+    let a0 = actor(&exp, "a0", "active", 6);
+    let run = ["--max-env-steps", "400", "--set", "learner.checkpoint_every_updates=1000"];
+    kill_after(&exp, learner(&exp, "active", "active", &run), 20);
+    assert!(!exp.run_dir.join("active/checkpoint").exists());
+    let active = finish(learner(&exp, "active", "active", &run), Duration::from_secs(600));
+    assert_eq!(active["resumed"], false, "{active}");
+    let train: Vec<u64> = metrics(&exp, "active").iter().filter(|m| m["kind"] == "train").map(|m| m["updates"].as_u64().unwrap()).collect();
+    assert!(!train.is_empty() && train.windows(2).all(|w| w[0] < w[1]), "one curve: {train:?}");
+    assert!(exp.run_dir.join("active/metrics.jsonl.after-0").exists(), "the first curve is kept aside");
+    assert!(exp.run_dir.join("recordings/active.rec.from-0").exists(), "the first recording is kept aside");
+    let updates = active["updates"].as_u64().unwrap();
+    assert_eq!(std::fs::metadata(exp.run_dir.join("active/batch_hashes.bin")).unwrap().len(), 8 * updates);
+    let ev = actor(&exp, "ev", "evalonly", 2);
+    let t = finish(learner(&exp, "tandem", "tandem", &[]), Duration::from_secs(600));
+    assert_eq!((t["updates"].as_u64(), t["running_hash"].as_str()), (Some(updates), active["running_hash"].as_str()), "{t} vs {active}");
+    stop(ev);
     stop(a0);
     server.interrupt();
     server.finish(Duration::from_secs(30));

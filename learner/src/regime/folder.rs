@@ -168,8 +168,47 @@ impl HashLog {
 }
 
 /// Appends one JSON line.
+/// Keeps the lines of `path` that `keep` accepts: the file as it was is copied to
+/// `<path>.<suffix>` first, when any line goes. Returns how many lines went.
+pub fn keep_jsonl(path: &Path, suffix: &str, keep: impl Fn(&serde_json::Value) -> bool) -> anyhow::Result<usize> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(0) };
+    let (kept, gone): (Vec<&str>, Vec<&str>) = text.lines().filter(|l| !l.trim().is_empty()).partition(|l| serde_json::from_str(l).map_or(true, |v| keep(&v)));
+    if gone.is_empty() {
+        return Ok(0);
+    }
+    let copy = path.with_file_name(format!("{}.{suffix}", path.file_name().expect("a file").to_string_lossy()));
+    std::fs::copy(path, &copy).with_context(|| format!("cannot copy {} to {}", path.display(), copy.display()))?;
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept.iter().map(|l| format!("{l}\n")).collect::<String>()).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))?;
+    Ok(gone.len())
+}
+
 pub fn append_jsonl(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("cannot append to {}", path.display()))?;
     writeln!(f, "{value}")?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lines_that_go_are_kept_in_a_copy_and_the_rest_stays_in_order() {
+        let dir = std::env::temp_dir().join(format!("tandem-keep-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("metrics.jsonl");
+        for i in 0..6 {
+            append_jsonl(&path, &serde_json::json!({"kind": "train", "env_steps": i})).unwrap();
+        }
+        let before = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(keep_jsonl(&path, "after-9", |_| true).unwrap(), 0);
+        assert!(!dir.join("metrics.jsonl.after-9").exists(), "nothing goes: no copy");
+        assert_eq!(keep_jsonl(&path, "after-3", |l| l["env_steps"].as_u64() <= Some(3)).unwrap(), 2);
+        assert_eq!(std::fs::read_to_string(dir.join("metrics.jsonl.after-3")).unwrap(), before);
+        let kept: Vec<u64> = std::fs::read_to_string(&path).unwrap().lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["env_steps"].as_u64().unwrap()).collect();
+        assert_eq!(kept, [0, 1, 2, 3]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -44,7 +44,7 @@ use crate::batch::BatchClient;
 use crate::leasing::{HeartbeatThread, Held, LeaseClient};
 use crate::preset::Preset;
 use crate::run::{spaces, LearnerMetrics, RunSummary};
-use folder::{append_jsonl, Folder, HashLog, RunInfo};
+use folder::{append_jsonl, keep_jsonl, Folder, HashLog, RunInfo};
 use lockstep::Lockstep;
 use schedule::{Collections, Schedule};
 use source::BatchSource;
@@ -209,6 +209,16 @@ impl<'a> Run<'a> {
             tracing::info!(updates = agent.updates(), env_steps = state.env_steps, "resumed from the checkpoint");
         } else if opts.regime == Regime::Active {
             agent.save(&folder.init()).context("cannot keep the update-0 weights (init/)")?;
+        }
+        // Lines a killed run wrote after its checkpoint (or, with none, all of them) are set
+        // aside: the curve goes on from the checkpoint once, not twice.
+        let (done_steps, next_eval) = (state.env_steps, state.next_eval);
+        let gone = keep_jsonl(&folder.metrics(), &format!("after-{}", agent.updates()), |l| {
+            let at = l["env_steps"].as_u64().unwrap_or(0);
+            if l["kind"] == "eval" { at < next_eval && state_exists } else { at <= done_steps && state_exists }
+        })?;
+        if gone > 0 {
+            tracing::warn!(lines = gone, updates = agent.updates(), "metrics.jsonl: lines written after the checkpoint (by a run that was killed) are set aside in metrics.jsonl.after-<updates>");
         }
         Folder::write_json(&folder.run_info(), &parts.info)?;
         let _ = std::fs::remove_file(folder.summary());

@@ -54,7 +54,7 @@ impl BatchSource {
     ) -> anyhow::Result<Option<Fetched>> {
         let (dataset, view) = self.view();
         let (mode, timeout_ms) = match self {
-            BatchSource::Record { recording, .. } => (BatchMode::Record { recording: recording.clone() }, 0),
+            BatchSource::Record { recording, .. } => (BatchMode::Record { recording: recording.clone(), at: Some(update) }, 0),
             BatchSource::Sample { .. } => (BatchMode::Sample, 0),
             BatchSource::Replay { recording, .. } => (BatchMode::Replay { recording: recording.clone(), index: update }, 500),
         };

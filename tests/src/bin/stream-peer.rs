@@ -150,7 +150,7 @@ fn main() -> anyhow::Result<()> {
                     learner: learner.clone(),
                     dataset: dataset.clone(),
                     view: view.clone(),
-                    mode: BatchMode::Record { recording: recording.into() },
+                    mode: BatchMode::Record { recording: recording.into(), at: None },
                     batch_size: b,
                     batch_length: t,
                     timeout_ms,
@@ -178,7 +178,7 @@ fn main() -> anyhow::Result<()> {
             for i in 0..count {
                 let mode = match mode.split_once(':') {
                     None if mode == "sample" => BatchMode::Sample,
-                    Some(("record", name)) => BatchMode::Record { recording: name.into() },
+                    Some(("record", name)) => BatchMode::Record { recording: name.into(), at: None },
                     Some(("replay", name)) => BatchMode::Replay { recording: name.into(), index: i },
                     _ => anyhow::bail!("bad mode {mode:?}"),
                 };
