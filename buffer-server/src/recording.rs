@@ -119,7 +119,9 @@ impl Recording {
                 break;
             }
             let e = &bytes[pos..pos + size];
-            let windows = (0..meta.batch_size as usize)
+            // A hole (row count 0): a batch the learner got whose entry the server lost.
+            let rows = if u32::from_le_bytes(e[8..12].try_into().expect("4 bytes")) == 0 { 0 } else { meta.batch_size as usize };
+            let windows = (0..rows)
                 .map(|r| {
                     let w = &e[16 + 16 * r..32 + 16 * r];
                     RecordedWindow {
@@ -154,10 +156,18 @@ impl Recording {
         Ok(copy)
     }
 
-    /// Appends batch `entries.len()` and makes it durable. Returns its index.
+    /// Appends a *hole* at batch `entries.len()`: a batch the learner trained on whose entry was
+    /// lost (the server stopped between delivering and recording it). Replaying it is an error
+    /// that says so; the indices after it stay the learner's update counts.
+    pub fn append_hole(&mut self) -> Result<u64, StoreError> {
+        self.append(Vec::new())
+    }
+
+    /// Appends batch `entries.len()` (empty `windows`: a hole) and makes it durable. Returns its
+    /// index.
     pub fn append(&mut self, windows: Vec<RecordedWindow>) -> Result<u64, StoreError> {
         let index = self.entries.len() as u64;
-        let mut e = Vec::with_capacity(entry_bytes(windows.len() as u32));
+        let mut e = Vec::with_capacity(entry_bytes(self.meta.batch_size));
         e.extend_from_slice(&index.to_le_bytes());
         e.extend_from_slice(&(windows.len() as u32).to_le_bytes());
         e.extend_from_slice(&self.meta.batch_length.to_le_bytes());
@@ -167,6 +177,8 @@ impl Recording {
             e.extend_from_slice(&w.slot.to_le_bytes());
             e.extend_from_slice(&w.first_seq.to_le_bytes());
         }
+        // Entries are all of one size: a hole is padded.
+        e.resize(entry_bytes(self.meta.batch_size) - 4, 0);
         let crc = crc32fast::hash(&e);
         e.extend_from_slice(&crc.to_le_bytes());
         use std::io::Seek;
@@ -247,6 +259,21 @@ mod tests {
         assert_eq!(rec.entries, vec![w(0), w(1), w(2)]);
         assert_eq!(rec.append(w(30)).unwrap(), 3);
         assert_eq!(Recording::load(&dir, "r").unwrap().entries, vec![w(0), w(1), w(2), w(30)], "on disk too");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_hole_keeps_the_indices_and_reads_back_as_an_empty_entry() {
+        let dir = std::env::temp_dir().join(format!("tandem-rec-hole-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
+        let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: s }; 2];
+        let mut rec = Recording::open(&dir, meta).unwrap();
+        rec.append(w(0)).unwrap();
+        assert_eq!(rec.append_hole().unwrap(), 1);
+        assert_eq!(rec.append(w(2)).unwrap(), 2);
+        assert_eq!(fs::metadata(dir.join("r.rec")).unwrap().len() as usize, MAGIC.len() + 3 * entry_bytes(2), "entries are of one size");
+        assert_eq!(Recording::load(&dir, "r").unwrap().entries, vec![w(0), vec![], w(2)]);
         let _ = fs::remove_dir_all(&dir);
     }
 }

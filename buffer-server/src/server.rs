@@ -970,6 +970,9 @@ fn choose_windows(
             let Some(entry) = rec.entries.get(*index as usize) else {
                 return Err(BatchOutcome::NotYet(format!("batch {index} of recording {recording:?} is not recorded ({} are)", rec.entries.len())));
             };
+            if entry.is_empty() {
+                return fail(ErrorCode::Malformed, format!("batch {index} of recording {recording:?} was lost: its learner trained on it, but the buffer-server stopped before recording it; a Tandem cannot replay this recording past batch {index}"));
+            }
             // A recorded window stays valid whatever the view's bounds are now (evicted steps
             // stay on disk and in the index).
             match resolve_windows(&ds.index, ov.map(|o| &o.index), entry, t) {
@@ -1022,7 +1025,15 @@ fn record_entry(
     if let BatchMode::Record { at: Some(at), .. } = req.mode {
         let len = rec.entries.len() as u64;
         if at > len {
-            return fail(ErrorCode::Malformed, format!("learner {:?} is at batch {at}, but recording {recording:?} holds {len}: batches {len}..{at} are missing (another learner's folder, or a recording restored from elsewhere?)", req.learner));
+            // The learner trained on batches whose entries never reached the file (this server
+            // stopped between delivering and recording them): holes keep the indices the learner's
+            // update counts, and a Tandem replaying one stops there with an error naming it.
+            tracing::error!(recording, learner = %req.learner, at, holes = at - len, "the learner is past the recording's end: batches {len}..{at} were delivered but never recorded; they are marked lost (a Tandem cannot replay past batch {len})");
+            for _ in len..at {
+                if let Err(e) = rec.append_hole() {
+                    return fail(ErrorCode::Internal, format!("recording {recording:?}: {e}"));
+                }
+            }
         }
         if at < len {
             match rec.set_aside_from(at) {

@@ -211,7 +211,7 @@ pub enum BatchMode {
     /// Sample and append the windows to the named recording. `at`: the batch index the learner
     /// is at (its update count). A recording longer than that holds batches of updates the learner
     /// lost (killed after its checkpoint): the server sets them aside and records from `at` on; a
-    /// shorter one is an error.
+    /// shorter one (the server stopped between delivering and recording) gets holes up to `at`.
     Record {
         recording: String,
         #[serde(default)]

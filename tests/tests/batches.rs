@@ -59,6 +59,25 @@ fn check_batches(name: &str, v: &serde_json::Value, count: usize) {
     assert_eq!(v["first_flags_ok"], true, "{name}: is_first must mark exactly the reset observations");
 }
 
+/// A learner past its recording's end (the server stopped between delivering batches and
+/// recording them) goes on: the lost batches become holes, so indices stay its update counts, and
+/// a replay stops at the first hole, naming it. A learner behind the end (resumed from an older
+/// checkpoint) gets the batches after its index set aside, copied first.
+#[test]
+fn a_recording_follows_its_learners_update_count_with_holes_ahead_and_set_aside_behind() {
+    let exp = WithData::new("recholes");
+    let ahead = last_json("ahead", &exp.learner("ahead", "full", "record-at:r:2", 3).finish(Duration::from_secs(60)));
+    check_batches("ahead", &ahead, 3);
+    let out = exp.learner("tandem", "full", "replay:r", 5).finish(Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("batch 0 of recording") && err.contains("was lost: its learner trained on it"), "{err}");
+    // Behind: at batch 3 of 5 recorded; 3 and 4 are set aside and recorded anew.
+    let behind = last_json("behind", &exp.learner("behind", "full", "record-at:r:3", 1).finish(Duration::from_secs(60)));
+    check_batches("behind", &behind, 1);
+    assert!(exp.run_dir.join("recordings/r.rec.from-3").exists());
+    assert_eq!(std::fs::metadata(exp.run_dir.join("recordings/r.rec")).unwrap().len(), std::fs::metadata(exp.run_dir.join("recordings/r.rec.from-3")).unwrap().len() - (16 + 16 * 4 + 4));
+}
+
 #[test]
 fn a_tandem_learner_sees_the_same_batches_as_active() {
     let exp = WithData::new("tandemafter");

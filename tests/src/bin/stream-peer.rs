@@ -179,6 +179,11 @@ fn main() -> anyhow::Result<()> {
                 let mode = match mode.split_once(':') {
                     None if mode == "sample" => BatchMode::Sample,
                     Some(("record", name)) => BatchMode::Record { recording: name.into(), at: None },
+                    // `record-at:<name>:<n>`: the i-th request says it is at batch n + i.
+                    Some(("record-at", rest)) => {
+                        let (name, n) = rest.split_once(':').ok_or_else(|| anyhow::anyhow!("record-at:<name>:<n>"))?;
+                        BatchMode::Record { recording: name.into(), at: Some(n.parse::<u64>()? + i) }
+                    }
                     Some(("replay", name)) => BatchMode::Replay { recording: name.into(), index: i },
                     _ => anyhow::bail!("bad mode {mode:?}"),
                 };
