@@ -84,6 +84,8 @@ pub struct RunSummary {
     /// Collections of its own data (Passive with `--interact`) and the steps they stored.
     pub collections: u64,
     pub self_generated_steps: u64,
+    /// The env actions of those collections (stored steps less episode starts).
+    pub self_generated_actions: u64,
     pub resumed: bool,
     pub seconds: f64,
 }

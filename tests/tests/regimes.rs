@@ -30,7 +30,7 @@ const EVAL_KEYS: &[&str] = &[
     "eval_wm", "eval_wm/vector", "eval_wm/rew", "eval_wm/con", "eval_wm/dyn", "eval_wm/rep",
     "train_wm", "train_wm/vector", "train_wm/rew", "train_wm/con", "train_wm/dyn", "train_wm/rep",
     "eval_policy_input", "train_policy_input",
-    "ood_ratio", "value", "mc_return", "value_error", "self_generated_steps", "self_generated_pct", "collections",
+    "ood_ratio", "value", "mc_return", "value_error", "self_generated_steps", "self_generated_actions", "self_generated_pct", "collections",
 ];
 
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -182,6 +182,13 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
         // again after the resume), so one collection may be short.
         let least = 204 * (collections - u64::from(id == "pfixed" && collections > 0));
         assert!((least..=232 * collections).contains(&added), "{id}: {s}");
+        // Env actions: learner.collect_steps (200) per collection, the paper's 2K (the cut-short
+        // one of pfixed counts the actions the resumed learner saw).
+        let actions = s["self_generated_actions"].as_u64().unwrap();
+        match id {
+            "pfixed" => assert!(actions <= 200 * collections, "{id}: {s}"),
+            _ => assert_eq!(actions, 200 * collections, "{id}: {s}"),
+        }
         assert_eq!(own["train_steps"].as_u64(), Some(added), "{id}: only collections use train slots: {own}");
         assert_eq!(dataset_steps(&exp, id).unwrap_or(0), added, "{id}: collections go into its own dataset");
         assert_eq!(s["updates"].as_u64(), Some(updates), "{id}: {s}");

@@ -374,6 +374,7 @@ impl<'a> Run<'a> {
                 self.metrics.env_steps.inc();
                 if !self.parts.schedule.online {
                     self.state.collections.added_steps += 1;
+                    self.state.collections.added_actions += u64::from(!step.is_first);
                 }
                 if let Some(f) = train.take(step) {
                     let (ret, len) = (f.ret, f.len);
@@ -445,6 +446,7 @@ impl<'a> Run<'a> {
     fn add_collection_keys(&self, line: &mut serde_json::Value) {
         let c = &self.state.collections;
         line["self_generated_steps"] = serde_json::json!(c.added_steps);
+        line["self_generated_actions"] = serde_json::json!(c.added_actions);
         line["collections"] = serde_json::json!(c.started);
         let base = dataset_meta(&self.config.experiment.run_dir, &self.parts.info.dataset).map(|m| m.steps).unwrap_or(0);
         line["self_generated_pct"] = serde_json::json!(if base > 0 { Some(100.0 * c.added_steps as f64 / base as f64) } else { None });
@@ -707,6 +709,7 @@ impl<'a> Run<'a> {
             running_hash: format!("{:016x}", self.batches.running_hash()),
             collections: c.started,
             self_generated_steps: c.added_steps,
+            self_generated_actions: c.added_actions,
             resumed: self.resumed,
             seconds: self.started.elapsed().as_secs_f64(),
         };

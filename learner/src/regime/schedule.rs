@@ -17,8 +17,13 @@ use serde::{Deserialize, Serialize};
 pub struct Collections {
     /// Collections started.
     pub started: u64,
-    /// Self-generated env steps stored (train steps received while collecting).
+    /// Self-generated env steps stored (train steps received while collecting, episode starts
+    /// included: what the dataset gained, as its own step count counts).
     pub added_steps: u64,
+    /// Self-generated env actions (the stored steps less the episode starts): `collect_steps` per
+    /// complete collection, the paper's 2K.
+    #[serde(default)]
+    pub added_actions: u64,
     /// Env steps of the next `fixed:N` collection.
     pub next_fixed: Option<u64>,
 }
