@@ -49,12 +49,14 @@ enum Command {
         /// Folder holding the .npz files.
         #[arg(long)]
         from: PathBuf,
-        /// Env id the episodes come from, e.g. dmc/cheetah_run.
+        /// Env id the episodes come from, e.g. dmc/cheetah_run: the files must hold its
+        /// observations and actions.
         #[arg(long)]
         env: String,
-        /// `discrete:N` or `continuous:DIM[:LOW:HIGH]` (default box [-1, 1]).
+        /// `discrete:N` or `continuous:DIM[:LOW:HIGH]` (default box [-1, 1]); optional, and if
+        /// given it must be the env's action space (a check on what you expect).
         #[arg(long)]
-        action: String,
+        action: Option<String>,
     },
     /// Benchmarks: `bench ipc --json` compares our step stream with raw iceoryx2 and a socket;
     /// `bench ingest --json` compares the server's ingest of image steps with a bare iceoryx2
@@ -107,7 +109,7 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::json!({ "dataset": dataset, "episodes": files, "out": out }));
         }
         Command::Import { run_dir, dataset, from, env, action } => {
-            let spec = parse_action(&action)?;
+            let spec = action.as_deref().map(parse_action).transpose()?;
             let (episodes, steps) = buffer_server::npz::import(&from, &run_dir.join("datasets").join(&dataset), &dataset, &env, spec)?;
             println!("{}", serde_json::json!({ "dataset": dataset, "episodes": episodes, "steps": steps }));
         }
@@ -141,13 +143,19 @@ fn parse_action(s: &str) -> anyhow::Result<proto::control::ActionSpec> {
     let parts: Vec<&str> = s.split(':').collect();
     let bad = || anyhow::anyhow!("--action {s:?}: use discrete:N or continuous:DIM[:LOW:HIGH]");
     Ok(match parts.as_slice() {
-        ["discrete", n] => proto::control::ActionSpec::Discrete { n: n.parse().map_err(|_| bad())? },
-        ["continuous", dim] => proto::control::ActionSpec::Continuous { dim: dim.parse().map_err(|_| bad())?, low: -1.0, high: 1.0 },
-        ["continuous", dim, low, high] => proto::control::ActionSpec::Continuous {
-            dim: dim.parse().map_err(|_| bad())?,
-            low: low.parse().map_err(|_| bad())?,
-            high: high.parse().map_err(|_| bad())?,
+        ["discrete", n] => match n.parse() {
+            Ok(n) if n >= 1 => proto::control::ActionSpec::Discrete { n },
+            _ => return Err(anyhow::anyhow!("--action {s:?}: N must be a whole number of actions >= 1")),
         },
+        ["continuous", dim] => continuous(dim, "-1", "1").ok_or_else(bad)?,
+        ["continuous", dim, low, high] => continuous(dim, low, high).ok_or_else(|| {
+            anyhow::anyhow!("--action {s:?}: DIM must be >= 1 and LOW < HIGH, both finite")
+        })?,
         _ => return Err(bad()),
     })
+}
+
+fn continuous(dim: &str, low: &str, high: &str) -> Option<proto::control::ActionSpec> {
+    let (dim, low, high) = (dim.parse::<u32>().ok()?, low.parse::<f32>().ok()?, high.parse::<f32>().ok()?);
+    (dim >= 1 && low.is_finite() && high.is_finite() && low < high).then_some(proto::control::ActionSpec::Continuous { dim, low, high })
 }

@@ -232,10 +232,21 @@ fn write_episode(path: &Path, meta: &DatasetMeta, ep: Episode) -> Result<(), Npz
 }
 
 /// Imports every `.npz` file of `from` into a new dataset folder `dir` (which must not exist), for
-/// env `env` with the given action spec. Returns (episodes, steps). The dataset is written into a
-/// hidden sibling folder (`.<name>.importing`) and renamed into place only when every file was
-/// read: a failed import leaves nothing behind, and the same command can simply run again.
-pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec) -> Result<(usize, u64), NpzError> {
+/// env `env` (a [`proto::envs`] id) with its action space, or `action` where given (it must be
+/// the env's). Returns (episodes, steps). Each file must be one whole episode of that env, as the
+/// actor would have stored it: the env's observation layout and action space, finite values,
+/// actions inside the space, `is_first` on the first step only, `is_last` on the last only; the
+/// first file that is not names itself, the array, the step and the value. The dataset is written
+/// into a hidden sibling folder (`.<name>.importing`) and renamed into place only when every file
+/// was read: a failed import leaves nothing behind, and the same command can simply run again.
+pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: Option<ActionSpec>) -> Result<(usize, u64), NpzError> {
+    let env_spec = proto::envs::spec(env).map_err(|e| format_err(from, format!("--env: {e}")))?;
+    let action = match action {
+        Some(a) if a != env_spec.action => {
+            return Err(format_err(from, format!("--action {a:?} is not {env}'s action space {:?}; leave --action out to take the env's", env_spec.action)))
+        }
+        _ => env_spec.action.clone(),
+    };
     if dir.exists() {
         return Err(format_err(dir, "a dataset already exists here; import into a new dataset name"));
     }
@@ -245,7 +256,7 @@ pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
-    match import_into(from, &tmp, name, env, action) {
+    match import_into(from, &tmp, name, env_spec, action) {
         Ok(counts) => {
             std::fs::rename(&tmp, dir).map_err(io(dir))?;
             Ok(counts)
@@ -257,7 +268,119 @@ pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec
     }
 }
 
-fn import_into(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpec) -> Result<(usize, u64), NpzError> {
+/// One checked episode file: per-step observation bytes (as a step record carries them), actions,
+/// rewards and flags.
+struct ImportedEpisode {
+    obs_spec: ObsSpec,
+    obs: Vec<u8>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    flags: Vec<u32>,
+}
+
+impl ImportedEpisode {
+    fn len(&self) -> usize {
+        self.reward.len()
+    }
+}
+
+/// Reads `path` and checks it is one whole episode of `env` with action space `action`.
+fn read_episode(path: &Path, env: &proto::envs::EnvSpec, action: &ActionSpec) -> Result<ImportedEpisode, NpzError> {
+    let arrays = read_npz(path)?;
+    let bad = |detail: String| format_err(path, detail);
+    let get = |k: &str| arrays.get(k).ok_or_else(|| bad(format!("missing array {k:?} (DreamerV3 replay keys: image or vector, action, reward, is_first, is_last, is_terminal)")));
+    let reward_array = get("reward")?;
+    let len = match reward_array.shape[..] {
+        [len] if len >= 2 => len,
+        _ => return Err(bad(format!("array \"reward\" has shape {:?}: an episode is (L,) with L >= 2 steps", reward_array.shape))),
+    };
+    let (obs_spec, obs) = match (arrays.get("image"), arrays.get("vector")) {
+        (Some(img), None) if img.descr == "|u1" && img.shape.len() == 4 && img.shape[0] == len => {
+            let [_, h, w, c] = img.shape[..] else { unreachable!() };
+            (ObsSpec::Image { height: h as u32, width: w as u32, channels: c as u32 }, img.data.clone())
+        }
+        (None, Some(vec)) if vec.shape.len() == 2 && vec.shape[0] == len => {
+            let values = vec.to_f32();
+            if let Some(i) = values.iter().position(|x| !x.is_finite()) {
+                return Err(bad(format!("array \"vector\" step {}: value {} is not finite", i / vec.shape[1], values[i])));
+            }
+            (ObsSpec::Vector { dim: vec.shape[1] as u32 }, values.iter().flat_map(|x| x.to_le_bytes()).collect())
+        }
+        _ => return Err(bad(format!("needs `image` ({len},H,W,C) uint8 or `vector` ({len},D), not both"))),
+    };
+    if !env.has_obs(&obs_spec) {
+        let vision = env.vision.as_ref().map_or(String::new(), |v| format!(" or {v:?}"));
+        return Err(bad(format!("observations {obs_spec:?} are not {}'s ({:?}{vision}): data of another env?", env.id, env.proprio)));
+    }
+    let reward = reward_array.to_f32();
+    if let Some(i) = reward.iter().position(|x| !x.is_finite()) {
+        return Err(bad(format!("array \"reward\" step {i}: value {} is not finite", reward[i])));
+    }
+    let action = read_actions(get("action")?, len, action).map_err(bad)?;
+    let flags = read_flags(&arrays, len).map_err(bad)?;
+    Ok(ImportedEpisode { obs_spec, obs, action, reward, flags })
+}
+
+/// The `action` array as f32 values, checked against the action space.
+fn read_actions(array: &Array, len: usize, spec: &ActionSpec) -> Result<Vec<f32>, String> {
+    let values = array.to_f32();
+    match *spec {
+        ActionSpec::Discrete { n } => {
+            if array.shape != [len] {
+                return Err(format!("array \"action\" has shape {:?}; discrete actions are ({len},) indices", array.shape));
+            }
+            if let Some(i) = values.iter().position(|a| !(a.fract() == 0.0 && *a >= 0.0 && *a < n as f32)) {
+                return Err(format!("array \"action\" step {i}: {} is not an action index in 0..{n}", values[i]));
+            }
+        }
+        ActionSpec::Continuous { dim, low, high } => {
+            if array.shape != [len, dim as usize] {
+                return Err(format!("array \"action\" has shape {:?}; this env's actions are ({len}, {dim})", array.shape));
+            }
+            if let Some(i) = values.iter().position(|a| !(a.is_finite() && (low..=high).contains(a))) {
+                return Err(format!("array \"action\" step {}: {} is outside the action box [{low}, {high}]", i / dim as usize, values[i]));
+            }
+        }
+    }
+    Ok(values)
+}
+
+/// Step flags from `is_first`, `is_last`, `is_terminal`: one whole episode, `is_first` on step 0
+/// only, `is_last` on the last step only, `is_terminal` (which implies `is_last`) nowhere else.
+fn read_flags(arrays: &HashMap<String, Array>, len: usize) -> Result<Vec<u32>, String> {
+    let mut flags = vec![0u32; len];
+    for (key, bit) in [("is_first", step_flags::IS_FIRST), ("is_last", step_flags::IS_LAST), ("is_terminal", step_flags::IS_TERMINAL)] {
+        let array = arrays.get(key).ok_or_else(|| format!("missing array {key:?}"))?;
+        if array.shape != [len] {
+            return Err(format!("array {key:?} has shape {:?}, not ({len},)", array.shape));
+        }
+        for (f, v) in flags.iter_mut().zip(array.to_f32()) {
+            if v != 0.0 {
+                *f |= bit;
+            }
+        }
+    }
+    let last = len - 1;
+    for (i, f) in flags.iter_mut().enumerate() {
+        let (first, is_last, terminal) = (*f & step_flags::IS_FIRST != 0, *f & step_flags::IS_LAST != 0, *f & step_flags::IS_TERMINAL != 0);
+        let problem = match i {
+            0 if !first => Some("the first step lacks is_first"),
+            i if i > 0 && first => Some("is_first after the first step: one file holds one episode (split it)"),
+            i if i < last && (is_last || terminal) => Some("is_last or is_terminal before the last step: one file holds one episode (split it)"),
+            i if i == last && !(is_last || terminal) => Some("the last step lacks is_last: only whole episodes are imported"),
+            _ => None,
+        };
+        if let Some(p) = problem {
+            return Err(format!("step {i}: {p}"));
+        }
+        if terminal {
+            *f |= step_flags::IS_LAST;
+        }
+    }
+    Ok(flags)
+}
+
+fn import_into(from: &Path, dir: &Path, name: &str, env: &proto::envs::EnvSpec, action: ActionSpec) -> Result<(usize, u64), NpzError> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(from)
         .map_err(io(from))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -270,38 +393,18 @@ fn import_into(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpe
     let mut meta: Option<DatasetMeta> = None;
     let (mut writer, _) = DatasetWriter::open(dir, 1024, proto::config::FsyncPolicy::Chunk)?;
     let mut steps = 0u64;
+    let (action_kind, action_len) = match action {
+        ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1usize),
+        ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim as usize),
+    };
     for (slot, path) in files.iter().enumerate() {
-        let arrays = read_npz(path)?;
-        let get = |k: &str| arrays.get(k).ok_or_else(|| format_err(path, format!("missing array {k:?} (DreamerV3 replay keys: image or vector, action, reward, is_first, is_last, is_terminal)")));
-        let (obs_spec, obs_kind, obs) = match (arrays.get("image"), arrays.get("vector")) {
-            (Some(img), _) if img.descr == "|u1" && img.shape.len() == 4 => {
-                let [_, h, w, c] = img.shape[..] else { unreachable!() };
-                (ObsSpec::Image { height: h as u32, width: w as u32, channels: c as u32 }, ObsKind::U8Image, img.data.clone())
-            }
-            (None, Some(vec)) if vec.shape.len() == 2 => {
-                let dim = vec.shape[1] as u32;
-                (ObsSpec::Vector { dim }, ObsKind::F32Vector, vec.to_f32().iter().flat_map(|x| x.to_le_bytes()).collect())
-            }
-            _ => return Err(format_err(path, "needs `image` (L,H,W,C) uint8 or `vector` (L,D)")),
-        };
-        let len = get("reward")?.shape.first().copied().unwrap_or(0);
-        let reward = get("reward")?.to_f32();
-        let action_values = get("action")?.to_f32();
-        let flags: Vec<Vec<f32>> = ["is_first", "is_last", "is_terminal"].iter().map(|k| get(k).map(Array::to_f32)).collect::<Result<_, _>>()?;
-        let (action_kind, action_len) = match action {
-            ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1usize),
-            ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim as usize),
-        };
-        let obs_bytes = obs.len() / len.max(1);
-        if reward.len() != len || action_values.len() != len * action_len || flags.iter().any(|f| f.len() != len) || obs.len() != obs_bytes * len {
-            return Err(format_err(path, format!("arrays disagree on the episode length {len} (or the action size {action_len})")));
-        }
+        let ep = read_episode(path, env, &action)?;
         match &meta {
             None => {
                 let m = DatasetMeta {
                     name: name.to_owned(),
-                    env: env.to_owned(),
-                    obs: obs_spec.clone(),
+                    env: env.id.to_owned(),
+                    obs: ep.obs_spec.clone(),
                     action: action.clone(),
                     sources: vec!["import".into()],
                     render: String::new(),
@@ -314,26 +417,24 @@ fn import_into(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpe
                 m.save(dir)?;
                 meta = Some(m);
             }
-            Some(m) if m.obs != obs_spec => return Err(format_err(path, format!("observations {obs_spec:?} differ from the first file's {:?}", m.obs))),
+            Some(m) if m.obs != ep.obs_spec => {
+                return Err(format_err(path, format!("observations {:?} differ from the first file's {:?}", ep.obs_spec, m.obs)))
+            }
             Some(_) => {}
         }
+        let (obs_kind, obs_bytes) = match ep.obs_spec {
+            ObsSpec::Image { .. } => (ObsKind::U8Image, ep.obs.len() / ep.len()),
+            ObsSpec::Vector { .. } => (ObsKind::F32Vector, ep.obs.len() / ep.len()),
+        };
         let mut payload = Vec::new();
-        for i in 0..len {
-            let mut bits = 0;
-            for (f, bit) in flags.iter().zip([step_flags::IS_FIRST, step_flags::IS_LAST, step_flags::IS_TERMINAL]) {
-                if f[i] != 0.0 {
-                    bits |= bit;
-                }
-            }
-            if bits & step_flags::IS_TERMINAL != 0 {
-                bits |= step_flags::IS_LAST;
-            }
+        for i in 0..ep.len() {
+            let bits = ep.flags[i];
             let step = StepMeta {
                 lease_id: 0,
                 episode: slot as u64,
                 step_in_episode: i as u32,
                 slot: slot as u32,
-                reward: reward[i],
+                reward: ep.reward[i],
                 discount: if bits & step_flags::IS_TERMINAL != 0 { 0.0 } else { 1.0 },
                 flags: bits,
                 obs_kind,
@@ -342,7 +443,7 @@ fn import_into(from: &Path, dir: &Path, name: &str, env: &str, action: ActionSpe
                 action_len: action_len as u32,
             };
             payload.resize(step.payload_len(), 0);
-            wire::encode_step(&step, &obs[i * obs_bytes..(i + 1) * obs_bytes], &action_values[i * action_len..(i + 1) * action_len], &mut payload)
+            wire::encode_step(&step, &ep.obs[i * obs_bytes..(i + 1) * obs_bytes], &ep.action[i * action_len..(i + 1) * action_len], &mut payload)
                 .expect("payload sized from its meta");
             let mut header = FrameHeader::new(PayloadKind::Step, payload.len() as u32);
             header.seq = i as u64;
@@ -396,10 +497,10 @@ mod tests {
         write_npz(&from.join("a.npz"), &episode).unwrap();
         std::fs::write(from.join("b.npz"), b"not a zip file").unwrap();
         let spec = ActionSpec::Discrete { n: 2 };
-        assert!(import(&from, &dir, "d", "toy/corridor", spec.clone()).is_err());
+        assert!(import(&from, &dir, "d", "toy/corridor", Some(spec.clone())).is_err());
         assert!(!dir.exists() && !root.join("datasets").join(".d.importing").exists(), "nothing is left behind");
         std::fs::remove_file(from.join("b.npz")).unwrap();
-        assert_eq!(import(&from, &dir, "d", "toy/corridor", spec).unwrap(), (1, 3));
+        assert_eq!(import(&from, &dir, "d", "toy/corridor", Some(spec)).unwrap(), (1, 3));
         assert_eq!(DatasetMeta::load(&dir).unwrap().unwrap().steps, 3);
         let _ = std::fs::remove_dir_all(&root);
     }

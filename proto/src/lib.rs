@@ -14,6 +14,7 @@
 pub mod cli;
 pub mod config;
 pub mod control;
+pub mod envs;
 pub mod fuzz;
 pub mod names;
 pub mod regime;

@@ -99,3 +99,72 @@ fn episodes_round_trip_through_numpy_npz_files() {
     assert_eq!(imported["steps"].as_u64(), Some(steps));
     let _ = std::fs::remove_dir_all(&run_dir);
 }
+
+/// Writes one folder of `.npz` files per case (numpy, as a Python user would), each a corridor
+/// episode with one thing wrong, plus `good`.
+const BAD_FILES: &str = r#"
+import sys, os, numpy as np
+root = sys.argv[1]
+def episode(L=4):
+    vector = np.zeros((L, 9), np.float32); vector[:, 0] = 1.0
+    flags = lambda i: np.array([j == i for j in range(L)])
+    return dict(vector=vector, action=np.zeros(L, np.int32), reward=np.zeros(L, np.float32),
+                is_first=flags(0), is_last=flags(L - 1), is_terminal=np.zeros(L, bool))
+def case(name, **changes):
+    d = episode(); d.update(changes)
+    os.makedirs(os.path.join(root, name)); np.savez(os.path.join(root, name, "ep.npz"), **d)
+e = episode()
+case("good")
+case("nan_reward", reward=np.array([0, np.nan, 0, 0], np.float32))
+v = e["vector"].copy(); v[2, 3] = np.inf
+case("inf_obs", vector=v)
+case("action_99", action=np.array([0, 1, 99, 0], np.int32))
+case("no_last", is_last=np.zeros(4, bool))
+case("no_first", is_first=np.zeros(4, bool))
+case("two_episodes", is_last=np.array([0, 1, 0, 1], bool), is_first=np.array([1, 0, 1, 0], bool))
+case("breakout_obs", vector=np.zeros((4, 400), np.float32))
+"#;
+
+#[test]
+fn an_import_that_is_not_whole_episodes_of_the_env_is_refused_naming_the_file_and_what_is_wrong() {
+    let root = std::env::temp_dir().join(format!("tandem-test-{}", unique_namespace("npzbad")));
+    let _ = std::fs::remove_dir_all(&root);
+    let files = root.join("files");
+    let out = Command::new(python()).args(["-c", BAD_FILES]).arg(&files).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let import = |case: &str, env: &str, action: Option<&str>| {
+        let mut c = Command::new(bin("buffer-server"));
+        c.args(["import", "--run-dir"]).arg(&root).args(["--dataset", case, "--env", env, "--from"]).arg(files.join(case));
+        if let Some(a) = action {
+            c.args(["--action", a]);
+        }
+        let out = c.output().unwrap();
+        let dataset_left = root.join("datasets").join(case).exists();
+        (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned(), dataset_left)
+    };
+    let cases: &[(&str, &str, Option<&str>, &[&str])] = &[
+        ("nan_reward", "toy/corridor", None, &["ep.npz", "\"reward\" step 1", "not finite"]),
+        ("inf_obs", "toy/corridor", None, &["ep.npz", "\"vector\" step 2", "not finite"]),
+        ("action_99", "toy/corridor", None, &["\"action\" step 2", "99 is not an action index in 0..2"]),
+        ("action_99", "toy/corridor", Some("discrete:2"), &["\"action\" step 2"]),
+        ("good", "toy/corridor", Some("discrete:0"), &["discrete:0", ">= 1"]),
+        ("good", "toy/corridor", Some("discrete:3"), &["not toy/corridor's action space"]),
+        ("good", "toy/nowhere", None, &["unknown env id \"toy/nowhere\"", "toy/corridor"]),
+        ("good", "minatar/breakout", None, &["not minatar/breakout's", "another env"]),
+        ("breakout_obs", "toy/corridor", None, &["Vector { dim: 400 }", "not toy/corridor's"]),
+        ("no_last", "toy/corridor", None, &["step 3", "lacks is_last"]),
+        ("no_first", "toy/corridor", None, &["step 0", "lacks is_first"]),
+        ("two_episodes", "toy/corridor", None, &["step 1", "one file holds one episode"]),
+    ];
+    for (case, env, action, expect) in cases {
+        let (ok, stderr, left) = import(case, env, *action);
+        assert!(!ok, "{case} with --env {env} {action:?} was accepted");
+        assert!(!left, "{case}: a refused import leaves no dataset");
+        for e in *expect {
+            assert!(stderr.contains(e), "{case} ({env}, {action:?}): {e:?} missing from: {stderr}");
+        }
+    }
+    let (ok, stderr, left) = import("good", "toy/corridor", Some("discrete:2"));
+    assert!(ok && left, "the good file imports: {stderr}");
+    let _ = std::fs::remove_dir_all(&root);
+}
