@@ -487,7 +487,7 @@ mod tests {
         let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
         let flag = |v: [u8; 3]| Array::new("|b1", vec![3], v.to_vec());
         let episode = [
-            ("vector", Array::new("<f4", vec![3, 2], f32s(&[0.0, 1.0, 2.0, 3.0, 4.0, 5.0]))),
+            ("vector", Array::new("<f4", vec![3, 9], f32s(&[0.5; 27]))),
             ("action", Array::new("<i4", vec![3], [0i32, 1, 0].iter().flat_map(|a| a.to_le_bytes()).collect())),
             ("reward", Array::new("<f4", vec![3], f32s(&[0.0, 0.0, 1.0]))),
             ("is_first", flag([1, 0, 0])),
