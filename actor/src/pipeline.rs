@@ -372,6 +372,7 @@ pub(crate) fn connect<'a>(
         dataset: dataset.to_owned(),
         render: config.actor.render.to_string(),
         leasable,
+        run_dir: proto::names::run_dir_identity(&config.experiment.run_dir),
     };
     let mut link = Link { transport, writer, client, registration, metrics, next_id: 0 };
     for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {

@@ -613,6 +613,7 @@ fn ours_ingest(duration: Duration) -> anyhow::Result<Throughput> {
         dataset: "bench".into(),
         render: "fast".into(),
         leasable: false,
+        run_dir: proto::names::run_dir_identity(&run_dir),
     };
     match call(1, &Request::RegisterActor(registration))? {
         Reply::Registered { .. } => {}

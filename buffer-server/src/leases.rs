@@ -322,12 +322,13 @@ mod tests {
             dataset: dataset.into(),
             render: "paper".into(),
             leasable: true,
+            run_dir: String::new(),
         };
         book.add_actor(&reg, now)
     }
 
     fn req(learner: &str, slots: u32) -> LeaseRequest {
-        LeaseRequest { learner: learner.into(), slots, mode: LeaseMode::Train { dataset: "d".into() }, amount: LeaseAmount::Steps(100), seed: 7, regime: None, start: None, instance: 0 }
+        LeaseRequest { learner: learner.into(), slots, mode: LeaseMode::Train { dataset: "d".into() }, amount: LeaseAmount::Steps(100), seed: 7, regime: None, start: None, instance: 0, run_dir: String::new() }
     }
 
     #[test]

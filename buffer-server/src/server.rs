@@ -118,6 +118,9 @@ pub struct BufferServer {
     parked: Vec<Parked>,
     leases: LeaseBook,
     metrics: BufferMetrics,
+    /// [`proto::names::run_dir_identity`] of the run folder, taken at the first request that
+    /// names one (the folder exists by then).
+    run_identity: std::cell::OnceCell<String>,
 }
 
 use proto::names::valid_name;
@@ -142,7 +145,34 @@ impl BufferServer {
             leases: LeaseBook::new(Duration::from_millis(config.buffer.lease_timeout_ms)),
             config,
             metrics,
+            run_identity: std::cell::OnceCell::new(),
         })
+    }
+
+    /// A refusal when `request` comes from a process of another run folder: an actor or learner
+    /// started with this server's namespace but another `experiment.run_dir` would otherwise
+    /// store into, or train on, another experiment's data.
+    fn foreign_run(&self, request: &Request) -> Option<Reply> {
+        let (who, theirs) = match request {
+            Request::RegisterActor(reg) => (format!("actor {:?}", reg.actor), &reg.run_dir),
+            Request::Lease(req) => (format!("learner {:?}", req.learner), &req.run_dir),
+            Request::OpenBatches { learner, run_dir, .. } => (format!("learner {learner:?}"), run_dir),
+            _ => return None,
+        };
+        let ours = self.run_identity.get_or_init(|| proto::names::run_dir_identity(&self.config.experiment.run_dir));
+        if theirs == ours {
+            return None;
+        }
+        let ns = self.transport.namespace();
+        let theirs = if theirs.is_empty() { "no run folder (a process of an older build?)".to_owned() } else { format!("run folder {theirs}") };
+        Some(error(
+            ErrorCode::WrongRunDir,
+            format!(
+                "{who} names {theirs}, but this buffer-server of namespace \"{ns}\" serves run folder {ours}: two experiments share the namespace; \
+                 give each its own experiment.namespace, or start the {} with experiment.run_dir = {ours:?}",
+                if who.starts_with("actor") { "actor" } else { "learner" }
+            ),
+        ))
     }
 
     fn datasets_dir(&self) -> PathBuf {
@@ -272,6 +302,9 @@ impl BufferServer {
     }
 
     fn handle(&mut self, request: Request) -> Result<Reply, ServerError> {
+        if let Some(refusal) = self.foreign_run(&request) {
+            return Ok(refusal);
+        }
         Ok(match request {
             Request::Ping => Reply::Pong,
             Request::RegisterActor(reg) => self.register(reg)?,
@@ -314,7 +347,7 @@ impl BufferServer {
                 Some(leases) => Reply::Assignments { leases },
                 None => error(ErrorCode::UnknownActor, format!("actor {actor:?} is not registered as leasable; register (again) with `leasable: true`")),
             },
-            Request::OpenBatches { learner, running_hash } => self.open_batches(&learner, running_hash)?,
+            Request::OpenBatches { learner, running_hash, .. } => self.open_batches(&learner, running_hash)?,
             Request::Acknowledged { actor } => match self.actors.get(&actor) {
                 Some(a) => Reply::Acknowledged { actor, acknowledged: a.acknowledged.clone() },
                 None => error(ErrorCode::UnknownActor, format!("actor {actor:?} is not registered")),

@@ -82,7 +82,7 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
     };
     let ns = config.experiment.namespace();
     let transport = Transport::open(&ns, &services::learner_process(&opts.id))?;
-    let mut leases = LeaseClient::new(&transport, &opts.id)?;
+    let mut leases = LeaseClient::new(&transport, &opts.id, &config.experiment.run_dir)?;
     let _heartbeats = HeartbeatThread::spawn(&ns, &opts.id);
     let metrics = LearnerMetrics::new();
     let out_path = opts.out.clone().unwrap_or_else(|| config.experiment.run_dir.join(format!("analyze-seed{}.jsonl", opts.seed)));

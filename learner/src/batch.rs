@@ -54,23 +54,26 @@ pub struct BatchClient {
     /// Running hash over the batches this learner received (from its checkpoint's on resume),
     /// compared with the server's at every batch.
     running_hash: u64,
+    /// [`proto::names::run_dir_identity`] of the learner's run folder.
+    run_dir: String,
 }
 
 impl BatchClient {
     /// Opens the batch stream of `learner` (the transport's process must be
     /// [`services::learner_process`]`(learner)`); the running hash continues from `running_hash`
     /// (`wire::HASH_START` for a fresh learner, its checkpoint's when it resumes), at the server
-    /// too.
-    pub fn open(transport: &Transport, learner: &str, running_hash: u64) -> Result<Self, BatchError> {
+    /// too. `run_dir` is the learner's run folder (the server refuses another experiment's).
+    pub fn open(transport: &Transport, learner: &str, running_hash: u64, run_dir: &std::path::Path) -> Result<Self, BatchError> {
         let ns = transport.namespace().clone();
         let client = ControlClient::create(transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
-        let reader = Self::connect(transport, &client, learner, running_hash)?;
-        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash })
+        let run_dir = proto::names::run_dir_identity(run_dir);
+        let reader = Self::connect(transport, &client, learner, running_hash, &run_dir)?;
+        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash, run_dir })
     }
 
     /// `OpenBatches` and a reader of the stream it names.
-    fn connect(transport: &Transport, client: &ControlClient, learner: &str, running_hash: u64) -> Result<StreamReader, BatchError> {
-        let request = Request::OpenBatches { learner: learner.to_owned(), running_hash: Some(running_hash) };
+    fn connect(transport: &Transport, client: &ControlClient, learner: &str, running_hash: u64, run_dir: &str) -> Result<StreamReader, BatchError> {
+        let request = Request::OpenBatches { learner: learner.to_owned(), running_hash: Some(running_hash), run_dir: run_dir.to_owned() };
         let reply = client.call(transport, &control::encode(0, &request), CONTROL_TIMEOUT)?;
         let service = match control::decode::<Reply>(&reply)?.body {
             Reply::BatchesOpen { service } => service,
@@ -120,7 +123,7 @@ impl BatchClient {
                 // A restarted server knows no stream of ours: open it again, continuing our hash.
                 Reply::Error(e) if e.code == ErrorCode::NoBatchStream && !reopened => {
                     tracing::warn!(learner = %self.learner, "the buffer-server has no batch stream of ours (it restarted?); opening it again");
-                    self.reader = Self::connect(transport, &self.client, &self.learner, self.running_hash)?;
+                    self.reader = Self::connect(transport, &self.client, &self.learner, self.running_hash, &self.run_dir)?;
                     reopened = true;
                 }
                 Reply::Error(e) => return Err(BatchError::Refused { code: e.code, message: e.message }),

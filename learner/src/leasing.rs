@@ -124,6 +124,8 @@ pub struct LeaseClient {
     payload: Vec<u8>,
     /// Recorded in the metadata of the datasets our train leases store into.
     regime: Option<String>,
+    /// [`proto::names::run_dir_identity`] of the learner's run folder, sent with each request.
+    run_dir: String,
     /// Steps read while ending leases (a heartbeat drains the streams before it drops a lease,
     /// so the steps an actor published before giving the lease back are not lost).
     backlog: Vec<LeasedStep>,
@@ -131,8 +133,9 @@ pub struct LeaseClient {
 
 impl LeaseClient {
     /// Creates the learner's action stream; `transport` must be opened as
-    /// [`services::learner_process`]`(learner)`.
-    pub fn new(transport: &Transport, learner: &str) -> Result<Self, LeaseError> {
+    /// [`services::learner_process`]`(learner)`. `run_dir` is the learner's run folder (the
+    /// server refuses requests from another experiment's).
+    pub fn new(transport: &Transport, learner: &str, run_dir: &std::path::Path) -> Result<Self, LeaseError> {
         let namespace = transport.namespace().clone();
         let client = ControlClient::create(transport, &namespace.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
         let actions = StreamWriter::create(transport, &namespace.service(&services::learner_actions(learner)), StreamOptions::for_actions())?;
@@ -148,6 +151,7 @@ impl LeaseClient {
             payload: Vec::new(),
             backlog: Vec::new(),
             regime: None,
+            run_dir: proto::names::run_dir_identity(run_dir),
         })
     }
 
@@ -193,7 +197,7 @@ impl LeaseClient {
         timeout: Duration,
     ) -> Result<Held, LeaseError> {
         let started = Instant::now();
-        let request = Request::Lease(LeaseRequest { learner: self.learner.clone(), slots, mode: mode.clone(), amount, seed, regime: self.regime.clone(), start, instance: proto::transport::process_instance() });
+        let request = Request::Lease(LeaseRequest { learner: self.learner.clone(), slots, mode: mode.clone(), amount, seed, regime: self.regime.clone(), start, instance: proto::transport::process_instance(), run_dir: self.run_dir.clone() });
         let grant = loop {
             match self.call(transport, &request) {
                 Ok(Reply::LeaseGrant(g)) => break g,

@@ -166,7 +166,7 @@ fn main() -> anyhow::Result<()> {
             proto::telemetry::init_tracing(&config.telemetry.log);
             let ns = config.experiment.namespace();
             let transport = proto::transport::Transport::open(&ns, &proto::names::services::learner_process(&id))?;
-            let mut client = learner::leasing::LeaseClient::new(&transport, &id)?;
+            let mut client = learner::leasing::LeaseClient::new(&transport, &id, &config.experiment.run_dir)?;
             let mode = match mode.as_str() {
                 "train" => proto::control::LeaseMode::Train { dataset },
                 _ => proto::control::LeaseMode::Eval,

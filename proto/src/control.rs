@@ -57,6 +57,9 @@ pub enum Request {
         learner: String,
         #[serde(default)]
         running_hash: Option<u64>,
+        /// The learner's run folder ([`crate::names::run_dir_identity`]): it must be the server's.
+        #[serde(default)]
+        run_dir: String,
     },
     /// A learner asks for a batch.
     Batch(BatchRequest),
@@ -131,6 +134,10 @@ pub struct ActorRegistration {
     /// Whether its slots serve leases (`actor serve`); a self-driven actor's do not.
     #[serde(default)]
     pub leasable: bool,
+    /// The actor's run folder ([`crate::names::run_dir_identity`]): it must be the server's, or
+    /// its steps would land in another experiment that happens to share the namespace.
+    #[serde(default)]
+    pub run_dir: String,
 }
 
 /// Whether leased steps are stored.
@@ -170,6 +177,9 @@ pub struct LeaseRequest {
     /// a known id is a restart, and the predecessor's leases end.
     #[serde(default)]
     pub instance: u64,
+    /// The learner's run folder ([`crate::names::run_dir_identity`]): it must be the server's.
+    #[serde(default)]
+    pub run_dir: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -260,6 +270,8 @@ pub enum ErrorCode {
     /// The learner has no connected batch stream at this server (the server restarted?): send
     /// `OpenBatches` again.
     NoBatchStream,
+    /// The client runs in another run folder than the server (two experiments share a namespace).
+    WrongRunDir,
 }
 
 /// An error answer: a code to act on and a message for the human.
@@ -313,6 +325,7 @@ mod tests {
             regime: Some("active".into()),
             start: None,
             instance: 9,
+            run_dir: "/runs/a".into(),
         });
         let env: Envelope<Request> = decode(&encode(17, &req)).unwrap();
         assert_eq!((env.version, env.id, env.body), (CONTROL_VERSION, 17, req));

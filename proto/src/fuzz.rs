@@ -91,6 +91,7 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
                 regime: Some("active".into()),
                 start: None,
                 instance: 1,
+                run_dir: "/runs/a".into(),
             })),
             control::encode(2, &Request::RegisterActor(ActorRegistration {
                 actor: "a".into(),
@@ -101,6 +102,7 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
                 dataset: "d".into(),
                 render: "paper".into(),
                 leasable: true,
+                run_dir: "/runs/a".into(),
             })),
             control::encode(3, &Request::Batch(BatchRequest {
                 learner: "l".into(),

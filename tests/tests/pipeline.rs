@@ -91,6 +91,36 @@ fn an_actor_that_runs_again_continues_its_sequence_numbers_without_duplicates() 
 }
 
 #[test]
+fn a_process_of_another_run_folder_in_the_same_namespace_is_refused_and_stores_nothing() {
+    let exp = Experiment::new("foreign");
+    let server = exp.server();
+    last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
+    // Experiment B, started by mistake with A's namespace.
+    let other = std::env::temp_dir().join(format!("tandem-test-{}-b", exp.ns));
+    let _ = std::fs::remove_dir_all(&other);
+    let elsewhere = format!("experiment.run_dir=\"{}\"", other.display());
+    let ours = std::fs::canonicalize(&exp.run_dir).unwrap();
+    let refused = |who: &str, out: std::process::Output| {
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{who} of another run folder ran: {err}");
+        for part in [other.display().to_string(), ours.display().to_string(), "experiment.namespace".to_owned()] {
+            assert!(err.contains(&part), "{who}: {part:?} missing from: {err}");
+        }
+    };
+    refused("actor", exp.pipeline_actor(&["--id", "b0", "--set", &elsewhere]).finish(Duration::from_secs(60)));
+    let act = Command::new(bin("learner")).args(["act", "--id", "b", "--slots", "1", "--episodes", "1"]).args(exp.args(&["--set", &elsewhere])).output().unwrap();
+    refused("learner act", act);
+    // A's server keeps serving A.
+    let again = last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
+    assert_eq!(again["acknowledged"], serde_json::json!([200, 200]), "{again}");
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+    let stored = exp.stored_summary();
+    assert_eq!((stored["steps"].as_u64(), stored["gaps"].as_u64()), (Some(400), Some(0)), "only A's steps: {stored}");
+    let _ = std::fs::remove_dir_all(&other);
+}
+
+#[test]
 fn ctrl_c_stops_the_actor_cleanly_with_everything_it_published_stored() {
     let exp = Experiment::new("ctrlc");
     let server = exp.server();

@@ -50,7 +50,7 @@ pub struct EvalReport {
 
 impl Evaluator {
     pub fn open(transport: &Transport, learner: &str, config: &Config, info: &RunInfo) -> anyhow::Result<Self> {
-        let reference = BatchClient::open(transport, &format!("{learner}-ref"), proto::wire::HASH_START)?;
+        let reference = BatchClient::open(transport, &format!("{learner}-ref"), proto::wire::HASH_START, &config.experiment.run_dir)?;
         let horizon = crate::preset::Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?.horizon;
         Ok(Self { reference, info: info.clone(), gamma: 1.0 - 1.0 / horizon })
     }

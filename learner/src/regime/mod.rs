@@ -187,7 +187,7 @@ impl<'a> Run<'a> {
         let ns = config.experiment.namespace();
         let transport = Transport::open(&ns, &services::learner_process(id))?;
         let folder = Folder::new(config.experiment.run_dir.join(id));
-        let mut leases = LeaseClient::new(&transport, id)?;
+        let mut leases = LeaseClient::new(&transport, id, &config.experiment.run_dir)?;
         leases.set_regime(opts.regime.as_str());
         let heartbeats = HeartbeatThread::spawn(&ns, id);
         let (parts, train_held) = Self::parts(config, id, &opts, &transport, &mut leases)?;
@@ -222,7 +222,7 @@ impl<'a> Run<'a> {
         }
         Folder::write_json(&folder.run_info(), &parts.info)?;
         let _ = std::fs::remove_file(folder.summary());
-        let batches = BatchClient::open(&transport, id, if state_exists { state.batch_hash } else { proto::wire::HASH_START })?;
+        let batches = BatchClient::open(&transport, id, if state_exists { state.batch_hash } else { proto::wire::HASH_START }, &config.experiment.run_dir)?;
         let hash_log = match opts.regime {
             Regime::Active => Some(HashLog::append_after(folder.hashes(), agent.updates())?),
             _ => None,

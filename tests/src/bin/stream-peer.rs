@@ -12,6 +12,8 @@
 //! "streams" (distinct `stream` keys seen, sorted), "min_seq", "max_seq", "windows" ([stream, first
 //! seq] of every row, in order)}`; `rows_consecutive`:
 //! every row is consecutive sequence numbers of one stream.
+//! `batch` names its run folder (the server refuses another experiment's) as `$TANDEM_RUN_DIR`, by
+//! default the test harness's `<temp>/tandem-test-<NAMESPACE>`.
 //! `control` sends one request to the buffer-server's control service (malformed on purpose, or a
 //! ping) and prints the decoded reply as `{"reply": "<debug>"}`.
 //! The writer is process `writer`; it waits for READERS handshakes, then publishes COUNT frames whose
@@ -28,6 +30,12 @@ fn payload_for(seq: u64, len: usize) -> Vec<u8> {
     p[..8].copy_from_slice(&seq.to_le_bytes());
     p.truncate(len.max(8));
     p
+}
+
+/// The run folder a `batch` peer names: `$TANDEM_RUN_DIR`, or the harness's folder of `ns`.
+fn run_dir_identity(ns: &Namespace) -> String {
+    let dir = std::env::var_os("TANDEM_RUN_DIR").map_or_else(|| std::env::temp_dir().join(format!("tandem-test-{ns}")), std::path::PathBuf::from);
+    proto::names::run_dir_identity(&dir)
 }
 
 fn main() -> anyhow::Result<()> {
@@ -159,7 +167,7 @@ fn main() -> anyhow::Result<()> {
                 println!("{}", serde_json::json!({ "reply": format!("{:?}", proto::control::decode::<Reply>(&reply)?.body) }));
                 return Ok(());
             }
-            let open = control.call(&transport, &proto::control::encode(0, &Request::OpenBatches { learner: learner.clone(), running_hash: None }), Duration::from_secs(30))?;
+            let open = control.call(&transport, &proto::control::encode(0, &Request::OpenBatches { learner: learner.clone(), running_hash: None, run_dir: run_dir_identity(&ns) }), Duration::from_secs(30))?;
             let service = match proto::control::decode::<Reply>(&open)?.body {
                 Reply::BatchesOpen { service } => service,
                 other => anyhow::bail!("OpenBatches: {other:?}"),
