@@ -146,9 +146,7 @@ pub struct Transport {
 impl Transport {
     /// Opens the node of `process` in `namespace` and its inbox.
     pub fn open(namespace: &Namespace, process: &str) -> Result<Self, TransportError> {
-        let mut config = iceoryx2::config::Config::default();
-        config.global.prefix = FileName::new(namespace.iceoryx_prefix().as_bytes())
-            .map_err(|e| setup("iceoryx2 prefix", &namespace.iceoryx_prefix(), e))?;
+        let mut config = domain_config(namespace)?;
         config.global.node.cleanup_dead_nodes_on_creation = true;
         let node_name = NodeName::new(process).map_err(|e| setup("node name", process, e))?;
         let node = NodeBuilder::new()
@@ -265,6 +263,143 @@ impl Transport {
     pub(crate) fn node(&self) -> &Node<Ipc> {
         &self.node
     }
+}
+
+impl Drop for Transport {
+    /// The last process of an experiment to close its transport removes iceoryx2's management
+    /// file of the namespace (a node counter, `tandem_<ns>_…_node.<version>.global_mgmt`), so a
+    /// clean teardown leaves nothing of the namespace behind.
+    fn drop(&mut self) {
+        let own = self.node.id().value();
+        if alive_nodes(self.node.config(), Some(own)) == 0 {
+            remove_management_file(self.node.config());
+        }
+    }
+}
+
+/// Live (or not checkable) nodes of the domain of `config`, not counting node `except`.
+fn alive_nodes(config: &iceoryx2::config::Config, except: Option<u128>) -> usize {
+    use iceoryx2::node::NodeView;
+    let mut alive = 0;
+    let listed = Node::<Ipc>::list(config, |state| {
+        match state {
+            NodeState::Alive(view) if Some(view.id().value()) != except => alive += 1,
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => alive += 1,
+            _ => {}
+        }
+        CallbackProgression::Continue
+    });
+    // A domain that cannot be listed is taken as in use.
+    if listed.is_err() {
+        alive += 1;
+    }
+    alive
+}
+
+fn remove_management_file(config: &iceoryx2::config::Config) {
+    // SAFETY: iceoryx2 asks that no other process use the domain. None is alive (checked just
+    // before); one that starts this instant has already counted on the file, and losing the file
+    // only restarts the counter, which iceoryx2 combines with the process id and the time to
+    // make node ids, so they stay unique.
+    if let Err(e) = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Ipc>(config) } {
+        tracing::debug!(error = ?e, "could not remove the namespace's iceoryx2 management file");
+    }
+}
+
+/// What [`sweep_stale_namespaces`] removed.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct Sweep {
+    /// Namespaces whose files were removed (none of their processes is alive).
+    pub namespaces: Vec<String>,
+    /// Dead processes (iceoryx2 nodes) whose resources were removed with them.
+    pub dead_nodes: u64,
+}
+
+/// Removes what iceoryx2 keeps of experiments none of whose processes is alive (a crash, a
+/// kill -9): their dead nodes' resources and the namespace's management file. A namespace with any
+/// live process is left alone. The buffer-server calls it at start; a supervisor may too.
+pub fn sweep_stale_namespaces() -> Sweep {
+    let mut sweep = Sweep::default();
+    for ns in namespaces_on_disk() {
+        let Ok(namespace) = Namespace::new(&ns) else { continue };
+        let Ok(mut config) = domain_config(&namespace) else { continue };
+        if alive_nodes(&config, None) > 0 {
+            continue;
+        }
+        // A node of our own in the domain removes the dead ones as it is created.
+        config.global.node.cleanup_dead_nodes_on_creation = false;
+        if let Ok(node) = NodeBuilder::new().config(&config).signal_handling_mode(SignalHandlingMode::Disabled).create::<Ipc>() {
+            sweep.dead_nodes += node.try_cleanup_dead_nodes().cleanups;
+            let own = node.id().value();
+            let alone = alive_nodes(&config, Some(own)) == 0;
+            drop(node);
+            if alone {
+                remove_management_file(&config);
+                remove_event_sockets(&ns);
+                sweep.namespaces.push(ns);
+            }
+        }
+    }
+    sweep
+}
+
+/// iceoryx2's folder of node, service and event files.
+fn iceoryx_root() -> std::path::PathBuf {
+    std::path::PathBuf::from(iceoryx2::config::Config::default().global.root_path().to_string())
+}
+
+/// Whether `name` is `<digits>.event`: the event socket of a listener, which iceoryx2 leaves in
+/// its folder when the listener's process is killed.
+fn is_event_socket(name: &str) -> bool {
+    name.strip_suffix(".event").is_some_and(|id| !id.is_empty() && id.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// Removes the event sockets of `namespace`'s killed listeners (once no process of it is left).
+fn remove_event_sockets(namespace: &str) {
+    let root = iceoryx_root();
+    let prefix = format!("tandem_{namespace}_");
+    for entry in std::fs::read_dir(&root).into_iter().flatten().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.strip_prefix(&prefix).is_some_and(is_event_socket) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// iceoryx2's config of the files of `namespace` (their prefix).
+fn domain_config(namespace: &Namespace) -> Result<iceoryx2::config::Config, TransportError> {
+    let mut config = iceoryx2::config::Config::default();
+    config.global.prefix = FileName::new(namespace.iceoryx_prefix().as_bytes()).map_err(|e| setup("iceoryx2 prefix", &namespace.iceoryx_prefix(), e))?;
+    Ok(config)
+}
+
+/// Namespaces that iceoryx2 holds files of: a management file in the shared-memory folder
+/// (`tandem_<ns>_<40 hex>_node.<version>.global_mgmt`), or a node's details
+/// (`<root>/nodes/<id>/tandem_<ns>_node.details`).
+fn namespaces_on_disk() -> Vec<String> {
+    let names = |dir: &std::path::Path| -> Vec<String> {
+        std::fs::read_dir(dir).map(|d| d.flatten().filter_map(|e| e.file_name().into_string().ok()).collect()).unwrap_or_default()
+    };
+    let mut out: Vec<String> = names(std::path::Path::new("/dev/shm"))
+        .iter()
+        .filter_map(|name| {
+            let before = &name.strip_prefix("tandem_")?[..name.find("_node.")?.checked_sub(7)?];
+            (name.ends_with(".global_mgmt") && before.len() > 41).then(|| before[..before.len() - 41].to_owned())
+        })
+        .collect();
+    let root = iceoryx_root();
+    out.extend(names(&root).iter().filter_map(|f| Some(f.strip_prefix("tandem_")?.rsplit_once('_').filter(|(_, id)| is_event_socket(id))?.0.to_owned())));
+    let nodes = root.join("nodes");
+    for node in names(&nodes) {
+        for file in names(&nodes.join(node)) {
+            if let Some(ns) = file.strip_prefix("tandem_").and_then(|f| f.strip_suffix("_node.details")) {
+                out.push(ns.to_owned());
+            }
+        }
+    }
+    out.sort();
+    out.dedup();
+    out
 }
 
 fn inbox_service(namespace: &Namespace, process: &str) -> String {

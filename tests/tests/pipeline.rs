@@ -4,7 +4,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use tests::{bin, http_get, last_json, Experiment};
+use tests::{bin, http_get, last_json, Experiment, Proc};
 
 trait Pipeline {
     /// The audited summary of every stored dataset, read back from disk.
@@ -118,6 +118,52 @@ fn a_process_of_another_run_folder_in_the_same_namespace_is_refused_and_stores_n
     let stored = exp.stored_summary();
     assert_eq!((stored["steps"].as_u64(), stored["gaps"].as_u64()), (Some(400), Some(0)), "only A's steps: {stored}");
     let _ = std::fs::remove_dir_all(&other);
+}
+
+/// The files iceoryx2 holds of namespace `ns`: in the shared-memory folder, and in its own folder
+/// (event sockets, services, nodes).
+fn iceoryx_files(ns: &str) -> Vec<String> {
+    let prefix = format!("tandem_{ns}_");
+    let root = Path::new("/tmp/iceoryx2");
+    let nodes = std::fs::read_dir(root.join("nodes")).into_iter().flatten().flatten().map(|e| e.path());
+    let dirs = [Path::new("/dev/shm").to_owned(), root.to_owned(), root.join("services")].into_iter().chain(nodes);
+    let mut out = Vec::new();
+    for dir in dirs {
+        for e in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                out.push(e.path().display().to_string());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn a_clean_teardown_leaves_no_iceoryx2_file_of_the_namespace_and_the_next_start_removes_a_crashed_ones() {
+    let exp = Experiment::new("teardown");
+    let server = exp.server();
+    last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
+    assert!(!iceoryx_files(&exp.ns).is_empty(), "a running experiment has iceoryx2 files");
+    server.interrupt();
+    assert!(server.finish(Duration::from_secs(30)).status.success());
+    assert_eq!(iceoryx_files(&exp.ns), Vec::<String>::new(), "left after a clean teardown");
+
+    // kill -9 every process of an experiment: what they held stays (until something removes it).
+    let crashed = Experiment::new("crashed");
+    let server = crashed.server();
+    let actor = Proc::spawn("actor serve", Command::new(bin("actor")).args(["serve", "--id", "a0"]).args(crashed.args(&[])));
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while iceoryx_files(&crashed.ns).iter().filter(|f| f.ends_with("_node.details")).count() < 2 {
+        assert!(Instant::now() < deadline, "server and actor nodes did not appear: {:?}", iceoryx_files(&crashed.ns));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    drop(actor);
+    drop(server);
+    // The next buffer-server to start, of any experiment, removes them.
+    let next = Experiment::new("next");
+    let _server = next.server();
+    wait_for_file(&next.run_dir.join("metrics-buffer-server.addr"), Duration::from_secs(20));
+    assert_eq!(iceoryx_files(&crashed.ns), Vec::<String>::new(), "left of a crashed experiment after the next start");
 }
 
 #[test]
