@@ -14,7 +14,7 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use proto::config::Config;
-use proto::control::{self, ActionSpec, ActorRegistration, ObsSpec, Reply, Request};
+use proto::control::{self, ActionSpec, ActorRegistration, ObsSpec, Reply, Request, ServerStopped};
 use proto::names::services;
 use proto::rng::SplitMix64;
 use proto::transport::{ControlClient, StreamOptions, StreamWriter, Transport, TransportError};
@@ -35,6 +35,12 @@ pub enum ActorError {
     Protocol(#[from] proto::wire::DecodeError),
     #[error("the buffer-server refused: {0}")]
     Rejected(String),
+    #[error(
+        "lost the buffer-server of namespace {namespace:?}{}, and none answered for {waited:?}: start it again, then run the actor again \
+         (every step the server acknowledged is stored; last error: {last})",
+        reason.as_ref().map_or(String::new(), |r| format!(": it stopped with the error \"{r}\""))
+    )]
+    ServerGone { namespace: String, reason: Option<String>, waited: Duration, last: String },
     #[error("the buffer-server acknowledged {acknowledged:?} steps per slot but {published:?} were published")]
     Incomplete { published: Vec<u64>, acknowledged: Vec<u64> },
 }
@@ -224,6 +230,9 @@ pub(crate) struct Link<'a> {
     pub(crate) registration: ActorRegistration,
     pub(crate) metrics: &'a ActorMetrics,
     pub(crate) next_id: u64,
+    /// When the link was made (ms since the Unix epoch): a server stop reason older than this is
+    /// not about our server.
+    pub(crate) since_unix_ms: u64,
 }
 
 impl Link<'_> {
@@ -255,10 +264,25 @@ impl Link<'_> {
 
     /// After losing the server: registers again and republishes what it does not hold.
     pub(crate) fn recover(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
-        tracing::warn!(actor = %self.registration.actor, "lost the buffer-server; registering again");
+        let ns = self.transport.namespace().clone();
+        let actor = &self.registration.actor;
+        match ServerStopped::read(&ns, self.since_unix_ms) {
+            Some(stop) => tracing::warn!(%actor, reason = %stop.error, pid = stop.pid, "lost the buffer-server: it stopped with an error; registering again (start it again within {RECONNECT_TIMEOUT:?})"),
+            None => tracing::warn!(%actor, "lost the buffer-server; registering again (for up to {RECONNECT_TIMEOUT:?})"),
+        }
         self.metrics.reconnects.inc();
         self.writer.forget_readers();
-        let next_seq = self.register(RECONNECT_TIMEOUT)?;
+        let lost_at = Instant::now();
+        let next_seq = self.register(RECONNECT_TIMEOUT).map_err(|e| match e {
+            // Ctrl-C while waiting for the lost server ends the wait; the error still says why.
+            ActorError::Transport(last) => ActorError::ServerGone {
+                namespace: ns.to_string(),
+                reason: ServerStopped::read(&ns, self.since_unix_ms).map(|s| s.error),
+                waited: Duration::from_secs(lost_at.elapsed().as_secs()),
+                last: last.to_string(),
+            },
+            e => e,
+        })?;
         let mut payload = Vec::new();
         for (slot, durable) in slots.iter_mut().zip(next_seq) {
             slot.stream.retained.retain(|(seq, _)| *seq >= durable);
@@ -362,7 +386,9 @@ pub(crate) fn connect<'a>(
     let max_payload = wire::max_step_payload(&obs_spec, action_len(&action_spec));
     let steps_service = ns.service(&services::actor_steps(actor_id));
     let writer = StreamWriter::create(transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
-    let client = ControlClient::create(transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
+    // A server that is gone is noticed within a second, not at the end of a call's timeout.
+    let client = ControlClient::create(transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?
+        .fail_without_server(Duration::from_secs(1));
     let registration = ActorRegistration {
         actor: actor_id.to_owned(),
         slots: slots.len() as u32,
@@ -374,7 +400,8 @@ pub(crate) fn connect<'a>(
         leasable,
         run_dir: proto::names::run_dir_identity(&config.experiment.run_dir),
     };
-    let mut link = Link { transport, writer, client, registration, metrics, next_id: 0 };
+    let since_unix_ms = ServerStopped::now(String::new()).unix_ms;
+    let mut link = Link { transport, writer, client, registration, metrics, next_id: 0, since_unix_ms };
     for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {
         slot.stream.seq = seq;
         slot.stream.first_seq = seq;

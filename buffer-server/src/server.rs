@@ -187,6 +187,16 @@ impl BufferServer {
     /// [`Self::serve`], also stopping when `stop` returns true (checked every turn and at least
     /// every 100 ms): how a benchmark runs the server in a thread.
     pub fn serve_until(mut self, stop: impl Fn() -> bool) -> Result<Vec<DatasetSummary>, ServerError> {
+        let ns = self.transport.namespace().clone();
+        proto::control::ServerStopped::clear(&ns);
+        self.serve_turns(stop).inspect_err(|e| {
+            // Left before our transport closes, so a client that sees us gone can read why (the
+            // run folder's disk may be the reason: this file is in shared memory).
+            let _ = proto::control::ServerStopped::now(e.to_string()).write(&ns);
+        })
+    }
+
+    fn serve_turns(&mut self, stop: impl Fn() -> bool) -> Result<Vec<DatasetSummary>, ServerError> {
         tracing::info!(namespace = %self.transport.namespace(), run_dir = %self.config.experiment.run_dir.display(), "buffer-server serving");
         while !self.transport.termination_requested() && !stop() {
             let busy = self.turn()?;

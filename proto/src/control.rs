@@ -281,6 +281,38 @@ pub struct ErrorReply {
     pub message: String,
 }
 
+/// Why the buffer-server of an experiment stopped on an error, left for its clients at
+/// [`crate::names::Namespace::server_stop_file`] as it exits and removed when a server starts: an
+/// actor that loses its server says why instead of reporting a bare timeout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ServerStopped {
+    pub error: String,
+    pub pid: u32,
+    /// When it stopped, milliseconds since the Unix epoch.
+    pub unix_ms: u64,
+}
+
+impl ServerStopped {
+    pub fn now(error: String) -> Self {
+        let unix_ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
+        Self { error, pid: std::process::id(), unix_ms }
+    }
+
+    pub fn write(&self, ns: &crate::names::Namespace) -> std::io::Result<()> {
+        std::fs::write(ns.server_stop_file(), serde_json::to_vec(self).map_err(std::io::Error::other)?)
+    }
+
+    /// The reason left by a server that stopped at or after `since_unix_ms`, if any.
+    pub fn read(ns: &crate::names::Namespace, since_unix_ms: u64) -> Option<Self> {
+        let s: Self = serde_json::from_slice(&std::fs::read(ns.server_stop_file()).ok()?).ok()?;
+        (s.unix_ms >= since_unix_ms).then_some(s)
+    }
+
+    pub fn clear(ns: &crate::names::Namespace) {
+        let _ = std::fs::remove_file(ns.server_stop_file());
+    }
+}
+
 /// Encodes a message in an envelope.
 pub fn encode<T: Serialize>(id: u64, body: &T) -> Vec<u8> {
     #[derive(Serialize)]

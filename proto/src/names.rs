@@ -57,6 +57,13 @@ impl Namespace {
         format!("tandem/{}/{}", self.0, service)
     }
 
+    /// Where a buffer-server of this experiment that stops on an error leaves the reason for its
+    /// clients ([`crate::control::ServerStopped`]): in the shared-memory folder, which stays
+    /// writable when the run folder's disk is full (one reason to stop).
+    pub fn server_stop_file(&self) -> std::path::PathBuf {
+        std::path::PathBuf::from(format!("/dev/shm/{}buffer-server.stopped", self.iceoryx_prefix()))
+    }
+
     /// The iceoryx2 file prefix of this experiment.
     pub fn iceoryx_prefix(&self) -> String {
         format!("tandem_{}_", self.0)

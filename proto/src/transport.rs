@@ -107,6 +107,10 @@ pub enum TransportError {
     /// A receive failed.
     #[error("receiving on {service:?} failed: {detail}")]
     Receive { service: String, detail: String },
+    /// No process serves a control service (the server died or stopped), for longer than the
+    /// client waits for one to appear ([`ControlClient::fail_without_server`]).
+    #[error("no process serves {service:?} (is {process} running in namespace {namespace:?}?)")]
+    NoServer { service: String, process: String, namespace: String },
     /// No answer came in time.
     #[error("timed out after {waited:?} waiting for {what} on {service:?}; is the peer process running in namespace {namespace:?}?")]
     Timeout { what: &'static str, service: String, namespace: String, waited: Duration },
@@ -255,6 +259,22 @@ impl Transport {
         inbox_service(&self.namespace, &self.process)
     }
 
+    /// Whether a live process of this experiment is named `process`.
+    pub fn process_alive(&self, process: &str) -> bool {
+        use iceoryx2::node::NodeView;
+        let mut alive = false;
+        let _ = Node::<Ipc>::list(self.node.config(), |state| {
+            if let NodeState::Alive(view) = state {
+                if view.details().as_ref().is_some_and(|d| d.name().as_str() == process) {
+                    alive = true;
+                    return CallbackProgression::Stop;
+                }
+            }
+            CallbackProgression::Continue
+        });
+        alive
+    }
+
     /// Removes resources of dead nodes now (the writer does this when a reader stalls).
     pub fn cleanup_dead_nodes(&self) -> u64 {
         self.node.try_cleanup_dead_nodes().cleanups
@@ -329,18 +349,45 @@ pub fn sweep_stale_namespaces() -> Sweep {
         // A node of our own in the domain removes the dead ones as it is created.
         config.global.node.cleanup_dead_nodes_on_creation = false;
         if let Ok(node) = NodeBuilder::new().config(&config).signal_handling_mode(SignalHandlingMode::Disabled).create::<Ipc>() {
-            sweep.dead_nodes += node.try_cleanup_dead_nodes().cleanups;
+            // Waits for another process (another starting server) cleaning the same dead node.
+            sweep.dead_nodes += node.blocking_cleanup_dead_nodes(Duration::from_secs(2)).cleanups;
             let own = node.id().value();
             let alone = alive_nodes(&config, Some(own)) == 0;
             drop(node);
             if alone {
                 remove_management_file(&config);
                 remove_event_sockets(&ns);
+                remove_shm_files(&ns);
+                crate::control::ServerStopped::clear(&namespace);
                 sweep.namespaces.push(ns);
             }
         }
     }
     sweep
+}
+
+/// The namespace of an iceoryx2 file in the shared-memory folder: its name is
+/// `tandem_<ns>_<40 hex digits>_…` (the management file, data segments, …).
+fn shm_namespace(name: &str) -> Option<&str> {
+    let rest = name.strip_prefix("tandem_")?;
+    let mut at = 0;
+    for part in rest.split('_') {
+        if part.len() == 40 && part.bytes().all(|b| b.is_ascii_hexdigit()) && at > 0 {
+            return Some(&rest[..at - 1]);
+        }
+        at += part.len() + 1;
+    }
+    None
+}
+
+/// Removes the files of `namespace` left in the shared-memory folder (e.g. a data segment whose
+/// creation failed half-way), once no process of it is left.
+fn remove_shm_files(namespace: &str) {
+    for entry in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+        if entry.file_name().to_str().and_then(shm_namespace) == Some(namespace) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
 }
 
 /// iceoryx2's folder of node, service and event files.
@@ -373,20 +420,17 @@ fn domain_config(namespace: &Namespace) -> Result<iceoryx2::config::Config, Tran
     Ok(config)
 }
 
-/// Namespaces that iceoryx2 holds files of: a management file in the shared-memory folder
-/// (`tandem_<ns>_<40 hex>_node.<version>.global_mgmt`), or a node's details
+/// Namespaces that files are held of: in the shared-memory folder, iceoryx2's
+/// (`tandem_<ns>_<40 hex>_…`: the management file, data segments) and a server's stop reason;
+/// in iceoryx2's folder, a killed listener's event socket or a node's details
 /// (`<root>/nodes/<id>/tandem_<ns>_node.details`).
 fn namespaces_on_disk() -> Vec<String> {
     let names = |dir: &std::path::Path| -> Vec<String> {
         std::fs::read_dir(dir).map(|d| d.flatten().filter_map(|e| e.file_name().into_string().ok()).collect()).unwrap_or_default()
     };
-    let mut out: Vec<String> = names(std::path::Path::new("/dev/shm"))
-        .iter()
-        .filter_map(|name| {
-            let before = &name.strip_prefix("tandem_")?[..name.find("_node.")?.checked_sub(7)?];
-            (name.ends_with(".global_mgmt") && before.len() > 41).then(|| before[..before.len() - 41].to_owned())
-        })
-        .collect();
+    let shm = names(std::path::Path::new("/dev/shm"));
+    let mut out: Vec<String> = shm.iter().filter_map(|n| shm_namespace(n).map(str::to_owned)).collect();
+    out.extend(shm.iter().filter_map(|n| Some(n.strip_prefix("tandem_")?.strip_suffix("_buffer-server.stopped")?.to_owned())));
     let root = iceoryx_root();
     out.extend(names(&root).iter().filter_map(|f| Some(f.strip_prefix("tandem_")?.rsplit_once('_').filter(|(_, id)| is_event_socket(id))?.0.to_owned())));
     let nodes = root.join("nodes");
@@ -1156,6 +1200,9 @@ pub struct ControlClient {
     service: String,
     server_process: String,
     client: Client<Ipc, [u8], (), [u8], ()>,
+    /// How long a call waits for a server to appear before it fails with
+    /// [`TransportError::NoServer`] (`None`: until its timeout).
+    fail_without_server: Option<Duration>,
 }
 
 impl ControlClient {
@@ -1167,7 +1214,15 @@ impl ControlClient {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(|e| setup("control client", service, e))?;
-        Ok(Self { service: service.to_owned(), server_process: server_process.to_owned(), client })
+        Ok(Self { service: service.to_owned(), server_process: server_process.to_owned(), client, fail_without_server: None })
+    }
+
+    /// Calls fail with [`TransportError::NoServer`] once no server has been connected for `after`
+    /// (at least 200 ms), instead of waiting out their timeout: for a client that already knows
+    /// the server (an actor streaming to it), a server that is gone is news to act on at once.
+    pub fn fail_without_server(mut self, after: Duration) -> Self {
+        self.fail_without_server = Some(after);
+        self
     }
 
     /// Sends `body` (msgpack) and waits up to `timeout` for the reply bytes. The request is resent
@@ -1179,6 +1234,7 @@ impl ControlClient {
         framed.extend_from_slice(inbox);
         framed.extend_from_slice(body);
         let deadline = Instant::now() + timeout;
+        let mut no_server_since: Option<Instant> = None;
         'send: loop {
             self.client.update_connections().map_err(|e| setup("control connection", &self.service, e))?;
             let pending = self
@@ -1189,7 +1245,7 @@ impl ControlClient {
                 .send()
                 .map_err(|e| TransportError::Send { service: self.service.clone(), detail: format!("{e:?}") })?;
             transport.notify(&self.server_process);
-            let resend_at = Instant::now() + Duration::from_millis(200);
+            let mut resend_at = Instant::now() + Duration::from_millis(200);
             loop {
                 if let Some(resp) = pending
                     .receive()
@@ -1202,15 +1258,31 @@ impl ControlClient {
                     return Err(timeout_error("a control reply", self.service.clone(), transport, timeout));
                 }
                 if now >= resend_at {
-                    // A server that died still counts as connected until its node is cleaned up.
+                    resend_at = now + Duration::from_millis(200);
+                    // A server that died still counts as connected until its node is cleaned up;
+                    // and a request stays counted as delivered to a server that exited since.
                     transport.cleanup_dead_nodes();
-                    if pending.number_of_server_connections() == 0 {
+                    let connected = pending.number_of_server_connections() > 0;
+                    let served = connected && (self.fail_without_server.is_none() || transport.process_alive(&self.server_process));
+                    if served {
+                        no_server_since = None;
+                    } else {
                         // Waiting for a server that is not there: Ctrl-C ends the wait at once
                         // (a call to a live server, e.g. a lease given back at shutdown, goes on).
                         if transport.termination_requested() {
                             return Err(TransportError::Terminated);
                         }
-                        continue 'send;
+                        let since = *no_server_since.get_or_insert(now);
+                        if self.fail_without_server.is_some_and(|after| now - since >= after) {
+                            return Err(TransportError::NoServer {
+                                service: self.service.clone(),
+                                process: self.server_process.clone(),
+                                namespace: transport.namespace().to_string(),
+                            });
+                        }
+                        if !connected {
+                            continue 'send;
+                        }
                     }
                 }
                 transport.wait((deadline - now).min(Duration::from_millis(50)))?;
@@ -1240,6 +1312,16 @@ fn random_u64() -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shared_memory_file_names_give_their_namespace() {
+        let hash = "9204dd183d1c4d8e1ff592a30766ffa6765aa8b5";
+        assert_eq!(shm_namespace(&format!("tandem_a_b-1_{hash}_node.0_10_0.global_mgmt")), Some("a_b-1"));
+        assert_eq!(shm_namespace(&format!("tandem_x_{hash}_3169132__0.data")), Some("x"));
+        assert_eq!(shm_namespace(&format!("tandem_{hash}_1.data")), None, "no namespace before the hash");
+        assert_eq!(shm_namespace("tandem_x_buffer-server.stopped"), None);
+        assert_eq!(shm_namespace("other_x_1.data"), None);
+    }
 
     /// A zero (or sub-microsecond) wait used to mean "block until woken" in the socket below the
     /// inbox; an idle process then slept until its next notification (seen as an actor that stopped

@@ -97,3 +97,47 @@ fn the_buffer_server_killed_repeatedly_during_ingest_keeps_every_acknowledged_st
     remove_namespace_files(&ns);
     let _ = std::fs::remove_dir_all(&run_dir);
 }
+
+/// A buffer-server whose writes fail (its file size limit stands in for a full disk: writes past
+/// it fail with EFBIG as they would with ENOSPC) stops with the error naming the file; its actor
+/// notices within seconds and says why the server is gone, and what was acknowledged is stored.
+#[test]
+fn an_actor_whose_server_stops_on_a_write_error_says_so_within_seconds_with_the_reason() {
+    use std::os::unix::process::CommandExt;
+    let ns = unique_namespace("diskfull");
+    let run_dir = std::env::temp_dir().join(format!("tandem-test-{ns}"));
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let mut server = Command::new(bin("buffer-server"));
+    server.arg("serve").args(args(&ns, &run_dir, &[]));
+    // SAFETY: only async-signal-safe calls between fork and exec. An ignored SIGXFSZ stays
+    // ignored across exec, so writes past the limit fail with EFBIG instead of killing it.
+    unsafe {
+        server.pre_exec(|| {
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            Ok(())
+        });
+    }
+    let server = Proc::spawn("buffer-server", &mut server);
+    let actor = Proc::spawn("actor", Command::new(bin("actor")).arg("run").args(args(&ns, &run_dir, &["--set", "pipeline.steps_per_slot=100000"])));
+    acknowledged_at_least(&run_dir, 1000);
+    // From now on no file of the server may grow past 4 KiB: the segment already has.
+    let limit = libc::rlimit { rlim_cur: 4096, rlim_max: 4096 };
+    // SAFETY: plain syscall on our own child.
+    let set = unsafe { libc::prlimit(server.pid() as i32, libc::RLIMIT_FSIZE, &limit, std::ptr::null_mut()) };
+    assert_eq!(set, 0, "prlimit: {}", std::io::Error::last_os_error());
+    let out = server.finish(Duration::from_secs(120));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("segment-") && err.contains("File too large"), "the server names the file: {err}");
+    // The actor now waits for a restart; it has told why within a few seconds.
+    std::thread::sleep(Duration::from_secs(5));
+    actor.interrupt();
+    let out = actor.finish(Duration::from_secs(20));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("lost the buffer-server: it stopped with an error") && err.contains("File too large"), "the actor says why: {err}");
+    assert!(!out.status.success() && err.contains("lost the buffer-server of namespace"), "{err}");
+    let audit = Command::new(bin("buffer-server")).args(["summary", "--dataset", "pipeline", "--run-dir"]).arg(&run_dir).output().unwrap();
+    let audit = last_json("summary", &audit);
+    assert!(audit["steps"].as_u64().unwrap() > 0 && audit["gaps"] == 0, "{audit}");
+    remove_namespace_files(&ns);
+    let _ = std::fs::remove_dir_all(&run_dir);
+}
