@@ -40,7 +40,8 @@ impl Index {
     pub fn load_checked(dir: &Path) -> Result<(Self, Vec<SegmentDamage>), StoreError> {
         let mut index = Self::default();
         let mut damaged = Vec::new();
-        for (i, seg) in store::segments(dir)?.iter().enumerate() {
+        let segments = store::segments(dir)?;
+        for (i, seg) in segments.iter().enumerate() {
             let segment = segment_number(seg).unwrap_or(i as u32);
             let mut records = Vec::new();
             let report = store::scan_segment(seg, |r| {
@@ -54,6 +55,7 @@ impl Index {
                     });
                 }
             })?;
+            let report = if i + 1 < segments.len() { report.of_closed_segment() } else { report };
             index.add(&records);
             if !report.damaged.is_empty() {
                 damaged.push((seg.clone(), report.damaged));

@@ -106,6 +106,9 @@ fn main() -> anyhow::Result<()> {
                 if s.missing_steps > 0 {
                     eprintln!("buffer-server summary: dataset {dataset:?}: meta.json counted {} steps, the segments hold {} ({} missing)", s.meta_steps, s.steps, s.missing_steps);
                 }
+                if s.gaps > 0 || s.duplicates > 0 {
+                    eprintln!("buffer-server summary: dataset {dataset:?}: {} steps missing from the slots' sequences (gaps, up to each slot's high-water mark in meta.json), {} stored twice (duplicates)", s.gaps, s.duplicates);
+                }
                 std::process::exit(3);
             }
         }

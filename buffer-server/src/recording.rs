@@ -42,7 +42,11 @@ pub struct Recording {
     pub meta: RecordingMeta,
     path: PathBuf,
     file: File,
+    /// The entries before any damage.
     pub entries: Vec<Vec<RecordedWindow>>,
+    /// Where the file is damaged (a bad entry with valid ones after it), if it is: batches from
+    /// `entries.len()` on cannot be replayed, and nothing is appended.
+    pub damage: Option<String>,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
@@ -76,7 +80,7 @@ impl Recording {
         fs::write(&meta_path, serde_json::to_vec_pretty(&meta).expect("meta serialises")).map_err(io(&meta_path))?;
         let mut file = File::create(&path).map_err(io(&path))?;
         file.write_all(MAGIC).and_then(|_| file.sync_all()).map_err(io(&path))?;
-        Ok(Self { meta, path, file, entries: Vec::new() })
+        Ok(Self { meta, path, file, entries: Vec::new(), damage: None })
     }
 
     /// Loads an existing recording (for replay), dropping a torn last entry (an incomplete one,
@@ -104,17 +108,19 @@ impl Recording {
             if !valid(pos, entries.len()) {
                 let after = (pos + size..).step_by(size).take_while(|at| at + size <= bytes.len()).enumerate().filter(|&(k, at)| valid(at, entries.len() + 1 + k)).count();
                 if after > 0 {
-                    return Err(StoreError::Damaged {
-                        path,
-                        detail: format!(
-                            "entry {} (bytes {}..{}) fails its checksum and {after} valid entries follow: batches 0..{} replay, batch {} and later cannot; restore the file, or record anew under another name",
-                            entries.len(),
-                            pos,
-                            pos + size,
-                            entries.len(),
-                            entries.len()
-                        ),
-                    });
+                    let detail = format!(
+                        "recording {}: entry {} (bytes {}..{}) fails its checksum and {after} valid entries follow: batches 0..{} replay, batch {} and later cannot; \
+                         restore the file from a backup, or record anew under another name (the file is kept as it is)",
+                        path.display(),
+                        entries.len(),
+                        pos,
+                        pos + size,
+                        entries.len(),
+                        entries.len()
+                    );
+                    tracing::error!(recording = name, %detail, "damaged recording");
+                    let file = OpenOptions::new().write(true).open(&path).map_err(io(&path))?;
+                    return Ok(Self { meta, path, file, entries, damage: Some(detail) });
                 }
                 break;
             }
@@ -140,7 +146,7 @@ impl Recording {
             tracing::warn!(recording = name, bytes = bytes.len() - pos, "truncating a torn recording tail");
             file.set_len(pos as u64).map_err(io(&path))?;
         }
-        Ok(Self { meta, path, file, entries })
+        Ok(Self { meta, path, file, entries, damage: None })
     }
 
     /// Keeps batches `..at` only: the file as it was is copied to `<name>.rec.from-<at>` first
@@ -166,6 +172,9 @@ impl Recording {
     /// Appends batch `entries.len()` (empty `windows`: a hole) and makes it durable. Returns its
     /// index.
     pub fn append(&mut self, windows: Vec<RecordedWindow>) -> Result<u64, StoreError> {
+        if let Some(detail) = &self.damage {
+            return Err(StoreError::Meta { path: self.path.clone(), detail: format!("nothing is appended to a damaged recording: {detail}") });
+        }
         let index = self.entries.len() as u64;
         let mut e = Vec::with_capacity(entry_bytes(self.meta.batch_size));
         e.extend_from_slice(&index.to_le_bytes());
@@ -216,7 +225,7 @@ mod tests {
     }
 
     #[test]
-    fn a_bad_entry_with_valid_ones_after_it_is_an_error_naming_it_and_nothing_is_cut() {
+    fn a_bad_entry_with_valid_ones_after_it_ends_the_replayable_part_naming_it_and_nothing_is_cut() {
         let dir = std::env::temp_dir().join(format!("tandem-rec-bad-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
         let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
@@ -231,9 +240,14 @@ mod tests {
         let mut bad = good.clone();
         bad[MAGIC.len() + 2 * size + 20] ^= 1;
         fs::write(&path, &bad).unwrap();
-        let err = Recording::load(&dir, "r").err().expect("damage is an error").to_string();
-        assert!(err.contains("entry 2") && err.contains("r.rec"), "{err}");
-        assert_eq!(fs::read(&path).unwrap(), bad, "nothing cut");
+        let mut rec = Recording::load(&dir, "r").unwrap();
+        assert_eq!(rec.entries.len(), 2, "the entries before the damage replay");
+        let damage = rec.damage.clone().expect("damage is reported");
+        assert!(damage.contains("entry 2") && damage.contains("r.rec"), "{damage}");
+        let err = rec.append(vec![]).unwrap_err().to_string();
+        assert!(err.contains("damaged recording") && err.contains("entry 2"), "{err}");
+        drop(rec);
+        assert_eq!(fs::read(&path).unwrap(), bad, "nothing cut, nothing appended");
         // The same flip in the last entry is a torn tail: nothing valid after it.
         let mut last = good.clone();
         last[MAGIC.len() + 4 * size + 20] ^= 1;

@@ -652,7 +652,8 @@ impl BufferServer {
             tracing::error!(dataset = name, %detail, "going on with what the segments hold (buffer.on_damage = new_segment)");
         }
         // Nothing is written before the checks above: a refused dataset stays as it was.
-        let (writer, report) = DatasetWriter::open_with(&dir, self.config.buffer.chunk_steps, self.config.buffer.fsync, new_segment)?;
+        let (mut writer, report) = DatasetWriter::open_with(&dir, self.config.buffer.chunk_steps, self.config.buffer.fsync, new_segment)?;
+        writer.set_segment_bytes(self.config.buffer.segment_kib * 1024);
         let mut next_seq = HashMap::new();
         for (s, key) in index.streams.iter().enumerate() {
             let n = index.stream_len(s);
@@ -1011,6 +1012,9 @@ fn choose_windows(
         BatchMode::Replay { recording, index } => {
             let rec = recordings.get(recording).expect("loaded by batch_source");
             let Some(entry) = rec.entries.get(*index as usize) else {
+                if let Some(damage) = &rec.damage {
+                    return fail(ErrorCode::Internal, format!("batch {index} of recording {recording:?} cannot be replayed: {damage}"));
+                }
                 return Err(BatchOutcome::NotYet(format!("batch {index} of recording {recording:?} is not recorded ({} are)", rec.entries.len())));
             };
             if entry.is_empty() {

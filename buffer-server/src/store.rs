@@ -282,6 +282,18 @@ fn next_chunk(data: &[u8], from: usize) -> Option<usize> {
     None
 }
 
+impl ScanReport {
+    /// The report of a segment that is not the newest: nothing was being written to it, so bad
+    /// bytes at its end are acknowledged data lost, not a torn tail.
+    pub fn of_closed_segment(mut self) -> Self {
+        if self.torn_tail_bytes > 0 {
+            self.damaged.push(Damage { offset: self.valid_end, bytes: self.torn_tail_bytes });
+            self.torn_tail_bytes = 0;
+        }
+        self
+    }
+}
+
 /// Reads a segment, calling `each` for every record of every valid chunk in file order. A bad
 /// stretch followed by a valid chunk is reported as damage and skipped; one at the end is the
 /// torn tail (module header).
@@ -294,11 +306,18 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
     // SAFETY: segments are only appended to (by this process's writer, after the scan) or
     // truncated past what was scanned; the map is read-only and dropped before we return.
     let data = unsafe { memmap2::Mmap::map(&f) }.map_err(io_err(path))?;
-    if len < 8 || &data[..8] != SEGMENT_MAGIC {
-        return Err(StoreError::NotASegment { path: path.to_owned() });
-    }
     let mut report = ScanReport { valid_end: 8, ..Default::default() };
     let mut pos = 8usize;
+    if len < 8 || &data[..8] != SEGMENT_MAGIC {
+        // A damaged magic with our chunks after it is damage like any other; a file with none is
+        // not ours.
+        let Some(first) = (len >= 8).then(|| next_chunk(&data, 8)).flatten() else {
+            return Err(StoreError::NotASegment { path: path.to_owned() });
+        };
+        tracing::error!(segment = %path.display(), bytes = first, "damaged segment magic; reading on from the first valid chunk");
+        report.damaged.push(Damage { offset: 0, bytes: first as u64 });
+        pos = first;
+    }
     while pos < data.len() {
         let Some((count, end)) = chunk_at(&data, pos) else {
             match next_chunk(&data, pos + 1) {
@@ -334,6 +353,8 @@ pub struct DatasetWriter {
     count: u32,
     /// (source, slot, seq, offset of the frame within `body`, frame length, is_last) of buffered records.
     pending: Vec<(u16, u32, u64, u32, u32, bool)>,
+    /// A segment past this size is closed and the next begun.
+    segment_bytes: u64,
 }
 
 impl DatasetWriter {
@@ -394,9 +415,15 @@ impl DatasetWriter {
                 body: Vec::new(),
                 count: 0,
                 pending: Vec::new(),
+                segment_bytes: SEGMENT_BYTES,
             },
             report,
         ))
+    }
+
+    /// Closes a segment once it exceeds `bytes` (default 256 MiB), beginning the next.
+    pub fn set_segment_bytes(&mut self, bytes: u64) {
+        self.segment_bytes = bytes.max(SEGMENT_MAGIC.len() as u64);
     }
 
     /// Buffers one record of `slot`; returns true when the chunk is full and should be written.
@@ -427,7 +454,7 @@ impl DatasetWriter {
             }
             return Ok(Vec::new());
         }
-        if self.file_len > SEGMENT_BYTES {
+        if self.file_len > self.segment_bytes {
             self.roll()?;
         }
         let path = segment_path(&self.dir, self.segment_index);

@@ -49,9 +49,11 @@ pub struct SegmentDamage {
 }
 
 impl DatasetSummary {
-    /// Whether anything was lost or damaged (a torn tail is not: it was never acknowledged).
+    /// Whether anything was lost, damaged or stored twice (a torn tail is not: it was never
+    /// acknowledged). The server stores each step once and in order, so a gap or a duplicate in
+    /// the segments is a loss or a tampered file, never a clean dataset.
     pub fn damaged(&self) -> bool {
-        !self.damaged.is_empty() || self.missing_steps > 0
+        !self.damaged.is_empty() || self.missing_steps > 0 || self.gaps > 0 || self.duplicates > 0
     }
 }
 
@@ -84,7 +86,9 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
         meta_steps: meta.steps,
         missing_steps: 0,
     };
-    for seg in store::segments(dir)? {
+    let segments = store::segments(dir)?;
+    for (i, seg) in segments.iter().enumerate() {
+        let seg = seg.clone();
         s.segments += 1;
         s.bytes_on_disk += std::fs::metadata(&seg).map(|m| m.len()).unwrap_or(0);
         let report = store::scan_segment(&seg, |r| {
@@ -121,10 +125,18 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
                 *ret = f64::NAN;
             }
         })?;
+        let report = if i + 1 < segments.len() { report.of_closed_segment() } else { report };
         s.chunks += report.chunks;
         s.torn_tail_bytes += report.torn_tail_bytes;
         let name = seg.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         s.damaged.extend(report.damaged.iter().map(|d| SegmentDamage { segment: name.clone(), offset: d.offset, bytes: d.bytes }));
+    }
+    // A slot's last steps lost (nothing after them shows the gap): meta.json keeps each slot's
+    // high-water mark.
+    for (key, &high) in &meta.next_seq {
+        let Some((source, slot)) = key.split_once('/').and_then(|(a, b)| Some((a.parse::<u16>().ok()?, b.parse::<u32>().ok()?))) else { continue };
+        let reached = next_seq.get(&(source, slot)).copied().unwrap_or(0);
+        s.gaps += high.saturating_sub(reached);
     }
     s.missing_steps = s.meta_steps.saturating_sub(s.steps);
     if !returns.is_empty() {

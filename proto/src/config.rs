@@ -238,6 +238,9 @@ pub struct BufferConfig {
     pub capacity_steps: u64,
     /// Steps per storage chunk, the unit of writing and fsync. Allowed: 1..=65536. Default 256.
     pub chunk_steps: u32,
+    /// A segment file is closed and the next begun once it exceeds this many KiB. Allowed:
+    /// 4..=4194304. Default 262144 (256 MiB).
+    pub segment_kib: u64,
     /// When stored steps are made durable. Allowed: `"chunk"`, `"shutdown"`, `"never"`.
     /// Default `"chunk"`.
     pub fsync: FsyncPolicy,
@@ -271,6 +274,7 @@ impl Default for BufferConfig {
         Self {
             capacity_steps: 1_000_000,
             chunk_steps: 256,
+            segment_kib: 256 * 1024,
             fsync: FsyncPolicy::Chunk,
             batch_size: 16,
             batch_length: 64,
@@ -852,6 +856,7 @@ impl BufferConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         check_at_least("buffer.capacity_steps", self.capacity_steps, 1)?;
         check_range("buffer.chunk_steps", self.chunk_steps, 1..=65536)?;
+        check_range("buffer.segment_kib", self.segment_kib, 4..=4 * 1024 * 1024)?;
         check_range("buffer.batch_size", self.batch_size, 1..=4096)?;
         check_range("buffer.batch_length", self.batch_length, 1..=4096)?;
         check_at_least("buffer.lease_timeout_ms", self.lease_timeout_ms, 100)?;
