@@ -46,7 +46,7 @@ use std::time::Instant;
 
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::behavior::{host_metrics, Behavior, BehaviorConfig, Dist, IntrinsicReward, Replay};
+use crate::behavior::{host_metrics, Behavior, BehaviorConfig, Dist, Replay};
 use crate::expl::{Plan2Explore, Plan2ExploreConfig};
 use crate::nets::{ActSpace, ObsSpace, PolicyInputAutoencoder, RssmState, WmInputs, WorldModel};
 use crate::optim::{LaProp, LaPropConfig, OptimError};
@@ -394,22 +394,11 @@ impl Agent {
         let replay =
             Replay { post: &post, reward: &batch.reward, is_last: &batch.is_last, is_terminal: &batch.is_terminal };
         let mut spans = [0.0; 2];
+        // Through the unit-tested losses, their parts timed apart.
+        let mut lap = |part: usize| spans[part] += clock.lap();
         let (ac_loss, ac_metrics) = match &mut self.beh {
-            Behaviors::Single(beh) => {
-                let (loss, mets) = behavior_loss(beh, &self.wm, &replay, None, &mut clock, &mut spans);
-                (loss, mets)
-            }
-            Behaviors::Explore(p2e) => {
-                let ens = p2e.ensemble.loss(&post, &batch.prev_action, &batch.is_first);
-                spans[1] += clock.lap();
-                let (explore, m_explore) =
-                    behavior_loss(&mut p2e.explore, &self.wm, &replay, Some(&p2e.ensemble), &mut clock, &mut spans);
-                let (task, m_task) = behavior_loss(&mut p2e.task, &self.wm, &replay, None, &mut clock, &mut spans);
-                let mut mets = vec![("loss/ensemble".to_owned(), ens.detach())];
-                mets.extend(m_explore.into_iter().map(|(k, v)| (format!("explore/{k}"), v)));
-                mets.extend(m_task.into_iter().map(|(k, v)| (format!("task/{k}"), v)));
-                (ens + explore + task, mets)
-            }
+            Behaviors::Single(beh) => beh.loss_on_device(&self.wm, &replay, None, true, &mut lap),
+            Behaviors::Explore(p2e) => p2e.loss_on_device(&self.wm, &replay, &batch.prev_action, &batch.is_first, true, &mut lap),
         };
         let pae_loss = self.pae.loss(&self.wm.rssm.feat(&post)).mean(Kind::Float);
         let total = if self.wm_frozen { ac_loss } else { wm_loss + ac_loss } + &pae_loss;
@@ -600,37 +589,6 @@ pub enum TrainStateError {
     /// A slow critic or normaliser does not fit.
     #[error(transparent)]
     Behavior(#[from] StateError),
-}
-
-/// [`Behavior::loss`] split at its part boundaries so that the imagination rollout and the
-/// actor-critic losses are timed apart (`spans[0]`, `spans[1]` accumulate). Metrics stay on the
-/// device.
-fn behavior_loss(
-    beh: &mut Behavior,
-    wm: &WorldModel,
-    replay: &Replay,
-    intrinsic: Option<&dyn IntrinsicReward>,
-    clock: &mut Clock,
-    spans: &mut [f64; 2],
-) -> (Tensor, Vec<(String, Tensor)>) {
-    let starts = replay.post.flatten_batch().detach();
-    let imag = beh.imagine(wm, &starts);
-    spans[0] += clock.lap();
-    let out = beh.imag_loss(&imag, intrinsic, true);
-    let cfg = beh.config().clone();
-    let mut metrics = out.metrics;
-    metrics.push(("loss/policy".into(), out.policy.detach()));
-    metrics.push(("loss/value".into(), out.value.detach()));
-    let mut total = &out.policy * cfg.policy_scale + &out.value * cfg.value_scale;
-    if cfg.repval {
-        if let Some((repval, mets)) = beh.repl_loss(wm, replay, &out.returns, true) {
-            metrics.extend(mets);
-            metrics.push(("loss/repval".into(), repval.detach()));
-            total += repval * cfg.repval_scale;
-        }
-    }
-    spans[1] += clock.lap();
-    (total, metrics)
 }
 
 /// A fixed synthetic batch for tests and the benchmark: observations follow a per-sequence

@@ -563,8 +563,25 @@ impl Behavior {
         intrinsic: Option<&dyn IntrinsicReward>,
         update: bool,
     ) -> (Tensor, BTreeMap<String, f64>) {
+        let (total, metrics) = self.loss_on_device(wm, replay, intrinsic, update, &mut |_| {});
+        (total, host_metrics(metrics))
+    }
+
+    /// [`Behavior::loss`] as the agent trains through it: the metrics stay on the device (the
+    /// agent copies all of a train step's to the host at once), and `lap(part)` is called as each
+    /// part ends — 0 after the imagination rollout, 1 after the actor-critic losses — so the two
+    /// are timed apart.
+    pub fn loss_on_device(
+        &mut self,
+        wm: &WorldModel,
+        replay: &Replay,
+        intrinsic: Option<&dyn IntrinsicReward>,
+        update: bool,
+        lap: &mut dyn FnMut(usize),
+    ) -> (Tensor, Vec<(String, Tensor)>) {
         let starts = replay.post.flatten_batch().detach();
         let imag = self.imagine(wm, &starts);
+        lap(0);
         let out = self.imag_loss(&imag, intrinsic, update);
         let mut metrics = out.metrics;
         metrics.push(("loss/policy".into(), out.policy.detach()));
@@ -577,7 +594,8 @@ impl Behavior {
                 total += repval * self.cfg.repval_scale;
             }
         }
-        (total, host_metrics(metrics))
+        lap(1);
+        (total, metrics)
     }
 
     /// Moves every slow critic toward its critic; call once after each optimiser step.

@@ -21,9 +21,11 @@
 //! update's world model takes, the Active's seconds to publish it into shared memory (and that
 //! as a share of `train_update`), and the twin's seconds to copy it into its world model.
 //!
-//! Each value is the median over the measured steps, after one warm-up step. The reference
-//! figures are per-train-step seconds of the 2024 JAX reference and a PyTorch eager port, as
-//! they were handed to us with the task; this binary does not run them.
+//! Each value is the median over the measured steps, after one warm-up step.
+//! `reference_context` carries the per-train-step seconds of the 2024 JAX reference and a PyTorch
+//! eager port as they were handed to us with the task — measured once, on another machine — as
+//! labelled context only: no ratio is formed with them, since a ratio is only fair with both sides
+//! measured in the same run on the same machine.
 use std::time::Instant;
 
 use serde_json::{json, Value};
@@ -133,8 +135,8 @@ fn median(xs: &mut [f64]) -> f64 {
     }
 }
 
-/// Per-train-step seconds of the reference stacks for `preset`, as handed to us: `(jax,
-/// pytorch_eager)`.
+/// Per-train-step seconds of the reference stacks for `preset`, as handed to us (measured once on
+/// another machine): `(jax, pytorch_eager)`.
 fn reference_seconds(preset: &str) -> Option<(f64, f64)> {
     match preset {
         "size1m" => Some((10.0, 3.2)),
@@ -234,10 +236,10 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         "seconds_per_step_median": seconds,
         "fetch_plus_acting_fraction": (medians[0] + medians[6]) / total,
         "world_model_stream": stream,
-        "reference_seconds_per_step": reference.map(|(jax, pt)| json!({"jax": jax, "pytorch_eager": pt})),
-        "reference_source": "per-train-step seconds of the JAX reference and a PyTorch eager port, as supplied with the task; not measured by this binary",
-        "speedup_vs_pytorch": reference.map(|(_, pt)| pt / total),
-        "speedup_vs_jax": reference.map(|(jax, _)| jax / total),
+        "reference_context": reference.map(|(jax, pt)| json!({
+            "seconds_per_step": {"jax": jax, "pytorch_eager": pt},
+            "note": "supplied with the task, measured once on another machine: context only, not comparable with this run's figures (no ratio is formed)",
+        })),
     }))
 }
 
@@ -246,7 +248,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn bench_reports_every_part_and_the_reference_ratio_only_where_there_is_a_reference() {
+    fn bench_reports_every_part_and_the_reference_figures_only_as_labelled_context() {
         // A small input keeps this fast; `run` uses the reference's 16×64 of 64×64×3 + 7.
         let small = Input { batch: 2, length: 4, image: (16, 16, 3), vector: 7, action: 6 };
         let v = measure("tiny", Device::Cpu, 2, small).unwrap();
@@ -261,7 +263,8 @@ mod tests {
         assert!(w["bytes_per_update"].as_u64().unwrap() > 16 && w["publish_seconds"].as_f64().unwrap() > 0.0, "{w}");
         let f = v["fetch_plus_acting_fraction"].as_f64().unwrap();
         assert!(f > 0.0 && f < 1.0, "{v}");
-        assert!(v["reference_seconds_per_step"].is_null() && v["speedup_vs_pytorch"].is_null());
+        assert!(v["reference_context"].is_null(), "tiny has no reference figures: {v}");
+        assert!(v.as_object().unwrap().keys().all(|k| !k.contains("speedup")), "no ratio against figures from another machine: {v}");
         assert_eq!(
             v["params"]["total"].as_i64().unwrap(),
             v["params"]

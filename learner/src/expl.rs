@@ -182,10 +182,26 @@ impl Plan2Explore {
         is_first: &Tensor,
         update: bool,
     ) -> (Tensor, BTreeMap<String, f64>) {
+        let (total, metrics) = self.loss_on_device(wm, replay, prev_action, is_first, update, &mut |_| {});
+        (total, host_metrics(metrics))
+    }
+
+    /// [`Plan2Explore::loss`] as the agent trains through it: metrics on the device, `lap` as in
+    /// [`Behavior::loss_on_device`] (the ensemble loss counts as actor-critic time, part 1).
+    pub fn loss_on_device(
+        &mut self,
+        wm: &WorldModel,
+        replay: &Replay,
+        prev_action: &Tensor,
+        is_first: &Tensor,
+        update: bool,
+        lap: &mut dyn FnMut(usize),
+    ) -> (Tensor, Vec<(String, Tensor)>) {
         let ens = self.ensemble.loss(replay.post, prev_action, is_first);
-        let (explore, m_explore) = self.explore.loss(wm, replay, Some(&self.ensemble), update);
-        let (task, m_task) = self.task.loss(wm, replay, None, update);
-        let mut metrics = host_metrics(vec![("loss/ensemble".into(), ens.detach())]);
+        lap(1);
+        let (explore, m_explore) = self.explore.loss_on_device(wm, replay, Some(&self.ensemble), update, lap);
+        let (task, m_task) = self.task.loss_on_device(wm, replay, None, update, lap);
+        let mut metrics = vec![("loss/ensemble".to_owned(), ens.detach())];
         metrics.extend(m_explore.into_iter().map(|(k, v)| (format!("explore/{k}"), v)));
         metrics.extend(m_task.into_iter().map(|(k, v)| (format!("task/{k}"), v)));
         (ens + explore + task, metrics)
