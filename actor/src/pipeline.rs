@@ -68,7 +68,7 @@ pub struct PipelineSummary {
 
 pub(crate) const CONTROL_TIMEOUT: Duration = Duration::from_secs(30);
 /// How long the actor keeps trying to reach a buffer-server after losing it.
-pub const RECONNECT_TIMEOUT: Duration = Duration::from_secs(120);
+pub const RECONNECT_TIMEOUT: Duration = proto::transport::SERVER_RESTART_GRACE;
 /// Rounds between asking the server which steps are durable (to release retained copies).
 pub const ACK_EVERY_ROUNDS: u64 = 128;
 /// Most unacknowledged steps kept per slot; beyond that the oldest are dropped (and would show as

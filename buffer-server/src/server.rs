@@ -663,7 +663,7 @@ impl BufferServer {
         }
         // Never below what was stored before (steps lost from the segments become a gap).
         for (key, &high) in &meta.next_seq {
-            let Some((source, slot)) = key.split_once('/').and_then(|(a, b)| Some((a.parse::<u16>().ok()?, b.parse::<u32>().ok()?))) else { continue };
+            let Some((source, slot)) = crate::store::parse_slot_key(key) else { continue };
             let e = next_seq.entry((source, slot)).or_insert(0);
             if *e < high {
                 tracing::warn!(dataset = name, source, slot, stored = *e, before = high, "slot continues from its earlier high-water mark: steps are missing");

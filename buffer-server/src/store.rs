@@ -96,6 +96,12 @@ pub fn slot_key(source: u16, slot: u32) -> String {
     format!("{source}/{slot}")
 }
 
+/// The `(source, slot)` of a [`slot_key`]; `None` for any other text.
+pub fn parse_slot_key(key: &str) -> Option<(u16, u32)> {
+    let (source, slot) = key.split_once('/')?;
+    Some((source.parse().ok()?, slot.parse().ok()?))
+}
+
 /// Which experiment produced a dataset.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct ProducingRun {

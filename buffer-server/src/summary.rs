@@ -134,7 +134,7 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
     // A slot's last steps lost (nothing after them shows the gap): meta.json keeps each slot's
     // high-water mark.
     for (key, &high) in &meta.next_seq {
-        let Some((source, slot)) = key.split_once('/').and_then(|(a, b)| Some((a.parse::<u16>().ok()?, b.parse::<u32>().ok()?))) else { continue };
+        let Some((source, slot)) = crate::store::parse_slot_key(key) else { continue };
         let reached = next_seq.get(&(source, slot)).copied().unwrap_or(0);
         s.gaps += high.saturating_sub(reached);
     }

@@ -68,6 +68,8 @@ impl BatchClient {
         let client = ControlClient::create(transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
         let run_dir = proto::names::run_dir_identity(run_dir);
         let reader = Self::connect(transport, &client, learner, running_hash, &run_dir)?;
+        // From here on the server is known: a restart of it is ridden out, not an error.
+        let client = client.fail_without_server(proto::transport::SERVER_RESTART_GRACE);
         Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash, run_dir })
     }
 

@@ -81,7 +81,8 @@ impl HeartbeatThread {
             .spawn(move || {
                 let run = || -> Result<(), LeaseError> {
                     let transport = Transport::open(&ns, &format!("{}-heartbeat", services::learner_process(&learner)))?;
-                    let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
+                    let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?
+                        .fail_without_server(proto::transport::SERVER_RESTART_GRACE);
                     let mut id = 0u64;
                     while !flag.load(std::sync::atomic::Ordering::Relaxed) {
                         id += 1;
@@ -137,7 +138,9 @@ impl LeaseClient {
     /// server refuses requests from another experiment's).
     pub fn new(transport: &Transport, learner: &str, run_dir: &std::path::Path) -> Result<Self, LeaseError> {
         let namespace = transport.namespace().clone();
-        let client = ControlClient::create(transport, &namespace.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
+        // Calls ride out a restart of the server (a first lease request retries on its own).
+        let client = ControlClient::create(transport, &namespace.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?
+            .fail_without_server(proto::transport::SERVER_RESTART_GRACE);
         let actions = StreamWriter::create(transport, &namespace.service(&services::learner_actions(learner)), StreamOptions::for_actions())?;
         Ok(Self {
             learner: learner.to_owned(),

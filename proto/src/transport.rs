@@ -40,6 +40,10 @@ type ControlFactory = iceoryx2::service::port_factory::request_response::PortFac
 /// Shortest timeout passed to a blocking inbox wait; shorter waits only check.
 const MIN_WAIT: Duration = Duration::from_micros(50);
 
+/// How long a process that knows its buffer-server waits for it to come back after it is lost
+/// (a restart after a crash): an actor registers again within it, a learner's calls ride it out.
+pub const SERVER_RESTART_GRACE: Duration = Duration::from_secs(120);
+
 /// Set once a termination request was seen (iceoryx2 hands each signal out only once).
 static TERMINATION_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 /// The SIGINT / SIGTERM handlers installed before ours (iceoryx2's), and whether they take siginfo.
@@ -1217,23 +1221,26 @@ impl ControlClient {
         Ok(Self { service: service.to_owned(), server_process: server_process.to_owned(), client, fail_without_server: None })
     }
 
-    /// Calls fail with [`TransportError::NoServer`] once no server has been connected for `after`
-    /// (at least 200 ms), instead of waiting out their timeout: for a client that already knows
-    /// the server (an actor streaming to it), a server that is gone is news to act on at once.
+    /// For a client that already knows the server: a call rides out an outage of the server
+    /// (its timeout does not run while no live server is there; a request the dead server took is
+    /// sent again to the one that replaces it) and fails with [`TransportError::NoServer`] once no
+    /// live server has been there for `after` (at least 200 ms). An actor uses a second (a server
+    /// that is gone is news to act on at once), a learner the time a restart may take.
     pub fn fail_without_server(mut self, after: Duration) -> Self {
         self.fail_without_server = Some(after);
         self
     }
 
     /// Sends `body` (msgpack) and waits up to `timeout` for the reply bytes. The request is resent
-    /// while no server is connected yet (the server may still be starting).
+    /// while no server is connected yet (the server may still be starting) and when the server
+    /// that took it died without replying.
     pub fn call(&self, transport: &Transport, body: &[u8], timeout: Duration) -> Result<Vec<u8>, TransportError> {
         let inbox = transport.process().as_bytes();
         let mut framed = Vec::with_capacity(1 + inbox.len() + body.len());
         framed.push(inbox.len() as u8);
         framed.extend_from_slice(inbox);
         framed.extend_from_slice(body);
-        let deadline = Instant::now() + timeout;
+        let mut deadline = Instant::now() + timeout;
         let mut no_server_since: Option<Instant> = None;
         'send: loop {
             self.client.update_connections().map_err(|e| setup("control connection", &self.service, e))?;
@@ -1245,8 +1252,19 @@ impl ControlClient {
                 .send()
                 .map_err(|e| TransportError::Send { service: self.service.clone(), detail: format!("{e:?}") })?;
             transport.notify(&self.server_process);
-            let mut resend_at = Instant::now() + Duration::from_millis(200);
+            let mut check_at = Instant::now() + Duration::from_millis(200);
             loop {
+                let check = Instant::now() >= check_at;
+                if check {
+                    check_at = Instant::now() + Duration::from_millis(200);
+                    // A server that died holds our request until its node is cleaned up and the
+                    // client lets go of its connection; then the request is lost (a restarted
+                    // server never saw it) and goes out again.
+                    transport.cleanup_dead_nodes();
+                    self.client.update_connections().map_err(|e| setup("control connection", &self.service, e))?;
+                }
+                // Read before the reply: a server lets go of a request once it has replied.
+                let connected = pending.is_connected();
                 if let Some(resp) = pending
                     .receive()
                     .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?
@@ -1257,12 +1275,7 @@ impl ControlClient {
                 if now >= deadline {
                     return Err(timeout_error("a control reply", self.service.clone(), transport, timeout));
                 }
-                if now >= resend_at {
-                    resend_at = now + Duration::from_millis(200);
-                    // A server that died still counts as connected until its node is cleaned up;
-                    // and a request stays counted as delivered to a server that exited since.
-                    transport.cleanup_dead_nodes();
-                    let connected = pending.number_of_server_connections() > 0;
+                if check {
                     let served = connected && (self.fail_without_server.is_none() || transport.process_alive(&self.server_process));
                     if served {
                         no_server_since = None;
@@ -1273,12 +1286,16 @@ impl ControlClient {
                             return Err(TransportError::Terminated);
                         }
                         let since = *no_server_since.get_or_insert(now);
-                        if self.fail_without_server.is_some_and(|after| now - since >= after) {
-                            return Err(TransportError::NoServer {
-                                service: self.service.clone(),
-                                process: self.server_process.clone(),
-                                namespace: transport.namespace().to_string(),
-                            });
+                        if let Some(after) = self.fail_without_server {
+                            if now - since >= after {
+                                return Err(TransportError::NoServer {
+                                    service: self.service.clone(),
+                                    process: self.server_process.clone(),
+                                    namespace: transport.namespace().to_string(),
+                                });
+                            }
+                            // The server's time to answer starts when one is back.
+                            deadline = deadline.max(now + timeout);
                         }
                         if !connected {
                             continue 'send;

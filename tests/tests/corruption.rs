@@ -32,7 +32,9 @@ fn fixture() -> &'static Path {
         last_json("record", &rec);
         server.interrupt();
         assert!(server.finish(Duration::from_secs(30)).status.success());
-        let keep = std::env::temp_dir().join(format!("tandem-test-{}-fixture", exp.ns));
+        // Under cargo's folder for test files (one per build, replaced by the next run), not the
+        // temp folder: a static is never dropped, so nothing would remove it there.
+        let keep = Path::new(env!("CARGO_TARGET_TMPDIR")).join("corruption-fixture");
         let _ = std::fs::remove_dir_all(&keep);
         for sub in ["datasets", "recordings"] {
             copy_dir(&exp.run_dir.join(sub), &keep.join(sub));
@@ -133,13 +135,12 @@ fn last_json_or_null(out: &Output) -> serde_json::Value {
 }
 
 /// A fresh experiment holding a copy of the fixture, damaged by `damage`.
-fn damaged(case: &str, damage: impl FnOnce(&Path)) -> Experiment {
+fn damaged(damage: impl FnOnce(&Path)) -> Experiment {
     let exp = Experiment::new("corrupt").with_sets(&SETS);
     for sub in ["datasets", "recordings"] {
         copy_dir(&fixture().join(sub), &exp.run_dir.join(sub));
     }
     damage(&exp.run_dir);
-    let _ = case;
     exp
 }
 
@@ -180,7 +181,7 @@ fn damage_segment(which: fn(usize) -> usize) {
     ];
     for (what, f) in in_segment {
         let case = format!("{what} (segment {})", which(segments(fixture()).len()));
-        let exp = damaged(&case, |run| {
+        let exp = damaged(|run| {
             let segs = segments(run);
             edit(&segs[which(segs.len())], f);
         });
@@ -188,7 +189,7 @@ fn damage_segment(which: fn(usize) -> usize) {
         assert_serve_keeps_everything(&case, &exp);
     }
     let case = format!("delete (segment {})", which(segments(fixture()).len()));
-    let exp = damaged(&case, |run| {
+    let exp = damaged(|run| {
         let segs = segments(run);
         std::fs::remove_file(&segs[which(segs.len())]).unwrap();
     });
@@ -213,7 +214,7 @@ fn damage_to_the_last_segment_is_reported_and_nothing_is_deleted() {
 
 #[test]
 fn a_duplicated_segment_or_a_broken_meta_json_is_reported_and_nothing_is_deleted() {
-    let exp = damaged("duplicate the last segment", |run| {
+    let exp = damaged(|run| {
         let segs = segments(run);
         let next = segs.last().unwrap().with_file_name(format!("segment-{:06}.tds", segs.len()));
         std::fs::copy(segs.last().unwrap(), next).unwrap();
@@ -229,7 +230,7 @@ fn a_duplicated_segment_or_a_broken_meta_json_is_reported_and_nothing_is_deleted
         ("meta.json: deleted", |p| std::fs::remove_file(p).unwrap()),
     ];
     for (case, f) in meta {
-        let exp = damaged(case, |run| f(&dataset(run).join("meta.json")));
+        let exp = damaged(|run| f(&dataset(run).join("meta.json")));
         let out = summary(&exp.run_dir);
         let err = String::from_utf8_lossy(&out.stderr);
         if case.contains("lowered") {
@@ -265,7 +266,7 @@ fn a_damaged_recording_fails_its_replay_naming_the_recording_and_the_batch() {
         ("truncate mid last entry", |b| b.truncate(8 + 7 * ENTRY + 40), 7),
     ];
     for (case, f, bad) in cases {
-        let exp = damaged(case, |run| edit(&run.join("recordings/r1.rec"), f));
+        let exp = damaged(|run| edit(&run.join("recordings/r1.rec"), f));
         assert_eq!(std::fs::metadata(fixture().join("recordings/r1.rec")).unwrap().len(), 8 + 8 * 84, "the fixture's recording holds 8 entries");
         let server = exp.server();
         let replay = Proc::spawn("replay", Command::new(bin("stream-peer")).args(["batch", &exp.ns, "rep", "pipeline", "full", "replay:r1", "8", "4", "16", "3000"]))

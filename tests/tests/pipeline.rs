@@ -208,6 +208,27 @@ fn a_malformed_control_request_gets_an_error_and_the_server_keeps_serving() {
     assert!(server.finish(Duration::from_secs(30)).status.success());
 }
 
+/// A request taken by a server that then dies unanswered is lost with it: the caller must send it
+/// again to the server started in its place, not wait out its timeout (30 s here) and fail — seen
+/// as a learner that exited after its buffer-server was killed and started again.
+#[test]
+fn a_control_request_held_by_a_killed_server_is_answered_by_the_server_started_in_its_place() {
+    let exp = Experiment::new("heldcall");
+    let held = exp.run_dir.join("held");
+    std::fs::create_dir_all(&exp.run_dir).unwrap();
+    let holder = tests::Proc::spawn("holder", Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["hold", &exp.ns]).arg(&held));
+    let client = tests::Proc::spawn("ping", Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["control", &exp.ns, "ping"]));
+    assert_eq!(wait_for_file(&held, Duration::from_secs(20)), "1", "the holder took the ping");
+    let _ = Command::new("kill").args(["-KILL", &holder.pid().to_string()]).status();
+    let _ = holder.finish(Duration::from_secs(10));
+    let server = exp.server();
+    let out = client.finish(Duration::from_secs(60));
+    assert!(out.status.success(), "the ping failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(last_json("ping", &out)["reply"], "Pong");
+    server.interrupt();
+    assert!(server.finish(Duration::from_secs(30)).status.success());
+}
+
 #[test]
 fn a_config_with_an_unknown_field_or_a_bad_value_is_rejected_naming_it() {
     let exp = Experiment::new("badconfig");

@@ -4,6 +4,7 @@
 //! stream-peer write NAMESPACE SERVICE COUNT PAYLOAD_BYTES READERS [INTERVAL_US]
 //! stream-peer read  NAMESPACE SERVICE WRITER_PROCESS NAME LAST_SEQ [DELAY_MS_PER_64]
 //! stream-peer control NAMESPACE garbage|old-version|ping
+//! stream-peer hold NAMESPACE FILE
 //! stream-peer batch NAMESPACE LEARNER DATASET VIEW MODE COUNT B T [TIMEOUT_MS]   (MODE: sample | record:NAME | replay:NAME)
 //! ```
 //! `batch` is a minimal learner: it connects to its batch stream, asks for COUNT batches, checks
@@ -16,6 +17,8 @@
 //! default the test harness's `<temp>/tandem-test-<NAMESPACE>`.
 //! `control` sends one request to the buffer-server's control service (malformed on purpose, or a
 //! ping) and prints the decoded reply as `{"reply": "<debug>"}`.
+//! `hold` serves the buffer-server's control service as process `buffer-server` and never replies:
+//! it keeps every request it takes and writes how many to FILE (a server that hangs, to be killed).
 //! The writer is process `writer`; it waits for READERS handshakes, then publishes COUNT frames whose
 //! payload encodes their stream_seq. A reader stops after frame LAST_SEQ (or 20 s of silence) and
 //! prints one JSON line: what it received, and whether every payload matched its sequence number.
@@ -139,6 +142,18 @@ fn main() -> anyhow::Result<()> {
             let decoded = proto::control::decode::<proto::control::Reply>(&reply)?;
             println!("{}", serde_json::json!({ "reply": format!("{:?}", decoded.body) }));
         }
+        "hold" => {
+            let transport = Transport::open(&ns, proto::names::services::BUFFER_SERVER_PROCESS)?;
+            let server = proto::transport::ControlServer::create(&transport, &ns.service(proto::names::services::BUFFER_CONTROL))?;
+            let mut held = Vec::new();
+            loop {
+                while let Some(call) = server.try_recv()? {
+                    held.push(call);
+                    std::fs::write(&args[2], held.len().to_string())?;
+                }
+                transport.wait(Duration::from_millis(20))?;
+            }
+        }
         "batch" => {
             use proto::control::{BatchMode, BatchRequest, Reply, Request};
             use proto::wire::{batch_hash, BatchView, HASH_START, BATCH_META_BYTES};
@@ -258,7 +273,7 @@ fn main() -> anyhow::Result<()> {
                 })
             );
         }
-        other => anyhow::bail!("unknown mode {other:?}: use write, read, control or batch"),
+        other => anyhow::bail!("unknown mode {other:?}: use write, read, control, hold or batch"),
     }
     Ok(())
 }
