@@ -26,8 +26,10 @@ use crate::agent::{Agent, TrainStateError};
 use crate::nets::ActSpace;
 use crate::optim::LaPropConfig;
 
-/// Bumped when the layout changes.
-const FORMAT: u32 = 1;
+/// Bumped when the layout or the meaning of the weights changes. 2: the two-hot reward and value
+/// heads' bins are raw values `symexp(linspace)` (format 1's heads predicted in symlog space, so
+/// their weights would mean something else here).
+const FORMAT: u32 = 2;
 const META: &str = "meta.json";
 const WEIGHTS: &str = "weights.safetensors";
 const STATE: &str = "state.safetensors";

@@ -1,17 +1,19 @@
 //! Prediction heads on the model state `feat [.., F]` (reward, continue; reused by the critic).
 //!
 //! - `TwoHotHead`: MLP → Linear (zero-initialised, outscale 0) → logits `[.., n]` over bins
-//!   `b = linspace(−20, 20, n)` in symlog space. Mean `symexp(Σ_k softmax(l)_k b_k)`; loss
-//!   `−Σ_k twohot(symlog(y))_k · log_softmax(l)_k`, per element `[..]`.
+//!   `b = symexp(linspace(−20, 20, n))`, dense near zero and reaching ±(e²⁰ − 1) (the 2024
+//!   reference's `symexp_twohot`). Mean `Σ_k softmax(l)_k b_k` (summed symmetrically); loss
+//!   `−Σ_k twohot(y)_k · log_softmax(l)_k` with `y` placed between its two neighbouring bins in
+//!   raw space, per element `[..]`.
 //! - `BinaryHead`: MLP → Linear → one logit `[..]`; Bernoulli `p = σ(l)`, loss
 //!   `−(t ln σ(l) + (1 − t) ln σ(−l))` per element `[..]`, soft targets `t ∈ [0, 1]` allowed.
 use super::linear::Linear;
-use super::math::{symexp, symlog};
+use super::math::symexp;
 use super::mlp::Mlp;
 use super::twohot;
 use tch::{nn, Kind, Tensor};
 
-/// Lower end of the two-hot grid, in symlog space.
+/// Lower end of the two-hot grid, in symlog space (the bins are its symexp).
 pub const TWOHOT_LO: f64 = -20.0;
 /// Upper end of the two-hot grid, in symlog space.
 pub const TWOHOT_HI: f64 = 20.0;
@@ -25,14 +27,14 @@ pub struct TwoHotHead {
     pub mlp: Mlp,
     /// Logits over the bins; zero at init, so the first predictions are exactly 0.
     pub out: Linear,
-    /// Bin centres `[n]` in symlog space (a constant, not a variable).
+    /// Bin centres `[n]`, raw values (a constant, not a variable).
     pub bins: Tensor,
 }
 
 impl TwoHotHead {
     /// A head `in → layers × units → 255 bins` with a zero output layer.
     pub fn new(path: nn::Path, input: i64, units: i64, layers: usize) -> TwoHotHead {
-        let bins = twohot::bins(TWOHOT_BINS, TWOHOT_LO, TWOHOT_HI, path.device());
+        let bins = symexp(&twohot::bins(TWOHOT_BINS, TWOHOT_LO, TWOHOT_HI, path.device()));
         let mlp = Mlp::new(&path / "mlp", input, units, layers);
         let out = Linear::new(&path / "out", mlp.output(), TWOHOT_BINS, 0.0, true);
         TwoHotHead { mlp, out, bins }
@@ -43,17 +45,17 @@ impl TwoHotHead {
         self.out.forward(&self.mlp.forward(feat))
     }
 
-    /// The prediction `symexp(Σ_k p_k b_k)` `[..]`.
+    /// The prediction `Σ_k p_k b_k` `[..]`.
     pub fn mean(&self, feat: &Tensor) -> Tensor {
         self.mean_of_logits(&self.logits(feat))
     }
 
     /// The prediction from already computed logits `[.., n]`.
     pub fn mean_of_logits(&self, logits: &Tensor) -> Tensor {
-        symexp(&twohot::decode(&logits.softmax(-1, Kind::Float), &self.bins))
+        twohot::decode(&logits.softmax(-1, Kind::Float), &self.bins)
     }
 
-    /// Negative log-likelihood of the two-hot encoded `symlog(target)` `[..]`, per element.
+    /// Negative log-likelihood of the two-hot encoded `target` `[..]`, per element.
     pub fn loss(&self, feat: &Tensor, target: &Tensor) -> Tensor {
         self.loss_of_logits(&self.logits(feat), target)
     }
@@ -62,7 +64,7 @@ impl TwoHotHead {
     pub fn loss_of_logits(&self, logits: &Tensor, target: &Tensor) -> Tensor {
         let lsize = logits.size();
         assert_eq!(&lsize[..lsize.len() - 1], target.size().as_slice(), "TwoHotHead::loss: logits {lsize:?} vs target");
-        let enc = twohot::encode(&symlog(&target.to_kind(Kind::Float)), &self.bins);
+        let enc = twohot::encode(&target.to_kind(Kind::Float), &self.bins);
         -(enc * logits.log_softmax(-1, Kind::Float)).sum_dim_intlist(-1, false, Kind::Float)
     }
 }
@@ -123,6 +125,32 @@ mod tests {
         let loss = head.loss(&feat, &Tensor::full([4, 3], 2.5, (Kind::Float, Device::Cpu)));
         assert_eq!(loss.size(), vec![4, 3]);
         assert!((loss.mean(Kind::Float).double_value(&[]) - 255f64.ln()).abs() < 1e-5);
+    }
+
+    /// Golden numbers of the 2024 reference's `symexp_twohot` head (danijar/dreamerv3,
+    /// `embodied/jax/heads.py::Head.symexp_twohot` and `outs.py::TwoHot.pred`/`loss`), restated
+    /// with numpy in float32: bins `symexp(linspace(-20, 0, 128))` mirrored, logits
+    /// `l_k = 3 sin(0.37 k) − 0.2 |k − 127|`, plus 6 at k = 140; `pred` the symmetric weighted
+    /// sum, `loss(y)` the cross-entropy of y's two-hot in raw space.
+    #[test]
+    fn two_hot_bins_prediction_and_loss_match_the_reference() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let head = TwoHotHead::new(vs.root() / "value", 2, 4, 1);
+        let bins = Vec::<f32>::try_from(&head.bins).unwrap();
+        assert_eq!(bins.len(), 255);
+        assert_eq!(bins[127], 0.0);
+        for (k, want) in [(126, -0.170_557_71), (128, 0.170_557_71), (129, 0.370_205_37), (140, 6.746_523), (0, -4.851_652e8)] {
+            assert!((bins[k] - want).abs() <= 1e-6 * want.abs().max(1.0), "bin {k}: {} vs {want}", bins[k]);
+        }
+        let k = Tensor::arange(255, (Kind::Float, Device::Cpu));
+        let logits = (&k * 0.37).sin() * 3.0 - (&k - 127.0).abs() * 0.2;
+        let _ = logits.get(140).g_add_scalar_(6.0);
+        let pred = head.mean_of_logits(&logits).double_value(&[]);
+        assert!((pred - 6.230_161_190_032_959).abs() < 1e-5, "pred {pred}");
+        for (y, want) in [(0.0, 6.072_402), (0.5, 9.123_928), (-3.2, 9.345_478), (1234.5, 13.225_569), (1e9, 32.666_63)] {
+            let loss = head.loss_of_logits(&logits, &Tensor::from(y as f32)).double_value(&[]);
+            assert!((loss - want).abs() < 1e-4, "loss({y}) = {loss}, reference {want}");
+        }
     }
 
     #[test]

@@ -6,8 +6,9 @@
 //! `bins [n]`, encoding `[.., n]`. Decoding is the expectation `Σ_k p_k b_k`, summed from the
 //! outside in so that symmetric bins with uniform `p` give exactly 0.
 //!
-//! The reward and value heads work in symlog space: bins = `linspace(−20, 20, 255)`, the
-//! target is `twohot(symlog(y))` and the prediction `symexp(Σ p_k b_k)`.
+//! The reward and value heads ([`super::TwoHotHead`]) use the 2024 reference's bins
+//! `symexp(linspace(−20, 20, 255))`: the target is `twohot(y)` between raw-valued bins and the
+//! prediction `Σ p_k b_k`.
 use tch::{Device, Kind, Tensor};
 
 /// `n` bins evenly spaced over `[lo, hi]` (f32 `[n]`), mirrored so that `bins[i] = −bins[n−1−i]`
