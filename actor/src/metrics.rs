@@ -51,11 +51,10 @@ impl ActorMetrics {
         )
         .expect("valid metric");
         registry.register(Box::new(publish_wait.clone())).expect("unique metric");
-        let lease_slots = IntGaugeVec::new(Opts::new(metric_name("actor", "lease", "slots", false), "Slots by lease state."), &["state"])
-            .expect("valid metric");
+        let lease_slots =
+            IntGaugeVec::new(Opts::new(metric_name("actor", "lease", "slots", false), "Slots by lease state."), &["state"]).expect("valid metric");
         registry.register(Box::new(lease_slots.clone())).expect("unique metric");
-        let leases = IntCounterVec::new(Opts::new(metric_name("actor", "lease_end", "leases", true), "Leases ended, by how."), &["end"])
-            .expect("valid metric");
+        let leases = IntCounterVec::new(Opts::new(metric_name("actor", "lease_end", "leases", true), "Leases ended, by how."), &["end"]).expect("valid metric");
         registry.register(Box::new(leases.clone())).expect("unique metric");
         let action_wait = Histogram::with_opts(
             HistogramOpts::new(metric_name("actor", "action_wait", "seconds", false), "Time a leased slot waited for its action.")

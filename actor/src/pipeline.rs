@@ -4,46 +4,18 @@
 //! Order of events: register with the buffer-server → wait until it completed the stream handshake
 //! (so nothing is published to a reader that is not listening) → run the slots round by round →
 //! unregister with the per-slot step counts and wait until the server reports them all durable.
-//!
-//! The actor keeps every step it published until the server reports it durable (asking every
-//! [`ACK_EVERY_ROUNDS`] rounds). If the buffer-server dies (its reader disappears, or a control
-//! call fails), the actor registers again with whichever server comes up, learns from the reply
-//! which steps are durable, and publishes the rest again: a crash of the server loses no step and
-//! leaves no gap, as long as the server returns within [`RECONNECT_TIMEOUT`].
-use std::collections::VecDeque;
-use std::time::{Duration, Instant};
+//! Every [`ACK_EVERY_ROUNDS`] rounds the actor asks which steps are durable; a lost server is
+//! recovered from without a gap ([`crate::link`]).
+use std::time::Instant;
 
 use proto::config::Config;
-use proto::control::{self, ActionSpec, ActorRegistration, ObsSpec, Reply, Request, ServerStopped};
 use proto::names::services;
-use proto::rng::SplitMix64;
-use proto::transport::{ControlClient, StreamOptions, StreamWriter, Transport, TransportError};
-use proto::wire::{self, step_flags, ActionKind, ObsKind, PayloadKind, StepMeta};
+use proto::transport::Transport;
+use proto::wire::step_flags;
 use serde::Serialize;
 
-use crate::env::{self, Env, EnvError, StepInfo};
+use crate::link::{action_len, connect, make_slots, obs_kind, sanitize, ActorError, Outgoing};
 use crate::metrics::ActorMetrics;
-
-/// Why the pipeline actor stopped early.
-#[derive(Debug, thiserror::Error)]
-pub enum ActorError {
-    #[error(transparent)]
-    Env(#[from] EnvError),
-    #[error(transparent)]
-    Transport(#[from] TransportError),
-    #[error("the buffer-server sent an unreadable reply: {0}")]
-    Protocol(#[from] proto::wire::DecodeError),
-    #[error("the buffer-server refused: {0}")]
-    Rejected(String),
-    #[error(
-        "lost the buffer-server of namespace {namespace:?}{}, and none answered for {waited:?}: start it again, then run the actor again \
-         (every step the server acknowledged is stored; last error: {last})",
-        reason.as_ref().map_or(String::new(), |r| format!(": it stopped with the error \"{r}\""))
-    )]
-    ServerGone { namespace: String, reason: Option<String>, waited: Duration, last: String },
-    #[error("the buffer-server acknowledged {acknowledged:?} steps per slot but {published:?} were published")]
-    Incomplete { published: Vec<u64>, acknowledged: Vec<u64> },
-}
 
 /// What the actor did, printed as JSON at the end.
 #[derive(Debug, Clone, Serialize)]
@@ -66,348 +38,8 @@ pub struct PipelineSummary {
     pub steps_per_second: f64,
 }
 
-pub(crate) const CONTROL_TIMEOUT: Duration = Duration::from_secs(30);
-/// How long the actor keeps trying to reach a buffer-server after losing it.
-pub const RECONNECT_TIMEOUT: Duration = proto::transport::SERVER_RESTART_GRACE;
 /// Rounds between asking the server which steps are durable (to release retained copies).
 pub const ACK_EVERY_ROUNDS: u64 = 128;
-/// Most unacknowledged steps kept per slot; beyond that the oldest are dropped (and would show as
-/// a gap if the server then lost them).
-const RETAIN_MAX: usize = 1 << 15;
-
-/// A uniformly random action for `spec`.
-pub fn random_action(spec: &ActionSpec, rng: &mut SplitMix64, out: &mut Vec<f32>) {
-    out.clear();
-    match *spec {
-        ActionSpec::Discrete { n } => out.push(rng.below(n as usize) as f32),
-        ActionSpec::Continuous { dim, low, high } => {
-            out.extend((0..dim).map(|_| low + (high - low) * rng.unit_f32()));
-        }
-    }
-}
-
-pub(crate) fn action_len(spec: &ActionSpec) -> u32 {
-    match *spec {
-        ActionSpec::Discrete { .. } => 1,
-        ActionSpec::Continuous { dim, .. } => dim,
-    }
-}
-
-/// Per-slot state of the running episode.
-pub(crate) struct Slot {
-    pub(crate) env: Box<dyn Env>,
-    pub(crate) rng: SplitMix64,
-    pub(crate) episode_return: f64,
-    /// Where the slot's step stream and episode stand: apart from `env`, so that a step is
-    /// published while its observation bytes, borrowed from the env, are still held.
-    pub(crate) stream: SlotStream,
-}
-
-/// What [`publish_step`] reads and advances for a slot.
-pub(crate) struct SlotStream {
-    /// Per-slot sequence number of the next step (continues across actor restarts).
-    pub(crate) seq: u64,
-    /// Sequence number this run started at.
-    pub(crate) first_seq: u64,
-    /// Published steps not yet reported durable: (seq, payload), oldest first.
-    pub(crate) retained: VecDeque<(u64, Vec<u8>)>,
-    pub(crate) episode: u64,
-    pub(crate) step_in_episode: u32,
-}
-
-/// The kind of observation bytes an env of `spec` writes.
-pub(crate) fn obs_kind(spec: &ObsSpec) -> ObsKind {
-    match spec {
-        ObsSpec::Vector { .. } => ObsKind::F32Vector,
-        ObsSpec::Image { .. } => ObsKind::U8Image,
-    }
-}
-
-/// Checks a step for non-finite values (an env failure, e.g. NaN physics): its reward and
-/// discount, and the observation values of `obs` (the bytes of a step record of `kind`). A bad
-/// step's non-finite reward and discount are replaced (by 0 and 1) and it ends the episode.
-/// Returns whether the step was bad and the observation bytes to publish: `obs` itself, or,
-/// where it holds non-finite values, a copy of it in `repaired` with those values 0.
-pub(crate) fn sanitize<'a>(info: &mut StepInfo, obs: &'a [u8], kind: ObsKind, repaired: &'a mut Vec<u8>) -> (bool, &'a [u8]) {
-    let mut bad = !info.reward.is_finite() || !info.discount.is_finite();
-    let mut publish = obs;
-    if kind == ObsKind::F32Vector {
-        // Non-finite: all exponent bits set. One branch-free read-only pass finds whether any
-        // value is; only then are the bytes copied and fixed.
-        const EXPONENT: u32 = 0x7f80_0000;
-        let any = obs.chunks_exact(4).fold(false, |any, b| {
-            any | ((u32::from_le_bytes([b[0], b[1], b[2], b[3]]) & EXPONENT) == EXPONENT)
-        });
-        if any {
-            repaired.clear();
-            repaired.extend_from_slice(obs);
-            for b in repaired.chunks_exact_mut(4).filter(|b| !f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()) {
-                b.copy_from_slice(&0.0f32.to_le_bytes());
-            }
-            publish = repaired;
-            bad = true;
-        }
-    }
-    if bad {
-        if !info.reward.is_finite() {
-            info.reward = 0.0;
-        }
-        if !info.discount.is_finite() {
-            info.discount = 1.0;
-        }
-        info.is_last = true;
-    }
-    (bad, publish)
-}
-
-/// Encodes and publishes one step of slot `index` (`step` and its observation bytes `obs_bytes` of
-/// `obs_kind`) under `lease_id` with `extra_flags` (`EVAL`,
-/// `ENV_FAILURE`, or `IS_LAST` for a lease's last step) added. An `EVAL` step is not stored, so it
-/// takes no per-slot sequence number and is not kept for resending. Returns its `stream_seq`.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn publish_step(
-    transport: &Transport,
-    writer: &mut StreamWriter,
-    metrics: &ActorMetrics,
-    index: u32,
-    stream: &mut SlotStream,
-    step: &StepInfo,
-    obs_kind: ObsKind,
-    obs_bytes: &[u8],
-    action: &[f32],
-    spec: &ActionSpec,
-    lease_id: u64,
-    extra_flags: u32,
-    payload: &mut Vec<u8>,
-) -> Result<u64, ActorError> {
-    let mut flags = extra_flags;
-    if step.is_first {
-        flags |= step_flags::IS_FIRST;
-    }
-    if step.is_last {
-        flags |= step_flags::IS_LAST;
-    }
-    if step.is_terminal {
-        flags |= step_flags::IS_TERMINAL;
-    }
-    let meta = StepMeta {
-        lease_id,
-        episode: stream.episode,
-        step_in_episode: stream.step_in_episode,
-        slot: index,
-        reward: step.reward,
-        discount: step.discount,
-        flags,
-        obs_kind,
-        action_kind: match spec {
-            ActionSpec::Discrete { .. } => ActionKind::Discrete,
-            ActionSpec::Continuous { .. } => ActionKind::Continuous,
-        },
-        obs_len: obs_bytes.len() as u32,
-        action_len: action.len() as u32,
-    };
-    payload.resize(meta.payload_len(), 0);
-    wire::encode_step(&meta, obs_bytes, action, payload).expect("payload sized from its meta");
-    let t = Instant::now();
-    let stream_seq = writer.publish(transport, PayloadKind::Step, stream.seq, payload)?;
-    metrics.publish_wait.observe(t.elapsed().as_secs_f64());
-    metrics.steps.inc();
-    if flags & step_flags::EVAL == 0 {
-        if stream.retained.len() >= RETAIN_MAX {
-            stream.retained.pop_front();
-        }
-        stream.retained.push_back((stream.seq, payload.clone()));
-        stream.seq += 1;
-    }
-    Ok(stream_seq)
-}
-
-/// The actor's connection to the buffer-server: its step stream and control client.
-pub(crate) struct Link<'a> {
-    pub(crate) transport: &'a Transport,
-    pub(crate) writer: StreamWriter,
-    pub(crate) client: ControlClient,
-    pub(crate) registration: ActorRegistration,
-    pub(crate) metrics: &'a ActorMetrics,
-    pub(crate) next_id: u64,
-    /// When the link was made (ms since the Unix epoch): a server stop reason older than this is
-    /// not about our server.
-    pub(crate) since_unix_ms: u64,
-}
-
-impl Link<'_> {
-    pub(crate) fn call(&mut self, request: &Request) -> Result<Reply, ActorError> {
-        self.next_id += 1;
-        call(self.transport, &self.client, self.next_id, request)
-    }
-
-    /// Registers and waits for the server's reader. Returns the server's per-slot next sequence
-    /// numbers (what it holds durably). Retries until `timeout` while no server answers.
-    pub(crate) fn register(&mut self, timeout: Duration) -> Result<Vec<u64>, ActorError> {
-        let deadline = Instant::now() + timeout;
-        let request = Request::RegisterActor(self.registration.clone());
-        loop {
-            match self.call(&request) {
-                Ok(Reply::Registered { next_seq, .. }) if next_seq.len() == self.registration.slots as usize => {
-                    self.writer.wait_for_readers(self.transport, 1, CONTROL_TIMEOUT)?;
-                    return Ok(next_seq);
-                }
-                Ok(other) => return Err(ActorError::Rejected(format!("unexpected reply to RegisterActor: {other:?}"))),
-                Err(ActorError::Transport(e)) if Instant::now() < deadline && !self.transport.termination_requested() => {
-                    tracing::debug!(error = %e, "no buffer-server yet; retrying");
-                    std::thread::sleep(Duration::from_millis(100));
-                }
-                Err(e) => return Err(e),
-            }
-        }
-    }
-
-    /// After losing the server: registers again and republishes what it does not hold.
-    pub(crate) fn recover(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
-        let ns = self.transport.namespace().clone();
-        let actor = &self.registration.actor;
-        match ServerStopped::read(&ns, self.since_unix_ms) {
-            Some(stop) => tracing::warn!(%actor, reason = %stop.error, pid = stop.pid, "lost the buffer-server: it stopped with an error; registering again (start it again within {RECONNECT_TIMEOUT:?})"),
-            None => tracing::warn!(%actor, "lost the buffer-server; registering again (for up to {RECONNECT_TIMEOUT:?})"),
-        }
-        self.metrics.reconnects.inc();
-        self.writer.forget_readers();
-        let lost_at = Instant::now();
-        let next_seq = self.register(RECONNECT_TIMEOUT).map_err(|e| match e {
-            // Ctrl-C while waiting for the lost server ends the wait; the error still says why.
-            ActorError::Transport(last) => ActorError::ServerGone {
-                namespace: ns.to_string(),
-                reason: ServerStopped::read(&ns, self.since_unix_ms).map(|s| s.error),
-                waited: Duration::from_secs(lost_at.elapsed().as_secs()),
-                last: last.to_string(),
-            },
-            e => e,
-        })?;
-        let mut payload = Vec::new();
-        for (slot, durable) in slots.iter_mut().zip(next_seq) {
-            slot.stream.retained.retain(|(seq, _)| *seq >= durable);
-            if let Some((oldest, _)) = slot.stream.retained.front() {
-                if *oldest > durable {
-                    tracing::error!(durable, oldest, "steps lost: the server holds fewer than the actor still retains");
-                }
-            }
-            for (seq, bytes) in &slot.stream.retained {
-                payload.clone_from(bytes);
-                self.writer.publish(self.transport, PayloadKind::Step, *seq, &payload)?;
-                self.metrics.resent.inc();
-            }
-        }
-        self.writer.flush(self.transport);
-        Ok(())
-    }
-
-    /// Releases retained steps the server reports durable; recovers if the server is gone.
-    pub(crate) fn trim(&mut self, slots: &mut [Slot]) -> Result<(), ActorError> {
-        let request = Request::Acknowledged { actor: self.registration.actor.clone() };
-        match self.call(&request) {
-            Ok(Reply::Acknowledged { acknowledged, .. }) => {
-                for (slot, durable) in slots.iter_mut().zip(acknowledged) {
-                    while slot.stream.retained.front().is_some_and(|(seq, _)| *seq < durable) {
-                        slot.stream.retained.pop_front();
-                    }
-                }
-                Ok(())
-            }
-            // A restarted server does not know us until we register again.
-            Ok(_) | Err(ActorError::Transport(_)) | Err(ActorError::Rejected(_)) => self.recover(slots),
-            Err(e) => Err(e),
-        }
-    }
-
-    /// Unregisters once everything published is durable (republishing what a restarted server
-    /// lacks). Returns (published, acknowledged) per slot.
-    pub(crate) fn unregister(&mut self, slots: &mut [Slot]) -> Result<(Vec<u64>, Vec<u64>), ActorError> {
-        self.writer.flush(self.transport);
-        // Per-slot sequence numbers reached: what the buffer-server must hold once we unregister.
-        let published: Vec<u64> = slots.iter().map(|s| s.stream.seq).collect();
-        let unregister = Request::UnregisterActor { actor: self.registration.actor.clone(), published: published.clone() };
-        let mut attempts = 0;
-        let acknowledged = loop {
-            attempts += 1;
-            match self.call(&unregister) {
-                Ok(Reply::Unregistered { acknowledged, .. }) if acknowledged == published || attempts >= 3 => break acknowledged,
-                // The server restarted (or lost steps in flight): republish what it lacks, then ask again.
-                Ok(Reply::Unregistered { .. }) | Ok(Reply::Error(_)) | Err(ActorError::Transport(_)) | Err(ActorError::Rejected(_)) if attempts < 3 => {
-                    self.recover(slots)?;
-                }
-                Ok(other) => return Err(ActorError::Rejected(format!("unexpected reply to UnregisterActor: {other:?}"))),
-                Err(e) => return Err(e),
-            }
-        };
-        if acknowledged != published {
-            return Err(ActorError::Incomplete { published, acknowledged });
-        }
-        Ok((published, acknowledged))
-    }
-}
-
-pub(crate) fn call(transport: &Transport, client: &ControlClient, id: u64, request: &Request) -> Result<Reply, ActorError> {
-    let bytes = client.call(transport, &control::encode(id, request), CONTROL_TIMEOUT)?;
-    match control::decode::<Reply>(&bytes)?.body {
-        Reply::Error(e) => Err(ActorError::Rejected(format!("{:?}: {}", e.code, e.message))),
-        other => Ok(other),
-    }
-}
-
-/// The `config.actor.slots` env slots of an actor; slot i's episode seeds come from `seed(i)`.
-pub(crate) fn make_slots(config: &Config, seed: impl Fn(u32) -> u64) -> Result<Vec<Slot>, ActorError> {
-    (0..config.actor.slots)
-        .map(|i| {
-            Ok(Slot {
-                env: env::make_with(&config.actor.env, config.actor.obs, config.actor.render)?,
-                rng: SplitMix64::new(seed(i)),
-                episode_return: 0.0,
-                stream: SlotStream { seq: 0, first_seq: 0, retained: VecDeque::new(), episode: 0, step_in_episode: 0 },
-            })
-        })
-        .collect()
-}
-
-/// Creates the actor's step stream and control client, registers `slots` (leasable or not) and
-/// continues their sequence numbers where the stored data ends (a restarted actor).
-pub(crate) fn connect<'a>(
-    transport: &'a Transport,
-    config: &Config,
-    actor_id: &str,
-    dataset: &str,
-    leasable: bool,
-    metrics: &'a ActorMetrics,
-    slots: &mut [Slot],
-) -> Result<Link<'a>, ActorError> {
-    let ns = transport.namespace();
-    let obs_spec = slots[0].env.obs_spec();
-    let action_spec = slots[0].env.action_spec();
-    metrics.slots.set(slots.len() as i64);
-    let max_payload = wire::max_step_payload(&obs_spec, action_len(&action_spec));
-    let steps_service = ns.service(&services::actor_steps(actor_id));
-    let writer = StreamWriter::create(transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
-    // A server that is gone is noticed within a second, not at the end of a call's timeout.
-    let client = ControlClient::create(transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?
-        .fail_without_server(Duration::from_secs(1));
-    let registration = ActorRegistration {
-        actor: actor_id.to_owned(),
-        slots: slots.len() as u32,
-        env: config.actor.env.clone(),
-        obs: obs_spec,
-        action: action_spec,
-        dataset: dataset.to_owned(),
-        render: config.actor.render.to_string(),
-        leasable,
-        run_dir: proto::names::run_dir_identity(&config.experiment.run_dir),
-    };
-    let since_unix_ms = ServerStopped::now(String::new()).unix_ms;
-    let mut link = Link { transport, writer, client, registration, metrics, next_id: 0, since_unix_ms };
-    for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {
-        slot.stream.seq = seq;
-        slot.stream.first_seq = seq;
-    }
-    Ok(link)
-}
 
 /// Runs the pipeline actor `actor_id` to completion (or until SIGINT/SIGTERM).
 pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetrics) -> Result<PipelineSummary, ActorError> {
@@ -425,7 +57,6 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     // Where envs that do not keep their own observation bytes write them, and where a step's
     // non-finite values are fixed (see `sanitize`).
     let (mut scratch, mut repaired) = (Vec::new(), Vec::new());
-    let mut payload = Vec::new();
     let mut action = Vec::new();
     let zero_action = vec![0.0f32; action_len(&action_spec) as usize];
     let mut returns = Vec::new();
@@ -444,7 +75,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
                 let seed = slot.rng.next_u64();
                 (slot.env.reset_into(seed, &mut scratch), &zero_action)
             } else {
-                random_action(&action_spec, &mut slot.rng, &mut action);
+                action_spec.random(&mut slot.rng, &mut action);
                 slot.stream.step_in_episode += 1;
                 (slot.env.step_into(&action, &mut scratch), &action)
             };
@@ -455,7 +86,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
             }
             let extra = if failed { step_flags::ENV_FAILURE } else { 0 };
             slot.episode_return += step.reward as f64;
-            publish_step(&transport, &mut link.writer, metrics, i as u32, &mut slot.stream, &step, obs_kind, obs, act, &action_spec, 0, extra, &mut payload)?;
+            link.publish(&mut slot.stream, Outgoing { slot: i as u32, step: &step, obs, action: act, lease_id: 0, flags: extra })?;
             if step.is_last {
                 returns.push(slot.episode_return);
                 slot.stream.episode += 1;
@@ -496,46 +127,4 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         return_mean: if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
         steps_per_second: total as f64 / elapsed.max(1e-9),
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn info(reward: f32) -> StepInfo {
-        StepInfo { reward, discount: 1.0, is_first: false, is_last: false, is_terminal: false }
-    }
-
-    fn bytes(values: &[f32]) -> Vec<u8> {
-        values.iter().flat_map(|x| x.to_le_bytes()).collect()
-    }
-
-    #[test]
-    fn sanitize_publishes_a_copy_with_non_finite_values_zeroed_and_ends_the_episode() {
-        let mut step = info(f32::NAN);
-        let obs = bytes(&[1.5, f32::NAN, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::MAX]);
-        let mut repaired = Vec::new();
-        let (bad, published) = sanitize(&mut step, &obs, ObsKind::F32Vector, &mut repaired);
-        assert!(bad);
-        assert_eq!(published, bytes(&[1.5, 0.0, -0.0, 0.0, 0.0, f32::MAX]));
-        assert_eq!((step.reward, step.is_last), (0.0, true));
-
-        let mut step = info(2.0);
-        let obs = bytes(&[0.25, -3.0, f32::MIN_POSITIVE]);
-        let mut repaired = vec![7; 3];
-        let (bad, published) = sanitize(&mut step, &obs, ObsKind::F32Vector, &mut repaired);
-        assert!(!bad);
-        assert_eq!((published, step), (&obs[..], info(2.0)));
-        assert_eq!(repaired, vec![7; 3], "a good step is published as it is, without a copy");
-    }
-
-    #[test]
-    fn sanitize_leaves_image_bytes_alone() {
-        let mut step = info(1.0);
-        let pixels = vec![0xff; 64];
-        let mut repaired = Vec::new();
-        let (bad, published) = sanitize(&mut step, &pixels, ObsKind::U8Image, &mut repaired);
-        assert!(!bad);
-        assert_eq!(published, &pixels[..]);
-    }
 }

@@ -7,7 +7,6 @@ use proto::rng::SplitMix64;
 use serde::Serialize;
 
 use crate::env::{self, EnvError};
-use crate::pipeline::random_action;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct RolloutSummary {
@@ -42,7 +41,7 @@ pub fn rollout(id: &str, obs: ObsMode, render: RenderPreset, episodes: u64, seed
         let (mut step, _) = env.reset_into(rng.next_u64(), &mut scratch);
         let (mut ret, mut len) = (0.0f64, 0u64);
         while !step.is_last {
-            random_action(&spec, &mut rng, &mut action);
+            spec.random(&mut rng, &mut action);
             (step, _) = env.step_into(&action, &mut scratch);
             ret += step.reward as f64;
             len += 1;
@@ -167,7 +166,7 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, rounds: u
         // The actions are drawn before the clock starts, as the Python baseline draws its own.
         actions.clear();
         for _ in 0..steps {
-            random_action(&spec, &mut rng, &mut action);
+            spec.random(&mut rng, &mut action);
             actions.extend_from_slice(&action);
         }
         let dim = action.len().max(1);
@@ -206,9 +205,7 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, rounds: u
     }
     std::hint::black_box(obs_bytes);
     // A median over the rounds of `f(round)`, if every round has it.
-    let over_rounds = |f: &dyn Fn(&BenchRound) -> Option<f64>| -> Option<f64> {
-        per_round.iter().map(f).collect::<Option<Vec<f64>>>().and_then(median)
-    };
+    let over_rounds = |f: &dyn Fn(&BenchRound) -> Option<f64>| -> Option<f64> { per_round.iter().map(f).collect::<Option<Vec<f64>>>().and_then(median) };
     let per_env_step = physics_steps_per_env_step.map(f64::from);
     Ok(BenchReport {
         env: id.to_owned(),
@@ -220,9 +217,7 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, rounds: u
         bare_env_steps_per_second: over_rounds(&|r| Some(r.bare_physics_steps_per_second? / per_env_step?)),
         env_vs_bare_physics: over_rounds(&|r| Some(r.env_steps_per_second * per_env_step? / r.bare_physics_steps_per_second?)),
         physics_steps_in_env: per_round.iter().map(|r| r.physics_steps_in_env).sum(),
-        env_vs_bare_same_physics: over_rounds(&|r| {
-            Some(r.physics_steps_in_env? as f64 / r.seconds / r.bare_physics_steps_per_second?)
-        }),
+        env_vs_bare_same_physics: over_rounds(&|r| Some(r.physics_steps_in_env? as f64 / r.seconds / r.bare_physics_steps_per_second?)),
         python_steps_per_second: over_rounds(&|r| r.python_steps_per_second),
         vs_python: over_rounds(&|r| Some(r.env_steps_per_second / r.python_steps_per_second?)),
         per_round,

@@ -112,9 +112,7 @@ fn replay_matches_dm_control(task: &str, start: &str) {
         max_reward = max_reward.max((g.reward - e.reward).abs());
     }
     let rewarded = expected.iter().filter(|e| e.reward != 0.0).count();
-    println!(
-        "dmc/{task} ({start} start): {STEPS} agent steps, {rewarded} with reward; max |Δobs| = {max_obs:e}, max |Δreward| = {max_reward:e}"
-    );
+    println!("dmc/{task} ({start} start): {STEPS} agent steps, {rewarded} with reward; max |Δobs| = {max_obs:e}, max |Δreward| = {max_reward:e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -129,8 +127,7 @@ fn mean_and_standard_error(rows: &[Vec<f64>], i: usize) -> (f64, f64) {
 fn starts_match_dm_control(task: &str) {
     let text = reference(&["starts", "--task", task, "--seed", "0", "--resets", &RESETS.to_string()]);
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let theirs: Vec<Vec<f64>> =
-        v["obs"].as_array().unwrap().iter().map(|o| o.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()).collect();
+    let theirs: Vec<Vec<f64>> = v["obs"].as_array().unwrap().iter().map(|o| o.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()).collect();
     let mut env = env::make(&format!("dmc/{task}"), ObsMode::Proprio).unwrap();
     let ours: Vec<Vec<f64>> = (0..RESETS)
         .map(|seed| match env.reset(seed).obs {

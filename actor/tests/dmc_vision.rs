@@ -22,8 +22,7 @@ use proto::control::ObsSpec;
 
 /// Tasks compared with dm_control: every hosted task that dm_control ships (point_mass_maze is
 /// ExORL's; its XML is ours, so a comparison would test nothing new).
-const TASKS: &[&str] =
-    &["cheetah_run", "walker_walk", "quadruped_run", "reacher_hard", "cup_catch", "finger_turn_hard", "hopper_hop", "humanoid_walk"];
+const TASKS: &[&str] = &["cheetah_run", "walker_walk", "quadruped_run", "reacher_hard", "cup_catch", "finger_turn_hard", "hopper_hop", "humanoid_walk"];
 
 /// Largest per-channel difference allowed between our `paper` frame and dm_control's.
 const PAPER_MAX_ABS: u8 = 2;
@@ -45,12 +44,7 @@ fn scratch(name: &str) -> PathBuf {
 fn reference(args: &[&str]) -> String {
     let python = manifest().join("../.deps/venv/bin/python");
     assert!(python.is_file(), "no Python at {}: run deploy/bootstrap (it installs dm_control 1.0.50)", python.display());
-    let run = Command::new(python)
-        .arg(manifest().join("tests/dmc_vision.py"))
-        .args(args)
-        .env("MUJOCO_GL", "egl")
-        .output()
-        .expect("the venv's Python starts");
+    let run = Command::new(python).arg(manifest().join("tests/dmc_vision.py")).args(args).env("MUJOCO_GL", "egl").output().expect("the venv's Python starts");
     assert!(run.status.success(), "dmc_vision.py {args:?} failed:\n{}", String::from_utf8_lossy(&run.stderr));
     String::from_utf8(run.stdout).expect("UTF-8 output")
 }
@@ -190,11 +184,8 @@ fn make_gives_64_by_64_rgb_frames_with_the_default_fast_preset() {
 fn mujoco_warnings_go_to_the_log_not_to_a_file_in_the_working_directory() {
     // cheetah.xml's deprecated `settotalmass` makes MuJoCo warn while loading it.
     let dir = scratch("log");
-    let run = Command::new(env!("CARGO_BIN_EXE_actor"))
-        .args(["bench", "--env", "dmc/cheetah_run", "--steps", "1", "--json"])
-        .current_dir(&dir)
-        .output()
-        .unwrap();
+    let run =
+        Command::new(env!("CARGO_BIN_EXE_actor")).args(["bench", "--env", "dmc/cheetah_run", "--steps", "1", "--json"]).current_dir(&dir).output().unwrap();
     assert!(run.status.success(), "actor bench failed:\n{}", String::from_utf8_lossy(&run.stderr));
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(!dir.join("MUJOCO_LOG.TXT").exists(), "MuJoCo wrote {}", dir.join("MUJOCO_LOG.TXT").display());

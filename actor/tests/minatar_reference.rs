@@ -105,10 +105,7 @@ fn start_reference(game: &str, episodes: usize, seed: u64, policy: Policy, time_
 
 fn finish_reference(child: Child) -> Sample {
     let out = child.wait_with_output().expect("run minatar_reference.py");
-    assert!(
-        out.status.success(),
-        "minatar_reference.py failed (is `minatar` installed in the venv? run deploy/bootstrap)"
-    );
+    assert!(out.status.success(), "minatar_reference.py failed (is `minatar` installed in the venv? run deploy/bootstrap)");
     let v: Value = serde_json::from_slice(&out.stdout).expect("minatar_reference.py prints JSON");
     let floats = |v: &Value| v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<f64>>();
     let rows = |v: &Value| v.as_array().unwrap().iter().map(floats).collect::<Vec<_>>();
@@ -270,9 +267,7 @@ fn compare(label: &str, channels: &[&str], ours: &Sample, theirs: &Sample) -> (S
         let zv = z(m1, se1, m2, se2);
         worst_occupancy = worst_occupancy.max(zv);
         if zv > Z_OCCUPANCY {
-            failures.push(format!(
-                "per-frame mean of {name}: tandem {m1:.4}±{se1:.4}, reference {m2:.4}±{se2:.4}, z = {zv:.2}"
-            ));
+            failures.push(format!("per-frame mean of {name}: tandem {m1:.4}±{se1:.4}, reference {m2:.4}±{se2:.4}, z = {zv:.2}"));
         }
     }
     let (mut tests, mut worst_profile, mut profile_failures) = (0, 0.0f64, 0);
@@ -295,9 +290,7 @@ fn compare(label: &str, channels: &[&str], ours: &Sample, theirs: &Sample) -> (S
                 profile_failures += 1;
                 if profile_failures <= 8 {
                     let name = feature_name(channels, k);
-                    failures.push(format!(
-                        "frame {t}, {name}: tandem {m1:.4}±{se1:.4}, reference {m2:.4}±{se2:.4}, z = {zv:.2}"
-                    ));
+                    failures.push(format!("frame {t}, {name}: tandem {m1:.4}±{se1:.4}, reference {m2:.4}±{se2:.4}, z = {zv:.2}"));
                 }
             }
         }
@@ -305,9 +298,7 @@ fn compare(label: &str, channels: &[&str], ours: &Sample, theirs: &Sample) -> (S
     if profile_failures > 8 {
         failures.push(format!("… {} more frame profile differences", profile_failures - 8));
     }
-    report += &format!(
-        "; worst occupancy z {worst_occupancy:.2}; profile: {tests} tests, worst z {worst_profile:.2}, {profile_failures} over {Z_PROFILE}"
-    );
+    report += &format!("; worst occupancy z {worst_occupancy:.2}; profile: {tests} tests, worst z {worst_profile:.2}, {profile_failures} over {Z_PROFILE}");
     (report, failures)
 }
 
@@ -337,8 +328,7 @@ impl Run {
 
 /// Runs the samples (the reference's side by side in their own processes) and compares each.
 fn check(runs: &[Run]) {
-    let children: Vec<Child> =
-        runs.iter().map(|r| start_reference(r.game, r.episodes, r.seed, r.policy, r.time_limit, r.stride)).collect();
+    let children: Vec<Child> = runs.iter().map(|r| start_reference(r.game, r.episodes, r.seed, r.policy, r.time_limit, r.stride)).collect();
     let ours: Vec<Sample> = runs.iter().map(|r| play(r, channels_of(r.game).len())).collect();
     let mut failed = Vec::new();
     for ((run, child), ours) in runs.iter().zip(children).zip(&ours) {
@@ -373,9 +363,7 @@ fn breakout_matches_the_reference_random_policy_distributions() {
 
 #[test]
 fn freeway_matches_the_reference_random_policy_distributions_over_its_2501_frames() {
-    let untruncated = || -> Box<dyn Env> {
-        Box::new(MinAtar::<Freeway>::new(Settings { time_limit: None, ..Settings::default() }, ObsMode::Proprio))
-    };
+    let untruncated = || -> Box<dyn Env> { Box::new(MinAtar::<Freeway>::new(Settings { time_limit: None, ..Settings::default() }, ObsMode::Proprio)) };
     let run = |policy, seed| Run { policy, time_limit: 0, stride: 10, ..Run::new("freeway", untruncated, 300, seed) };
     check(&[run(Policy::Uniform, 13), run(Policy::Up, 14)]);
 }

@@ -63,13 +63,7 @@ impl Out<'_> {
 
 /// Fills `buf` (exactly `layout.total` bytes) with the batch of `windows` × `meta.length` steps.
 /// `meta.running_hash` is written as given; see [`finish_hash`].
-pub fn assemble(
-    pool: &mut Pool<'_>,
-    windows: &[WindowStart],
-    meta: &BatchMeta,
-    layout: &BatchLayout,
-    buf: &mut [MaybeUninit<u8>],
-) -> Result<(), ReadError> {
+pub fn assemble(pool: &mut Pool<'_>, windows: &[WindowStart], meta: &BatchMeta, layout: &BatchLayout, buf: &mut [MaybeUninit<u8>]) -> Result<(), ReadError> {
     assert_eq!(buf.len(), layout.total, "batch slice must match its layout");
     let mut out = Out { buf };
     let mut head = [0u8; BATCH_META_BYTES];
@@ -113,7 +107,11 @@ pub fn assemble(
 pub fn check_step<'p>(pool: &'p mut Pool<'_>, w: &WindowStart, k: u64, meta: &BatchMeta) -> Result<(u64, wire::StepView<'p>), ReadError> {
     let (loc, seq, step) = pool.step(w, k)?;
     let (obs_bytes, action_len) = (meta.obs_bytes as usize, meta.action_len as usize);
-    let corrupt = |what, declared, available| ReadError::Corrupt { segment: loc.segment, offset: loc.offset, source: wire::DecodeError::LengthMismatch { what, declared, available } };
+    let corrupt = |what, declared, available| ReadError::Corrupt {
+        segment: loc.segment,
+        offset: loc.offset,
+        source: wire::DecodeError::LengthMismatch { what, declared, available },
+    };
     if step.obs.len() != obs_bytes {
         return Err(corrupt("observation bytes of a stored step vs the dataset's meta.json", obs_bytes, step.obs.len()));
     }

@@ -327,14 +327,7 @@ fn ping_pong(payload: usize, duration: Duration) -> Result<Value, TransportError
             match inp.recv(&t, Duration::from_secs(5))? {
                 Some(f) if f.header().seq == seq => break,
                 Some(_) => continue,
-                None => {
-                    return Err(TransportError::Timeout {
-                        what: "pong",
-                        service: pong.clone(),
-                        namespace: ns.to_string(),
-                        waited: Duration::from_secs(5),
-                    })
-                }
+                None => return Err(TransportError::Timeout { what: "pong", service: pong.clone(), namespace: ns.to_string(), waited: Duration::from_secs(5) }),
             }
         }
         rtts.push(t0.elapsed().as_secs_f64() * 1e6);
@@ -407,9 +400,7 @@ pub fn ipc(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
         }
     }
     let get = |k: &str| ratios.get(k).and_then(Value::as_f64).unwrap_or(0.0);
-    let met = get("ours_vs_raw_iceoryx2_12k_1_reader") >= 0.8
-        && get("ours_vs_raw_iceoryx2_12k_2_readers") >= 0.8
-        && get("ours_vs_socket_12k") >= 10.0;
+    let met = get("ours_vs_raw_iceoryx2_12k_1_reader") >= 0.8 && get("ours_vs_raw_iceoryx2_12k_2_readers") >= 0.8 && get("ours_vs_socket_12k") >= 10.0;
     Ok(json!({
         "bench": "ipc",
         "seconds_per_measurement": duration.as_secs_f64(),

@@ -123,7 +123,12 @@ pub enum ReadError {
     #[error(transparent)]
     Store(#[from] StoreError),
     #[error("stored frame at {segment}:{offset} is corrupt: {source}")]
-    Corrupt { segment: u32, offset: u64, #[source] source: DecodeError },
+    Corrupt {
+        segment: u32,
+        offset: u64,
+        #[source]
+        source: DecodeError,
+    },
 }
 
 impl SegmentMaps {

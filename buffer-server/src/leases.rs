@@ -264,14 +264,12 @@ impl LeaseBook {
     /// Ends the leases of silent learners and silent actors.
     pub fn expire(&mut self, now: Instant) -> Vec<(u64, EndReason)> {
         let timeout = self.timeout;
-        let silent_learners: Vec<String> =
-            self.learners.iter().filter(|(_, t)| now.duration_since(**t) > timeout).map(|(l, _)| l.clone()).collect();
+        let silent_learners: Vec<String> = self.learners.iter().filter(|(_, t)| now.duration_since(**t) > timeout).map(|(l, _)| l.clone()).collect();
         for l in &silent_learners {
             self.learners.remove(l);
         }
         let mut ended = self.end_where(|l| silent_learners.contains(&l.assignment.learner), EndReason::HolderSilent);
-        let silent_actors: Vec<String> =
-            self.actors.iter().filter(|(_, a)| now.duration_since(a.last_seen) > timeout).map(|(n, _)| n.clone()).collect();
+        let silent_actors: Vec<String> = self.actors.iter().filter(|(_, a)| now.duration_since(a.last_seen) > timeout).map(|(n, _)| n.clone()).collect();
         for a in &silent_actors {
             // It has to register again before it serves leases again.
             self.actors.remove(a);
@@ -328,7 +326,17 @@ mod tests {
     }
 
     fn req(learner: &str, slots: u32) -> LeaseRequest {
-        LeaseRequest { learner: learner.into(), slots, mode: LeaseMode::Train { dataset: "d".into() }, amount: LeaseAmount::Steps(100), seed: 7, regime: None, start: None, instance: 0, run_dir: String::new() }
+        LeaseRequest {
+            learner: learner.into(),
+            slots,
+            mode: LeaseMode::Train { dataset: "d".into() },
+            amount: LeaseAmount::Steps(100),
+            seed: 7,
+            regime: None,
+            start: None,
+            instance: 0,
+            run_dir: String::new(),
+        }
     }
 
     #[test]

@@ -101,10 +101,16 @@ fn main() -> anyhow::Result<()> {
             if s.damaged() {
                 // The JSON above says where; the exit code says that the audit failed.
                 for d in &s.damaged {
-                    eprintln!("buffer-server summary: dataset {dataset:?}: segment {} is damaged: {} bytes at offset {} (valid chunks follow)", d.segment, d.bytes, d.offset);
+                    eprintln!(
+                        "buffer-server summary: dataset {dataset:?}: segment {} is damaged: {} bytes at offset {} (valid chunks follow)",
+                        d.segment, d.bytes, d.offset
+                    );
                 }
                 if s.missing_steps > 0 {
-                    eprintln!("buffer-server summary: dataset {dataset:?}: meta.json counted {} steps, the segments hold {} ({} missing)", s.meta_steps, s.steps, s.missing_steps);
+                    eprintln!(
+                        "buffer-server summary: dataset {dataset:?}: meta.json counted {} steps, the segments hold {} ({} missing)",
+                        s.meta_steps, s.steps, s.missing_steps
+                    );
                 }
                 if s.gaps > 0 || s.duplicates > 0 {
                     eprintln!("buffer-server summary: dataset {dataset:?}: {} steps missing from the slots' sequences (gaps, up to each slot's high-water mark in meta.json), {} stored twice (duplicates)", s.gaps, s.duplicates);
@@ -156,9 +162,9 @@ fn parse_action(s: &str) -> anyhow::Result<proto::control::ActionSpec> {
             _ => return Err(anyhow::anyhow!("--action {s:?}: N must be a whole number of actions >= 1")),
         },
         ["continuous", dim] => continuous(dim, "-1", "1").ok_or_else(bad)?,
-        ["continuous", dim, low, high] => continuous(dim, low, high).ok_or_else(|| {
-            anyhow::anyhow!("--action {s:?}: DIM must be >= 1 and LOW < HIGH, both finite")
-        })?,
+        ["continuous", dim, low, high] => {
+            continuous(dim, low, high).ok_or_else(|| anyhow::anyhow!("--action {s:?}: DIM must be >= 1 and LOW < HIGH, both finite"))?
+        }
         _ => return Err(bad()),
     })
 }

@@ -75,11 +75,8 @@ impl BufferMetrics {
         let batch_not_ready = counter("batch_not_ready", "requests", "Batch requests answered Timeout (not ready yet).");
         let lease_grants = counter("lease_grant", "leases", "Leases granted.");
         let lease_refusals = counter("lease_refusal", "requests", "Lease requests refused for lack of free slots.");
-        let lease_ends = IntCounterVec::new(
-            Opts::new(metric_name("buffer-server", "lease_end", "leases", true), "Leases ended, by reason."),
-            &["reason"],
-        )
-        .expect("valid metric");
+        let lease_ends = IntCounterVec::new(Opts::new(metric_name("buffer-server", "lease_end", "leases", true), "Leases ended, by reason."), &["reason"])
+            .expect("valid metric");
         registry.register(Box::new(lease_ends.clone())).expect("unique metric");
         Self {
             registry,

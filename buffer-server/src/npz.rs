@@ -25,7 +25,11 @@ pub enum NpzError {
     #[error(transparent)]
     Store(#[from] StoreError),
     #[error("{path}: {source}")]
-    Io { path: PathBuf, #[source] source: std::io::Error },
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("{path}: {detail}")]
     Format { path: PathBuf, detail: String },
 }
@@ -288,7 +292,11 @@ impl ImportedEpisode {
 fn read_episode(path: &Path, env: &proto::envs::EnvSpec, action: &ActionSpec) -> Result<ImportedEpisode, NpzError> {
     let arrays = read_npz(path)?;
     let bad = |detail: String| format_err(path, detail);
-    let get = |k: &str| arrays.get(k).ok_or_else(|| bad(format!("missing array {k:?} (DreamerV3 replay keys: image or vector, action, reward, is_first, is_last, is_terminal)")));
+    let get = |k: &str| {
+        arrays
+            .get(k)
+            .ok_or_else(|| bad(format!("missing array {k:?} (DreamerV3 replay keys: image or vector, action, reward, is_first, is_last, is_terminal)")))
+    };
     let reward_array = get("reward")?;
     let len = match reward_array.shape[..] {
         [len] if len >= 2 => len,
@@ -381,11 +389,8 @@ fn read_flags(arrays: &HashMap<String, Array>, len: usize) -> Result<Vec<u32>, S
 }
 
 fn import_into(from: &Path, dir: &Path, name: &str, env: &proto::envs::EnvSpec, action: ActionSpec) -> Result<(usize, u64), NpzError> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(from)
-        .map_err(io(from))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "npz"))
-        .collect();
+    let mut files: Vec<PathBuf> =
+        std::fs::read_dir(from).map_err(io(from))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "npz")).collect();
     files.sort();
     if files.is_empty() {
         return Err(format_err(from, "holds no .npz files"));

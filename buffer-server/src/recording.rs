@@ -90,8 +90,8 @@ impl Recording {
         let path = dir.join(format!("{name}.rec"));
         let meta_path = dir.join(format!("{name}.json"));
         let text = fs::read(&meta_path).map_err(io(&meta_path))?;
-        let meta: RecordingMeta = serde_json::from_slice(&text)
-            .map_err(|e| StoreError::Meta { path: meta_path.clone(), detail: format!("unreadable recording metadata: {e}") })?;
+        let meta: RecordingMeta =
+            serde_json::from_slice(&text).map_err(|e| StoreError::Meta { path: meta_path.clone(), detail: format!("unreadable recording metadata: {e}") })?;
         let bytes = fs::read(&path).map_err(io(&path))?;
         if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
             return Err(StoreError::Meta { path, detail: "not a tandem recording (bad magic)".into() });
@@ -106,7 +106,12 @@ impl Recording {
         };
         while pos + size <= bytes.len() {
             if !valid(pos, entries.len()) {
-                let after = (pos + size..).step_by(size).take_while(|at| at + size <= bytes.len()).enumerate().filter(|&(k, at)| valid(at, entries.len() + 1 + k)).count();
+                let after = (pos + size..)
+                    .step_by(size)
+                    .take_while(|at| at + size <= bytes.len())
+                    .enumerate()
+                    .filter(|&(k, at)| valid(at, entries.len() + 1 + k))
+                    .count();
                 if after > 0 {
                     let detail = format!(
                         "recording {}: entry {} (bytes {}..{}) fails its checksum and {after} valid entries follow: batches 0..{} replay, batch {} and later cannot; \
@@ -207,7 +212,9 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("tandem-rec-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
         let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
-        let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 1, first_seq: s }, RecordedWindow { overlay: true, source: 1, slot: 0, first_seq: s + 1 }];
+        let w = |s: u64| {
+            vec![RecordedWindow { overlay: false, source: 0, slot: 1, first_seq: s }, RecordedWindow { overlay: true, source: 1, slot: 0, first_seq: s + 1 }]
+        };
         let mut rec = Recording::open(&dir, meta.clone()).unwrap();
         assert_eq!(rec.append(w(10)).unwrap(), 0);
         assert_eq!(rec.append(w(20)).unwrap(), 1);

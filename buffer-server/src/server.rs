@@ -15,15 +15,15 @@ use proto::names::services;
 use proto::transport::{ControlCall, ControlServer, PendingReader, Polled, StreamOptions, StreamReader, StreamWriter, Transport, TransportError};
 use proto::wire::{self, step_flags, ActionKind, BatchLayout, BatchMeta, ObsKind, PayloadKind, StepView};
 
+use crate::batch::Pool;
 use crate::index::{Index, SegmentMaps};
 use crate::leases::{EndReason, LeaseBook, Refusal};
 use crate::metrics::BufferMetrics;
 use crate::recording::{RecordedWindow, Recording, RecordingMeta};
 use crate::sampler::{RatioLimiter, WindowSampler, WindowStart};
-use crate::views::{self, View, VIEW_NAMES};
-use crate::batch::Pool;
 use crate::store::{DatasetMeta, DatasetWriter, ProducingRun, StoreError};
 use crate::summary::{self, DatasetSummary};
+use crate::views::{self, View, VIEW_NAMES};
 
 /// Why the server stopped.
 #[derive(Debug, thiserror::Error)]
@@ -271,7 +271,9 @@ impl BufferServer {
                 ds.meta.regime = Some(regime.to_owned());
                 ds.meta.save(&ds.dir)?;
             }
-            Some(r) if r != regime => tracing::warn!(dataset, first = %r, now = %regime, "a second regime stores into this dataset; the metadata keeps the first"),
+            Some(r) if r != regime => {
+                tracing::warn!(dataset, first = %r, now = %regime, "a second regime stores into this dataset; the metadata keeps the first")
+            }
             Some(_) => {}
         }
         Ok(())
@@ -645,7 +647,9 @@ impl BufferServer {
             if !new_segment {
                 return Err(StoreError::Meta {
                     path: dir.join("meta.json"),
-                    detail: format!("{detail}; the dataset is not used: restore the segments, or set buffer.on_damage = \"new_segment\" to go on with what is there"),
+                    detail: format!(
+                        "{detail}; the dataset is not used: restore the segments, or set buffer.on_damage = \"new_segment\" to go on with what is there"
+                    ),
                 }
                 .into());
             }
@@ -751,17 +755,22 @@ impl BufferServer {
             }
         };
         let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, req.learner.as_bytes());
-        let learner = self
-            .learners
-            .entry(req.learner.clone())
-            .or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START, sampled: 0 });
+        let learner = self.learners.entry(req.learner.clone()).or_insert_with(|| LearnerBatches {
+            writer: None,
+            sampler: WindowSampler::new(seed),
+            running_hash: wire::HASH_START,
+            sampled: 0,
+        });
         let windows = match choose_windows(&self.config, &self.recordings, learner, req, &src, ds, ov.as_deref()) {
             Ok(w) => w,
             Err(now) => return Ok(now),
         };
         // Nothing is recorded for a learner that cannot receive the batch.
         if learner.writer.as_ref().is_none_or(|w| w.readers().is_empty()) {
-            return fail(ErrorCode::NoBatchStream, format!("learner {:?} has no connected batch stream: send OpenBatches and connect to the service it names first", req.learner));
+            return fail(
+                ErrorCode::NoBatchStream,
+                format!("learner {:?} has no connected batch stream: send OpenBatches and connect to the service it names first", req.learner),
+            );
         }
         let (index, to_record) = match &req.mode {
             BatchMode::Replay { index, .. } => (Some(*index), None),
@@ -811,14 +820,23 @@ impl BufferServer {
             // this error, not the batch; it reopens its stream) and record nothing.
             tracing::error!(error = %e, learner = %req.learner, "a step failed to read after validation; the batch is withheld");
             self.learners.remove(&req.learner);
-            return fail(ErrorCode::Internal, format!("dataset {:?}: {e} (read after validation; the batch was withheld and the learner's batch stream closed)", src.dataset));
+            return fail(
+                ErrorCode::Internal,
+                format!("dataset {:?}: {e} (read after validation; the batch was withheld and the learner's batch stream closed)", src.dataset),
+            );
         }
         if let Some((recording, entry)) = to_record {
             let rec = self.recordings.get_mut(&recording).expect("opened by record_entry");
             if let Err(e) = rec.append(entry) {
                 tracing::error!(error = %e, recording = %recording, "a delivered batch could not be recorded; withheld");
                 self.learners.remove(&req.learner);
-                return fail(ErrorCode::Internal, format!("recording {recording:?} could not take batch {}: {e} (the batch was withheld and the learner's batch stream closed)", rec.entries.len()));
+                return fail(
+                    ErrorCode::Internal,
+                    format!(
+                        "recording {recording:?} could not take batch {}: {e} (the batch was withheld and the learner's batch stream closed)",
+                        rec.entries.len()
+                    ),
+                );
             }
             self.metrics.recording_batches.with_label_values(&[recording.as_str()]).set(rec.entries.len() as i64);
         }
@@ -838,10 +856,16 @@ impl BufferServer {
     fn batch_source(&mut self, req: &BatchRequest) -> Result<Result<BatchSource, BatchOutcome>, ServerError> {
         let fail = |code, msg: String| Ok(Err(BatchOutcome::Ready(error(code, msg))));
         if !valid_name(&req.learner) || !valid_name(&req.dataset) {
-            return fail(ErrorCode::Malformed, format!("learner {:?} / dataset {:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'", req.learner, req.dataset));
+            return fail(
+                ErrorCode::Malformed,
+                format!("learner {:?} / dataset {:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'", req.learner, req.dataset),
+            );
         }
         if req.batch_size == 0 || req.batch_length == 0 || req.batch_size as u64 * req.batch_length as u64 > 1 << 20 {
-            return fail(ErrorCode::Malformed, format!("batch {}×{} is invalid: both must be ≥ 1 and their product ≤ 1048576", req.batch_size, req.batch_length));
+            return fail(
+                ErrorCode::Malformed,
+                format!("batch {}×{} is invalid: both must be ≥ 1 and their product ≤ 1048576", req.batch_size, req.batch_length),
+            );
         }
         // A replay reads the dataset and view its recording was made from.
         let (dataset, view_name) = match &req.mode {
@@ -849,7 +873,10 @@ impl BufferServer {
                 Some(r) if (r.meta.batch_size, r.meta.batch_length) == (req.batch_size, req.batch_length) => (r.meta.dataset.clone(), r.meta.view.clone()),
                 Some(r) => {
                     let (b, t) = (r.meta.batch_size, r.meta.batch_length);
-                    return fail(ErrorCode::Malformed, format!("recording {recording:?} holds {b}×{t} batches; the request asks for {}×{}", req.batch_size, req.batch_length));
+                    return fail(
+                        ErrorCode::Malformed,
+                        format!("recording {recording:?} holds {b}×{t} batches; the request asks for {}×{}", req.batch_size, req.batch_length),
+                    );
                 }
                 None => return Ok(Err(BatchOutcome::NotYet(format!("recording {recording:?} does not exist")))),
             },
@@ -877,10 +904,12 @@ impl BufferServer {
         }
         let service = self.transport.namespace().service(&services::learner_batches(learner));
         let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, learner.as_bytes());
-        let entry = self
-            .learners
-            .entry(learner.to_owned())
-            .or_insert_with(|| LearnerBatches { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START, sampled: 0 });
+        let entry = self.learners.entry(learner.to_owned()).or_insert_with(|| LearnerBatches {
+            writer: None,
+            sampler: WindowSampler::new(seed),
+            running_hash: wire::HASH_START,
+            sampled: 0,
+        });
         if entry.writer.is_none() {
             entry.writer = Some(StreamWriter::create(&self.transport, &service, StreamOptions::for_batches())?);
         }
@@ -911,7 +940,9 @@ impl BufferServer {
         let fits = |m: &DatasetMeta| same_data(m, &base_meta) && m.name != base;
         if overlay == base {
             let valid = self.dataset_names(fits)?;
-            return Ok(Some(format!("view \"with_overlay:{overlay}\": the overlay must be another dataset than the base {base:?}; datasets that can overlay it: {valid:?}")));
+            return Ok(Some(format!(
+                "view \"with_overlay:{overlay}\": the overlay must be another dataset than the base {base:?}; datasets that can overlay it: {valid:?}"
+            )));
         }
         if !valid_name(overlay) || (!self.datasets.contains_key(overlay) && !self.open_dataset(overlay, None)?) {
             let valid = self.dataset_names(fits)?;
@@ -1006,7 +1037,10 @@ fn choose_windows(
             learner.sampler.set_spans(spans);
             match learner.sampler.sample_batch(req.batch_size as usize, t) {
                 Some(windows) => Ok(windows),
-                None => fail(ErrorCode::NoCapacity, format!("dataset {dataset:?} view {view_name:?} holds no window of {t} steps yet ({inserted} steps stored, capacity {capacity})")),
+                None => fail(
+                    ErrorCode::NoCapacity,
+                    format!("dataset {dataset:?} view {view_name:?} holds no window of {t} steps yet ({inserted} steps stored, capacity {capacity})"),
+                ),
             }
         }
         BatchMode::Replay { recording, index } => {
@@ -1024,7 +1058,10 @@ fn choose_windows(
             // stay on disk and in the index).
             match resolve_windows(&ds.index, ov.map(|o| &o.index), entry, t) {
                 Some(w) => Ok(w),
-                None => fail(ErrorCode::Internal, format!("batch {index} of recording {recording:?} refers to steps dataset {dataset:?} (view {view_name:?}) does not hold")),
+                None => fail(
+                    ErrorCode::Internal,
+                    format!("batch {index} of recording {recording:?} refers to steps dataset {dataset:?} (view {view_name:?}) does not hold"),
+                ),
             }
         }
     }
@@ -1058,7 +1095,14 @@ fn record_entry(
     let rec = match recordings.entry(recording.to_owned()) {
         std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
         std::collections::hash_map::Entry::Vacant(v) => {
-            let meta = RecordingMeta { name: recording.to_owned(), dataset: dataset.clone(), view: view_name.clone(), batch_size: req.batch_size, batch_length: req.batch_length, learner: req.learner.clone() };
+            let meta = RecordingMeta {
+                name: recording.to_owned(),
+                dataset: dataset.clone(),
+                view: view_name.clone(),
+                batch_size: req.batch_size,
+                batch_length: req.batch_length,
+                learner: req.learner.clone(),
+            };
             match Recording::open(&dir, meta) {
                 Ok(r) => v.insert(r),
                 Err(e) => return fail(ErrorCode::Malformed, e.to_string()),
@@ -1067,7 +1111,10 @@ fn record_entry(
     };
     if (rec.meta.dataset.as_str(), rec.meta.view.as_str()) != (dataset.as_str(), view_name.as_str()) {
         let (d, v) = (&rec.meta.dataset, &rec.meta.view);
-        return fail(ErrorCode::Malformed, format!("recording {recording:?} is of dataset {d:?} view {v:?}; the request asks for {dataset:?} view {view_name:?}: use another recording name"));
+        return fail(
+            ErrorCode::Malformed,
+            format!("recording {recording:?} is of dataset {d:?} view {v:?}; the request asks for {dataset:?} view {view_name:?}: use another recording name"),
+        );
     }
     if let BatchMode::Record { at: Some(at), .. } = req.mode {
         let len = rec.entries.len() as u64;
@@ -1084,7 +1131,9 @@ fn record_entry(
         }
         if at < len {
             match rec.set_aside_from(at) {
-                Ok(kept) => tracing::warn!(recording, learner = %req.learner, at, set_aside = len - at, copy = %kept.display(), "the learner resumed at batch {at} (killed after its checkpoint): the recorded batches of the updates it lost are set aside; recording from {at} on"),
+                Ok(kept) => {
+                    tracing::warn!(recording, learner = %req.learner, at, set_aside = len - at, copy = %kept.display(), "the learner resumed at batch {at} (killed after its checkpoint): the recorded batches of the updates it lost are set aside; recording from {at} on")
+                }
                 Err(e) => return fail(ErrorCode::Internal, format!("recording {recording:?}: {e}")),
             }
         }
@@ -1102,7 +1151,16 @@ fn batch_meta(req: &BatchRequest, meta: &DatasetMeta, index: Option<u64>) -> Bat
         ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1),
         ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim),
     };
-    BatchMeta { batch_size: req.batch_size, length: req.batch_length, obs_kind, action_kind, obs_bytes, action_len, index: index.unwrap_or(u64::MAX), running_hash: 0 }
+    BatchMeta {
+        batch_size: req.batch_size,
+        length: req.batch_length,
+        obs_kind,
+        action_kind,
+        obs_bytes,
+        action_len,
+        index: index.unwrap_or(u64::MAX),
+        running_hash: 0,
+    }
 }
 
 enum BatchOutcome {

@@ -34,7 +34,11 @@ const MAX_CHUNK_BYTES: usize = 1 << 30;
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, #[source] source: io::Error },
+    Io {
+        path: PathBuf,
+        #[source]
+        source: io::Error,
+    },
     #[error("{path} is not a tandem segment file (bad magic); move it out of the dataset folder")]
     NotASegment { path: PathBuf },
     #[error("{path}: {detail}")]
@@ -115,9 +119,7 @@ impl DatasetMeta {
     pub fn load(dir: &Path) -> Result<Option<Self>, StoreError> {
         let path = dir.join("meta.json");
         match fs::read(&path) {
-            Ok(bytes) => serde_json::from_slice(&bytes)
-                .map(Some)
-                .map_err(|e| StoreError::Meta { path, detail: format!("unreadable dataset metadata: {e}") }),
+            Ok(bytes) => serde_json::from_slice(&bytes).map(Some).map_err(|e| StoreError::Meta { path, detail: format!("unreadable dataset metadata: {e}") }),
             Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(StoreError::Io { path, source: e }),
         }
@@ -181,11 +183,8 @@ fn segment_path(dir: &Path, index: u32) -> PathBuf {
 
 /// Segment files of a dataset folder, in order.
 pub fn segments(dir: &Path) -> Result<Vec<PathBuf>, StoreError> {
-    let mut out: Vec<PathBuf> = fs::read_dir(dir)
-        .map_err(io_err(dir))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "tds"))
-        .collect();
+    let mut out: Vec<PathBuf> =
+        fs::read_dir(dir).map_err(io_err(dir))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "tds")).collect();
     out.sort();
     Ok(out)
 }
@@ -479,7 +478,13 @@ impl DatasetWriter {
         let written = self
             .pending
             .drain(..)
-            .map(|(source, slot, seq, rel, len, is_last)| WrittenRecord { source, slot, seq, loc: FrameLoc { segment, offset: body_offset + rel as u64, len }, is_last })
+            .map(|(source, slot, seq, rel, len, is_last)| WrittenRecord {
+                source,
+                slot,
+                seq,
+                loc: FrameLoc { segment, offset: body_offset + rel as u64, len },
+                is_last,
+            })
             .collect();
         self.body.clear();
         self.count = 0;

@@ -185,13 +185,10 @@ fn rng_lock() -> MutexGuard<'static, ()> {
     RNG.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// SplitMix64's finaliser: a well-mixed 64-bit value for each `(seed, stream, counter)`.
+/// A well-mixed 64-bit value for each `(seed, stream, counter)`: draw `counter` of the SplitMix64
+/// sequence of stream `stream`.
 fn mix(seed: u64, stream: u64, counter: u64) -> u64 {
-    let mut z = seed ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03);
-    z = z.wrapping_add(counter.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    proto::rng::SplitMix64::nth(seed ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03), counter)
 }
 
 const STREAM_INIT: u64 = 1;
@@ -264,9 +261,7 @@ impl Agent {
         }
         if let Some((t, e)) = cfg.explore {
             if !(t >= 0.0 && e >= 0.0 && t + e > 0.0) {
-                return Err(AgentError::Config(format!(
-                    "explore weights (w_task {t}, w_expl {e}) must be ≥ 0 with a positive sum"
-                )));
+                return Err(AgentError::Config(format!("explore weights (w_task {t}, w_expl {e}) must be ≥ 0 with a positive sum")));
             }
         }
         let _rng = rng_lock();
@@ -391,8 +386,7 @@ impl Agent {
         let inputs = batch.wm_inputs();
         let (wm_loss, mut metrics, post) = if self.wm_frozen { tch::no_grad(|| self.wm.loss(&inputs)) } else { self.wm.loss(&inputs) };
         let t_wm = clock.lap();
-        let replay =
-            Replay { post: &post, reward: &batch.reward, is_last: &batch.is_last, is_terminal: &batch.is_terminal };
+        let replay = Replay { post: &post, reward: &batch.reward, is_last: &batch.is_last, is_terminal: &batch.is_terminal };
         let mut spans = [0.0; 2];
         // Through the unit-tested losses, their parts timed apart.
         let mut lap = |part: usize| spans[part] += clock.lap();
@@ -425,10 +419,7 @@ impl Agent {
     /// The recurrent state of `slots` fresh slots: zero latents and zero previous actions.
     pub fn initial_state(&self, slots: usize) -> PolicyState {
         let k = slots as i64;
-        PolicyState {
-            latent: self.wm.rssm.initial(k),
-            prev_action: Tensor::zeros([k, self.cfg.act.dim()], (Kind::Float, self.cfg.device)),
-        }
+        PolicyState { latent: self.wm.rssm.initial(k), prev_action: Tensor::zeros([k, self.cfg.act.dim()], (Kind::Float, self.cfg.device)) }
     }
 
     /// One policy call for `K` slots at once: the current observations (`image [K, H, W, C]` u8
@@ -565,10 +556,7 @@ impl Agent {
     /// Restores what [`Agent::behavior_state`] and the optimiser's state saved.
     pub(crate) fn load_train_state(&mut self, state: &[(String, Tensor)]) -> Result<(), TrainStateError> {
         let strip = |prefix: &str| -> Vec<(String, Tensor)> {
-            state
-                .iter()
-                .filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_owned(), v.shallow_clone())))
-                .collect()
+            state.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_owned(), v.shallow_clone()))).collect()
         };
         self.opt.load_state(&strip("opt/"))?;
         let beh = strip("beh/");
@@ -628,7 +616,6 @@ mod tests {
         Agent::with_optimizer(cfg, LaPropConfig { lr: 1e-3, warmup: 0, ..LaPropConfig::default() }).unwrap()
     }
 
-
     /// Compiles only while an agent can move to another thread (the learner's train loop).
     #[allow(dead_code)]
     fn agent_is_send() {
@@ -681,11 +668,7 @@ mod tests {
             let mut keys = vec!["loss/rew", "loss/con", "loss/dyn", "loss/rep", "loss/model", "loss/policy"];
             keys.extend(["loss/value", "loss/repval", "loss/total", "opt/grad_norm", "ret/extr", "ent"]);
             keys.extend(["time/world_model", "time/imagination", "time/actor_critic", "time/backward_step"]);
-            keys.extend(if obs.image.is_some() {
-                ["loss/image", "loss/vector"]
-            } else {
-                ["loss/vector", "loss/vector"]
-            });
+            keys.extend(if obs.image.is_some() { ["loss/image", "loss/vector"] } else { ["loss/vector", "loss/vector"] });
             for key in keys {
                 assert!(m.get(key).is_some_and(|v| v.is_finite()), "{obs:?} {act:?}: {key} in {m:?}");
             }
@@ -748,9 +731,7 @@ mod tests {
             let mut state = agent.initial_state(k as usize);
             for i in 0..6 {
                 let (image, vector) = obs_at(i);
-                let a = agent
-                    .policy(image.as_ref(), vector.as_ref(), &[i == 0; 4], &mut state, PolicyMode::Explore)
-                    .unwrap();
+                let a = agent.policy(image.as_ref(), vector.as_ref(), &[i == 0; 4], &mut state, PolicyMode::Explore).unwrap();
                 assert_eq!(a.device(), Device::Cpu);
                 let v = vals(&a);
                 match act {
@@ -775,11 +756,8 @@ mod tests {
             std::fs::remove_dir_all(&dir).unwrap();
             let (image, vector) = obs_at(0);
             let mut fresh = twin.initial_state(k as usize);
-            let (_, d_reset) = agent
-                .act(image.as_ref(), vector.as_ref(), &[false, true, false, false], &mut state, PolicyMode::Explore)
-                .unwrap();
-            let (_, d_fresh) =
-                twin.act(image.as_ref(), vector.as_ref(), &[false; 4], &mut fresh, PolicyMode::Explore).unwrap();
+            let (_, d_reset) = agent.act(image.as_ref(), vector.as_ref(), &[false, true, false, false], &mut state, PolicyMode::Explore).unwrap();
+            let (_, d_fresh) = twin.act(image.as_ref(), vector.as_ref(), &[false; 4], &mut fresh, PolicyMode::Explore).unwrap();
             let params = |d: &Dist| match d {
                 Dist::Categorical { logp } => vals(logp),
                 Dist::Normal { mean, std } => [vals(mean), vals(std)].concat(),

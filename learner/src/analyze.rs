@@ -64,7 +64,10 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
             anyhow::ensure!(
                 (&first.env, &first.obs, &first.action) == (&info.env, &info.obs, &info.action),
                 "learner {id:?} trained on {} ({:?}), {:?} on {}: analyze learners of one env",
-                info.env, info.obs, opts.learners[0], first.env
+                info.env,
+                info.obs,
+                opts.learners[0],
+                first.env
             );
         }
         agents.push((info, agent));
@@ -73,10 +76,15 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
         None => None,
         Some(path) => {
             let env = &agents[0].0.env;
-            anyhow::ensure!(env.starts_with("dmc/"), "--start {}: only dmc/<task> envs start from a state file; these learners trained on {env} (use --seed)", path.display());
+            anyhow::ensure!(
+                env.starts_with("dmc/"),
+                "--start {}: only dmc/<task> envs start from a state file; these learners trained on {env} (use --seed)",
+                path.display()
+            );
             let text = std::fs::read_to_string(path).with_context(|| format!("--start: cannot read {}", path.display()))?;
-            serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(&text)
-                .with_context(|| format!("--start {}: not a JSON object (an `actor replay` state file: qpos, qvel, act, qacc_warmstart, time, task)", path.display()))?;
+            serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(&text).with_context(|| {
+                format!("--start {}: not a JSON object (an `actor replay` state file: qpos, qvel, act, qacc_warmstart, time, task)", path.display())
+            })?;
             Some(text)
         }
     };
@@ -117,13 +125,25 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
 
 /// One episode of `agent`'s evaluation policy on a fresh one-slot eval lease seeded `seed`,
 /// every step kept.
-fn play(transport: &Transport, leases: &mut LeaseClient, agent: &mut Agent, info: &RunInfo, seed: u64, start: Option<String>, metrics: &LearnerMetrics) -> anyhow::Result<Finished> {
+fn play(
+    transport: &Transport,
+    leases: &mut LeaseClient,
+    agent: &mut Agent,
+    info: &RunInfo,
+    seed: u64,
+    start: Option<String>,
+    metrics: &LearnerMetrics,
+) -> anyhow::Result<Finished> {
     let held = leases.lease_from(transport, 1, LeaseMode::Eval, LeaseAmount::Episodes(1), seed, start, Duration::from_secs(120))?;
     let g = &held.grant;
     anyhow::ensure!(
         (&g.obs, &g.action) == (&info.obs, &info.action),
         "actor {:?} serves {} ({:?}, {:?}); the learners trained on {}: point analyze at an actor of that env",
-        g.actor, g.env, g.obs, g.action, info.env
+        g.actor,
+        g.env,
+        g.obs,
+        g.action,
+        info.env
     );
     let mut lock = Lockstep::for_agent(agent, held, PolicyMode::Eval, true).with_window_cap(usize::MAX);
     let started = Instant::now();

@@ -157,7 +157,11 @@ pub fn to_tensors(view: &BatchView<'_>, obs: &ObsSpec, action: &ActionSpec, devi
     let (image, vector) = match *obs {
         ObsSpec::Image { height, width, channels } => {
             if view.meta.obs_bytes != height * width * channels {
-                return Err(bad(format!("{} observation bytes per step; the env's {height}×{width}×{channels} image has {}", view.meta.obs_bytes, height * width * channels)));
+                return Err(bad(format!(
+                    "{} observation bytes per step; the env's {height}×{width}×{channels} image has {}",
+                    view.meta.obs_bytes,
+                    height * width * channels
+                )));
             }
             let shape = [b, t, height as i64, width as i64, channels as i64];
             (Some(Tensor::f_from_data_size(key(&view.layout.obs), &shape, Kind::Uint8)?.to_device(device)), None)

@@ -158,10 +158,7 @@ impl BehaviorConfig {
     /// Plan2Explore's exploration behaviour (paper eq. 1): critics `extr` (β = w_task) and
     /// `expl` (β = w_expl), weights normalised to sum to 1; a zero weight drops its critic.
     pub fn exploration(mut self, w_task: f64, w_expl: f64) -> Self {
-        assert!(
-            w_task >= 0.0 && w_expl >= 0.0 && w_task + w_expl > 0.0,
-            "exploration weights must be ≥ 0 with a positive sum, got {w_task}, {w_expl}"
-        );
+        assert!(w_task >= 0.0 && w_expl >= 0.0 && w_task + w_expl > 0.0, "exploration weights must be ≥ 0 with a positive sum, got {w_task}, {w_expl}");
         let total = w_task + w_expl;
         self.critics = [("extr", RewardKind::Task, w_task), ("expl", RewardKind::Intrinsic, w_expl)]
             .into_iter()
@@ -220,9 +217,7 @@ impl Dist {
             Dist::Categorical { logp } => {
                 let n = *logp.size().last().expect("a class axis");
                 let onehot = match action.kind() {
-                    Kind::Int64 | Kind::Int | Kind::Int16 | Kind::Int8 | Kind::Uint8 => {
-                        action.to_kind(Kind::Int64).one_hot(n)
-                    }
+                    Kind::Int64 | Kind::Int | Kind::Int16 | Kind::Int8 | Kind::Uint8 => action.to_kind(Kind::Int64).one_hot(n),
                     _ => action,
                 };
                 (logp * onehot.to_kind(Kind::Float)).sum_dim_intlist(-1, false, Kind::Float)
@@ -378,9 +373,7 @@ impl Behavior {
             .map(|c| {
                 let (units, layers) = (preset.units, preset.value_layers);
                 let (value, slow, slowcopy) =
-                    SlowCopy::mirror(path, &format!("val_{}", c.name), cfg.slow_rate, cfg.slow_every, |p| {
-                        TwoHotHead::new(p, feat, units, layers)
-                    });
+                    SlowCopy::mirror(path, &format!("val_{}", c.name), cfg.slow_rate, cfg.slow_every, |p| TwoHotHead::new(p, feat, units, layers));
                 Critic {
                     cfg: c.clone(),
                     value,
@@ -418,13 +411,7 @@ impl Behavior {
     /// Rolls `H` steps from `starts [N]` (detached first) with actions from the policy, and
     /// predicts reward and continuation with the world model's heads; nothing keeps gradients.
     pub fn imagine(&self, wm: &WorldModel, starts: &RssmState) -> Imagined {
-        imagine_with(
-            &wm.rssm,
-            starts,
-            self.cfg.imag_length,
-            |feat| self.policy.dist(feat).sample(),
-            |f| (wm.reward.mean(f), wm.cont.prob(f)),
-        )
+        imagine_with(&wm.rssm, starts, self.cfg.imag_length, |feat| self.policy.dist(feat).sample(), |f| (wm.reward.mean(f), wm.cont.prob(f)))
     }
 
     /// Policy and critic losses on an imagined batch (module header). `update` moves the
@@ -474,8 +461,7 @@ impl Behavior {
             let (voff, vscale) = critic.valnorm.call(&ret, update);
             let tar = ((&ret - voff) / vscale).detach();
             let lg = logits.narrow(1, 0, h);
-            let loss = critic.value.loss_of_logits(&lg, &tar)
-                + critic.value.loss_of_logits(&lg, &slowval.narrow(1, 0, h)) * self.cfg.slowreg;
+            let loss = critic.value.loss_of_logits(&lg, &tar) + critic.value.loss_of_logits(&lg, &slowval.narrow(1, 0, h)) * self.cfg.slowreg;
             let loss = (&w * loss).mean(Kind::Float);
             metrics.push((format!("loss/value_{name}"), loss.detach()));
             metrics.push((format!("ret/{name}"), ret.mean(Kind::Float)));
@@ -508,13 +494,7 @@ impl Behavior {
     /// The replay value loss (module header) of the task critics; `boot` are the imagined
     /// returns of [`ImagLoss::returns`] (start index 0 of each `[B·T, H]` row). `None` when
     /// no critic predicts the task reward.
-    pub fn repl_loss(
-        &mut self,
-        wm: &WorldModel,
-        replay: &Replay,
-        returns: &[Tensor],
-        update: bool,
-    ) -> Option<(Tensor, Vec<(String, Tensor)>)> {
+    pub fn repl_loss(&mut self, wm: &WorldModel, replay: &Replay, returns: &[Tensor], update: bool) -> Option<(Tensor, Vec<(String, Tensor)>)> {
         let size = replay.reward.size();
         assert_eq!(size.len(), 2, "Replay: expected reward [B, T], got {size:?}");
         let (b, t) = (size[0], size[1]);
@@ -540,8 +520,7 @@ impl Behavior {
             let tar = ((&ret - voff) / vscale).detach();
             let lg = critic.value.logits(&feat).narrow(1, 0, t - 1);
             let slow = tch::no_grad(|| critic.slow.mean(&feat.detach()).narrow(1, 0, t - 1));
-            let loss =
-                critic.value.loss_of_logits(&lg, &tar) + critic.value.loss_of_logits(&lg, &slow) * self.cfg.slowreg;
+            let loss = critic.value.loss_of_logits(&lg, &tar) + critic.value.loss_of_logits(&lg, &slow) * self.cfg.slowreg;
             let loss = (&weight * loss).mean(Kind::Float);
             metrics.push((format!("loss/repval_{name}"), loss.detach()));
             metrics.push((format!("repret/{name}"), ret.mean(Kind::Float)));
@@ -556,13 +535,7 @@ impl Behavior {
     /// The scaled actor-critic loss of one training batch: imagine from every posterior state
     /// of `replay.post`, then [`Behavior::imag_loss`] and (if enabled) [`Behavior::repl_loss`].
     /// Metrics: `loss/policy`, `loss/value`, `loss/repval` (unscaled) and per-critic values.
-    pub fn loss(
-        &mut self,
-        wm: &WorldModel,
-        replay: &Replay,
-        intrinsic: Option<&dyn IntrinsicReward>,
-        update: bool,
-    ) -> (Tensor, BTreeMap<String, f64>) {
+    pub fn loss(&mut self, wm: &WorldModel, replay: &Replay, intrinsic: Option<&dyn IntrinsicReward>, update: bool) -> (Tensor, BTreeMap<String, f64>) {
         let (total, metrics) = self.loss_on_device(wm, replay, intrinsic, update, &mut |_| {});
         (total, host_metrics(metrics))
     }
@@ -643,11 +616,7 @@ pub fn imagine_with(
         let start = starts.detach();
         let (states, actions) = rssm.imagine(&start, horizon, |s| act(&rssm.feat(s)));
         let n = start.deter.size()[0];
-        let start1 = RssmState {
-            deter: start.deter.unsqueeze(1),
-            stoch: start.stoch.unsqueeze(1),
-            logits: start.logits.unsqueeze(1),
-        };
+        let start1 = RssmState { deter: start.deter.unsqueeze(1), stoch: start.stoch.unsqueeze(1), logits: start.logits.unsqueeze(1) };
         let states = RssmState::cat(&[start1, states], 1);
         let feat = rssm.feat(&states);
         let last_action = act(&feat.select(1, horizon)).unsqueeze(1);
@@ -663,22 +632,18 @@ pub(crate) fn host_metrics(metrics: Vec<(String, Tensor)>) -> BTreeMap<String, f
     if metrics.is_empty() {
         return BTreeMap::new();
     }
-    let values: Vec<Tensor> =
-        metrics.iter().map(|(_, t)| t.detach().to_kind(Kind::Double).reshape(Vec::<i64>::new())).collect();
-    let host = Vec::<f64>::try_from(Tensor::stack(&values, 0).to_device(tch::Device::Cpu))
-        .unwrap_or_else(|_| vec![f64::NAN; values.len()]);
+    let values: Vec<Tensor> = metrics.iter().map(|(_, t)| t.detach().to_kind(Kind::Double).reshape(Vec::<i64>::new())).collect();
+    let host = Vec::<f64>::try_from(Tensor::stack(&values, 0).to_device(tch::Device::Cpu)).unwrap_or_else(|_| vec![f64::NAN; values.len()]);
     metrics.into_iter().map(|(k, _)| k).zip(host).collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{close, vals};
     use crate::nets::ObsSpace;
     use crate::optim::{LaProp, LaPropConfig};
+    use crate::testing::{close, vals};
     use tch::Device;
-
-
 
     #[test]
     fn categorical_policy_with_unimix_has_the_hand_computed_log_prob_and_entropy() {
@@ -719,15 +684,8 @@ mod tests {
             assert!(vals(&std).iter().all(|s| (s - want).abs() < 1e-5 && *s >= 0.1 - 1e-7 && *s <= 1.0 + 1e-7));
         }
         // Normal log-density at the mean with σ = 1: −½ ln 2π per dim, two dims: −1.837877.
-        let d = Dist::Normal {
-            mean: Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)),
-            std: Tensor::ones([1, 2], (Kind::Float, Device::Cpu)),
-        };
-        close(
-            &vals(&d.log_prob(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)))),
-            &[-(2.0 * std::f64::consts::PI).ln()],
-            1e-6,
-        );
+        let d = Dist::Normal { mean: Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)), std: Tensor::ones([1, 2], (Kind::Float, Device::Cpu)) };
+        close(&vals(&d.log_prob(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)))), &[-(2.0 * std::f64::consts::PI).ln()], 1e-6);
         // Entropy 2·(½ ln 2π + ½) = 2.837877.
         close(&vals(&d.entropy()), &[(2.0 * std::f64::consts::PI).ln() + 1.0], 1e-6);
     }
@@ -737,8 +695,7 @@ mod tests {
         let preset = Preset::tiny();
         let obs = ObsSpace { image: None, vector: Some(5) };
         let wm = WorldModel::new(&(vs.root() / "wm"), &preset, &obs, &act);
-        let beh =
-            Behavior::new(&(vs.root() / "ac"), wm.rssm.feat_dim(), act, &preset, BehaviorConfig::from_preset(&preset));
+        let beh = Behavior::new(&(vs.root() / "ac"), wm.rssm.feat_dim(), act, &preset, BehaviorConfig::from_preset(&preset));
         (vs, wm, beh)
     }
 
@@ -760,8 +717,7 @@ mod tests {
         tch::manual_seed(1);
         let (vs, wm, _) = tiny_agent(ActSpace::Discrete(3));
         let cfg = BehaviorConfig { slowreg: 0.0, ..BehaviorConfig::from_preset(&Preset::tiny()) };
-        let mut beh =
-            Behavior::new(&(vs.root() / "fit"), wm.rssm.feat_dim(), ActSpace::Discrete(3), &Preset::tiny(), cfg);
+        let mut beh = Behavior::new(&(vs.root() / "fit"), wm.rssm.feat_dim(), ActSpace::Discrete(3), &Preset::tiny(), cfg);
         let starts = random_states(&wm.rssm, 32);
         let mut imag = beh.imagine(&wm, &starts);
         assert_eq!(imag.feat.size(), vec![32, 16, wm.rssm.feat_dim()]);
@@ -794,14 +750,8 @@ mod tests {
             let reward = Tensor::randn([b, t], opts);
             let flags = Tensor::zeros([b, t], opts);
             let is_last = flags.zeros_like().index_fill(1, &Tensor::from_slice(&[t - 1]), 1.0);
-            let batch = crate::nets::WmInputs {
-                image: None,
-                vector: Some(&vector),
-                prev_action: &prev_action,
-                reward: &reward,
-                is_first: &flags,
-                is_terminal: &flags,
-            };
+            let batch =
+                crate::nets::WmInputs { image: None, vector: Some(&vector), prev_action: &prev_action, reward: &reward, is_first: &flags, is_terminal: &flags };
             let (_, _, post) = wm.loss(&batch);
             let replay = Replay { post: &post, reward: &reward, is_last: &is_last, is_terminal: &flags };
             let (loss, metrics) = beh.loss(&wm, &replay, None, true);

@@ -76,25 +76,14 @@ struct RawBatch {
     is_terminal: Vec<u8>,
 }
 
-/// SplitMix64, for filling the raw batch.
-fn splitmix(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 impl RawBatch {
     /// Random observations and actions; each sequence starts an episode and is cut at its end.
     fn random(input: &Input, seed: u64) -> RawBatch {
-        let mut s = seed;
+        let mut s = proto::rng::SplitMix64::new(seed);
         let (b, t) = (input.batch as usize, input.length as usize);
         let (h, w, c) = input.image;
-        let image = (0..b * t * (h * w * c) as usize).map(|_| splitmix(&mut s) as u8).collect();
-        let mut uniform = |n: usize| -> Vec<f32> {
-            (0..n).map(|_| (splitmix(&mut s) >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0).collect()
-        };
+        let image = (0..b * t * (h * w * c) as usize).map(|_| s.next_u64() as u8).collect();
+        let mut uniform = |n: usize| -> Vec<f32> { (0..n).map(|_| (s.next_u64() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0).collect() };
         let vector = uniform(b * t * input.vector as usize);
         let action = uniform(b * t * input.action as usize);
         let reward = uniform(b * t);
@@ -174,8 +163,7 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
     let slots = 4usize;
     let (h, w, c) = input.image;
     let act_image = Tensor::from_slice(&raw.image[..slots * (h * w * c) as usize]).view([slots as i64, h, w, c]);
-    let act_vector =
-        Tensor::from_slice(&raw.vector[..slots * input.vector as usize]).view([slots as i64, input.vector]);
+    let act_vector = Tensor::from_slice(&raw.vector[..slots * input.vector as usize]).view([slots as i64, input.vector]);
     let mut state = agent.initial_state(slots);
 
     let mut samples: Vec<Vec<f64>> = vec![Vec::new(); FIELDS.len()];
@@ -195,23 +183,13 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         if step == 0 {
             continue;
         }
-        let row = [
-            fetch,
-            m["time/world_model"],
-            m["time/imagination"],
-            m["time/actor_critic"],
-            m["time/backward_step"],
-            train,
-            acting,
-            fetch + train + acting,
-        ];
+        let row = [fetch, m["time/world_model"], m["time/imagination"], m["time/actor_critic"], m["time/backward_step"], train, acting, fetch + train + acting];
         for (s, x) in samples.iter_mut().zip(row) {
             s.push(x);
         }
     }
     let medians: Vec<f64> = samples.iter_mut().map(|s| median(s)).collect();
-    let seconds: serde_json::Map<String, Value> =
-        FIELDS.iter().zip(&medians).map(|(k, v)| (k.to_string(), json!(v))).collect();
+    let seconds: serde_json::Map<String, Value> = FIELDS.iter().zip(&medians).map(|(k, v)| (k.to_string(), json!(v))).collect();
     let total = medians[7];
     let reference = reference_seconds(preset_name);
     let mut twin = Agent::new(agent.config().clone())?;
@@ -267,13 +245,7 @@ mod tests {
         assert!(v.as_object().unwrap().keys().all(|k| !k.contains("speedup")), "no ratio against figures from another machine: {v}");
         assert_eq!(
             v["params"]["total"].as_i64().unwrap(),
-            v["params"]
-                .as_object()
-                .unwrap()
-                .iter()
-                .filter(|(k, _)| *k != "total")
-                .map(|(_, n)| n.as_i64().unwrap())
-                .sum::<i64>()
+            v["params"].as_object().unwrap().iter().filter(|(k, _)| *k != "total").map(|(_, n)| n.as_i64().unwrap()).sum::<i64>()
         );
         assert_eq!(reference_seconds("size1m"), Some((10.0, 3.2)));
         assert!(matches!(measure("huge", Device::Cpu, 1, small), Err(BenchError::Preset(_))));

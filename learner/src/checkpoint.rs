@@ -153,16 +153,13 @@ pub fn save_with(agent: &Agent, dir: &Path, side: &[(&str, Vec<u8>)]) -> Result<
     fs::create_dir(&partial).map_err(io(&partial))?;
 
     // Host copies, so a CUDA agent writes the same file as a CPU one.
-    let mut vars: Vec<(String, Tensor)> =
-        agent.vs.variables().into_iter().map(|(k, v)| (k, v.detach().to_device(Device::Cpu).contiguous())).collect();
+    let mut vars: Vec<(String, Tensor)> = agent.vs.variables().into_iter().map(|(k, v)| (k, v.detach().to_device(Device::Cpu).contiguous())).collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     let weights = partial.join(WEIGHTS);
     Tensor::write_safetensors(&vars, &weights).map_err(torch(&weights))?;
-    let mut state: Vec<(String, Tensor)> =
-        agent.opt.state().into_iter().map(|(k, v)| (format!("opt/{k}"), v)).collect();
+    let mut state: Vec<(String, Tensor)> = agent.opt.state().into_iter().map(|(k, v)| (format!("opt/{k}"), v)).collect();
     state.extend(agent.behavior_state());
-    let state: Vec<(String, Tensor)> =
-        state.into_iter().map(|(k, v)| (k, v.to_device(Device::Cpu).contiguous())).collect();
+    let state: Vec<(String, Tensor)> = state.into_iter().map(|(k, v)| (k, v.to_device(Device::Cpu).contiguous())).collect();
     let state_path = partial.join(STATE);
     Tensor::write_safetensors(&state, &state_path).map_err(torch(&state_path))?;
     let meta_path = partial.join(META);
@@ -197,8 +194,7 @@ pub fn save_with(agent: &Agent, dir: &Path, side: &[(&str, Vec<u8>)]) -> Result<
 fn read_meta(dir: &Path) -> Result<Meta, CheckpointError> {
     let path = dir.join(META);
     let bytes = fs::read(&path).map_err(io(&path))?;
-    let value: serde_json::Value =
-        serde_json::from_slice(&bytes).map_err(|source| CheckpointError::Meta { path: path.clone(), source })?;
+    let value: serde_json::Value = serde_json::from_slice(&bytes).map_err(|source| CheckpointError::Meta { path: path.clone(), source })?;
     let found = value.get("format").and_then(|f| f.as_u64()).unwrap_or(0) as u32;
     if found != FORMAT {
         return Err(CheckpointError::Format { path: dir.to_owned(), found });
@@ -340,8 +336,7 @@ mod tests {
         assert_eq!(got, want, "losses after resuming ({keys:?})");
         // Saving over an existing checkpoint replaces it whole and leaves no siblings behind.
         first.save(&ckpt).unwrap();
-        let names: Vec<String> =
-            fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+        let names: Vec<String> = fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
         assert_eq!(names, vec!["ckpt".to_owned()]);
         fs::remove_dir_all(&dir).unwrap();
     }
@@ -353,18 +348,8 @@ mod tests {
         agent(Preset::tiny(), OBS, ACT, 1).save(&ckpt).unwrap();
         let cases = [
             (agent(Preset::size1m(), OBS, ACT, 1), "preset", "\"tiny\"", "\"size1m\""),
-            (
-                agent(Preset::tiny(), ObsSpace { image: None, vector: Some(6) }, ACT, 1),
-                "observation space",
-                "\"vector\":5",
-                "\"vector\":6",
-            ),
-            (
-                agent(Preset::tiny(), OBS, ActSpace::Continuous(3), 1),
-                "action space",
-                "{\"discrete\":3}",
-                "{\"continuous\":3}",
-            ),
+            (agent(Preset::tiny(), ObsSpace { image: None, vector: Some(6) }, ACT, 1), "observation space", "\"vector\":5", "\"vector\":6"),
+            (agent(Preset::tiny(), OBS, ActSpace::Continuous(3), 1), "action space", "{\"discrete\":3}", "{\"continuous\":3}"),
         ];
         for (mut other, field, saved, theirs) in cases {
             let err = other.load(&ckpt).unwrap_err();
@@ -389,8 +374,7 @@ mod tests {
         assert_eq!(b.config().seed, 3);
         // The next save cleans both up.
         b.save(&ckpt).unwrap();
-        let names: Vec<String> =
-            fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+        let names: Vec<String> = fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
         assert_eq!(names, vec!["ckpt".to_owned()]);
         fs::remove_dir_all(&dir).unwrap();
     }

@@ -27,9 +27,10 @@ impl Policy for RandomPolicy {
     fn act(&mut self, steps: &[&LeasedStep], spec: &ActionSpec) -> Vec<Vec<f32>> {
         steps
             .iter()
-            .map(|_| match *spec {
-                ActionSpec::Discrete { n } => vec![self.0.below(n as usize) as f32],
-                ActionSpec::Continuous { dim, low, high } => (0..dim).map(|_| low + (high - low) * self.0.unit_f32()).collect(),
+            .map(|_| {
+                let mut action = Vec::new();
+                spec.random(&mut self.0, &mut action);
+                action
             })
             .collect()
     }

@@ -69,15 +69,7 @@ pub struct Ensemble {
 impl Ensemble {
     /// `heads` predictors for states of `deter` + `stoch_flat` and actions of width `action`,
     /// under `path / head{m} / {mlp, out}`.
-    pub fn new(
-        path: &nn::Path,
-        deter: i64,
-        stoch_flat: i64,
-        action: i64,
-        units: i64,
-        layers: usize,
-        heads: usize,
-    ) -> Ensemble {
+    pub fn new(path: &nn::Path, deter: i64, stoch_flat: i64, action: i64, units: i64, layers: usize, heads: usize) -> Ensemble {
         assert!(heads >= 2, "Ensemble: disagreement needs at least 2 heads, got {heads}");
         let input = deter + stoch_flat + action;
         let heads = (0..heads)
@@ -96,12 +88,7 @@ impl Ensemble {
     pub fn predict(&self, deter: &Tensor, stoch: &Tensor, action: &Tensor) -> Tensor {
         let x = Tensor::cat(&[deter.shallow_clone(), stoch.flatten(-2, -1), action.to_kind(Kind::Float)], -1);
         let size = x.size();
-        assert_eq!(
-            size.last().copied(),
-            Some(self.input),
-            "Ensemble: expected inputs [.., {}], got {size:?}",
-            self.input
-        );
+        assert_eq!(size.last().copied(), Some(self.input), "Ensemble: expected inputs [.., {}], got {size:?}", self.input);
         let preds: Vec<Tensor> = self.heads.iter().map(|(mlp, out)| out.forward(&mlp.forward(&x))).collect();
         Tensor::stack(&preds, 0)
     }
@@ -117,8 +104,7 @@ impl Ensemble {
         let mask = is_first.narrow(1, 1, t - 1).to_kind(Kind::Float).neg() + 1.0;
         let preds = self.predict(&now.deter, &now.stoch, &action);
         let err = (preds - target.unsqueeze(0)).square().sum_dim_intlist(-1, false, Kind::Float);
-        let per_head = (err * mask.unsqueeze(0)).sum_dim_intlist([1, 2].as_slice(), false, Kind::Float)
-            / mask.sum(Kind::Float).clamp_min(1.0);
+        let per_head = (err * mask.unsqueeze(0)).sum_dim_intlist([1, 2].as_slice(), false, Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0);
         per_head.sum(Kind::Float)
     }
 
@@ -154,19 +140,11 @@ pub struct Plan2Explore {
 impl Plan2Explore {
     /// Builds `path / {ens, explore, task}` for a world model with `preset`'s sizes; `base` is
     /// the actor-critic configuration both behaviours start from.
-    pub fn new(
-        path: &nn::Path,
-        preset: &Preset,
-        act: ActSpace,
-        base: BehaviorConfig,
-        cfg: &Plan2ExploreConfig,
-    ) -> Plan2Explore {
+    pub fn new(path: &nn::Path, preset: &Preset, act: ActSpace, base: BehaviorConfig, cfg: &Plan2ExploreConfig) -> Plan2Explore {
         let units = cfg.units.unwrap_or(preset.units);
-        let ensemble =
-            Ensemble::new(&(path / "ens"), preset.deter, preset.stoch_flat(), act.dim(), units, cfg.layers, cfg.heads);
+        let ensemble = Ensemble::new(&(path / "ens"), preset.deter, preset.stoch_flat(), act.dim(), units, cfg.layers, cfg.heads);
         let feat = preset.feat();
-        let explore =
-            Behavior::new(&(path / "explore"), feat, act, preset, base.clone().exploration(cfg.w_task, cfg.w_expl));
+        let explore = Behavior::new(&(path / "explore"), feat, act, preset, base.clone().exploration(cfg.w_task, cfg.w_expl));
         let task = Behavior::new(&(path / "task"), feat, act, preset, base);
         Plan2Explore { ensemble, explore, task }
     }
@@ -174,14 +152,7 @@ impl Plan2Explore {
     /// The unscaled ensemble loss plus both behaviours' scaled losses, for one batch; add the
     /// world-model loss and step the one optimiser. Metrics are prefixed `explore/`, `task/`,
     /// and `loss/ensemble`.
-    pub fn loss(
-        &mut self,
-        wm: &WorldModel,
-        replay: &Replay,
-        prev_action: &Tensor,
-        is_first: &Tensor,
-        update: bool,
-    ) -> (Tensor, BTreeMap<String, f64>) {
+    pub fn loss(&mut self, wm: &WorldModel, replay: &Replay, prev_action: &Tensor, is_first: &Tensor, update: bool) -> (Tensor, BTreeMap<String, f64>) {
         let (total, metrics) = self.loss_on_device(wm, replay, prev_action, is_first, update, &mut |_| {});
         (total, host_metrics(metrics))
     }
@@ -225,10 +196,7 @@ impl Plan2Explore {
     /// Restores what [`Plan2Explore::state`] saved.
     pub fn load_state(&mut self, state: &[(String, Tensor)]) -> Result<(), StateError> {
         for (prefix, beh) in [("explore/", &mut self.explore), ("task/", &mut self.task)] {
-            let own: Vec<(String, Tensor)> = state
-                .iter()
-                .filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_owned(), v.shallow_clone())))
-                .collect();
+            let own: Vec<(String, Tensor)> = state.iter().filter_map(|(k, v)| k.strip_prefix(prefix).map(|k| (k.to_owned(), v.shallow_clone()))).collect();
             beh.load_state(&own)?;
         }
         Ok(())
@@ -238,12 +206,11 @@ impl Plan2Explore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::vals;
     use crate::behavior::RewardKind;
     use crate::nets::{ObsSpace, WmInputs};
     use crate::optim::{LaProp, LaPropConfig};
+    use crate::testing::vals;
     use tch::Device;
-
 
     #[test]
     fn disagreement_is_the_population_std_across_heads_averaged_over_dims() {
@@ -269,11 +236,7 @@ mod tests {
             }
         });
         let opts = (Kind::Float, Device::Cpu);
-        let r = ens.disagreement(
-            &Tensor::randn([5, 3, 4], opts),
-            &Tensor::randn([5, 3, 3, 2], opts),
-            &Tensor::randn([5, 3, 2], opts),
-        );
+        let r = ens.disagreement(&Tensor::randn([5, 3, 4], opts), &Tensor::randn([5, 3, 3, 2], opts), &Tensor::randn([5, 3, 2], opts));
         assert_eq!(r.size(), vec![5, 3]);
         assert!(vals(&r).iter().all(|v| (v - 5.25f64.sqrt()).abs() < 1e-5), "{:?}", vals(&r));
     }
@@ -282,8 +245,7 @@ mod tests {
     fn exploration_weights_are_normalised_and_a_zero_weight_drops_its_critic() {
         // Eq. 1: w_task = 1, w_expl = 3 → 0.25 and 0.75; pure exploration keeps only `expl`.
         let cfg = BehaviorConfig::default().exploration(1.0, 3.0);
-        let w: Vec<(String, RewardKind, f64)> =
-            cfg.critics.iter().map(|c| (c.name.clone(), c.reward, c.weight)).collect();
+        let w: Vec<(String, RewardKind, f64)> = cfg.critics.iter().map(|c| (c.name.clone(), c.reward, c.weight)).collect();
         assert_eq!(w, vec![("extr".into(), RewardKind::Task, 0.25), ("expl".into(), RewardKind::Intrinsic, 0.75)]);
         let cfg = BehaviorConfig::default().exploration(0.0, 1.0);
         assert_eq!(cfg.critics.len(), 1);
@@ -303,28 +265,18 @@ mod tests {
         let (b, t) = (2, 6);
         let opts = (Kind::Float, Device::Cpu);
         let vector = Tensor::randn([b, t, 5], opts);
-        let prev_action =
-            Tensor::from_slice(&[0i64, 1, 2, 0, 1, 2, 2, 2, 1, 1, 0, 0]).view([b, t]).one_hot(3).to_kind(Kind::Float);
+        let prev_action = Tensor::from_slice(&[0i64, 1, 2, 0, 1, 2, 2, 2, 1, 1, 0, 0]).view([b, t]).one_hot(3).to_kind(Kind::Float);
         let reward = Tensor::randn([b, t], opts);
         let zeros = Tensor::zeros([b, t], opts);
         let is_last = zeros.index_fill(1, &Tensor::from_slice(&[t - 1]), 1.0);
-        let batch = WmInputs {
-            image: None,
-            vector: Some(&vector),
-            prev_action: &prev_action,
-            reward: &reward,
-            is_first: &zeros,
-            is_terminal: &zeros,
-        };
-        let mut opt =
-            LaProp::new(vs.trainable_variables(), LaPropConfig { lr: 1e-3, warmup: 0, ..LaPropConfig::default() });
+        let batch = WmInputs { image: None, vector: Some(&vector), prev_action: &prev_action, reward: &reward, is_first: &zeros, is_terminal: &zeros };
+        let mut opt = LaProp::new(vs.trainable_variables(), LaPropConfig { lr: 1e-3, warmup: 0, ..LaPropConfig::default() });
         let mut ens_losses = Vec::new();
         for _ in 0..15 {
             let (wm_loss, _, post) = wm.loss(&batch);
             let replay = Replay { post: &post, reward: &reward, is_last: &is_last, is_terminal: &zeros };
             let (loss, metrics) = p2e.loss(&wm, &replay, &prev_action, &zeros, true);
-            for key in ["explore/rew/expl", "explore/ret/extr", "explore/ret/expl", "task/ret/extr", "task/loss/repval"]
-            {
+            for key in ["explore/rew/expl", "explore/ret/extr", "explore/ret/expl", "task/ret/extr", "task/loss/repval"] {
                 assert!(metrics.get(key).is_some_and(|v| v.is_finite()), "{key} in {metrics:?}");
             }
             assert!(metrics["explore/rew/expl"] > 0.0, "random heads disagree");
@@ -337,13 +289,7 @@ mod tests {
         let state = p2e.state();
         assert!(state.iter().any(|(k, _)| k == "explore/retnorm_expl/lo"));
         assert!(state.iter().any(|(k, _)| k == "task/slow/val_extr/count"));
-        let mut again = Plan2Explore::new(
-            &(nn::VarStore::new(Device::Cpu).root()),
-            &preset,
-            act,
-            BehaviorConfig::from_preset(&preset),
-            &cfg,
-        );
+        let mut again = Plan2Explore::new(&(nn::VarStore::new(Device::Cpu).root()), &preset, act, BehaviorConfig::from_preset(&preset), &cfg);
         again.load_state(&state).unwrap();
         assert_eq!(vals(&again.explore.state()[1].1), vals(&p2e.explore.state()[1].1));
     }

@@ -174,15 +174,7 @@ impl LeaseClient {
     }
 
     /// Leases `slots` slots of one actor, asking again while none are free, for up to `timeout`.
-    pub fn lease(
-        &mut self,
-        transport: &Transport,
-        slots: u32,
-        mode: LeaseMode,
-        amount: LeaseAmount,
-        seed: u64,
-        timeout: Duration,
-    ) -> Result<Held, LeaseError> {
+    pub fn lease(&mut self, transport: &Transport, slots: u32, mode: LeaseMode, amount: LeaseAmount, seed: u64, timeout: Duration) -> Result<Held, LeaseError> {
         self.lease_from(transport, slots, mode, amount, seed, None, timeout)
     }
 
@@ -200,7 +192,17 @@ impl LeaseClient {
         timeout: Duration,
     ) -> Result<Held, LeaseError> {
         let started = Instant::now();
-        let request = Request::Lease(LeaseRequest { learner: self.learner.clone(), slots, mode: mode.clone(), amount, seed, regime: self.regime.clone(), start, instance: proto::transport::process_instance(), run_dir: self.run_dir.clone() });
+        let request = Request::Lease(LeaseRequest {
+            learner: self.learner.clone(),
+            slots,
+            mode: mode.clone(),
+            amount,
+            seed,
+            regime: self.regime.clone(),
+            start,
+            instance: proto::transport::process_instance(),
+            run_dir: self.run_dir.clone(),
+        });
         let grant = loop {
             match self.call(transport, &request) {
                 Ok(Reply::LeaseGrant(g)) => break g,

@@ -1,16 +1,16 @@
 //! The learner: DreamerV3 on tch (`agent`, `nets/`, `behavior`, `expl`, `optim`, `returns`,
 //! `checkpoint`), the online side (`leasing`, `batch`, `episodes`), the regimes on one training
 //! loop (`regime/`), the evaluation metrics and OOD ratio (`ood`), `bench` and `learner doctor`.
-pub mod batch;
-pub mod episodes;
-pub mod leasing;
 pub mod agent;
-pub mod analyze;
 pub mod alloc;
+pub mod analyze;
+pub mod batch;
 pub mod behavior;
 pub mod bench;
 pub mod checkpoint;
+pub mod episodes;
 pub mod expl;
+pub mod leasing;
 pub mod nets;
 pub mod ood;
 pub mod optim;
@@ -55,11 +55,7 @@ pub fn parse_device(s: &str) -> Result<Device, DoctorError> {
     match s {
         "cpu" => Ok(Device::Cpu),
         "cuda" => Ok(Device::Cuda(0)),
-        _ => s
-            .strip_prefix("cuda:")
-            .and_then(|n| n.parse().ok())
-            .map(Device::Cuda)
-            .ok_or_else(|| DoctorError::BadDevice(s.to_owned())),
+        _ => s.strip_prefix("cuda:").and_then(|n| n.parse().ok()).map(Device::Cuda).ok_or_else(|| DoctorError::BadDevice(s.to_owned())),
     }
 }
 

@@ -172,16 +172,8 @@ fn main() -> anyhow::Result<()> {
                 _ => proto::control::LeaseMode::Eval,
             };
             let mut policy = learner::episodes::RandomPolicy(proto::rng::SplitMix64::new(seed));
-            let summary = learner::episodes::run_episodes(
-                &transport,
-                &mut client,
-                &mut policy,
-                slots,
-                mode,
-                episodes,
-                seed,
-                std::time::Duration::from_secs(timeout_s),
-            )?;
+            let summary =
+                learner::episodes::run_episodes(&transport, &mut client, &mut policy, slots, mode, episodes, seed, std::time::Duration::from_secs(timeout_s))?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Doctor { device } => {

@@ -171,9 +171,8 @@ mod tests {
             for _ in 0..150 {
                 agent.train(&train).unwrap();
             }
-            let per_episode = |ws: &[Vec<WindowStep>]| -> Vec<WmReport> {
-                ws.iter().map(|w| report(&agent, &window_batch(w, &obs, &act, Device::Cpu)).unwrap()).collect()
-            };
+            let per_episode =
+                |ws: &[Vec<WindowStep>]| -> Vec<WmReport> { ws.iter().map(|w| report(&agent, &window_batch(w, &obs, &act, Device::Cpu)).unwrap()).collect() };
             let train_loss = mean_losses(&[report(&agent, &train).unwrap()]);
             let own = ood_ratio(&mean_losses(&per_episode(&windows)), &train_loss).unwrap();
             let mut rng = proto::rng::SplitMix64::new(11);

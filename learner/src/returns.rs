@@ -148,9 +148,7 @@ impl Normalize {
         match self.cfg.kind {
             NormImpl::None => return,
             NormImpl::Perc => {
-                let q = Tensor::from_slice(&[self.cfg.perclo / 100.0, self.cfg.perchi / 100.0])
-                    .to_kind(Kind::Float)
-                    .to_device(x.device());
+                let q = Tensor::from_slice(&[self.cfg.perclo / 100.0, self.cfg.perchi / 100.0]).to_kind(Kind::Float).to_device(x.device());
                 let p = x.quantile(&q, 0, false, "linear");
                 ema(&self.lo, &p.get(0));
                 ema(&self.hi, &p.get(1));
@@ -167,8 +165,7 @@ impl Normalize {
 
     /// `(offset, scale)` as 0-d tensors; `(x − offset) / scale` normalises.
     pub fn stats(&self) -> (Tensor, Tensor) {
-        let corr =
-            if self.cfg.debias { self.corr.clamp_min(self.cfg.rate).reciprocal() } else { self.corr.ones_like() };
+        let corr = if self.cfg.debias { self.corr.clamp_min(self.cfg.rate).reciprocal() } else { self.corr.ones_like() };
         match self.cfg.kind {
             NormImpl::None => (self.lo.zeros_like(), self.lo.ones_like()),
             NormImpl::Perc => {
@@ -195,10 +192,7 @@ impl Normalize {
 
     /// The statistics for a checkpoint.
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        [("lo", &self.lo), ("hi", &self.hi), ("corr", &self.corr)]
-            .into_iter()
-            .map(|(k, t)| (format!("{}/{k}", self.name), t.copy()))
-            .collect()
+        [("lo", &self.lo), ("hi", &self.hi), ("corr", &self.corr)].into_iter().map(|(k, t)| (format!("{}/{k}", self.name), t.copy())).collect()
     }
 
     /// Restores what [`Normalize::state`] saved (other names in `state` are ignored).
@@ -244,13 +238,7 @@ pub struct SlowCopy {
 impl SlowCopy {
     /// Builds the module twice with `build`: the trained one under `parent / name` (returned
     /// first) and a frozen copy with the same values (returned second), paired by variable name.
-    pub fn mirror<M>(
-        parent: &nn::Path,
-        name: &str,
-        rate: f64,
-        every: i64,
-        build: impl Fn(nn::Path) -> M,
-    ) -> (M, M, SlowCopy) {
+    pub fn mirror<M>(parent: &nn::Path, name: &str, rate: f64, every: i64, build: impl Fn(nn::Path) -> M) -> (M, M, SlowCopy) {
         assert!(rate == 1.0 || (0.0..0.5).contains(&rate), "SlowCopy: rate must be 1 or below 0.5, got {rate}");
         assert!(every >= 1, "SlowCopy: every must be ≥ 1, got {every}");
         let source = build(parent.sub(name));
@@ -263,8 +251,7 @@ impl SlowCopy {
                 let parts: Vec<&str> = var.split('.').collect();
                 let (leaf, dirs) = parts.split_last().expect("a variable has a name");
                 let path = dirs[1..].iter().fold(parent.sub(name), |p, d| p.sub(*d));
-                let src =
-                    path.get(leaf).unwrap_or_else(|| panic!("SlowCopy: {var} has no counterpart under the source"));
+                let src = path.get(leaf).unwrap_or_else(|| panic!("SlowCopy: {var} has no counterpart under the source"));
                 assert_eq!(src.size(), dst.size(), "SlowCopy: {var} differs in shape");
                 (var, src, dst)
             })
@@ -332,8 +319,6 @@ impl SlowCopy {
 mod tests {
     use super::*;
     use crate::testing::{close, vals};
-
-
 
     fn row(v: &[f32]) -> Tensor {
         Tensor::from_slice(v).view([1, -1])

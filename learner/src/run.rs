@@ -38,7 +38,8 @@ impl LearnerMetrics {
             registry.register(Box::new(h.clone())).expect("unique metric");
             h
         };
-        let eval_return = prometheus::Gauge::new(metric_name("learner", "eval_return", "", false), "Mean return of the last evaluation.").expect("valid metric");
+        let eval_return =
+            prometheus::Gauge::new(metric_name("learner", "eval_return", "", false), "Mean return of the last evaluation.").expect("valid metric");
         registry.register(Box::new(eval_return.clone())).expect("unique metric");
         let leased_slots = IntGauge::new(metric_name("learner", "leased", "slots", false), "Actor slots leased now.").expect("valid metric");
         registry.register(Box::new(leased_slots.clone())).expect("unique metric");
@@ -102,4 +103,3 @@ pub fn spaces(obs: &ObsSpec, action: &ActionSpec) -> (ObsSpace, ActSpace) {
     };
     (obs, act)
 }
-

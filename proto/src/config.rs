@@ -33,10 +33,8 @@ use serde::{Deserialize, Serialize};
 use toml::{Table, Value};
 
 /// The presets that ship with `proto`: (name, TOML overlay).
-pub const PRESETS: &[(&str, &str)] = &[
-    ("debug", include_str!("../presets/debug.toml")),
-    ("ci", include_str!("../presets/ci.toml")),
-];
+pub const PRESETS: &[(&str, &str)] =
+    &[("debug", include_str!("../presets/debug.toml")), ("ci", include_str!("../presets/ci.toml")), ("quickstart", include_str!("../presets/quickstart.toml"))];
 
 /// The env families an actor can host, the part of `actor.env` before the `/`.
 const ENV_FAMILIES: &[&str] = &["toy", "minatar", "dmc"];
@@ -84,11 +82,7 @@ pub struct ExperimentConfig {
 
 impl Default for ExperimentConfig {
     fn default() -> Self {
-        Self {
-            namespace: "default".to_owned(),
-            run_dir: PathBuf::from("runs/default"),
-            seed: 0,
-        }
+        Self { namespace: "default".to_owned(), run_dir: PathBuf::from("runs/default"), seed: 0 }
     }
 }
 
@@ -203,14 +197,7 @@ impl std::str::FromStr for RenderPreset {
 
 impl Default for ActorConfig {
     fn default() -> Self {
-        Self {
-            env: "toy/corridor".to_owned(),
-            obs: ObsMode::Proprio,
-            slots: 4,
-            action_timeout_ms: 120_000,
-            max_episode_steps: 0,
-            render: RenderPreset::Paper,
-        }
+        Self { env: "toy/corridor".to_owned(), obs: ObsMode::Proprio, slots: 4, action_timeout_ms: 120_000, max_episode_steps: 0, render: RenderPreset::Paper }
     }
 }
 
@@ -377,10 +364,7 @@ pub struct PipelineConfig {
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        Self {
-            steps_per_slot: 500,
-            policy: "random".to_owned(),
-        }
+        Self { steps_per_slot: 500, policy: "random".to_owned() }
     }
 }
 
@@ -465,21 +449,12 @@ fn did_you_mean(suggestion: &Option<String>) -> String {
 
 /// Resolves the config from the defaults, the named `presets` (in order), the optional `file`
 /// and the `sets` (`section.key=value`, in order), then validates it.
-pub fn load(
-    file: Option<&Path>,
-    presets: &[String],
-    sets: &[String],
-) -> Result<Config, ConfigError> {
+pub fn load(file: Option<&Path>, presets: &[String], sets: &[String]) -> Result<Config, ConfigError> {
     resolve(PRESETS, file, presets, sets)
 }
 
 /// [`load`] with the set of available presets as a parameter, so tests can bring their own.
-fn resolve(
-    available: &[(&str, &str)],
-    file: Option<&Path>,
-    presets: &[String],
-    sets: &[String],
-) -> Result<Config, ConfigError> {
+fn resolve(available: &[(&str, &str)], file: Option<&Path>, presets: &[String], sets: &[String]) -> Result<Config, ConfigError> {
     let known = defaults_table();
     let mut merged = known.clone();
     for name in presets {
@@ -487,35 +462,19 @@ fn resolve(
             .iter()
             .find(|(preset, _)| preset == name)
             .map(|(_, text)| *text)
-            .ok_or_else(|| ConfigError::UnknownPreset {
-                name: name.clone(),
-                known: join(available.iter().map(|(preset, _)| *preset)),
-            })?;
-        merge(
-            &mut merged,
-            parse_layer(text, &format!("preset `{name}`"), &known)?,
-        );
+            .ok_or_else(|| ConfigError::UnknownPreset { name: name.clone(), known: join(available.iter().map(|(preset, _)| *preset)) })?;
+        merge(&mut merged, parse_layer(text, &format!("preset `{name}`"), &known)?);
     }
     if let Some(path) = file {
-        let text = fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.to_owned(),
-            source,
-        })?;
-        merge(
-            &mut merged,
-            parse_layer(&text, &format!("file {}", path.display()), &known)?,
-        );
+        let text = fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        merge(&mut merged, parse_layer(&text, &format!("file {}", path.display()), &known)?);
     }
     for arg in sets {
         merge(&mut merged, parse_set(arg, &known)?);
     }
-    let config: Config =
-        merged
-            .try_into()
-            .map_err(|error: toml::de::Error| ConfigError::Parse {
-                origin: "(all layers merged)".to_owned(),
-                message: error.to_string().trim_end().to_owned(),
-            })?;
+    let config: Config = merged
+        .try_into()
+        .map_err(|error: toml::de::Error| ConfigError::Parse { origin: "(all layers merged)".to_owned(), message: error.to_string().trim_end().to_owned() })?;
     config.validate()?;
     Ok(config)
 }
@@ -528,10 +487,7 @@ fn defaults_table() -> Table {
 
 /// Parses one TOML layer and checks it against the schema, so an error names its origin.
 fn parse_layer(text: &str, origin: &str, known: &Table) -> Result<Table, ConfigError> {
-    let parse_error = |error: toml::de::Error| ConfigError::Parse {
-        origin: origin.to_owned(),
-        message: error.to_string().trim_end().to_owned(),
-    };
+    let parse_error = |error: toml::de::Error| ConfigError::Parse { origin: origin.to_owned(), message: error.to_string().trim_end().to_owned() };
     let table: Table = text.parse().map_err(parse_error)?;
     check_keys(&table, known, "", origin)?;
     // Type errors found here still have the text, so the message points at the line.
@@ -541,10 +497,7 @@ fn parse_layer(text: &str, origin: &str, known: &Table) -> Result<Table, ConfigE
 
 /// Turns `section.key=value` into a one-key layer.
 fn parse_set(arg: &str, known: &Table) -> Result<Table, ConfigError> {
-    let bad = |reason: &str| ConfigError::BadSet {
-        arg: arg.to_owned(),
-        reason: reason.to_owned(),
-    };
+    let bad = |reason: &str| ConfigError::BadSet { arg: arg.to_owned(), reason: reason.to_owned() };
     let (key, raw) = arg.split_once('=').ok_or_else(|| bad("there is no `=`"))?;
     let path: Vec<&str> = key.trim().split('.').collect();
     if path.len() < 2 || path.iter().any(|part| part.is_empty()) {
@@ -552,14 +505,10 @@ fn parse_set(arg: &str, known: &Table) -> Result<Table, ConfigError> {
             Some(field) => format!(" (did you mean `{field}`?)"),
             None => String::new(),
         };
-        return Err(bad(&format!(
-            "the key must be a dotted path like section.key{hint}"
-        )));
+        return Err(bad(&format!("the key must be a dotted path like section.key{hint}")));
     }
     let raw = raw.trim();
-    let mut value = raw
-        .parse::<Value>()
-        .unwrap_or_else(|_| Value::String(raw.to_owned()));
+    let mut value = raw.parse::<Value>().unwrap_or_else(|_| Value::String(raw.to_owned()));
     // A string field takes the text as written, so `experiment.namespace=007` stays "007".
     if matches!(lookup(known, &path), Some(Value::String(_))) && !value.is_str() {
         value = Value::String(raw.to_owned());
@@ -568,22 +517,12 @@ fn parse_set(arg: &str, known: &Table) -> Result<Table, ConfigError> {
     let (leaf, sections) = path.split_last().expect("the path has at least two parts");
     let mut table = &mut layer;
     for section in sections {
-        table = table
-            .entry(*section)
-            .or_insert_with(|| Value::Table(Table::new()))
-            .as_table_mut()
-            .expect("the entry was just inserted as a table");
+        table = table.entry(*section).or_insert_with(|| Value::Table(Table::new())).as_table_mut().expect("the entry was just inserted as a table");
     }
     table.insert((*leaf).to_owned(), value);
     let origin = format!("--set {arg}");
     check_keys(&layer, known, "", &origin)?;
-    layer
-        .clone()
-        .try_into::<Config>()
-        .map_err(|error| ConfigError::Parse {
-            origin,
-            message: error.to_string().trim_end().to_owned(),
-        })?;
+    layer.clone().try_into::<Config>().map_err(|error| ConfigError::Parse { origin, message: error.to_string().trim_end().to_owned() })?;
     Ok(layer)
 }
 
@@ -600,22 +539,14 @@ fn lookup<'a>(table: &'a Table, path: &[&str]) -> Option<&'a Value> {
 /// Rejects any key of `layer` that `known` lacks, naming it by its dotted path.
 fn check_keys(layer: &Table, known: &Table, prefix: &str, origin: &str) -> Result<(), ConfigError> {
     for (key, value) in layer {
-        let field = if prefix.is_empty() {
-            key.clone()
-        } else {
-            format!("{prefix}.{key}")
-        };
+        let field = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
         match known.get(key) {
             None => {
                 return Err(ConfigError::UnknownField {
                     suggestion: suggest(key, known, prefix),
                     field,
                     origin: origin.to_owned(),
-                    scope: if prefix.is_empty() {
-                        "the top level".to_owned()
-                    } else {
-                        format!("[{prefix}]")
-                    },
+                    scope: if prefix.is_empty() { "the top level".to_owned() } else { format!("[{prefix}]") },
                     known: join(known.keys().map(String::as_str)),
                 });
             }
@@ -641,11 +572,7 @@ fn suggest(key: &str, known: &Table, prefix: &str) -> Option<String> {
             format!("{prefix}.{name}")
         }
     };
-    let near = known
-        .keys()
-        .map(|name| (edit_distance(key, name), name))
-        .filter(|(distance, _)| *distance <= 2)
-        .min();
+    let near = known.keys().map(|name| (edit_distance(key, name), name)).filter(|(distance, _)| *distance <= 2).min();
     if let Some((_, name)) = near {
         return Some(qualify(name));
     }
@@ -688,11 +615,7 @@ fn join<'a>(names: impl Iterator<Item = &'a str>) -> String {
 }
 
 fn invalid(field: &str, value: impl fmt::Debug, allowed: impl Into<String>) -> ConfigError {
-    ConfigError::Invalid {
-        field: field.to_owned(),
-        value: format!("{value:?}"),
-        allowed: allowed.into(),
-    }
+    ConfigError::Invalid { field: field.to_owned(), value: format!("{value:?}"), allowed: allowed.into() }
 }
 
 fn check_range<T>(field: &str, value: T, range: RangeInclusive<T>) -> Result<(), ConfigError>
@@ -702,11 +625,7 @@ where
     if range.contains(&value) {
         Ok(())
     } else {
-        Err(invalid(
-            field,
-            value,
-            format!("{:?}..={:?}", range.start(), range.end()),
-        ))
+        Err(invalid(field, value, format!("{:?}..={:?}", range.start(), range.end())))
     }
 }
 
@@ -725,15 +644,8 @@ fn check_one_of(field: &str, value: &str, allowed: &[&str]) -> Result<(), Config
     if allowed.contains(&value) {
         Ok(())
     } else {
-        let allowed = allowed
-            .iter()
-            .map(|name| format!("{name:?}"))
-            .collect::<Vec<_>>();
-        Err(invalid(
-            field,
-            value,
-            format!("one of {}", allowed.join(", ")),
-        ))
+        let allowed = allowed.iter().map(|name| format!("{name:?}")).collect::<Vec<_>>();
+        Err(invalid(field, value, format!("one of {}", allowed.join(", "))))
     }
 }
 
@@ -756,19 +668,10 @@ impl Config {
     /// Writes [`Config::to_toml`] to `<dir>/config.<process>.resolved.toml`, creating `dir`, and
     /// returns the file's path.
     pub fn write_resolved(&self, dir: &Path, process: &str) -> Result<PathBuf, ConfigError> {
-        fs::create_dir_all(dir).map_err(|source| ConfigError::Write {
-            path: dir.to_owned(),
-            source,
-        })?;
+        fs::create_dir_all(dir).map_err(|source| ConfigError::Write { path: dir.to_owned(), source })?;
         let path = dir.join(format!("config.{process}.resolved.toml"));
-        let text = format!(
-            "# The configuration the {process} process ran with: defaults, presets, file and --set resolved.\n\n{}",
-            self.to_toml()
-        );
-        fs::write(&path, text).map_err(|source| ConfigError::Write {
-            path: path.clone(),
-            source,
-        })?;
+        let text = format!("# The configuration the {process} process ran with: defaults, presets, file and --set resolved.\n\n{}", self.to_toml());
+        fs::write(&path, text).map_err(|source| ConfigError::Write { path: path.clone(), source })?;
         Ok(path)
     }
 }
@@ -781,19 +684,11 @@ impl ExperimentConfig {
 
     fn validate(&self) -> Result<(), ConfigError> {
         if crate::names::Namespace::new(&self.namespace).is_err() {
-            return Err(invalid(
-                "experiment.namespace",
-                &self.namespace,
-                "1 to 32 characters of a-z, 0-9, _ and -, starting with a letter or digit",
-            ));
+            return Err(invalid("experiment.namespace", &self.namespace, "1 to 32 characters of a-z, 0-9, _ and -, starting with a letter or digit"));
         }
         match self.run_dir.to_str() {
             Some(dir) if !dir.is_empty() => Ok(()),
-            _ => Err(invalid(
-                "experiment.run_dir",
-                &self.run_dir,
-                "a non-empty UTF-8 path",
-            )),
+            _ => Err(invalid("experiment.run_dir", &self.run_dir, "a non-empty UTF-8 path")),
         }
     }
 }
@@ -801,13 +696,7 @@ impl ExperimentConfig {
 impl TelemetryConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         if let Err(error) = tracing_subscriber::EnvFilter::try_new(&self.log) {
-            return Err(invalid(
-                "telemetry.log",
-                &self.log,
-                format!(
-                    "an env-filter directive like \"info\" or \"warn,learner=debug\" ({error})"
-                ),
-            ));
+            return Err(invalid("telemetry.log", &self.log, format!("an env-filter directive like \"info\" or \"warn,learner=debug\" ({error})")));
         }
         let ports = [
             ("telemetry.actor_metrics_port", self.actor_metrics_port),
@@ -816,11 +705,7 @@ impl TelemetryConfig {
         ];
         for (i, (field, port)) in ports.iter().enumerate() {
             if let Some((other, _)) = ports[..i].iter().find(|(_, p)| *port != 0 && p == port) {
-                return Err(invalid(
-                    field,
-                    port,
-                    format!("0 or a port other than {other}'s"),
-                ));
+                return Err(invalid(field, port, format!("0 or a port other than {other}'s")));
             }
         }
         Ok(())
@@ -829,23 +714,11 @@ impl TelemetryConfig {
 
 impl ActorConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        let name_ok = |name: &str| {
-            !name.is_empty()
-                && name
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c))
-        };
-        let env_ok = self
-            .env
-            .split_once('/')
-            .is_some_and(|(family, name)| ENV_FAMILIES.contains(&family) && name_ok(name));
+        let name_ok = |name: &str| !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c));
+        let env_ok = self.env.split_once('/').is_some_and(|(family, name)| ENV_FAMILIES.contains(&family) && name_ok(name));
         if !env_ok {
             let families = join(ENV_FAMILIES.iter().copied());
-            return Err(invalid(
-                "actor.env",
-                &self.env,
-                format!("<family>/<name>, family one of {families}, name of letters, digits, _, - and ."),
-            ));
+            return Err(invalid("actor.env", &self.env, format!("<family>/<name>, family one of {families}, name of letters, digits, _, - and .")));
         }
         check_range("actor.slots", self.slots, 1..=64)?;
         check_at_least("actor.action_timeout_ms", self.action_timeout_ms, 1)
@@ -862,18 +735,10 @@ impl BufferConfig {
         check_at_least("buffer.lease_timeout_ms", self.lease_timeout_ms, 100)?;
         check_one_of("buffer.on_damage", &self.on_damage, ON_DAMAGE)?;
         if !(self.train_ratio.is_finite() && self.train_ratio > 0.0) {
-            return Err(invalid(
-                "buffer.train_ratio",
-                self.train_ratio,
-                "a finite number > 0",
-            ));
+            return Err(invalid("buffer.train_ratio", self.train_ratio, "a finite number > 0"));
         }
         if self.min_steps > self.capacity_steps {
-            return Err(invalid(
-                "buffer.min_steps",
-                self.min_steps,
-                format!("0..={} (buffer.capacity_steps)", self.capacity_steps),
-            ));
+            return Err(invalid("buffer.min_steps", self.min_steps, format!("0..={} (buffer.capacity_steps)", self.capacity_steps)));
         }
         Ok(())
     }
@@ -883,16 +748,10 @@ impl LearnerConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         let device_ok = match self.device.as_str() {
             "cpu" | "cuda" => true,
-            device => device.strip_prefix("cuda:").is_some_and(|index| {
-                !index.is_empty() && index.chars().all(|c| c.is_ascii_digit())
-            }),
+            device => device.strip_prefix("cuda:").is_some_and(|index| !index.is_empty() && index.chars().all(|c| c.is_ascii_digit())),
         };
         if !device_ok {
-            return Err(invalid(
-                "learner.device",
-                &self.device,
-                "\"cpu\", \"cuda\" or \"cuda:N\"",
-            ));
+            return Err(invalid("learner.device", &self.device, "\"cpu\", \"cuda\" or \"cuda:N\""));
         }
         check_one_of("learner.preset", &self.preset, MODEL_PRESETS)?;
         check_at_least("learner.eval_every_env_steps", self.eval_every_env_steps, 1)?;
@@ -936,8 +795,7 @@ mod tests {
 
     /// A fresh folder under the system temp dir, unique to this process and test.
     fn scratch_dir(test: &str) -> PathBuf {
-        let dir =
-            std::env::temp_dir().join(format!("tandem-proto-config-{}-{test}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("tandem-proto-config-{}-{test}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
         fs::create_dir_all(&dir).unwrap();
         dir
@@ -985,60 +843,34 @@ mod tests {
         let file = dir.join("experiment.toml");
         fs::write(&file, "[buffer]\nbatch_sise = 32\n").unwrap();
         let error = load(Some(&file), &[], &[]).unwrap_err();
-        assert!(
-            matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffer.batch_sise")
-        );
+        assert!(matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffer.batch_sise"));
         let message = error.to_string();
         assert!(message.contains("`buffer.batch_sise`"), "{message}");
-        assert!(
-            message.contains("did you mean `buffer.batch_size`"),
-            "{message}"
-        );
+        assert!(message.contains("did you mean `buffer.batch_size`"), "{message}");
         assert!(message.contains(&file.display().to_string()), "{message}");
 
         fs::write(&file, "seed = 3\n").unwrap();
         let error = load(Some(&file), &[], &[]).unwrap_err();
-        assert!(
-            matches!(&error, ConfigError::UnknownField { field, .. } if field == "seed"),
-            "{error}"
-        );
-        assert!(
-            error.to_string().contains("did you mean `experiment.seed`"),
-            "{error}"
-        );
+        assert!(matches!(&error, ConfigError::UnknownField { field, .. } if field == "seed"), "{error}");
+        assert!(error.to_string().contains("did you mean `experiment.seed`"), "{error}");
         let error = load(None, &[], &strings(&["buffr.batch_size=3"])).unwrap_err();
-        assert!(
-            matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffr"),
-            "{error}"
-        );
+        assert!(matches!(&error, ConfigError::UnknownField { field, .. } if field == "buffr"), "{error}");
         fs::remove_dir_all(dir).unwrap();
     }
 
     #[test]
     fn an_out_of_range_value_names_field_value_and_allowed_range() {
         let error = load(None, &[], &strings(&["buffer.batch_size=0"])).unwrap_err();
-        assert_eq!(
-            error.to_string(),
-            "config field buffer.batch_size = 0 is invalid: allowed 1..=4096"
-        );
+        assert_eq!(error.to_string(), "config field buffer.batch_size = 0 is invalid: allowed 1..=4096");
 
         let error = load(None, &[], &strings(&["experiment.namespace=Bad Name"])).unwrap_err();
         let message = error.to_string();
-        assert!(
-            message.starts_with("config field experiment.namespace = \"Bad Name\" is invalid"),
-            "{message}"
-        );
+        assert!(message.starts_with("config field experiment.namespace = \"Bad Name\" is invalid"), "{message}");
 
         let error = load(None, &[], &strings(&["actor.env=atari/pong"])).unwrap_err();
-        assert!(
-            matches!(&error, ConfigError::Invalid { field, .. } if field == "actor.env"),
-            "{error}"
-        );
+        assert!(matches!(&error, ConfigError::Invalid { field, .. } if field == "actor.env"), "{error}");
         let error = load(None, &[], &strings(&["learner.device=gpu"])).unwrap_err();
-        assert!(
-            matches!(&error, ConfigError::Invalid { field, .. } if field == "learner.device"),
-            "{error}"
-        );
+        assert!(matches!(&error, ConfigError::Invalid { field, .. } if field == "learner.device"), "{error}");
         for bad in ["learner.w_expl=1.5", "learner.w_expl=-0.1", "learner.behavior=\"p2e\""] {
             let error = load(None, &[], &strings(&[bad])).unwrap_err();
             let field = bad.split('=').next().unwrap();
@@ -1063,10 +895,7 @@ mod tests {
         let available = [("big-batch", "[buffer]\nbatch_size = 32\n")];
         let config = resolve(&available, None, &strings(&["big-batch"]), &[]).unwrap();
         assert_eq!(config.buffer.batch_size, 32);
-        assert_eq!(
-            config.buffer.batch_length,
-            BufferConfig::default().batch_length
-        );
+        assert_eq!(config.buffer.batch_length, BufferConfig::default().batch_length);
         assert_eq!(config.actor, ActorConfig::default());
     }
 
@@ -1098,13 +927,16 @@ mod tests {
         assert_eq!(ci.actor, debug.actor);
         assert_eq!(ci.buffer, debug.buffer);
         assert_eq!(ci.learner, debug.learner);
+
+        let quick = load(None, &strings(&["ci", "quickstart"]), &[]).unwrap();
+        assert_eq!((quick.buffer.batch_size, quick.buffer.batch_length, quick.buffer.min_steps), (8, 16, 256));
+        assert_eq!((quick.buffer.train_ratio, quick.learner.lr, quick.learner.warmup_updates), (64.0, 1e-3, 0));
+        assert_eq!(quick.buffer.capacity_steps, ci.buffer.capacity_steps, "the rest stays ci's");
     }
 
     #[test]
     fn an_unknown_preset_is_rejected_listing_the_known_ones() {
-        let message = load(None, &strings(&["fast"]), &[])
-            .unwrap_err()
-            .to_string();
+        let message = load(None, &strings(&["fast"]), &[]).unwrap_err().to_string();
         assert!(message.contains("`fast`"), "{message}");
         assert!(message.contains("debug, ci"), "{message}");
     }
@@ -1116,10 +948,7 @@ mod tests {
         fs::write(&file, "[buffer]\nbatch_size = 8\n").unwrap();
         let config = load(Some(&file), &strings(&["debug"]), &[]).unwrap();
         assert_eq!(config.buffer.batch_size, 8);
-        assert_eq!(
-            config.buffer.batch_length, 16,
-            "the preset's other keys survive"
-        );
+        assert_eq!(config.buffer.batch_length, 16, "the preset's other keys survive");
         fs::remove_dir_all(dir).unwrap();
     }
 
@@ -1127,16 +956,8 @@ mod tests {
     fn set_overrides_file() {
         let dir = scratch_dir("set-over-file");
         let file = dir.join("experiment.toml");
-        fs::write(
-            &file,
-            "[buffer]\nbatch_size = 8\nbatch_length = 32\n[learner]\ndevice = \"cuda\"\n",
-        )
-        .unwrap();
-        let sets = strings(&[
-            "buffer.batch_size=12",
-            "learner.device=cuda:1",
-            "experiment.namespace=007",
-        ]);
+        fs::write(&file, "[buffer]\nbatch_size = 8\nbatch_length = 32\n[learner]\ndevice = \"cuda\"\n").unwrap();
+        let sets = strings(&["buffer.batch_size=12", "learner.device=cuda:1", "experiment.namespace=007"]);
         let config = load(Some(&file), &[], &sets).unwrap();
         assert_eq!(config.buffer.batch_size, 12);
         assert_eq!(config.buffer.batch_length, 32);
@@ -1149,28 +970,17 @@ mod tests {
     fn a_set_without_section_or_equals_sign_is_rejected() {
         for arg in ["batch_size=3", "buffer.batch_size", ".batch_size=3"] {
             let error = load(None, &[], &strings(&[arg])).unwrap_err();
-            assert!(
-                matches!(error, ConfigError::BadSet { .. }),
-                "{arg}: {error}"
-            );
+            assert!(matches!(error, ConfigError::BadSet { .. }), "{arg}: {error}");
         }
         let error = load(None, &[], &strings(&["seed=3"])).unwrap_err();
-        assert!(
-            error.to_string().contains("did you mean `experiment.seed`"),
-            "{error}"
-        );
+        assert!(error.to_string().contains("did you mean `experiment.seed`"), "{error}");
         let error = load(None, &[], &strings(&["buffer.batch_size=many"])).unwrap_err();
         assert!(matches!(error, ConfigError::Parse { .. }), "{error}");
     }
 
     #[test]
     fn resolved_config_round_trips_through_to_toml_and_load() {
-        let sets = strings(&[
-            "actor.obs=vision",
-            "buffer.fsync=never",
-            "buffer.train_ratio=256",
-            "experiment.seed=9",
-        ]);
+        let sets = strings(&["actor.obs=vision", "buffer.fsync=never", "buffer.train_ratio=256", "experiment.seed=9"]);
         let config = load(None, &strings(&["debug"]), &sets).unwrap();
         let dir = scratch_dir("round-trip");
         let file = dir.join("resolved.toml");

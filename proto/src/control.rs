@@ -72,19 +72,37 @@ pub enum Request {
 pub enum Reply {
     /// The actor is registered and its step stream is being read. `next_seq[slot]` is the per-slot
     /// sequence number to continue from (0 for a new actor; more after a restart).
-    Registered { actor: String, dataset: String, next_seq: Vec<u64> },
+    Registered {
+        actor: String,
+        dataset: String,
+        next_seq: Vec<u64>,
+    },
     /// Every step the actor published is durable (`acknowledged[slot]` steps per slot).
-    Unregistered { actor: String, acknowledged: Vec<u64> },
+    Unregistered {
+        actor: String,
+        acknowledged: Vec<u64>,
+    },
     /// `acknowledged[slot]`: one past the last durable sequence number of each slot.
-    Acknowledged { actor: String, acknowledged: Vec<u64> },
+    Acknowledged {
+        actor: String,
+        acknowledged: Vec<u64>,
+    },
     LeaseGrant(LeaseGrant),
-    LeaseReleased { lease_id: u64 },
+    LeaseReleased {
+        lease_id: u64,
+    },
     /// The learner's live leases.
-    HeartbeatOk { leases: Vec<u64> },
+    HeartbeatOk {
+        leases: Vec<u64>,
+    },
     /// The actor's live leases.
-    Assignments { leases: Vec<Assignment> },
+    Assignments {
+        leases: Vec<Assignment>,
+    },
     /// The learner's batch stream exists; connect a stream reader to `service`.
-    BatchesOpen { service: String },
+    BatchesOpen {
+        service: String,
+    },
     Batch(BatchReady),
     Pong,
     Error(ErrorReply),
@@ -114,6 +132,19 @@ pub enum ObsSpec {
 pub enum ActionSpec {
     Discrete { n: u32 },
     Continuous { dim: u32, low: f32, high: f32 },
+}
+
+impl ActionSpec {
+    /// A uniformly random action, into `out`: an index in `0..n`, or each of `dim` values uniform
+    /// in `[low, high)`. The one random policy of the project (`actor run`, `actor rollout`,
+    /// `learner act --random`).
+    pub fn random(&self, rng: &mut crate::rng::SplitMix64, out: &mut Vec<f32>) {
+        out.clear();
+        match *self {
+            ActionSpec::Discrete { n } => out.push(rng.below(n as usize) as f32),
+            ActionSpec::Continuous { dim, low, high } => out.extend((0..dim).map(|_| low + (high - low) * rng.unit_f32())),
+        }
+    }
 }
 
 /// An actor's announcement of itself.

@@ -52,9 +52,7 @@ pub const SPECS: &[EnvSpec] = &[
 
 /// The spec of env `id`, or an error listing the known ids.
 pub fn spec(id: &str) -> Result<&'static EnvSpec, String> {
-    SPECS.iter().find(|s| s.id == id).ok_or_else(|| {
-        format!("unknown env id {id:?}; known: {}", SPECS.iter().map(|s| s.id).collect::<Vec<_>>().join(", "))
-    })
+    SPECS.iter().find(|s| s.id == id).ok_or_else(|| format!("unknown env id {id:?}; known: {}", SPECS.iter().map(|s| s.id).collect::<Vec<_>>().join(", ")))
 }
 
 impl EnvSpec {

@@ -2,7 +2,7 @@
 //! panic, and an `Ok` must be self-consistent. Used by the property test (CI) and by
 //! `cargo run --release -p proto --example fuzz -- CASES` (the long run).
 use crate::control::{self, ActionSpec, ActorRegistration, BatchMode, BatchRequest, LeaseAmount, LeaseMode, LeaseRequest, ObsSpec, Reply, Request};
-use crate::wire::{self, ActionKind, ActionMeta, FrameHeader, ObsKind, PayloadKind, StepMeta, StepView, ActionView};
+use crate::wire::{self, ActionKind, ActionMeta, ActionView, FrameHeader, ObsKind, PayloadKind, StepMeta, StepView};
 
 use crate::rng::SplitMix64 as Rng;
 
@@ -17,8 +17,7 @@ pub enum Decoder {
     ControlReply,
 }
 
-pub const DECODERS: [Decoder; 6] =
-    [Decoder::Frame, Decoder::Step, Decoder::Action, Decoder::Batch, Decoder::ControlRequest, Decoder::ControlReply];
+pub const DECODERS: [Decoder; 6] = [Decoder::Frame, Decoder::Step, Decoder::Action, Decoder::Batch, Decoder::ControlRequest, Decoder::ControlReply];
 
 /// Outcome counts of a run.
 #[derive(Debug, Default, Clone, Copy)]
@@ -82,37 +81,46 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
             vec![b]
         }
         Decoder::ControlRequest => vec![
-            control::encode(1, &Request::Lease(LeaseRequest {
-                learner: "l".into(),
-                slots: 4,
-                mode: LeaseMode::Train { dataset: "d".into() },
-                amount: LeaseAmount::Episodes(4),
-                seed: 1,
-                regime: Some("active".into()),
-                start: None,
-                instance: 1,
-                run_dir: "/runs/a".into(),
-            })),
-            control::encode(2, &Request::RegisterActor(ActorRegistration {
-                actor: "a".into(),
-                slots: 2,
-                env: "toy/corridor".into(),
-                obs: ObsSpec::Image { height: 64, width: 64, channels: 3 },
-                action: ActionSpec::Continuous { dim: 6, low: -1.0, high: 1.0 },
-                dataset: "d".into(),
-                render: "paper".into(),
-                leasable: true,
-                run_dir: "/runs/a".into(),
-            })),
-            control::encode(3, &Request::Batch(BatchRequest {
-                learner: "l".into(),
-                dataset: "d".into(),
-                view: "full".into(),
-                mode: BatchMode::Replay { recording: "r".into(), index: 5 },
-                batch_size: 16,
-                batch_length: 64,
-                timeout_ms: 10,
-            })),
+            control::encode(
+                1,
+                &Request::Lease(LeaseRequest {
+                    learner: "l".into(),
+                    slots: 4,
+                    mode: LeaseMode::Train { dataset: "d".into() },
+                    amount: LeaseAmount::Episodes(4),
+                    seed: 1,
+                    regime: Some("active".into()),
+                    start: None,
+                    instance: 1,
+                    run_dir: "/runs/a".into(),
+                }),
+            ),
+            control::encode(
+                2,
+                &Request::RegisterActor(ActorRegistration {
+                    actor: "a".into(),
+                    slots: 2,
+                    env: "toy/corridor".into(),
+                    obs: ObsSpec::Image { height: 64, width: 64, channels: 3 },
+                    action: ActionSpec::Continuous { dim: 6, low: -1.0, high: 1.0 },
+                    dataset: "d".into(),
+                    render: "paper".into(),
+                    leasable: true,
+                    run_dir: "/runs/a".into(),
+                }),
+            ),
+            control::encode(
+                3,
+                &Request::Batch(BatchRequest {
+                    learner: "l".into(),
+                    dataset: "d".into(),
+                    view: "full".into(),
+                    mode: BatchMode::Replay { recording: "r".into(), index: 5 },
+                    batch_size: 16,
+                    batch_length: 64,
+                    timeout_ms: 10,
+                }),
+            ),
             control::encode(4, &Request::UnregisterActor { actor: "a".into(), published: vec![1, 2, 3] }),
         ],
         Decoder::ControlReply => vec![

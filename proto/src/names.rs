@@ -74,11 +74,7 @@ impl Namespace {
 /// and batch requests carry it, and the buffer-server refuses a process of another run folder that
 /// shares its namespace): the canonical path where the folder exists, else the absolute one.
 pub fn run_dir_identity(run_dir: &std::path::Path) -> String {
-    std::fs::canonicalize(run_dir)
-        .or_else(|_| std::path::absolute(run_dir))
-        .unwrap_or_else(|_| run_dir.to_owned())
-        .display()
-        .to_string()
+    std::fs::canonicalize(run_dir).or_else(|_| std::path::absolute(run_dir)).unwrap_or_else(|_| run_dir.to_owned()).display().to_string()
 }
 
 impl fmt::Display for Namespace {

@@ -125,9 +125,13 @@ pub enum View {
     FirstHalf,
     SecondHalf,
     /// A seeded half in blocks; `None`: the experiment seed.
-    UniformHalf { seed: Option<u64> },
+    UniformHalf {
+        seed: Option<u64>,
+    },
     /// This dataset and the named one as one pool.
-    WithOverlay { overlay: String },
+    WithOverlay {
+        overlay: String,
+    },
 }
 
 impl View {

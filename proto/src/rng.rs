@@ -4,17 +4,30 @@
 #[derive(Debug, Clone)]
 pub struct SplitMix64(u64);
 
+/// The state's increment: 2^64 / φ.
+const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// SplitMix64's output function of a state.
+fn finalize(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 impl SplitMix64 {
     pub fn new(seed: u64) -> Self {
         Self(seed)
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0 = self.0.wrapping_add(GOLDEN);
+        finalize(self.0)
+    }
+
+    /// Output `n` (from 0) of the generator seeded with `seed`, without drawing the ones before:
+    /// SplitMix64's state is a counter, so any draw can be read directly (e.g. per update).
+    pub fn nth(seed: u64, n: u64) -> u64 {
+        finalize(seed.wrapping_add(n.wrapping_add(1).wrapping_mul(GOLDEN)))
     }
 
     /// Uniform in `0..n` (`n` ≥ 1; the modulo bias is below 2^-40 for the n used here).
@@ -36,6 +49,16 @@ mod tests {
     fn the_first_output_for_seed_zero_matches_the_published_splitmix64_value() {
         // Reference value of SplitMix64 (Vigna) from state 0: 0xE220A8397B1DCDAF.
         assert_eq!(SplitMix64::new(0).next_u64(), 0xE220_A839_7B1D_CDAF);
+    }
+
+    #[test]
+    fn nth_reads_the_draw_the_sequence_gives_at_that_place() {
+        for seed in [0, 7, u64::MAX] {
+            let mut r = SplitMix64::new(seed);
+            for n in 0..100 {
+                assert_eq!(SplitMix64::nth(seed, n), r.next_u64(), "seed {seed}, draw {n}");
+            }
+        }
     }
 
     #[test]

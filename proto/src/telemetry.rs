@@ -79,18 +79,11 @@ pub fn init_tracing(default_filter: &str) {
     };
     let filter = from_env.unwrap_or_else(|| {
         EnvFilter::try_new(default_filter).unwrap_or_else(|error| {
-            problems.push(format!(
-                "ignoring log filter {default_filter:?}, using \"info\": {error}"
-            ));
+            problems.push(format!("ignoring log filter {default_filter:?}, using \"info\": {error}"));
             EnvFilter::new("info")
         })
     });
-    let installed = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(io::stderr)
-        .with_ansi(io::stderr().is_terminal())
-        .try_init()
-        .is_ok();
+    let installed = tracing_subscriber::fmt().with_env_filter(filter).with_writer(io::stderr).with_ansi(io::stderr().is_terminal()).try_init().is_ok();
     if installed {
         for problem in problems {
             warn!("{problem}");
@@ -115,10 +108,7 @@ pub fn metric_name(crate_name: &str, name: &str, unit: &str, counter: bool) -> S
         metric.push_str("_total");
     }
     debug_assert!(
-        metric.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_')
-            && metric
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '_'),
+        metric.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_') && metric.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
         "{metric:?} is not a valid Prometheus metric name"
     );
     metric
@@ -196,24 +186,12 @@ impl Drop for MetricsServer {
 /// Serves `registry` on `http://127.0.0.1:<port>/metrics` (port 0: a free one) from a background
 /// thread, until the returned server is dropped. `GET /metrics` answers in Prometheus's text
 /// format; other paths get 404, other methods 405, and malformed requests 400.
-pub fn serve_metrics(
-    registry: Registry,
-    port: u16,
-    process: &str,
-) -> Result<MetricsServer, TelemetryError> {
-    let listener = StdTcpListener::bind((Ipv4Addr::LOCALHOST, port))
-        .map_err(|source| TelemetryError::Bind { port, source })?;
-    let start_error = |source| TelemetryError::Start {
-        process: process.to_owned(),
-        source,
-    };
+pub fn serve_metrics(registry: Registry, port: u16, process: &str) -> Result<MetricsServer, TelemetryError> {
+    let listener = StdTcpListener::bind((Ipv4Addr::LOCALHOST, port)).map_err(|source| TelemetryError::Bind { port, source })?;
+    let start_error = |source| TelemetryError::Start { process: process.to_owned(), source };
     let local_addr = listener.local_addr().map_err(start_error)?;
     listener.set_nonblocking(true).map_err(start_error)?;
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_io()
-        .enable_time()
-        .build()
-        .map_err(start_error)?;
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_io().enable_time().build().map_err(start_error)?;
     let listener = {
         let _context = runtime.enter();
         TcpListener::from_std(listener).map_err(start_error)?
@@ -224,19 +202,10 @@ pub fn serve_metrics(
         .spawn(move || runtime.block_on(accept_loop(listener, registry, stopped)))
         .map_err(start_error)?;
     info!(process, url = %format!("http://{local_addr}/metrics"), "serving Prometheus metrics");
-    Ok(MetricsServer {
-        local_addr,
-        stop: Some(stop),
-        thread: Some(thread),
-        targets_file: None,
-    })
+    Ok(MetricsServer { local_addr, stop: Some(stop), thread: Some(thread), targets_file: None })
 }
 
-async fn accept_loop(
-    listener: TcpListener,
-    registry: Registry,
-    mut stopped: oneshot::Receiver<()>,
-) {
+async fn accept_loop(listener: TcpListener, registry: Registry, mut stopped: oneshot::Receiver<()>) {
     loop {
         tokio::select! {
             _ = &mut stopped => break,
@@ -268,16 +237,8 @@ async fn answer(mut stream: TcpStream, registry: &Registry) -> io::Result<()> {
     };
     let response = match head.as_deref().and_then(request_line) {
         Some(("GET", "/metrics")) => metrics_response(registry),
-        Some(("GET", _)) => response(
-            "404 Not Found",
-            "text/plain",
-            b"not found; metrics are at /metrics\n",
-        ),
-        Some(_) => response(
-            "405 Method Not Allowed",
-            "text/plain",
-            b"only GET is served\n",
-        ),
+        Some(("GET", _)) => response("404 Not Found", "text/plain", b"not found; metrics are at /metrics\n"),
+        Some(_) => response("405 Method Not Allowed", "text/plain", b"only GET is served\n"),
         None => response("400 Bad Request", "text/plain", b"malformed request\n"),
     };
     stream.write_all(&response).await?;
@@ -327,21 +288,13 @@ fn metrics_response(registry: &Registry) -> Vec<u8> {
         Ok(()) => response("200 OK", encoder.format_type(), &body),
         Err(error) => {
             warn!(%error, "cannot encode metrics");
-            response(
-                "500 Internal Server Error",
-                "text/plain",
-                format!("{error}\n").as_bytes(),
-            )
+            response("500 Internal Server Error", "text/plain", format!("{error}\n").as_bytes())
         }
     }
 }
 
 fn response(status: &str, content_type: &str, body: &[u8]) -> Vec<u8> {
-    let mut response = format!(
-        "HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
-        body.len()
-    )
-    .into_bytes();
+    let mut response = format!("HTTP/1.1 {status}\r\nContent-Type: {content_type}\r\nContent-Length: {}\r\nConnection: close\r\n\r\n", body.len()).into_bytes();
     response.extend_from_slice(body);
     response
 }
@@ -358,9 +311,7 @@ mod tests {
     /// Sends `request` as is and returns the whole response.
     fn exchange(addr: SocketAddr, request: &[u8]) -> String {
         let mut stream = TcpStream::connect(addr).unwrap();
-        stream
-            .set_read_timeout(Some(Duration::from_secs(10)))
-            .unwrap();
+        stream.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
         stream.write_all(request).unwrap();
         let mut response = String::new();
         stream.read_to_string(&mut response).unwrap();
@@ -368,10 +319,7 @@ mod tests {
     }
 
     fn get(addr: SocketAddr, path: &str) -> String {
-        exchange(
-            addr,
-            format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes(),
-        )
+        exchange(addr, format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes())
     }
 
     fn registry_with_counter(value: u64) -> Registry {
@@ -388,19 +336,10 @@ mod tests {
         let server = serve_metrics(registry_with_counter(42), 0, "test").unwrap();
         let response = get(server.local_addr(), "/metrics");
         assert!(response.starts_with("HTTP/1.1 200 OK\r\n"), "{response}");
-        assert!(
-            response.contains("Content-Type: text/plain; version=0.0.4\r\n"),
-            "{response}"
-        );
-        assert!(
-            response.contains("\nproto_test_scraped_requests_total 42\n"),
-            "{response}"
-        );
+        assert!(response.contains("Content-Type: text/plain; version=0.0.4\r\n"), "{response}");
+        assert!(response.contains("\nproto_test_scraped_requests_total 42\n"), "{response}");
         let (head, body) = response.split_once("\r\n\r\n").unwrap();
-        assert!(
-            head.contains(&format!("Content-Length: {}\r\n", body.len())),
-            "{response}"
-        );
+        assert!(head.contains(&format!("Content-Length: {}\r\n", body.len())), "{response}");
     }
 
     #[test]
@@ -412,10 +351,7 @@ mod tests {
         assert_eq!(std::fs::read_to_string(&addr).unwrap(), server.local_addr().to_string());
         let file = targets.join("run-7.learner-active.json");
         let entry: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
-        assert_eq!(
-            entry,
-            serde_json::json!([{"targets": [server.local_addr().to_string()], "labels": {"process": "learner-active", "run": "run-7"}}])
-        );
+        assert_eq!(entry, serde_json::json!([{"targets": [server.local_addr().to_string()], "labels": {"process": "learner-active", "run": "run-7"}}]));
         assert_eq!(std::fs::read_dir(&targets).unwrap().count(), 1, "no temporary file is left");
         server.shutdown();
         assert!(!file.exists(), "the target goes with the endpoint");
@@ -429,10 +365,7 @@ mod tests {
     fn an_unknown_path_gets_404() {
         let server = serve_metrics(Registry::new(), 0, "test").unwrap();
         let response = get(server.local_addr(), "/metric");
-        assert!(
-            response.starts_with("HTTP/1.1 404 Not Found\r\n"),
-            "{response}"
-        );
+        assert!(response.starts_with("HTTP/1.1 404 Not Found\r\n"), "{response}");
     }
 
     #[test]
@@ -440,10 +373,7 @@ mod tests {
         let server = serve_metrics(registry_with_counter(7), 0, "test").unwrap();
         let addr = server.local_addr();
         let response = exchange(addr, b"\x00\xffnot http at all\r\n\r\n");
-        assert!(
-            response.starts_with("HTTP/1.1 400 Bad Request\r\n"),
-            "{response}"
-        );
+        assert!(response.starts_with("HTTP/1.1 400 Bad Request\r\n"), "{response}");
         // A head longer than the cap, and a peer that hangs up before finishing its head.
         exchange(addr, &[b'a'; MAX_HEAD_BYTES + 10]);
         let mut half = TcpStream::connect(addr).unwrap();
@@ -451,10 +381,7 @@ mod tests {
         half.shutdown(Shutdown::Both).unwrap();
 
         let response = get(addr, "/metrics");
-        assert!(
-            response.contains("\nproto_test_scraped_requests_total 7\n"),
-            "{response}"
-        );
+        assert!(response.contains("\nproto_test_scraped_requests_total 7\n"), "{response}");
     }
 
     #[test]
@@ -485,14 +412,8 @@ mod tests {
 
     #[test]
     fn metric_names_follow_the_convention() {
-        assert_eq!(
-            metric_name("buffer-server", "inserted", "steps", true),
-            "buffer_server_inserted_steps_total"
-        );
-        assert_eq!(
-            metric_name("learner", "train_step", "seconds", false),
-            "learner_train_step_seconds"
-        );
+        assert_eq!(metric_name("buffer-server", "inserted", "steps", true), "buffer_server_inserted_steps_total");
+        assert_eq!(metric_name("learner", "train_step", "seconds", false), "learner_train_step_seconds");
         assert_eq!(metric_name("learner", "ood", "", false), "learner_ood");
     }
 

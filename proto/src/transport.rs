@@ -32,7 +32,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
 use crate::names::Namespace;
-use crate::wire::{FrameHeader, PayloadKind, DecodeError};
+use crate::wire::{DecodeError, FrameHeader, PayloadKind};
 
 type Ipc = ipc::Service;
 type ControlFactory = iceoryx2::service::port_factory::request_response::PortFactory<Ipc, [u8], (), [u8], ()>;
@@ -120,7 +120,11 @@ pub enum TransportError {
     Timeout { what: &'static str, service: String, namespace: String, waited: Duration },
     /// A peer sent a frame or message that failed validation.
     #[error("invalid data on {service:?}: {source}")]
-    Invalid { service: String, #[source] source: DecodeError },
+    Invalid {
+        service: String,
+        #[source]
+        source: DecodeError,
+    },
     /// SIGINT or SIGTERM arrived.
     #[error("termination requested")]
     Terminated,
@@ -623,19 +627,18 @@ impl StreamWriter {
             .initial_max_slice_len(opts.max_payload)
             .allocation_strategy(if opts.growable { AllocationStrategy::PowerOfTwo } else { AllocationStrategy::Static })
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
-                if info.elapsed_time > stall {
-                    BackpressureAction::DiscardDataAndFail
-                } else {
-                    BackpressureAction::Retry
-                }
-            })
+            .set_backpressure_handler(
+                move |info: &iceoryx2::port::BackpressureInfo| {
+                    if info.elapsed_time > stall {
+                        BackpressureAction::DiscardDataAndFail
+                    } else {
+                        BackpressureAction::Retry
+                    }
+                },
+            )
             .create()
             .map_err(|e| setup("stream writer", service, e))?;
-        let hello = hello_service(transport, service)?
-            .server_builder()
-            .create()
-            .map_err(|e| setup("stream hello server", service, e))?;
+        let hello = hello_service(transport, service)?.server_builder().create().map_err(|e| setup("stream hello server", service, e))?;
         Ok(Self {
             service: service.to_owned(),
             opts,
@@ -698,10 +701,7 @@ impl StreamWriter {
     pub fn accept_readers(&mut self, transport: &Transport) -> Result<usize, TransportError> {
         let mut accepted = 0;
         loop {
-            let request = self
-                .hello
-                .receive()
-                .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
+            let request = self.hello.receive().map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
             let Some(request) = request else { break };
             let hello = *request.payload();
             let len = (hello.inbox_len as usize).min(hello.inbox.len());
@@ -710,9 +710,7 @@ impl StreamWriter {
                 continue;
             };
             // Connect before promising: frames sent from here on reach the new subscriber.
-            self.publisher
-                .update_connections()
-                .map_err(|e| setup("stream connection", &self.service, e))?;
+            self.publisher.update_connections().map_err(|e| setup("stream connection", &self.service, e))?;
             let welcome = StreamWelcome { epoch: self.epoch, first_stream_seq: self.next_stream_seq, writer_incarnation: self.incarnation };
             if request.send_copy(welcome).is_err() {
                 continue;
@@ -783,10 +781,8 @@ impl StreamWriter {
         // Set at the first failed delivery only: the common path reads no clock.
         let mut stalled_since: Option<Instant> = None;
         loop {
-            let mut sample = self
-                .publisher
-                .loan_slice_uninit(len)
-                .map_err(|e| TransportError::Send { service: self.service.clone(), detail: format!("loan: {e:?}") })?;
+            let mut sample =
+                self.publisher.loan_slice_uninit(len).map_err(|e| TransportError::Send { service: self.service.clone(), detail: format!("loan: {e:?}") })?;
             *sample.user_header_mut() = header;
             fill(sample.payload_mut());
             // SAFETY: the caller's contract: `fill` initialised all `len` bytes.
@@ -889,13 +885,7 @@ pub struct StreamReader {
 impl StreamReader {
     /// Connects to the stream `service` whose writer runs in process `writer_process`, and completes
     /// the handshake within `timeout` (the writer may start later, within that time).
-    pub fn connect(
-        transport: &Transport,
-        service: &str,
-        writer_process: &str,
-        opts: &StreamOptions,
-        timeout: Duration,
-    ) -> Result<Self, TransportError> {
+    pub fn connect(transport: &Transport, service: &str, writer_process: &str, opts: &StreamOptions, timeout: Duration) -> Result<Self, TransportError> {
         let mut pending = PendingReader::start(transport, service, writer_process, opts, timeout)?;
         loop {
             pending = match pending.poll(transport)? {
@@ -928,10 +918,7 @@ impl StreamReader {
     /// are dropped and counted; gaps are counted and logged.
     pub fn try_recv(&mut self) -> Result<Option<Frame>, TransportError> {
         loop {
-            let sample = self
-                .subscriber
-                .receive()
-                .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
+            let sample = self.subscriber.receive().map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
             let Some(sample) = sample else { return Ok(None) };
             let header = *sample.user_header();
             if let Err(e) = header.validate(sample.payload().len()) {
@@ -1027,23 +1014,10 @@ pub enum Polled {
 impl PendingReader {
     /// Creates the reader's ports; the first [`PendingReader::poll`] sends the hello (and later polls
     /// resend it while no writer answers).
-    pub fn start(
-        transport: &Transport,
-        service: &str,
-        writer_process: &str,
-        opts: &StreamOptions,
-        timeout: Duration,
-    ) -> Result<Self, TransportError> {
+    pub fn start(transport: &Transport, service: &str, writer_process: &str, opts: &StreamOptions, timeout: Duration) -> Result<Self, TransportError> {
         let ps = stream_service(transport, service, opts)?;
-        let subscriber = ps
-            .subscriber_builder()
-            .buffer_size(opts.reader_buffer)
-            .create()
-            .map_err(|e| setup("stream reader", service, e))?;
-        let client = hello_service(transport, service)?
-            .client_builder()
-            .create()
-            .map_err(|e| setup("stream hello client", service, e))?;
+        let subscriber = ps.subscriber_builder().buffer_size(opts.reader_buffer).create().map_err(|e| setup("stream reader", service, e))?;
+        let client = hello_service(transport, service)?.client_builder().create().map_err(|e| setup("stream hello client", service, e))?;
         let mut hello = StreamHello { incarnation: transport.incarnation(), inbox_len: 0, inbox: [0; 64] };
         let name = transport.process().as_bytes();
         if name.len() > hello.inbox.len() {
@@ -1074,10 +1048,7 @@ impl PendingReader {
     /// Advances the handshake without blocking.
     pub fn poll(mut self, transport: &Transport) -> Result<Polled, TransportError> {
         if let Some(pending) = &self.pending {
-            if let Some(resp) = pending
-                .receive()
-                .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?
-            {
+            if let Some(resp) = pending.receive().map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })? {
                 let welcome = *resp.payload();
                 return Ok(Polled::Ready(StreamReader {
                     service: self.service,
@@ -1111,9 +1082,7 @@ fn send_hello(
     hello: StreamHello,
     service: &str,
 ) -> Result<iceoryx2::pending_response::PendingResponse<Ipc, StreamHello, (), StreamWelcome, ()>, TransportError> {
-    client
-        .send_copy(hello)
-        .map_err(|e| TransportError::Send { service: format!("{service}/hello"), detail: format!("{e:?}") })
+    client.send_copy(hello).map_err(|e| TransportError::Send { service: format!("{service}/hello"), detail: format!("{e:?}") })
 }
 
 /// Serves msgpack control requests ([`crate::control`]) on one service.
@@ -1128,10 +1097,7 @@ pub struct ControlCall {
     request: iceoryx2::active_request::ActiveRequest<Ipc, [u8], (), [u8], ()>,
 }
 
-fn control_service(
-    transport: &Transport,
-    service: &str,
-) -> Result<ControlFactory, TransportError> {
+fn control_service(transport: &Transport, service: &str) -> Result<ControlFactory, TransportError> {
     transport
         .node()
         .service_builder(&service_name(service)?)
@@ -1161,16 +1127,15 @@ impl ControlServer {
             .initial_max_slice_len(4096)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
-            .map_err(|e| setup("control server", service, format!("{e:?} (only one server may serve it: is another buffer-server running in this namespace?)")))?;
+            .map_err(|e| {
+                setup("control server", service, format!("{e:?} (only one server may serve it: is another buffer-server running in this namespace?)"))
+            })?;
         Ok(Self { service: service.to_owned(), server })
     }
 
     /// The next pending request, if any (never blocks).
     pub fn try_recv(&self) -> Result<Option<ControlCall>, TransportError> {
-        let request = self
-            .server
-            .receive()
-            .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
+        let request = self.server.receive().map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?;
         Ok(request.map(|request| ControlCall { service: self.service.clone(), request }))
     }
 }
@@ -1185,13 +1150,9 @@ impl ControlCall {
     pub fn reply(self, transport: &Transport, bytes: &[u8]) -> Result<(), TransportError> {
         let inbox = split_inbox(self.request.payload()).map(|(i, _)| i.to_owned());
         let service = &self.service;
-        let loan = self
-            .request
-            .loan_slice_uninit(bytes.len())
-            .map_err(|e| TransportError::Send { service: service.clone(), detail: format!("loan: {e:?}") })?;
-        loan.write_from_slice(bytes)
-            .send()
-            .map_err(|e| TransportError::Send { service: service.clone(), detail: format!("{e:?}") })?;
+        let loan =
+            self.request.loan_slice_uninit(bytes.len()).map_err(|e| TransportError::Send { service: service.clone(), detail: format!("loan: {e:?}") })?;
+        loan.write_from_slice(bytes).send().map_err(|e| TransportError::Send { service: service.clone(), detail: format!("{e:?}") })?;
         if let Some(inbox) = inbox {
             transport.notify(&inbox);
         }
@@ -1265,10 +1226,7 @@ impl ControlClient {
                 }
                 // Read before the reply: a server lets go of a request once it has replied.
                 let connected = pending.is_connected();
-                if let Some(resp) = pending
-                    .receive()
-                    .map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })?
-                {
+                if let Some(resp) = pending.receive().map_err(|e| TransportError::Receive { service: self.service.clone(), detail: format!("{e:?}") })? {
                     return Ok(resp.payload().to_vec());
                 }
                 let now = Instant::now();

@@ -92,16 +92,7 @@ impl Default for FrameHeader {
 
 impl FrameHeader {
     pub fn new(kind: PayloadKind, payload_len: u32) -> Self {
-        Self {
-            magic: MAGIC,
-            version: LAYOUT_VERSION,
-            kind: kind as u16,
-            payload_len,
-            flags: 0,
-            epoch: 0,
-            stream_seq: 0,
-            seq: 0,
-        }
+        Self { magic: MAGIC, version: LAYOUT_VERSION, kind: kind as u16, payload_len, flags: 0, epoch: 0, stream_seq: 0, seq: 0 }
     }
 
     /// Checks magic, version, kind and that `payload_len` fits the `available` bytes.
@@ -323,19 +314,7 @@ impl<'a> StepView<'a> {
         if action_kind == ActionKind::Discrete && action_len != 1 {
             return Err(DecodeError::InvalidField { field: "action_len (discrete)", value: action_len as u64 });
         }
-        let meta = StepMeta {
-            lease_id,
-            episode,
-            step_in_episode,
-            slot,
-            reward,
-            discount,
-            flags,
-            obs_kind,
-            action_kind,
-            obs_len,
-            action_len,
-        };
+        let meta = StepMeta { lease_id, episode, step_in_episode, slot, reward, discount, flags, obs_kind, action_kind, obs_len, action_len };
         // u64 arithmetic: lengths near u32::MAX must not overflow on 32-bit targets either.
         let needed = STEP_META_BYTES as u64 + ((obs_len as u64 + 3) & !3) + 4 * action_len as u64;
         if needed > payload.len() as u64 {
@@ -365,13 +344,7 @@ pub fn encode_step(meta: &StepMeta, obs: &[u8], action: &[f32], out: &mut [u8]) 
     if obs.len() != meta.obs_len as usize || action.len() != meta.action_len as usize {
         return Err(EncodeError::Mismatch {
             what: "step",
-            detail: format!(
-                "meta says obs {} B / action {} values, got {} B / {} values",
-                meta.obs_len,
-                meta.action_len,
-                obs.len(),
-                action.len()
-            ),
+            detail: format!("meta says obs {} B / action {} values, got {} B / {} values", meta.obs_len, meta.action_len, obs.len(), action.len()),
         });
     }
     let len = meta.payload_len();
@@ -467,10 +440,7 @@ impl<'a> ActionView<'a> {
 /// Writes an action payload; returns the bytes written.
 pub fn encode_action(meta: &ActionMeta, values: &[f32], out: &mut [u8]) -> Result<usize, EncodeError> {
     if values.len() != meta.action_len as usize {
-        return Err(EncodeError::Mismatch {
-            what: "action",
-            detail: format!("meta says {} values, got {}", meta.action_len, values.len()),
-        });
+        return Err(EncodeError::Mismatch { what: "action", detail: format!("meta says {} values, got {}", meta.action_len, values.len()) });
     }
     let len = ACTION_META_BYTES + 4 * values.len();
     if out.len() < len {

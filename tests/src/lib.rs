@@ -4,25 +4,9 @@ use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 /// Learner settings that make the `tiny` agent solve `toy/corridor` within a CI test's budget on
-/// 2 cores (measured over 5 seeds: all at the optimum by 1650 env steps): batches of 8×16, train
-/// ratio 64 (one update per 2 env steps after the first 256), learning rate 1e-3 without warm-up
-/// (the paper's 4e-5 with 1000 warm-up updates needs far more updates than a test can afford).
-pub const FAST_LEARNER: &[&str] = &[
-    "--set",
-    "learner.preset=\"tiny\"",
-    "--set",
-    "buffer.batch_size=8",
-    "--set",
-    "buffer.batch_length=16",
-    "--set",
-    "buffer.train_ratio=64",
-    "--set",
-    "buffer.min_steps=256",
-    "--set",
-    "learner.lr=1e-3",
-    "--set",
-    "learner.warmup_updates=0",
-];
+/// 2 cores: the `quickstart` preset (`proto/presets/quickstart.toml`), the one `deploy/quickstart`
+/// uses.
+pub const FAST_LEARNER: &[&str] = &["--preset", "quickstart"];
 
 /// A unique namespace per test, so parallel tests never share iceoryx2 services.
 pub fn unique_namespace(test: &str) -> String {
@@ -51,11 +35,7 @@ pub fn bin(name: &str) -> PathBuf {
     // target/<profile>/deps/<test> → target/<profile>/<name>
     let dir = exe.parent().and_then(|d| d.parent()).expect("target/<profile> folder");
     let path = dir.join(name);
-    assert!(
-        path.exists(),
-        "{} is missing: build the binaries first (cargo build --release --workspace --bins), or run deploy/test",
-        path.display()
-    );
+    assert!(path.exists(), "{} is missing: build the binaries first (cargo build --release --workspace --bins), or run deploy/test", path.display());
     path
 }
 
@@ -79,11 +59,7 @@ fn drain(mut pipe: impl std::io::Read + Send + 'static) -> std::thread::JoinHand
 
 impl Proc {
     pub fn spawn(name: &str, cmd: &mut Command) -> Self {
-        let mut child = cmd
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
         let stdout = child.stdout.take().map(drain);
         let stderr = child.stderr.take().map(drain);
         Self { name: name.to_owned(), child: Some(child), stdout, stderr }
@@ -112,11 +88,7 @@ impl Proc {
         let _ = child.kill();
         let status = child.wait().expect("wait");
         let out = self.output(status);
-        panic!(
-            "{} did not exit within {timeout:?}; stderr:\n{}",
-            self.name,
-            String::from_utf8_lossy(&out.stderr)
-        );
+        panic!("{} did not exit within {timeout:?}; stderr:\n{}", self.name, String::from_utf8_lossy(&out.stderr));
     }
 
     /// Sends SIGINT (a user's Ctrl-C).
@@ -151,11 +123,7 @@ pub fn last_json(name: &str, out: &Output) -> serde_json::Value {
     let stdout = String::from_utf8_lossy(&out.stdout);
     let line = stdout.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
     serde_json::from_str(line).unwrap_or_else(|e| {
-        panic!(
-            "{name} (exit {:?}) printed no JSON ({e}); stdout:\n{stdout}\nstderr:\n{}",
-            out.status,
-            String::from_utf8_lossy(&out.stderr)
-        )
+        panic!("{name} (exit {:?}) printed no JSON ({e}); stdout:\n{stdout}\nstderr:\n{}", out.status, String::from_utf8_lossy(&out.stderr))
     })
 }
 

@@ -21,7 +21,8 @@ fn ok(name: &str, out: &std::process::Output) -> serde_json::Value {
 fn final_policies_play_from_the_same_start_and_every_step_is_scored() {
     let exp = Experiment::new("analyze").with_sets(&["actor.env=\"dmc/point_mass_maze\""]);
     let server = exp.server();
-    let a0 = Proc::spawn("actor a0", Command::new(bin("actor")).args(["serve", "--id", "a0", "--dataset", "active"]).args(exp.args(&["--set", "actor.slots=5"])));
+    let a0 =
+        Proc::spawn("actor a0", Command::new(bin("actor")).args(["serve", "--id", "a0", "--dataset", "active"]).args(exp.args(&["--set", "actor.slots=5"])));
     ok("active", &run(&exp, "active", &["run", "--regime", "active", "--id", "active", "--max-env-steps", "300"]));
     ok("passive", &run(&exp, "passive", &["run", "--regime", "passive", "--id", "passive", "--max-updates", "5"]));
 
@@ -54,7 +55,10 @@ fn final_policies_play_from_the_same_start_and_every_step_is_scored() {
     assert_eq!(first("active"), first("passive"), "the same start position");
 
     // Another seed, another start.
-    let v8 = ok("analyze", &run(&exp, "analyze", &["analyze", "--learners", "active", "--seed", "8", "--out", &exp.run_dir.join("seed8.jsonl").display().to_string()]));
+    let v8 = ok(
+        "analyze",
+        &run(&exp, "analyze", &["analyze", "--learners", "active", "--seed", "8", "--out", &exp.run_dir.join("seed8.jsonl").display().to_string()]),
+    );
     assert_ne!(v8["learners"][0]["start_obs_hash"], learners[0]["start_obs_hash"], "{v8}");
 
     // From a state file (`actor replay`'s S.json): every learner starts exactly there, whatever
@@ -63,7 +67,10 @@ fn final_policies_play_from_the_same_start_and_every_step_is_scored() {
     std::fs::write(&state, r#"{"qpos": [0.21, -0.17], "qvel": [0.5, 0.0], "act": [], "qacc_warmstart": [0.0, 0.0], "time": 0.0, "task": {}}"#).unwrap();
     let state_s = state.display().to_string();
     let from = exp.run_dir.join("from-state.jsonl");
-    let vs = ok("analyze", &run(&exp, "analyze", &["analyze", "--learners", "active,passive", "--seed", "7", "--start", &state_s, "--out", &from.display().to_string()]));
+    let vs = ok(
+        "analyze",
+        &run(&exp, "analyze", &["analyze", "--learners", "active,passive", "--seed", "7", "--start", &state_s, "--out", &from.display().to_string()]),
+    );
     let rows: Vec<serde_json::Value> = std::fs::read_to_string(&from).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     for id in ["active", "passive"] {
         let first = rows.iter().find(|r| r["learner"] == id).unwrap();

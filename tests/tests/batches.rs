@@ -75,7 +75,10 @@ fn a_recording_follows_its_learners_update_count_with_holes_ahead_and_set_aside_
     let behind = last_json("behind", &exp.learner("behind", "full", "record-at:r:3", 1).finish(Duration::from_secs(60)));
     check_batches("behind", &behind, 1);
     assert!(exp.run_dir.join("recordings/r.rec.from-3").exists());
-    assert_eq!(std::fs::metadata(exp.run_dir.join("recordings/r.rec")).unwrap().len(), std::fs::metadata(exp.run_dir.join("recordings/r.rec.from-3")).unwrap().len() - (16 + 16 * 4 + 4));
+    assert_eq!(
+        std::fs::metadata(exp.run_dir.join("recordings/r.rec")).unwrap().len(),
+        std::fs::metadata(exp.run_dir.join("recordings/r.rec.from-3")).unwrap().len() - (16 + 16 * 4 + 4)
+    );
 }
 
 #[test]
@@ -125,10 +128,8 @@ fn an_unknown_view_or_dataset_is_refused_by_name_and_the_server_keeps_serving() 
     let out = exp.learner("x", "no_such_view", "sample", 1).finish(Duration::from_secs(60));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("UnknownView") && err.contains("no_such_view"), "{err}");
-    let out = Command::new(env!("CARGO_BIN_EXE_stream-peer"))
-        .args(["batch", &exp.ns, "y", "no_such_dataset", "full", "sample", "1", "4", "16"])
-        .output()
-        .unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["batch", &exp.ns, "y", "no_such_dataset", "full", "sample", "1", "4", "16"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("UnknownDataset") && err.contains("no_such_dataset"), "{err}");
     let ok = last_json("z", &exp.learner("z", "full", "sample", 2).finish(Duration::from_secs(60)));

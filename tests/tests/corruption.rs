@@ -60,7 +60,8 @@ fn dataset(run_dir: &Path) -> PathBuf {
 }
 
 fn segments(run_dir: &Path) -> Vec<PathBuf> {
-    let mut s: Vec<_> = std::fs::read_dir(dataset(run_dir)).unwrap().flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "tds")).collect();
+    let mut s: Vec<_> =
+        std::fs::read_dir(dataset(run_dir)).unwrap().flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "tds")).collect();
     s.sort();
     s
 }
@@ -80,7 +81,11 @@ fn chunks(bytes: &[u8]) -> Vec<(usize, usize)> {
 
 /// Every file of the dataset folder with its bytes.
 fn files(run_dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut f: Vec<_> = std::fs::read_dir(dataset(run_dir)).unwrap().flatten().map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap())).collect();
+    let mut f: Vec<_> = std::fs::read_dir(dataset(run_dir))
+        .unwrap()
+        .flatten()
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+        .collect();
     f.sort();
     f
 }
@@ -269,8 +274,9 @@ fn a_damaged_recording_fails_its_replay_naming_the_recording_and_the_batch() {
         let exp = damaged(|run| edit(&run.join("recordings/r1.rec"), f));
         assert_eq!(std::fs::metadata(fixture().join("recordings/r1.rec")).unwrap().len(), 8 + 8 * 84, "the fixture's recording holds 8 entries");
         let server = exp.server();
-        let replay = Proc::spawn("replay", Command::new(bin("stream-peer")).args(["batch", &exp.ns, "rep", "pipeline", "full", "replay:r1", "8", "4", "16", "3000"]))
-            .finish(Duration::from_secs(60));
+        let replay =
+            Proc::spawn("replay", Command::new(bin("stream-peer")).args(["batch", &exp.ns, "rep", "pipeline", "full", "replay:r1", "8", "4", "16", "3000"]))
+                .finish(Duration::from_secs(60));
         server.interrupt();
         assert!(server.finish(Duration::from_secs(30)).status.success(), "{case}: the server survives");
         let err = String::from_utf8_lossy(&replay.stderr);

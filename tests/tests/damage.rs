@@ -29,7 +29,11 @@ fn stored(test: &str) -> Experiment {
 
 /// The one segment of the pipeline dataset.
 fn segment(exp: &Experiment) -> std::path::PathBuf {
-    let mut segs: Vec<_> = std::fs::read_dir(exp.run_dir.join("datasets/pipeline")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "tds")).collect();
+    let mut segs: Vec<_> = std::fs::read_dir(exp.run_dir.join("datasets/pipeline"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "tds"))
+        .collect();
     segs.sort();
     assert_eq!(segs.len(), 1, "{segs:?}");
     segs.remove(0)
@@ -97,7 +101,10 @@ fn a_deleted_segment_is_noticed_by_the_audit_and_the_server() {
     assert!(!refused.status.success() && err.contains("meta.json counted 200") && err.contains("on_damage"), "{err}");
     server.interrupt();
     server.finish(Duration::from_secs(30));
-    assert!(std::fs::read_dir(exp.run_dir.join("datasets/pipeline")).unwrap().all(|e| e.unwrap().path().extension().is_none_or(|x| x != "tds")), "a refused dataset gets no new segment");
+    assert!(
+        std::fs::read_dir(exp.run_dir.join("datasets/pipeline")).unwrap().all(|e| e.unwrap().path().extension().is_none_or(|x| x != "tds")),
+        "a refused dataset gets no new segment"
+    );
 
     // Told to go on, sequence numbers continue from the highest ever stored, so the loss stays a gap.
     let server = exp.server_with(&["buffer.on_damage=\"new_segment\""]);

@@ -12,9 +12,7 @@ fn deploy_active_stores_into_the_dataset_the_learner_trains_on() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let mut cmd = Command::new(root.join("deploy/active"));
     cmd.args(["--env", "toy/corridor", "--max-env-steps", "300", "--run-dir"]).arg(&run_dir);
-    for s in tests::FAST_LEARNER.iter().filter(|s| **s != "--set") {
-        cmd.args(["--set", s]);
-    }
+    cmd.args(tests::FAST_LEARNER);
     cmd.args(["--set", "learner.dataset=\"mine\"", "--set", &format!("experiment.namespace=\"{ns}\""), "--set", "learner.eval_every_env_steps=100000"]);
     let out = Proc::spawn("deploy/active", &mut cmd).finish(Duration::from_secs(900));
     assert!(out.status.success(), "deploy/active failed: {}", String::from_utf8_lossy(&out.stderr));

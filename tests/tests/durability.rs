@@ -75,10 +75,7 @@ fn the_buffer_server_killed_repeatedly_during_ingest_keeps_every_acknowledged_st
         let _ = server.finish(Duration::from_secs(10));
         let s = stored(&run_dir);
         let steps = s["steps"].as_u64().unwrap();
-        assert!(
-            steps >= held_before + acked,
-            "kill {kill}: {steps} steps on disk, but {held_before} were held at start and {acked} acknowledged since: {s}"
-        );
+        assert!(steps >= held_before + acked, "kill {kill}: {steps} steps on disk, but {held_before} were held at start and {acked} acknowledged since: {s}");
         assert_eq!((s["gaps"].as_u64(), s["duplicates"].as_u64()), (Some(0), Some(0)), "kill {kill}: {s}");
         held_before = steps;
         server = serve();

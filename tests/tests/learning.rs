@@ -51,7 +51,10 @@ impl Learning for Experiment {
     }
 
     fn learner(&self, extra: &[&str]) -> Proc {
-        Proc::spawn("learner run", Command::new(bin("learner")).args(["run", "--regime", "active", "--id", "active"]).args(self.args(tests::FAST_LEARNER)).args(LEARN).args(extra))
+        Proc::spawn(
+            "learner run",
+            Command::new(bin("learner")).args(["run", "--regime", "active", "--id", "active"]).args(self.args(tests::FAST_LEARNER)).args(LEARN).args(extra),
+        )
     }
 
     fn metrics(&self) -> Vec<serde_json::Value> {
@@ -61,12 +64,7 @@ impl Learning for Experiment {
 
     /// The latest (env steps, updates) the learner logged.
     fn progress(&self) -> (u64, u64) {
-        self.metrics()
-            .iter()
-            .rev()
-            .find(|m| m["kind"] == "train")
-            .map(|m| (m["env_steps"].as_u64().unwrap(), m["updates"].as_u64().unwrap()))
-            .unwrap_or((0, 0))
+        self.metrics().iter().rev().find(|m| m["kind"] == "train").map(|m| (m["env_steps"].as_u64().unwrap(), m["updates"].as_u64().unwrap())).unwrap_or((0, 0))
     }
 
     fn wait_for(&self, what: &str, timeout: Duration, done: impl Fn((u64, u64)) -> bool) -> (u64, u64) {
@@ -213,16 +211,8 @@ fn an_evaluation_longer_than_the_action_timeout_holds_the_train_slots_instead_of
     let exp = Experiment::new("hold").with_sets(&["actor.action_timeout_ms=2000"]);
     let server = exp.server();
     let actor = exp.actor();
-    let long_eval = [
-        "--set",
-        "learner.eval_every_env_steps=300",
-        "--set",
-        "learner.eval_episodes=400",
-        "--set",
-        "learner.eval_slots=1",
-        "--max-env-steps",
-        "650",
-    ];
+    let long_eval =
+        ["--set", "learner.eval_every_env_steps=300", "--set", "learner.eval_episodes=400", "--set", "learner.eval_slots=1", "--max-env-steps", "650"];
     let summary = last_json("learner run", &exp.learner(&long_eval).finish(Duration::from_secs(600)));
     actor.interrupt();
     let served = last_json("actor serve", &actor.finish(Duration::from_secs(30)));
@@ -260,11 +250,7 @@ fn scrape_targets(exp: &Experiment) -> Vec<(String, BTreeSet<String>)> {
         let response = http_get(&target, "/metrics");
         assert!(response.starts_with("HTTP/1.1 200"), "{process}: {response}");
         let body = response.split_once("\r\n\r\n").unwrap().1;
-        let families = body
-            .lines()
-            .filter(|l| !l.starts_with('#') && !l.is_empty())
-            .map(|l| family(l.split(['{', ' ']).next().unwrap()).to_owned())
-            .collect();
+        let families = body.lines().filter(|l| !l.starts_with('#') && !l.is_empty()).map(|l| family(l.split(['{', ' ']).next().unwrap()).to_owned()).collect();
         scraped.push((process.to_owned(), families));
     }
     scraped.sort();

@@ -24,9 +24,12 @@ impl Leasing for Experiment {
     fn actor_of(&self, env: &str, slots: u32) -> Proc {
         Proc::spawn(
             "actor serve",
-            Command::new(bin("actor"))
-                .args(["serve", "--id", "a0", "--dataset", "active"])
-                .args(self.args(&["--set", &format!("actor.slots={slots}"), "--set", &format!("actor.env=\"{env}\"")])),
+            Command::new(bin("actor")).args(["serve", "--id", "a0", "--dataset", "active"]).args(self.args(&[
+                "--set",
+                &format!("actor.slots={slots}"),
+                "--set",
+                &format!("actor.env=\"{env}\""),
+            ])),
         )
     }
 

@@ -72,7 +72,8 @@ fn episodes_round_trip_through_numpy_npz_files() {
     let (first, rewritten, second) = (run_dir.join("npz-first"), run_dir.join("npz-numpy"), run_dir.join("npz-second"));
     std::fs::create_dir_all(&rewritten).unwrap();
     let export = |dataset: &str, out: &PathBuf| {
-        let out = Command::new(bin("buffer-server")).args(["export", "--run-dir"]).arg(&run_dir).args(["--dataset", dataset, "--out"]).arg(out).output().unwrap();
+        let out =
+            Command::new(bin("buffer-server")).args(["export", "--run-dir"]).arg(&run_dir).args(["--dataset", dataset, "--out"]).arg(out).output().unwrap();
         last_json("export", &out)
     };
     let exported = export("pipeline", &first);

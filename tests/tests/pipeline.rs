@@ -13,11 +13,7 @@ trait Pipeline {
 
 impl Pipeline for Experiment {
     fn stored_summary(&self) -> serde_json::Value {
-        let out = Command::new(bin("buffer-server"))
-            .args(["summary", "--run-dir"])
-            .arg(&self.run_dir)
-            .output()
-            .expect("buffer-server summary runs");
+        let out = Command::new(bin("buffer-server")).args(["summary", "--run-dir"]).arg(&self.run_dir).output().expect("buffer-server summary runs");
         last_json("buffer-server summary", &out)
     }
 }
@@ -108,7 +104,8 @@ fn a_process_of_another_run_folder_in_the_same_namespace_is_refused_and_stores_n
         }
     };
     refused("actor", exp.pipeline_actor(&["--id", "b0", "--set", &elsewhere]).finish(Duration::from_secs(60)));
-    let act = Command::new(bin("learner")).args(["act", "--id", "b", "--slots", "1", "--episodes", "1"]).args(exp.args(&["--set", &elsewhere])).output().unwrap();
+    let act =
+        Command::new(bin("learner")).args(["act", "--id", "b", "--slots", "1", "--episodes", "1"]).args(exp.args(&["--set", &elsewhere])).output().unwrap();
     refused("learner act", act);
     // A's server keeps serving A.
     let again = last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
@@ -260,10 +257,7 @@ fn the_binaries_find_libtorch_and_libmujoco_without_ld_library_path() {
 
 #[test]
 fn bench_ipc_measures_ours_and_every_baseline_in_one_run() {
-    let out = Command::new(bin("buffer-server"))
-        .args(["bench", "ipc", "--json", "--seconds", "0.1", "--rounds", "1"])
-        .output()
-        .unwrap();
+    let out = Command::new(bin("buffer-server")).args(["bench", "ipc", "--json", "--seconds", "0.1", "--rounds", "1"]).output().unwrap();
     let report = last_json_object(&out);
     for key in ["ours", "raw_iceoryx2"] {
         let runs = report[key].as_array().unwrap_or_else(|| panic!("{key} missing: {report}"));
@@ -291,9 +285,8 @@ fn bench_store_measures_batch_cutting_against_memcpy_and_the_bytes_per_stored_st
 
 /// The bench prints one pretty JSON object over several lines.
 fn last_json_object(out: &std::process::Output) -> serde_json::Value {
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!("bench printed no JSON ({e}): {}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
-    })
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("bench printed no JSON ({e}): {}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)))
 }
 
 #[test]
@@ -304,7 +297,10 @@ fn ids_and_dataset_names_follow_one_rule_in_every_binary() {
         ("actor", vec!["serve", "--dataset", "bad name!"]),
         ("learner", vec!["run", "--id", "x y"]),
         ("learner", vec!["run", "--regime", "passive", "--dataset", "../d"]),
-        ("buffer-server", vec!["import", "--run-dir", "/tmp", "--dataset", "../../escape", "--from", "/tmp", "--env", "toy/corridor", "--action", "discrete:2"]),
+        (
+            "buffer-server",
+            vec!["import", "--run-dir", "/tmp", "--dataset", "../../escape", "--from", "/tmp", "--env", "toy/corridor", "--action", "discrete:2"],
+        ),
         ("buffer-server", vec!["summary", "--run-dir", "/tmp", "--dataset", "a/b"]),
     ];
     for (binary, args) in runs {
@@ -327,4 +323,3 @@ fn ctrl_c_ends_a_wait_for_a_missing_server_within_seconds() {
         assert!(took < Duration::from_secs(3), "{name} {args:?} took {took:?} to stop after SIGINT: {}", String::from_utf8_lossy(&out.stderr));
     }
 }
-

@@ -26,11 +26,37 @@ const LEARN: &[&str] = &[
 ];
 /// Every key an evaluation line carries (docs/ARCHITECTURE.md, "metrics.jsonl").
 const EVAL_KEYS: &[&str] = &[
-    "env_steps", "updates", "episodes", "return_mean", "return_std", "length_mean", "eval_seconds", "metric_episodes", "window_steps",
-    "eval_wm", "eval_wm/vector", "eval_wm/rew", "eval_wm/con", "eval_wm/dyn", "eval_wm/rep",
-    "train_wm", "train_wm/vector", "train_wm/rew", "train_wm/con", "train_wm/dyn", "train_wm/rep",
-    "eval_policy_input", "train_policy_input",
-    "ood_ratio", "value", "mc_return", "value_error", "self_generated_steps", "self_generated_actions", "self_generated_pct", "collections",
+    "env_steps",
+    "updates",
+    "episodes",
+    "return_mean",
+    "return_std",
+    "length_mean",
+    "eval_seconds",
+    "metric_episodes",
+    "window_steps",
+    "eval_wm",
+    "eval_wm/vector",
+    "eval_wm/rew",
+    "eval_wm/con",
+    "eval_wm/dyn",
+    "eval_wm/rep",
+    "train_wm",
+    "train_wm/vector",
+    "train_wm/rew",
+    "train_wm/con",
+    "train_wm/dyn",
+    "train_wm/rep",
+    "eval_policy_input",
+    "train_policy_input",
+    "ood_ratio",
+    "value",
+    "mc_return",
+    "value_error",
+    "self_generated_steps",
+    "self_generated_actions",
+    "self_generated_pct",
+    "collections",
 ];
 
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -41,7 +67,10 @@ fn actor(exp: &Experiment, id: &str, dataset: &str, slots: u32) -> Proc {
 }
 
 fn learner(exp: &Experiment, id: &str, regime: &str, extra: &[&str]) -> Proc {
-    Proc::spawn(&format!("learner {id}"), Command::new(bin("learner")).args(["run", "--regime", regime, "--id", id]).args(exp.args(tests::FAST_LEARNER)).args(LEARN).args(extra))
+    Proc::spawn(
+        &format!("learner {id}"),
+        Command::new(bin("learner")).args(["run", "--regime", regime, "--id", id]).args(exp.args(tests::FAST_LEARNER)).args(LEARN).args(extra),
+    )
 }
 
 fn finish(p: Proc, timeout: Duration) -> serde_json::Value {
@@ -78,7 +107,8 @@ fn dataset_steps(exp: &Experiment, name: &str) -> Option<u64> {
 }
 
 fn datasets(exp: &Experiment) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(exp.run_dir.join("datasets")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut names: Vec<String> =
+        std::fs::read_dir(exp.run_dir.join("datasets")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     names.sort();
     names
 }
@@ -111,7 +141,10 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     kill_after(&exp, learner(&exp, "active", "active", &["--max-env-steps", "1000"]), 130);
     let active = finish(learner(&exp, "active", "active", &["--max-env-steps", "1000"]), Duration::from_secs(600));
     assert_eq!(active["resumed"], true, "{active}");
-    let set_aside = std::fs::read_dir(exp.run_dir.join("recordings")).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("active.rec.from-")).count();
+    let set_aside = std::fs::read_dir(exp.run_dir.join("recordings"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("active.rec.from-"))
+        .count();
     assert_eq!(set_aside, 1, "the lost updates' batches are kept aside: {:?}", std::fs::read_dir(exp.run_dir.join("recordings")).unwrap().collect::<Vec<_>>());
     let a0 = stop(a0);
     let (updates, env_steps) = (active["updates"].as_u64().unwrap(), active["env_steps"].as_u64().unwrap());
@@ -129,7 +162,11 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     kill_after(&exp, learner(&exp, "tandem", "tandem", &[]), 120);
     let t = finish(learner(&exp, "tandem", "tandem", &[]), Duration::from_secs(600));
     assert_eq!(t["resumed"], true, "{t}");
-    assert_eq!((t["updates"].as_u64(), t["running_hash"].as_str()), (Some(updates), active["running_hash"].as_str()), "Tandem replays the Active's batches: {t} vs {active}");
+    assert_eq!(
+        (t["updates"].as_u64(), t["running_hash"].as_str()),
+        (Some(updates), active["running_hash"].as_str()),
+        "Tandem replays the Active's batches: {t} vs {active}"
+    );
     let tandem_evals = assert_eval_lines(&exp, "tandem");
     let last = tandem_evals.last().unwrap();
     // The Active may stop up to 40 updates (80 env steps) behind its ratio; the virtual clock
@@ -299,7 +336,11 @@ fn tandem_and_tandem_same_wm_beside_a_running_active_replay_every_batch_as_it_is
     let same = finish(same, Duration::from_secs(600));
     assert_eq!(same["resumed"], true, "{same}");
     for twin in [&tandem, &same] {
-        assert_eq!((twin["updates"].as_u64(), twin["running_hash"].as_str()), (active["updates"].as_u64(), active["running_hash"].as_str()), "{twin} vs {active}");
+        assert_eq!(
+            (twin["updates"].as_u64(), twin["running_hash"].as_str()),
+            (active["updates"].as_u64(), active["running_hash"].as_str()),
+            "{twin} vs {active}"
+        );
     }
     assert_eval_lines(&exp, "tandem");
     assert_eval_lines(&exp, "tsame");
@@ -310,7 +351,10 @@ fn tandem_and_tandem_same_wm_beside_a_running_active_replay_every_batch_as_it_is
     assert_eq!(theirs, ours, "tandem_same_wm ends with the Active's final world model");
     assert_ne!(tensors(&exp.run_dir.join("active/checkpoint"), "pol."), tensors(&exp.run_dir.join("tsame/checkpoint"), "pol."), "the policy is its own");
     let train: Vec<_> = metrics(&exp, "active").into_iter().filter(|m| m["kind"] == "train").collect();
-    assert!(!train.is_empty() && train.iter().all(|m| m["time/wm_publish"].as_f64().is_some_and(|t| t >= 0.0)), "the Active times its world-model publishing: {train:?}");
+    assert!(
+        !train.is_empty() && train.iter().all(|m| m["time/wm_publish"].as_f64().is_some_and(|t| t >= 0.0)),
+        "the Active times its world-model publishing: {train:?}"
+    );
     let err = refused(&exp, "tsame2", "tandem_same_wm", &[]);
     assert!(err.contains("has stopped") && err.contains("live"), "{err}");
     stop(a0);

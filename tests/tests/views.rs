@@ -53,11 +53,8 @@ impl Served {
 
     /// A minimal learner asking for `count` batches of 4×16 from `dataset` through `view`.
     fn learner(&self, name: &str, dataset: &str, view: &str, mode: &str, count: u32) -> Output {
-        Proc::spawn(
-            name,
-            Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["batch", &self.ns, name, dataset, view, mode, &count.to_string(), "4", "16"]),
-        )
-        .finish(Duration::from_secs(60))
+        Proc::spawn(name, Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["batch", &self.ns, name, dataset, view, mode, &count.to_string(), "4", "16"]))
+            .finish(Duration::from_secs(60))
     }
 
     fn batches(&self, name: &str, dataset: &str, view: &str, mode: &str, count: u32) -> Value {
@@ -111,10 +108,7 @@ fn uniform_half_draws_from_one_block_of_every_pair_and_its_recording_replays_byt
         touched.insert((stream, (first + 15) / BLOCK));
     }
     for stream in [0, 1] {
-        assert!(
-            !(touched.contains(&(stream, 0)) && touched.contains(&(stream, 1))),
-            "stream {stream}: windows from both blocks of pair 0: {touched:?}"
-        );
+        assert!(!(touched.contains(&(stream, 0)) && touched.contains(&(stream, 1))), "stream {stream}: windows from both blocks of pair 0: {touched:?}");
     }
     let tandem = exp.batches("tandem", "pipeline", "full", "replay:mixed", 30);
     assert_eq!(active["hashes"], tandem["hashes"], "batch by batch");

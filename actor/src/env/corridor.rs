@@ -109,13 +109,13 @@ mod tests {
         let (mut scratch, mut repaired) = (Vec::new(), Vec::new());
         let (mut s, obs) = env.step_into(&[1.0], &mut scratch);
         assert!(s.reward.is_nan() && !s.is_last);
-        let (bad, obs) = crate::pipeline::sanitize(&mut s, obs, ObsKind::F32Vector, &mut repaired);
+        let (bad, obs) = crate::link::sanitize(&mut s, obs, ObsKind::F32Vector, &mut repaired);
         assert!(bad);
         assert_eq!((s.reward, s.is_last, s.is_terminal), (0.0, true, false));
         assert!(obs.chunks_exact(4).all(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()));
         let mut corridor = Corridor::default();
         let (mut fine, obs) = corridor.reset_into(0, &mut scratch);
-        assert!(!crate::pipeline::sanitize(&mut fine, obs, ObsKind::F32Vector, &mut repaired).0);
+        assert!(!crate::link::sanitize(&mut fine, obs, ObsKind::F32Vector, &mut repaired).0);
         assert!(!fine.is_last);
     }
 

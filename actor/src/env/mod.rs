@@ -47,13 +47,7 @@ pub struct Step {
 impl Step {
     /// The step without its observation.
     pub fn info(&self) -> StepInfo {
-        StepInfo {
-            reward: self.reward,
-            discount: self.discount,
-            is_first: self.is_first,
-            is_last: self.is_last,
-            is_terminal: self.is_terminal,
-        }
+        StepInfo { reward: self.reward, discount: self.discount, is_first: self.is_first, is_last: self.is_last, is_terminal: self.is_terminal }
     }
 }
 

@@ -64,8 +64,7 @@ impl Conv2d {
         let phases = phase_taps(k, self.weight.device());
         let t = phases.size()[1];
         // W_ab[o, a, b, i, t, u] = Σ_jl A_a[t, j] · W[o, i, j, l] · A_b[u, l].
-        let weight = Tensor::einsum("atj,oijl,bul->oabitu", &[&phases, &self.weight, &phases], None::<i64>)
-            .reshape([4 * o, i, t, t]);
+        let weight = Tensor::einsum("atj,oijl,bul->oabitu", &[&phases, &self.weight, &phases], None::<i64>).reshape([4 * o, i, t, t]);
         let bias = self.bias.unsqueeze(1).expand([o, 4], false).reshape([4 * o]);
         let q = t / 2;
         let y = x.permute([0, 3, 1, 2]).conv2d(&weight, Some(&bias), [1, 1], [q, q], [1, 1], 1);
@@ -121,4 +120,3 @@ mod tests {
         }
     }
 }
-

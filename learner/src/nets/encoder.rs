@@ -41,11 +41,7 @@ impl Encoder {
         let mut cnn = Vec::new();
         if let Some((h, w, c)) = obs.image {
             let factor = 1i64 << preset.mults.len();
-            assert!(
-                h % factor == 0 && w % factor == 0,
-                "Encoder: image {h}×{w} must divide by {factor} for {} stride-2 stages",
-                preset.mults.len()
-            );
+            assert!(h % factor == 0 && w % factor == 0, "Encoder: image {h}×{w} must divide by {factor} for {} stride-2 stages", preset.mults.len());
             let mut channels = c;
             for (i, m) in preset.mults.iter().enumerate() {
                 let out = preset.depth * m;
@@ -89,4 +85,3 @@ impl Encoder {
 fn maxpool2(x: &Tensor) -> Tensor {
     x.permute([0, 3, 1, 2]).max_pool2d([2, 2], [2, 2], [0, 0], [1, 1], false).permute([0, 2, 3, 1])
 }
-

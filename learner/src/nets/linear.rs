@@ -78,10 +78,7 @@ pub struct BlockLinear {
 impl BlockLinear {
     /// `in → out` in `blocks` groups; both widths must divide by `blocks`.
     pub fn new(path: nn::Path, input: i64, output: i64, blocks: i64, outscale: f64) -> BlockLinear {
-        assert!(
-            input % blocks == 0 && output % blocks == 0,
-            "BlockLinear: in={input} and out={output} must both divide by blocks={blocks}"
-        );
+        assert!(input % blocks == 0 && output % blocks == 0, "BlockLinear: in={input} and out={output} must both divide by blocks={blocks}");
         let shape = [blocks, input / blocks, output / blocks];
         let weight = trunc_normal_in(&path, "weight", &shape, input, outscale);
         let bias = path.zeros("bias", &[output]);

@@ -72,8 +72,6 @@ mod tests {
     use super::*;
     use crate::testing::{close, vals};
 
-
-
     #[test]
     fn symlog_and_symexp_match_hand_values_and_invert_each_other() {
         // symlog(e − 1) = ln(e) = 1; symlog(−(e² − 1)) = −2; symlog(0) = 0; symlog(9) = ln 10.

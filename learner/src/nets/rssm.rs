@@ -60,11 +60,7 @@ impl RssmState {
 
     /// `len` states from `start` along leading axis `dim`.
     pub fn narrow(&self, dim: i64, start: i64, len: i64) -> RssmState {
-        RssmState {
-            deter: self.deter.narrow(dim, start, len),
-            stoch: self.stoch.narrow(dim, start, len),
-            logits: self.logits.narrow(dim, start, len),
-        }
+        RssmState { deter: self.deter.narrow(dim, start, len), stoch: self.stoch.narrow(dim, start, len), logits: self.logits.narrow(dim, start, len) }
     }
 
     /// Merges the two leading axes, `[B, T, ..] → [B·T, ..]` (imagination starts).
@@ -139,9 +135,7 @@ impl Rssm {
         let sk = preset.stoch * preset.classes;
         let dynin = [(d, "dynin0"), (sk, "dynin1"), (action, "dynin2")]
             .into_iter()
-            .map(|(input, name)| {
-                (Linear::new(&path / name, input, h, 1.0, true), RmsNorm::new(&path / format!("{name}norm"), h))
-            })
+            .map(|(input, name)| (Linear::new(&path / name, input, h, 1.0, true), RmsNorm::new(&path / format!("{name}norm"), h)))
             .collect();
         let dynhid = (0..preset.dyn_layers)
             .map(|i| {
@@ -418,11 +412,8 @@ mod tests {
         tch::manual_seed(3);
         let (_vs, rssm) = tiny(2, 6);
         let opts = (Kind::Float, Device::Cpu);
-        let busy = RssmState {
-            deter: Tensor::randn([1, 64], opts),
-            stoch: rssm.sample(&Tensor::randn([1, 8, 4], opts)),
-            logits: Tensor::zeros([1, 8, 4], opts),
-        };
+        let busy =
+            RssmState { deter: Tensor::randn([1, 64], opts), stoch: rssm.sample(&Tensor::randn([1, 8, 4], opts)), logits: Tensor::zeros([1, 8, 4], opts) };
         let e = Tensor::randn([1, 6], opts);
         let (a, _) = rssm.obs_step(&busy, &Tensor::ones([1, 2], opts), &e, &Tensor::from_slice(&[true]));
         let (b, _) = rssm.obs_step(&rssm.initial(1), &Tensor::zeros([1, 2], opts), &e, &Tensor::from_slice(&[false]));

@@ -36,10 +36,8 @@ pub fn encode(x: &Tensor, bins: &Tensor) -> Tensor {
     let n = bins.size()[0];
     let x = x.to_kind(Kind::Float).detach();
     let xe = x.unsqueeze(-1);
-    let below = (bins.le_tensor(&xe).to_kind(Kind::Int64).sum_dim_intlist(-1, false, Kind::Int64) - 1)
-        .clamp(0, n - 1);
-    let above = (bins.gt_tensor(&xe).to_kind(Kind::Int64).sum_dim_intlist(-1, false, Kind::Int64).neg() + n)
-        .clamp(0, n - 1);
+    let below = (bins.le_tensor(&xe).to_kind(Kind::Int64).sum_dim_intlist(-1, false, Kind::Int64) - 1).clamp(0, n - 1);
+    let above = (bins.gt_tensor(&xe).to_kind(Kind::Int64).sum_dim_intlist(-1, false, Kind::Int64).neg() + n).clamp(0, n - 1);
     let equal = below.eq_tensor(&above);
     let shape = below.size();
     let pick = |idx: &Tensor| bins.index_select(0, &idx.reshape([-1])).reshape(shape.as_slice());
@@ -51,9 +49,11 @@ pub fn encode(x: &Tensor, bins: &Tensor) -> Tensor {
     let w_above = (&to_below / &total).unsqueeze(-1);
     let mut out_shape = shape.clone();
     out_shape.push(n);
-    Tensor::zeros(out_shape.as_slice(), (Kind::Float, x.device()))
-        .scatter_add(-1, &below.unsqueeze(-1), &w_below)
-        .scatter_add(-1, &above.unsqueeze(-1), &w_above)
+    Tensor::zeros(out_shape.as_slice(), (Kind::Float, x.device())).scatter_add(-1, &below.unsqueeze(-1), &w_below).scatter_add(
+        -1,
+        &above.unsqueeze(-1),
+        &w_above,
+    )
 }
 
 /// The expectation `Σ_k probs_k · bins_k` over the last axis of `probs [.., n]`: `[..]`.
@@ -77,8 +77,6 @@ mod tests {
     use super::*;
     use crate::testing::{close, vals};
 
-
-
     #[test]
     fn the_critic_bins_span_minus_twenty_to_twenty_symmetrically() {
         // linspace(−20, 20, 255): step 40/254, middle bin (index 127) exactly 0.
@@ -94,11 +92,7 @@ mod tests {
         // bins [−2, −1, 0, 1, 2]; x = 1 is bin 3 → [0, 0, 0, 1, 0]; x = −2 is bin 0.
         let b = bins(5, -2.0, 2.0, Device::Cpu);
         let e = encode(&Tensor::from_slice(&[1.0f32, -2.0, 2.0]), &b);
-        close(
-            &vals(&e),
-            &[0., 0., 0., 1., 0., 1., 0., 0., 0., 0., 0., 0., 0., 0., 1.],
-            1e-6,
-        );
+        close(&vals(&e), &[0., 0., 0., 1., 0., 1., 0., 0., 0., 0., 0., 0., 0., 0., 1.], 1e-6);
     }
 
     #[test]

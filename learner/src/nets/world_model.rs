@@ -84,8 +84,7 @@ impl WorldModel {
         values.push(self.rssm.entropy(&prior.logits.detach()).mean(Kind::Float));
         values.push(self.rssm.entropy(&post.logits.detach()).mean(Kind::Float));
         // One device-to-host copy for all metrics.
-        let host = Vec::<f64>::try_from(Tensor::stack(&values, 0).to_kind(Kind::Double).to_device(tch::Device::Cpu))
-            .expect("metrics are finite floats");
+        let host = Vec::<f64>::try_from(Tensor::stack(&values, 0).to_kind(Kind::Double).to_device(tch::Device::Cpu)).expect("metrics are finite floats");
         let metrics = names.into_iter().zip(host).collect();
         (total, metrics, post)
     }
@@ -267,11 +266,17 @@ mod tests {
         }
         let embed = u + gh * gw * gc;
         // RSSM: dynin0/1/2, dynhid0 (+norm), dyngru, obs0 + obslogit, prior0/1 + priorlogit.
-        let rssm = normed(d, hid) + normed(s, hid) + normed(a, hid)
-            + block(d + 3 * hid * g, d, g) + d
+        let rssm = normed(d, hid)
+            + normed(s, hid)
+            + normed(a, hid)
+            + block(d + 3 * hid * g, d, g)
+            + d
             + block(d, 3 * d, g)
-            + normed(d + embed, hid) + dense(hid, s)
-            + normed(d, hid) + normed(hid, hid) + dense(hid, s);
+            + normed(d + embed, hid)
+            + dense(hid, s)
+            + normed(d, hid)
+            + normed(hid, hid)
+            + dense(hid, s);
         // Decoder: sp0 (block, bspace 8), sp1 + norm, sp2, spnorm over channels, conv2/1/0 with
         // norms, imgout; vector MLP (3 layers on feat) + output layer.
         let grid = gh * gw * gc;

@@ -12,10 +12,14 @@ use super::{Parts, Setup, LEASE_WAIT};
 use crate::leasing::{Held, LeaseClient};
 
 pub(super) fn parts(s: &Setup, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Held)> {
-    anyhow::ensure!(s.opts.from_run.is_none() && !s.opts.init_same && s.opts.max_updates.is_none(), "--from-run, --init and --max-updates are for offline regimes");
+    anyhow::ensure!(
+        s.opts.from_run.is_none() && !s.opts.init_same && s.opts.max_updates.is_none(),
+        "--from-run, --init and --max-updates are for offline regimes"
+    );
     let dataset = s.config.learner.dataset.clone();
     let seed = s.opts.seed.unwrap_or(s.config.experiment.seed);
-    let held = leases.lease(transport, s.config.learner.slots, LeaseMode::Train { dataset: dataset.clone() }, LeaseAmount::Steps(u64::MAX), seed, LEASE_WAIT)?;
+    let held =
+        leases.lease(transport, s.config.learner.slots, LeaseMode::Train { dataset: dataset.clone() }, LeaseAmount::Steps(u64::MAX), seed, LEASE_WAIT)?;
     let g = &held.grant;
     let (batch_size, batch_length) = s.shape();
     let info = RunInfo {

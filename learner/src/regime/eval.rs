@@ -96,7 +96,8 @@ impl Evaluator {
         if rows == 0 || length < 2 {
             return BTreeMap::new();
         }
-        let fetched = self.reference.fetch(transport, dataset, view, BatchMode::Sample, (rows, length), 0, &self.info.obs, &self.info.action, agent.config().device);
+        let fetched =
+            self.reference.fetch(transport, dataset, view, BatchMode::Sample, (rows, length), 0, &self.info.obs, &self.info.action, agent.config().device);
         match fetched {
             Ok(Some(f)) => match ood::report(agent, &f.batch) {
                 Ok(r) => ood::mean_losses(&[r]),

@@ -133,7 +133,13 @@ impl HashLog {
     /// Opens the log for appending after `updates` entries (a resumed learner drops entries of
     /// updates its checkpoint does not hold).
     pub fn append_after(path: PathBuf, updates: u64) -> anyhow::Result<Self> {
-        let file = std::fs::OpenOptions::new().create(true).read(true).write(true).truncate(false).open(&path).with_context(|| format!("cannot open {}", path.display()))?;
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .read(true)
+            .write(true)
+            .truncate(false)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
         let len = file.metadata()?.len();
         if len > updates * 8 {
             file.set_len(updates * 8)?;
@@ -207,7 +213,11 @@ mod tests {
         assert!(!dir.join("metrics.jsonl.after-9").exists(), "nothing goes: no copy");
         assert_eq!(keep_jsonl(&path, "after-3", |l| l["env_steps"].as_u64() <= Some(3)).unwrap(), 2);
         assert_eq!(std::fs::read_to_string(dir.join("metrics.jsonl.after-3")).unwrap(), before);
-        let kept: Vec<u64> = std::fs::read_to_string(&path).unwrap().lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["env_steps"].as_u64().unwrap()).collect();
+        let kept: Vec<u64> = std::fs::read_to_string(&path)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["env_steps"].as_u64().unwrap())
+            .collect();
         assert_eq!(kept, [0, 1, 2, 3]);
         let _ = std::fs::remove_dir_all(&dir);
     }

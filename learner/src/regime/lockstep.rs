@@ -224,9 +224,8 @@ pub fn env_actions(actions: &Tensor, spec: &ActionSpec) -> anyhow::Result<Vec<Ve
         .map_err(|e| anyhow::anyhow!("the policy's actions {:?} are not a [K, A] float tensor: {e}", actions.size()))?;
     Ok(match *spec {
         ActionSpec::Discrete { .. } => rows,
-        ActionSpec::Continuous { low, high, .. } => rows
-            .into_iter()
-            .map(|r| r.into_iter().map(|a| low + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (high - low)).collect())
-            .collect(),
+        ActionSpec::Continuous { low, high, .. } => {
+            rows.into_iter().map(|r| r.into_iter().map(|a| low + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (high - low)).collect()).collect()
+        }
     })
 }

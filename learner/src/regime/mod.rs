@@ -215,10 +215,18 @@ impl<'a> Run<'a> {
         let (done_steps, next_eval) = (state.env_steps, state.next_eval);
         let gone = keep_jsonl(&folder.metrics(), &format!("after-{}", agent.updates()), |l| {
             let at = l["env_steps"].as_u64().unwrap_or(0);
-            if l["kind"] == "eval" { at < next_eval && state_exists } else { at <= done_steps && state_exists }
+            if l["kind"] == "eval" {
+                at < next_eval && state_exists
+            } else {
+                at <= done_steps && state_exists
+            }
         })?;
         if gone > 0 {
-            tracing::warn!(lines = gone, updates = agent.updates(), "metrics.jsonl: lines written after the checkpoint (by a run that was killed) are set aside in metrics.jsonl.after-<updates>");
+            tracing::warn!(
+                lines = gone,
+                updates = agent.updates(),
+                "metrics.jsonl: lines written after the checkpoint (by a run that was killed) are set aside in metrics.jsonl.after-<updates>"
+            );
         }
         Folder::write_json(&folder.run_info(), &parts.info)?;
         let _ = std::fs::remove_file(folder.summary());
@@ -276,7 +284,11 @@ impl<'a> Run<'a> {
     /// The regime's batch source, clock and interaction, and (Active) its train lease.
     fn parts(config: &Config, id: &str, opts: &Options, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Option<Held>)> {
         anyhow::ensure!(opts.regime == Regime::Passive || opts.interact == Interaction::Never, "--interact {} is for --regime passive", opts.interact);
-        anyhow::ensure!(matches!(opts.regime, Regime::Passive | Regime::PassiveSameWm) || opts.view == View::Full, "--view {} is for --regime passive (Tandem replays the Active's batches)", opts.view);
+        anyhow::ensure!(
+            matches!(opts.regime, Regime::Passive | Regime::PassiveSameWm) || opts.view == View::Full,
+            "--view {} is for --regime passive (Tandem replays the Active's batches)",
+            opts.view
+        );
         anyhow::ensure!(opts.view.overlay().is_none(), "--view {}: overlays are added by --interact, not named", opts.view);
         let setup = Setup { config, id, opts };
         Ok(match opts.regime {
@@ -296,7 +308,11 @@ impl<'a> Run<'a> {
         let active_dir = opts.from_run.clone().unwrap_or_else(|| config.experiment.run_dir.join("active"));
         if opts.init_same && !resuming {
             let init = Folder::new(active_dir.clone()).init();
-            anyhow::ensure!(init.join("meta.json").exists(), "--init same: {} holds no update-0 weights of the Active (init/meta.json); it is written when an Active starts fresh", init.display());
+            anyhow::ensure!(
+                init.join("meta.json").exists(),
+                "--init same: {} holds no update-0 weights of the Active (init/meta.json); it is written when an Active starts fresh",
+                init.display()
+            );
             agent.load(&init).with_context(|| format!("--init same: cannot load {}", init.display()))?;
             agent.set_seed(info.seed);
             tracing::info!(from = %init.display(), "starting from the Active's update-0 weights");
@@ -475,7 +491,14 @@ impl<'a> Run<'a> {
                     tracing::warn!(actor = %ended.grant.actor, "the train lease ended (actor restarted?); leasing again");
                     let seed = self.parts.info.seed ^ self.state.env_steps;
                     let dataset = self.parts.info.dataset.clone();
-                    let held = self.leases.lease(&self.transport, self.config.learner.slots, LeaseMode::Train { dataset }, LeaseAmount::Steps(u64::MAX), seed, LEASE_WAIT)?;
+                    let held = self.leases.lease(
+                        &self.transport,
+                        self.config.learner.slots,
+                        LeaseMode::Train { dataset },
+                        LeaseAmount::Steps(u64::MAX),
+                        seed,
+                        LEASE_WAIT,
+                    )?;
                     self.check_specs(&held)?;
                     self.train = Some(Lockstep::for_agent(&self.agent, held, PolicyMode::Explore, false));
                 } else {
@@ -485,7 +508,11 @@ impl<'a> Run<'a> {
                     if let (BatchSource::Sample { overlay, .. }, Some(own)) = (&mut self.parts.source, &self.parts.collect_dataset) {
                         *overlay = Some(own.clone());
                     }
-                    tracing::info!(added = self.state.collections.added_steps, env_steps = self.state.env_steps, "collection done; its data is sampled with the dataset from now on");
+                    tracing::info!(
+                        added = self.state.collections.added_steps,
+                        env_steps = self.state.env_steps,
+                        "collection done; its data is sampled with the dataset from now on"
+                    );
                 }
             } else if self.evaluating.as_ref().is_some_and(|e| e.lease_id() == id && !e.all_done()) {
                 tracing::warn!("the eval lease ended before its episodes finished; the evaluation is dropped");
@@ -500,7 +527,14 @@ impl<'a> Run<'a> {
         anyhow::ensure!(
             g.obs == i.obs && g.action == i.action,
             "actor {:?} serves {} ({:?}, {:?}); this learner trains on {} ({:?}, {:?}) from dataset {:?}: point it at an actor of that env",
-            g.actor, g.env, g.obs, g.action, i.env, i.obs, i.action, i.dataset
+            g.actor,
+            g.env,
+            g.obs,
+            g.action,
+            i.env,
+            i.obs,
+            i.action,
+            i.dataset
         );
         Ok(())
     }
@@ -532,7 +566,11 @@ impl<'a> Run<'a> {
                 }
             }
         }
-        if !self.finishing && self.train.is_none() && !self.parts.schedule.online && self.parts.schedule.fixed_due(&mut self.state.collections, self.state.env_steps) {
+        if !self.finishing
+            && self.train.is_none()
+            && !self.parts.schedule.online
+            && self.parts.schedule.fixed_due(&mut self.state.collections, self.state.env_steps)
+        {
             self.start_collection("the fixed schedule")?;
         }
         Ok(())
@@ -606,7 +644,11 @@ impl<'a> Run<'a> {
     /// so a restarted twin resumes within the frames its Active keeps.
     fn checkpoint_every(&self) -> u64 {
         let every = self.config.learner.checkpoint_every_updates;
-        if self.wm_follower.is_some() { every.min(wm_stream::TWIN_CHECKPOINT_EVERY) } else { every }
+        if self.wm_follower.is_some() {
+            every.min(wm_stream::TWIN_CHECKPOINT_EVERY)
+        } else {
+            every
+        }
     }
 
     /// One update; false when the source has no batch yet.
@@ -623,7 +665,16 @@ impl<'a> Run<'a> {
         let device = self.agent.config().device;
         let transport = &self.transport;
         let stop = || transport.termination_requested();
-        let fetched = self.parts.source.fetch(&mut self.batches, transport, self.agent.updates(), (b, t), &self.parts.info.obs, &self.parts.info.action, device, &stop)?;
+        let fetched = self.parts.source.fetch(
+            &mut self.batches,
+            transport,
+            self.agent.updates(),
+            (b, t),
+            &self.parts.info.obs,
+            &self.parts.info.action,
+            device,
+            &stop,
+        )?;
         let Some(fetched) = fetched else {
             self.follow_active()?;
             return Ok(false);
@@ -650,7 +701,8 @@ impl<'a> Run<'a> {
             e.1 += 1;
         }
         if u.is_multiple_of(self.config.learner.log_every_updates) {
-            let mut line = serde_json::json!({"kind": "train", "env_steps": self.state.env_steps, "updates": u, "seconds": self.started.elapsed().as_secs_f64()});
+            let mut line =
+                serde_json::json!({"kind": "train", "env_steps": self.state.env_steps, "updates": u, "seconds": self.started.elapsed().as_secs_f64()});
             for (k, (s, n)) in std::mem::take(&mut self.sums) {
                 line[k] = serde_json::json!(s / n as f64);
             }

@@ -91,7 +91,12 @@ impl WmPublisher {
         let layout = Layout::of(agent)?;
         let mut writer = StreamWriter::create(transport, &service(transport, learner), StreamOptions::for_world_models())?;
         writer.accept_only_when_asked();
-        tracing::info!(readers, bytes_per_update = layout.bytes + PREFIX, variables = layout.shapes.len(), "streaming the world model to tandem_same_wm learners");
+        tracing::info!(
+            readers,
+            bytes_per_update = layout.bytes + PREFIX,
+            variables = layout.shapes.len(),
+            "streaming the world model to tandem_same_wm learners"
+        );
         Ok(Self { writer: Some(writer), layout, readers: readers as usize, ready: false, waiting_since: Instant::now(), kept: VecDeque::new(), lost: None })
     }
 
@@ -114,13 +119,20 @@ impl WmPublisher {
             if back < missing && since.elapsed() < GIVE_UP {
                 self.lost = Some((missing - back, since));
                 if self.waiting_since.elapsed() > Duration::from_secs(30) {
-                    tracing::info!(missing = missing - back, waited_s = since.elapsed().as_secs(), "waiting for a restarted tandem_same_wm learner before the next update");
+                    tracing::info!(
+                        missing = missing - back,
+                        waited_s = since.elapsed().as_secs(),
+                        "waiting for a restarted tandem_same_wm learner before the next update"
+                    );
                     self.waiting_since = Instant::now();
                 }
                 return Ok(false);
             }
             if back < missing {
-                tracing::error!(missing = missing - back, "a tandem_same_wm learner did not come back within 10 minutes; training on without it (it cannot follow any more)");
+                tracing::error!(
+                    missing = missing - back,
+                    "a tandem_same_wm learner did not come back within 10 minutes; training on without it (it cannot follow any more)"
+                );
                 self.readers -= missing - back;
             }
             self.lost = None;
@@ -131,7 +143,11 @@ impl WmPublisher {
         writer.accept_readers(transport)?;
         if writer.readers().len() < self.readers {
             if self.waiting_since.elapsed() > Duration::from_secs(30) {
-                tracing::info!(connected = writer.readers().len(), wanted = self.readers, "waiting for tandem_same_wm learners (learner.world_model_readers) before the first update");
+                tracing::info!(
+                    connected = writer.readers().len(),
+                    wanted = self.readers,
+                    "waiting for tandem_same_wm learners (learner.world_model_readers) before the first update"
+                );
                 self.waiting_since = Instant::now();
             }
             return Ok(false);
@@ -209,7 +225,12 @@ impl WmPublisher {
         }
         let reached = writer.last_recipients();
         if reached < self.readers && self.lost.is_none() {
-            tracing::warn!(reached, readers = self.readers, updates, "a tandem_same_wm learner vanished (killed?): no further update until it is back (restart it on its folder: it resumes at its checkpoint)");
+            tracing::warn!(
+                reached,
+                readers = self.readers,
+                updates,
+                "a tandem_same_wm learner vanished (killed?): no further update until it is back (restart it on its folder: it resumes at its checkpoint)"
+            );
             self.lost = Some((self.readers - reached, Instant::now()));
             self.ready = false;
         }
@@ -324,7 +345,10 @@ impl WmFollower {
                     anyhow::ensure!(n >= update, "the Active stopped after {n} updates: it has no world model of update {update} to share");
                     // It published every update before it stopped: the frame is on its way or lost.
                     let since = *active_gone.get_or_insert_with(Instant::now);
-                    anyhow::ensure!(since.elapsed() < Duration::from_secs(10), "the Active stopped after {n} updates, but its world model of update {update} never arrived (did it give up on this learner?)");
+                    anyhow::ensure!(
+                        since.elapsed() < Duration::from_secs(10),
+                        "the Active stopped after {n} updates, but its world model of update {update} never arrived (did it give up on this learner?)"
+                    );
                 }
                 if logged.elapsed() > Duration::from_secs(30) {
                     tracing::info!(update, active = %self.active.dir.display(), "waiting for the Active's world model of this update");
@@ -333,10 +357,17 @@ impl WmFollower {
                 continue;
             };
             let p = frame.payload();
-            anyhow::ensure!(frame.header().kind == PayloadKind::WorldModel as u16 && p.len() == PREFIX + self.layout.bytes,
-                "the world-model stream sent a frame of {} bytes; this learner's world model is {} bytes (another preset or env?)", p.len(), PREFIX + self.layout.bytes);
+            anyhow::ensure!(
+                frame.header().kind == PayloadKind::WorldModel as u16 && p.len() == PREFIX + self.layout.bytes,
+                "the world-model stream sent a frame of {} bytes; this learner's world model is {} bytes (another preset or env?)",
+                p.len(),
+                PREFIX + self.layout.bytes
+            );
             let hash = u64::from_le_bytes(p[..8].try_into().expect("8 bytes"));
-            anyhow::ensure!(hash == self.layout.hash, "the Active's world model has another layout (names or shapes) than this learner's: give it the Active's preset and env");
+            anyhow::ensure!(
+                hash == self.layout.hash,
+                "the Active's world model has another layout (names or shapes) than this learner's: give it the Active's preset and env"
+            );
             let theirs = u64::from_le_bytes(p[8..16].try_into().expect("8 bytes"));
             if theirs < update {
                 continue;

@@ -61,6 +61,10 @@ impl Task for BallInCup {
         let size = sim.model().site_size()[self.target];
         let ball_size = sim.model().geom_size()[self.ball_geom][0];
         let inside = (target[0] - ball[0]).abs() < size[0] - ball_size && (target[2] - ball[2]).abs() < size[2] - ball_size;
-        if inside { 1.0 } else { 0.0 }
+        if inside {
+            1.0
+        } else {
+            0.0
+        }
     }
 }

@@ -26,10 +26,8 @@ struct Cheetah {
 impl Task for Cheetah {
     fn initialize_episode(&mut self, sim: &mut Sim, rng: &mut Rng) {
         let m = sim.model();
-        let limited: Vec<(usize, [f64; 2])> = (0..m.njnt() as usize)
-            .filter(|&j| m.jnt_limited()[j])
-            .map(|j| (m.jnt_qposadr()[j] as usize, m.jnt_range()[j]))
-            .collect();
+        let limited: Vec<(usize, [f64; 2])> =
+            (0..m.njnt() as usize).filter(|&j| m.jnt_limited()[j]).map(|j| (m.jnt_qposadr()[j] as usize, m.jnt_range()[j])).collect();
         for (adr, [lo, hi]) in limited {
             sim.data.qpos_mut()[adr] = rng.uniform(lo, hi);
         }

@@ -108,7 +108,11 @@ impl Task for Finger {
     }
 
     fn reward(&self, sim: &Sim) -> f64 {
-        if self.dist_to_target(sim) <= 0.0 { 1.0 } else { 0.0 }
+        if self.dist_to_target(sim) <= 0.0 {
+            1.0
+        } else {
+            0.0
+        }
     }
 
     fn randomised_fields(&self) -> &'static [(ModelField, &'static str)] {

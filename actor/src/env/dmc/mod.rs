@@ -308,9 +308,8 @@ impl Sim {
 pub(crate) fn randomize_limited_and_rotational_joints(sim: &mut Sim, rng: &mut Rng) {
     use mujoco_rs::wrappers::mj_model::MjtJoint;
     let m = sim.model();
-    let joints: Vec<(MjtJoint, bool, [f64; 2], usize)> = (0..m.njnt() as usize)
-        .map(|j| (m.jnt_type()[j], m.jnt_limited()[j], m.jnt_range()[j], m.jnt_qposadr()[j] as usize))
-        .collect();
+    let joints: Vec<(MjtJoint, bool, [f64; 2], usize)> =
+        (0..m.njnt() as usize).map(|j| (m.jnt_type()[j], m.jnt_limited()[j], m.jnt_range()[j], m.jnt_qposadr()[j] as usize)).collect();
     let qpos = sim.data.qpos_mut();
     for (kind, limited, [lo, hi], adr) in joints {
         match (kind, limited) {
@@ -544,8 +543,7 @@ impl DmcEnv {
         check("act", start.act.len(), d.act().len())?;
         check("qacc_warmstart", start.qacc_warmstart.len(), d.qacc_warmstart().len())?;
         let fields = self.task.randomised_fields();
-        let given: Vec<(&str, &str)> =
-            start.task.iter().flat_map(|(f, elements)| elements.keys().map(move |n| (f.as_str(), n.as_str()))).collect();
+        let given: Vec<(&str, &str)> = start.task.iter().flat_map(|(f, elements)| elements.keys().map(move |n| (f.as_str(), n.as_str()))).collect();
         let wanted: Vec<(&str, &str)> = fields.iter().map(|(f, n)| (f.key(), *n)).collect();
         if let Some(extra) = given.iter().find(|g| !wanted.contains(g)) {
             return Err(format!("dmc/{} does not randomise {}[{:?}]; it randomises {wanted:?}", self.name, extra.0, extra.1));

@@ -16,9 +16,9 @@
 use std::path::Path;
 
 use mujoco_rs::prelude::SpecObject;
-use mujoco_rs::wrappers::SpecElement;
 use mujoco_rs::wrappers::mj_editing::MjSpec;
 use mujoco_rs::wrappers::mj_model::{MjtJoint, MjtObjBase, MjtSensor};
+use mujoco_rs::wrappers::SpecElement;
 
 use super::rewards::{tolerance, Sigmoid};
 use super::{normalised, Built, Rng, Sim, Task};
@@ -42,8 +42,7 @@ fn run_model(suite: &Path) -> Result<mujoco_rs::wrappers::MjModel, String> {
     }
     deleted(unsafe { spec.body_mut("ball").ok_or_else(|| missing("body", "ball"))?.delete() })?;
     deleted(unsafe { spec.site_mut("target").ok_or_else(|| missing("site", "target"))?.delete() })?;
-    let rangefinders =
-        spec.sensor_iter().filter(|s| s.type_() == MjtSensor::mjSENS_RANGEFINDER).map(|s| s.name().to_owned()).collect::<Vec<String>>();
+    let rangefinders = spec.sensor_iter().filter(|s| s.type_() == MjtSensor::mjSENS_RANGEFINDER).map(|s| s.name().to_owned()).collect::<Vec<String>>();
     for name in rangefinders {
         deleted(unsafe { spec.sensor_mut(&name).ok_or_else(|| missing("sensor", &name))?.delete() })?;
     }

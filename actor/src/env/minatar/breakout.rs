@@ -67,14 +67,7 @@ impl Game for Breakout {
 
     fn new(_ramping: bool, dice: &mut Dice) -> Self {
         let col = if dice.below(2) == 0 { 0 } else { LAST };
-        let mut game = Self {
-            paddle: 4,
-            ball: (col, 3),
-            velocity: (if col == 0 { 1 } else { -1 }, 1),
-            trail: (col, 3),
-            bricks: [0; GRID],
-            struck: false,
-        };
+        let mut game = Self { paddle: 4, ball: (col, 3), velocity: (if col == 0 { 1 } else { -1 }, 1), trail: (col, 3), bricks: [0; GRID], struck: false };
         game.refill();
         game
     }

@@ -72,8 +72,7 @@ pub use seaquest::Seaquest;
 pub use space_invaders::SpaceInvaders;
 
 /// Env ids of this family that this build hosts.
-pub const IDS: &[&str] =
-    &["minatar/asterix", "minatar/breakout", "minatar/freeway", "minatar/seaquest", "minatar/space_invaders"];
+pub const IDS: &[&str] = &["minatar/asterix", "minatar/breakout", "minatar/freeway", "minatar/seaquest", "minatar/space_invaders"];
 
 /// Channel names per game, in the reference order, by game name.
 pub const CHANNELS: &[(&str, &[&str])] = &[
@@ -507,13 +506,7 @@ impl<G: Game> MinAtar<G> {
         if over || truncated {
             self.ended = Some(over);
         }
-        StepInfo {
-            reward: reward as f32,
-            discount: if over { 0.0 } else { 1.0 },
-            is_first: false,
-            is_last: over || truncated,
-            is_terminal: over,
-        }
+        StepInfo { reward: reward as f32, discount: if over { 0.0 } else { 1.0 }, is_first: false, is_last: over || truncated, is_terminal: over }
     }
 }
 
@@ -578,8 +571,7 @@ mod tests {
 
     #[test]
     fn action_indices_are_rounded_and_clamped_and_nan_is_a_no_op() {
-        let cases =
-            [(&[0.4f32][..], Action::Noop), (&[0.6], Action::Left), (&[4.9], Action::Fire), (&[17.0], Action::Fire)];
+        let cases = [(&[0.4f32][..], Action::Noop), (&[0.6], Action::Left), (&[4.9], Action::Fire), (&[17.0], Action::Fire)];
         for (a, expect) in cases {
             assert_eq!(Action::from_env_action(a), expect, "{a:?}");
         }

@@ -299,18 +299,8 @@ impl Seaquest {
 }
 
 impl Game for Seaquest {
-    const CHANNELS: &'static [&'static str] = &[
-        "sub_front",
-        "sub_back",
-        "friendly_bullet",
-        "trail",
-        "enemy_bullet",
-        "enemy_fish",
-        "enemy_sub",
-        "oxygen_guage",
-        "diver_guage",
-        "diver",
-    ];
+    const CHANNELS: &'static [&'static str] =
+        &["sub_front", "sub_back", "friendly_bullet", "trail", "enemy_bullet", "enemy_fish", "enemy_sub", "oxygen_guage", "diver_guage", "diver"];
     /// Gauges, trail, diver, fish, enemy sub, enemy bullet, friendly bullet, sub back, sub front.
     const DRAW_ORDER: &'static [usize] = &[7, 8, 3, 9, 5, 6, 4, 2, 1, 0];
 
@@ -496,9 +486,7 @@ mod tests {
 
     #[test]
     fn an_enemy_spawn_is_dropped_in_a_row_with_an_enemy_heading_the_other_way() {
-        for (existing_rightward, spawn_rightward, kept) in
-            [(true, true, true), (true, false, false), (false, true, false), (false, false, true)]
-        {
+        for (existing_rightward, spawn_rightward, kept) in [(true, true, true), (true, false, false), (false, true, false), (false, false, true)] {
             let (mut g, _) = calm();
             g.enemy_subs.push(swimmer(5, 6, existing_rightward, 3));
             // A seed whose draws (direction, kind, row) give this direction and row 6.

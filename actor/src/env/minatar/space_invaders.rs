@@ -71,8 +71,7 @@ impl SpaceInvaders {
 }
 
 impl Game for SpaceInvaders {
-    const CHANNELS: &'static [&'static str] =
-        &["cannon", "alien", "alien_left", "alien_right", "friendly_bullet", "enemy_bullet"];
+    const CHANNELS: &'static [&'static str] = &["cannon", "alien", "alien_left", "alien_right", "friendly_bullet", "enemy_bullet"];
     /// Alien, its direction (which colours it), friendly bullet, enemy bullet, cannon.
     const DRAW_ORDER: &'static [usize] = &[1, 2, 3, 4, 5, 0];
 

@@ -20,11 +20,7 @@ use crate::env::Env;
 
 fn python() -> PathBuf {
     let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/venv/bin/python");
-    assert!(
-        python.exists(),
-        "{} is missing: the MinAtar reference check needs the project venv; run deploy/bootstrap",
-        python.display()
-    );
+    assert!(python.exists(), "{} is missing: the MinAtar reference check needs the project venv; run deploy/bootstrap", python.display());
     python
 }
 
@@ -40,12 +36,7 @@ fn bits<G: Game>(env: &mut MinAtar<G>) -> String {
 }
 
 /// Plays `episodes` episodes (at most `max_steps` each) under `policy`, recording the game's draws.
-fn play<G: Game>(
-    ramping: bool,
-    episodes: u64,
-    max_steps: usize,
-    mut policy: impl FnMut(&mut SplitMix64, &Grid) -> usize,
-) -> Vec<Episode> {
+fn play<G: Game>(ramping: bool, episodes: u64, max_steps: usize, mut policy: impl FnMut(&mut SplitMix64, &Grid) -> usize) -> Vec<Episode> {
     let settings = Settings { sticky_action_prob: 0.0, difficulty_ramping: ramping, time_limit: None };
     let mut env = MinAtar::<G>::new(settings, ObsMode::Proprio);
     env.dice.log = Some(Vec::new());
@@ -83,13 +74,8 @@ fn replay_in_reference(game: &str, ramping: bool, episodes: &[Episode]) -> Value
             "actions": e.actions,
         })).collect::<Vec<_>>(),
     });
-    let mut child = Command::new(python())
-        .arg(&script)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start the reference replay");
+    let mut child =
+        Command::new(python()).arg(&script).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().expect("start the reference replay");
     let input = serde_json::to_vec(&job).unwrap();
     let mut stdin = child.stdin.take().unwrap();
     let writer = std::thread::spawn(move || stdin.write_all(&input));
@@ -105,10 +91,8 @@ fn describe(bits: &str, channels: &[&str]) -> String {
         .iter()
         .enumerate()
         .map(|(ch, name)| {
-            let cells: Vec<String> = (0..100)
-                .filter(|cell| bits.as_bytes()[cell * c + ch] == b'1')
-                .map(|cell| format!("({},{})", cell / 10, cell % 10))
-                .collect();
+            let cells: Vec<String> =
+                (0..100).filter(|cell| bits.as_bytes()[cell * c + ch] == b'1').map(|cell| format!("({},{})", cell / 10, cell % 10)).collect();
             format!("  {name}: {}", cells.join(" "))
         })
         .collect::<Vec<_>>()
@@ -116,13 +100,7 @@ fn describe(bits: &str, channels: &[&str]) -> String {
 }
 
 /// Plays and replays; panics at the first frame that differs, showing both grids.
-fn check<G: Game>(
-    game: &str,
-    ramping: bool,
-    episodes: u64,
-    max_steps: usize,
-    policy: impl FnMut(&mut SplitMix64, &Grid) -> usize,
-) {
+fn check<G: Game>(game: &str, ramping: bool, episodes: u64, max_steps: usize, policy: impl FnMut(&mut SplitMix64, &Grid) -> usize) {
     let ours = play::<G>(ramping, episodes, max_steps, policy);
     let theirs = replay_in_reference(game, ramping, &ours);
     let names: Vec<&str> = theirs["channels"].as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
@@ -197,9 +175,7 @@ fn asterix_dodger(rng: &mut SplitMix64, g: &Grid) -> usize {
 
 /// Breakout: moves the paddle to where the ball will come down, with some random moves.
 fn breakout_tracker(rng: &mut SplitMix64, g: &Grid) -> usize {
-    let (Some(&(_, paddle)), Some(&(row, col)), Some(&(trail_row, trail_col))) =
-        (g.active(0).first(), g.active(1).first(), g.active(2).first())
-    else {
+    let (Some(&(_, paddle)), Some(&(row, col)), Some(&(trail_row, trail_col))) = (g.active(0).first(), g.active(1).first(), g.active(2).first()) else {
         return uniform(rng, g);
     };
     if rng.below(50) == 0 {
