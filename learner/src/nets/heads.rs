@@ -131,7 +131,8 @@ mod tests {
     /// `embodied/jax/heads.py::Head.symexp_twohot` and `outs.py::TwoHot.pred`/`loss`), restated
     /// with numpy in float32: bins `symexp(linspace(-20, 0, 128))` mirrored, logits
     /// `l_k = 3 sin(0.37 k) − 0.2 |k − 127|`, plus 6 at k = 140; `pred` the symmetric weighted
-    /// sum, `loss(y)` the cross-entropy of y's two-hot in raw space.
+    /// sum, `loss(y)` the cross-entropy of y's two-hot in raw space (`learner/reference/twohot_golden.py`
+    /// prints them).
     #[test]
     fn two_hot_bins_prediction_and_loss_match_the_reference() {
         let vs = nn::VarStore::new(Device::Cpu);
