@@ -81,14 +81,27 @@ impl HeartbeatThread {
             .spawn(move || {
                 let run = || -> Result<(), LeaseError> {
                     let transport = Transport::open(&ns, &format!("{}-heartbeat", services::learner_process(&learner)))?;
+                    // A heartbeat to a server that is gone is given up after 2 s (the next one goes to
+                    // whichever server comes back), so dropping this thread never waits long.
                     let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?
-                        .fail_without_server(proto::transport::SERVER_RESTART_GRACE);
+                        .fail_without_server(4 * HEARTBEAT_EVERY);
                     let mut id = 0u64;
+                    let mut answered = true;
                     while !flag.load(std::sync::atomic::Ordering::Relaxed) {
                         id += 1;
                         let body = control::encode(id, &Request::Heartbeat { learner: learner.clone(), instance: proto::transport::process_instance() });
-                        if let Err(e) = client.call(&transport, &body, CONTROL_TIMEOUT) {
-                            tracing::warn!(error = %e, "a heartbeat got no answer");
+                        match client.call(&transport, &body, CONTROL_TIMEOUT) {
+                            Ok(_) if !answered => {
+                                tracing::info!("heartbeats are answered again");
+                                answered = true;
+                            }
+                            Ok(_) => {}
+                            // Once per outage, not every half second.
+                            Err(e) if answered => {
+                                tracing::warn!(error = %e, "a heartbeat got no answer");
+                                answered = false;
+                            }
+                            Err(_) => {}
                         }
                         std::thread::sleep(HEARTBEAT_EVERY);
                     }
