@@ -452,7 +452,7 @@ fn import_into(from: &Path, dir: &Path, name: &str, env: &proto::envs::EnvSpec, 
                 .expect("payload sized from its meta");
             let mut header = FrameHeader::new(PayloadKind::Step, payload.len() as u32);
             header.seq = i as u64;
-            if writer.append(0, slot as u32, &header, &payload) {
+            if writer.append(0, slot as u32, &header, &payload)? {
                 writer.write_chunk(false)?;
             }
             steps += 1;

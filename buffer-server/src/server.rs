@@ -514,6 +514,7 @@ impl BufferServer {
         while handled < limit {
             let (n, full) = match self.drain_until_full(name, limit - handled) {
                 Ok(v) => v,
+                Err(ServerError::Store(e)) => return Err(e.into()),
                 Err(e) => {
                     tracing::error!(actor = name, error = %e, "step stream failed; dropping the actor");
                     self.actors.remove(name);
@@ -535,7 +536,8 @@ impl BufferServer {
 
     /// Appends frames until the chunk is full, the stream is empty or `limit` is reached.
     /// Returns (frames handled, chunk full).
-    fn drain_until_full(&mut self, name: &str, limit: usize) -> Result<(usize, bool), TransportError> {
+    /// A failed stream is a [`ServerError::Transport`]; failed storage a [`ServerError::Store`].
+    fn drain_until_full(&mut self, name: &str, limit: usize) -> Result<(usize, bool), ServerError> {
         let Some(actor) = self.actors.get_mut(name) else { return Ok((0, false)) };
         let Some(ActorStream::Reading(reader)) = &mut actor.stream else { return Ok((0, false)) };
         let ds = self.datasets.get_mut(&actor.registration.dataset).expect("registered actors have a dataset");
@@ -570,7 +572,7 @@ impl BufferServer {
             actor.next_seq[slot] = header.seq + 1;
             ds.next_seq.insert((actor.source, slot as u32), header.seq + 1);
             self.metrics.received.inc();
-            if ds.writer.append(actor.source, slot as u32, &header, frame.payload()) {
+            if ds.writer.append(actor.source, slot as u32, &header, frame.payload())? {
                 return Ok((handled, true));
             }
         }

@@ -347,19 +347,48 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
 }
 
 /// Appends records to a dataset's newest segment.
+///
+/// A chunk is written as its records come: its place in the file starts with a placeholder header
+/// (zeros, never a valid chunk), the records follow (gathered into writes of about a MiB), and [`DatasetWriter::write_chunk`] puts the real
+/// header (count, length, CRC) in the placeholder's place. Until then the chunk reads as a torn
+/// tail, which the next open truncates: a record counts as stored only once its chunk is whole.
 pub struct DatasetWriter {
     dir: PathBuf,
     segment_index: u32,
     file: File,
+    /// Bytes in the segment file, the open chunk's written part included.
     file_len: u64,
     fsync: FsyncPolicy,
     chunk_records: u32,
-    body: Vec<u8>,
+    /// File offset of the open chunk's header; `None` between chunks.
+    chunk_start: Option<u64>,
+    /// Bytes of the open chunk not written yet.
+    gathered: Vec<u8>,
+    /// Bytes of the open chunk's body so far (written and gathered).
+    body_len: usize,
+    crc: crc32fast::Hasher,
     count: u32,
-    /// (source, slot, seq, offset of the frame within `body`, frame length, is_last) of buffered records.
+    /// (source, slot, seq, offset of the frame within the chunk body, frame length, is_last) of
+    /// the open chunk's records.
     pending: Vec<(u16, u32, u64, u32, u32, bool)>,
     /// A segment past this size is closed and the next begun.
     segment_bytes: u64,
+    /// A write of the open chunk failed: the chunk is incomplete and nothing more is appended.
+    failed: Option<String>,
+}
+
+/// Gathered records are written once they reach this many bytes: large writes into the page cache
+/// cost far less per byte than one per record (`bench ingest`: ~2x a subscriber writing each step
+/// on its own), and the gather buffer stays small whatever the chunk size.
+const GATHER_BYTES: usize = 1 << 20;
+
+fn chunk_header(count: u32, body_len: usize, crc: u32) -> [u8; CHUNK_HEADER_BYTES] {
+    let mut header = [0u8; CHUNK_HEADER_BYTES];
+    header[0..4].copy_from_slice(&CHUNK_MAGIC.to_le_bytes());
+    header[4..8].copy_from_slice(&count.to_le_bytes());
+    header[8..12].copy_from_slice(&(body_len as u32).to_le_bytes());
+    header[12..16].copy_from_slice(&crc.to_le_bytes());
+    header
 }
 
 impl DatasetWriter {
@@ -417,10 +446,14 @@ impl DatasetWriter {
                 file_len,
                 fsync,
                 chunk_records: chunk_records.max(1),
-                body: Vec::new(),
+                chunk_start: None,
+                gathered: Vec::new(),
+                body_len: 0,
+                crc: crc32fast::Hasher::new(),
                 count: 0,
                 pending: Vec::new(),
                 segment_bytes: SEGMENT_BYTES,
+                failed: None,
             },
             report,
         ))
@@ -431,50 +464,63 @@ impl DatasetWriter {
         self.segment_bytes = bytes.max(SEGMENT_MAGIC.len() as u64);
     }
 
-    /// Buffers one record of `slot`; returns true when the chunk is full and should be written.
-    pub fn append(&mut self, source: u16, slot: u32, header: &FrameHeader, payload: &[u8]) -> bool {
-        let frame_len = (FRAME_HEADER_BYTES + payload.len()) as u32;
+    /// Appends one record of `slot` to the open chunk (beginning one if none is open); returns true
+    /// when the chunk is full and should be finished with [`DatasetWriter::write_chunk`].
+    pub fn append(&mut self, source: u16, slot: u32, header: &FrameHeader, payload: &[u8]) -> Result<bool, StoreError> {
+        self.check_failed()?;
+        if self.chunk_start.is_none() {
+            self.begin_chunk()?;
+        }
+        let frame_len = FRAME_HEADER_BYTES + payload.len();
         let is_last = StepView::decode(payload).is_ok_and(|s| s.meta.is_last());
-        self.pending.push((source, slot, header.seq, (self.body.len() + RECORD_PREFIX_BYTES) as u32, frame_len, is_last));
-        self.body.extend_from_slice(&source.to_le_bytes());
-        self.body.extend_from_slice(&0u16.to_le_bytes());
-        self.body.extend_from_slice(&((FRAME_HEADER_BYTES + payload.len()) as u32).to_le_bytes());
-        self.body.extend_from_slice(&header.to_bytes());
-        self.body.extend_from_slice(payload);
+        self.pending.push((source, slot, header.seq, (self.body_len + RECORD_PREFIX_BYTES) as u32, frame_len as u32, is_last));
+        let mut prefix = [0u8; RECORD_PREFIX_BYTES + FRAME_HEADER_BYTES];
+        prefix[0..2].copy_from_slice(&source.to_le_bytes());
+        prefix[4..8].copy_from_slice(&(frame_len as u32).to_le_bytes());
+        prefix[RECORD_PREFIX_BYTES..].copy_from_slice(&header.to_bytes());
+        self.crc.update(&prefix);
+        self.crc.update(payload);
+        self.body_len += prefix.len() + payload.len();
+        self.gathered.extend_from_slice(&prefix);
+        self.gathered.extend_from_slice(payload);
+        if self.gathered.len() >= GATHER_BYTES {
+            self.write_gathered()?;
+        }
         self.count += 1;
-        self.count >= self.chunk_records
+        Ok(self.count >= self.chunk_records)
     }
 
-    /// Records buffered but not yet written.
+    /// Records of the open chunk (not stored until it is written).
     pub fn buffered(&self) -> u32 {
         self.count
     }
 
-    /// Writes the buffered records as one chunk; with `durable` (or the `chunk` policy) fsyncs it.
-    /// Returns the records it wrote, with their locations.
+    /// Finishes the open chunk: writes what is gathered and the chunk's header; with `durable` (or
+    /// the `chunk` policy) fsyncs it. Returns the records it stored, with their locations.
     pub fn write_chunk(&mut self, durable: bool) -> Result<Vec<WrittenRecord>, StoreError> {
-        if self.count == 0 {
+        self.check_failed()?;
+        let Some(start) = self.chunk_start.filter(|_| self.count > 0) else {
             if durable {
                 self.sync()?;
             }
             return Ok(Vec::new());
+        };
+        let header = chunk_header(self.count, self.body_len, std::mem::take(&mut self.crc).finalize());
+        if start == self.file_len {
+            // Nothing of the chunk reached the file yet: header and records go in one write.
+            self.gathered[..CHUNK_HEADER_BYTES].copy_from_slice(&header);
+            self.write_gathered()?;
+        } else {
+            self.write_gathered()?;
+            use std::os::unix::fs::FileExt;
+            let written = self.file.write_all_at(&header, start);
+            written.map_err(|e| self.fail(e))?;
         }
-        if self.file_len > self.segment_bytes {
-            self.roll()?;
-        }
-        let path = segment_path(&self.dir, self.segment_index);
-        let mut header = [0u8; CHUNK_HEADER_BYTES];
-        header[0..4].copy_from_slice(&CHUNK_MAGIC.to_le_bytes());
-        header[4..8].copy_from_slice(&self.count.to_le_bytes());
-        header[8..12].copy_from_slice(&(self.body.len() as u32).to_le_bytes());
-        header[12..16].copy_from_slice(&crc32fast::hash(&self.body).to_le_bytes());
-        self.file.write_all(&header).and_then(|_| self.file.write_all(&self.body)).map_err(io_err(&path))?;
-        let body_offset = self.file_len + CHUNK_HEADER_BYTES as u64;
-        self.file_len += (CHUNK_HEADER_BYTES + self.body.len()) as u64;
         if durable || self.fsync == FsyncPolicy::Chunk {
             self.sync()?;
         }
         let segment = self.segment_index;
+        let body_offset = start + CHUNK_HEADER_BYTES as u64;
         let written = self
             .pending
             .drain(..)
@@ -486,9 +532,52 @@ impl DatasetWriter {
                 is_last,
             })
             .collect();
-        self.body.clear();
+        self.chunk_start = None;
+        self.body_len = 0;
         self.count = 0;
         Ok(written)
+    }
+
+    /// Opens a chunk at the end of the segment (rolling to a new segment if this one is full): its
+    /// placeholder header is the first gathered bytes.
+    fn begin_chunk(&mut self) -> Result<(), StoreError> {
+        if self.file_len > self.segment_bytes {
+            self.roll()?;
+        }
+        self.chunk_start = Some(self.file_len);
+        self.gathered.clear();
+        self.gathered.extend_from_slice(&[0u8; CHUNK_HEADER_BYTES]);
+        self.body_len = 0;
+        self.crc = crc32fast::Hasher::new();
+        Ok(())
+    }
+
+    /// Writes the gathered bytes at the end of the segment.
+    fn write_gathered(&mut self) -> Result<(), StoreError> {
+        let written = self.file.write_all(&self.gathered);
+        written.map_err(|e| self.fail(e))?;
+        self.file_len += self.gathered.len() as u64;
+        self.gathered.clear();
+        Ok(())
+    }
+
+    /// Marks the writer failed after a write error of the open chunk, and names the file.
+    fn fail(&mut self, source: io::Error) -> StoreError {
+        let path = segment_path(&self.dir, self.segment_index);
+        self.failed = Some(format!("{}: {source}", path.display()));
+        StoreError::Io { path, source }
+    }
+
+    fn check_failed(&self) -> Result<(), StoreError> {
+        match &self.failed {
+            None => Ok(()),
+            Some(what) => Err(StoreError::Meta {
+                path: segment_path(&self.dir, self.segment_index),
+                detail: format!(
+                    "an earlier write failed ({what}); its chunk is incomplete and is cut off when the dataset is next opened: restart the buffer-server"
+                ),
+            }),
+        }
     }
 
     fn sync(&mut self) -> Result<(), StoreError> {
@@ -496,12 +585,20 @@ impl DatasetWriter {
         self.file.sync_data().map_err(io_err(&path))
     }
 
+    /// Closes the segment and begins the next. Unless the policy is `never`, the closed segment is
+    /// synced (a clean shutdown syncs only the newest) and so is the folder's entry of the new one.
     fn roll(&mut self) -> Result<(), StoreError> {
-        self.sync()?;
+        let durable = self.fsync != FsyncPolicy::Never;
+        if durable {
+            self.sync()?;
+        }
         self.segment_index += 1;
         let path = segment_path(&self.dir, self.segment_index);
         let mut file = OpenOptions::new().create_new(true).write(true).open(&path).map_err(io_err(&path))?;
         file.write_all(SEGMENT_MAGIC).map_err(io_err(&path))?;
+        if durable {
+            sync_dir(&self.dir)?;
+        }
         self.file = file;
         self.file_len = SEGMENT_MAGIC.len() as u64;
         Ok(())
@@ -538,7 +635,7 @@ mod tests {
         let dir = tmpdir("order");
         let (mut w, _) = DatasetWriter::open(&dir, 3, FsyncPolicy::Chunk).unwrap();
         for i in 0..7u64 {
-            if w.append((i % 2) as u16, 0, &header(i, 2), &[i as u8, 1]) {
+            if w.append((i % 2) as u16, 0, &header(i, 2), &[i as u8, 1]).unwrap() {
                 assert_eq!(w.write_chunk(false).unwrap().len(), 3);
             }
         }
@@ -558,8 +655,8 @@ mod tests {
     fn written_locations_point_at_the_frames_in_the_file() {
         let dir = tmpdir("locs");
         let (mut w, _) = DatasetWriter::open(&dir, 2, FsyncPolicy::Never).unwrap();
-        w.append(3, 1, &header(10, 3), &[7, 8, 9]);
-        w.append(3, 2, &header(11, 1), &[5]);
+        w.append(3, 1, &header(10, 3), &[7, 8, 9]).unwrap();
+        w.append(3, 2, &header(11, 1), &[5]).unwrap();
         let written = w.write_chunk(false).unwrap();
         let bytes = fs::read(segments(&dir).unwrap().pop().unwrap()).unwrap();
         for (r, payload) in written.iter().zip([&[7u8, 8, 9][..], &[5]]) {
@@ -579,7 +676,7 @@ mod tests {
         let dir = tmpdir("torn");
         let (mut w, _) = DatasetWriter::open(&dir, 2, FsyncPolicy::Chunk).unwrap();
         for i in 0..4u64 {
-            if w.append(0, 0, &header(i, 1), &[i as u8]) {
+            if w.append(0, 0, &header(i, 1), &[i as u8]).unwrap() {
                 w.write_chunk(false).unwrap();
             }
         }
@@ -594,9 +691,42 @@ mod tests {
         let (mut w, report) = DatasetWriter::open(&dir, 2, FsyncPolicy::Chunk).unwrap();
         assert_eq!((report.records, report.torn_tail_bytes), (4, 9));
         assert_eq!(fs::metadata(&seg).unwrap().len(), good);
-        w.append(0, 0, &header(4, 1), &[4]);
+        w.append(0, 0, &header(4, 1), &[4]).unwrap();
         w.write_chunk(true).unwrap();
         assert_eq!(read_all(&dir).iter().map(|r| r.1).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_chunk_still_open_when_the_writer_dies_reads_as_a_torn_tail_and_only_whole_chunks_come_back() {
+        let dir = tmpdir("open-chunk");
+        let (mut w, _) = DatasetWriter::open(&dir, 8, FsyncPolicy::Never).unwrap();
+        // Four of these pass the gather size: each chunk reaches the file before it is finished.
+        let big = vec![5u8; 300 << 10];
+        for i in 0..4u64 {
+            assert!(!w.append(0, 0, &header(i, big.len()), &big).unwrap());
+        }
+        let seg = segments(&dir).unwrap().pop().unwrap();
+        assert!(fs::metadata(&seg).unwrap().len() > 1 << 20, "the open chunk is partly written");
+        assert_eq!(scan_segment(&seg, |_| {}).unwrap().records, 0, "an unfinished chunk holds no record");
+        assert_eq!(w.write_chunk(false).unwrap().len(), 4);
+        let whole = fs::metadata(&seg).unwrap().len();
+        for i in 4..8u64 {
+            w.append(0, 0, &header(i, big.len()), &big).unwrap();
+        }
+        assert!(fs::metadata(&seg).unwrap().len() > whole);
+        // As a kill -9 leaves it: the second chunk has its placeholder header only.
+        drop(w);
+        let report = scan_segment(&seg, |_| {}).unwrap();
+        assert_eq!((report.records, report.valid_end), (4, whole));
+        assert!(report.damaged.is_empty() && report.torn_tail_bytes > 0, "{report:?}");
+        let (mut w, _) = DatasetWriter::open(&dir, 8, FsyncPolicy::Never).unwrap();
+        assert_eq!(fs::metadata(&seg).unwrap().len(), whole, "the torn tail is cut");
+        w.append(0, 0, &header(4, 1), &[9]).unwrap();
+        w.write_chunk(true).unwrap();
+        let got = read_all(&dir);
+        assert_eq!(got.iter().map(|r| r.1).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
+        assert!(got[..4].iter().all(|r| r.2 == big) && got[4].2 == [9]);
         let _ = fs::remove_dir_all(&dir);
     }
 
@@ -607,7 +737,7 @@ mod tests {
         let dir = tmpdir(name);
         let (mut w, _) = DatasetWriter::open(&dir, 1, FsyncPolicy::Never).unwrap();
         for i in 0..3u64 {
-            w.append(0, 0, &header(i, 4), &[1, 2, 3, 4]);
+            w.append(0, 0, &header(i, 4), &[1, 2, 3, 4]).unwrap();
             w.write_chunk(false).unwrap();
         }
         drop(w);
@@ -648,7 +778,7 @@ mod tests {
         assert!(err.contains(&seg.display().to_string()) && err.contains(&format!("offset {at}")) && err.contains("on_damage"), "{err}");
         assert_eq!(fs::read(&seg).unwrap(), before, "nothing truncated");
         let (mut w, _) = DatasetWriter::open_with(&dir, 1, FsyncPolicy::Chunk, true).unwrap();
-        w.append(0, 0, &header(3, 4), &[1, 2, 3, 4]);
+        w.append(0, 0, &header(3, 4), &[1, 2, 3, 4]).unwrap();
         w.write_chunk(true).unwrap();
         drop(w);
         assert_eq!(fs::read(&seg).unwrap(), before, "the damaged file is kept as it is");
@@ -694,7 +824,7 @@ mod tests {
         let dir = tmpdir("orphan");
         let (mut w, _) = DatasetWriter::open(&dir, 1, FsyncPolicy::Never).unwrap();
         assert_eq!(orphaned_segments(&dir).unwrap(), Some(0), "only the segment magic: nothing stored");
-        w.append(0, 0, &header(0, 1), &[1]);
+        w.append(0, 0, &header(0, 1), &[1]).unwrap();
         w.write_chunk(false).unwrap();
         assert_eq!(orphaned_segments(&dir).unwrap(), Some(1));
         meta("orphan").save(&dir).unwrap();

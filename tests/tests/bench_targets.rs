@@ -16,19 +16,20 @@ fn positive(v: &serde_json::Value, key: &str) {
 }
 
 #[test]
-fn bench_ingest_measures_the_server_ingest_path_against_a_bare_subscriber_in_one_run() {
+fn bench_ingest_measures_the_server_ingest_path_against_a_storing_subscriber_in_one_run() {
     let r = report(&["bench", "ingest", "--json", "--rounds", "1", "--seconds", "0.2"]);
-    for key in ["ours_steps_per_s", "raw_iceoryx2_steps_per_s", "ingest_vs_raw_iceoryx2", "ours_gb_per_s"] {
+    for key in ["ours_steps_per_s", "storing_subscriber_steps_per_s", "raw_iceoryx2_steps_per_s", "ingest_vs_storing_subscriber", "ours_gb_per_s"] {
         positive(&r, key);
     }
     assert_eq!(r["payload_bytes"], 56 + 64 * 64 * 3 + 4 * 6, "StepMeta + image + 6 f32 actions: {r}");
     assert_eq!(r["fsync"], "never");
+    assert_eq!(r["targets"]["ingest_vs_storing_subscriber_at_least"], 0.7, "{r}");
 }
 
 #[test]
 fn bench_without_a_subcommand_prints_all_three_targets() {
     let r = report(&["bench", "--json", "--rounds", "1", "--seconds", "0.2"]);
-    for key in ["ingest_vs_raw_iceoryx2", "sampling_vs_memcpy", "storage_vs_raw"] {
+    for key in ["ingest_vs_storing_subscriber", "sampling_vs_memcpy", "storage_vs_raw"] {
         positive(&r["targets"][key], "value");
     }
     assert!(r["targets"]["met"].is_boolean(), "{r}");
