@@ -1,9 +1,10 @@
 //! `buffer-server bench`: our paths against their baselines, each measured in the same run.
 //!
 //! - `bench ipc`: our step stream against raw iceoryx2 and a socket (below);
-//! - `bench ingest`: the server's whole ingest path against a bare iceoryx2 subscriber;
+//! - `bench ingest`: the server's whole ingest path against a subscriber that stores each payload;
 //! - `bench store`: cutting batches against memcpy, and bytes per stored step;
-//! - `bench` alone: `ingest` and `store`, the three targets, in one JSON.
+//! - `bench open`: opening a large dataset with its segment index files, against scanning it;
+//! - `bench` alone: `ingest`, `store` and `open`, the targets and the open time, in one JSON.
 //!
 //! `bench ipc`:
 //! Every measurement streams frames from a writer thread to reader threads, each thread with its own
@@ -736,10 +737,12 @@ pub fn ingest(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
     }))
 }
 
-/// `bench` (no subcommand): the buffer-server's three targets, `ingest` and `store`, in one JSON.
-pub fn targets(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
+/// `bench` (no subcommand): the buffer-server's targets, `ingest` and `store`, and the open time
+/// of a dataset of `open_steps` image steps, in one JSON.
+pub fn targets(duration: Duration, rounds: usize, open_steps: u64) -> anyhow::Result<Value> {
     let ingest = ingest(duration, rounds)?;
     let store = store(rounds)?;
+    let open = open(open_steps, rounds.min(3))?;
     let get = |v: &Value, k: &str| v.get(k).cloned().unwrap_or(Value::Null);
     let met = |v: &Value| v["targets"]["met"].as_bool().unwrap_or(false);
     Ok(json!({
@@ -750,7 +753,100 @@ pub fn targets(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
             "storage_vs_raw": { "value": get(&store, "storage_vs_raw"), "at_most": 1.1 },
             "met": met(&ingest) && met(&store),
         },
+        "open_s": { "steps": open_steps, "with_index_files": get(&open, "open_s_with_index_files"), "scanning_every_segment": get(&open, "open_s_scanning_every_segment") },
         "ingest": ingest,
         "store": store,
+        "open": open,
+    }))
+}
+
+/// Moves a dataset folder's segment index files into `aside` (and back with `restore`).
+fn move_index_files(from: &std::path::Path, to: &std::path::Path) -> anyhow::Result<usize> {
+    std::fs::create_dir_all(to)?;
+    let mut n = 0;
+    for e in std::fs::read_dir(from)?.flatten() {
+        if e.path().extension().is_some_and(|x| x == "idx") {
+            std::fs::rename(e.path(), to.join(e.file_name()))?;
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// What the server does to open a dataset: index every segment, and open the newest for appending
+/// (truncating a torn tail). Seconds taken and steps found.
+fn open_dataset(dir: &std::path::Path) -> anyhow::Result<(f64, u64)> {
+    let start = Instant::now();
+    let (index, damaged, _) = crate::index::Index::load_checked(dir)?;
+    let _writer = crate::store::DatasetWriter::open(dir, 256, proto::config::FsyncPolicy::Never)?;
+    anyhow::ensure!(damaged.is_empty(), "bench open: the written dataset reads as damaged: {damaged:?}");
+    Ok((start.elapsed().as_secs_f64(), index.len))
+}
+
+/// `bench open`: opening a dataset of `steps` 64×64×3 image steps (4 slots, 256 MiB segments, as
+/// the server writes them) with the closed segments' index files, against the same open with
+/// those files moved aside (every segment scanned, as before index files existed). The page cache
+/// is warm for both (the data was just written); rounds alternate the order; the ratio is the
+/// median of per-round ratios.
+pub fn open(steps: u64, rounds: usize) -> anyhow::Result<Value> {
+    use crate::store::DatasetWriter;
+    let dir = std::env::temp_dir().join(format!("tandem-bench-open-{}", std::process::id()));
+    let aside = dir.with_extension("idx-aside");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&aside);
+    let payloads: Vec<Vec<u8>> = (0..INGEST_SLOTS).map(image_step).collect::<anyhow::Result<_>>()?;
+    let gb = steps as f64 * payloads[0].len() as f64 / 1e9;
+    eprintln!("bench open: writing {steps} image steps ({gb:.1} GB) to {}", dir.display());
+    let (mut writer, _) = DatasetWriter::open(&dir, 256, proto::config::FsyncPolicy::Never)?;
+    let written = Instant::now();
+    for i in 0..steps {
+        let slot = (i % INGEST_SLOTS as u64) as u32;
+        let mut h = FrameHeader::new(PayloadKind::Step, payloads[slot as usize].len() as u32);
+        h.seq = i / INGEST_SLOTS as u64;
+        if writer.append(0, slot, &h, &payloads[slot as usize])? {
+            writer.write_chunk(false)?;
+        }
+        if (i + 1) % (steps / 10).max(1) == 0 {
+            eprintln!("bench open: {} of {steps} steps written ({:.0} s)", i + 1, written.elapsed().as_secs_f64());
+        }
+    }
+    writer.write_chunk(true)?;
+    drop(writer);
+    let segments = crate::store::segments(&dir)?.len();
+    let disk: u64 = crate::store::segments(&dir)?.iter().filter_map(|p| std::fs::metadata(p).ok()).map(|m| m.len()).sum();
+    let (mut with_files, mut scanning) = (Vec::new(), Vec::new());
+    for round in 0..rounds.max(1) {
+        for k in 0..2 {
+            if (round + k) % 2 == 0 {
+                let (s, n) = open_dataset(&dir)?;
+                anyhow::ensure!(n == steps, "bench open: {n} steps indexed of {steps}");
+                with_files.push(s);
+            } else {
+                let moved = move_index_files(&dir, &aside)?;
+                let (s, n) = open_dataset(&dir)?;
+                move_index_files(&aside, &dir)?;
+                anyhow::ensure!(n == steps && moved + 1 >= segments, "bench open: {n} steps indexed of {steps}, {moved} index files for {segments} segments");
+                scanning.push(s);
+            }
+        }
+        eprintln!("bench open: round {} of {}", round + 1, rounds.max(1));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&aside);
+    let speedup = median(scanning.iter().zip(&with_files).map(|(s, w)| s / w).collect());
+    Ok(json!({
+        "bench": "open",
+        "steps": steps,
+        "step": format!("64x64x3 u8 image + {IMAGE_ACTION_LEN} f32 actions, {INGEST_SLOTS} slots"),
+        "segments": segments,
+        "bytes_on_disk": disk,
+        "rounds": rounds.max(1),
+        "page_cache": "warm",
+        "open_s_with_index_files": median(with_files.clone()),
+        "open_s_scanning_every_segment": median(scanning.clone()),
+        "samples_open_s_with_index_files": with_files,
+        "samples_open_s_scanning_every_segment": scanning,
+        "speedup_vs_scanning": speedup,
+        "note": "the server's open path: every closed segment read from its index file (28 bytes a step), the newest segment scanned for a torn tail",
     }))
 }

@@ -11,9 +11,10 @@ use std::path::{Path, PathBuf};
 use memmap2::Mmap;
 use proto::wire::{decode_frame, DecodeError, StepView};
 
+use crate::segment_index;
 use crate::store::{self, FrameLoc, StoreError, WrittenRecord};
 
-#[derive(Debug, Default)]
+#[derive(Debug, Default, Clone, PartialEq)]
 pub struct Index {
     /// `(source, slot)` of each stream.
     pub streams: Vec<(u16, u32)>,
@@ -36,32 +37,35 @@ impl Index {
         Ok(Self::load_checked(dir)?.0)
     }
 
-    /// [`Index::load`], also returning the damaged stretches found, by segment file.
-    pub fn load_checked(dir: &Path) -> Result<(Self, Vec<SegmentDamage>), StoreError> {
+    /// [`Index::load`], also returning the damaged stretches found, by segment file, and the closed
+    /// segments that had to be scanned for want of a usable index file (write theirs with
+    /// [`Unindexed::write`] once the dataset is accepted). A closed segment's records come from its
+    /// index file when that is whole and describes the segment as it is ([`segment_index`]); the
+    /// newest segment is always scanned.
+    pub fn load_checked(dir: &Path) -> Result<(Self, Vec<SegmentDamage>, Unindexed), StoreError> {
         let mut index = Self::default();
         let mut damaged = Vec::new();
+        let mut unindexed = Unindexed::default();
         let segments = store::segments(dir)?;
         for (i, seg) in segments.iter().enumerate() {
             let segment = segment_number(seg).unwrap_or(i as u32);
+            let closed = i + 1 < segments.len();
+            if let Some(records) = closed.then(|| segment_index::read(seg, segment)).flatten() {
+                index.add(&records);
+                unindexed.read += 1;
+                continue;
+            }
             let mut records = Vec::new();
-            let report = store::scan_segment(seg, |r| {
-                if let Ok(step) = StepView::decode(r.payload) {
-                    records.push(WrittenRecord {
-                        source: r.source,
-                        slot: step.meta.slot,
-                        seq: r.header.seq,
-                        loc: FrameLoc { segment, offset: r.frame_offset, len: r.frame_len },
-                        is_last: step.meta.is_last(),
-                    });
-                }
-            })?;
-            let report = if i + 1 < segments.len() { report.of_closed_segment() } else { report };
+            let report = store::scan_segment(seg, |r| records.extend(r.as_written(segment)))?;
+            let report = if closed { report.of_closed_segment() } else { report };
             index.add(&records);
             if !report.damaged.is_empty() {
                 damaged.push((seg.clone(), report.damaged));
+            } else if closed {
+                unindexed.scanned.push((seg.clone(), records));
             }
         }
-        Ok((index, damaged))
+        Ok((index, damaged, unindexed))
     }
 
     /// Adds records in the order they were stored.
@@ -103,6 +107,31 @@ impl Index {
     /// Position of the step with sequence number `seq` in `stream` (sequence numbers increase).
     pub fn position_of_seq(&self, stream: usize, seq: u64) -> Option<u64> {
         self.seqs[stream].binary_search(&seq).ok().map(|p| p as u64)
+    }
+}
+
+/// Closed segments that were scanned because their index file was missing or stale, with their
+/// records; and how many index files were read instead.
+#[derive(Debug, Default)]
+pub struct Unindexed {
+    scanned: Vec<(PathBuf, Vec<WrittenRecord>)>,
+    pub read: usize,
+}
+
+impl Unindexed {
+    /// Closed segments scanned for want of an index file.
+    pub fn scanned(&self) -> usize {
+        self.scanned.len()
+    }
+
+    /// Writes the missing index files, so the next open reads them. A file that cannot be written
+    /// is logged and skipped: the next open scans its segment again.
+    pub fn write(self) {
+        for (seg, records) in &self.scanned {
+            if let Err(e) = segment_index::write(seg, records) {
+                tracing::warn!(segment = %seg.display(), error = %e, "cannot write the segment's index file; the next open scans the segment again");
+            }
+        }
     }
 }
 
@@ -162,5 +191,131 @@ impl SegmentMaps {
         let corrupt = |source| ReadError::Corrupt { segment: loc.segment, offset: loc.offset, source };
         let (header, _, payload) = decode_frame(bytes).map_err(corrupt)?;
         Ok((header.seq, StepView::decode(payload).map_err(corrupt)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::fs;
+
+    use super::*;
+    use crate::store::DatasetWriter;
+    use proto::config::FsyncPolicy;
+    use proto::wire::{encode_step, step_flags, ActionKind, FrameHeader, ObsKind, PayloadKind, StepMeta};
+
+    /// A dataset of 2 slots × 40 small steps over several segments, written as the server writes.
+    fn dataset(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("tandem-index-{name}-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let (mut w, _) = DatasetWriter::open(&dir, 4, FsyncPolicy::Never).unwrap();
+        w.set_segment_bytes(2000);
+        for seq in 0..40u64 {
+            for slot in 0..2u32 {
+                let meta = StepMeta {
+                    lease_id: 0,
+                    episode: 0,
+                    step_in_episode: seq as u32,
+                    slot,
+                    reward: 1.0,
+                    discount: 1.0,
+                    flags: if seq % 10 == 9 { step_flags::IS_LAST } else { 0 },
+                    obs_kind: ObsKind::F32Vector,
+                    action_kind: ActionKind::Discrete,
+                    obs_len: 8,
+                    action_len: 1,
+                };
+                let mut payload = vec![0u8; meta.payload_len()];
+                encode_step(&meta, &[0u8; 8], &[1.0], &mut payload).unwrap();
+                let mut h = FrameHeader::new(PayloadKind::Step, payload.len() as u32);
+                h.seq = seq;
+                if w.append(0, slot, &h, &payload).unwrap() {
+                    w.write_chunk(false).unwrap();
+                }
+            }
+        }
+        w.write_chunk(true).unwrap();
+        dir
+    }
+
+    /// The index a scan of every segment gives.
+    fn scanned(dir: &Path) -> Index {
+        let mut index = Index::default();
+        for seg in store::segments(dir).unwrap() {
+            let n = segment_number(&seg).unwrap();
+            let mut records = Vec::new();
+            store::scan_segment(&seg, |r| records.extend(r.as_written(n))).unwrap();
+            index.add(&records);
+        }
+        index
+    }
+
+    #[test]
+    fn closed_segments_are_read_from_their_index_files_and_scanned_when_those_are_missing_or_stale() {
+        let dir = dataset("files");
+        let segs = store::segments(&dir).unwrap();
+        assert!(segs.len() >= 4, "{segs:?}");
+        let truth = scanned(&dir);
+        assert_eq!((truth.len, truth.episodes), (80, 8));
+        let (index, damaged, unindexed) = Index::load_checked(&dir).unwrap();
+        assert!(damaged.is_empty());
+        assert_eq!((unindexed.read, unindexed.scanned()), (segs.len() - 1, 0), "the writer sealed every closed segment's file");
+        assert_eq!(index, truth);
+
+        // The files are what is read: a closed segment garbled behind an unchanged length and
+        // modification time still loads from its index file (the audit reads every byte).
+        let mid = &segs[1];
+        let (bytes, mtime) = (fs::read(mid).unwrap(), fs::metadata(mid).unwrap().modified().unwrap());
+        let garbled = [&bytes[..8], &vec![0u8; bytes.len() - 8][..]].concat();
+        fs::write(mid, &garbled).unwrap();
+        fs::File::options().write(true).open(mid).unwrap().set_modified(mtime).unwrap();
+        assert_eq!(Index::load_checked(&dir).unwrap().0, truth);
+
+        // Changed for real (new modification time): the index file is stale, the damage is found.
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        fs::write(mid, &garbled).unwrap();
+        let (_, damaged, unindexed) = Index::load_checked(&dir).unwrap();
+        assert_eq!((damaged.len(), unindexed.scanned()), (1, 0), "a damaged segment gets no index file");
+
+        // Put back and its index file removed: scanned once, written, read from then on.
+        fs::write(mid, &bytes).unwrap();
+        fs::remove_file(segment_index::path_of(&segs[2])).unwrap();
+        let (index, damaged, unindexed) = Index::load_checked(&dir).unwrap();
+        assert!(damaged.is_empty());
+        assert_eq!((unindexed.scanned(), index), (2, truth.clone()), "the stale one and the missing one");
+        unindexed.write();
+        let (index, _, unindexed) = Index::load_checked(&dir).unwrap();
+        assert_eq!((unindexed.read, unindexed.scanned(), index), (segs.len() - 1, 0, truth));
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_reopened_writer_indexes_the_segment_it_goes_on_with_from_its_first_record() {
+        let dir = dataset("reopen");
+        let truth = scanned(&dir);
+        let last = store::segments(&dir).unwrap().pop().unwrap();
+        // The writer goes on in the newest segment and then rolls it: its sealed file must hold
+        // the records of the earlier run too.
+        let (mut w, _) = DatasetWriter::open(&dir, 4, FsyncPolicy::Never).unwrap();
+        w.set_segment_bytes(1);
+        let (h, payload) = {
+            let (_, mut step) = SegmentMaps::new(&dir).step(truth.loc(0, 0)).map(|(s, v)| (s, v.meta)).unwrap();
+            step.slot = 0;
+            let mut payload = vec![0u8; step.payload_len()];
+            encode_step(&step, &[0u8; 8], &[1.0], &mut payload).unwrap();
+            let mut h = FrameHeader::new(PayloadKind::Step, payload.len() as u32);
+            h.seq = 40;
+            (h, payload)
+        };
+        w.append(0, 0, &h, &payload).unwrap();
+        w.write_chunk(false).unwrap();
+        w.append(0, 0, &FrameHeader { seq: 41, ..h }, &payload).unwrap();
+        w.write_chunk(true).unwrap();
+        drop(w);
+        assert!(segment_index::read(&last, segment_number(&last).unwrap()).is_some(), "sealed at the roll");
+        let (index, _, unindexed) = Index::load_checked(&dir).unwrap();
+        assert_eq!(unindexed.scanned(), 0);
+        assert_eq!(index, scanned(&dir));
+        assert_eq!(index.len, 82);
+        let _ = fs::remove_dir_all(&dir);
     }
 }

@@ -59,11 +59,13 @@ enum Command {
         action: Option<String>,
     },
     /// Benchmarks: `bench ipc --json` compares our step stream with raw iceoryx2 and a socket;
-    /// `bench ingest --json` compares the server's ingest of image steps with a bare iceoryx2
-    /// subscriber; `bench store --json` compares cutting image batches with memcpy and sizes stored
-    /// steps; `bench --json` runs ingest and store and prints the three targets together.
+    /// `bench ingest --json` compares the server's ingest of image steps with a subscriber that
+    /// stores each payload; `bench store --json` compares cutting image batches with memcpy and
+    /// sizes stored steps; `bench open --json` times opening a dataset of `--open-steps` image
+    /// steps with and without its segment index files (1M steps: 12 GB in the temp folder);
+    /// `bench --json` runs ingest, store and open and prints the targets together.
     Bench {
-        /// What to measure: `targets` (default: ingest + store), `ingest`, `store` or `ipc`.
+        /// What to measure: `targets` (default: ingest + store + open), `ingest`, `store`, `open` or `ipc`.
         #[arg(default_value = "targets")]
         what: String,
         /// Print JSON (the only format).
@@ -72,9 +74,12 @@ enum Command {
         /// Seconds per measurement.
         #[arg(long, default_value_t = 0.5)]
         seconds: f64,
-        /// Repetitions of each measurement; medians are reported.
+        /// Repetitions of each measurement; medians are reported (`open`: at most 3).
         #[arg(long, default_value_t = 5)]
         rounds: usize,
+        /// Image steps of the dataset `open` writes and opens.
+        #[arg(long, default_value_t = 1_000_000)]
+        open_steps: u64,
     },
 }
 
@@ -127,7 +132,7 @@ fn main() -> anyhow::Result<()> {
             let (episodes, steps) = buffer_server::npz::import(&from, &run_dir.join("datasets").join(&dataset), &dataset, &env, spec)?;
             println!("{}", serde_json::json!({ "dataset": dataset, "episodes": episodes, "steps": steps }));
         }
-        Command::Bench { what, json: _, seconds, rounds } => match what.as_str() {
+        Command::Bench { what, json: _, seconds, rounds, open_steps } => match what.as_str() {
             "ipc" => {
                 proto::telemetry::init_tracing("warn");
                 let report = buffer_server::bench::ipc(std::time::Duration::from_secs_f64(seconds), rounds)?;
@@ -144,10 +149,14 @@ fn main() -> anyhow::Result<()> {
             }
             "targets" => {
                 proto::telemetry::init_tracing("warn");
-                let report = buffer_server::bench::targets(std::time::Duration::from_secs_f64(seconds), rounds)?;
+                let report = buffer_server::bench::targets(std::time::Duration::from_secs_f64(seconds), rounds, open_steps)?;
                 println!("{}", serde_json::to_string_pretty(&report)?);
             }
-            other => anyhow::bail!("unknown benchmark {other:?}: available: targets (ingest + store), ingest, store, ipc"),
+            "open" => {
+                let report = buffer_server::bench::open(open_steps, rounds.min(3))?;
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            }
+            other => anyhow::bail!("unknown benchmark {other:?}: available: targets (ingest + store), ingest, store, ipc, open"),
         },
     }
     Ok(())

@@ -633,7 +633,7 @@ impl BufferServer {
             }
         };
         let new_segment = self.config.buffer.on_damage == "new_segment";
-        let (index, damaged) = Index::load_checked(&dir)?;
+        let (index, damaged, unindexed) = Index::load_checked(&dir)?;
         if let Some((path, damage)) = damaged.first().filter(|_| !new_segment) {
             return Err(StoreError::Damaged { path: path.clone(), detail: crate::store::describe_damage(damage) }.into());
         }
@@ -676,7 +676,15 @@ impl BufferServer {
                 *e = high;
             }
         }
-        tracing::info!(dataset = name, torn = report.torn_tail_bytes, stored = index.len, "opened dataset");
+        tracing::info!(
+            dataset = name,
+            torn = report.torn_tail_bytes,
+            stored = index.len,
+            index_files_read = unindexed.read,
+            segments_scanned = unindexed.scanned() + 1,
+            "opened dataset"
+        );
+        unindexed.write();
         let maps = SegmentMaps::new(&dir);
         self.metrics.dataset_steps.with_label_values(&[name]).set(index.len as i64);
         // The segments are the truth: counts a killed server did not get to save are corrected here.

@@ -17,6 +17,7 @@ use std::fs::{self, File, OpenOptions};
 use std::io::{self, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
+use crate::segment_index::IndexFile;
 use proto::config::FsyncPolicy;
 use proto::wire::{FrameHeader, StepView, FRAME_HEADER_BYTES};
 use serde::{Deserialize, Serialize};
@@ -199,6 +200,21 @@ pub struct StoredRecord<'a> {
     pub frame_len: u32,
 }
 
+impl StoredRecord<'_> {
+    /// The record as a dataset's index holds it; `None` for a record that is not a step (the
+    /// index skips those, the audit counts them).
+    pub fn as_written(&self, segment: u32) -> Option<WrittenRecord> {
+        let step = StepView::decode(self.payload).ok()?;
+        Some(WrittenRecord {
+            source: self.source,
+            slot: step.meta.slot,
+            seq: self.header.seq,
+            loc: FrameLoc { segment, offset: self.frame_offset, len: self.frame_len },
+            is_last: step.meta.is_last(),
+        })
+    }
+}
+
 /// Where a stored frame (FrameHeader + payload) lies.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameLoc {
@@ -375,12 +391,25 @@ pub struct DatasetWriter {
     segment_bytes: u64,
     /// A write of the open chunk failed: the chunk is incomplete and nothing more is appended.
     failed: Option<String>,
+    /// The index file of the segment being written, sealed when the segment is closed; `None`
+    /// once writing it failed (the next open scans that segment instead).
+    index_file: Option<IndexFile>,
 }
 
 /// Gathered records are written once they reach this many bytes: large writes into the page cache
 /// cost far less per byte than one per record (`bench ingest`: ~2x a subscriber writing each step
 /// on its own), and the gather buffer stays small whatever the chunk size.
 const GATHER_BYTES: usize = 1 << 20;
+
+/// The index file of the segment the writer appends to, holding `records` so far; `None` (logged)
+/// if it cannot be written: it is a cache, and ingest goes on without it.
+fn begin_index_file(segment: &Path, records: &[WrittenRecord]) -> Option<IndexFile> {
+    IndexFile::create(segment, records)
+        .inspect_err(
+            |e| tracing::warn!(segment = %segment.display(), error = %e, "cannot write the segment's index file; the next open scans the segment instead"),
+        )
+        .ok()
+}
 
 fn chunk_header(count: u32, body_len: usize, crc: u32) -> [u8; CHUNK_HEADER_BYTES] {
     let mut header = [0u8; CHUNK_HEADER_BYTES];
@@ -403,7 +432,7 @@ impl DatasetWriter {
     pub fn open_with(dir: &Path, chunk_records: u32, fsync: FsyncPolicy, new_segment_on_damage: bool) -> Result<(Self, ScanReport), StoreError> {
         fs::create_dir_all(dir).map_err(io_err(dir))?;
         let existing = segments(dir)?;
-        let (index, report) = match existing.last() {
+        let (index, report, records) = match existing.last() {
             Some(last) => {
                 let index = last
                     .file_stem()
@@ -411,19 +440,21 @@ impl DatasetWriter {
                     .and_then(|s| s.strip_prefix("segment-"))
                     .and_then(|s| s.parse().ok())
                     .unwrap_or(existing.len() as u32 - 1);
-                (index, scan_segment(last, |_| {})?)
+                let mut records = Vec::new();
+                let report = scan_segment(last, |r| records.extend(r.as_written(index)))?;
+                (index, report, records)
             }
-            None => (0, ScanReport::default()),
+            None => (0, ScanReport::default(), Vec::new()),
         };
-        let (index, report) = if report.damaged.is_empty() {
-            (index, report)
+        let (index, report, records) = if report.damaged.is_empty() {
+            (index, report, records)
         } else {
             let damaged = segment_path(dir, index);
             if !new_segment_on_damage {
                 return Err(StoreError::Damaged { path: damaged, detail: describe_damage(&report.damaged) });
             }
             tracing::warn!(segment = %damaged.display(), damage = %describe_damage(&report.damaged), "damaged segment kept as it is; appending into a new segment");
-            (index + 1, ScanReport::default())
+            (index + 1, ScanReport::default(), Vec::new())
         };
         let path = segment_path(dir, index);
         let mut file = OpenOptions::new().create(true).read(true).write(true).truncate(false).open(&path).map_err(io_err(&path))?;
@@ -438,6 +469,7 @@ impl DatasetWriter {
             file.sync_all().map_err(io_err(&path))?;
         }
         file.seek(SeekFrom::Start(file_len)).map_err(io_err(&path))?;
+        let index_file = begin_index_file(&path, &records);
         Ok((
             Self {
                 dir: dir.to_owned(),
@@ -454,6 +486,7 @@ impl DatasetWriter {
                 pending: Vec::new(),
                 segment_bytes: SEGMENT_BYTES,
                 failed: None,
+                index_file,
             },
             report,
         ))
@@ -521,7 +554,7 @@ impl DatasetWriter {
         }
         let segment = self.segment_index;
         let body_offset = start + CHUNK_HEADER_BYTES as u64;
-        let written = self
+        let written: Vec<WrittenRecord> = self
             .pending
             .drain(..)
             .map(|(source, slot, seq, rel, len, is_last)| WrittenRecord {
@@ -535,6 +568,9 @@ impl DatasetWriter {
         self.chunk_start = None;
         self.body_len = 0;
         self.count = 0;
+        if let Some(Err(e)) = self.index_file.as_mut().map(|f| f.add(&written)) {
+            self.give_up_index_file(e);
+        }
         Ok(written)
     }
 
@@ -559,6 +595,12 @@ impl DatasetWriter {
         self.file_len += self.gathered.len() as u64;
         self.gathered.clear();
         Ok(())
+    }
+
+    fn give_up_index_file(&mut self, e: io::Error) {
+        let path = crate::segment_index::path_of(&segment_path(&self.dir, self.segment_index));
+        tracing::warn!(file = %path.display(), error = %e, "cannot write the segment's index file; the next open scans the segment instead");
+        self.index_file = None;
     }
 
     /// Marks the writer failed after a write error of the open chunk, and names the file.
@@ -592,6 +634,10 @@ impl DatasetWriter {
         if durable {
             self.sync()?;
         }
+        let closed = segment_path(&self.dir, self.segment_index);
+        if let Some(Err(e)) = self.index_file.take().map(|f| f.seal(&closed)) {
+            self.give_up_index_file(e);
+        }
         self.segment_index += 1;
         let path = segment_path(&self.dir, self.segment_index);
         let mut file = OpenOptions::new().create_new(true).write(true).open(&path).map_err(io_err(&path))?;
@@ -599,6 +645,7 @@ impl DatasetWriter {
         if durable {
             sync_dir(&self.dir)?;
         }
+        self.index_file = begin_index_file(&path, &[]);
         self.file = file;
         self.file_len = SEGMENT_MAGIC.len() as u64;
         Ok(())

@@ -1,4 +1,4 @@
-//! `buffer-server bench ingest` and `bench` (the three targets) run their path and baseline in one
+//! `buffer-server bench ingest` and `bench` (the targets and the open time) run their path and baseline in one
 //! run and print both with the ratio. Only the report's shape is checked, never its numbers.
 use std::process::Command;
 
@@ -28,11 +28,15 @@ fn bench_ingest_measures_the_server_ingest_path_against_a_storing_subscriber_in_
 
 #[test]
 fn bench_without_a_subcommand_prints_all_three_targets() {
-    let r = report(&["bench", "--json", "--rounds", "1", "--seconds", "0.2"]);
+    let r = report(&["bench", "--json", "--rounds", "1", "--seconds", "0.2", "--open-steps", "30000"]);
     for key in ["ingest_vs_storing_subscriber", "sampling_vs_memcpy", "storage_vs_raw"] {
         positive(&r["targets"][key], "value");
     }
     assert!(r["targets"]["met"].is_boolean(), "{r}");
     assert_eq!(r["ingest"]["bench"], "ingest");
     assert_eq!(r["store"]["bench"], "store");
+    assert_eq!((r["open"]["steps"].as_u64(), r["open"]["segments"].as_u64()), (Some(30000), Some(2)), "30000 image steps fill two segments: {r}");
+    for key in ["with_index_files", "scanning_every_segment"] {
+        positive(&r["open_s"], key);
+    }
 }

@@ -79,11 +79,14 @@ fn chunks(bytes: &[u8]) -> Vec<(usize, usize)> {
     out
 }
 
-/// Every file of the dataset folder with its bytes.
+/// Every file of the dataset folder with its bytes, but the segments' index files: those are a
+/// cache of a scan, rewritten whenever they no longer describe their segment (a copied folder's
+/// segments have new modification times).
 fn files(run_dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut f: Vec<_> = std::fs::read_dir(dataset(run_dir))
         .unwrap()
         .flatten()
+        .filter(|e| e.path().extension().is_none_or(|x| x != "idx"))
         .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
         .collect();
     f.sort();

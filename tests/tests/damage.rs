@@ -115,3 +115,43 @@ fn a_deleted_segment_is_noticed_by_the_audit_and_the_server() {
     let s = json(&summary(&exp));
     assert_eq!((s["steps"].as_u64(), s["gaps"].as_u64(), s["duplicates"].as_u64()), (Some(200), Some(200), Some(0)), "{s}");
 }
+
+#[test]
+fn closed_segments_are_opened_from_their_index_files_and_one_damaged_after_it_was_indexed_is_still_refused() {
+    let exp = Experiment::new("damageidx").with_sets(&["buffer.segment_kib=4", "buffer.chunk_steps=16"]);
+    let server = exp.server();
+    last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
+    server.interrupt();
+    assert!(server.finish(Duration::from_secs(30)).status.success());
+    let dir = exp.run_dir.join("datasets/pipeline");
+    let mut segs: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "tds")).collect();
+    segs.sort();
+    assert!(segs.len() >= 4, "{segs:?}");
+    assert!(segs.iter().all(|s| s.with_extension("idx").exists()), "the server leaves an index file beside every segment");
+
+    // The next server reads the closed segments' files and scans only the newest segment.
+    let server = exp.server();
+    let a = last_json("actor", &exp.pipeline_actor(&[]).finish(Duration::from_secs(60)));
+    assert_eq!(a["acknowledged"], serde_json::json!([200, 200]), "{a}");
+    server.interrupt();
+    let out = server.finish(Duration::from_secs(30));
+    let log = String::from_utf8_lossy(&out.stderr);
+    let opened = log.lines().find(|l| l.contains("opened dataset")).unwrap_or_default();
+    assert!(opened.contains(&format!("index_files_read={}", segs.len() - 1)) && opened.contains("segments_scanned=1"), "{log}");
+
+    // A byte flipped in place in a closed, indexed segment: its modification time moved on, so the
+    // index file no longer describes it; the server scans it, finds the damage and refuses.
+    std::thread::sleep(Duration::from_millis(20));
+    let mid = &segs[1];
+    let mut bytes = std::fs::read(mid).unwrap();
+    bytes[8 + 16 + 60] ^= 0x01;
+    std::fs::write(mid, &bytes).unwrap();
+    let server = exp.server();
+    let refused = exp.pipeline_actor(&[]).finish(Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    let name = mid.file_name().unwrap().to_string_lossy().into_owned();
+    assert!(!refused.status.success() && err.contains("damaged") && err.contains(&name), "{err}");
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+    assert_eq!(std::fs::read(mid).unwrap(), bytes, "kept byte for byte");
+}
