@@ -12,7 +12,7 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use proto::config::Config;
-use proto::control::{self, ActionSpec, ActorRegistration, ObsSpec, Reply, Request, ServerStopped};
+use proto::control::{self, ActorRegistration, Reply, Request, ServerStopped};
 use proto::names::services;
 use proto::rng::SplitMix64;
 use proto::transport::{ControlClient, StreamOptions, StreamWriter, Transport, TransportError};
@@ -49,13 +49,6 @@ pub const RECONNECT_TIMEOUT: Duration = proto::transport::SERVER_RESTART_GRACE;
 /// a gap if the server then lost them).
 const RETAIN_MAX: usize = 1 << 15;
 
-pub(crate) fn action_len(spec: &ActionSpec) -> u32 {
-    match *spec {
-        ActionSpec::Discrete { .. } => 1,
-        ActionSpec::Continuous { dim, .. } => dim,
-    }
-}
-
 /// Per-slot state of the running episode.
 pub(crate) struct Slot {
     pub(crate) env: Box<dyn Env>,
@@ -76,14 +69,6 @@ pub(crate) struct SlotStream {
     pub(crate) retained: VecDeque<(u64, Vec<u8>)>,
     pub(crate) episode: u64,
     pub(crate) step_in_episode: u32,
-}
-
-/// The kind of observation bytes an env of `spec` writes.
-pub(crate) fn obs_kind(spec: &ObsSpec) -> ObsKind {
-    match spec {
-        ObsSpec::Vector { .. } => ObsKind::F32Vector,
-        ObsSpec::Image { .. } => ObsKind::U8Image,
-    }
 }
 
 /// Checks a step for non-finite values (an env failure, e.g. NaN physics): its reward and
@@ -336,7 +321,7 @@ pub(crate) fn connect<'a>(
     let obs_spec = slots[0].env.obs_spec();
     let action_spec = slots[0].env.action_spec();
     metrics.slots.set(slots.len() as i64);
-    let max_payload = wire::max_step_payload(&obs_spec, action_len(&action_spec));
+    let max_payload = wire::max_step_payload(&obs_spec, action_spec.values());
     let steps_service = ns.service(&services::actor_steps(actor_id));
     let writer = StreamWriter::create(transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
     // A server that is gone is noticed within a second, not at the end of a call's timeout.
@@ -354,11 +339,7 @@ pub(crate) fn connect<'a>(
         run_dir: proto::names::run_dir_identity(&config.experiment.run_dir),
     };
     let since_unix_ms = ServerStopped::now(String::new()).unix_ms;
-    let action_kind = match action_spec {
-        ActionSpec::Discrete { .. } => ActionKind::Discrete,
-        ActionSpec::Continuous { .. } => ActionKind::Continuous,
-    };
-    let obs_kind = obs_kind(&obs_spec);
+    let (obs_kind, action_kind) = (obs_spec.kind(), action_spec.kind());
     let mut link = Link { transport, writer, client, registration, metrics, next_id: 0, since_unix_ms, obs_kind, action_kind, payload: Vec::new() };
     for (slot, seq) in slots.iter_mut().zip(link.register(CONTROL_TIMEOUT)?) {
         slot.stream.seq = seq;

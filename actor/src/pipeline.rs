@@ -14,7 +14,7 @@ use proto::transport::Transport;
 use proto::wire::step_flags;
 use serde::Serialize;
 
-use crate::link::{action_len, connect, make_slots, obs_kind, sanitize, ActorError, Outgoing};
+use crate::link::{connect, make_slots, sanitize, ActorError, Outgoing};
 use crate::metrics::ActorMetrics;
 
 /// What the actor did, printed as JSON at the end.
@@ -48,7 +48,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     let slots_n = config.actor.slots;
     let mut slots = make_slots(config, |i| config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64))?;
     let action_spec = slots[0].env.action_spec();
-    let obs_kind = obs_kind(&slots[0].env.obs_spec());
+    let obs_kind = slots[0].env.obs_spec().kind();
     let mut link = connect(&transport, config, actor_id, dataset, false, metrics, &mut slots)?;
     tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, "registered; publishing steps");
 
@@ -58,7 +58,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     // non-finite values are fixed (see `sanitize`).
     let (mut scratch, mut repaired) = (Vec::new(), Vec::new());
     let mut action = Vec::new();
-    let zero_action = vec![0.0f32; action_len(&action_spec) as usize];
+    let zero_action = vec![0.0f32; action_spec.values() as usize];
     let mut returns = Vec::new();
     let mut pending_reset = vec![true; slots_n as usize];
     let mut interrupted = false;

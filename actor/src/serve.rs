@@ -31,7 +31,7 @@ use proto::transport::{PendingReader, Polled, StreamOptions, StreamReader, Trans
 use proto::wire::{step_flags, ActionKind, ActionView, ObsKind, PayloadKind};
 use serde::Serialize;
 
-use crate::link::{action_len, connect, make_slots, obs_kind, sanitize, ActorError, Link, Outgoing, Slot};
+use crate::link::{connect, make_slots, sanitize, ActorError, Link, Outgoing, Slot};
 use crate::metrics::ActorMetrics;
 
 /// Poll interval while no slot runs.
@@ -190,7 +190,7 @@ impl<'a> Serving<'a> {
         // Episode seeds come from each lease's seed.
         let mut slots = make_slots(config, |_| 0)?;
         let action_spec = slots[0].env.action_spec();
-        let obs_kind = obs_kind(&slots[0].env.obs_spec());
+        let obs_kind = slots[0].env.obs_spec().kind();
         let link = connect(transport, config, actor_id, dataset, true, metrics, &mut slots)?;
         tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, dataset, "registered; serving leases");
         let summary = ServeSummary {
@@ -215,7 +215,7 @@ impl<'a> Serving<'a> {
             runs: (0..slots_n).map(|_| None).collect(),
             metrics,
             summary,
-            zero_action: vec![0.0f32; action_len(&action_spec) as usize],
+            zero_action: vec![0.0f32; action_spec.values() as usize],
             action_spec,
             obs_kind,
             scratch: Vec::new(),

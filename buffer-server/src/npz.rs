@@ -15,7 +15,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 use proto::control::{ActionSpec, ObsSpec};
-use proto::wire::{self, step_flags, ActionKind, FrameHeader, ObsKind, PayloadKind, StepMeta, StepView};
+use proto::wire::{self, step_flags, FrameHeader, PayloadKind, StepMeta, StepView};
 
 use crate::store::{self, DatasetMeta, DatasetWriter, StoreError};
 
@@ -398,10 +398,7 @@ fn import_into(from: &Path, dir: &Path, name: &str, env: &proto::envs::EnvSpec, 
     let mut meta: Option<DatasetMeta> = None;
     let (mut writer, _) = DatasetWriter::open(dir, 1024, proto::config::FsyncPolicy::Chunk)?;
     let mut steps = 0u64;
-    let (action_kind, action_len) = match action {
-        ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1usize),
-        ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim as usize),
-    };
+    let (action_kind, action_len) = (action.kind(), action.values() as usize);
     for (slot, path) in files.iter().enumerate() {
         let ep = read_episode(path, env, &action)?;
         match &meta {
@@ -427,10 +424,7 @@ fn import_into(from: &Path, dir: &Path, name: &str, env: &proto::envs::EnvSpec, 
             }
             Some(_) => {}
         }
-        let (obs_kind, obs_bytes) = match ep.obs_spec {
-            ObsSpec::Image { .. } => (ObsKind::U8Image, ep.obs.len() / ep.len()),
-            ObsSpec::Vector { .. } => (ObsKind::F32Vector, ep.obs.len() / ep.len()),
-        };
+        let (obs_kind, obs_bytes) = (ep.obs_spec.kind(), ep.obs.len() / ep.len());
         let mut payload = Vec::new();
         for i in 0..ep.len() {
             let bits = ep.flags[i];

@@ -10,10 +10,10 @@ use std::time::Duration;
 use std::time::Instant;
 
 use proto::config::{Config, FsyncPolicy};
-use proto::control::{self, ActionSpec, ActorRegistration, BatchMode, BatchReady, BatchRequest, ErrorCode, ErrorReply, ObsSpec, Reply, Request};
+use proto::control::{self, ActorRegistration, BatchMode, BatchReady, BatchRequest, ErrorCode, ErrorReply, ObsSpec, Reply, Request};
 use proto::names::services;
 use proto::transport::{ControlCall, ControlServer, PendingReader, Polled, StreamOptions, StreamReader, StreamWriter, Transport, TransportError};
-use proto::wire::{self, step_flags, ActionKind, BatchLayout, BatchMeta, ObsKind, PayloadKind, StepView};
+use proto::wire::{self, step_flags, BatchLayout, BatchMeta, PayloadKind, StepView};
 
 use crate::batch::Pool;
 use crate::index::{Index, SegmentMaps};
@@ -81,6 +81,15 @@ struct LearnerBatches {
     running_hash: u64,
     /// Sampled (or recorded) batches served, for the train-ratio limiter.
     sampled: u64,
+}
+
+impl LearnerBatches {
+    /// A learner's state before its first batch: its sampler seeded from the experiment's seed and
+    /// the learner's name.
+    fn new(experiment_seed: u64, learner: &str) -> Self {
+        let seed = experiment_seed ^ wire::batch_hash(wire::HASH_START, learner.as_bytes());
+        Self { writer: None, sampler: WindowSampler::new(seed), running_hash: wire::HASH_START, sampled: 0 }
+    }
 }
 
 /// A replay request for a batch that is not recorded yet.
@@ -757,20 +766,9 @@ impl BufferServer {
             Ok(src) => src,
             Err(now) => return Ok(now),
         };
-        let (ds, mut ov) = match src.view.overlay() {
-            None => (self.datasets.get_mut(&src.dataset).expect("opened by batch_source"), None),
-            Some(o) => {
-                let [ds, ov] = self.datasets.get_disjoint_mut([src.dataset.as_str(), o]);
-                (ds.expect("opened by batch_source"), Some(ov.expect("checked by batch_source")))
-            }
-        };
-        let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, req.learner.as_bytes());
-        let learner = self.learners.entry(req.learner.clone()).or_insert_with(|| LearnerBatches {
-            writer: None,
-            sampler: WindowSampler::new(seed),
-            running_hash: wire::HASH_START,
-            sampled: 0,
-        });
+        let (ds, mut ov) = source_datasets(&mut self.datasets, &src);
+        let seed = self.config.experiment.seed;
+        let learner = self.learners.entry(req.learner.clone()).or_insert_with(|| LearnerBatches::new(seed, &req.learner));
         let windows = match choose_windows(&self.config, &self.recordings, learner, req, &src, ds, ov.as_deref()) {
             Ok(w) => w,
             Err(now) => return Ok(now),
@@ -791,65 +789,32 @@ impl BufferServer {
             },
         };
         let meta = batch_meta(req, &ds.meta, index);
-        let layout = BatchLayout::of(&meta).expect("sizes were bounded by batch_source");
         let mut pool = Pool { base: (&ds.index, &mut ds.maps), overlay: ov.as_mut().map(|o| (&o.index, &mut o.maps)) };
-        // Validate every step (readable, and of the dataset's sizes) before writing into shared
-        // memory, so a damaged store never yields a half-written or zero-filled batch.
-        for w in &windows {
-            for k in 0..req.batch_length as u64 {
-                if let Err(e) = crate::batch::check_step(&mut pool, w, k, &meta) {
-                    let name = if w.overlay { src.view.overlay().unwrap_or_default() } else { src.dataset.as_str() };
-                    return fail(ErrorCode::Internal, format!("dataset {name:?}: {e}"));
-                }
-            }
+        if let Err(e) = check_windows(&mut pool, &windows, &meta, &src) {
+            return fail(ErrorCode::Internal, e);
         }
-        let writer = learner.writer.as_mut().expect("checked above");
-        let service = writer.service().to_owned();
-        let prev = learner.running_hash;
-        let mut hash = prev;
-        let mut read_error = None;
-        // SAFETY: `assemble` writes every byte of the slice (sections and padding).
-        let sent = unsafe {
-            writer.publish_in_place(&self.transport, PayloadKind::Batch, meta.index, layout.total, |buf| {
-                if let Err(e) = crate::batch::assemble(&mut pool, &windows, &meta, &layout, buf) {
-                    read_error = Some(e);
-                    for b in buf.iter_mut() {
-                        b.write(0);
-                    }
-                }
-                hash = crate::batch::finish_hash(prev, buf);
-            })
-        };
-        writer.flush(&self.transport);
-        if let Err(e) = sent {
-            self.learners.remove(&req.learner);
-            return fail(ErrorCode::Timeout, format!("could not deliver the batch to learner {:?}: {e}", req.learner));
-        }
-        if let Some(e) = read_error {
-            // Delivered zero-filled: close the stream so the frame is never read (the learner gets
-            // this error, not the batch; it reopens its stream) and record nothing.
-            tracing::error!(error = %e, learner = %req.learner, "a step failed to read after validation; the batch is withheld");
-            self.learners.remove(&req.learner);
-            return fail(
-                ErrorCode::Internal,
-                format!("dataset {:?}: {e} (read after validation; the batch was withheld and the learner's batch stream closed)", src.dataset),
-            );
-        }
-        if let Some((recording, entry)) = to_record {
-            let rec = self.recordings.get_mut(&recording).expect("opened by record_entry");
-            if let Err(e) = rec.append(entry) {
-                tracing::error!(error = %e, recording = %recording, "a delivered batch could not be recorded; withheld");
+        let (service, hash) = match publish_batch(&self.transport, learner, &mut pool, &windows, &meta) {
+            Ok(Ok(sent)) => sent,
+            Ok(Err(e)) => {
+                // Delivered zero-filled: close the stream so the frame is never read (the learner gets
+                // this error, not the batch; it reopens its stream) and record nothing.
+                tracing::error!(error = %e, learner = %req.learner, "a step failed to read after validation; the batch is withheld");
                 self.learners.remove(&req.learner);
-                return fail(
-                    ErrorCode::Internal,
-                    format!(
-                        "recording {recording:?} could not take batch {}: {e} (the batch was withheld and the learner's batch stream closed)",
-                        rec.entries.len()
-                    ),
-                );
+                let detail = format!("{e} (read after validation; the batch was withheld and the learner's batch stream closed)");
+                return fail(ErrorCode::Internal, format!("dataset {:?}: {detail}", src.dataset));
             }
-            self.metrics.recording_batches.with_label_values(&[recording.as_str()]).set(rec.entries.len() as i64);
+            Err(e) => {
+                self.learners.remove(&req.learner);
+                return fail(ErrorCode::Timeout, format!("could not deliver the batch to learner {:?}: {e}", req.learner));
+            }
+        };
+        if let Some((recording, entry)) = to_record {
+            if let Err(e) = self.keep_record(&recording, entry) {
+                self.learners.remove(&req.learner);
+                return fail(ErrorCode::Internal, e);
+            }
         }
+        let learner = self.learners.get_mut(&req.learner).expect("served above");
         learner.running_hash = hash;
         if !matches!(req.mode, BatchMode::Replay { .. }) {
             learner.sampled += 1;
@@ -857,6 +822,19 @@ impl BufferServer {
         self.metrics.batches.inc();
         self.metrics.batch_seconds.observe(started.elapsed().as_secs_f64());
         Ok(BatchOutcome::Ready(Reply::Batch(BatchReady { index, service, running_hash: hash })))
+    }
+
+    /// Appends a delivered batch's windows to its recording; the error text (the batch is then
+    /// withheld) names the recording and the batch.
+    fn keep_record(&mut self, recording: &str, entry: Vec<RecordedWindow>) -> Result<(), String> {
+        let rec = self.recordings.get_mut(recording).expect("opened by record_entry");
+        if let Err(e) = rec.append(entry) {
+            tracing::error!(error = %e, recording, "a delivered batch could not be recorded; withheld");
+            let batch = rec.entries.len();
+            return Err(format!("recording {recording:?} could not take batch {batch}: {e} (the batch was withheld and the learner's batch stream closed)"));
+        }
+        self.metrics.recording_batches.with_label_values(&[recording]).set(rec.entries.len() as i64);
+        Ok(())
     }
 
     /// The dataset and view a batch request reads (a replay: its recording's), opened and
@@ -913,13 +891,8 @@ impl BufferServer {
             return Ok(error(ErrorCode::Malformed, format!("learner {learner:?}: names must be 1-64 characters of a-z, A-Z, 0-9, '_' or '-'")));
         }
         let service = self.transport.namespace().service(&services::learner_batches(learner));
-        let seed = self.config.experiment.seed ^ wire::batch_hash(wire::HASH_START, learner.as_bytes());
-        let entry = self.learners.entry(learner.to_owned()).or_insert_with(|| LearnerBatches {
-            writer: None,
-            sampler: WindowSampler::new(seed),
-            running_hash: wire::HASH_START,
-            sampled: 0,
-        });
+        let seed = self.config.experiment.seed;
+        let entry = self.learners.entry(learner.to_owned()).or_insert_with(|| LearnerBatches::new(seed, learner));
         if entry.writer.is_none() {
             entry.writer = Some(StreamWriter::create(&self.transport, &service, StreamOptions::for_batches())?);
         }
@@ -1151,16 +1124,69 @@ fn record_entry(
     Ok((rec.entries.len() as u64, entry))
 }
 
+/// The dataset a batch is cut from, and its overlay (`with_overlay` views).
+fn source_datasets<'d>(datasets: &'d mut HashMap<String, Dataset>, src: &BatchSource) -> (&'d mut Dataset, Option<&'d mut Dataset>) {
+    match src.view.overlay() {
+        None => (datasets.get_mut(&src.dataset).expect("opened by batch_source"), None),
+        Some(o) => {
+            let [ds, ov] = datasets.get_disjoint_mut([src.dataset.as_str(), o]);
+            (ds.expect("opened by batch_source"), Some(ov.expect("checked by batch_source")))
+        }
+    }
+}
+
+/// Validates every step of the windows (readable, and of the dataset's sizes) before anything is
+/// written into shared memory, so a damaged store never yields a half-written or zero-filled batch.
+fn check_windows(pool: &mut Pool<'_>, windows: &[WindowStart], meta: &BatchMeta, src: &BatchSource) -> Result<(), String> {
+    for w in windows {
+        for k in 0..meta.length as u64 {
+            if let Err(e) = crate::batch::check_step(pool, w, k, meta) {
+                let name = if w.overlay { src.view.overlay().unwrap_or_default() } else { src.dataset.as_str() };
+                return Err(format!("dataset {name:?}: {e}"));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Cuts the batch straight into the learner's batch stream and wakes the learner. Returns the
+/// stream's service and the running hash after this batch; inside, the step that failed to read
+/// after validation (the frame then went out zero-filled and must not be read).
+fn publish_batch(
+    transport: &Transport,
+    learner: &mut LearnerBatches,
+    pool: &mut Pool<'_>,
+    windows: &[WindowStart],
+    meta: &BatchMeta,
+) -> Result<Result<(String, u64), crate::index::ReadError>, proto::transport::TransportError> {
+    let layout = BatchLayout::of(meta).expect("sizes were bounded by batch_source");
+    let writer = learner.writer.as_mut().expect("the caller checked the batch stream");
+    let service = writer.service().to_owned();
+    let prev = learner.running_hash;
+    let mut hash = prev;
+    let mut read_error = None;
+    // SAFETY: `assemble` writes every byte of the slice (sections and padding), and so does the
+    // zero fill after a read error.
+    let sent = unsafe {
+        writer.publish_in_place(transport, PayloadKind::Batch, meta.index, layout.total, |buf| {
+            if let Err(e) = crate::batch::assemble(pool, windows, meta, &layout, buf) {
+                read_error = Some(e);
+                for b in buf.iter_mut() {
+                    b.write(0);
+                }
+            }
+            hash = crate::batch::finish_hash(prev, buf);
+        })
+    };
+    writer.flush(transport);
+    sent?;
+    Ok(read_error.map_or(Ok((service, hash)), Err))
+}
+
 /// The batch header of a request on a dataset of `meta`'s specs (`index`: its recording index).
 fn batch_meta(req: &BatchRequest, meta: &DatasetMeta, index: Option<u64>) -> BatchMeta {
-    let (obs_kind, obs_bytes) = match meta.obs {
-        ObsSpec::Vector { dim } => (ObsKind::F32Vector, 4 * dim),
-        ObsSpec::Image { height, width, channels } => (ObsKind::U8Image, height * width * channels),
-    };
-    let (action_kind, action_len) = match meta.action {
-        ActionSpec::Discrete { .. } => (ActionKind::Discrete, 1),
-        ActionSpec::Continuous { dim, .. } => (ActionKind::Continuous, dim),
-    };
+    let (obs_kind, obs_bytes) = (meta.obs.kind(), meta.obs.bytes());
+    let (action_kind, action_len) = (meta.action.kind(), meta.action.values());
     BatchMeta {
         batch_size: req.batch_size,
         length: req.batch_length,

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use proto::control::{self, ActionSpec, ErrorCode, LeaseAmount, LeaseGrant, LeaseMode, LeaseRequest, Reply, Request};
 use proto::names::{services, Namespace};
 use proto::transport::{ControlClient, StreamOptions, StreamReader, StreamWriter, Transport, TransportError};
-use proto::wire::{self, step_flags, ActionKind, ActionMeta, PayloadKind, StepView};
+use proto::wire::{self, step_flags, ActionMeta, PayloadKind, StepView};
 
 /// Heartbeats at least this often while leases are held.
 pub const HEARTBEAT_EVERY: Duration = Duration::from_millis(500);
@@ -316,10 +316,7 @@ impl LeaseClient {
             lease_id: step.lease_id,
             responds_to_seq: step.stream_seq,
             slot: step.slot,
-            action_kind: match spec {
-                ActionSpec::Discrete { .. } => ActionKind::Discrete,
-                ActionSpec::Continuous { .. } => ActionKind::Continuous,
-            },
+            action_kind: spec.kind(),
             action_len: values.len() as u32,
             hold,
         };

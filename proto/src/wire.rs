@@ -688,11 +688,7 @@ impl<'a> Writer<'a> {
 /// The largest step payload of an env with observation `obs` and `action_len` action values:
 /// what an actor's step stream must carry.
 pub fn max_step_payload(obs: &crate::control::ObsSpec, action_len: u32) -> usize {
-    let obs_bytes = match *obs {
-        crate::control::ObsSpec::Vector { dim } => 4 * dim as usize,
-        crate::control::ObsSpec::Image { height, width, channels } => (height * width * channels) as usize,
-    };
-    STEP_META_BYTES + pad4(obs_bytes) + 4 * action_len as usize
+    STEP_META_BYTES + pad4(obs.bytes() as usize) + 4 * action_len as usize
 }
 
 #[cfg(test)]
