@@ -156,18 +156,27 @@ pub struct Transport {
 }
 
 impl Transport {
-    /// Opens the node of `process` in `namespace` and its inbox.
+    /// Opens the node of `process` in `namespace` and its inbox. SIGINT and SIGTERM become
+    /// [`Transport::termination_requested`].
     pub fn open(namespace: &Namespace, process: &str) -> Result<Self, TransportError> {
+        Self::open_with(namespace, process, true)
+    }
+
+    /// [`Transport::open`] that leaves the process's signal handlers alone, for a process that
+    /// handles SIGINT and SIGTERM itself (the supervisor).
+    pub fn open_leaving_signals(namespace: &Namespace, process: &str) -> Result<Self, TransportError> {
+        Self::open_with(namespace, process, false)
+    }
+
+    fn open_with(namespace: &Namespace, process: &str, handle_signals: bool) -> Result<Self, TransportError> {
         let mut config = domain_config(namespace)?;
         config.global.node.cleanup_dead_nodes_on_creation = true;
         let node_name = NodeName::new(process).map_err(|e| setup("node name", process, e))?;
-        let node = NodeBuilder::new()
-            .name(&node_name)
-            .config(&config)
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-            .create::<Ipc>()
-            .map_err(|e| setup("node", process, e))?;
-        install_termination_flag();
+        let mode = if handle_signals { SignalHandlingMode::HandleTerminationRequests } else { SignalHandlingMode::Disabled };
+        let node = NodeBuilder::new().name(&node_name).config(&config).signal_handling_mode(mode).create::<Ipc>().map_err(|e| setup("node", process, e))?;
+        if handle_signals {
+            install_termination_flag();
+        }
         let cleaned = node.try_cleanup_dead_nodes();
         if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
             tracing::info!(cleanups = cleaned.cleanups, failed = cleaned.failed_cleanups, "removed resources of dead iceoryx2 nodes");

@@ -1,0 +1,183 @@
+//! `tandem`: starts, watches and stops an experiment's process group (see [`supervisor`]).
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Parser, Subcommand};
+use proto::cli::ConfigArgs;
+use proto::names::Namespace;
+
+mod supervisor;
+
+use supervisor::{sibling, Group, ProcSpec, Ready, Role};
+
+#[derive(Parser)]
+#[command(name = "tandem", about = "Runs tandem experiments as supervised process groups")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Trains the Active agent online: a buffer-server, one leasing actor with learner.slots +
+    /// learner.eval_slots env slots and `learner run --regime active`, started in order, restarted
+    /// when they crash, stopped in reverse order at the end, on Ctrl-C or on SIGTERM. Run it again
+    /// with the same --run-dir to resume from the last checkpoint.
+    Active {
+        /// Env id, e.g. `minatar/breakout`, `dmc/walker_walk`, `toy/corridor`.
+        #[arg(long, default_value = "minatar/breakout")]
+        env: String,
+        /// `proprio` or `vision`.
+        #[arg(long, default_value = "proprio")]
+        obs: String,
+        /// Stop after this many env steps (after a last evaluation).
+        #[arg(long)]
+        max_env_steps: Option<u64>,
+        /// Run folder (default `runs/active-<env>-<unix time>`); logs in its `logs/`, the state of
+        /// every process in its `supervisor.json`, the curve in `active/metrics.jsonl`.
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Restarts allowed per process before the run is stopped as failed.
+        #[arg(long, default_value_t = 3)]
+        max_restarts: u32,
+        /// Cores the learner is pinned to (its OpenMP threads): the last N of the machine. Default:
+        /// all but one (the server and the actor share the rest), at least 1.
+        #[arg(long)]
+        learner_cores: Option<usize>,
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
+}
+
+fn main() {
+    proto::telemetry::init_tracing("info");
+    let code = match run(Cli::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("tandem: {e:#}");
+            2
+        }
+    };
+    std::process::exit(code);
+}
+
+fn run(cli: Cli) -> anyhow::Result<i32> {
+    let group = match cli.command {
+        Command::Active { env, obs, max_env_steps, run_dir, max_restarts, learner_cores, config } => {
+            active_group(&env, &obs, max_env_steps, run_dir, max_restarts, learner_cores, config)?
+        }
+    };
+    let logs = group.run_dir.join("logs");
+    let learners: Vec<String> = group.procs.iter().filter(|p| p.role == Role::Learner).map(|p| p.name.clone()).collect();
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let outcome = runtime.block_on(supervisor::supervise(group));
+    runtime.shutdown_timeout(Duration::from_secs(2));
+    let outcome = outcome?;
+    match &outcome {
+        supervisor::Outcome::Finished => {
+            // Each learner's summary (the last JSON line it printed), as running it alone shows it.
+            for name in &learners {
+                let out = std::fs::read_to_string(logs.join(format!("{name}.out"))).unwrap_or_default();
+                if let Some(line) = out.lines().rev().find(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()) {
+                    println!("{line}");
+                }
+            }
+            tracing::info!("finished")
+        }
+        supervisor::Outcome::Interrupted(sig) => tracing::info!(signal = sig, "stopped by a signal"),
+        supervisor::Outcome::Failed(why) => eprintln!("tandem: {why}"),
+    }
+    Ok(outcome.exit_code())
+}
+
+/// The Active group of `deploy/active`: server, one leasing actor, the Active learner.
+fn active_group(
+    env: &str,
+    obs: &str,
+    max_env_steps: Option<u64>,
+    run_dir: Option<PathBuf>,
+    max_restarts: u32,
+    learner_cores: Option<usize>,
+    mut config: ConfigArgs,
+) -> anyhow::Result<Group> {
+    let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let given = |sets: &[String], key: &str| sets.iter().any(|s| s.trim_start().starts_with(&format!("{key}=")));
+    if !given(&config.sets, "experiment.namespace") {
+        config.sets.push(format!("experiment.namespace=\"active-{}\"", std::process::id()));
+    }
+    if !given(&config.sets, "experiment.run_dir") || run_dir.is_some() {
+        let dir = run_dir.unwrap_or_else(|| PathBuf::from(format!("runs/active-{}-{unix}", env.replace('/', "-"))));
+        config.sets.push(format!("experiment.run_dir={}", toml_string(&dir.display().to_string())));
+    }
+    config.sets.push(format!("actor.env={}", toml_string(env)));
+    config.sets.push(format!("actor.obs={}", toml_string(obs)));
+    // Checked here, before anything starts: a wrong key or value is an error naming it.
+    let loaded = config.load()?;
+    let namespace = Namespace::new(&loaded.experiment.namespace)?;
+    let run_dir = loaded.experiment.run_dir.clone();
+    std::fs::create_dir_all(&run_dir).map_err(|e| anyhow::anyhow!("cannot create the run folder {}: {e}", run_dir.display()))?;
+    let mut common = Vec::new();
+    if let Some(file) = &config.config {
+        common.extend(["--config".to_owned(), file.display().to_string()]);
+    }
+    for p in &config.presets {
+        common.extend(["--preset".to_owned(), p.clone()]);
+    }
+    for s in &config.sets {
+        common.extend(["--set".to_owned(), s.clone()]);
+    }
+    let slots = loaded.learner.slots + loaded.learner.eval_slots;
+    let with = |head: &[&str], tail: &[String]| -> Vec<String> {
+        head.iter().map(|s| s.to_string()).chain(common.iter().cloned()).chain(tail.iter().cloned()).collect()
+    };
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let n = learner_cores.unwrap_or(cpus.saturating_sub(1)).clamp(1, cpus);
+    let mut learner_tail = Vec::new();
+    if let Some(steps) = max_env_steps {
+        learner_tail.extend(["--max-env-steps".to_owned(), steps.to_string()]);
+    }
+    let procs = vec![
+        ProcSpec {
+            name: "buffer-server".into(),
+            role: Role::Server,
+            program: sibling("buffer-server")?,
+            args: with(&["serve"], &[]),
+            cores: None,
+            ready: Ready::ServerAnswers,
+        },
+        ProcSpec {
+            name: "actor-a0".into(),
+            role: Role::Actor,
+            program: sibling("actor")?,
+            args: with(&["serve", "--id", "a0", "--dataset", &loaded.learner.dataset], &["--set".to_owned(), format!("actor.slots={slots}")]),
+            cores: None,
+            ready: Ready::ActorRegistered("a0".into()),
+        },
+        ProcSpec {
+            name: "learner-active".into(),
+            role: Role::Learner,
+            program: sibling("learner")?,
+            args: with(&["run", "--regime", "active", "--id", "active"], &learner_tail),
+            cores: Some((cpus - n..cpus).collect()),
+            ready: Ready::Started,
+        },
+    ];
+    tracing::info!(%env, %obs, run_dir = %run_dir.display(), namespace = %namespace, learner_cores = n, "active run; curve in {}/active/metrics.jsonl", run_dir.display());
+    Ok(Group { namespace, run_dir, procs, max_restarts, ready_timeout: Duration::from_secs(120) })
+}
+
+/// `s` as a TOML string (for `--set key=value`).
+fn toml_string(s: &str) -> String {
+    let mut out = String::with_capacity(s.len() + 2);
+    out.push('"');
+    for c in s.chars() {
+        match c {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c if c.is_control() => out.push_str(&format!("\\u{:04x}", c as u32)),
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
+}
