@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 use proto::cli::ConfigArgs;
 use proto::names::Namespace;
 
+mod study;
 mod supervisor;
 
 use supervisor::{sibling, Group, ProcSpec, Ready, Role};
@@ -47,6 +48,32 @@ enum Command {
         #[command(flatten)]
         config: ConfigArgs,
     },
+    /// Studies: tasks × regimes × seeds from a TOML file (deploy/studies/), one supervised
+    /// experiment per task and seed.
+    Study {
+        #[command(subcommand)]
+        command: StudyCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum StudyCommand {
+    /// Runs the experiments not finished yet, as many at once as `study.parallel` (default: the
+    /// cores over `study.learner_cores`); an interrupted one resumes from its checkpoints. Exit
+    /// code 0 all finished, 1 one failed, 130 Ctrl-C.
+    Run {
+        /// The study file.
+        file: PathBuf,
+    },
+    /// One line per learner of every experiment: state (pending, running, done, interrupted,
+    /// failed), env steps, updates, the last evaluation's mean return, restarts.
+    Status {
+        /// The study file.
+        file: PathBuf,
+        /// JSON lines instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() {
@@ -65,6 +92,18 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
     let group = match cli.command {
         Command::Active { env, obs, max_env_steps, run_dir, max_restarts, learner_cores, config } => {
             active_group(&env, &obs, max_env_steps, run_dir, max_restarts, learner_cores, config)?
+        }
+        Command::Study { command: StudyCommand::Run { file } } => {
+            let study = study::load(&file)?;
+            let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+            let code = runtime.block_on(study::run(study));
+            runtime.shutdown_timeout(Duration::from_secs(2));
+            return code;
+        }
+        Command::Study { command: StudyCommand::Status { file, json } } => {
+            let study = study::load(&file)?;
+            print_status(&study::status(&study), json);
+            return Ok(0);
         }
     };
     let logs = group.run_dir.join("logs");
@@ -144,6 +183,8 @@ fn active_group(
             args: with(&["serve"], &[]),
             cores: None,
             ready: Ready::ServerAnswers,
+            after: None,
+            finished_mark: None,
         },
         ProcSpec {
             name: "actor-a0".into(),
@@ -152,6 +193,8 @@ fn active_group(
             args: with(&["serve", "--id", "a0", "--dataset", &loaded.learner.dataset], &["--set".to_owned(), format!("actor.slots={slots}")]),
             cores: None,
             ready: Ready::ActorRegistered("a0".into()),
+            after: None,
+            finished_mark: None,
         },
         ProcSpec {
             name: "learner-active".into(),
@@ -160,10 +203,40 @@ fn active_group(
             args: with(&["run", "--regime", "active", "--id", "active"], &learner_tail),
             cores: Some((cpus - n..cpus).collect()),
             ready: Ready::Started,
+            after: None,
+            finished_mark: None,
         },
     ];
     tracing::info!(%env, %obs, run_dir = %run_dir.display(), namespace = %namespace, learner_cores = n, "active run; curve in {}/active/metrics.jsonl", run_dir.display());
     Ok(Group { namespace, run_dir, procs, max_restarts, ready_timeout: Duration::from_secs(120) })
+}
+
+fn print_status(rows: &[serde_json::Value], json: bool) {
+    if json {
+        for r in rows {
+            println!("{r}");
+        }
+        return;
+    }
+    let cell = |v: &serde_json::Value| match v {
+        serde_json::Value::Null => "-".to_owned(),
+        serde_json::Value::String(s) => s.clone(),
+        serde_json::Value::Number(n) => n.as_f64().filter(|x| x.fract() != 0.0).map_or(n.to_string(), |x| format!("{x:.3}")),
+        other => other.to_string(),
+    };
+    println!("{:<28} {:<24} {:<12} {:>10} {:>8} {:>9} {:>8}", "experiment", "learner", "state", "env_steps", "updates", "last_eval", "restarts");
+    for r in rows {
+        println!(
+            "{:<28} {:<24} {:<12} {:>10} {:>8} {:>9} {:>8}",
+            cell(&r["experiment"]),
+            cell(&r["learner"]),
+            cell(&r["state"]),
+            cell(&r["env_steps"]),
+            cell(&r["updates"]),
+            cell(&r["last_eval"]),
+            cell(&r["restarts"])
+        );
+    }
 }
 
 /// `s` as a TOML string (for `--set key=value`).

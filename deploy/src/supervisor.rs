@@ -63,6 +63,11 @@ pub struct ProcSpec {
     /// Cores it is pinned to (`OMP_NUM_THREADS` is set to their number); `None`: not pinned.
     pub cores: Option<Vec<usize>>,
     pub ready: Ready,
+    /// Started only once this learner (a process name) is done; `None`: at the group's start.
+    pub after: Option<String>,
+    /// A learner's mark of having finished: written when it exits with success on its own; a
+    /// learner whose mark exists counts as done and is not started (a study run again skips it).
+    pub finished_mark: Option<PathBuf>,
 }
 
 /// An experiment's process group, in start order.
@@ -109,6 +114,8 @@ struct Exit {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 enum State {
+    /// Not started yet: its `after` learner is not done.
+    Waiting,
     Starting,
     Running,
     Restarting,
@@ -172,6 +179,8 @@ struct Supervisor {
     logs: PathBuf,
     /// Exits that came while another process was starting, for [`Self::watch`].
     pending: Vec<Exit>,
+    /// The group is being stopped: exits from now on are ours, not a learner finishing.
+    stopping: bool,
 }
 
 /// Why a started process is not ready.
@@ -187,10 +196,20 @@ pub async fn supervise(group: Group) -> anyhow::Result<Outcome> {
     let logs = group.run_dir.join("logs");
     std::fs::create_dir_all(&logs).map_err(|e| anyhow::anyhow!("cannot create the log folder {}: {e}", logs.display()))?;
     let (exits_tx, exits) = mpsc::unbounded_channel();
-    let members =
-        group.procs.iter().map(|spec| Member { spec: spec.clone(), pid: None, generation: 0, restarts: 0, state: State::Starting, last_exit: None }).collect();
+    let members = group
+        .procs
+        .iter()
+        .map(|spec| {
+            let state = match (&spec.finished_mark, &spec.after) {
+                (Some(mark), _) if mark.exists() => State::Done,
+                (_, Some(_)) => State::Waiting,
+                _ => State::Starting,
+            };
+            Member { spec: spec.clone(), pid: None, generation: 0, restarts: 0, state, last_exit: None }
+        })
+        .collect();
     let (sigint, sigterm) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
-    let mut s = Supervisor { group, members, exits_tx, exits, sigint, sigterm, logs, pending: Vec::new() };
+    let mut s = Supervisor { group, members, exits_tx, exits, sigint, sigterm, logs, pending: Vec::new(), stopping: false };
     let outcome = match s.start_all().await {
         Ok(()) => s.watch().await,
         Err(outcome) => outcome,
@@ -206,6 +225,9 @@ impl Supervisor {
     /// Starts every process in order, each once the one before is ready.
     async fn start_all(&mut self) -> Result<(), Outcome> {
         for slot in 0..self.members.len() {
+            if self.members[slot].state != State::Starting {
+                continue;
+            }
             self.start(slot).map_err(Outcome::Failed)?;
             match self.until_ready(slot).await {
                 Ok(()) => {}
@@ -313,8 +335,14 @@ impl Supervisor {
         m.pid = None;
         let what = describe(&exit.status);
         m.last_exit = Some(what.clone());
-        let finished = m.spec.role == Role::Learner && exit.status.as_ref().is_ok_and(|s| s.success());
+        // A learner exits 0 on the SIGINT of a stop too: only an exit of its own is a finish.
+        let finished = !self.stopping && m.spec.role == Role::Learner && exit.status.as_ref().is_ok_and(|s| s.success());
         m.state = if finished { State::Done } else { State::Failed };
+        if let Some(mark) = m.spec.finished_mark.as_ref().filter(|_| finished) {
+            if let Err(e) = std::fs::write(mark, format!("{what}\n")) {
+                tracing::warn!(file = %mark.display(), error = %e, "cannot mark the learner finished; a study run again starts it again");
+            }
+        }
         tracing::info!(process = %m.spec.name, exit = %what, "exited");
         self.write_status(None);
         (!finished).then(|| format!("{} exited ({what})", self.members[exit.slot].spec.name))
@@ -323,6 +351,9 @@ impl Supervisor {
     /// Watches the running group until every learner is done, a process fails for good, or a signal.
     async fn watch(&mut self) -> Outcome {
         loop {
+            if let Err(outcome) = self.start_unblocked().await {
+                return outcome;
+            }
             if self.members.iter().filter(|m| m.role() == Role::Learner).all(|m| m.state == State::Done) {
                 return Outcome::Finished;
             }
@@ -340,6 +371,24 @@ impl Supervisor {
                 return outcome;
             }
         }
+    }
+
+    /// Starts every waiting process whose `after` learner is done.
+    async fn start_unblocked(&mut self) -> Result<(), Outcome> {
+        for slot in 0..self.members.len() {
+            let after_done = |after: &String| self.members.iter().any(|m| &m.spec.name == after && m.state == State::Done);
+            let unblocked = self.members[slot].state == State::Waiting && self.members[slot].spec.after.as_ref().is_none_or(after_done);
+            if !unblocked {
+                continue;
+            }
+            self.start(slot).map_err(Outcome::Failed)?;
+            match self.until_ready(slot).await {
+                Ok(()) => {}
+                Err(NotReady::Stop(outcome)) => return Err(outcome),
+                Err(NotReady::Exited(failed)) => self.restart(slot, failed).await?,
+            }
+        }
+        Ok(())
     }
 
     /// Starts `slot` again after a backoff, as often as its restarts allow (a process that exits
@@ -372,9 +421,11 @@ impl Supervisor {
 
     /// Stops every live process in reverse start order: SIGINT, then SIGKILL after its grace.
     async fn stop_all(&mut self) {
+        // Exits that came before the stop are the processes' own.
         for exit in std::mem::take(&mut self.pending) {
             self.note_exit(&exit);
         }
+        self.stopping = true;
         for slot in (0..self.members.len()).rev() {
             let Some(pid) = self.members[slot].pid else { continue };
             let (name, role) = (self.members[slot].spec.name.clone(), self.members[slot].role());
@@ -394,9 +445,8 @@ impl Supervisor {
                     }
                 }
             }
-            if self.members[slot].state != State::Done {
-                self.members[slot].state = State::Stopped;
-            }
+            // Stopped by us, whatever its exit code said (a learner exits 0 on SIGINT too).
+            self.members[slot].state = State::Stopped;
         }
         self.write_status(None);
     }

@@ -1,0 +1,447 @@
+//! Studies: a matrix of tasks × regimes × seeds in one TOML file, run as supervised experiments.
+//!
+//! ```toml
+//! [study]
+//! name = "corridor-cpu"          # the run folder is runs/studies/<name> unless `run_dir` says
+//! max_env_steps = 1500           # the Active's budget; offline learners match its updates
+//! parallel = 2                   # experiments at once (default: cores / learner_cores)
+//! learner_cores = 1              # cores each experiment's learners are pinned to
+//! presets = ["quickstart"]       # config presets of every process
+//! sets = ["learner.eval_every_env_steps=500"]
+//!
+//! [matrix]
+//! tasks = ["toy/corridor"]
+//! obs = "proprio"
+//! regimes = ["active", "tandem", "passive", "passive,interact=ood:1.35"]
+//! seeds = [0, 1]
+//! ```
+//!
+//! One experiment per (task, seed): a buffer-server, a leasing actor, and the learners of the
+//! regimes one after the other (the Active first; the others train on its data). A regime is
+//! `active`, `tandem`, `tandem_same_wm`, `passive` or `passive_same_wm`, with options after commas:
+//! `view=full|second_half|first_half|uniform_half` (Passive), `interact=ood:T|fixed:N` (Passive,
+//! which then gets an actor of its own), `init=same` (offline learners). An experiment whose
+//! learners all finished is skipped; an interrupted one resumes (its learners from their
+//! checkpoints). Each experiment has its own namespace, derived from the study's folder, so two
+//! studies on one machine never see each other.
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use proto::names::Namespace;
+use serde::Deserialize;
+use tokio::signal::unix::{signal, SignalKind};
+
+use crate::supervisor::{self, sibling, Group, Outcome, ProcSpec, Ready, Role};
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct File {
+    study: StudySection,
+    matrix: Matrix,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StudySection {
+    name: String,
+    run_dir: Option<PathBuf>,
+    max_env_steps: u64,
+    parallel: Option<usize>,
+    #[serde(default = "one")]
+    learner_cores: usize,
+    #[serde(default)]
+    presets: Vec<String>,
+    #[serde(default)]
+    sets: Vec<String>,
+    #[serde(default = "three")]
+    max_restarts: u32,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn three() -> u32 {
+    3
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Matrix {
+    tasks: Vec<String>,
+    #[serde(default = "proprio")]
+    obs: String,
+    regimes: Vec<String>,
+    seeds: Vec<u64>,
+}
+
+fn proprio() -> String {
+    "proprio".into()
+}
+
+/// The regimes a study may name (`learner run --regime`).
+pub const REGIMES: [&str; 5] = ["active", "tandem", "tandem_same_wm", "passive", "passive_same_wm"];
+
+/// One learner of an experiment: its id and `learner run` arguments.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnerPlan {
+    pub id: String,
+    pub args: Vec<String>,
+    /// `interact=…`: the learner collects, into the dataset of its id, from an actor of its own.
+    pub collects: bool,
+}
+
+/// A regime entry of the matrix, parsed: `passive,view=second_half,interact=ood:1.35`.
+pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
+    let mut parts = entry.split(',').map(str::trim);
+    let regime = parts.next().unwrap_or_default();
+    if !REGIMES.contains(&regime) {
+        return Err(format!("regime {regime:?} is unknown: use one of {}", REGIMES.join(", ")));
+    }
+    let mut id = regime.to_owned();
+    let mut args = vec!["--regime".to_owned(), regime.to_owned()];
+    let mut collects = false;
+    for option in parts {
+        let (key, value) = option.split_once('=').ok_or_else(|| format!("option {option:?} of {entry:?}: write key=value (view=…, interact=…, init=same)"))?;
+        let offline = regime != "active";
+        match key {
+            "view" if regime.starts_with("passive") => {
+                const VIEWS: [&str; 4] = ["full", "second_half", "first_half", "uniform_half"];
+                if !VIEWS.contains(&value) {
+                    return Err(format!("view {value:?} of {entry:?}: use one of {}", VIEWS.join(", ")));
+                }
+                args.extend(["--view".to_owned(), value.to_owned()]);
+            }
+            "interact" if regime == "passive" => {
+                let ok = value.strip_prefix("ood:").is_some_and(|t| t.parse::<f64>().is_ok_and(|t| t > 0.0))
+                    || value.strip_prefix("fixed:").is_some_and(|n| n.parse::<u64>().is_ok_and(|n| n > 0));
+                if !ok {
+                    return Err(format!("interact {value:?} of {entry:?}: use ood:T (T > 0, e.g. ood:1.35) or fixed:N (N env steps, e.g. fixed:4000)"));
+                }
+                args.extend(["--interact".to_owned(), value.to_owned()]);
+                collects = true;
+            }
+            "init" if offline && value == "same" => args.extend(["--init".to_owned(), "same".to_owned()]),
+            _ => return Err(format!("option {option:?} does not apply to {regime}: view= (passive), interact= (passive), init=same (offline regimes)")),
+        }
+        let tag: String = value.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
+        id.push('-');
+        id.push_str(&tag);
+    }
+    Ok(LearnerPlan { id, args, collects })
+}
+
+/// A study, loaded and checked.
+#[derive(Debug)]
+pub struct Study {
+    pub name: String,
+    pub dir: PathBuf,
+    pub experiments: Vec<Experiment>,
+    pub parallel: usize,
+    learner_cores: usize,
+    max_env_steps: u64,
+    config: Vec<String>,
+    obs: String,
+    max_restarts: u32,
+}
+
+/// One (task, seed) of a study.
+#[derive(Debug, Clone)]
+pub struct Experiment {
+    pub task: String,
+    pub seed: u64,
+    pub dir: PathBuf,
+    pub learners: Vec<LearnerPlan>,
+}
+
+impl Experiment {
+    pub fn label(&self) -> String {
+        format!("{}/seed{}", self.task, self.seed)
+    }
+
+    fn finished_mark(&self, learner: &str) -> PathBuf {
+        self.dir.join(learner).join("finished")
+    }
+
+    /// Whether every learner finished (a study run again skips the experiment).
+    pub fn done(&self) -> bool {
+        self.learners.iter().all(|l| self.finished_mark(&l.id).exists())
+    }
+}
+
+/// Reads and checks a study file: every error names the file and what to change, before anything starts.
+pub fn load(path: &Path) -> anyhow::Result<Study> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read the study file {}", path.display()))?;
+    let file: File = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let at = |what: String| anyhow::anyhow!("{}: {what}", path.display());
+    let s = file.study;
+    proto::names::check_name("study.name", &s.name).map_err(at)?;
+    let m = file.matrix;
+    if m.tasks.is_empty() || m.regimes.is_empty() || m.seeds.is_empty() {
+        return Err(at("matrix.tasks, matrix.regimes and matrix.seeds each need at least one entry".into()));
+    }
+    for task in &m.tasks {
+        proto::envs::spec(task).map_err(|e| at(format!("matrix.tasks: {e}")))?;
+    }
+    if !["proprio", "vision"].contains(&m.obs.as_str()) {
+        return Err(at(format!("matrix.obs {:?}: use proprio or vision", m.obs)));
+    }
+    let learners: Vec<LearnerPlan> =
+        m.regimes.iter().map(|r| parse_regime(r).map_err(|e| at(format!("matrix.regimes: {e}")))).collect::<anyhow::Result<_>>()?;
+    if learners.first().is_none_or(|l| l.id != "active") || learners.iter().skip(1).any(|l| l.id == "active") {
+        return Err(at("matrix.regimes: the first regime is `active` (the others train on its data), and only the first".into()));
+    }
+    let mut ids: Vec<&str> = learners.iter().map(|l| l.id.as_str()).collect();
+    ids.sort();
+    if let Some(w) = ids.windows(2).find(|w| w[0] == w[1]) {
+        return Err(at(format!("matrix.regimes: {} is listed twice", w[0])));
+    }
+    let dir = s.run_dir.unwrap_or_else(|| PathBuf::from("runs/studies").join(&s.name));
+    claim_folder(&dir, &s.name, path)?;
+    let mut config = Vec::new();
+    for p in &s.presets {
+        config.extend(["--preset".to_owned(), p.clone()]);
+    }
+    for set in &s.sets {
+        config.extend(["--set".to_owned(), set.clone()]);
+    }
+    // The config of every process must load; checked once here.
+    let mut probe = proto::cli::ConfigArgs { config: None, presets: s.presets.clone(), sets: s.sets.clone() };
+    probe.sets.push(format!("actor.env=\"{}\"", m.tasks[0]));
+    probe.load().map_err(|e| at(format!("study.presets / study.sets: {e}")))?;
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let learner_cores = s.learner_cores.clamp(1, cpus);
+    let parallel = s.parallel.unwrap_or(cpus / learner_cores).max(1);
+    let mut experiments = Vec::new();
+    for task in &m.tasks {
+        for &seed in &m.seeds {
+            let dir = dir.join(task.replace('/', "-")).join(format!("seed{seed}"));
+            experiments.push(Experiment { task: task.clone(), seed, dir, learners: learners.clone() });
+        }
+    }
+    Ok(Study { name: s.name, dir, experiments, parallel, learner_cores, max_env_steps: s.max_env_steps, config, obs: m.obs, max_restarts: s.max_restarts })
+}
+
+/// Makes `dir` this study's folder; a folder that holds another study is refused.
+fn claim_folder(dir: &Path, name: &str, file: &Path) -> anyhow::Result<()> {
+    let mark = dir.join("study.json");
+    if let Ok(text) = std::fs::read_to_string(&mark) {
+        let held: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+        if held["name"] != name {
+            bail!("{}: the run folder {} holds study {} : give this study another name or study.run_dir", file.display(), dir.display(), held["name"]);
+        }
+        return Ok(());
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create the study folder {}", dir.display()))?;
+    std::fs::write(&mark, serde_json::to_vec_pretty(&serde_json::json!({ "name": name, "file": file }))?)
+        .with_context(|| format!("cannot write {}", mark.display()))
+}
+
+/// The namespace of an experiment: a hash of the study folder's absolute path, the task and seed.
+fn namespace(study_dir: &Path, e: &Experiment) -> anyhow::Result<Namespace> {
+    let abs = std::path::absolute(study_dir).unwrap_or_else(|_| study_dir.to_owned());
+    let key = format!("{}\n{}\n{}", abs.display(), e.task, e.seed);
+    let h = proto::rng::SplitMix64::nth(key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x1000_0000_01b3)), 1);
+    Ok(Namespace::new(&format!("st-{h:016x}"))?)
+}
+
+impl Study {
+    /// The supervised group of experiment `e`, its learners pinned to `cores`.
+    pub fn group(&self, e: &Experiment, cores: Vec<usize>) -> anyhow::Result<Group> {
+        let ns = namespace(&self.dir, e)?;
+        let mut common = self.config.clone();
+        for set in [
+            format!("experiment.namespace=\"{ns}\""),
+            format!("experiment.run_dir=\"{}\"", e.dir.display()),
+            format!("experiment.seed={}", e.seed),
+            format!("actor.env=\"{}\"", e.task),
+            format!("actor.obs=\"{}\"", self.obs),
+        ] {
+            common.extend(["--set".to_owned(), set]);
+        }
+        let loaded = load_config(&common)?;
+        let slots = loaded.learner.slots + loaded.learner.eval_slots;
+        let with = |head: &[String]| -> Vec<String> { head.iter().cloned().chain(common.iter().cloned()).collect() };
+        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        let mut procs = vec![ProcSpec {
+            name: "buffer-server".into(),
+            role: Role::Server,
+            program: sibling("buffer-server")?,
+            args: with(&s(&["serve"])),
+            cores: None,
+            ready: Ready::ServerAnswers,
+            after: None,
+            finished_mark: None,
+        }];
+        let mut actors = vec![("a0".to_owned(), loaded.learner.dataset.clone(), slots)];
+        actors.extend(e.learners.iter().filter(|l| l.collects).map(|l| (format!("a-{}", l.id), l.id.clone(), loaded.learner.slots)));
+        for (id, dataset, slots) in actors {
+            procs.push(ProcSpec {
+                name: format!("actor-{id}"),
+                role: Role::Actor,
+                program: sibling("actor")?,
+                args: with(&s(&["serve", "--id", &id, "--dataset", &dataset, "--set", &format!("actor.slots={slots}")])),
+                cores: None,
+                ready: Ready::ActorRegistered(id),
+                after: None,
+                finished_mark: None,
+            });
+        }
+        let mut previous: Option<String> = None;
+        for l in &e.learners {
+            let mut head = s(&["run", "--id", &l.id]);
+            head.extend(l.args.iter().cloned());
+            if l.id == "active" {
+                head.extend(["--max-env-steps".to_owned(), self.max_env_steps.to_string()]);
+            }
+            let name = format!("learner-{}", l.id);
+            std::fs::create_dir_all(e.dir.join(&l.id)).with_context(|| format!("cannot create {}", e.dir.join(&l.id).display()))?;
+            procs.push(ProcSpec {
+                name: name.clone(),
+                role: Role::Learner,
+                program: sibling("learner")?,
+                args: with(&head),
+                cores: Some(cores.clone()),
+                ready: Ready::Started,
+                after: previous.replace(name),
+                finished_mark: Some(e.finished_mark(&l.id)),
+            });
+        }
+        Ok(Group { namespace: ns, run_dir: e.dir.clone(), procs, max_restarts: self.max_restarts, ready_timeout: Duration::from_secs(120) })
+    }
+}
+
+fn load_config(args: &[String]) -> anyhow::Result<proto::config::Config> {
+    let (mut presets, mut sets) = (Vec::new(), Vec::new());
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match (a.as_str(), it.next()) {
+            ("--preset", Some(p)) => presets.push(p.clone()),
+            ("--set", Some(s)) => sets.push(s.clone()),
+            _ => {}
+        }
+    }
+    Ok(proto::cli::ConfigArgs { config: None, presets, sets }.load()?)
+}
+
+/// Runs every experiment not done yet, `parallel` at once, each on cores of its own. Returns the
+/// exit code: 0 all done, 1 one failed (the others ran to their end), 130/143 interrupted.
+pub async fn run(study: Study) -> anyhow::Result<i32> {
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let total = study.experiments.len();
+    let todo: Vec<Experiment> = study.experiments.iter().filter(|e| !e.done()).cloned().collect();
+    for e in study.experiments.iter().filter(|e| e.done()) {
+        tracing::info!(experiment = %e.label(), "finished before; skipped");
+    }
+    tracing::info!(study = %study.name, experiments = total, to_run = todo.len(), parallel = study.parallel, folder = %study.dir.display(), "study");
+    let started = Instant::now();
+    let (mut sigint, mut sigterm) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
+    let (mut done, mut failed, mut interrupted) = (total - todo.len(), 0usize, None);
+    let mut spent = Vec::new();
+    let mut queue = todo.into_iter();
+    let mut running = tokio::task::JoinSet::new();
+    let mut free: Vec<usize> = (0..study.parallel).rev().collect();
+    loop {
+        while interrupted.is_none() && !free.is_empty() {
+            let Some(e) = queue.next() else { break };
+            let slot = free.pop().expect("checked");
+            // Slot k's learners get cores [k·n, (k+1)·n), wrapping around on a small machine.
+            let cores: Vec<usize> = (0..study.learner_cores).map(|i| (slot * study.learner_cores + i) % cpus).collect();
+            let group = study.group(&e, cores)?;
+            tracing::info!(experiment = %e.label(), folder = %e.dir.display(), "started");
+            let t0 = Instant::now();
+            running.spawn(async move { (slot, e, t0, supervisor::supervise(group).await) });
+        }
+        // A Ctrl-C reaches every running experiment's supervisor too; here it stops new starts.
+        let joined = tokio::select! {
+            joined = running.join_next() => match joined {
+                Some(joined) => joined,
+                None => break,
+            },
+            _ = sigint.recv() => {
+                interrupted.get_or_insert(libc::SIGINT);
+                continue;
+            }
+            _ = sigterm.recv() => {
+                interrupted.get_or_insert(libc::SIGTERM);
+                continue;
+            }
+        };
+        let (slot, e, t0, outcome) = joined.context("an experiment's task failed")?;
+        free.push(slot);
+        match outcome {
+            Ok(Outcome::Finished) => {
+                done += 1;
+                spent.push(t0.elapsed().as_secs_f64());
+            }
+            Ok(Outcome::Interrupted(sig)) => interrupted = Some(sig),
+            Ok(Outcome::Failed(why)) => {
+                failed += 1;
+                tracing::error!(experiment = %e.label(), %why, "failed");
+            }
+            Err(err) => {
+                failed += 1;
+                tracing::error!(experiment = %e.label(), error = %err, "could not run");
+            }
+        }
+        let eta = eta(&spent, queue.len() + running.len(), study.parallel);
+        let eta = eta.map_or("unknown".to_owned(), |s| format!("{s}s"));
+        tracing::info!(experiment = %e.label(), seconds = t0.elapsed().as_secs(), done, failed, of = total, %eta, elapsed_s = started.elapsed().as_secs(), "ended");
+    }
+    Ok(match (interrupted, failed) {
+        (Some(sig), _) => 128 + sig,
+        (None, 0) => 0,
+        _ => 1,
+    })
+}
+
+/// Seconds left: the mean time of the experiments this run finished, times the rounds of
+/// `parallel` the `left` ones take; `None` before one finished.
+fn eta(spent: &[f64], left: usize, parallel: usize) -> Option<u64> {
+    let mean = spent.iter().sum::<f64>() / spent.len() as f64;
+    (!spent.is_empty()).then(|| (mean * left.div_ceil(parallel.max(1)) as f64) as u64)
+}
+
+/// One line per learner of every experiment: its state and progress, from the run folders.
+pub fn status(study: &Study) -> Vec<serde_json::Value> {
+    let mut rows = Vec::new();
+    for e in &study.experiments {
+        let sup: serde_json::Value = std::fs::read(e.dir.join("supervisor.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+        for l in &e.learners {
+            let proc = sup["processes"].as_array().and_then(|p| p.iter().find(|p| p["name"] == format!("learner-{}", l.id)).cloned()).unwrap_or_default();
+            let metrics = std::fs::read_to_string(e.dir.join(&l.id).join("metrics.jsonl")).unwrap_or_default();
+            let last_train =
+                metrics.lines().rev().filter_map(|m| serde_json::from_str::<serde_json::Value>(m).ok()).find(|m| m["kind"] == "train").unwrap_or_default();
+            let last_eval =
+                metrics.lines().rev().filter_map(|m| serde_json::from_str::<serde_json::Value>(m).ok()).find(|m| m["kind"] == "eval").unwrap_or_default();
+            // A finished learner's own summary has the final counts (train lines come every
+            // log_every_updates updates).
+            let summary: serde_json::Value =
+                std::fs::read(e.dir.join(&l.id).join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+            let (env_steps, updates) =
+                if summary.is_null() { (&last_train["env_steps"], &last_train["updates"]) } else { (&summary["env_steps"], &summary["updates"]) };
+            let state = if e.finished_mark(&l.id).exists() {
+                "done".to_owned()
+            } else {
+                match (proc["state"].as_str(), sup["outcome"].is_null()) {
+                    (Some(s), true) => s.to_owned(),
+                    (Some(_), false) | (None, false) => "interrupted".to_owned(),
+                    (None, true) => "pending".to_owned(),
+                }
+            };
+            rows.push(serde_json::json!({
+                "experiment": e.label(),
+                "task": e.task,
+                "seed": e.seed,
+                "learner": l.id,
+                "state": state,
+                "env_steps": env_steps,
+                "updates": updates,
+                "last_eval": last_eval["return_mean"].clone(),
+                "restarts": proc["restarts"],
+            }));
+        }
+    }
+    rows
+}

@@ -1,0 +1,169 @@
+//! `tandem study`: a study file's experiments run as supervised process groups, two at once on two
+//! cores, their regimes in order (the Passive after its Active); a second run skips what is done;
+//! bad study files are refused before anything starts, naming the file and what to change.
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use tests::{bin, Proc};
+
+/// The tests that train run one after the other: each runs two learners on the two cores.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn write_study(dir: &Path, name: &str, regimes: &str, tasks: &str) -> std::path::PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let file = dir.join(format!("{name}.toml"));
+    let text = format!(
+        r#"[study]
+name = "{name}"
+run_dir = "{run}"
+max_env_steps = 600
+parallel = 2
+learner_cores = 1
+presets = ["ci", "quickstart"]
+sets = ["learner.eval_every_env_steps=300", "learner.eval_episodes=2", "learner.log_every_updates=10", "telemetry.prometheus_targets=\"{run}/prometheus\""]
+
+[matrix]
+tasks = {tasks}
+regimes = {regimes}
+seeds = [0, 1]
+"#,
+        run = dir.join("run").display()
+    );
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
+fn study(args: &[&str], file: &Path, timeout: Duration) -> std::process::Output {
+    Proc::spawn("tandem study", Command::new(bin("tandem")).arg("study").args(args).arg(file)).finish(timeout)
+}
+
+#[test]
+fn a_study_runs_two_experiments_at_once_in_regime_order_and_a_second_run_skips_them() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(tests::unique_namespace("study"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let file = write_study(&dir, "twoseeds", r#"["active", "passive"]"#, r#"["toy/corridor"]"#);
+    let out = study(&["run"], &file, Duration::from_secs(900));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{log}");
+    // Both experiments started before either ended: two groups, two learners, at once.
+    let lines: Vec<&str> = log.lines().collect();
+    let first_end = lines.iter().position(|l| l.contains(" ended")).expect("an experiment ended");
+    let starts = lines[..first_end].iter().filter(|l| l.contains(" started") && l.contains("experiment=toy/corridor/seed")).count();
+    assert_eq!(starts, 2, "both experiments ran at once: {log}");
+    for seed in [0, 1] {
+        let exp = dir.join(format!("run/toy-corridor/seed{seed}"));
+        for learner in ["active", "passive"] {
+            assert!(exp.join(learner).join("finished").exists(), "seed {seed}: {learner} finished: {log}");
+            assert!(exp.join(learner).join("summary.json").exists());
+        }
+        let sup: serde_json::Value = serde_json::from_slice(&std::fs::read(exp.join("supervisor.json")).unwrap()).unwrap();
+        assert_eq!(sup["outcome"]["finished"], true, "{sup}");
+        let ns = sup["namespace"].as_str().unwrap();
+        let left: Vec<_> =
+            std::fs::read_dir("/dev/shm").unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&format!("tandem_{ns}_"))).collect();
+        assert!(left.is_empty(), "no shared-memory file of {ns} left: {left:?}");
+        let passive: serde_json::Value = serde_json::from_slice(&std::fs::read(exp.join("passive/summary.json")).unwrap()).unwrap();
+        let active: serde_json::Value = serde_json::from_slice(&std::fs::read(exp.join("active/summary.json")).unwrap()).unwrap();
+        assert_eq!(passive["updates"], active["updates"], "the Passive trained as many updates as its Active: {passive} {active}");
+    }
+    let status = study(&["status", "--json"], &file, Duration::from_secs(30));
+    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&status.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(rows.len(), 4, "{rows:?}");
+    assert!(rows.iter().all(|r| r["state"] == "done"), "{rows:?}");
+
+    // Run again: nothing to do, nothing started.
+    let again = study(&["run"], &file, Duration::from_secs(60));
+    let log = String::from_utf8_lossy(&again.stderr);
+    assert_eq!(again.status.code(), Some(0), "{log}");
+    assert_eq!(log.matches("finished before; skipped").count(), 2, "{log}");
+    assert!(!log.contains(" started"), "{log}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_bad_study_file_is_refused_before_anything_starts_naming_the_file_and_the_allowed_values() {
+    let dir = std::env::temp_dir().join(tests::unique_namespace("badstudy"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cases = [
+        ("regime", r#"["active", "pasive"]"#, r#"["toy/corridor"]"#, vec!["pasive", "active, tandem, tandem_same_wm, passive, passive_same_wm"]),
+        ("task", r#"["active"]"#, r#"["dmc/cheetah_fly"]"#, vec!["dmc/cheetah_fly", "dmc/cheetah_run"]),
+        ("option", r#"["active", "passive,interact=ood:x"]"#, r#"["toy/corridor"]"#, vec!["ood:x", "ood:T"]),
+        ("order", r#"["passive", "active"]"#, r#"["toy/corridor"]"#, vec!["first regime is `active`"]),
+    ];
+    for (name, regimes, tasks, expect) in cases {
+        let file = write_study(&dir, name, regimes, tasks);
+        let out = study(&["run"], &file, Duration::from_secs(30));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{name}: {err}");
+        assert!(err.contains(&file.display().to_string()) && expect.iter().all(|e| err.contains(e)), "{name}: {err}");
+        assert!(!dir.join("run/toy-corridor").exists(), "{name}: nothing started");
+    }
+    // A folder that holds another study.
+    let other = write_study(&dir, "first", r#"["active"]"#, r#"["toy/corridor"]"#);
+    let out = study(&["status"], &other, Duration::from_secs(30));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let second = write_study(&dir, "second", r#"["active"]"#, r#"["toy/corridor"]"#);
+    let out = study(&["run"], &second, Duration::from_secs(30));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.code() == Some(2) && err.contains("holds study") && err.contains("first"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn supervisor_json(exp: &Path) -> serde_json::Value {
+    std::fs::read(exp.join("supervisor.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default()
+}
+
+fn pids_of(sup: &serde_json::Value) -> Vec<u64> {
+    sup["processes"].as_array().into_iter().flatten().filter_map(|p| p["pid"].as_u64()).collect()
+}
+
+fn running(pid: u64) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| !s.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('Z')))
+}
+
+#[test]
+fn ctrl_c_stops_every_experiment_of_a_study_and_the_next_run_resumes_them() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(tests::unique_namespace("studyint"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let file = write_study(&dir, "interrupted", r#"["active"]"#, r#"["toy/corridor"]"#);
+    let text = std::fs::read_to_string(&file).unwrap().replace("max_env_steps = 600", "max_env_steps = 100000");
+    std::fs::write(&file, text).unwrap();
+    let exps: Vec<_> = [0, 1].map(|s| dir.join(format!("run/toy-corridor/seed{s}"))).into();
+    let run = Proc::spawn("tandem study run", Command::new(bin("tandem")).args(["study", "run"]).arg(&file));
+    let deadline = std::time::Instant::now() + Duration::from_secs(180);
+    let learning = |e: &Path| std::fs::read_to_string(e.join("active/metrics.jsonl")).unwrap_or_default().contains("\"train\"");
+    while !exps.iter().all(|e| learning(e)) {
+        assert!(std::time::Instant::now() < deadline, "both experiments train: {:?}", exps.iter().map(|e| supervisor_json(e)).collect::<Vec<_>>());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let sups: Vec<_> = exps.iter().map(|e| supervisor_json(e)).collect();
+    let pids: Vec<u64> = sups.iter().flat_map(pids_of).collect();
+    assert_eq!(pids.len(), 6, "two groups of three: {sups:?}");
+    run.interrupt();
+    let out = run.finish(Duration::from_secs(120));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{log}");
+    assert!(pids.iter().all(|&p| !running(p)), "every process stopped: {log}");
+    for sup in &sups {
+        let ns = sup["namespace"].as_str().unwrap();
+        let left = std::fs::read_dir("/dev/shm").unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&format!("tandem_{ns}_"))).count();
+        assert_eq!(left, 0, "shared-memory files of {ns} left");
+    }
+    let status = study(&["status", "--json"], &file, Duration::from_secs(30));
+    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&status.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(rows.iter().all(|r| r["state"] == "interrupted"), "{rows:?}");
+
+    // The next run resumes both from their checkpoints.
+    let text = std::fs::read_to_string(&file).unwrap().replace("max_env_steps = 100000", "max_env_steps = 600");
+    std::fs::write(&file, text).unwrap();
+    let out = study(&["run"], &file, Duration::from_secs(600));
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    for e in &exps {
+        let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(e.join("active/summary.json")).unwrap()).unwrap();
+        assert_eq!(summary["resumed"], true, "{summary}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
