@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 use proto::cli::ConfigArgs;
 use proto::names::Namespace;
 
+mod report;
 mod study;
 mod supervisor;
 
@@ -47,6 +48,15 @@ enum Command {
         learner_cores: Option<usize>,
         #[command(flatten)]
         config: ConfigArgs,
+    },
+    /// Tables and figures of a study's run folder: report/evals.csv (one row per evaluation),
+    /// report/runs.csv (one per learner run), curves per task (score, world-model loss on the eval
+    /// trajectories, OOD ratio with the 1.35 threshold, value error; mean ± 1 std over seeds, PNG and
+    /// SVG), the share of self-generated data, and report/summary.md (final scores per regime and
+    /// task, and their mean normalised by the Active's).
+    Report {
+        /// The study's run folder (`study.run_dir`, default runs/studies/<name>).
+        study_dir: PathBuf,
     },
     /// Studies: tasks × regimes × seeds from a TOML file (deploy/studies/), one supervised
     /// experiment per task and seed.
@@ -99,6 +109,12 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
             let code = runtime.block_on(study::run(study));
             runtime.shutdown_timeout(Duration::from_secs(2));
             return code;
+        }
+        Command::Report { study_dir } => {
+            for path in report::report(&study_dir)? {
+                println!("{}", path.display());
+            }
+            return Ok(0);
         }
         Command::Study { command: StudyCommand::Status { file, json } } => {
             let study = study::load(&file)?;

@@ -525,6 +525,15 @@ fn probe_ready(ns: &Namespace, ready: &Ready, timeout: Duration, cancel: &Atomic
     Err(format!("not within {:?} ({last})", timeout))
 }
 
+/// The repository this executable was built in: the first folder above it holding `deploy/`.
+pub fn repository_root() -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    exe.ancestors()
+        .find(|d| d.join("deploy/report.py").exists())
+        .map(Path::to_path_buf)
+        .ok_or_else(|| anyhow::anyhow!("no repository above {} (its deploy/ folder): run the tandem built in the repository", exe.display()))
+}
+
 /// Where the workspace's binaries are: beside this executable.
 pub fn sibling(name: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe()?;

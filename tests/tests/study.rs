@@ -73,6 +73,31 @@ fn a_study_runs_two_experiments_at_once_in_regime_order_and_a_second_run_skips_t
     assert_eq!(rows.len(), 4, "{rows:?}");
     assert!(rows.iter().all(|r| r["state"] == "done"), "{rows:?}");
 
+    // The report: one CSV row per eval line of every learner, one per run, the figures.
+    let run_dir = dir.join("run");
+    let report = Command::new(bin("tandem")).arg("report").arg(&run_dir).output().unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    let table = String::from_utf8_lossy(&report.stdout);
+    assert!(table.contains("| Active |") && table.contains("| Passive |"), "the summary table: {table}");
+    let mut eval_lines = 0;
+    for seed in [0, 1] {
+        for learner in ["active", "passive"] {
+            let m = std::fs::read_to_string(run_dir.join(format!("toy-corridor/seed{seed}/{learner}/metrics.jsonl"))).unwrap();
+            eval_lines += m.lines().filter(|l| l.contains("\"kind\":\"eval\"")).count();
+        }
+    }
+    let csv = std::fs::read_to_string(run_dir.join("report/evals.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    assert!(
+        ["study", "task", "seed", "learner", "regime", "env_steps", "return_mean", "eval_wm", "ood_ratio", "value_error"].iter().all(|k| header.contains(k)),
+        "{header:?}"
+    );
+    assert!(eval_lines > 0 && csv.lines().count() == 1 + eval_lines, "one row per eval line ({eval_lines}): {csv}");
+    assert_eq!(std::fs::read_to_string(run_dir.join("report/runs.csv")).unwrap().lines().count(), 1 + 4);
+    for (f, least) in [("curves-toy-corridor.png", 10_000), ("curves-toy-corridor.svg", 10_000), ("summary.md", 200)] {
+        assert!(std::fs::metadata(run_dir.join("report").join(f)).is_ok_and(|m| m.len() > least), "{f} written");
+    }
+
     // Run again: nothing to do, nothing started.
     let again = study(&["run"], &file, Duration::from_secs(60));
     let log = String::from_utf8_lossy(&again.stderr);

@@ -1,0 +1,142 @@
+//! `tandem report STUDY_DIR`: a study's results as tidy tables and paper-style figures.
+//!
+//! - `report/evals.csv`: one row per evaluation of every learner: study, task, seed, learner,
+//!   regime, then every key of the learner's `eval` lines (score, world-model losses on the eval
+//!   trajectories, OOD ratio, value and its error, …), one column per key.
+//! - `report/runs.csv`: one row per learner run: its summary (env steps, updates, final score,
+//!   collections and the share of self-generated data in what it trained on).
+//! - Figures and the Markdown summary come from `deploy/report.py` (matplotlib, the project's venv).
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+
+/// One learner's folder in a study: `<study>/<task>/seed<S>/<learner>/`.
+struct Run {
+    task: String,
+    seed: String,
+    learner: String,
+    regime: String,
+    dir: PathBuf,
+}
+
+fn runs(study_dir: &Path) -> anyhow::Result<Vec<Run>> {
+    let mut out = Vec::new();
+    let read = |d: &Path| -> anyhow::Result<Vec<PathBuf>> {
+        let mut v: Vec<PathBuf> =
+            std::fs::read_dir(d).with_context(|| format!("cannot read {}", d.display()))?.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
+        v.sort();
+        Ok(v)
+    };
+    for task_dir in read(study_dir)? {
+        for seed_dir in read(&task_dir)?.into_iter().filter(|d| d.file_name().is_some_and(|n| n.to_string_lossy().starts_with("seed"))) {
+            for dir in read(&seed_dir)? {
+                let Ok(info) = std::fs::read(dir.join("run.json")) else { continue };
+                let info: serde_json::Value =
+                    serde_json::from_slice(&info).with_context(|| format!("{} is not a learner's run.json", dir.join("run.json").display()))?;
+                let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                out.push(Run {
+                    task: info["env"].as_str().map_or_else(|| name(&task_dir), str::to_owned),
+                    seed: name(&seed_dir).trim_start_matches("seed").to_owned(),
+                    learner: name(&dir),
+                    regime: info["regime"].as_str().unwrap_or_default().to_owned(),
+                    dir,
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn csv_cell(v: &serde_json::Value) -> String {
+    match v {
+        serde_json::Value::Null => String::new(),
+        serde_json::Value::String(s) if s.contains([',', '"', '\n']) => format!("\"{}\"", s.replace('"', "\"\"")),
+        serde_json::Value::String(s) => s.clone(),
+        other => other.to_string(),
+    }
+}
+
+fn write_csv(path: &Path, header: &[String], rows: &[Vec<String>]) -> anyhow::Result<()> {
+    let mut text = header.join(",");
+    text.push('\n');
+    for r in rows {
+        text.push_str(&r.join(","));
+        text.push('\n');
+    }
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// Writes the tables, then runs `deploy/report.py` for the figures and the summary. Returns the
+/// paths written.
+pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let study: serde_json::Value = std::fs::read(study_dir.join("study.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok())
+        .with_context(|| format!("{} holds no study.json: give the run folder of a study (`tandem study run` writes it)", study_dir.display()))?;
+    let name = study["name"].as_str().unwrap_or_default().to_owned();
+    let runs = runs(study_dir)?;
+    anyhow::ensure!(!runs.is_empty(), "{}: no learner has run in this study yet", study_dir.display());
+    let out = study_dir.join("report");
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+
+    let mut evals = Vec::new();
+    let mut keys = BTreeSet::new();
+    for r in &runs {
+        let text = std::fs::read_to_string(r.dir.join("metrics.jsonl")).unwrap_or_default();
+        for line in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).filter(|l| l["kind"] == "eval") {
+            keys.extend(line.as_object().into_iter().flat_map(|o| o.keys().filter(|k| *k != "kind").cloned()));
+            evals.push((r, line));
+        }
+    }
+    let keys: Vec<String> = keys.into_iter().collect();
+    let fixed = ["study", "task", "seed", "learner", "regime"].map(String::from);
+    let header: Vec<String> = fixed.iter().cloned().chain(keys.iter().cloned()).collect();
+    let rows: Vec<Vec<String>> = evals
+        .iter()
+        .map(|(r, line)| {
+            [name.clone(), r.task.clone(), r.seed.clone(), r.learner.clone(), r.regime.clone()]
+                .into_iter()
+                .chain(keys.iter().map(|k| csv_cell(&line[k])))
+                .collect()
+        })
+        .collect();
+    let evals_csv = out.join("evals.csv");
+    write_csv(&evals_csv, &header, &rows)?;
+
+    // The Active's stored steps per (task, seed): the data every offline learner starts from.
+    let active_steps = |task: &str, seed: &str| {
+        runs.iter()
+            .find(|r| r.task == task && r.seed == seed && r.regime == "active")
+            .and_then(|r| std::fs::read(r.dir.join("summary.json")).ok())
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .and_then(|s| s["env_steps"].as_u64())
+    };
+    let summary_keys = ["env_steps", "updates", "final_eval", "collections", "self_generated_steps", "resumed", "seconds"];
+    let header: Vec<String> = fixed.iter().cloned().chain(summary_keys.iter().map(|k| k.to_string())).chain(["self_generated_pct".to_owned()]).collect();
+    let mut rows = Vec::new();
+    for r in &runs {
+        let Some(s) = std::fs::read(r.dir.join("summary.json")).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok()) else { continue };
+        let own = s["self_generated_steps"].as_u64().unwrap_or(0);
+        let pct = active_steps(&r.task, &r.seed).filter(|_| r.regime != "active").map(|a| 100.0 * own as f64 / (a + own).max(1) as f64);
+        let mut row: Vec<String> = vec![name.clone(), r.task.clone(), r.seed.clone(), r.learner.clone(), r.regime.clone()];
+        row.extend(summary_keys.iter().map(|k| csv_cell(&s[*k])));
+        row.push(pct.map_or(String::new(), |p| format!("{p:.2}")));
+        rows.push(row);
+    }
+    let runs_csv = out.join("runs.csv");
+    write_csv(&runs_csv, &header, &rows)?;
+
+    let root = crate::supervisor::repository_root()?;
+    let python = root.join(".deps/venv/bin/python");
+    anyhow::ensure!(python.exists(), "{} is missing: run deploy/bootstrap (it installs the venv the figures are drawn with)", python.display());
+    let status = std::process::Command::new(&python)
+        .arg(root.join("deploy/report.py"))
+        .arg(&out)
+        .status()
+        .with_context(|| format!("cannot run {}", python.display()))?;
+    anyhow::ensure!(status.success(), "deploy/report.py failed ({status}) on {}", out.display());
+    let mut written: Vec<PathBuf> = std::fs::read_dir(&out)?.flatten().map(|e| e.path()).collect();
+    written.sort();
+    Ok(written)
+}
