@@ -38,9 +38,9 @@ def label(learner):
     parts = rest.split("-") if rest else []
     for p in parts:
         if p.startswith("ood_"):
-            name += " +auto (ood:" + p[4:].replace("_", ".") + ")"
+            name += "+auto (ood:" + p[4:].replace("_", ".") + ")"
         elif p.startswith("fixed_"):
-            name += " +fixed (" + p[6:] + ")"
+            name += "+fixed (" + p[6:] + ")"
         elif p == "same":
             name += " (same init)"
         else:

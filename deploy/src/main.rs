@@ -74,12 +74,18 @@ enum StudyCommand {
     Run {
         /// The study file.
         file: PathBuf,
+        /// Run folder instead of the file's `study.run_dir`.
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
     },
     /// One line per learner of every experiment: state (pending, running, done, interrupted,
     /// failed), env steps, updates, the last evaluation's mean return, restarts.
     Status {
         /// The study file.
         file: PathBuf,
+        /// Run folder instead of the file's `study.run_dir`.
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
         /// JSON lines instead of a table.
         #[arg(long)]
         json: bool,
@@ -103,8 +109,8 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Active { env, obs, max_env_steps, run_dir, max_restarts, learner_cores, config } => {
             active_group(&env, &obs, max_env_steps, run_dir, max_restarts, learner_cores, config)?
         }
-        Command::Study { command: StudyCommand::Run { file } } => {
-            let study = study::load(&file)?;
+        Command::Study { command: StudyCommand::Run { file, run_dir } } => {
+            let study = study::load(&file, run_dir)?;
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             let code = runtime.block_on(study::run(study));
             runtime.shutdown_timeout(Duration::from_secs(2));
@@ -116,8 +122,8 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
             }
             return Ok(0);
         }
-        Command::Study { command: StudyCommand::Status { file, json } } => {
-            let study = study::load(&file)?;
+        Command::Study { command: StudyCommand::Status { file, run_dir, json } } => {
+            let study = study::load(&file, run_dir)?;
             print_status(&study::status(&study), json);
             return Ok(0);
         }

@@ -90,6 +90,9 @@ pub struct LearnerPlan {
     pub args: Vec<String>,
     /// `interact=…`: the learner collects, into the dataset of its id, from an actor of its own.
     pub collects: bool,
+    /// Tandem regimes run beside the Active (replaying each batch as it is recorded); the others
+    /// start once it is done.
+    pub live: bool,
 }
 
 /// A regime entry of the matrix, parsed: `passive,view=second_half,interact=ood:1.35`.
@@ -129,7 +132,7 @@ pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
         id.push('-');
         id.push_str(&tag);
     }
-    Ok(LearnerPlan { id, args, collects })
+    Ok(LearnerPlan { id, args, collects, live: regime.starts_with("tandem") })
 }
 
 /// A study, loaded and checked.
@@ -170,8 +173,9 @@ impl Experiment {
     }
 }
 
-/// Reads and checks a study file: every error names the file and what to change, before anything starts.
-pub fn load(path: &Path) -> anyhow::Result<Study> {
+/// Reads and checks a study file (its run folder `run_dir` if given, else the file's): every error
+/// names the file and what to change, before anything starts.
+pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read the study file {}", path.display()))?;
     let file: File = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let at = |what: String| anyhow::anyhow!("{}: {what}", path.display());
@@ -197,7 +201,7 @@ pub fn load(path: &Path) -> anyhow::Result<Study> {
     if let Some(w) = ids.windows(2).find(|w| w[0] == w[1]) {
         return Err(at(format!("matrix.regimes: {} is listed twice", w[0])));
     }
-    let dir = s.run_dir.unwrap_or_else(|| PathBuf::from("runs/studies").join(&s.name));
+    let dir = run_dir.or(s.run_dir).unwrap_or_else(|| PathBuf::from("runs/studies").join(&s.name));
     claim_folder(&dir, &s.name, path)?;
     let mut config = Vec::new();
     for p in &s.presets {
@@ -288,12 +292,25 @@ impl Study {
                 finished_mark: None,
             });
         }
+        // The Active, the Tandems beside it, then the offline learners one after the other.
+        let readers = e.learners.iter().filter(|l| l.args.iter().any(|a| a == "tandem_same_wm")).count();
         let mut previous: Option<String> = None;
-        for l in &e.learners {
+        // Learners that train at the same time (the Active and its Tandems) split the cores; the
+        // offline learners after them get them all (libtorch's OpenMP threads spin: two learners
+        // on the same cores slow each other down many times over).
+        let together = 1 + e.learners.iter().filter(|l| l.live).count();
+        let share = cores.len().div_ceil(together).max(1);
+        let mut next_share = 0;
+        let ordered = e.learners.iter().filter(|l| l.id == "active" || l.live).chain(e.learners.iter().filter(|l| l.id != "active" && !l.live));
+        for l in ordered {
             let mut head = s(&["run", "--id", &l.id]);
             head.extend(l.args.iter().cloned());
             if l.id == "active" {
                 head.extend(["--max-env-steps".to_owned(), self.max_env_steps.to_string()]);
+                if readers > 0 {
+                    // Tandem_sameWM takes the Active's world model after every update.
+                    head.extend(["--set".to_owned(), format!("learner.world_model_readers={readers}")]);
+                }
             }
             let name = format!("learner-{}", l.id);
             std::fs::create_dir_all(e.dir.join(&l.id)).with_context(|| format!("cannot create {}", e.dir.join(&l.id).display()))?;
@@ -302,9 +319,15 @@ impl Study {
                 role: Role::Learner,
                 program: sibling("learner")?,
                 args: with(&head),
-                cores: Some(cores.clone()),
+                cores: Some(if l.id == "active" || l.live {
+                    let start = (next_share * share) % cores.len();
+                    next_share += 1;
+                    cores.iter().cycle().skip(start).take(share).copied().collect()
+                } else {
+                    cores.clone()
+                }),
                 ready: Ready::Started,
-                after: previous.replace(name),
+                after: if l.live { None } else { previous.replace(name) },
                 finished_mark: Some(e.finished_mark(&l.id)),
             });
         }
@@ -341,6 +364,10 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
     let mut spent = Vec::new();
     let mut queue = todo.into_iter();
     let mut running = tokio::task::JoinSet::new();
+    // The experiments now running, for the progress lines.
+    let mut active: Vec<Experiment> = Vec::new();
+    let mut progress = tokio::time::interval(PROGRESS_EVERY);
+    progress.tick().await;
     let mut free: Vec<usize> = (0..study.parallel).rev().collect();
     loop {
         while interrupted.is_none() && !free.is_empty() {
@@ -351,6 +378,7 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
             let group = study.group(&e, cores)?;
             tracing::info!(experiment = %e.label(), folder = %e.dir.display(), "started");
             let t0 = Instant::now();
+            active.push(e.clone());
             running.spawn(async move { (slot, e, t0, supervisor::supervise(group).await) });
         }
         // A Ctrl-C reaches every running experiment's supervisor too; here it stops new starts.
@@ -367,9 +395,14 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
                 interrupted.get_or_insert(libc::SIGTERM);
                 continue;
             }
+            _ = progress.tick() => {
+                log_progress(&active);
+                continue;
+            }
         };
         let (slot, e, t0, outcome) = joined.context("an experiment's task failed")?;
         free.push(slot);
+        active.retain(|a| a.dir != e.dir);
         match outcome {
             Ok(Outcome::Finished) => {
                 done += 1;
@@ -394,6 +427,25 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
         (None, 0) => 0,
         _ => 1,
     })
+}
+
+/// How often `study run` logs the progress of the learners that run.
+const PROGRESS_EVERY: Duration = Duration::from_secs(15);
+
+/// One line per running learner of the running experiments: env steps, updates, last evaluation.
+fn log_progress(running: &[Experiment]) {
+    for e in running {
+        for l in &e.learners {
+            let metrics = std::fs::read_to_string(e.dir.join(&l.id).join("metrics.jsonl")).unwrap_or_default();
+            let lines: Vec<serde_json::Value> = metrics.lines().filter_map(|m| serde_json::from_str(m).ok()).collect();
+            let Some(train) = lines.iter().rev().find(|m| m["kind"] == "train") else { continue };
+            if e.finished_mark(&l.id).exists() {
+                continue;
+            }
+            let eval = lines.iter().rev().find(|m| m["kind"] == "eval").map(|m| m["return_mean"].clone()).unwrap_or_default();
+            tracing::info!(experiment = %e.label(), learner = %l.id, env_steps = %train["env_steps"], updates = %train["updates"], last_eval = %eval, "progress");
+        }
+    }
 }
 
 /// Seconds left: the mean time of the experiments this run finished, times the rounds of
