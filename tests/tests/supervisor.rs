@@ -1,6 +1,6 @@
 //! `tandem active`, the supervisor of an experiment's process group, through the real binaries:
-//! it starts the buffer-server, a leasing actor and the Active learner in order, restarts a
-//! process killed with SIGKILL, stops everything in reverse order at the end or on Ctrl-C, and a
+//! it starts the buffer-server, a leasing actor and the Active learner in order, restarts each
+//! process killed with SIGKILL (actor, server, learner), stops everything in reverse order at the end or on Ctrl-C, and a
 //! supervisor itself killed with SIGKILL still takes its group down; no shared-memory file of the
 //! experiment's namespace is left.
 use std::process::Command;
@@ -83,10 +83,10 @@ fn wait_gone(exp: &Experiment, pids: &[u32], timeout: Duration) {
 }
 
 #[test]
-fn a_supervised_active_run_restarts_a_killed_actor_and_ends_with_every_process_stopped_and_nothing_lost() {
+fn a_supervised_active_run_restarts_a_killed_actor_server_and_learner_and_ends_with_every_process_stopped_and_nothing_lost() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let exp = Experiment::new("supactive");
-    let tandem = tandem_active(&exp, 1200);
+    let tandem = tandem_active(&exp, 2000);
     let s = wait_status(&exp, "the group started", Duration::from_secs(120), all_running);
     let names: Vec<_> = s["processes"].as_array().unwrap().iter().map(|p| p["name"].as_str().unwrap().to_owned()).collect();
     assert_eq!(names, ["buffer-server", "actor-a0", "learner-active"], "started in order: {s}");
@@ -98,6 +98,16 @@ fn a_supervised_active_run_restarts_a_killed_actor_and_ends_with_every_process_s
     let s = wait_status(&exp, "the actor restarted", Duration::from_secs(60), |s| process(s, "actor-a0")["restarts"] == 1 && all_running(s));
     assert_ne!(process(&s, "actor-a0")["pid"].as_u64(), Some(actor));
     assert!(process(&s, "actor-a0")["last_exit"].as_str().unwrap_or_default().contains("signal 9"), "{s}");
+
+    // The buffer-server, then the learner: each started again, the others reconnect, the learner
+    // resumes on its folder.
+    for name in ["buffer-server", "learner-active"] {
+        let pid = process(&s, name)["pid"].as_u64().unwrap();
+        let _ = Command::new("kill").args(["-KILL", &pid.to_string()]).status();
+        let restarted =
+            |s: &serde_json::Value| process(s, name)["restarts"] == 1 && process(s, name)["pid"].as_u64().is_some_and(|p| p != pid) && all_running(s);
+        wait_status(&exp, &format!("{name} restarted"), Duration::from_secs(60), restarted);
+    }
 
     let out = tandem.finish(Duration::from_secs(600));
     let log = String::from_utf8_lossy(&out.stderr);
@@ -112,8 +122,8 @@ fn a_supervised_active_run_restarts_a_killed_actor_and_ends_with_every_process_s
     }
     let learner = String::from_utf8_lossy(&std::fs::read(exp.run_dir.join("logs/learner-active.out")).unwrap()).into_owned();
     let summary: serde_json::Value = learner.lines().rev().find_map(|l| serde_json::from_str(l).ok()).expect("the learner's summary line");
-    assert!(summary["env_steps"].as_u64().is_some_and(|n| n >= 1200), "{summary}");
-    // The actor's restart lost and duplicated nothing.
+    assert!(summary["env_steps"].as_u64().is_some_and(|n| n >= 2000), "{summary}");
+    // The restarts lost and duplicated nothing.
     let stored = exp.stored("active");
     assert_eq!((stored["gaps"].as_u64(), stored["duplicates"].as_u64()), (Some(0), Some(0)), "{stored}");
 }
