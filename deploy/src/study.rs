@@ -265,46 +265,37 @@ impl Study {
             common.extend(["--set".to_owned(), set]);
         }
         let loaded = load_config(&common)?;
-        let slots = loaded.learner.slots + loaded.learner.eval_slots;
-        let with = |head: &[String]| -> Vec<String> { head.iter().cloned().chain(common.iter().cloned()).collect() };
-        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
-        let mut procs = vec![ProcSpec {
+        let with = |head: Vec<String>| -> Vec<String> { head.into_iter().chain(common.iter().cloned()).collect() };
+        let server = ProcSpec {
             name: "buffer-server".into(),
             role: Role::Server,
             program: sibling("buffer-server")?,
-            args: with(&s(&["serve"])),
+            args: with(strings(&["serve"])),
             cores: None,
             ready: Ready::ServerAnswers,
             after: None,
             finished_mark: None,
-        }];
-        let mut actors = vec![("a0".to_owned(), loaded.learner.dataset.clone(), slots)];
-        actors.extend(e.learners.iter().filter(|l| l.collects).map(|l| (format!("a-{}", l.id), l.id.clone(), loaded.learner.slots)));
-        for (id, dataset, slots) in actors {
-            procs.push(ProcSpec {
-                name: format!("actor-{id}"),
-                role: Role::Actor,
-                program: sibling("actor")?,
-                args: with(&s(&["serve", "--id", &id, "--dataset", &dataset, "--set", &format!("actor.slots={slots}")])),
-                cores: None,
-                ready: Ready::ActorRegistered(id),
-                after: None,
-                finished_mark: None,
-            });
-        }
-        // The Active, the Tandems beside it, then the offline learners one after the other.
+        };
+        let mut procs = vec![server];
+        procs.extend(actors(e, &loaded, &with)?);
+        procs.extend(self.learners(e, &cores, &with)?);
+        Ok(Group { namespace: ns, run_dir: e.dir.clone(), procs, max_restarts: self.max_restarts, ready_timeout: Duration::from_secs(120) })
+    }
+
+    /// The Active, the Tandems beside it, then the offline learners one after the other.
+    /// Learners that train at the same time (the Active and its Tandems) split `cores`; the
+    /// offline learners after them get them all (libtorch's OpenMP threads spin: two learners on
+    /// the same cores slow each other down many times over).
+    fn learners(&self, e: &Experiment, cores: &[usize], with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
         let readers = e.learners.iter().filter(|l| l.args.iter().any(|a| a == "tandem_same_wm")).count();
-        let mut previous: Option<String> = None;
-        // Learners that train at the same time (the Active and its Tandems) split the cores; the
-        // offline learners after them get them all (libtorch's OpenMP threads spin: two learners
-        // on the same cores slow each other down many times over).
         let together = 1 + e.learners.iter().filter(|l| l.live).count();
         let share = cores.len().div_ceil(together).max(1);
-        let mut next_share = 0;
+        let (mut previous, mut next_share, mut out) = (None::<String>, 0, Vec::new());
         let ordered = e.learners.iter().filter(|l| l.id == "active" || l.live).chain(e.learners.iter().filter(|l| l.id != "active" && !l.live));
         for l in ordered {
-            let mut head = s(&["run", "--id", &l.id]);
+            let mut head = strings(&["run", "--id", &l.id]);
             head.extend(l.args.iter().cloned());
+            let beside = l.id == "active" || l.live;
             if l.id == "active" {
                 head.extend(["--max-env-steps".to_owned(), self.max_env_steps.to_string()]);
                 if readers > 0 {
@@ -312,27 +303,52 @@ impl Study {
                     head.extend(["--set".to_owned(), format!("learner.world_model_readers={readers}")]);
                 }
             }
+            let mine: Vec<usize> = if beside {
+                next_share += 1;
+                cores.iter().cycle().skip(((next_share - 1) * share) % cores.len()).take(share).copied().collect()
+            } else {
+                cores.to_vec()
+            };
             let name = format!("learner-{}", l.id);
             std::fs::create_dir_all(e.dir.join(&l.id)).with_context(|| format!("cannot create {}", e.dir.join(&l.id).display()))?;
-            procs.push(ProcSpec {
+            out.push(ProcSpec {
                 name: name.clone(),
                 role: Role::Learner,
                 program: sibling("learner")?,
-                args: with(&head),
-                cores: Some(if l.id == "active" || l.live {
-                    let start = (next_share * share) % cores.len();
-                    next_share += 1;
-                    cores.iter().cycle().skip(start).take(share).copied().collect()
-                } else {
-                    cores.clone()
-                }),
+                args: with(head),
+                cores: Some(mine),
                 ready: Ready::Started,
                 after: if l.live { None } else { previous.replace(name) },
                 finished_mark: Some(e.finished_mark(&l.id)),
             });
         }
-        Ok(Group { namespace: ns, run_dir: e.dir.clone(), procs, max_restarts: self.max_restarts, ready_timeout: Duration::from_secs(120) })
+        Ok(out)
     }
+}
+
+/// Actor `a0` (the Active's dataset; train and eval slots) and one per collecting Passive.
+fn actors(e: &Experiment, loaded: &proto::config::Config, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
+    let mut actors = vec![("a0".to_owned(), loaded.learner.dataset.clone(), loaded.learner.slots + loaded.learner.eval_slots)];
+    actors.extend(e.learners.iter().filter(|l| l.collects).map(|l| (format!("a-{}", l.id), l.id.clone(), loaded.learner.slots)));
+    actors
+        .into_iter()
+        .map(|(id, dataset, slots)| {
+            Ok(ProcSpec {
+                name: format!("actor-{id}"),
+                role: Role::Actor,
+                program: sibling("actor")?,
+                args: with(strings(&["serve", "--id", &id, "--dataset", &dataset, "--set", &format!("actor.slots={slots}")])),
+                cores: None,
+                ready: Ready::ActorRegistered(id),
+                after: None,
+                finished_mark: None,
+            })
+        })
+        .collect()
+}
+
+fn strings(v: &[&str]) -> Vec<String> {
+    v.iter().map(|x| x.to_string()).collect()
 }
 
 fn load_config(args: &[String]) -> anyhow::Result<proto::config::Config> {
@@ -358,10 +374,8 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
         tracing::info!(experiment = %e.label(), "finished before; skipped");
     }
     tracing::info!(study = %study.name, experiments = total, to_run = todo.len(), parallel = study.parallel, folder = %study.dir.display(), "study");
-    let started = Instant::now();
     let (mut sigint, mut sigterm) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
-    let (mut done, mut failed, mut interrupted) = (total - todo.len(), 0usize, None);
-    let mut spent = Vec::new();
+    let mut tally = Tally { total, done: total - todo.len(), failed: 0, interrupted: None, spent: Vec::new(), started: Instant::now() };
     let mut queue = todo.into_iter();
     let mut running = tokio::task::JoinSet::new();
     // The experiments now running, for the progress lines.
@@ -370,7 +384,7 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
     progress.tick().await;
     let mut free: Vec<usize> = (0..study.parallel).rev().collect();
     loop {
-        while interrupted.is_none() && !free.is_empty() {
+        while tally.interrupted.is_none() && !free.is_empty() {
             let Some(e) = queue.next() else { break };
             let slot = free.pop().expect("checked");
             // Slot k's learners get cores [k·n, (k+1)·n), wrapping around on a small machine.
@@ -388,11 +402,11 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
                 None => break,
             },
             _ = sigint.recv() => {
-                interrupted.get_or_insert(libc::SIGINT);
+                tally.interrupted.get_or_insert(libc::SIGINT);
                 continue;
             }
             _ = sigterm.recv() => {
-                interrupted.get_or_insert(libc::SIGTERM);
+                tally.interrupted.get_or_insert(libc::SIGTERM);
                 continue;
             }
             _ = progress.tick() => {
@@ -403,30 +417,53 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
         let (slot, e, t0, outcome) = joined.context("an experiment's task failed")?;
         free.push(slot);
         active.retain(|a| a.dir != e.dir);
+        tally.record(&e, t0, outcome, queue.len() + running.len(), study.parallel);
+    }
+    Ok(tally.exit_code())
+}
+
+/// What a study run has come to so far.
+struct Tally {
+    total: usize,
+    done: usize,
+    failed: usize,
+    interrupted: Option<i32>,
+    /// Seconds of each experiment this run finished, for the ETA.
+    spent: Vec<f64>,
+    started: Instant,
+}
+
+impl Tally {
+    /// Counts how experiment `e` (started at `t0`) ended and logs it, with an ETA for the `left`.
+    fn record(&mut self, e: &Experiment, t0: Instant, outcome: anyhow::Result<Outcome>, left: usize, parallel: usize) {
         match outcome {
             Ok(Outcome::Finished) => {
-                done += 1;
-                spent.push(t0.elapsed().as_secs_f64());
+                self.done += 1;
+                self.spent.push(t0.elapsed().as_secs_f64());
             }
-            Ok(Outcome::Interrupted(sig)) => interrupted = Some(sig),
+            Ok(Outcome::Interrupted(sig)) => self.interrupted = Some(sig),
             Ok(Outcome::Failed(why)) => {
-                failed += 1;
+                self.failed += 1;
                 tracing::error!(experiment = %e.label(), %why, "failed");
             }
             Err(err) => {
-                failed += 1;
+                self.failed += 1;
                 tracing::error!(experiment = %e.label(), error = %err, "could not run");
             }
         }
-        let eta = eta(&spent, queue.len() + running.len(), study.parallel);
-        let eta = eta.map_or("unknown".to_owned(), |s| format!("{s}s"));
-        tracing::info!(experiment = %e.label(), seconds = t0.elapsed().as_secs(), done, failed, of = total, %eta, elapsed_s = started.elapsed().as_secs(), "ended");
+        let eta = eta(&self.spent, left, parallel).map_or("unknown".to_owned(), |s| format!("{s}s"));
+        let (done, failed, of, elapsed_s) = (self.done, self.failed, self.total, self.started.elapsed().as_secs());
+        tracing::info!(experiment = %e.label(), seconds = t0.elapsed().as_secs(), done, failed, of, %eta, elapsed_s, "ended");
     }
-    Ok(match (interrupted, failed) {
-        (Some(sig), _) => 128 + sig,
-        (None, 0) => 0,
-        _ => 1,
-    })
+
+    /// 0 all done, 1 one failed (the others ran to their end), 128 + signal when interrupted.
+    fn exit_code(&self) -> i32 {
+        match (self.interrupted, self.failed) {
+            (Some(sig), _) => 128 + sig,
+            (None, 0) => 0,
+            _ => 1,
+        }
+    }
 }
 
 /// How often `study run` logs the progress of the learners that run.
