@@ -479,7 +479,7 @@ fn log_progress(running: &[Experiment]) {
             if e.finished_mark(&l.id).exists() {
                 continue;
             }
-            let eval = lines.iter().rev().find(|m| m["kind"] == "eval").map(|m| m["return_mean"].clone()).unwrap_or_default();
+            let eval = lines.iter().rev().find(|m| m["kind"] == "eval").map_or_else(|| "none yet".to_owned(), |m| m["return_mean"].to_string());
             tracing::info!(experiment = %e.label(), learner = %l.id, env_steps = %train["env_steps"], updates = %train["updates"], last_eval = %eval, "progress");
         }
     }

@@ -279,7 +279,7 @@ impl Supervisor {
         m.generation += 1;
         m.pid = child.id();
         m.state = State::Starting;
-        tracing::info!(process = %spec.name, pid = ?m.pid, restarts = m.restarts, "started");
+        tracing::info!(process = %spec.name, pid = m.pid.unwrap_or_default(), restarts = m.restarts, "started");
         let (tx, generation) = (self.exits_tx.clone(), m.generation);
         tokio::spawn(async move {
             let status = child.wait().await;
