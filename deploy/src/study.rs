@@ -534,3 +534,44 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
     }
     rows
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn regimes_parse_into_learner_ids_and_arguments_and_bad_ones_say_what_is_allowed() {
+        let p = parse_regime("passive,view=second_half,interact=ood:1.35").unwrap();
+        assert_eq!(p.id, "passive-second_half-ood_1_35");
+        assert_eq!(p.args, ["--regime", "passive", "--view", "second_half", "--interact", "ood:1.35"]);
+        assert!(p.collects && !p.live);
+        let t = parse_regime("tandem,init=same").unwrap();
+        assert_eq!((t.id.as_str(), t.live, t.collects), ("tandem-same", true, false));
+        assert_eq!(parse_regime("active").unwrap().args, ["--regime", "active"]);
+        for (bad, says) in [
+            ("pasive", "active, tandem"),
+            ("active,init=same", "does not apply to active"),
+            ("tandem,view=full", "does not apply to tandem"),
+            ("passive,interact=fixed:0", "fixed:N"),
+            ("passive,view=half", "second_half"),
+            ("passive,view", "key=value"),
+        ] {
+            let err = parse_regime(bad).unwrap_err();
+            assert!(err.contains(says), "{bad}: {err}");
+        }
+    }
+
+    #[test]
+    fn experiments_of_two_study_folders_never_share_a_namespace() {
+        let e = |task: &str, seed| Experiment { task: task.into(), seed, dir: PathBuf::new(), learners: Vec::new() };
+        let a = namespace(Path::new("/tmp/study-a"), &e("toy/corridor", 0)).unwrap();
+        assert_eq!(a, namespace(Path::new("/tmp/study-a"), &e("toy/corridor", 0)).unwrap(), "stable: a resumed study finds its own");
+        for other in [
+            namespace(Path::new("/tmp/study-b"), &e("toy/corridor", 0)).unwrap(),
+            namespace(Path::new("/tmp/study-a"), &e("toy/corridor", 1)).unwrap(),
+            namespace(Path::new("/tmp/study-a"), &e("dmc/cheetah_run", 0)).unwrap(),
+        ] {
+            assert_ne!(a, other);
+        }
+    }
+}
