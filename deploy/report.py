@@ -65,6 +65,13 @@ def order(learners):
     return sorted(learners, key=lambda l: (rank.get(l.partition("-")[0], 9), l))
 
 
+def save(fig, out, stem):
+    """Writes `fig` as out/<stem>.png and .svg and closes it."""
+    for ext in ("png", "svg"):
+        fig.savefig(out / f"{stem}.{ext}", dpi=120)
+    plt.close(fig)
+
+
 def curves(out, task, rows):
     by_learner = defaultdict(lambda: defaultdict(list))
     for r in rows:
@@ -98,13 +105,7 @@ def curves(out, task, rows):
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), fontsize=9, frameon=False)
     fig.suptitle(f"{task}: mean ± 1 std over seeds", fontsize=11)
     fig.tight_layout(rect=(0, 0.12, 1, 0.95))
-    paths = []
-    for ext in ("png", "svg"):
-        p = out / f"curves-{task.replace('/', '-')}.{ext}"
-        fig.savefig(p, dpi=120)
-        paths.append(p)
-    plt.close(fig)
-    return paths
+    save(fig, out, f"curves-{task.replace('/', '-')}")
 
 
 def self_generated(out, runs):
@@ -113,7 +114,7 @@ def self_generated(out, runs):
         if number(r.get("collections")) > 0:
             shares[r["task"]][r["learner"]].append(number(r["self_generated_pct"]))
     if not shares:
-        return []
+        return
     tasks = sorted(shares)
     learners = order({l for t in tasks for l in shares[t]})
     fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(tasks) * len(learners)), 3.6))
@@ -128,13 +129,7 @@ def self_generated(out, runs):
     ax.legend(fontsize=9, frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    paths = []
-    for ext in ("png", "svg"):
-        p = out / f"self_generated.{ext}"
-        fig.savefig(p, dpi=120)
-        paths.append(p)
-    plt.close(fig)
-    return paths
+    save(fig, out, "self_generated")
 
 
 def final_score(run, evals):
