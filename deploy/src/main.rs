@@ -2,13 +2,16 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 use proto::cli::ConfigArgs;
 use proto::names::Namespace;
 
 mod report;
+mod slurm;
 mod study;
 mod supervisor;
+mod view;
 
 use supervisor::{sibling, Group, ProcSpec, Ready, Role};
 
@@ -66,6 +69,12 @@ enum Command {
     },
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Backend {
+    Local,
+    Slurm,
+}
+
 #[derive(Subcommand)]
 enum StudyCommand {
     /// Runs the experiments not finished yet, as many at once as `study.parallel` (default: the
@@ -77,6 +86,24 @@ enum StudyCommand {
         /// Run folder instead of the file's `study.run_dir`.
         #[arg(long)]
         run_dir: Option<PathBuf>,
+        /// `local`: supervised process groups on this machine. `slurm`: each experiment as Slurm
+        /// jobs (its resources from the file's `[slurm]`; the offline learners `afterok` the
+        /// Active), followed here until they end.
+        #[arg(long, value_enum, default_value_t = Backend::Local)]
+        backend: Backend,
+    },
+    /// One phase of one experiment, as a Slurm job runs it (`study run --backend slurm` writes
+    /// the job scripts that call it).
+    #[command(hide = true)]
+    Job {
+        file: PathBuf,
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// `task/seedS`, e.g. `toy/corridor/seed0`.
+        #[arg(long)]
+        experiment: String,
+        #[arg(long, value_enum)]
+        phase: study::Phase,
     },
     /// One line per learner of every experiment: state (pending, running, done, interrupted,
     /// failed), env steps, updates, the last evaluation's mean return, restarts.
@@ -93,7 +120,7 @@ enum StudyCommand {
 }
 
 fn main() {
-    proto::telemetry::init_tracing("info");
+    proto::telemetry::init_tracing_to("info", || view::LogWriter);
     let code = match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {
@@ -109,12 +136,23 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Active { env, obs, max_env_steps, run_dir, max_restarts, learner_cores, config } => {
             active_group(&env, &obs, max_env_steps, run_dir, max_restarts, learner_cores, config)?
         }
-        Command::Study { command: StudyCommand::Run { file, run_dir } } => {
+        Command::Study { command: StudyCommand::Run { file, run_dir, backend } } => {
             let study = study::load(&file, run_dir)?;
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-            let code = runtime.block_on(study::run(study));
+            let code = match backend {
+                Backend::Local => runtime.block_on(study::run(study)),
+                Backend::Slurm => runtime.block_on(slurm::run(study)),
+            };
             runtime.shutdown_timeout(Duration::from_secs(2));
             return code;
+        }
+        Command::Study { command: StudyCommand::Job { file, run_dir, experiment, phase } } => {
+            let study = study::load(&file, run_dir)?;
+            let e = study.experiments.iter().find(|e| e.label() == experiment).with_context(|| {
+                let all: Vec<String> = study.experiments.iter().map(|e| e.label()).collect();
+                format!("{}: no experiment {experiment}; it has {}", file.display(), all.join(", "))
+            })?;
+            study.group(e, slurm::allowed_cores(study.learner_cores()), phase)?
         }
         Command::Report { study_dir } => {
             for path in report::report(&study_dir)? {
@@ -243,20 +281,26 @@ fn print_status(rows: &[serde_json::Value], json: bool) {
     let cell = |v: &serde_json::Value| match v {
         serde_json::Value::Null => "-".to_owned(),
         serde_json::Value::String(s) => s.clone(),
-        serde_json::Value::Number(n) => n.as_f64().filter(|x| x.fract() != 0.0).map_or(n.to_string(), |x| format!("{x:.3}")),
+        serde_json::Value::Number(n) if n.is_f64() => format!("{:.3}", n.as_f64().unwrap_or(f64::NAN)),
+        serde_json::Value::Number(n) => n.to_string(),
         other => other.to_string(),
     };
-    println!("{:<28} {:<24} {:<12} {:>10} {:>8} {:>9} {:>8}", "experiment", "learner", "state", "env_steps", "updates", "last_eval", "restarts");
+    // The Slurm column only for a study that was submitted to Slurm.
+    let slurm = rows.iter().any(|r| !r["slurm_job"].is_null());
+    let job = |r: &serde_json::Value| if slurm { format!("  {}", cell(&r["slurm_job"])) } else { String::new() };
+    let head = serde_json::json!({ "slurm_job": "slurm job" });
+    println!("{:<28} {:<24} {:<12} {:>10} {:>8} {:>9} {:>8}{}", "experiment", "learner", "state", "env_steps", "updates", "last_eval", "restarts", job(&head));
     for r in rows {
         println!(
-            "{:<28} {:<24} {:<12} {:>10} {:>8} {:>9} {:>8}",
+            "{:<28} {:<24} {:<12} {:>10} {:>8} {:>9} {:>8}{}",
             cell(&r["experiment"]),
             cell(&r["learner"]),
             cell(&r["state"]),
             cell(&r["env_steps"]),
             cell(&r["updates"]),
             cell(&r["last_eval"]),
-            cell(&r["restarts"])
+            cell(&r["restarts"]),
+            job(r)
         );
     }
 }

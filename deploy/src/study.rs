@@ -39,6 +39,8 @@ use crate::supervisor::{self, sibling, Group, Outcome, ProcSpec, Ready, Role};
 struct File {
     study: StudySection,
     matrix: Matrix,
+    #[serde(default)]
+    slurm: crate::slurm::Resources,
 }
 
 #[derive(Debug, Deserialize)]
@@ -95,6 +97,13 @@ pub struct LearnerPlan {
     pub live: bool,
 }
 
+impl LearnerPlan {
+    /// The Active and the Tandems beside it: they run while the Active's data is collected.
+    pub fn online(&self) -> bool {
+        self.id == "active" || self.live
+    }
+}
+
 /// A regime entry of the matrix, parsed: `passive,view=second_half,interact=ood:1.35`.
 pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
     let mut parts = entry.split(',').map(str::trim);
@@ -147,6 +156,22 @@ pub struct Study {
     config: Vec<String>,
     obs: String,
     max_restarts: u32,
+    /// The study file, absolute (a Slurm job reads it again).
+    pub file: PathBuf,
+    /// `[slurm]`: each job's resources under `--backend slurm`.
+    pub slurm: crate::slurm::Resources,
+}
+
+/// Which learners of an experiment a group runs. Locally an experiment is one group (`All`);
+/// under Slurm it is two jobs, the second `afterok` the first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Phase {
+    /// Every learner: the Active and its Tandems, then the offline learners.
+    All,
+    /// The Active and the Tandems that run beside it.
+    Online,
+    /// The learners that train on the Active's data once it is done (Passive, …).
+    Offline,
 }
 
 /// One (task, seed) of a study.
@@ -170,6 +195,20 @@ impl Experiment {
     /// Whether every learner finished (a study run again skips the experiment).
     pub fn done(&self) -> bool {
         self.learners.iter().all(|l| self.finished_mark(&l.id).exists())
+    }
+
+    /// The learners of `phase`.
+    pub fn learners_of(&self, phase: Phase) -> impl Iterator<Item = &LearnerPlan> {
+        self.learners.iter().filter(move |l| match phase {
+            Phase::All => true,
+            Phase::Online => l.online(),
+            Phase::Offline => !l.online(),
+        })
+    }
+
+    /// Whether every learner of `phase` finished.
+    pub fn phase_done(&self, phase: Phase) -> bool {
+        self.learners_of(phase).all(|l| self.finished_mark(&l.id).exists())
     }
 }
 
@@ -224,7 +263,21 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
             experiments.push(Experiment { task: task.clone(), seed, dir, learners: learners.clone() });
         }
     }
-    Ok(Study { name: s.name, dir, experiments, parallel, learner_cores, max_env_steps: s.max_env_steps, config, obs: m.obs, max_restarts: s.max_restarts })
+    let file_abs = std::path::absolute(path).unwrap_or_else(|_| path.to_owned());
+    file.slurm.check().map_err(|e| at(format!("slurm: {e}")))?;
+    Ok(Study {
+        name: s.name,
+        dir,
+        experiments,
+        parallel,
+        learner_cores,
+        max_env_steps: s.max_env_steps,
+        config,
+        obs: m.obs,
+        max_restarts: s.max_restarts,
+        file: file_abs,
+        slurm: file.slurm,
+    })
 }
 
 /// Makes `dir` this study's folder; a folder that holds another study is refused.
@@ -251,8 +304,22 @@ fn namespace(study_dir: &Path, e: &Experiment) -> anyhow::Result<Namespace> {
 }
 
 impl Study {
-    /// The supervised group of experiment `e`, its learners pinned to `cores`.
-    pub fn group(&self, e: &Experiment, cores: Vec<usize>) -> anyhow::Result<Group> {
+    /// The Active's budget of env steps.
+    pub fn max_env_steps(&self) -> u64 {
+        self.max_env_steps
+    }
+
+    /// The cores each experiment's learners get.
+    pub fn learner_cores(&self) -> usize {
+        self.learner_cores
+    }
+
+    /// The supervised group of experiment `e`'s learners of `phase`, pinned to `cores`. The
+    /// offline phase starts only once the online one finished (it trains on the Active's data).
+    pub fn group(&self, e: &Experiment, cores: Vec<usize>, phase: Phase) -> anyhow::Result<Group> {
+        if phase == Phase::Offline && !e.phase_done(Phase::Online) {
+            bail!("{}: the offline learners need the Active (and its Tandems) finished first; run the online phase", e.label());
+        }
         let ns = namespace(&self.dir, e)?;
         let mut common = self.config.clone();
         for set in [
@@ -277,8 +344,8 @@ impl Study {
             finished_mark: None,
         };
         let mut procs = vec![server];
-        procs.extend(actors(e, &loaded, &with)?);
-        procs.extend(self.learners(e, &cores, &with)?);
+        procs.extend(actors(e, &loaded, phase, &with)?);
+        procs.extend(self.learners(e, &cores, phase, &with)?);
         Ok(Group { namespace: ns, run_dir: e.dir.clone(), procs, max_restarts: self.max_restarts, ready_timeout: Duration::from_secs(120) })
     }
 
@@ -286,16 +353,18 @@ impl Study {
     /// Learners that train at the same time (the Active and its Tandems) split `cores`; the
     /// offline learners after them get them all (libtorch's OpenMP threads spin: two learners on
     /// the same cores slow each other down many times over).
-    fn learners(&self, e: &Experiment, cores: &[usize], with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
+    fn learners(&self, e: &Experiment, cores: &[usize], phase: Phase, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
         let readers = e.learners.iter().filter(|l| l.args.iter().any(|a| a == "tandem_same_wm")).count();
         let together = 1 + e.learners.iter().filter(|l| l.live).count();
         let share = cores.len().div_ceil(together).max(1);
         let (mut previous, mut next_share, mut out) = (None::<String>, 0, Vec::new());
-        let ordered = e.learners.iter().filter(|l| l.id == "active" || l.live).chain(e.learners.iter().filter(|l| l.id != "active" && !l.live));
+        // In the offline phase the online learners are done: the supervisor skips them.
+        let phase = if phase == Phase::Offline { Phase::All } else { phase };
+        let ordered = e.learners_of(phase).filter(|l| l.online()).chain(e.learners_of(phase).filter(|l| !l.online()));
         for l in ordered {
             let mut head = strings(&["run", "--id", &l.id]);
             head.extend(l.args.iter().cloned());
-            let beside = l.id == "active" || l.live;
+            let beside = l.online();
             if l.id == "active" {
                 head.extend(["--max-env-steps".to_owned(), self.max_env_steps.to_string()]);
                 if readers > 0 {
@@ -327,9 +396,9 @@ impl Study {
 }
 
 /// Actor `a0` (the Active's dataset; train and eval slots) and one per collecting Passive.
-fn actors(e: &Experiment, loaded: &proto::config::Config, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
+fn actors(e: &Experiment, loaded: &proto::config::Config, phase: Phase, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
     let mut actors = vec![("a0".to_owned(), loaded.learner.dataset.clone(), loaded.learner.slots + loaded.learner.eval_slots)];
-    actors.extend(e.learners.iter().filter(|l| l.collects).map(|l| (format!("a-{}", l.id), l.id.clone(), loaded.learner.slots)));
+    actors.extend(e.learners_of(phase).filter(|l| l.collects).map(|l| (format!("a-{}", l.id), l.id.clone(), loaded.learner.slots)));
     actors
         .into_iter()
         .map(|(id, dataset, slots)| {
@@ -380,7 +449,8 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
     let mut running = tokio::task::JoinSet::new();
     // The experiments now running, for the progress lines.
     let mut active: Vec<Experiment> = Vec::new();
-    let mut progress = tokio::time::interval(PROGRESS_EVERY);
+    let mut shown = crate::view::Shown::new(total, study.max_env_steps);
+    let mut progress = tokio::time::interval(shown.every());
     progress.tick().await;
     let mut free: Vec<usize> = (0..study.parallel).rev().collect();
     loop {
@@ -389,7 +459,7 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
             let slot = free.pop().expect("checked");
             // Slot k's learners get cores [k·n, (k+1)·n), wrapping around on a small machine.
             let cores: Vec<usize> = (0..study.learner_cores).map(|i| (slot * study.learner_cores + i) % cpus).collect();
-            let group = study.group(&e, cores)?;
+            let group = study.group(&e, cores, Phase::All)?;
             tracing::info!(experiment = %e.label(), folder = %e.dir.display(), "started");
             let t0 = Instant::now();
             active.push(e.clone());
@@ -410,7 +480,8 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
                 continue;
             }
             _ = progress.tick() => {
-                log_progress(&active);
+                let eta = eta(&tally.spent, queue.len() + running.len(), study.parallel);
+                shown.show(&active, tally.done, tally.failed, tally.started.elapsed().as_secs(), eta);
                 continue;
             }
         };
@@ -419,6 +490,8 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
         active.retain(|a| a.dir != e.dir);
         tally.record(&e, t0, outcome, queue.len() + running.len(), study.parallel);
     }
+    shown.show(&[], tally.done, tally.failed, tally.started.elapsed().as_secs(), Some(0));
+    shown.finish();
     Ok(tally.exit_code())
 }
 
@@ -466,25 +539,6 @@ impl Tally {
     }
 }
 
-/// How often `study run` logs the progress of the learners that run.
-const PROGRESS_EVERY: Duration = Duration::from_secs(15);
-
-/// One line per running learner of the running experiments: env steps, updates, last evaluation.
-fn log_progress(running: &[Experiment]) {
-    for e in running {
-        for l in &e.learners {
-            let metrics = std::fs::read_to_string(e.dir.join(&l.id).join("metrics.jsonl")).unwrap_or_default();
-            let lines: Vec<serde_json::Value> = metrics.lines().filter_map(|m| serde_json::from_str(m).ok()).collect();
-            let Some(train) = lines.iter().rev().find(|m| m["kind"] == "train") else { continue };
-            if e.finished_mark(&l.id).exists() {
-                continue;
-            }
-            let eval = lines.iter().rev().find(|m| m["kind"] == "eval").map_or_else(|| "none yet".to_owned(), |m| m["return_mean"].to_string());
-            tracing::info!(experiment = %e.label(), learner = %l.id, env_steps = %train["env_steps"], updates = %train["updates"], last_eval = %eval, "progress");
-        }
-    }
-}
-
 /// Seconds left: the mean time of the experiments this run finished, times the rounds of
 /// `parallel` the `left` ones take; `None` before one finished.
 fn eta(spent: &[f64], left: usize, parallel: usize) -> Option<u64> {
@@ -495,6 +549,7 @@ fn eta(spent: &[f64], left: usize, parallel: usize) -> Option<u64> {
 /// One line per learner of every experiment: its state and progress, from the run folders.
 pub fn status(study: &Study) -> Vec<serde_json::Value> {
     let mut rows = Vec::new();
+    let jobs = crate::slurm::latest_jobs(study);
     for e in &study.experiments {
         let sup: serde_json::Value = std::fs::read(e.dir.join("supervisor.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
         for l in &e.learners {
@@ -529,6 +584,7 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
                 "updates": updates,
                 "last_eval": last_eval["return_mean"].clone(),
                 "restarts": proc["restarts"],
+                "slurm_job": jobs.get(&(e.label(), crate::slurm::phase_name(if l.online() { Phase::Online } else { Phase::Offline }).to_owned())),
             }));
         }
     }

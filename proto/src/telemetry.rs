@@ -66,6 +66,15 @@ pub enum TelemetryError {
 /// Sets up `tracing` to write to stderr, filtered by `RUST_LOG` if it is set, else by
 /// `default_filter` (the config's `telemetry.log`). A second call changes nothing.
 pub fn init_tracing(default_filter: &str) {
+    init_tracing_to(default_filter, io::stderr);
+}
+
+/// [`init_tracing`] with another writer (the supervisor's prints above its live view); colours
+/// when stderr is a terminal.
+pub fn init_tracing_to<W>(default_filter: &str, writer: W)
+where
+    W: for<'w> tracing_subscriber::fmt::MakeWriter<'w> + Send + Sync + 'static,
+{
     let mut problems = Vec::new();
     let from_env = match std::env::var("RUST_LOG") {
         Ok(directives) if !directives.trim().is_empty() => match EnvFilter::try_new(&directives) {
@@ -83,7 +92,7 @@ pub fn init_tracing(default_filter: &str) {
             EnvFilter::new("info")
         })
     });
-    let installed = tracing_subscriber::fmt().with_env_filter(filter).with_writer(io::stderr).with_ansi(io::stderr().is_terminal()).try_init().is_ok();
+    let installed = tracing_subscriber::fmt().with_env_filter(filter).with_writer(writer).with_ansi(io::stderr().is_terminal()).try_init().is_ok();
     if installed {
         for problem in problems {
             warn!("{problem}");
