@@ -132,6 +132,7 @@ fn main() {
 }
 
 fn run(cli: Cli) -> anyhow::Result<i32> {
+    let mut held = None;
     let group = match cli.command {
         Command::Active { env, obs, max_env_steps, run_dir, max_restarts, learner_cores, config } => {
             active_group(&env, &obs, max_env_steps, run_dir, max_restarts, learner_cores, config)?
@@ -152,7 +153,9 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
                 let all: Vec<String> = study.experiments.iter().map(|e| e.label()).collect();
                 format!("{}: no experiment {experiment}; it has {}", file.display(), all.join(", "))
             })?;
-            study.group(e, slurm::allowed_cores(study.learner_cores()), phase)?
+            // Held while the group runs: a second job on the node picks other cores.
+            let claim = held.insert(supervisor::CoreClaim::take(study.learner_cores()));
+            study.group(e, claim.cores.clone(), phase)?
         }
         Command::Report { study_dir } => {
             for path in report::report(&study_dir)? {

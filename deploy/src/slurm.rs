@@ -360,17 +360,6 @@ pub fn latest_jobs(study: &Study) -> BTreeMap<(String, String), String> {
         .collect()
 }
 
-/// The cores this process may run on (a Slurm job's allocation where the cluster binds tasks), at
-/// most `n` of them, for the learners of a job.
-pub fn allowed_cores(n: usize) -> Vec<usize> {
-    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity writes at most its size.
-    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
-    let ok = unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) } == 0;
-    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let allowed: Vec<usize> = if ok { (0..libc::CPU_SETSIZE as usize).filter(|&c| unsafe { libc::CPU_ISSET(c, &set) }).collect() } else { (0..cpus).collect() };
-    allowed.into_iter().take(n.max(1)).collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

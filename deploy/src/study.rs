@@ -436,7 +436,6 @@ fn load_config(args: &[String]) -> anyhow::Result<proto::config::Config> {
 /// Runs every experiment not done yet, `parallel` at once, each on cores of its own. Returns the
 /// exit code: 0 all done, 1 one failed (the others ran to their end), 130/143 interrupted.
 pub async fn run(study: Study) -> anyhow::Result<i32> {
-    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let total = study.experiments.len();
     let todo: Vec<Experiment> = study.experiments.iter().filter(|e| !e.done()).cloned().collect();
     for e in study.experiments.iter().filter(|e| e.done()) {
@@ -452,18 +451,20 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
     let mut shown = crate::view::Shown::new(total, study.max_env_steps);
     let mut progress = tokio::time::interval(shown.every());
     progress.tick().await;
-    let mut free: Vec<usize> = (0..study.parallel).rev().collect();
     loop {
-        while tally.interrupted.is_none() && !free.is_empty() {
+        while tally.interrupted.is_none() && running.len() < study.parallel {
             let Some(e) = queue.next() else { break };
-            let slot = free.pop().expect("checked");
-            // Slot k's learners get cores [k·n, (k+1)·n), wrapping around on a small machine.
-            let cores: Vec<usize> = (0..study.learner_cores).map(|i| (slot * study.learner_cores + i) % cpus).collect();
-            let group = study.group(&e, cores, Phase::All)?;
-            tracing::info!(experiment = %e.label(), folder = %e.dir.display(), "started");
+            // Cores no other experiment holds, of this study or another on the machine.
+            let claim = supervisor::CoreClaim::take(study.learner_cores);
+            let group = study.group(&e, claim.cores.clone(), Phase::All)?;
+            tracing::info!(experiment = %e.label(), folder = %e.dir.display(), cores = ?claim.cores, "started");
             let t0 = Instant::now();
             active.push(e.clone());
-            running.spawn(async move { (slot, e, t0, supervisor::supervise(group).await) });
+            running.spawn(async move {
+                let outcome = supervisor::supervise(group).await;
+                drop(claim);
+                (e, t0, outcome)
+            });
         }
         // A Ctrl-C reaches every running experiment's supervisor too; here it stops new starts.
         let joined = tokio::select! {
@@ -485,8 +486,7 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
                 continue;
             }
         };
-        let (slot, e, t0, outcome) = joined.context("an experiment's task failed")?;
-        free.push(slot);
+        let (e, t0, outcome) = joined.context("an experiment's task failed")?;
         active.retain(|a| a.dir != e.dir);
         tally.record(&e, t0, outcome, queue.len() + running.len(), study.parallel);
     }

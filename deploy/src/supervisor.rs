@@ -541,3 +541,55 @@ pub fn sibling(name: &str) -> anyhow::Result<PathBuf> {
     anyhow::ensure!(path.exists(), "{} is missing: build the workspace (cargo build --release --workspace --bins)", path.display());
     Ok(path)
 }
+
+/// Cores an experiment's learners hold while it runs, machine-wide: one lock file per core in
+/// `<temp>/tandem-cores/`, held with `flock`. Another experiment, of this study or of another
+/// `tandem` on the machine, picks cores nobody holds; the locks go with the process that held them,
+/// however it ends.
+pub struct CoreClaim {
+    pub cores: Vec<usize>,
+    _locks: Vec<std::fs::File>,
+}
+
+impl CoreClaim {
+    /// `n` of the cores this process may run on, free ones first. When fewer than `n` are free,
+    /// the rest are shared with whoever holds them (logged: learners on shared cores slow each
+    /// other down).
+    pub fn take(n: usize) -> CoreClaim {
+        let allowed = allowed_cores();
+        let n = n.clamp(1, allowed.len().max(1));
+        let dir = std::env::temp_dir().join("tandem-cores");
+        let _ = std::fs::create_dir_all(&dir);
+        let (mut cores, mut locks) = (Vec::new(), Vec::new());
+        for &c in &allowed {
+            if cores.len() == n {
+                break;
+            }
+            let path = dir.join(format!("cpu{c}.lock"));
+            let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).or_else(|_| std::fs::File::open(&path));
+            let Ok(file) = file else { continue };
+            use std::os::fd::AsRawFd;
+            // SAFETY: flock on a descriptor this function owns.
+            if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0 {
+                cores.push(c);
+                locks.push(file);
+            }
+        }
+        if cores.len() < n {
+            let shared: Vec<usize> = allowed.iter().copied().filter(|c| !cores.contains(c)).take(n - cores.len()).collect();
+            tracing::warn!(free = ?cores, shared = ?shared, "fewer free cores than study.learner_cores: sharing cores another experiment's learners use");
+            cores.extend(shared);
+        }
+        CoreClaim { cores, _locks: locks }
+    }
+}
+
+/// The cores this process may run on (a Slurm job's allocation where the cluster binds tasks).
+pub fn allowed_cores() -> Vec<usize> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity writes at most its size.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) } != 0 {
+        return (0..std::thread::available_parallelism().map_or(1, |n| n.get())).collect();
+    }
+    (0..libc::CPU_SETSIZE as usize).filter(|&c| unsafe { libc::CPU_ISSET(c, &set) }).collect()
+}

@@ -192,3 +192,67 @@ fn ctrl_c_stops_every_experiment_of_a_study_and_the_next_run_resumes_them() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+fn cores_of(pid: u64) -> String {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).unwrap_or_default().trim().to_owned()
+}
+
+#[test]
+fn two_studies_side_by_side_do_not_see_each_other() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(tests::unique_namespace("sidebyside"));
+    let _ = std::fs::remove_dir_all(&dir);
+    // The same task and seed in both: only their folders tell them apart.
+    let one_seed = |name: &str, steps: u64| {
+        let file = write_study(&dir.join(name), name, r#"["active"]"#, r#"["toy/corridor"]"#);
+        let text = std::fs::read_to_string(&file)
+            .unwrap()
+            .replace("seeds = [0, 1]", "seeds = [0]")
+            .replace("max_env_steps = 600", &format!("max_env_steps = {steps}"));
+        std::fs::write(&file, text).unwrap();
+        (file, dir.join(name).join("run/toy-corridor/seed0"))
+    };
+    let (left, left_exp) = one_seed("left", 100_000);
+    let (right, right_exp) = one_seed("right", 600);
+    let run_left = Proc::spawn("tandem study run left", Command::new(bin("tandem")).args(["study", "run"]).arg(&left));
+    let deadline = std::time::Instant::now() + Duration::from_secs(180);
+    while !std::fs::read_to_string(left_exp.join("active/metrics.jsonl")).unwrap_or_default().contains("\"train\"") {
+        assert!(std::time::Instant::now() < deadline, "the left study trains: {}", supervisor_json(&left_exp));
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let left_sup = supervisor_json(&left_exp);
+    let left_learner = left_sup["processes"].as_array().unwrap().iter().find(|p| p["name"] == "learner-active").unwrap()["pid"].as_u64().unwrap();
+
+    // The right study runs to its end while the left one trains on.
+    let out = study(&["run"], &right, Duration::from_secs(600));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{log}");
+    assert!(pids_of(&left_sup).iter().all(|&p| running(p)), "the left study's processes kept running: {left_sup}");
+    let right_sup = supervisor_json(&right_exp);
+    let (ns_left, ns_right) = (left_sup["namespace"].as_str().unwrap(), right_sup["namespace"].as_str().unwrap());
+    assert_ne!(ns_left, ns_right);
+    // Each took cores the other did not hold: the right's learner was pinned elsewhere.
+    let right_cores = log.lines().find(|l| l.contains(" started")).and_then(|l| l.split("cores=").nth(1)).unwrap_or_default().to_owned();
+    let left_cores = cores_of(left_learner);
+    assert!(!left_cores.is_empty() && !right_cores.contains(&left_cores), "left learner on {left_cores}, right on {right_cores}");
+    // The right's dataset is its own: every step its Active took, stored once, no other's.
+    let audit = Command::new(bin("buffer-server")).args(["summary", "--dataset", "active", "--run-dir"]).arg(&right_exp).output().unwrap();
+    assert!(audit.status.success(), "{}", String::from_utf8_lossy(&audit.stderr));
+    let audit: serde_json::Value = serde_json::from_slice(&audit.stdout).unwrap();
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(right_exp.join("active/summary.json")).unwrap()).unwrap();
+    assert_eq!((audit["gaps"].as_u64(), audit["duplicates"].as_u64(), audit["sources"].clone()), (Some(0), Some(0), serde_json::json!(["a0"])), "{audit}");
+    assert_eq!(audit["steps"], summary["env_steps"], "{audit} {summary}");
+    let shm =
+        |ns: &str| std::fs::read_dir("/dev/shm").unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&format!("tandem_{ns}_"))).count();
+    assert_eq!(shm(ns_right), 0, "the right study left no shared-memory file");
+    assert!(shm(ns_left) > 0, "the left study's services are still there");
+
+    // Ctrl-C to the left study stops it alone.
+    run_left.interrupt();
+    let out = run_left.finish(Duration::from_secs(120));
+    assert_eq!(out.status.code(), Some(130), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(pids_of(&left_sup).iter().all(|&p| !running(p)));
+    assert_eq!(shm(ns_left), 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
