@@ -6,16 +6,23 @@ Reads evals.csv (one row per evaluation) and runs.csv (one row per learner run) 
 task, curves-<task>.png/.svg (episode score, world-model loss on the eval trajectories, OOD ratio
 with the paper's 1.35 threshold, value error; mean and +-1 std over seeds against env steps),
 self_generated.png/.svg (the share of self-generated data of each collecting learner, per task)
-and summary.md (final score per learner and task, mean +- std over seeds, and the mean across
-tasks normalised by the Active's score on each task).
+summary.md (final score per learner and task, mean +- std over seeds, and the mean across
+tasks normalised by the Active's score on each task) and, for each dmc/point_mass_maze experiment,
+maze-<task>-seed<S>.png/.svg: each final agent's path from the same start over the replay
+buffer's visitation counts and coloured by the world model's loss (the paper's toy figure), and
+calibration.png/.svg/.md: the imagination OOD ratio against the OOD ratio at every evaluation,
+their correlation, and the offline threshold that fires as often as the online 1.35.
 """
 import csv
+import json
 import math
 import pathlib
 import sys
 from collections import defaultdict
 
 import matplotlib
+import matplotlib.colors
+import matplotlib.patches
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -39,6 +46,8 @@ def label(learner):
     for p in parts:
         if p.startswith("ood_"):
             name += "+auto (ood:" + p[4:].replace("_", ".") + ")"
+        elif p.startswith("offline_"):
+            name += "+offline (imag:" + p[8:].replace("_", ".") + ")"
         elif p.startswith("fixed_"):
             name += "+fixed (" + p[6:] + ")"
         elif p == "same":
@@ -132,6 +141,122 @@ def self_generated(out, runs):
     save(fig, out, "self_generated")
 
 
+# dmc/point_mass_maze's arena (actor/assets/point_mass_maze.xml): ±0.3, the cross of walls
+# maze_x and maze_y through the centre (half-length .18, half-width .01) and the target.
+MAZE_EXTENT = 0.3
+MAZE_WALLS = [(-0.18, -0.01, 0.36, 0.02), (-0.01, -0.18, 0.02, 0.36)]
+MAZE_TARGET = (0.15, -0.15)
+MAZE_CELLS = 30
+
+
+def maze_replay_positions(folder):
+    """The (x, y) of every step in the Active's replay buffer (the .npz episodes `tandem report` exported)."""
+    parts = [np.load(f)["vector"][:, :2] for f in sorted((folder / "replay").glob("*.npz"))]
+    return np.concatenate(parts) if parts else np.zeros((0, 2))
+
+
+def maze_cell(xy):
+    edges = np.linspace(-MAZE_EXTENT, MAZE_EXTENT, MAZE_CELLS + 1)
+    return np.clip(np.searchsorted(edges, xy, side="right") - 1, 0, MAZE_CELLS - 1)
+
+
+def maze(out, folder):
+    """Each final agent's path from the same start, over (top) the replay buffer's visitation counts
+    per cell and (bottom) coloured by the world model's loss on each visited state: the paper's toy
+    figure (Fig. 3), one column per learner."""
+    steps = defaultdict(list)
+    for line in (folder / "trajectories.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        steps[r["learner"]].append(r)
+    learners = order(steps)
+    if not learners:
+        return
+    replay = maze_replay_positions(folder)
+    edges = np.linspace(-MAZE_EXTENT, MAZE_EXTENT, MAZE_CELLS + 1)
+    counts, _, _ = np.histogram2d(replay[:, 0], replay[:, 1], bins=[edges, edges])
+    wm_all = [r["wm"] for l in learners for r in steps[l]]
+    wm_norm = matplotlib.colors.Normalize(vmin=min(wm_all), vmax=max(wm_all))
+    visit_norm = matplotlib.colors.LogNorm(vmin=1, vmax=max(counts.max(), 1))
+    fig, axes = plt.subplots(2, len(learners), figsize=(2.9 * len(learners) + 1.6, 6.0), squeeze=False, layout="constrained")
+    for col, learner in enumerate(learners):
+        path = np.array([r["position"] for r in sorted(steps[learner], key=lambda r: r["t"])])
+        wm = np.array([r["wm"] for r in sorted(steps[learner], key=lambda r: r["t"])])
+        cells = maze_cell(path)
+        visits = counts[cells[:, 0], cells[:, 1]]
+        ret = sum(r["reward"] for r in steps[learner])
+        for row, ax in enumerate(axes[:, col]):
+            ax.imshow(np.ma.masked_equal(counts.T, 0), origin="lower", extent=(-MAZE_EXTENT, MAZE_EXTENT) * 2, cmap="Greys", norm=visit_norm, alpha=0.35)
+            for x, y, w, h in MAZE_WALLS:
+                ax.add_patch(matplotlib.patches.Rectangle((x, y), w, h, color="saddlebrown"))
+            ax.plot(path[:, 0], path[:, 1], color="k", lw=0.6, alpha=0.6)
+            if row == 0:
+                sc_visits = ax.scatter(path[:, 0], path[:, 1], c=np.maximum(visits, 1), cmap="viridis", norm=visit_norm, s=9, zorder=3)
+            else:
+                sc_wm = ax.scatter(path[:, 0], path[:, 1], c=wm, cmap="magma", norm=wm_norm, s=9, zorder=3)
+            ax.scatter(*path[0], marker="o", s=60, facecolor="gold", edgecolor="k", zorder=4, label="start")
+            ax.scatter(*MAZE_TARGET, marker="*", s=120, color="red", zorder=4, label="goal")
+            ax.set_xlim(-MAZE_EXTENT, MAZE_EXTENT)
+            ax.set_ylim(-MAZE_EXTENT, MAZE_EXTENT)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+        axes[0, col].set_title(f"{label(learner)}\nreturn {ret:.1f} · median visits {np.median(visits):.1f}", fontsize=9)
+        axes[1, col].set_title(f"mean WM loss {wm.mean():.2f}", fontsize=9)
+    axes[0, 0].set_ylabel("coloured by replay visits of the cell", fontsize=8)
+    axes[1, 0].set_ylabel("coloured by world-model loss", fontsize=8)
+    fig.colorbar(sc_visits, ax=list(axes[0]), label="visits of the cell in the replay buffer", shrink=0.85)
+    fig.colorbar(sc_wm, ax=list(axes[1]), label="world-model loss on the state", shrink=0.85)
+    axes[0, 0].legend(loc="lower left", fontsize=7, frameon=False)
+    fig.suptitle(f"{folder.name}: each final agent's path from the same start (grey: all replay visits)", fontsize=10)
+    save(fig, out, f"maze-{folder.name}")
+
+
+def calibration(out, evals):
+    """The offline trigger's signal against the online one: at every evaluation that has both, the
+    OOD ratio (4 evaluation episodes) and the imagination ratio (no env interaction). Writes
+    calibration.png/.svg (one against the other, per learner, with the thresholds) and
+    calibration.md: their correlation, how often the online trigger's 1.35 fires, and the
+    imagination-ratio threshold that fires as often."""
+    pairs = [(r, number(r.get("ood_ratio")), number(r.get("imag_ratio"))) for r in evals]
+    pairs = [(r, o, i) for r, o, i in pairs if not (math.isnan(o) or math.isnan(i))]
+    if len(pairs) < 3:
+        return None
+    ood = np.array([o for _, o, _ in pairs])
+    imag = np.array([i for _, _, i in pairs])
+    pearson = float(np.corrcoef(ood, imag)[0, 1])
+    rank = lambda v: np.argsort(np.argsort(v)).astype(float)  # noqa: E731
+    spearman = float(np.corrcoef(rank(ood), rank(imag))[0, 1])
+    fires = float(np.mean(ood > OOD_THRESHOLD))
+    # The threshold above which the same share of evaluations lies (none fire: above the largest).
+    matched = float(np.quantile(imag, 1.0 - fires)) if fires > 0 else float(imag.max())
+    fig, ax = plt.subplots(figsize=(5.6, 4.4))
+    for learner in order({r["learner"] for r, _, _ in pairs}):
+        mine = [(o, i) for r, o, i in pairs if r["learner"] == learner]
+        ax.scatter([i for _, i in mine], [o for o, _ in mine], s=16, alpha=0.75, label=label(learner))
+    ax.axhline(OOD_THRESHOLD, color="k", ls="--", lw=1, label=f"online threshold {OOD_THRESHOLD}")
+    ax.axvline(matched, color="tab:red", ls=":", lw=1.2, label=f"matched offline threshold {matched:.3f}")
+    ax.set_xlabel("imagination OOD ratio (no env interaction)")
+    ax.set_ylabel("OOD ratio (evaluation episodes)")
+    ax.set_title(f"at every evaluation: Pearson {pearson:.2f}, Spearman {spearman:.2f} (n={len(pairs)})", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, frameon=False)
+    fig.tight_layout()
+    save(fig, out, "calibration")
+    text = (
+        "# Calibration of the offline trigger\n\n"
+        f"Evaluations with both ratios: {len(pairs)} (every learner of the study).\n\n"
+        "| measure | value |\n|---|---|\n"
+        f"| Pearson correlation, OOD ratio vs imagination ratio | {pearson:.3f} |\n"
+        f"| Spearman rank correlation | {spearman:.3f} |\n"
+        f"| evaluations where the OOD ratio exceeds {OOD_THRESHOLD} | {100 * fires:.1f}% |\n"
+        f"| imagination-ratio threshold that fires as often | {matched:.4f} |\n"
+        f"| imagination ratio: min / median / max | {imag.min():.4f} / {np.median(imag):.4f} / {imag.max():.4f} |\n"
+        + ("\nThe online trigger never fired: any offline threshold above the largest imagination ratio fires as often (never).\n" if fires == 0 else "")
+    )
+    (out / "calibration.md").write_text(text)
+    return text
+
+
 def final_score(run, evals):
     f = number(run.get("final_eval"))
     if not math.isnan(f):
@@ -176,6 +301,9 @@ def main(out):
     for task in sorted({r["task"] for r in evals}):
         curves(out, task, [r for r in evals if r["task"] == task])
     self_generated(out, runs)
+    for folder in sorted((out / "maze").glob("*/")):
+        maze(out, folder)
+    calibration(out, evals)
     _, text = summary(out, runs, evals)
     # The table for the terminal; `tandem report` lists the files after it.
     print(text)

@@ -38,6 +38,9 @@ enum Command {
         /// Folder for the .npz files (created).
         #[arg(long)]
         out: PathBuf,
+        /// Also the episodes still running at the dataset's end (`…-unfinished-len<N>.npz`).
+        #[arg(long)]
+        include_unfinished: bool,
     },
     /// Import `.npz` episodes (DreamerV3 replay keys) as a new dataset.
     Import {
@@ -123,8 +126,8 @@ fn main() -> anyhow::Result<()> {
                 std::process::exit(3);
             }
         }
-        Command::Export { run_dir, dataset, out } => {
-            let files = buffer_server::npz::export(&run_dir.join("datasets").join(&dataset), &out)?;
+        Command::Export { run_dir, dataset, out, include_unfinished } => {
+            let files = buffer_server::npz::export_with(&run_dir.join("datasets").join(&dataset), &out, include_unfinished)?;
             println!("{}", serde_json::json!({ "dataset": dataset, "episodes": files, "out": out }));
         }
         Command::Import { run_dir, dataset, from, env, action } => {

@@ -171,6 +171,13 @@ struct Episode {
 
 /// Exports every complete episode of the dataset folder `dir` into `out`. Returns the file count.
 pub fn export(dir: &Path, out: &Path) -> Result<usize, NpzError> {
+    export_with(dir, out, false)
+}
+
+/// [`export`]; with `unfinished`, also each slot's episode still running at the dataset's end
+/// (its last step not `is_last`; file name `…-unfinished-len<N>.npz`), so that every stored step
+/// whose episode start is stored is in a file.
+pub fn export_with(dir: &Path, out: &Path, unfinished: bool) -> Result<usize, NpzError> {
     let meta = DatasetMeta::load(dir)?.ok_or_else(|| format_err(&dir.join("meta.json"), "missing: not a tandem dataset"))?;
     std::fs::create_dir_all(out).map_err(io(out))?;
     let mut open: HashMap<(u16, u32), Episode> = HashMap::new();
@@ -205,10 +212,20 @@ pub fn export(dir: &Path, out: &Path) -> Result<usize, NpzError> {
             }
         })?;
     }
-    match failure {
-        Some(e) => Err(e),
-        None => Ok(written),
+    if let Some(e) = failure {
+        return Err(e);
     }
+    if unfinished {
+        let mut rest: Vec<((u16, u32), Episode)> = open.into_iter().collect();
+        rest.sort_by_key(|(k, _)| *k);
+        for ((source, slot), ep) in rest {
+            let name = meta.sources.get(source as usize).map_or("unknown", String::as_str);
+            let path = out.join(format!("{}-{name}-slot{slot}-{written:06}-unfinished-len{}.npz", meta.name, ep.reward.len()));
+            write_episode(&path, &meta, ep)?;
+            written += 1;
+        }
+    }
+    Ok(written)
 }
 
 fn write_episode(path: &Path, meta: &DatasetMeta, ep: Episode) -> Result<(), NpzError> {

@@ -246,7 +246,7 @@ fn active_group(
             args: with(&["serve"], &[]),
             cores: None,
             ready: Ready::ServerAnswers,
-            after: None,
+            after: Vec::new(),
             finished_mark: None,
         },
         ProcSpec {
@@ -256,7 +256,7 @@ fn active_group(
             args: with(&["serve", "--id", "a0", "--dataset", &loaded.learner.dataset], &["--set".to_owned(), format!("actor.slots={slots}")]),
             cores: None,
             ready: Ready::ActorRegistered("a0".into()),
-            after: None,
+            after: Vec::new(),
             finished_mark: None,
         },
         ProcSpec {
@@ -266,7 +266,7 @@ fn active_group(
             args: with(&["run", "--regime", "active", "--id", "active"], &learner_tail),
             cores: Some((cpus - n..cpus).collect()),
             ready: Ready::Started,
-            after: None,
+            after: Vec::new(),
             finished_mark: None,
         },
     ];

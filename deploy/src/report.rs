@@ -67,6 +67,42 @@ fn write_csv(path: &Path, header: &[String], rows: &[Vec<String>]) -> anyhow::Re
     std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
 }
 
+/// For each experiment with an analysis (`dmc/point_mass_maze`, proprio): its trajectories and the
+/// Active's replay buffer as `.npz` episodes (`buffer-server export`), in `report/maze/<task>-seed<S>/`,
+/// for the figure of each final agent's path over the buffer's visitation counts.
+fn maze_inputs(study_dir: &Path, out: &Path) -> anyhow::Result<()> {
+    let server = crate::supervisor::sibling("buffer-server")?;
+    for seed_dir in
+        std::fs::read_dir(study_dir)?.flatten().filter(|t| t.path().is_dir()).flat_map(|t| std::fs::read_dir(t.path()).into_iter().flatten().flatten())
+    {
+        let trajectories = seed_dir.path().join(crate::study::ANALYSIS).join("trajectories.jsonl");
+        if !trajectories.exists() || !seed_dir.path().join(crate::study::ANALYSIS).join("finished").exists() {
+            continue;
+        }
+        let task_dir = seed_dir.path().parent().map(Path::to_owned).unwrap_or_default();
+        let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let dest = out.join("maze").join(format!("{}-{}", name(&task_dir), name(&seed_dir.path())));
+        let replay = dest.join("replay");
+        let _ = std::fs::remove_dir_all(&replay);
+        std::fs::create_dir_all(&replay).with_context(|| format!("cannot create {}", replay.display()))?;
+        std::fs::copy(&trajectories, dest.join("trajectories.jsonl")).with_context(|| format!("cannot copy {}", trajectories.display()))?;
+        let export = std::process::Command::new(&server)
+            .args(["export", "--include-unfinished", "--dataset", "active", "--run-dir"])
+            .arg(seed_dir.path())
+            .arg("--out")
+            .arg(&replay)
+            .output()
+            .with_context(|| format!("cannot run {}", server.display()))?;
+        anyhow::ensure!(
+            export.status.success(),
+            "buffer-server export of {}'s Active dataset failed: {}",
+            seed_dir.path().display(),
+            String::from_utf8_lossy(&export.stderr).trim()
+        );
+    }
+    Ok(())
+}
+
 /// Writes the tables, then runs `deploy/report.py` for the figures and the summary. Returns the
 /// paths written.
 pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
@@ -126,6 +162,8 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     }
     let runs_csv = out.join("runs.csv");
     write_csv(&runs_csv, &header, &rows)?;
+
+    maze_inputs(study_dir, &out)?;
 
     let root = crate::supervisor::repository_root()?;
     let python = root.join(".deps/venv/bin/python");

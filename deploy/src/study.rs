@@ -19,7 +19,7 @@
 //! One experiment per (task, seed): a buffer-server, a leasing actor, and the learners of the
 //! regimes one after the other (the Active first; the others train on its data). A regime is
 //! `active`, `tandem`, `tandem_same_wm`, `passive` or `passive_same_wm`, with options after commas:
-//! `view=full|second_half|first_half|uniform_half` (Passive), `interact=ood:T|fixed:N` (Passive,
+//! `view=full|second_half|first_half|uniform_half` (Passive), `interact=ood:T|offline:T|fixed:N` (Passive,
 //! which then gets an actor of its own), `init=same` (offline learners). An experiment whose
 //! learners all finished is skipped; an interrupted one resumes (its learners from their
 //! checkpoints). Each experiment has its own namespace, derived from the study's folder, so two
@@ -126,10 +126,14 @@ pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
                 args.extend(["--view".to_owned(), value.to_owned()]);
             }
             "interact" if regime == "passive" => {
-                let ok = value.strip_prefix("ood:").is_some_and(|t| t.parse::<f64>().is_ok_and(|t| t > 0.0))
+                let threshold = |t: &str| t.parse::<f64>().is_ok_and(|t| t > 0.0);
+                let ok = value.strip_prefix("ood:").is_some_and(threshold)
+                    || value.strip_prefix("offline:").is_some_and(threshold)
                     || value.strip_prefix("fixed:").is_some_and(|n| n.parse::<u64>().is_ok_and(|n| n > 0));
                 if !ok {
-                    return Err(format!("interact {value:?} of {entry:?}: use ood:T (T > 0, e.g. ood:1.35) or fixed:N (N env steps, e.g. fixed:4000)"));
+                    return Err(format!(
+                        "interact {value:?} of {entry:?}: use ood:T (T > 0, e.g. ood:1.35), offline:T (the imagination OOD ratio, no env interaction) or fixed:N (N env steps, e.g. fixed:4000)"
+                    ));
                 }
                 args.extend(["--interact".to_owned(), value.to_owned()]);
                 collects = true;
@@ -181,7 +185,14 @@ pub struct Experiment {
     pub seed: u64,
     pub dir: PathBuf,
     pub learners: Vec<LearnerPlan>,
+    /// `dmc/point_mass_maze` (proprio): once every learner is done, `learner analyze` plays each
+    /// final policy from the same start, for the report's trajectory figure (the paper's toy
+    /// figure).
+    pub analysis: bool,
 }
+
+/// The analysis's folder in an experiment: `trajectories.jsonl` and its `finished` mark.
+pub const ANALYSIS: &str = "analysis";
 
 impl Experiment {
     pub fn label(&self) -> String {
@@ -194,7 +205,13 @@ impl Experiment {
 
     /// Whether every learner finished (a study run again skips the experiment).
     pub fn done(&self) -> bool {
-        self.learners.iter().all(|l| self.finished_mark(&l.id).exists())
+        self.learners.iter().all(|l| self.finished_mark(&l.id).exists()) && (!self.analysis || self.finished_mark(ANALYSIS).exists())
+    }
+
+    /// The phase the analysis runs in: the last one that has learners.
+    fn analysis_in(&self, phase: Phase) -> bool {
+        let last = if self.learners.iter().any(|l| !l.online()) { Phase::Offline } else { Phase::Online };
+        self.analysis && (phase == Phase::All || phase == last)
     }
 
     /// The learners of `phase`.
@@ -208,7 +225,7 @@ impl Experiment {
 
     /// Whether every learner of `phase` finished.
     pub fn phase_done(&self, phase: Phase) -> bool {
-        self.learners_of(phase).all(|l| self.finished_mark(&l.id).exists())
+        self.learners_of(phase).all(|l| self.finished_mark(&l.id).exists()) && (!self.analysis_in(phase) || self.finished_mark(ANALYSIS).exists())
     }
 }
 
@@ -260,7 +277,8 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
     for task in &m.tasks {
         for &seed in &m.seeds {
             let dir = dir.join(task.replace('/', "-")).join(format!("seed{seed}"));
-            experiments.push(Experiment { task: task.clone(), seed, dir, learners: learners.clone() });
+            let analysis = task == "dmc/point_mass_maze" && m.obs == "proprio";
+            experiments.push(Experiment { task: task.clone(), seed, dir, learners: learners.clone(), analysis });
         }
     }
     let file_abs = std::path::absolute(path).unwrap_or_else(|_| path.to_owned());
@@ -340,7 +358,7 @@ impl Study {
             args: with(strings(&["serve"])),
             cores: None,
             ready: Ready::ServerAnswers,
-            after: None,
+            after: Vec::new(),
             finished_mark: None,
         };
         let mut procs = vec![server];
@@ -387,12 +405,35 @@ impl Study {
                 args: with(head),
                 cores: Some(mine),
                 ready: Ready::Started,
-                after: if l.live { None } else { previous.replace(name) },
+                after: if l.live { Vec::new() } else { previous.replace(name).into_iter().collect() },
                 finished_mark: Some(e.finished_mark(&l.id)),
             });
         }
+        if e.analysis_in(phase) {
+            out.push(analysis(e, cores, out.iter().map(|p| p.name.clone()).collect(), with)?);
+        }
         Ok(out)
     }
+}
+
+/// `learner analyze` of every learner's final policy, after all of them (`after`), from the lease
+/// seed of the experiment: one episode each from the same start.
+fn analysis(e: &Experiment, cores: &[usize], after: Vec<String>, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<ProcSpec> {
+    let dir = e.dir.join(ANALYSIS);
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let ids: Vec<&str> = e.learners.iter().map(|l| l.id.as_str()).collect();
+    let out = dir.join("trajectories.jsonl").display().to_string();
+    let head = strings(&["analyze", "--learners", &ids.join(","), "--seed", &e.seed.to_string(), "--out", &out]);
+    Ok(ProcSpec {
+        name: "analysis".into(),
+        role: Role::Learner,
+        program: sibling("learner")?,
+        args: with(head),
+        cores: Some(cores.to_vec()),
+        ready: Ready::Started,
+        after,
+        finished_mark: Some(e.finished_mark(ANALYSIS)),
+    })
 }
 
 /// Actor `a0` (the Active's dataset; train and eval slots) and one per collecting Passive.
@@ -409,7 +450,7 @@ fn actors(e: &Experiment, loaded: &proto::config::Config, phase: Phase, with: &d
                 args: with(strings(&["serve", "--id", &id, "--dataset", &dataset, "--set", &format!("actor.slots={slots}")])),
                 cores: None,
                 ready: Ready::ActorRegistered(id),
-                after: None,
+                after: Vec::new(),
                 finished_mark: None,
             })
         })
@@ -601,6 +642,9 @@ mod tests {
         assert_eq!(p.id, "passive-second_half-ood_1_35");
         assert_eq!(p.args, ["--regime", "passive", "--view", "second_half", "--interact", "ood:1.35"]);
         assert!(p.collects && !p.live);
+        let off = parse_regime("passive,interact=offline:1.02").unwrap();
+        assert_eq!((off.id.as_str(), off.collects), ("passive-offline_1_02", true));
+        assert_eq!(off.args, ["--regime", "passive", "--interact", "offline:1.02"]);
         let t = parse_regime("tandem,init=same").unwrap();
         assert_eq!((t.id.as_str(), t.live, t.collects), ("tandem-same", true, false));
         assert_eq!(parse_regime("active").unwrap().args, ["--regime", "active"]);
@@ -609,6 +653,7 @@ mod tests {
             ("active,init=same", "does not apply to active"),
             ("tandem,view=full", "does not apply to tandem"),
             ("passive,interact=fixed:0", "fixed:N"),
+            ("passive,interact=offline:x", "offline:T"),
             ("passive,view=half", "second_half"),
             ("passive,view", "key=value"),
         ] {
@@ -619,7 +664,7 @@ mod tests {
 
     #[test]
     fn experiments_of_two_study_folders_never_share_a_namespace() {
-        let e = |task: &str, seed| Experiment { task: task.into(), seed, dir: PathBuf::new(), learners: Vec::new() };
+        let e = |task: &str, seed| Experiment { task: task.into(), seed, dir: PathBuf::new(), learners: Vec::new(), analysis: false };
         let a = namespace(Path::new("/tmp/study-a"), &e("toy/corridor", 0)).unwrap();
         assert_eq!(a, namespace(Path::new("/tmp/study-a"), &e("toy/corridor", 0)).unwrap(), "stable: a resumed study finds its own");
         for other in [

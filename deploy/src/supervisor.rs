@@ -63,8 +63,8 @@ pub struct ProcSpec {
     /// Cores it is pinned to (`OMP_NUM_THREADS` is set to their number); `None`: not pinned.
     pub cores: Option<Vec<usize>>,
     pub ready: Ready,
-    /// Started only once this learner (a process name) is done; `None`: at the group's start.
-    pub after: Option<String>,
+    /// Started only once these learners (process names) are done; empty: at the group's start.
+    pub after: Vec<String>,
     /// A learner's mark of having finished: written when it exits with success on its own; a
     /// learner whose mark exists counts as done and is not started (a study run again skips it).
     pub finished_mark: Option<PathBuf>,
@@ -200,9 +200,9 @@ pub async fn supervise(group: Group) -> anyhow::Result<Outcome> {
         .procs
         .iter()
         .map(|spec| {
-            let state = match (&spec.finished_mark, &spec.after) {
-                (Some(mark), _) if mark.exists() => State::Done,
-                (_, Some(_)) => State::Waiting,
+            let state = match &spec.finished_mark {
+                Some(mark) if mark.exists() => State::Done,
+                _ if !spec.after.is_empty() => State::Waiting,
                 _ => State::Starting,
             };
             Member { spec: spec.clone(), pid: None, generation: 0, restarts: 0, state, last_exit: None }
@@ -377,7 +377,7 @@ impl Supervisor {
     async fn start_unblocked(&mut self) -> Result<(), Outcome> {
         for slot in 0..self.members.len() {
             let after_done = |after: &String| self.members.iter().any(|m| &m.spec.name == after && m.state == State::Done);
-            let unblocked = self.members[slot].state == State::Waiting && self.members[slot].spec.after.as_ref().is_none_or(after_done);
+            let unblocked = self.members[slot].state == State::Waiting && self.members[slot].spec.after.iter().all(after_done);
             if !unblocked {
                 continue;
             }

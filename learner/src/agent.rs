@@ -239,6 +239,14 @@ fn check(what: &str, t: &Tensor, shape: &[i64], kinds: &[Kind]) -> Result<(), Ag
 const FLAG_KINDS: &[Kind] = &[Kind::Bool, Kind::Uint8, Kind::Float];
 
 impl Agent {
+    /// The behaviour that acts for the task (the task half of Plan2Explore).
+    pub fn task_behavior(&self) -> &Behavior {
+        match &self.beh {
+            Behaviors::Single(b) => b,
+            Behaviors::Explore(p) => &p.task,
+        }
+    }
+
     /// A fresh agent with the reference's optimiser settings (LaProp, lr 4e-5, 1000 warm-up
     /// updates).
     pub fn new(cfg: AgentConfig) -> Result<Self, AgentError> {

@@ -10,6 +10,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod episodes;
 pub mod expl;
+pub mod imagination;
 pub mod leasing;
 pub mod nets;
 pub mod ood;

@@ -22,7 +22,7 @@ use std::collections::BTreeMap;
 use proto::control::{ActionSpec, ObsSpec};
 use tch::{Device, Kind, Tensor};
 
-use crate::agent::{Agent, Behaviors, TrainBatch};
+use crate::agent::{Agent, TrainBatch};
 use crate::regime::lockstep::WindowStep;
 
 /// The world model's report on one batch: every `loss/<term>` (unscaled), `loss/model` (the
@@ -43,11 +43,7 @@ pub fn report(agent: &Agent, batch: &TrainBatch) -> Result<WmReport, tch::TchErr
         let feats = agent.wm.rssm.feat(&post);
         losses.insert("policy_input".into(), agent.pae.loss(&feats).mean(Kind::Float).double_value(&[]));
         let feat = feats.select(1, 0);
-        let task = match &agent.beh {
-            Behaviors::Single(b) => b,
-            Behaviors::Explore(p) => &p.task,
-        };
-        let values = task.value(&feat).to_kind(Kind::Double).to_device(Device::Cpu);
+        let values = agent.task_behavior().value(&feat).to_kind(Kind::Double).to_device(Device::Cpu);
         Ok(WmReport { losses, first_values: Vec::<f64>::try_from(values.reshape([-1]))? })
     })
 }

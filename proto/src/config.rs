@@ -323,6 +323,10 @@ pub struct LearnerConfig {
     /// `slots` slots; the steps stored are these and the episode starts among them (all counted
     /// as self-generated data). Allowed: >= 1. Default 2000.
     pub collect_steps: u64,
+    /// Env steps between the checks of `learner run --interact offline:T` (the imagination OOD
+    /// ratio, measured without env interaction; the first check at this many). Allowed: >= 1.
+    /// Default 5000, the cadence of the paper's online trigger.
+    pub check_every_env_steps: u64,
     /// `tandem_same_wm` learners an Active learner streams its world model to (paper Alg. 2):
     /// it waits for that many before its first update and publishes its world-model weights
     /// after every update, waiting for a slower reader. 0: no stream. Allowed: 0..=4. Default 0.
@@ -346,6 +350,7 @@ impl Default for LearnerConfig {
             behavior: "task".to_owned(),
             w_expl: 1.0,
             collect_steps: 2000,
+            check_every_env_steps: 5000,
             world_model_readers: 0,
         }
     }
@@ -755,6 +760,7 @@ impl LearnerConfig {
         }
         check_one_of("learner.preset", &self.preset, MODEL_PRESETS)?;
         check_at_least("learner.eval_every_env_steps", self.eval_every_env_steps, 1)?;
+        check_at_least("learner.check_every_env_steps", self.check_every_env_steps, 1)?;
         check_range("learner.eval_episodes", self.eval_episodes, 1..=1024)?;
         check_range("learner.slots", self.slots, 1..=64)?;
         check_range("learner.eval_slots", self.eval_slots, 1..=64)?;

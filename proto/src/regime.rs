@@ -83,16 +83,26 @@ pub enum Interaction {
     /// `ood:T`: at every evaluation, a collection when the OOD ratio exceeds T (paper: 1.35);
     /// `ood:inf` never collects, `ood:0` at every evaluation.
     Ood { threshold: f64 },
+    /// `offline:T` (beyond the paper): every `learner.check_every_env_steps`, a collection when the
+    /// imagination OOD ratio, measured without env interaction, exceeds T; `offline:inf` never
+    /// collects, `offline:0` at every check.
+    Offline { threshold: f64 },
 }
 
 impl FromStr for Interaction {
     type Err = UnknownName;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let bad = || UnknownName { what: "interaction", given: s.to_owned(), allowed: "never, fixed:<env steps ≥ 1>, ood:<threshold ≥ 0, or inf>".into() };
+        let bad = || UnknownName {
+            what: "interaction",
+            given: s.to_owned(),
+            allowed: "never, fixed:<env steps ≥ 1>, ood:<threshold ≥ 0, or inf>, offline:<threshold ≥ 0, or inf>".into(),
+        };
+        let threshold = |t: &str| t.parse::<f64>().ok().filter(|t| *t >= 0.0 && !t.is_nan());
         match s.split_once(':') {
             None if s == "never" => Ok(Interaction::Never),
             Some(("fixed", n)) => n.parse().ok().filter(|&n| n >= 1).map(|every| Interaction::Fixed { every }).ok_or_else(bad),
-            Some(("ood", t)) => t.parse::<f64>().ok().filter(|t| *t >= 0.0 && !t.is_nan()).map(|threshold| Interaction::Ood { threshold }).ok_or_else(bad),
+            Some(("ood", t)) => threshold(t).map(|threshold| Interaction::Ood { threshold }).ok_or_else(bad),
+            Some(("offline", t)) => threshold(t).map(|threshold| Interaction::Offline { threshold }).ok_or_else(bad),
             _ => Err(bad()),
         }
     }
@@ -105,6 +115,8 @@ impl fmt::Display for Interaction {
             Interaction::Fixed { every } => write!(f, "fixed:{every}"),
             Interaction::Ood { threshold } if threshold.is_infinite() => f.write_str("ood:inf"),
             Interaction::Ood { threshold } => write!(f, "ood:{threshold}"),
+            Interaction::Offline { threshold } if threshold.is_infinite() => f.write_str("offline:inf"),
+            Interaction::Offline { threshold } => write!(f, "offline:{threshold}"),
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The offline regimes through the real processes (buffer-server, `actor serve`, `learner run`),
 //! `tiny` preset on `toy/corridor`: an Active run, then Tandem (later, and killed and resumed),
-//! Passive, and Passive with interaction (`ood:0`, `ood:inf`, `fixed:N`) on its data; a Tandem
+//! Passive, and Passive with interaction (`ood:0`, `ood:inf`, `fixed:N`, `offline:0`,
+//! `offline:inf`) on its data; a Tandem
 //! and a Tandem_sameWM live beside a running Active; and the bad inputs each regime must refuse
 //! by name.
 use std::path::Path;
@@ -57,6 +58,10 @@ const EVAL_KEYS: &[&str] = &[
     "self_generated_actions",
     "self_generated_pct",
     "collections",
+    "imag_ratio",
+    "imag_ratio_full",
+    "imag_ratio_replay",
+    "imag_seconds",
 ];
 
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -120,8 +125,10 @@ fn assert_eval_lines(exp: &Experiment, id: &str) -> Vec<serde_json::Value> {
         for key in EVAL_KEYS {
             assert!(line.get(*key).is_some(), "{id}: eval line without {key}: {line}");
         }
-        let ratio = line["ood_ratio"].as_f64().unwrap_or_else(|| panic!("{id}: no OOD ratio: {line}"));
-        assert!(ratio.is_finite() && ratio > 0.0, "{id}: {line}");
+        for key in ["ood_ratio", "imag_ratio"] {
+            let ratio = line[key].as_f64().unwrap_or_else(|| panic!("{id}: no {key}: {line}"));
+            assert!(ratio.is_finite() && ratio > 0.0, "{id}: {key}: {line}");
+        }
         assert_eq!(line["episodes"], 4, "{line}");
     }
     // A resumed learner's curve goes on from its checkpoint once: what a killed run wrote after
@@ -201,12 +208,16 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     // Passive with interaction: ood:0 collects after every evaluation but the last, ood:inf
     // never; each collection is learner.collect_steps = 200 steps, stored in its own dataset.
     // fixed:400 is killed (-9) mid-run and resumed: what it stored counts.
-    for (id, interact) in [("pood0", "ood:0"), ("poodinf", "ood:inf"), ("pfixed", "fixed:400")] {
+    // offline:0 collects after every check (every 250 env steps, no env interaction), offline:inf
+    // never.
+    let checks = ["--set", "learner.check_every_env_steps=250"];
+    for (id, interact) in [("pood0", "ood:0"), ("poodinf", "ood:inf"), ("pfixed", "fixed:400"), ("poff0", "offline:0"), ("poffinf", "offline:inf")] {
         let own = actor(&exp, &format!("a-{id}"), id, 4);
+        let args = [&["--interact", interact][..], &checks[..]].concat();
         if id == "pfixed" {
-            kill_after(&exp, learner(&exp, id, "passive", &["--interact", interact]), 120);
+            kill_after(&exp, learner(&exp, id, "passive", &args), 120);
         }
-        let s = finish(learner(&exp, id, "passive", &["--interact", interact]), Duration::from_secs(600));
+        let s = finish(learner(&exp, id, "passive", &args), Duration::from_secs(600));
         assert_eq!(s["resumed"], id == "pfixed", "{s}");
         let own = stop(own);
         let lines = assert_eval_lines(&exp, id);
@@ -237,6 +248,21 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
                 assert!((pct - 100.0 * added as f64 / stored as f64).abs() < 1e-9, "{pct}");
             }
             "ood:inf" => assert_eq!(collections, 0, "{id}: {lines:?}"),
+            "offline:0" | "offline:inf" => {
+                let checks: Vec<_> = metrics(&exp, id).into_iter().filter(|m| m["kind"] == "check").collect();
+                assert!(checks.len() >= 3, "{id}: a check every 250 env steps: {checks:?}");
+                // Decided by the imagination ratio alone, with no lease held: neither an
+                // evaluation's nor a collection's.
+                for c in &checks {
+                    assert!(c["imag_ratio"].as_f64().is_some_and(|r| r.is_finite() && r > 0.0), "{c}");
+                    assert_eq!((c["decided_by"].as_str(), c["held_leases"].as_u64()), (Some("imag_ratio"), Some(0)), "{c}");
+                    assert!(c["imag_seconds"].as_f64().is_some_and(|t| t > 0.0), "the check's cost: {c}");
+                }
+                let fired = checks.iter().filter(|c| c["collect"] == true).count() as u64;
+                assert_eq!(fired, if interact == "offline:0" { checks.len() as u64 } else { 0 }, "{id}: {checks:?}");
+                assert_eq!(collections, fired, "{id}: one collection per firing check: {s}");
+                assert!(lines.iter().all(|l| l.get("decided_by").is_none()), "{id}: evaluations decide nothing: {lines:?}");
+            }
             _ => assert!(collections >= 1, "{id}: {s}"),
         }
     }

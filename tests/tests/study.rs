@@ -256,3 +256,44 @@ fn two_studies_side_by_side_do_not_see_each_other() {
     assert_eq!(shm(ns_left), 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_point_mass_maze_study_ends_with_the_analysis_and_its_report_draws_the_paths_over_the_replay_visits() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(tests::unique_namespace("mazestudy"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let file = write_study(&dir, "maze", r#"["active", "passive"]"#, r#"["dmc/point_mass_maze"]"#);
+    let text = std::fs::read_to_string(&file).unwrap().replace("seeds = [0, 1]", "seeds = [3]").replace("max_env_steps = 600", "max_env_steps = 300");
+    std::fs::write(&file, text.replace("parallel = 2\nlearner_cores = 1", "parallel = 1\nlearner_cores = 2")).unwrap();
+    let out = study(&["run"], &file, Duration::from_secs(900));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{log}");
+    let exp = dir.join("run/dmc-point_mass_maze/seed3");
+    assert!(exp.join("analysis/finished").exists(), "the analysis ran after the learners: {log}");
+    let rows: Vec<serde_json::Value> =
+        std::fs::read_to_string(exp.join("analysis/trajectories.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    for learner in ["active", "passive"] {
+        let mine: Vec<_> = rows.iter().filter(|r| r["learner"] == learner).collect();
+        assert!(mine.len() > 10 && mine.iter().all(|r| r["position"].as_array().map(Vec::len) == Some(2)), "{learner}: {} steps", mine.len());
+    }
+    // The same start for both: the lease seed is the experiment's.
+    let first = |l: &str| rows.iter().find(|r| r["learner"] == l).unwrap()["position"].clone();
+    assert_eq!(first("active"), first("passive"));
+
+    let report = Command::new(bin("tandem")).arg("report").arg(dir.join("run")).output().unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    let figures = dir.join("run/report");
+    for f in ["maze-dmc-point_mass_maze-seed3.png", "maze-dmc-point_mass_maze-seed3.svg", "curves-dmc-point_mass_maze.png"] {
+        assert!(std::fs::metadata(figures.join(f)).is_ok_and(|m| m.len() > 10_000), "{f} written");
+    }
+    // The heatmap's data is the Active's whole replay buffer.
+    let exported: u64 = std::fs::read_dir(figures.join("maze/dmc-point_mass_maze-seed3/replay"))
+        .unwrap()
+        .flatten()
+        .filter_map(|e| e.file_name().to_string_lossy().rsplit_once("-len").and_then(|(_, n)| n.trim_end_matches(".npz").parse::<u64>().ok()))
+        .sum();
+    let audit = Command::new(bin("buffer-server")).args(["summary", "--dataset", "active", "--run-dir"]).arg(&exp).output().unwrap();
+    let audit: serde_json::Value = serde_json::from_slice(&audit.stdout).unwrap();
+    assert_eq!(Some(exported), audit["steps"].as_u64(), "every stored step, unfinished episodes too: {audit}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

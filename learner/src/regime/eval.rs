@@ -14,6 +14,7 @@ use proto::transport::Transport;
 
 use crate::agent::Agent;
 use crate::batch::BatchClient;
+use crate::imagination::ImaginationReport;
 use crate::ood;
 use crate::regime::folder::RunInfo;
 use crate::regime::lockstep::Lockstep;
@@ -26,6 +27,8 @@ pub struct Evaluator {
     reference: BatchClient,
     info: RunInfo,
     gamma: f64,
+    /// Imagination horizon H (the preset's): batches for the imagination ratio hold ≥ 4H steps.
+    imag_length: u32,
 }
 
 /// One evaluation's numbers.
@@ -46,13 +49,16 @@ pub struct EvalReport {
     pub window_steps: usize,
     pub value: f64,
     pub mc_return: f64,
+    /// The imagination OOD ratio at this evaluation (`imagination.rs`), for calibrating the
+    /// offline trigger against the OOD ratio; `None` if no replay batch could be sampled.
+    pub imagination: Option<ImaginationReport>,
 }
 
 impl Evaluator {
     pub fn open(transport: &Transport, learner: &str, config: &Config, info: &RunInfo) -> anyhow::Result<Self> {
         let reference = BatchClient::open(transport, &format!("{learner}-ref"), proto::wire::HASH_START, &config.experiment.run_dir)?;
-        let horizon = crate::preset::Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?.horizon;
-        Ok(Self { reference, info: info.clone(), gamma: 1.0 - 1.0 / horizon })
+        let preset = crate::preset::Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?;
+        Ok(Self { reference, info: info.clone(), gamma: 1.0 - 1.0 / preset.horizon, imag_length: preset.imag_length as u32 })
     }
 
     /// Scores the finished evaluation `e`; the training-data windows come from `dataset`/`view`.
@@ -74,6 +80,7 @@ impl Evaluator {
         let window_steps = (windows.iter().map(|w| w.len()).sum::<usize>() as f64 / windows.len().max(1) as f64).round() as usize;
         let train_loss = self.train_loss(transport, agent, dataset, view, windows.len() as u32, window_steps as u32);
         let ood_ratio = ood::ood_ratio(&eval_loss, &train_loss);
+        let imagination = self.imagination(transport, agent, dataset, view);
         Ok(EvalReport {
             episodes: rets.len(),
             return_mean,
@@ -87,7 +94,30 @@ impl Evaluator {
             window_steps,
             value: crate::episodes::mean_std(&values).0,
             mc_return: crate::episodes::mean_std(&returns).0,
+            imagination,
         })
+    }
+
+    /// The imagination OOD ratio on one replay batch from `dataset`/`view` (no env interaction):
+    /// at least 16 rows of at least 4H steps (3 starts a row), at least the training batch's shape;
+    /// `None`, with a warning, when the view holds no such window yet.
+    pub fn imagination(&mut self, transport: &Transport, agent: &Agent, dataset: &str, view: &str) -> Option<ImaginationReport> {
+        let t0 = std::time::Instant::now();
+        let shape = (self.info.batch_size.max(16), self.info.batch_length.max(4 * self.imag_length));
+        let fetched = self.reference.fetch(transport, dataset, view, BatchMode::Sample, shape, 0, &self.info.obs, &self.info.action, agent.config().device);
+        let measured = match fetched {
+            Ok(Some(f)) => crate::imagination::measure(agent, &f.batch).map_err(anyhow::Error::from),
+            Ok(None) => return None,
+            Err(e) => Err(anyhow::anyhow!("{e}")),
+        };
+        match measured {
+            // The cost of a check: the batch's fetch as well as the measurement.
+            Ok(r) => Some(ImaginationReport { seconds: t0.elapsed().as_secs_f64(), ..r }),
+            Err(e) => {
+                tracing::warn!(error = %e, dataset, view, "no imagination OOD ratio");
+                None
+            }
+        }
     }
 
     /// The world-model loss on `rows` training windows of `length` steps (none if the view holds
@@ -124,6 +154,9 @@ impl EvalReport {
             "seconds": seconds, "eval_seconds": self.eval_seconds, "metric_episodes": self.metric_episodes, "window_steps": self.window_steps,
             "ood_ratio": self.ood_ratio, "value": self.value, "mc_return": self.mc_return, "value_error": self.value - self.mc_return,
         });
+        if let Some(r) = &self.imagination {
+            r.keys(&mut line);
+        }
         for (prefix, losses) in [("eval", &self.eval_loss), ("train", &self.train_loss)] {
             for (k, v) in losses {
                 let key = match k.strip_prefix("loss/") {

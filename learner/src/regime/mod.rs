@@ -125,7 +125,7 @@ impl Setup<'_> {
         let (b, t) = self.shape();
         let c = self.config;
         let ratio = TrainRatio { train_ratio: c.buffer.train_ratio, batch_steps: b as u64 * t as u64, min_steps: c.buffer.min_steps };
-        Schedule { ratio, online, interaction, collect_steps: c.learner.collect_steps }
+        Schedule { ratio, online, interaction, collect_steps: c.learner.collect_steps, check_every: c.learner.check_every_env_steps }
     }
 
     /// An offline learner's seed: given, or the experiment's mixed with its name.
@@ -450,6 +450,7 @@ impl<'a> Run<'a> {
         if let Interaction::Ood { threshold } = self.parts.schedule.interaction {
             line["ood_threshold"] = serde_json::json!(if threshold.is_finite() { Some(threshold) } else { None });
             line["collect"] = serde_json::json!(decide);
+            line["decided_by"] = serde_json::json!("ood_ratio");
         }
         tracing::info!(env_steps = self.state.env_steps, updates = self.agent.updates(), return_mean = report.return_mean, ood_ratio = ?report.ood_ratio, "evaluation");
         append_jsonl(&self.folder.metrics(), &line)?;
@@ -572,6 +573,42 @@ impl<'a> Run<'a> {
             && self.parts.schedule.fixed_due(&mut self.state.collections, self.state.env_steps)
         {
             self.start_collection("the fixed schedule")?;
+        }
+        // A check waits for a running evaluation or collection to end: it decides with no lease.
+        if !self.finishing
+            && self.train.is_none()
+            && self.evaluating.is_none()
+            && !self.parts.schedule.online
+            && self.parts.schedule.check_due(&mut self.state.collections, self.state.env_steps)
+        {
+            self.offline_check()?;
+        }
+        Ok(())
+    }
+
+    /// `offline:T`: the imagination OOD ratio of the current policy on a replay batch of the
+    /// learner's own view — no env interaction, no lease — then a `check` line (which number
+    /// decided, and what the check cost) and a collection when the ratio is above T.
+    fn offline_check(&mut self) -> anyhow::Result<()> {
+        let Interaction::Offline { threshold } = self.parts.schedule.interaction else { return Ok(()) };
+        let (dataset, view) = self.parts.source.view();
+        let report = self.eval.imagination(&self.transport, &self.agent, &dataset, &view);
+        let ratio = report.as_ref().and_then(|r| r.ratio());
+        let decide = self.parts.schedule.offline_due(ratio);
+        let mut line = serde_json::json!({
+            "kind": "check", "env_steps": self.state.env_steps, "updates": self.agent.updates(),
+            "seconds": self.started.elapsed().as_secs_f64(), "decided_by": "imag_ratio",
+            "offline_threshold": if threshold.is_finite() { Some(threshold) } else { None }, "collect": decide,
+            "held_leases": self.leases.held().len(),
+        });
+        if let Some(r) = &report {
+            r.keys(&mut line);
+        }
+        self.add_collection_keys(&mut line);
+        tracing::info!(env_steps = self.state.env_steps, imag_ratio = ?ratio, threshold, collect = decide, "offline check");
+        append_jsonl(&self.folder.metrics(), &line)?;
+        if decide {
+            self.start_collection("the imagination OOD ratio is above the threshold")?;
         }
         Ok(())
     }

@@ -8,7 +8,9 @@
 //!   when each received step is one env step and updates follow the ratio, as the Active's.
 //! - **Interaction.** Active: always (one train lease for the whole run); Passive and Tandem:
 //!   never; `fixed:N`: a collection of `collect_steps` every N env steps (the first at N);
-//!   `ood:T`: a collection after every evaluation whose OOD ratio exceeds T.
+//!   `ood:T`: a collection after every evaluation whose OOD ratio exceeds T; `offline:T`: a
+//!   collection after every check (each `check_every` env steps) whose imagination OOD ratio
+//!   (`imagination.rs`, no env interaction) exceeds T.
 use proto::regime::{Interaction, TrainRatio};
 use serde::{Deserialize, Serialize};
 
@@ -26,6 +28,9 @@ pub struct Collections {
     pub added_actions: u64,
     /// Env steps of the next `fixed:N` collection.
     pub next_fixed: Option<u64>,
+    /// Env steps of the next `offline:T` check.
+    #[serde(default)]
+    pub next_check: Option<u64>,
 }
 
 /// What decides a regime's pace and its actor time.
@@ -37,6 +42,8 @@ pub struct Schedule {
     pub interaction: Interaction,
     /// Env steps per collection (the paper's 2K).
     pub collect_steps: u64,
+    /// Env steps between `offline:T` checks.
+    pub check_every: u64,
 }
 
 impl Schedule {
@@ -74,10 +81,34 @@ impl Schedule {
     /// Whether an evaluation with this OOD ratio asks for a collection (`ood:T`).
     pub fn ood_due(&self, ood_ratio: Option<f64>) -> bool {
         match (self.interaction, ood_ratio) {
-            (Interaction::Ood { threshold }, Some(r)) => r > threshold || threshold == 0.0,
+            (Interaction::Ood { threshold }, Some(r)) => above(r, threshold),
             _ => false,
         }
     }
+
+    /// Whether an `offline:T` check is due at `env_steps` (schedules the next one).
+    pub fn check_due(&self, c: &mut Collections, env_steps: u64) -> bool {
+        let Interaction::Offline { .. } = self.interaction else { return false };
+        let next = *c.next_check.get_or_insert(self.check_every);
+        if env_steps < next {
+            return false;
+        }
+        c.next_check = Some(env_steps - env_steps % self.check_every + self.check_every);
+        true
+    }
+
+    /// Whether a check with this imagination ratio asks for a collection (`offline:T`).
+    pub fn offline_due(&self, imag_ratio: Option<f64>) -> bool {
+        match (self.interaction, imag_ratio) {
+            (Interaction::Offline { threshold }, Some(r)) => above(r, threshold),
+            _ => false,
+        }
+    }
+}
+
+/// A trigger's rule: above the threshold; at 0 always, at ∞ never.
+fn above(ratio: f64, threshold: f64) -> bool {
+    ratio > threshold || threshold == 0.0
 }
 
 #[cfg(test)]
@@ -85,7 +116,7 @@ mod tests {
     use super::*;
 
     fn schedule(online: bool, interaction: Interaction) -> Schedule {
-        Schedule { ratio: TrainRatio { train_ratio: 512.0, batch_steps: 1024, min_steps: 1024 }, online, interaction, collect_steps: 2000 }
+        Schedule { ratio: TrainRatio { train_ratio: 512.0, batch_steps: 1024, min_steps: 1024 }, online, interaction, collect_steps: 2000, check_every: 5000 }
     }
 
     #[test]
@@ -113,5 +144,18 @@ mod tests {
         let at = |t: f64, r: f64| schedule(false, Interaction::Ood { threshold: t }).ood_due(Some(r));
         assert!(at(1.35, 1.4) && !at(1.35, 1.3) && at(0.0, 0.0) && !at(f64::INFINITY, 1e30));
         assert!(!schedule(false, Interaction::Ood { threshold: 0.0 }).ood_due(None), "no ratio, no decision");
+    }
+
+    #[test]
+    fn offline_checks_come_every_check_interval_and_fire_above_their_threshold() {
+        let s = schedule(false, Interaction::Offline { threshold: 1.2 });
+        let mut c = Collections::default();
+        let due: Vec<u64> = (0..20_000).step_by(700).filter(|&e| s.check_due(&mut c, e)).collect();
+        assert_eq!(due, vec![5600, 10500, 15400], "the first at 5000 or after, then every 5000 from there");
+        assert!(s.offline_due(Some(1.3)) && !s.offline_due(Some(1.1)) && !s.offline_due(None));
+        assert!(!s.ood_due(Some(9.0)), "the online trigger is not this one");
+        let at = |t: f64, r: f64| schedule(false, Interaction::Offline { threshold: t }).offline_due(Some(r));
+        assert!(at(0.0, 0.0) && !at(f64::INFINITY, 1e30));
+        assert!(!schedule(false, Interaction::Fixed { every: 10 }).check_due(&mut Collections::default(), 1_000_000));
     }
 }
