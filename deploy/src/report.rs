@@ -4,7 +4,11 @@
 //!   regime, then every key of the learner's `eval` lines (score, world-model losses on the eval
 //!   trajectories, OOD ratio, value and its error, …), one column per key.
 //! - `report/runs.csv`: one row per learner run: its summary (env steps, updates, final score,
-//!   collections and the share of self-generated data in what it trained on).
+//!   collections and the share of self-generated data in what it trained on) and, for a learner
+//!   with a trigger, its decisions: how many, the env steps of actor time they took (`ood:T`: the
+//!   deciding evaluations' episodes; `offline:T`: none) and an offline check's mean seconds.
+//! - `report/calibration.{png,svg,md}` (from `deploy/report.py`): the imagination OOD ratio
+//!   against the OOD ratio at every evaluation, and the offline threshold matched to `ood:1.35`.
 //! - Figures and the Markdown summary come from `deploy/report.py` (matplotlib, the project's venv).
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -65,6 +69,26 @@ fn write_csv(path: &Path, header: &[String], rows: &[Vec<String>]) -> anyhow::Re
         text.push('\n');
     }
     std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// What a triggered learner's decisions cost: their number, the env steps of actor time they took
+/// (`ood:T`: every episode of each deciding evaluation; `offline:T`: none) and the mean seconds of
+/// an offline check. Empty cells for a learner without a trigger.
+fn decisions(dir: &Path) -> [String; 3] {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
+    let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    // The last evaluation decides nothing (the learner stops after it; older learners tagged it).
+    let last_eval = lines.iter().rposition(|l| l["kind"] == "eval");
+    let deciding: Vec<&serde_json::Value> =
+        lines.iter().enumerate().filter(|(i, l)| l["decided_by"].is_string() && Some(*i) != last_eval).map(|(_, l)| l).collect();
+    if deciding.is_empty() {
+        return Default::default();
+    }
+    let steps: f64 =
+        deciding.iter().filter(|l| l["kind"] == "eval").map(|l| l["episodes"].as_f64().unwrap_or(0.0) * l["length_mean"].as_f64().unwrap_or(0.0)).sum();
+    let checks: Vec<f64> = deciding.iter().filter(|l| l["kind"] == "check").filter_map(|l| l["imag_seconds"].as_f64()).collect();
+    let mean = if checks.is_empty() { String::new() } else { format!("{:.4}", checks.iter().sum::<f64>() / checks.len() as f64) };
+    [deciding.len().to_string(), format!("{}", steps.round() as u64), mean]
 }
 
 /// For each experiment with an analysis (`dmc/point_mass_maze`, proprio): its trajectories and the
@@ -149,7 +173,14 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
             .and_then(|s| s["env_steps"].as_u64())
     };
     let summary_keys = ["env_steps", "updates", "final_eval", "collections", "self_generated_steps", "resumed", "seconds"];
-    let header: Vec<String> = fixed.iter().cloned().chain(summary_keys.iter().map(|k| k.to_string())).chain(["self_generated_pct".to_owned()]).collect();
+    let decision_keys = ["decisions", "decision_env_steps", "check_seconds_mean"];
+    let header: Vec<String> = fixed
+        .iter()
+        .cloned()
+        .chain(summary_keys.iter().map(|k| k.to_string()))
+        .chain(["self_generated_pct".to_owned()])
+        .chain(decision_keys.iter().map(|k| k.to_string()))
+        .collect();
     let mut rows = Vec::new();
     for r in &runs {
         let Some(s) = std::fs::read(r.dir.join("summary.json")).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok()) else { continue };
@@ -158,6 +189,7 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         let mut row: Vec<String> = vec![name.clone(), r.task.clone(), r.seed.clone(), r.learner.clone(), r.regime.clone()];
         row.extend(summary_keys.iter().map(|k| csv_cell(&s[*k])));
         row.push(pct.map_or(String::new(), |p| format!("{p:.2}")));
+        row.extend(decisions(&r.dir));
         rows.push(row);
     }
     let runs_csv = out.join("runs.csv");

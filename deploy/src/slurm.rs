@@ -224,6 +224,9 @@ fn submit(study: &Study, e: &Experiment, phase: Phase, after: Option<&str>) -> a
 fn plan_jobs(study: &Study) -> anyhow::Result<Vec<Job>> {
     let before = read_book(study)?;
     let live = job_states(&before.iter().map(|j| j.id.clone()).collect::<Vec<_>>())?;
+    // The book keeps every job ever submitted (status shows the latest of each phase), written
+    // after each submission: a failure later in the loop loses no job id.
+    let mut book = before.clone();
     let mut jobs = Vec::new();
     for e in &study.experiments {
         if e.done() {
@@ -244,18 +247,16 @@ fn plan_jobs(study: &Study) -> anyhow::Result<Vec<Job>> {
                 None => {
                     let id = submit(study, e, phase, after.as_deref())?;
                     tracing::info!(experiment = %e.label(), phase = phase_name(phase), job = %id, after = ?after, "submitted");
-                    Job { id, experiment: e.label(), phase: phase_name(phase).into(), after: after.clone() }
+                    let job = Job { id, experiment: e.label(), phase: phase_name(phase).into(), after: after.clone() };
+                    book.push(job.clone());
+                    write_book(study, &book)?;
+                    job
                 }
             };
             after = Some(job.id.clone());
             jobs.push(job);
         }
     }
-    // The book keeps every job ever submitted; status shows the latest of each phase.
-    let mut book = before;
-    let new: Vec<Job> = jobs.iter().filter(|j| !book.iter().any(|b| b.id == j.id)).cloned().collect();
-    book.extend(new);
-    write_book(study, &book)?;
     Ok(jobs)
 }
 

@@ -243,7 +243,8 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
         match interact {
             "ood:0" => {
                 assert_eq!(collections as usize, lines.len() - 1, "{id}: a collection after every evaluation but the final one: {lines:?}");
-                assert!(lines[..lines.len() - 1].iter().all(|l| l["collect"] == true), "{lines:?}");
+                assert!(lines[..lines.len() - 1].iter().all(|l| l["collect"] == true && l["decided_by"] == "ood_ratio"), "{lines:?}");
+                assert!(lines.last().unwrap().get("decided_by").is_none(), "the last evaluation decides nothing");
                 let pct = lines.last().unwrap()["self_generated_pct"].as_f64().unwrap();
                 assert!((pct - 100.0 * added as f64 / stored as f64).abs() < 1e-9, "{pct}");
             }

@@ -450,7 +450,10 @@ impl<'a> Run<'a> {
         if let Interaction::Ood { threshold } = self.parts.schedule.interaction {
             line["ood_threshold"] = serde_json::json!(if threshold.is_finite() { Some(threshold) } else { None });
             line["collect"] = serde_json::json!(decide);
-            line["decided_by"] = serde_json::json!("ood_ratio");
+            // The last evaluation decides nothing: the learner stops after it.
+            if !self.finishing {
+                line["decided_by"] = serde_json::json!("ood_ratio");
+            }
         }
         tracing::info!(env_steps = self.state.env_steps, updates = self.agent.updates(), return_mean = report.return_mean, ood_ratio = ?report.ood_ratio, "evaluation");
         append_jsonl(&self.folder.metrics(), &line)?;
