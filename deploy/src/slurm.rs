@@ -135,7 +135,7 @@ pub fn check_cluster() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A job's state as `scontrol show job` tells it: `PENDING`, `RUNNING`, `COMPLETED`, … and the
+/// A job's state as `squeue` tells it: `PENDING`, `RUNNING`, `COMPLETED`, … and the
 /// reason (`Dependency`, `Resources`, `None`, …).
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobState {
@@ -157,19 +157,34 @@ impl JobState {
     }
 }
 
-/// The states of the jobs the controller still knows (it forgets ended ones after `MinJobAge`).
+/// The states of the jobs the controller still knows (it forgets ended ones after `MinJobAge`):
+/// one `squeue` for all of them (only these jobs, in any state), and for a job that ended other
+/// than COMPLETED its exit code from `scontrol show job`.
 pub fn job_states(ids: &[String]) -> anyhow::Result<BTreeMap<String, JobState>> {
     if ids.is_empty() {
         return Ok(BTreeMap::new());
     }
-    let text = client("scontrol", &["--oneliner".into(), "show".into(), "job".into()])?;
+    let args = ["--noheader".to_owned(), "--states=all".to_owned(), format!("--jobs={}", ids.join(",")), "--format=%i|%T|%r".to_owned()];
+    let text = match client("squeue", &args) {
+        Ok(text) => text,
+        // Every one of them forgotten.
+        Err(e) if e.to_string().contains("Invalid job id") => String::new(),
+        Err(e) => return Err(e),
+    };
     let mut states = BTreeMap::new();
     for line in text.lines() {
-        let field = |key: &str| line.split_whitespace().find_map(|f| f.strip_prefix(key).and_then(|v| v.strip_prefix('='))).unwrap_or_default().to_owned();
-        let id = field("JobId");
-        if ids.contains(&id) {
-            states.insert(id, JobState { state: field("JobState"), reason: field("Reason"), exit_code: field("ExitCode") });
+        let mut f = line.trim().splitn(3, '|');
+        let (Some(id), Some(state), reason) = (f.next(), f.next(), f.next()) else { continue };
+        if ids.iter().any(|i| i == id) {
+            states.insert(id.to_owned(), JobState { state: state.to_owned(), reason: reason.unwrap_or_default().to_owned(), exit_code: String::new() });
         }
+    }
+    for (id, s) in states.iter_mut().filter(|(_, s)| s.ended() && s.state != "COMPLETED") {
+        let line = client("scontrol", &["--oneliner".into(), "show".into(), "job".into(), id.clone()]).unwrap_or_default();
+        s.exit_code = line.split_whitespace().find_map(|f| f.strip_prefix("ExitCode=")).unwrap_or_default().to_owned();
+    }
+    for s in states.values_mut().filter(|s| s.state == "COMPLETED") {
+        s.exit_code = "0:0".into();
     }
     Ok(states)
 }
@@ -304,7 +319,14 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
             tracing::warn!(jobs = %ids.join(","), "stopped following; the jobs keep running: `tandem study status` shows them, `scancel {}` stops them", ids.join(" "));
             return Ok(128 + sig);
         }
-        let known = job_states(&ids)?;
+        // A controller that does not answer for a moment is asked again at the next poll.
+        let known = match job_states(&ids) {
+            Ok(known) => known,
+            Err(e) => {
+                tracing::warn!(error = %e, "the Slurm controller did not answer; asking again");
+                continue;
+            }
+        };
         for j in &jobs {
             let now = known.get(&j.id).cloned().unwrap_or_else(|| forgotten(experiment(j), phase(j)));
             if seen.get(&j.id) != Some(&now) {
