@@ -17,8 +17,10 @@ struct Cluster {
     daemons: Vec<Child>,
 }
 
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+/// Two free ports (both bound at once, so they differ).
+fn free_ports() -> (u16, u16) {
+    let (a, b) = (TcpListener::bind("127.0.0.1:0").unwrap(), TcpListener::bind("127.0.0.1:0").unwrap());
+    (a.local_addr().unwrap().port(), b.local_addr().unwrap().port())
 }
 
 fn user() -> String {
@@ -57,6 +59,7 @@ impl Cluster {
         let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
         let (user, d) = (user(), dir.display());
         let conf = dir.join("slurm.conf");
+        let ports = free_ports();
         let text = format!(
             "ClusterName=tandemtest\nSlurmctldHost=localhost(127.0.0.1)\nSlurmctldPort={ctld}\nSlurmdPort={slurmd}\n\
              SlurmUser={user}\nSlurmdUser={user}\nAuthType=auth/munge\nCredType=cred/munge\nAuthInfo=socket={d}/munge/munge.sock\n\
@@ -68,8 +71,8 @@ impl Cluster {
              ReturnToService=2\nMinJobAge=3600\nSchedulerParameters=sched_interval=2\n\
              NodeName=localhost NodeAddr=127.0.0.1 CPUs={cpus} RealMemory=1000 State=UNKNOWN\n\
              PartitionName=test Nodes=localhost Default=YES MaxTime=INFINITE State=UP\n",
-            ctld = free_port(),
-            slurmd = free_port(),
+            ctld = ports.0,
+            slurmd = ports.1,
         );
         std::fs::write(&conf, text).unwrap();
         let mut cluster = Cluster { dir: dir.clone(), conf: conf.clone(), daemons: Vec::new() };
