@@ -17,9 +17,10 @@
 //!   data never went. **The signal the offline trigger uses.** Why `h`: the stochastic part of an
 //!   imagined state is a fresh categorical sample at every step, whose reconstruction error is
 //!   mostly sampling noise, in distribution or not; `h` integrates the actions taken, and leaves
-//!   the states the autoencoder knows when they are actions the data never took. (Measured in the
-//!   unit test below: the world model itself stops at the edge of its data — its decoded position
-//!   stays at the region's border while the policy pushes on — but `h`'s error doubles.)
+//!   the states the autoencoder knows when they are actions the data never took. (The unit test
+//!   below measures it: `h`'s error grows about 1.9× for a policy that leaves the data's region,
+//!   the whole state's about 1.15×. A probe not kept in the repository decoded those rollouts:
+//!   the world model itself stops at the region's border while the policy pushes on.)
 //! - `imag_ratio_full`: the same on the whole state `[h, z]`;
 //! - `imag_ratio_replay = ℓ(policy) / ℓ(replay posteriors)` on the whole state: imagined (prior)
 //!   states differ from posteriors even in distribution, so it sits above 1 by an offset.

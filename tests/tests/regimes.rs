@@ -249,21 +249,7 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
                 assert!((pct - 100.0 * added as f64 / stored as f64).abs() < 1e-9, "{pct}");
             }
             "ood:inf" => assert_eq!(collections, 0, "{id}: {lines:?}"),
-            "offline:0" | "offline:inf" => {
-                let checks: Vec<_> = metrics(&exp, id).into_iter().filter(|m| m["kind"] == "check").collect();
-                assert!(checks.len() >= 3, "{id}: a check every 250 env steps: {checks:?}");
-                // Decided by the imagination ratio alone, with no lease held: neither an
-                // evaluation's nor a collection's.
-                for c in &checks {
-                    assert!(c["imag_ratio"].as_f64().is_some_and(|r| r.is_finite() && r > 0.0), "{c}");
-                    assert_eq!((c["decided_by"].as_str(), c["held_leases"].as_u64()), (Some("imag_ratio"), Some(0)), "{c}");
-                    assert!(c["imag_seconds"].as_f64().is_some_and(|t| t > 0.0), "the check's cost: {c}");
-                }
-                let fired = checks.iter().filter(|c| c["collect"] == true).count() as u64;
-                assert_eq!(fired, if interact == "offline:0" { checks.len() as u64 } else { 0 }, "{id}: {checks:?}");
-                assert_eq!(collections, fired, "{id}: one collection per firing check: {s}");
-                assert!(lines.iter().all(|l| l.get("decided_by").is_none()), "{id}: evaluations decide nothing: {lines:?}");
-            }
+            "offline:0" | "offline:inf" => assert_offline_checks(&exp, id, interact == "offline:0", collections, &lines),
             _ => assert!(collections >= 1, "{id}: {s}"),
         }
     }
@@ -287,6 +273,23 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     stop(ev);
     server.interrupt();
     server.finish(Duration::from_secs(30));
+}
+
+/// An `offline:0` (`always`) or `offline:inf` learner's checks: a check every 250 env steps, each
+/// decided by the imagination ratio alone with no lease held (neither an evaluation's nor a
+/// collection's) and its cost recorded; a collection per firing check; evaluations decide nothing.
+fn assert_offline_checks(exp: &Experiment, id: &str, always: bool, collections: u64, lines: &[serde_json::Value]) {
+    let checks: Vec<_> = metrics(exp, id).into_iter().filter(|m| m["kind"] == "check").collect();
+    assert!(checks.len() >= 3, "{id}: a check every 250 env steps: {checks:?}");
+    for c in &checks {
+        assert!(c["imag_ratio"].as_f64().is_some_and(|r| r.is_finite() && r > 0.0), "{c}");
+        assert_eq!((c["decided_by"].as_str(), c["held_leases"].as_u64()), (Some("imag_ratio"), Some(0)), "{c}");
+        assert!(c["imag_seconds"].as_f64().is_some_and(|t| t > 0.0), "the check's cost: {c}");
+    }
+    let fired = checks.iter().filter(|c| c["collect"] == true).count() as u64;
+    assert_eq!(fired, if always { checks.len() as u64 } else { 0 }, "{id}: {checks:?}");
+    assert_eq!(collections, fired, "{id}: one collection per firing check");
+    assert!(lines.iter().all(|l| l.get("decided_by").is_none()), "{id}: evaluations decide nothing: {lines:?}");
 }
 
 /// Kills learner `p` (-9) once its metrics show `updates` updates (its checkpoint is at a
