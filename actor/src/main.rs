@@ -78,18 +78,19 @@ enum Command {
     },
     /// Check the native libraries: prints MuJoCo's version and a free-fall self-check as JSON.
     Doctor,
-    /// Replay actions on a DMC task from a given start state: one JSON line per agent step.
+    /// Replay actions on a DMC or Metaworld task from a given start state: one JSON line per agent step.
     Replay {
-        /// Env id, e.g. dmc/cheetah_run.
+        /// Env id, e.g. dmc/cheetah_run or metaworld/pick-place.
         #[arg(long)]
         env: String,
-        /// Start state: qpos, qvel, act, qacc_warmstart, time and the task's random model fields.
+        /// Start state: qpos, qvel, act, qacc_warmstart, time and the task's random model fields
+        /// (Metaworld: also the mocap pose, the last frame and the episode's constants).
         #[arg(long)]
         state: std::path::PathBuf,
         /// Actions: a JSON list of control vectors, as dm_control receives them.
         #[arg(long)]
         actions: std::path::PathBuf,
-        /// Control steps per action (DreamerV3's DMC setting: 2).
+        /// Control steps (Metaworld: env steps) per action (DreamerV3's setting for both: 2).
         #[arg(long, default_value_t = actor::env::dmc::ACTION_REPEAT)]
         action_repeat: u32,
     },
@@ -144,7 +145,12 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(&report)?);
         }
         Command::Replay { env, state, actions, action_repeat } => {
-            actor::env::dmc::replay::replay(&env, &state, &actions, action_repeat, &mut std::io::stdout().lock())?;
+            let out = &mut std::io::stdout().lock();
+            if env.starts_with("metaworld/") {
+                actor::env::metaworld::replay::replay(&env, &state, &actions, action_repeat, out)?;
+            } else {
+                actor::env::dmc::replay::replay(&env, &state, &actions, action_repeat, out)?;
+            }
         }
         Command::Doctor => {
             let fell = actor::physics::free_fall(100, 0.002).map_err(anyhow::Error::msg)?;

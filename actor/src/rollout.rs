@@ -18,6 +18,12 @@ pub struct RolloutSummary {
     pub length_mean: f64,
     pub length_std: f64,
     pub steps_per_second: f64,
+    /// Envs with a success criterion (Metaworld): the share of episodes in which some agent step
+    /// succeeded, and in which the last one did.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub success_rate: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub final_success_rate: Option<f64>,
 }
 
 fn mean_std(v: &[f64]) -> (f64, f64) {
@@ -35,21 +41,27 @@ pub fn rollout(id: &str, obs: ObsMode, render: RenderPreset, episodes: u64, seed
     let mut action = Vec::new();
     let mut scratch = Vec::new();
     let (mut returns, mut lengths) = (Vec::new(), Vec::new());
+    let (mut successes, mut final_successes) = (0u64, 0u64);
     let mut steps = 0u64;
     let start = Instant::now();
     for _ in 0..episodes {
         let (mut step, _) = env.reset_into(rng.next_u64(), &mut scratch);
-        let (mut ret, mut len) = (0.0f64, 0u64);
+        let (mut ret, mut len, mut succeeded) = (0.0f64, 0u64, false);
         while !step.is_last {
             spec.random(&mut rng, &mut action);
             (step, _) = env.step_into(&action, &mut scratch);
             ret += step.reward as f64;
             len += 1;
+            succeeded |= env.success() == Some(true);
         }
+        successes += u64::from(succeeded);
+        final_successes += u64::from(env.success() == Some(true));
         steps += len;
         returns.push(ret);
         lengths.push(len as f64);
     }
+    let has_success = env.success().is_some();
+    let rate = |n: u64| has_success.then(|| n as f64 / episodes.max(1) as f64);
     let (return_mean, return_std) = mean_std(&returns);
     let (length_mean, length_std) = mean_std(&lengths);
     Ok(RolloutSummary {
@@ -60,6 +72,8 @@ pub fn rollout(id: &str, obs: ObsMode, render: RenderPreset, episodes: u64, seed
         length_mean,
         length_std,
         steps_per_second: steps as f64 / start.elapsed().as_secs_f64().max(1e-9),
+        success_rate: rate(successes),
+        final_success_rate: rate(final_successes),
     })
 }
 
@@ -92,9 +106,10 @@ pub struct BenchReport {
     /// observation, action mapping and resets cost beyond the physics (the target for DMC
     /// proprio: ≥ 0.9).
     pub env_vs_bare_same_physics: Option<f64>,
-    /// MinAtar `proprio`: the Python `minatar` package's random-policy steps per second, measured
-    /// in the same run (the bootstrap venv's Python), and our ratio to it (the median of the
-    /// rounds' ratios; target ≥ 50).
+    /// MinAtar and Metaworld `proprio`: the Python package's (`minatar`, `metaworld`)
+    /// random-policy steps per second, measured in the same run after each round of ours (the
+    /// bootstrap venv's Python), and our ratio to it (the median of the rounds' ratios; targets:
+    /// MinAtar ≥ 50, Metaworld ≥ 5).
     pub python_steps_per_second: Option<f64>,
     pub vs_python: Option<f64>,
     /// Each round's figures, in order, to show the spread.
@@ -136,6 +151,27 @@ fn python_minatar_steps_per_second(game: &str, steps: u64, seed: u64) -> Option<
     String::from_utf8_lossy(&out.stdout).trim().parse().ok()
 }
 
+/// Agent steps per second of the `metaworld` package's env for `task` (`<task>-v3`, goal
+/// observable, a fresh random goal per reset, 2 env steps per agent step, the package's 500-step
+/// truncation) under uniform random actions drawn before the clock starts, timed in Python for up
+/// to `steps` agent steps or about a second, resets included as they come; with the bootstrap
+/// venv's interpreter and the package's weld data written into MuJoCo 3.17's 12-entry layout
+/// (`env::metaworld::WELD_DATA`).
+fn python_metaworld_steps_per_second(task: &str, steps: u64, seed: u64) -> Option<f64> {
+    let exe = std::env::current_exe().ok()?;
+    let python = exe.ancestors().map(|d| d.join(".deps/venv/bin/python")).find(|p| p.exists())?;
+    let weld = format!("{:?}", crate::env::metaworld::WELD_DATA);
+    let script = format!(
+        "import time, mujoco, numpy as np\nfrom metaworld.sawyer_xyz_env import SawyerMocapBase\ndef welds(self):\n    for i in range(self.model.neq):\n        if self.model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:\n            self.model.eq_data[i][:11] = {weld}\nSawyerMocapBase.reset_mocap_welds = welds\nfrom metaworld.env_dict import ALL_V3_ENVIRONMENTS\nnp.random.seed({seed})\nenv = ALL_V3_ENVIRONMENTS['{task}-v3']()\nenv._partially_observable = False\nenv._freeze_rand_vec = False\nenv._set_task_called = True\ndel env.sawyer_observation_space\nacts = np.random.default_rng({seed}).uniform(-1, 1, size=({steps}, 4))\nt = time.perf_counter()\nenv.reset()\nn = 0\nwhile n < {steps}:\n    for _ in range(2):\n        obs, r, term, trunc, info = env.step(acts[n])\n    n += 1\n    if trunc:\n        env.reset()\n    if n % 100 == 0 and time.perf_counter() - t > 1.0:\n        break\nprint(n / (time.perf_counter() - t))\n"
+    );
+    let out = std::process::Command::new(python).args(["-c", &script]).output().ok()?;
+    if !out.status.success() {
+        tracing::warn!(stderr = %String::from_utf8_lossy(&out.stderr), "the Python metaworld baseline failed");
+        return None;
+    }
+    String::from_utf8_lossy(&out.stdout).trim().parse().ok()
+}
+
 fn median(mut v: Vec<f64>) -> Option<f64> {
     if v.is_empty() {
         return None;
@@ -161,6 +197,7 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, rounds: u
     let physics_steps_per_env_step = env.physics_steps_per_env_step();
     // The package has no image observation: the baseline is for `proprio` (its `state()`) only.
     let python_game = id.strip_prefix("minatar/").filter(|_| obs == ObsMode::Proprio);
+    let python_task = id.strip_prefix("metaworld/").filter(|_| obs == ObsMode::Proprio);
     let mut per_round = Vec::new();
     for round in 0..rounds.max(1) {
         // The actions are drawn before the clock starts, as the Python baseline draws its own.
@@ -194,7 +231,11 @@ pub fn bench(id: &str, obs: ObsMode, render: RenderPreset, steps: u64, rounds: u
         let seconds = f64::max(seconds, 1e-9);
         let physics_steps_in_env = env.physics_steps_taken().zip(physics_before).map(|(after, before)| after - before);
         let bare = bare_seconds.map(|t| bare_steps as f64 / t.max(1e-9));
-        let python = python_game.and_then(|game| python_minatar_steps_per_second(game, steps.min(PYTHON_STEPS), seed + round as u64));
+        let python = match (python_game, python_task) {
+            (Some(game), _) => python_minatar_steps_per_second(game, steps.min(PYTHON_STEPS), seed + round as u64),
+            (_, Some(task)) => python_metaworld_steps_per_second(task, steps.min(PYTHON_STEPS), seed + round as u64),
+            _ => None,
+        };
         per_round.push(BenchRound {
             seconds,
             env_steps_per_second: steps as f64 / seconds,

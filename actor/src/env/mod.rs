@@ -1,12 +1,14 @@
 //! The environment interface the actor hosts, and the registry of env ids.
 //!
 //! Env ids are `<family>/<name>`: `toy/…` (small deterministic envs for tests and the quickstart),
-//! `minatar/<game>` (the five MinAtar games) and `dmc/<domain>_<task>` (nine DeepMind Control tasks).
+//! `minatar/<game>` (the five MinAtar games), `dmc/<domain>_<task>` (nine DeepMind Control tasks) and
+//! `metaworld/<task>` (eight Metaworld manipulation tasks).
 use proto::config::{ObsMode, RenderPreset};
 use proto::control::{ActionSpec, ObsSpec};
 
 pub mod corridor;
 pub mod dmc;
+pub mod metaworld;
 pub mod minatar;
 
 /// An observation as the env produced it.
@@ -94,10 +96,10 @@ pub trait Env: Send {
         (step.info(), scratch)
     }
     /// [`Env::reset_into`] at a given state instead of one drawn from the seed: `start` is the
-    /// JSON of an `actor replay` state file (`seed` seeds what the episode draws later). Only DMC
+    /// JSON of an `actor replay` state file (`seed` seeds what the episode draws later). Only DMC and Metaworld
     /// envs have one; an error says why the state does not fit.
     fn reset_at_into<'a>(&'a mut self, _seed: u64, _start: &str, _scratch: &'a mut Vec<u8>) -> Result<(StepInfo, &'a [u8]), String> {
-        Err("only dmc/<task> envs start from a state file".into())
+        Err("only dmc/<task> and metaworld/<task> envs start from a state file".into())
     }
     /// [`Env::step`] with the observation as the bytes a step record carries (see
     /// [`Env::reset_into`]).
@@ -120,6 +122,11 @@ pub trait Env: Send {
     fn physics_steps_per_env_step(&self) -> Option<u32> {
         None
     }
+    /// For tasks with a success criterion (Metaworld): whether the last step succeeded (the
+    /// package's `info["success"]`); `None` where the env has none.
+    fn success(&self) -> Option<bool> {
+        None
+    }
 }
 
 /// Why an env could not be made.
@@ -139,6 +146,7 @@ pub fn available() -> Vec<&'static str> {
     let mut ids = vec!["toy/corridor", "toy/fragile"];
     ids.extend_from_slice(minatar::IDS);
     ids.extend_from_slice(dmc::IDS);
+    ids.extend_from_slice(metaworld::IDS);
     ids
 }
 
@@ -162,6 +170,9 @@ pub fn make_with(id: &str, obs: ObsMode, render: RenderPreset) -> Result<Box<dyn
         },
         Some(("minatar", name)) => minatar::make(name, obs).unwrap_or_else(|| Err(unknown())),
         Some(("dmc", name)) => dmc::make_with(name, obs, render).unwrap_or_else(|| Err(unknown())),
+        Some(("metaworld", name)) => {
+            metaworld::make_with(name, obs, render).unwrap_or_else(|| Err(EnvError::Unknown { id: id.into(), available: metaworld::IDS.join(", ") }))
+        }
         _ => Err(unknown()),
     }
 }

@@ -93,7 +93,7 @@ pub fn make_with(name: &str, obs: ObsMode, preset: RenderPreset) -> Option<Resul
 
 /// Sends MuJoCo's messages to `tracing` instead of its default (stdout and `MUJOCO_LOG.TXT` in
 /// the working directory), once per process, before this family first touches MuJoCo.
-fn route_mujoco_log() {
+pub(crate) fn route_mujoco_log() {
     static ROUTED: Once = Once::new();
     // SAFETY: every MuJoCo use of this family starts in `build`, which waits here until the
     // handler is in place, so no thread of ours runs MuJoCo while it is set.

@@ -23,7 +23,7 @@ use crate::env::EnvError;
 /// A number as a JSON number or a decimal string (exact).
 #[derive(Deserialize)]
 #[serde(untagged)]
-enum Num {
+pub(crate) enum Num {
     Number(f64),
     Text(String),
 }
@@ -37,21 +37,21 @@ impl Num {
     }
 }
 
-fn exact<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+pub(crate) fn exact<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
     Num::deserialize(d)?.value()
 }
 
-fn exact_vec<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+pub(crate) fn exact_vec<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
     Vec::<Num>::deserialize(d)?.into_iter().map(Num::value).collect()
 }
 
 #[derive(Deserialize)]
-struct Values(#[serde(deserialize_with = "exact_vec")] Vec<f64>);
+pub(crate) struct Values(#[serde(deserialize_with = "exact_vec")] pub(crate) Vec<f64>);
 
 /// Model field → element name → values.
 pub type TaskFields = BTreeMap<String, BTreeMap<String, Vec<f64>>>;
 
-fn exact_task<'de, D: Deserializer<'de>>(d: D) -> Result<TaskFields, D::Error> {
+pub(crate) fn exact_task<'de, D: Deserializer<'de>>(d: D) -> Result<TaskFields, D::Error> {
     let raw = BTreeMap::<String, BTreeMap<String, Values>>::deserialize(d)?;
     Ok(raw.into_iter().map(|(f, m)| (f, m.into_iter().map(|(n, v)| (n, v.0)).collect())).collect())
 }
@@ -78,12 +78,12 @@ pub struct StartState {
 }
 
 #[derive(Deserialize)]
-struct Actions(Vec<Values>);
+pub(crate) struct Actions(pub(crate) Vec<Values>);
 
 /// Why a replay failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
-    #[error("replay hosts dmc/<task> envs only, not {0:?}")]
+    #[error("replay hosts dmc/<task> and metaworld/<task> envs only, not {0:?}")]
     NotDmc(String),
     #[error(transparent)]
     Env(#[from] EnvError),
@@ -99,7 +99,7 @@ pub enum ReplayError {
     Write(#[from] std::io::Error),
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path, what: &'static str) -> Result<T, ReplayError> {
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path, what: &'static str) -> Result<T, ReplayError> {
     let text = std::fs::read_to_string(path).map_err(|source| ReplayError::Read { path: path.into(), source })?;
     serde_json::from_str(&text).map_err(|source| ReplayError::Parse { path: path.into(), what, source })
 }

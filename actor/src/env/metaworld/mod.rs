@@ -1,0 +1,684 @@
+//! `metaworld/<task>`: the paper's eight Metaworld manipulation tasks on MuJoCo, faithful to the
+//! `metaworld` 3.1.1 package (its v3 envs, default `v2` reward functions), in the single-task
+//! setting the DreamerV3-family Metaworld wrapper uses.
+//!
+//! The Sawyer arm and the tasks' objects come from the installed package's XML assets
+//! (`metaworld/assets/sawyer_xyz/*.xml`, read at run time, see [`assets_dir`]); none is copied
+//! here. The package pins MuJoCo 3.3.0; bootstrap installs it without its dependencies beside our
+//! 3.17, where a weld's `eq_data` has 12 entries instead of 11 (see [`WELD_DATA`]).
+//!
+//! What every task shares (`metaworld/sawyer_xyz_env.py`, gymnasium's `MujocoEnv`):
+//! - **Control**: the hand follows a mocap body welded to it. An action is 4 values: the first
+//!   three, clipped to [−1, 1] and scaled by 1/100, move the mocap (clipped to the task's hand
+//!   box; its quaternion is set to (1, 0, 1, 0) each step); the fourth drives the two finger
+//!   actuators as (a, −a) (MuJoCo clamps them to their control range). Then `frame_skip` = 5
+//!   `mj_step`s and the package's `mj_forward` (of which we run the kinematics only, see
+//!   `Arm::kinematics`), after which the observation and reward are read.
+//! - **Episode**: the package truncates at 500 env steps. As in the DreamerV3 wrapper, one agent
+//!   step repeats its action for [`ACTION_REPEAT`] env steps, sums their rewards and reports
+//!   success if either step succeeded: 250 agent steps, `is_last` at the end, never `is_terminal`.
+//! - **Start**: every reset draws the task's random vector anew (object and goal positions, the
+//!   wrapper's `_freeze_rand_vec = False`). As the package does, a reset runs the task's
+//!   `reset_model` twice: once from the state the last episode left, then after `mj_resetData`.
+//!   Each `reset_model` first holds the mocap at the task's hand start for 50 × 5 steps
+//!   (`_reset_hand`).
+//! - **Observation** (39 values, goal observable as in `MT1`): hand position (3), finger opening
+//!   (1), the task's object positions and quaternions padded to 14, the same 18 of the previous
+//!   env step, and the goal (3). After a step (not at reset) the hand and finger values are clipped
+//!   to the package's hand space and the goal to the task's goal space.
+//! - **Success** comes with each step: [`Env::success`].
+//!
+//! Random numbers are our own stream; the distributions are the package's (numpy's global
+//! `np.random.uniform`, as the wrapper leaves it).
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use mujoco_rs::mujoco_c::{mj_kinematics, mj_resetData, mj_step};
+use mujoco_rs::wrappers::mj_model::{MjtEq, MjtObjBase};
+use mujoco_rs::wrappers::{MjData, MjModel};
+use proto::config::{ObsMode, RenderPreset};
+use proto::control::{ActionSpec, ObsSpec};
+
+use super::dmc::render::{self, Camera, IMAGE_SIZE};
+use super::dmc::Rng;
+use super::{Env, EnvError, Observation, Step, StepInfo};
+
+pub mod replay;
+mod rewards;
+mod tasks;
+
+/// Env ids of this family.
+pub const IDS: &[&str] = &[
+    "metaworld/assembly",
+    "metaworld/basketball",
+    "metaworld/button-press",
+    "metaworld/lever-pull",
+    "metaworld/peg-insert-side",
+    "metaworld/pick-place",
+    "metaworld/soccer",
+    "metaworld/window-open",
+];
+
+/// MuJoCo steps per env step (the package's `frame_skip`).
+pub const FRAME_SKIP: usize = 5;
+
+/// Env steps per agent step (the DreamerV3 wrapper's action repeat, the paper's App. A).
+pub const ACTION_REPEAT: u32 = 2;
+
+/// Env steps per episode (the package's `max_path_length`).
+pub const MAX_PATH_LENGTH: u32 = 500;
+
+/// Observation length: 18 of this step, 18 of the last, the goal.
+pub const OBS_DIM: usize = 39;
+
+/// What the package writes into each weld's `eq_data` (`reset_mocap_welds`): anchor 0, relative
+/// pose (position 0, quaternion (−1, 0, 0, 0)), torque scale 5. MuJoCo 3.17's weld has a 12th
+/// entry after these, which keeps the value the XML gave it.
+pub const WELD_DATA: [f64; 11] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0];
+
+/// Environment variable naming the installed `metaworld` package folder (the one holding
+/// `assets/`); overrides the search next to the executable.
+pub const METAWORLD_ENV: &str = "TANDEM_METAWORLD";
+
+/// The package's `_HAND_SPACE`: where observed hand positions are clipped.
+const HAND_SPACE: ([f64; 3], [f64; 3]) = ([-0.525, 0.348, -0.0525], [0.525, 1.025, 0.7]);
+/// Mocap displacement per unit of action.
+const ACTION_SCALE: f64 = 1.0 / 100.0;
+/// The mocap quaternion the package sets (not normalised; MuJoCo normalises its own copy).
+const MOCAP_QUAT: [f64; 4] = [1.0, 0.0, 1.0, 0.0];
+/// `_reset_hand`'s iterations of `frame_skip` steps.
+const RESET_HAND_STEPS: usize = 50;
+/// The camera the DreamerV3-family wrappers render, and the position they give it.
+const CAMERA: &str = "corner2";
+const CAMERA_POS: [f64; 3] = [0.75, 0.075, 0.7];
+
+/// The installed metaworld's `assets/` folder: `$TANDEM_METAWORLD/assets`, else
+/// `<repo>/.deps/metaworld/assets` found from the executable, else from this crate's folder.
+pub fn assets_dir() -> Result<PathBuf, String> {
+    let probe = "sawyer_xyz/sawyer_pick_place_v3.xml";
+    if let Some(root) = std::env::var_os(METAWORLD_ENV) {
+        let dir = PathBuf::from(root).join("assets");
+        if dir.join(probe).is_file() {
+            return Ok(dir);
+        }
+        return Err(format!(
+            "{METAWORLD_ENV} is set, but {} holds no metaworld assets ({probe}); point it at the metaworld package \
+             folder, or unset it and run deploy/bootstrap",
+            dir.display()
+        ));
+    }
+    let mut roots: Vec<PathBuf> = Vec::new();
+    if let Ok(exe) = std::env::current_exe() {
+        roots.extend(exe.ancestors().skip(1).take(4).map(Path::to_path_buf));
+    }
+    roots.push(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."));
+    let mut tried = Vec::new();
+    for root in roots {
+        let dir = root.join(".deps/metaworld/assets");
+        if dir.join(probe).is_file() {
+            return Ok(dir);
+        }
+        tried.push(dir.display().to_string());
+    }
+    Err(format!(
+        "no metaworld assets found (looked in {}); run deploy/bootstrap, or set {METAWORLD_ENV} to the metaworld \
+         package folder",
+        tried.join(", ")
+    ))
+}
+
+fn build_error(name: &str, reason: impl std::fmt::Display) -> EnvError {
+    EnvError::Build { id: format!("metaworld/{name}"), reason: reason.to_string() }
+}
+
+/// Makes `metaworld/<name>`; `None` if this family has no such task.
+pub fn make_with(name: &str, obs: ObsMode, preset: RenderPreset) -> Option<Result<Box<dyn Env>, EnvError>> {
+    tasks::make(name)?;
+    Some(MetaworldEnv::new(name, obs, preset).map(|e| Box::new(e) as Box<dyn Env>))
+}
+
+pub(crate) type Vec3 = [f64; 3];
+
+pub(crate) fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+pub(crate) fn add(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+pub(crate) fn norm(v: &[f64]) -> f64 {
+    v.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+pub(crate) fn dist(a: Vec3, b: Vec3) -> f64 {
+    norm(&sub(a, b))
+}
+
+/// The Sawyer arm's simulator, stepped the way the package steps it.
+pub(crate) struct Arm {
+    pub(crate) data: MjData<Box<MjModel>>,
+    mocap: usize,
+    hand: usize,
+    right_claw: usize,
+    left_claw: usize,
+    left_pad: usize,
+    right_pad: usize,
+    right_effector: usize,
+    left_effector: usize,
+    /// The task's hand box, where the mocap is held.
+    mocap_low: Vec3,
+    mocap_high: Vec3,
+    /// MuJoCo steps taken since the data was made.
+    pub(crate) physics_steps: u64,
+}
+
+impl Arm {
+    fn load(path: &Path, hand_low: Vec3, hand_high: Vec3) -> Result<Self, String> {
+        let mut model = MjModel::from_xml(path).map_err(|e| format!("MuJoCo could not load {}: {e}", path.display()))?;
+        let welds: Vec<usize> = (0..model.eq_type().len()).filter(|&i| model.eq_type()[i] == MjtEq::mjEQ_WELD).collect();
+        // SAFETY: only values change, no size, index or address table.
+        let eq_data = unsafe { model.eq_data_mut() };
+        for i in welds {
+            eq_data[i][..WELD_DATA.len()].copy_from_slice(&WELD_DATA);
+        }
+        let id = |kind: MjtObjBase, name: &str| model.name_to_id(kind, name).ok_or_else(|| format!("{} has no {kind:?} named {name:?}", path.display()));
+        let body = |name: &str| id(MjtObjBase::mjOBJ_BODY, name);
+        let site = |name: &str| id(MjtObjBase::mjOBJ_SITE, name);
+        let mocap_body = body("mocap")?;
+        let mocap = usize::try_from(model.body_mocapid()[mocap_body]).map_err(|_| "the body \"mocap\" is not a mocap body".to_string())?;
+        let (hand, right_claw, left_claw) = (body("hand")?, body("rightclaw")?, body("leftclaw")?);
+        let (left_pad, right_pad) = (body("leftpad")?, body("rightpad")?);
+        let (right_effector, left_effector) = (site("rightEndEffector")?, site("leftEndEffector")?);
+        let mut data = MjData::new(Box::new(model));
+        data.forward();
+        Ok(Self {
+            data,
+            mocap,
+            hand,
+            right_claw,
+            left_claw,
+            left_pad,
+            right_pad,
+            right_effector,
+            left_effector,
+            mocap_low: hand_low,
+            mocap_high: hand_high,
+            physics_steps: 0,
+        })
+    }
+
+    pub(crate) fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    pub(crate) fn id(&self, kind: MjtObjBase, name: &str) -> Result<usize, String> {
+        self.model().name_to_id(kind, name).ok_or_else(|| format!("the model has no {kind:?} named {name:?}"))
+    }
+
+    /// gymnasium's `do_simulation`: the two finger controls, then `frame_skip` `mj_step`s.
+    fn simulate(&mut self, grip: f64) {
+        self.data.ctrl_mut().copy_from_slice(&[grip, -grip]);
+        for _ in 0..FRAME_SKIP {
+            // SAFETY: model and data belong together.
+            unsafe { mj_step(self.data.model().ffi(), self.data.ffi_mut()) };
+        }
+        self.physics_steps += FRAME_SKIP as u64;
+    }
+
+    /// `set_xyz_action`: moves the mocap by the clipped action, held in the hand box.
+    fn move_mocap(&mut self, action: &[f64]) {
+        let (lo, hi) = (self.mocap_low, self.mocap_high);
+        let pos = &mut self.data.mocap_pos_mut()[self.mocap];
+        for k in 0..3 {
+            pos[k] = (pos[k] + action[k].clamp(-1.0, 1.0) * ACTION_SCALE).clamp(lo[k], hi[k]);
+        }
+        self.data.mocap_quat_mut()[self.mocap] = MOCAP_QUAT;
+    }
+
+    pub(crate) fn forward(&mut self) {
+        self.data.forward();
+    }
+
+    /// The positions and orientations of the current state (`mj_kinematics`): all that the
+    /// observation and reward read. The package runs a whole `mj_forward` after each step; its
+    /// other results (accelerations, constraint forces) feed nothing it reads, and the next
+    /// `mj_step` computes them again from the same state, so the steps that follow are the same.
+    fn kinematics(&mut self) {
+        // SAFETY: model and data belong together.
+        unsafe { mj_kinematics(self.data.model().ffi(), self.data.ffi_mut()) };
+    }
+
+    /// `_reset_hand`: the mocap held at `pos` with the fingers opening, 50 × `frame_skip` steps.
+    /// Returns the finger centre afterwards (the episode's `init_tcp`).
+    fn reset_hand(&mut self, pos: Vec3) -> Vec3 {
+        for _ in 0..RESET_HAND_STEPS {
+            self.data.mocap_pos_mut()[self.mocap] = pos;
+            self.data.mocap_quat_mut()[self.mocap] = MOCAP_QUAT;
+            self.simulate(-1.0);
+        }
+        self.tcp_center()
+    }
+
+    /// The centre of the two finger tips (`tcp_center`).
+    pub(crate) fn tcp_center(&self) -> Vec3 {
+        let s = self.data.site_xpos();
+        let (r, l) = (s[self.right_effector], s[self.left_effector]);
+        [(r[0] + l[0]) / 2.0, (r[1] + l[1]) / 2.0, (r[2] + l[2]) / 2.0]
+    }
+
+    pub(crate) fn body_xpos(&self, id: usize) -> Vec3 {
+        self.data.xpos()[id]
+    }
+
+    pub(crate) fn site_xpos(&self, id: usize) -> Vec3 {
+        self.data.site_xpos()[id]
+    }
+
+    pub(crate) fn left_pad(&self) -> Vec3 {
+        self.body_xpos(self.left_pad)
+    }
+
+    pub(crate) fn right_pad(&self) -> Vec3 {
+        self.body_xpos(self.right_pad)
+    }
+
+    /// `_set_obj_xyz`: the main object's free joint (qpos 9..12) placed at `pos`, at rest, then a
+    /// forward pass (`set_state`).
+    pub(crate) fn set_object(&mut self, pos: Vec3) {
+        self.data.qpos_mut()[9..12].copy_from_slice(&pos);
+        self.data.qvel_mut()[9..15].fill(0.0);
+        self.forward();
+    }
+
+    pub(crate) fn set_body_pos(&mut self, id: usize, pos: Vec3) {
+        // SAFETY: only values change, no size, index or address table.
+        unsafe { self.data.model_mut() }.body_pos_mut()[id] = pos;
+    }
+
+    pub(crate) fn set_site_pos(&mut self, id: usize, pos: Vec3) {
+        // SAFETY: as above.
+        unsafe { self.data.model_mut() }.site_pos_mut()[id] = pos;
+    }
+
+    /// The 18 values of this moment: hand, finger opening, the task's objects.
+    fn frame(&self, objects: &[f64; 14]) -> [f64; 18] {
+        let mut f = [0.0; 18];
+        f[..3].copy_from_slice(&self.body_xpos(self.hand));
+        let gap = dist(self.body_xpos(self.right_claw), self.body_xpos(self.left_claw));
+        f[3] = (gap / 0.1).clamp(0.0, 1.0);
+        f[4..].copy_from_slice(objects);
+        f
+    }
+}
+
+/// What a task's reward reads of its episode start.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(crate) struct Episode {
+    pub(crate) obj_init_pos: Vec3,
+    pub(crate) target_pos: Vec3,
+    pub(crate) init_tcp: Vec3,
+    /// A task's own constant ([`Task::extra`] names it), else zeros.
+    pub(crate) extra: Vec3,
+}
+
+/// A task's fixed numbers (its constructor's in the package).
+pub(crate) struct Spec {
+    pub(crate) xml: &'static str,
+    pub(crate) hand_low: Vec3,
+    pub(crate) hand_high: Vec3,
+    pub(crate) hand_init_pos: Vec3,
+    /// `_random_reset_space`.
+    pub(crate) random_low: &'static [f64],
+    pub(crate) random_high: &'static [f64],
+    /// `goal_space`: where the observed goal is clipped.
+    pub(crate) goal_low: Vec3,
+    pub(crate) goal_high: Vec3,
+}
+
+/// A model field a task sets per episode, addressed by element name (replay's `task` object).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Field {
+    BodyPos,
+    SitePos,
+}
+
+impl Field {
+    pub(crate) fn key(self) -> &'static str {
+        match self {
+            Field::BodyPos => "body_pos",
+            Field::SitePos => "site_pos",
+        }
+    }
+
+    fn object(self) -> MjtObjBase {
+        match self {
+            Field::BodyPos => MjtObjBase::mjOBJ_BODY,
+            Field::SitePos => MjtObjBase::mjOBJ_SITE,
+        }
+    }
+}
+
+/// A reward and whether the step succeeded.
+pub(crate) struct Evaluation {
+    pub(crate) reward: f64,
+    pub(crate) success: bool,
+}
+
+/// One Metaworld task on the arm.
+pub(crate) trait Task: Send {
+    fn spec(&self) -> &'static Spec;
+    /// Finds the task's elements in the loaded model.
+    fn bind(&mut self, arm: &Arm) -> Result<(), String>;
+    /// `reset_model` after `_reset_hand`: draws the random vector, places objects and goal,
+    /// fills `episode` (its `init_tcp` is set already).
+    fn reset_model(&mut self, arm: &mut Arm, episode: &mut Episode, draw: &mut dyn FnMut() -> Vec<f64>);
+    /// The object positions and quaternions (`_get_pos_objects`, `_get_quat_objects`), padded.
+    fn objects(&self, arm: &Arm, out: &mut [f64; 14]);
+    /// The goal as observed now (`_get_pos_goal`).
+    fn goal(&self, _arm: &Arm, episode: &Episode) -> Vec3 {
+        episode.target_pos
+    }
+    /// `evaluate_state` with the `v2` reward.
+    fn evaluate(&self, arm: &Arm, episode: &Episode, obs: &[f64; OBS_DIM], action: &[f64]) -> Evaluation;
+    /// The model fields `reset_model` sets.
+    fn fields(&self) -> &'static [(Field, &'static str)];
+    /// The name of `Episode::extra` in a start state, if the task has one, and how many values.
+    fn extra(&self) -> Option<(&'static str, usize)> {
+        None
+    }
+}
+
+/// A Metaworld task as a tandem env.
+pub struct MetaworldEnv {
+    name: String,
+    arm: Arm,
+    task: Box<dyn Task>,
+    episode: Episode,
+    rng: Rng,
+    /// Env steps per agent step.
+    repeat: u32,
+    /// Env steps taken in this episode (`curr_path_length`).
+    path_length: u32,
+    /// The last frame (`_prev_obs`).
+    prev: [f64; 18],
+    obs: [f64; OBS_DIM],
+    /// Whether the last agent step succeeded.
+    success: bool,
+    action: [f64; 4],
+    camera: Option<Camera>,
+    frame: Vec<u8>,
+}
+
+impl MetaworldEnv {
+    /// `metaworld/<name>` with observations `obs`; `vision` frames from the `corner2` camera
+    /// drawn with `preset`.
+    pub fn new(name: &str, obs: ObsMode, preset: RenderPreset) -> Result<Self, EnvError> {
+        Self::with_repeat(name, ACTION_REPEAT, obs, preset)
+    }
+
+    /// As [`MetaworldEnv::new`] with `repeat` env steps per agent step.
+    pub fn with_repeat(name: &str, repeat: u32, obs: ObsMode, preset: RenderPreset) -> Result<Self, EnvError> {
+        super::dmc::route_mujoco_log();
+        let unknown = || EnvError::Unknown { id: format!("metaworld/{name}"), available: IDS.join(", ") };
+        let mut task = tasks::make(name).ok_or_else(unknown)?;
+        let assets = assets_dir().map_err(|e| build_error(name, e))?;
+        let spec = task.spec();
+        let mut arm = Arm::load(&assets.join("sawyer_xyz").join(spec.xml), spec.hand_low, spec.hand_high).map_err(|e| build_error(name, e))?;
+        task.bind(&arm).map_err(|e| build_error(name, e))?;
+        let camera = match obs {
+            ObsMode::Proprio => None,
+            ObsMode::Vision => {
+                let cam = arm.id(MjtObjBase::mjOBJ_CAMERA, CAMERA).map_err(|e| build_error(name, e))?;
+                // SAFETY: only values change, no size, index or address table.
+                let model = unsafe { arm.data.model_mut() };
+                model.cam_pos_mut()[cam] = CAMERA_POS;
+                render::apply(preset, model);
+                Some(Camera::new(&mut arm.data, cam).map_err(|e| build_error(name, e))?)
+            }
+        };
+        let mut env = Self {
+            name: name.to_owned(),
+            arm,
+            task,
+            episode: Episode::default(),
+            rng: Rng::new(0),
+            repeat: repeat.max(1),
+            path_length: 0,
+            prev: [0.0; 18],
+            obs: [0.0; OBS_DIM],
+            success: false,
+            action: [0.0; 4],
+            camera,
+            frame: vec![0; IMAGE_SIZE * IMAGE_SIZE * 3],
+        };
+        env.start(0);
+        Ok(env)
+    }
+
+    fn current_frame(&self) -> [f64; 18] {
+        let mut objects = [0.0; 14];
+        self.task.objects(&self.arm, &mut objects);
+        self.arm.frame(&objects)
+    }
+
+    /// `_get_obs`: this frame, the last, the goal; this frame becomes the last.
+    fn observe(&mut self) -> [f64; OBS_DIM] {
+        let now = self.current_frame();
+        let mut obs = [0.0; OBS_DIM];
+        obs[..18].copy_from_slice(&now);
+        obs[18..36].copy_from_slice(&self.prev);
+        obs[36..].copy_from_slice(&self.task.goal(&self.arm, &self.episode));
+        self.prev = now;
+        obs
+    }
+
+    /// `reset_model`: the hand to its start, then the task's placement.
+    fn reset_model(&mut self) {
+        let spec = self.task.spec();
+        self.episode.init_tcp = self.arm.reset_hand(spec.hand_init_pos);
+        let rng = &mut self.rng;
+        let mut draw = || spec.random_low.iter().zip(spec.random_high).map(|(&lo, &hi)| rng.uniform(lo, hi)).collect::<Vec<f64>>();
+        self.task.reset_model(&mut self.arm, &mut self.episode, &mut draw);
+    }
+
+    /// The package's `reset`: `reset_model` from where the last episode ended, `mj_resetData`,
+    /// `reset_model` again; the observation with this frame as the last.
+    fn start(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
+        self.reset_model();
+        // SAFETY: model and data belong together; mj_resetData only writes into the data.
+        unsafe { mj_resetData(self.arm.data.model().ffi(), self.arm.data.ffi_mut()) };
+        self.reset_model();
+        let mut obs = self.observe();
+        let (now, _) = obs.split_at_mut(18);
+        self.prev.copy_from_slice(now);
+        obs[18..36].copy_from_slice(&self.prev);
+        self.obs = obs;
+        self.path_length = 0;
+        self.success = false;
+        self.render();
+    }
+
+    /// One env step (the package's `step`): the observation clipped, its reward and success.
+    fn env_step(&mut self, action: &[f64]) -> Evaluation {
+        self.arm.move_mocap(&action[..3]);
+        self.arm.simulate(action[3]);
+        self.path_length += 1;
+        self.arm.kinematics();
+        let mut obs = self.observe();
+        let spec = self.task.spec();
+        for base in [0, 18] {
+            for k in 0..3 {
+                obs[base + k] = obs[base + k].clamp(HAND_SPACE.0[k], HAND_SPACE.1[k]);
+            }
+            obs[base + 3] = obs[base + 3].clamp(-1.0, 1.0);
+        }
+        for k in 0..3 {
+            obs[36 + k] = obs[36 + k].clamp(spec.goal_low[k], spec.goal_high[k]);
+        }
+        self.obs = obs;
+        self.task.evaluate(&self.arm, &self.episode, &self.obs, action)
+    }
+
+    /// One agent step in f64: `repeat` env steps with `action` (4 values), the summed reward and
+    /// whether the episode's 500 env steps are done. [`MetaworldEnv::success`] tells whether
+    /// either env step succeeded.
+    pub fn step_f64(&mut self, action: &[f64]) -> (f64, bool) {
+        let mut reward = 0.0;
+        self.success = false;
+        let mut last = false;
+        for _ in 0..self.repeat {
+            let e = self.env_step(action);
+            reward += e.reward;
+            self.success |= e.success;
+            if self.path_length >= MAX_PATH_LENGTH {
+                last = true;
+                break;
+            }
+        }
+        self.render();
+        (reward, last)
+    }
+
+    /// Whether the last agent step succeeded (`info["success"]` of either env step).
+    pub fn succeeded(&self) -> bool {
+        self.success
+    }
+
+    /// The current observation in f64 (the env hands it out as f32).
+    pub fn observation_f64(&self) -> &[f64; OBS_DIM] {
+        &self.obs
+    }
+
+    /// `vision`: the current frame; `None` under `proprio`.
+    pub fn frame(&self) -> Option<&[u8]> {
+        self.camera.as_ref().map(|_| self.frame.as_slice())
+    }
+
+    fn render(&mut self) {
+        if let Some(camera) = &mut self.camera {
+            if let Err(e) = camera.render(&mut self.arm.data, &mut self.frame) {
+                tracing::error!(env = %format!("metaworld/{}", self.name), "vision frame lost: {e}");
+                self.frame.clear();
+                self.frame.resize(IMAGE_SIZE * IMAGE_SIZE * 3, 0);
+            }
+        }
+    }
+
+    /// Puts the env into `start` (an `actor replay` state: physics, mocap, the task's model fields
+    /// and episode constants, the last frame), as if a reset had produced it.
+    pub fn set_start(&mut self, start: &replay::StartState) -> Result<(), String> {
+        replay::apply(self, start)
+    }
+
+    fn write_observation(&self, out: &mut Vec<u8>) {
+        out.clear();
+        match self.camera {
+            None => out.extend(self.obs.iter().flat_map(|&x| (x as f32).to_le_bytes())),
+            Some(_) => out.extend_from_slice(&self.frame),
+        }
+    }
+
+    fn info(reward: f64, is_first: bool, is_last: bool) -> StepInfo {
+        StepInfo { reward: reward as f32, discount: 1.0, is_first, is_last, is_terminal: false }
+    }
+
+    fn record(&self, reward: f64, is_first: bool, is_last: bool) -> Step {
+        let obs = match self.camera {
+            None => Observation::Vector(self.obs.iter().map(|&x| x as f32).collect()),
+            Some(_) => Observation::Image(self.frame.clone()),
+        };
+        Self::info(reward, is_first, is_last).with_obs(obs)
+    }
+
+    fn agent_action(action: &[f32]) -> [f64; 4] {
+        let mut a = [0.0; 4];
+        a.iter_mut().zip(action).for_each(|(a, &x)| *a = x as f64);
+        a
+    }
+}
+
+impl Env for MetaworldEnv {
+    fn obs_spec(&self) -> ObsSpec {
+        match self.camera {
+            None => ObsSpec::Vector { dim: OBS_DIM as u32 },
+            Some(_) => ObsSpec::Image { height: IMAGE_SIZE as u32, width: IMAGE_SIZE as u32, channels: 3 },
+        }
+    }
+
+    fn action_spec(&self) -> ActionSpec {
+        ActionSpec::Continuous { dim: 4, low: -1.0, high: 1.0 }
+    }
+
+    fn reset(&mut self, seed: u64) -> Step {
+        self.start(seed);
+        self.record(0.0, true, false)
+    }
+
+    fn step(&mut self, action: &[f32]) -> Step {
+        self.action = Self::agent_action(action);
+        let (reward, last) = self.step_f64(&self.action.clone());
+        self.record(reward, false, last)
+    }
+
+    fn reset_into<'a>(&'a mut self, seed: u64, scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
+        self.start(seed);
+        self.write_observation(scratch);
+        (Self::info(0.0, true, false), scratch)
+    }
+
+    fn reset_at_into<'a>(&'a mut self, seed: u64, start: &str, scratch: &'a mut Vec<u8>) -> Result<(StepInfo, &'a [u8]), String> {
+        let state: replay::StartState = serde_json::from_str(start).map_err(|e| format!("not a valid start state (an `actor replay` S.json): {e}"))?;
+        self.rng = Rng::new(seed);
+        self.set_start(&state)?;
+        self.write_observation(scratch);
+        Ok((Self::info(0.0, true, false), scratch))
+    }
+
+    fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
+        self.action = Self::agent_action(action);
+        let (reward, last) = self.step_f64(&self.action.clone());
+        self.write_observation(scratch);
+        (Self::info(reward, false, last), scratch)
+    }
+
+    fn success(&self) -> Option<bool> {
+        Some(self.success)
+    }
+
+    fn physics_steps_per_env_step(&self) -> Option<u32> {
+        Some(self.repeat * FRAME_SKIP as u32)
+    }
+
+    fn physics_steps_taken(&self) -> Option<u64> {
+        Some(self.arm.physics_steps)
+    }
+
+    /// `mj_step` on a second data of the same model from the env's current state, with a new
+    /// uniform random gripper control and mocap target move every `frame_skip` steps, as the
+    /// random policy `actor bench` uses drives them.
+    fn bare_physics_steps_per_second(&mut self, steps: usize) -> Option<f64> {
+        let model = self.arm.model();
+        let mut data = MjData::new(model);
+        data.qpos_mut().copy_from_slice(self.arm.data.qpos());
+        data.qvel_mut().copy_from_slice(self.arm.data.qvel());
+        data.mocap_pos_mut().copy_from_slice(self.arm.data.mocap_pos());
+        data.mocap_quat_mut().copy_from_slice(self.arm.data.mocap_quat());
+        let mut rng = Rng::new(1);
+        let mocap = self.arm.mocap;
+        let start = Instant::now();
+        for i in 0..steps {
+            if i % FRAME_SKIP == 0 {
+                let grip = rng.uniform(-1.0, 1.0);
+                data.ctrl_mut().copy_from_slice(&[grip, -grip]);
+                let pos = &mut data.mocap_pos_mut()[mocap];
+                for k in 0..3 {
+                    pos[k] = (pos[k] + rng.uniform(-1.0, 1.0) * ACTION_SCALE).clamp(self.arm.mocap_low[k], self.arm.mocap_high[k]);
+                }
+            }
+            data.step();
+        }
+        Some(steps as f64 / start.elapsed().as_secs_f64().max(1e-9))
+    }
+}

@@ -1,0 +1,152 @@
+//! `actor replay` for `metaworld/<task>`: a task from a given start state under given actions, one
+//! JSON line per agent step (the DMC replay's idea, `crate::env::dmc::replay`).
+//!
+//! `S.json`: `{"qpos", "qvel", "qacc_warmstart", "time", "mocap_pos", "mocap_quat", "prev_obs",
+//! "task"}`, where `task` holds the model fields the task sets per episode
+//! (`{"body_pos": {name: [x, y, z]}, "site_pos": {…}}`) and the episode's constants its reward
+//! reads (`{"episode": {"obj_init_pos", "target_pos", "init_tcp", …}}`, plus the task's own, e.g.
+//! lever-pull's `lever_pos_init`); `prev_obs` is the last frame (18 values; after a reset, the
+//! frame itself). Numbers may be JSON numbers or exact decimal strings.
+//! `A.json`: a list of 4-value actions. Output: line `t` = 0 is the start's observation; line
+//! `t` ≥ 1 follows agent step `t` (`repeat` env steps): `{"t", "reward", "success", "obs"}`, f64.
+//!
+//! Setting a start runs one forward pass. lever-pull's and window-open's resets read their object
+//! before theirs, so their line 0 can differ from the package's reset observation in the object's
+//! values; from step 1 on every value is computed the same way.
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+
+use serde::Deserialize;
+
+use super::{Field, MetaworldEnv, OBS_DIM};
+use crate::env::dmc::replay::{exact, exact_task, exact_vec, read_json, Actions, ReplayError, Values};
+use crate::env::EnvError;
+
+/// The physics state, task fields and episode constants a replay starts from (`S.json`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StartState {
+    #[serde(deserialize_with = "exact_vec")]
+    pub qpos: Vec<f64>,
+    #[serde(deserialize_with = "exact_vec")]
+    pub qvel: Vec<f64>,
+    #[serde(deserialize_with = "exact_vec")]
+    pub qacc_warmstart: Vec<f64>,
+    #[serde(deserialize_with = "exact")]
+    pub time: f64,
+    #[serde(deserialize_with = "exact_vec")]
+    pub mocap_pos: Vec<f64>,
+    /// (w, x, y, z).
+    #[serde(deserialize_with = "exact_vec")]
+    pub mocap_quat: Vec<f64>,
+    /// The last frame: hand, finger opening, objects (18 values).
+    #[serde(deserialize_with = "exact_vec")]
+    pub prev_obs: Vec<f64>,
+    /// `body_pos` / `site_pos` → element → values, and `episode` → constant → values.
+    #[serde(deserialize_with = "exact_task")]
+    pub task: BTreeMap<String, BTreeMap<String, Vec<f64>>>,
+}
+
+fn three(what: &str, v: &[f64]) -> Result<[f64; 3], String> {
+    <[f64; 3]>::try_from(v).map_err(|_| format!("{what} needs 3 values, got {}", v.len()))
+}
+
+/// Puts `env` into `start` (see the module's documentation), as if a reset had produced it.
+pub(super) fn apply(env: &mut MetaworldEnv, start: &StartState) -> Result<(), String> {
+    let id = format!("metaworld/{}", env.name);
+    let d = &env.arm.data;
+    for (what, got, want) in [
+        ("qpos", start.qpos.len(), d.qpos().len()),
+        ("qvel", start.qvel.len(), d.qvel().len()),
+        ("qacc_warmstart", start.qacc_warmstart.len(), d.qacc_warmstart().len()),
+        ("mocap_pos", start.mocap_pos.len(), 3),
+        ("mocap_quat", start.mocap_quat.len(), 4),
+        ("prev_obs", start.prev_obs.len(), 18),
+    ] {
+        if got != want {
+            return Err(format!("{what} has {got} values; {id} needs {want}"));
+        }
+    }
+    let fields = env.task.fields();
+    let extra = env.task.extra();
+    for (group, elements) in &start.task {
+        for name in elements.keys() {
+            let known = match group.as_str() {
+                "episode" => {
+                    ["obj_init_pos", "target_pos", "init_tcp", "init_left_pad", "init_right_pad"].contains(&name.as_str())
+                        || extra.is_some_and(|(n, _)| n == name)
+                }
+                g => fields.iter().any(|(f, n)| f.key() == g && n == name),
+            };
+            if !known {
+                return Err(format!(
+                    "{id} does not set {group}[{name:?}]; it sets {fields:?} and the episode constants obj_init_pos, target_pos, init_tcp{}",
+                    extra.map(|(n, _)| format!(", {n}")).unwrap_or_default()
+                ));
+            }
+        }
+    }
+    let get = |group: &str, name: &str| {
+        start.task.get(group).and_then(|m| m.get(name)).ok_or_else(|| format!("the start state's task object lacks {group}[{name:?}]"))
+    };
+    for &(field, name) in fields {
+        let pos = three(&format!("{}[{name:?}]", field.key()), get(field.key(), name)?)?;
+        let element = env.arm.id(field.object(), name)?;
+        match field {
+            Field::BodyPos => env.arm.set_body_pos(element, pos),
+            Field::SitePos => env.arm.set_site_pos(element, pos),
+        }
+    }
+    let episode = &mut env.episode;
+    episode.obj_init_pos = three("obj_init_pos", get("episode", "obj_init_pos")?)?;
+    episode.target_pos = three("target_pos", get("episode", "target_pos")?)?;
+    episode.init_tcp = three("init_tcp", get("episode", "init_tcp")?)?;
+    episode.extra = [0.0; 3];
+    if let Some((name, n)) = extra {
+        let v = get("episode", name)?;
+        if v.len() != n {
+            return Err(format!("episode[{name:?}] needs {n} values, got {}", v.len()));
+        }
+        episode.extra[..n].copy_from_slice(v);
+    }
+    let mocap = env.arm.mocap;
+    let d = &mut env.arm.data;
+    d.qpos_mut().copy_from_slice(&start.qpos);
+    d.qvel_mut().copy_from_slice(&start.qvel);
+    d.qacc_warmstart_mut().copy_from_slice(&start.qacc_warmstart);
+    d.mocap_pos_mut()[mocap] = three("mocap_pos", &start.mocap_pos)?;
+    d.mocap_quat_mut()[mocap] = [start.mocap_quat[0], start.mocap_quat[1], start.mocap_quat[2], start.mocap_quat[3]];
+    d.set_time(start.time);
+    env.arm.forward();
+    env.prev.copy_from_slice(&start.prev_obs);
+    env.obs = env.observe();
+    env.path_length = 0;
+    env.success = false;
+    env.render();
+    Ok(())
+}
+
+/// Replays `actions` on `env` (`metaworld/<task>`) from `state`, `repeat` env steps per action,
+/// writing one JSON line per agent step to `out`.
+pub fn replay(env: &str, state: &Path, actions: &Path, repeat: u32, out: &mut impl Write) -> Result<(), ReplayError> {
+    let name = env.strip_prefix("metaworld/").ok_or_else(|| ReplayError::NotDmc(env.into()))?;
+    if !super::IDS.contains(&env) {
+        return Err(EnvError::Unknown { id: env.into(), available: super::IDS.join(", ") }.into());
+    }
+    let start: StartState = read_json(state, "start state (S.json)")?;
+    let Actions(actions) = read_json(actions, "action list (A.json)")?;
+    let mut mw = MetaworldEnv::with_repeat(name, repeat, proto::config::ObsMode::Proprio, proto::config::RenderPreset::Fast)?;
+    mw.set_start(&start).map_err(ReplayError::Start)?;
+    let line =
+        |t: usize, reward: f64, success: bool, obs: &[f64; OBS_DIM]| serde_json::json!({"t": t, "reward": reward, "success": success, "obs": obs.as_slice()});
+    writeln!(out, "{}", line(0, 0.0, false, mw.observation_f64()))?;
+    for (index, Values(action)) in actions.into_iter().enumerate() {
+        if action.len() != 4 {
+            return Err(ReplayError::ActionLength { index, got: action.len(), want: 4 });
+        }
+        let (reward, _) = mw.step_f64(&action);
+        writeln!(out, "{}", line(index + 1, reward, mw.succeeded(), mw.observation_f64()))?;
+    }
+    Ok(())
+}
