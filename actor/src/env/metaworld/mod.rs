@@ -5,7 +5,8 @@
 //! The Sawyer arm and the tasks' objects come from the installed package's XML assets
 //! (`metaworld/assets/sawyer_xyz/*.xml`, read at run time, see [`assets_dir`]); none is copied
 //! here. The package pins MuJoCo 3.3.0; bootstrap installs it without its dependencies beside our
-//! 3.17, where a weld's `eq_data` has 12 entries instead of 11 (see [`WELD_DATA`]).
+//! 3.17, where a weld's `eq_data` has 12 entries instead of the 11 the package writes (see
+//! [`WELD_DATA`]).
 //!
 //! What every task shares (`metaworld/sawyer_xyz_env.py`, gymnasium's `MujocoEnv`):
 //! - **Control**: the hand follows a mocap body welded to it. An action is 4 values: the first
@@ -71,10 +72,12 @@ pub const MAX_PATH_LENGTH: u32 = 500;
 /// Observation length: 18 of this step, 18 of the last, the goal.
 pub const OBS_DIM: usize = 39;
 
-/// What the package writes into each weld's `eq_data` (`reset_mocap_welds`): anchor 0, relative
-/// pose (position 0, quaternion (−1, 0, 0, 0)), torque scale 5. MuJoCo 3.17's weld has a 12th
-/// entry after these, which keeps the value the XML gave it.
-pub const WELD_DATA: [f64; 11] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0];
+/// Each weld's `eq_data`: what the package writes (`reset_mocap_welds`: anchor 0, relative pose
+/// with position 0 and quaternion (−1, 0, 0, 0), torque scale 5), in MuJoCo 3.17's layout, whose
+/// 12th entry flags a relative pose the compiler computed itself: 0, since this one is given.
+/// The package writes 11 values (the older layout) and fails on 3.17; its reference runs here
+/// write these.
+pub const WELD_DATA: [f64; 12] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0, 0.0];
 
 /// Environment variable naming the installed `metaworld` package folder (the one holding
 /// `assets/`); overrides the search next to the executable.
@@ -180,7 +183,7 @@ impl Arm {
         // SAFETY: only values change, no size, index or address table.
         let eq_data = unsafe { model.eq_data_mut() };
         for i in welds {
-            eq_data[i][..WELD_DATA.len()].copy_from_slice(&WELD_DATA);
+            eq_data[i] = WELD_DATA;
         }
         let id = |kind: MjtObjBase, name: &str| model.name_to_id(kind, name).ok_or_else(|| format!("{} has no {kind:?} named {name:?}", path.display()));
         let body = |name: &str| id(MjtObjBase::mjOBJ_BODY, name);

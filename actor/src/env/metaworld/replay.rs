@@ -2,7 +2,7 @@
 //! JSON line per agent step (the DMC replay's idea, `crate::env::dmc::replay`).
 //!
 //! `S.json`: `{"qpos", "qvel", "qacc_warmstart", "time", "mocap_pos", "mocap_quat", "prev_obs",
-//! "task"}`, where `task` holds the model fields the task sets per episode
+//! "task"}` (and optionally `ctrl`), where `task` holds the model fields the task sets per episode
 //! (`{"body_pos": {name: [x, y, z]}, "site_pos": {…}}`) and the episode's constants its reward
 //! reads (`{"episode": {"obj_init_pos", "target_pos", "init_tcp", …}}`, plus the task's own, e.g.
 //! lever-pull's `lever_pos_init`); `prev_obs` is the last frame (18 values; after a reset, the
@@ -10,13 +10,15 @@
 //! `A.json`: a list of 4-value actions. Output: line `t` = 0 is the start's observation; line
 //! `t` ≥ 1 follows agent step `t` (`repeat` env steps): `{"t", "reward", "success", "obs"}`, f64.
 //!
-//! Setting a start runs one forward pass. lever-pull's and window-open's resets read their object
-//! before theirs, so their line 0 can differ from the package's reset observation in the object's
-//! values; from step 1 on every value is computed the same way.
+//! Setting a start runs one forward pass. lever-pull's and window-open's resets read their frame
+//! (hand, fingers, object) before theirs, so their line 0 differs from the package's reset
+//! observation in those 18 values; from step 1 on every value is computed the same way (the
+//! previous frame comes from `prev_obs`).
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
 
+use mujoco_rs::mujoco_c::mj_resetData;
 use serde::Deserialize;
 
 use super::{Field, MetaworldEnv, OBS_DIM};
@@ -40,6 +42,9 @@ pub struct StartState {
     /// (w, x, y, z).
     #[serde(deserialize_with = "exact_vec")]
     pub mocap_quat: Vec<f64>,
+    /// The finger controls (optional: every step sets them before it simulates).
+    #[serde(default, deserialize_with = "exact_vec")]
+    pub ctrl: Vec<f64>,
     /// The last frame: hand, finger opening, objects (18 values).
     #[serde(deserialize_with = "exact_vec")]
     pub prev_obs: Vec<f64>,
@@ -63,6 +68,7 @@ pub(super) fn apply(env: &mut MetaworldEnv, start: &StartState) -> Result<(), St
         ("mocap_pos", start.mocap_pos.len(), 3),
         ("mocap_quat", start.mocap_quat.len(), 4),
         ("prev_obs", start.prev_obs.len(), 18),
+        ("ctrl", start.ctrl.len(), if start.ctrl.is_empty() { 0 } else { d.ctrl().len() }),
     ] {
         if got != want {
             return Err(format!("{what} has {got} values; {id} needs {want}"));
@@ -111,7 +117,12 @@ pub(super) fn apply(env: &mut MetaworldEnv, start: &StartState) -> Result<(), St
         episode.extra[..n].copy_from_slice(v);
     }
     let mocap = env.arm.mocap;
+    // SAFETY: model and data belong together; mj_resetData only writes into the data.
+    unsafe { mj_resetData(env.arm.data.model().ffi(), env.arm.data.ffi_mut()) };
     let d = &mut env.arm.data;
+    if !start.ctrl.is_empty() {
+        d.ctrl_mut().copy_from_slice(&start.ctrl);
+    }
     d.qpos_mut().copy_from_slice(&start.qpos);
     d.qvel_mut().copy_from_slice(&start.qvel);
     d.qacc_warmstart_mut().copy_from_slice(&start.qacc_warmstart);

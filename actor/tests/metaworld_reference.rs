@@ -1,0 +1,199 @@
+//! The Metaworld tasks against the `metaworld` 3.1.1 package itself (the bootstrap venv's Python,
+//! on MuJoCo 3.17 with the package's weld data in 3.17's layout).
+//!
+//! - Replay: `tests/metaworld_reference.py` resets the task in the package with a seed, writes
+//!   the start state, a whole episode of actions (250 agent steps: uniform in [−1.3, 1.3], so that
+//!   clipping is exercised, or the package's scripted expert with noise, so that grasps, rewards
+//!   of every stage and success are) and what the package returns for them; the real
+//!   `actor replay` binary runs the same start and actions. Every agent step must agree: success
+//!   exactly, reward and every observation value within |a − b| ≤ 1e-12·max(1, |b|). Both sides run
+//!   the same libmujoco, so the physics is bit for bit the same; what is left is the order of
+//!   floating-point operations in norms and quaternions (at most 1.1e-16 measured), and 1e-12 catches any
+//!   wrong constant, step or index.
+//!   At t = 0 lever-pull's and window-open's current frame (hand, fingers, object) is left out:
+//!   the package reads it before the reset's last forward pass, a replayed start after it
+//!   (`replay.rs`); the next lines check the frame the package kept (their previous frame).
+//! - Starts: the mean of each observation value over 200 resets, ours (our random stream)
+//!   against the package's (numpy's), within 5 combined standard errors; values that do not vary
+//!   must be equal within 1e-9.
+//! - Rollouts (random policy, whole episodes): `metaworld_rollouts.rs`.
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use actor::env::{self, Observation};
+use proto::config::ObsMode;
+
+const RESETS: u64 = 200;
+
+fn manifest() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn python() -> PathBuf {
+    let python = manifest().join("../.deps/venv/bin/python");
+    assert!(python.is_file(), "no Python at {}: run deploy/bootstrap (it installs metaworld 3.1.1)", python.display());
+    python
+}
+
+/// Runs the reference script and returns its stdout.
+fn reference(args: &[&str]) -> String {
+    let out = Command::new(python()).arg(manifest().join("tests/metaworld_reference.py")).args(args).output().expect("the venv's Python starts");
+    assert!(out.status.success(), "metaworld_reference.py {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).expect("UTF-8 output")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tandem-metaworld-reference-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[derive(Debug)]
+struct Line {
+    t: u64,
+    reward: f64,
+    success: bool,
+    obs: Vec<f64>,
+}
+
+fn parse_lines(text: &str, source: &str) -> Vec<Line> {
+    text.lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap_or_else(|e| panic!("{source}: bad line {l:?}: {e}"));
+            Line {
+                t: v["t"].as_u64().unwrap(),
+                reward: v["reward"].as_f64().unwrap_or_else(|| panic!("{source}: no reward in {l:?}")),
+                success: v["success"].as_bool().unwrap_or_else(|| panic!("{source}: no success in {l:?}")),
+                obs: v["obs"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect(),
+            }
+        })
+        .collect()
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-12 * b.abs().max(1.0)
+}
+
+/// Observation values of line 0 the package reads before its reset's last forward pass.
+fn stale_at_reset(task: &str, i: usize) -> bool {
+    matches!(task, "lever-pull" | "window-open") && i < 18
+}
+
+/// Drives one episode through the package and `actor replay` and compares every agent step.
+fn replay_matches_the_package(task: &str, policy: &str, seed: u64) {
+    let dir = scratch(&format!("{task}-{policy}"));
+    let dir_s = dir.to_str().unwrap();
+    reference(&["trajectory", "--task", task, "--seed", &seed.to_string(), "--steps", "250", "--policy", policy, "--out", dir_s]);
+    let expected = parse_lines(&std::fs::read_to_string(dir.join("expected.jsonl")).unwrap(), "metaworld");
+    let out = Command::new(env!("CARGO_BIN_EXE_actor"))
+        .args(["replay", "--env", &format!("metaworld/{task}")])
+        .arg("--state")
+        .arg(dir.join("S.json"))
+        .arg("--actions")
+        .arg(dir.join("A.json"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "actor replay failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let got = parse_lines(&String::from_utf8(out.stdout).unwrap(), "actor replay");
+    assert_eq!(got.len(), 251, "actor replay printed {} lines, expected the start and 250 steps", got.len());
+    assert_eq!(expected.len(), got.len());
+    let (mut max_obs, mut max_reward) = (0.0f64, 0.0f64);
+    for (g, e) in got.iter().zip(&expected) {
+        assert_eq!(g.t, e.t);
+        assert_eq!(g.obs.len(), 39, "metaworld/{task} t={}: observation length", e.t);
+        assert!(close(g.reward, e.reward), "metaworld/{task} ({policy}) t={}: reward {} vs the package's {}", e.t, g.reward, e.reward);
+        assert_eq!(g.success, e.success, "metaworld/{task} ({policy}) t={}: success", e.t);
+        for (i, (a, b)) in g.obs.iter().zip(&e.obs).enumerate() {
+            if e.t == 0 && stale_at_reset(task, i) {
+                continue;
+            }
+            assert!(close(*a, *b), "metaworld/{task} ({policy}) t={} obs[{i}]: {a} vs the package's {b}", e.t);
+            max_obs = max_obs.max((a - b).abs());
+        }
+        max_reward = max_reward.max((g.reward - e.reward).abs());
+    }
+    let successes = expected.iter().filter(|e| e.success).count();
+    let total: f64 = expected.iter().map(|e| e.reward).sum();
+    println!(
+        "metaworld/{task} ({policy}): 250 agent steps, return {total:.3}, {successes} successful; max |Δobs| = {max_obs:e}, max |Δreward| = {max_reward:e}"
+    );
+    if policy == "expert" {
+        // The scripted policy must reach the stages the check is for.
+        assert!(successes > 0, "metaworld/{task}: the expert never succeeded, so success was not exercised");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn mean_and_standard_error(rows: &[Vec<f64>], i: usize) -> (f64, f64) {
+    let n = rows.len() as f64;
+    let mean = rows.iter().map(|r| r[i]).sum::<f64>() / n;
+    let var = rows.iter().map(|r| (r[i] - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, (var / n).sqrt())
+}
+
+/// Our reset distribution against the package's, by the mean of every observation value.
+fn starts_match_the_package(task: &str) {
+    let text = reference(&["starts", "--task", task, "--seed", "0", "--resets", &RESETS.to_string()]);
+    let theirs: Vec<Vec<f64>> = text
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v["obs"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+        })
+        .collect();
+    assert_eq!(theirs.len(), RESETS as usize);
+    let mut env = env::make(&format!("metaworld/{task}"), ObsMode::Proprio).unwrap();
+    let ours: Vec<Vec<f64>> = (0..RESETS)
+        .map(|seed| match env.reset(seed).obs {
+            Observation::Vector(o) => o.into_iter().map(f64::from).collect(),
+            Observation::Image(_) => unreachable!("proprio"),
+        })
+        .collect();
+    assert_eq!(ours[0].len(), theirs[0].len(), "metaworld/{task}: observation length");
+    let mut worst = (0.0f64, 0usize);
+    for i in 0..ours[0].len() {
+        let (m1, s1) = mean_and_standard_error(&ours, i);
+        let (m2, s2) = mean_and_standard_error(&theirs, i);
+        let se = (s1 * s1 + s2 * s2).sqrt();
+        // f32 observations on our side: allow their rounding.
+        let allowed = 5.0 * se + 1e-7 * m2.abs().max(1.0);
+        assert!((m1 - m2).abs() <= allowed, "metaworld/{task} obs[{i}]: mean over {RESETS} starts {m1} (±{s1}) vs the package's {m2} (±{s2})");
+        if se > 1e-9 && (m1 - m2).abs() / se > worst.0 {
+            worst = ((m1 - m2).abs() / se, i);
+        }
+    }
+    println!("metaworld/{task}: {RESETS} starts; largest mean difference {:.2} standard errors (obs[{}])", worst.0, worst.1);
+}
+
+macro_rules! reference_checks {
+    ($($name:ident: $task:literal;)*) => {
+        /// The tasks this file checks, in registry order.
+        const CHECKED: &[&str] = &[$(concat!("metaworld/", $task)),*];
+        mod replays_random_actions_as_the_package_does {
+            $(#[test] fn $name() { super::replay_matches_the_package($task, "random", 1); })*
+        }
+        mod replays_the_scripted_expert_as_the_package_does {
+            $(#[test] fn $name() { super::replay_matches_the_package($task, "expert", 2); })*
+        }
+        mod starts_are_distributed_as_the_package_s {
+            $(#[test] fn $name() { super::starts_match_the_package($task); })*
+        }
+    };
+}
+
+reference_checks! {
+    assembly: "assembly";
+    basketball: "basketball";
+    button_press: "button-press";
+    lever_pull: "lever-pull";
+    peg_insert_side: "peg-insert-side";
+    pick_place: "pick-place";
+    soccer: "soccer";
+    window_open: "window-open";
+}
+
+#[test]
+fn every_registered_metaworld_task_has_a_reference_check() {
+    assert_eq!(actor::env::metaworld::IDS, CHECKED);
+}
