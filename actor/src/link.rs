@@ -54,6 +54,8 @@ pub(crate) struct Slot {
     pub(crate) env: Box<dyn Env>,
     pub(crate) rng: SplitMix64,
     pub(crate) episode_return: f64,
+    /// Whether a step of the running episode succeeded (envs with a success criterion).
+    pub(crate) episode_success: bool,
     /// Where the slot's step stream and episode stand: apart from `env`, so that a step is
     /// published while its observation bytes, borrowed from the env, are still held.
     pub(crate) stream: SlotStream,
@@ -300,6 +302,7 @@ pub(crate) fn make_slots(config: &Config, seed: impl Fn(u32) -> u64) -> Result<V
                 env: env::make_with(&config.actor.env, config.actor.obs, config.actor.render)?,
                 rng: SplitMix64::new(seed(i)),
                 episode_return: 0.0,
+                episode_success: false,
                 stream: SlotStream { seq: 0, first_seq: 0, retained: VecDeque::new(), episode: 0, step_in_episode: 0 },
             })
         })

@@ -8,6 +8,10 @@ pub struct ActorMetrics {
     pub steps: IntCounter,
     /// Episodes finished, all slots.
     pub episodes: IntCounter,
+    /// Envs with a success criterion (Metaworld): steps that succeeded, and episodes in which
+    /// one did.
+    pub success_steps: IntCounter,
+    pub successful_episodes: IntCounter,
     /// Env failures that ended an episode early.
     pub env_failures: IntCounter,
     /// Slots hosted.
@@ -40,6 +44,8 @@ impl ActorMetrics {
         let steps = counter("published", "steps", "Steps published on the step stream.");
         let episodes = counter("finished", "episodes", "Episodes finished.");
         let env_failures = counter("env_failure", "episodes", "Episodes cut short by an env failure.");
+        let success_steps = counter("succeeded", "steps", "Steps whose env reported success (Metaworld's info[\"success\"]).");
+        let successful_episodes = counter("successful", "episodes", "Finished episodes in which some step succeeded.");
         let reconnects = counter("reconnect", "", "Re-registrations after losing the buffer-server.");
         let resent = counter("resent", "steps", "Steps published again after a reconnect.");
         let action_holds = counter("action_hold", "", "Holds received: steps a lease holder kept waiting.");
@@ -62,7 +68,39 @@ impl ActorMetrics {
         )
         .expect("valid metric");
         registry.register(Box::new(action_wait.clone())).expect("unique metric");
-        Self { registry, steps, episodes, env_failures, slots, reconnects, resent, publish_wait, lease_slots, leases, action_wait, action_holds }
+        Self {
+            registry,
+            steps,
+            episodes,
+            success_steps,
+            successful_episodes,
+            env_failures,
+            slots,
+            reconnects,
+            resent,
+            publish_wait,
+            lease_slots,
+            leases,
+            action_wait,
+            action_holds,
+        }
+    }
+}
+
+impl ActorMetrics {
+    /// Counts a step's success, for envs that report one, into the slot's episode.
+    pub(crate) fn count_success(&self, slot: &mut crate::link::Slot) {
+        if slot.env.success() == Some(true) {
+            self.success_steps.inc();
+            slot.episode_success = true;
+        }
+    }
+
+    /// Counts a finished episode's success and clears the slot's.
+    pub(crate) fn end_episode(&self, slot: &mut crate::link::Slot) {
+        if std::mem::take(&mut slot.episode_success) {
+            self.successful_episodes.inc();
+        }
     }
 }
 

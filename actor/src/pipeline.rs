@@ -72,6 +72,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
                 pending_reset[i] = false;
                 slot.stream.step_in_episode = 0;
                 slot.episode_return = 0.0;
+                slot.episode_success = false;
                 let seed = slot.rng.next_u64();
                 (slot.env.reset_into(seed, &mut scratch), &zero_action)
             } else {
@@ -87,10 +88,12 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
             let extra = if failed { step_flags::ENV_FAILURE } else { 0 };
             slot.episode_return += step.reward as f64;
             link.publish(&mut slot.stream, Outgoing { slot: i as u32, step: &step, obs, action: act, lease_id: 0, flags: extra })?;
+            metrics.count_success(slot);
             if step.is_last {
                 returns.push(slot.episode_return);
                 slot.stream.episode += 1;
                 metrics.episodes.inc();
+                metrics.end_episode(slot);
                 pending_reset[i] = true;
             }
         }

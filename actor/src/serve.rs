@@ -506,6 +506,7 @@ impl Slots<'_> {
         run.needs_reset = false;
         slot.stream.step_in_episode = 0;
         slot.episode_return = 0.0;
+        slot.episode_success = false;
         let seed = run.rng.next_u64();
         let (mut step, obs) = match run.start.take() {
             None => slot.env.reset_into(seed, &mut self.scratch),
@@ -522,6 +523,7 @@ impl Slots<'_> {
         let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 };
         let out = Outgoing { slot: i as u32, step: &step, obs, action: &self.zero_action, lease_id: run.lease_id, flags };
         let seq = self.link.publish(&mut slot.stream, out)?;
+        self.metrics.count_success(slot);
         count(&mut self.summary, run.eval);
         if failed {
             end_failed(i, slot, run, self.metrics);
@@ -571,6 +573,7 @@ impl Slots<'_> {
         slot.episode_return += step.reward as f64;
         let out = Outgoing { slot: i as u32, step: &step, obs, action: &self.action, lease_id: run.lease_id, flags };
         let seq = self.link.publish(&mut slot.stream, out)?;
+        self.metrics.count_success(slot);
         count(&mut self.summary, run.eval);
         if failed {
             end_failed(i, slot, run, self.metrics);
@@ -580,6 +583,7 @@ impl Slots<'_> {
             slot.stream.episode += 1;
             self.summary.episodes += 1;
             self.metrics.episodes.inc();
+            self.metrics.end_episode(slot);
             run.needs_reset = true;
         }
         if amount_done {
