@@ -77,13 +77,13 @@ pub fn run(config: &Config, opts: &Options) -> anyhow::Result<serde_json::Value>
         Some(path) => {
             let env = &agents[0].0.env;
             anyhow::ensure!(
-                env.starts_with("dmc/"),
-                "--start {}: only dmc/<task> envs start from a state file; these learners trained on {env} (use --seed)",
+                env.starts_with("dmc/") || env.starts_with("metaworld/"),
+                "--start {}: only dmc/<task> and metaworld/<task> envs start from a state file; these learners trained on {env} (use --seed)",
                 path.display()
             );
             let text = std::fs::read_to_string(path).with_context(|| format!("--start: cannot read {}", path.display()))?;
             serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(&text).with_context(|| {
-                format!("--start {}: not a JSON object (an `actor replay` state file: qpos, qvel, act, qacc_warmstart, time, task)", path.display())
+                format!("--start {}: not a JSON object (an `actor replay` state file: qpos, qvel, qacc_warmstart, time, task, …)", path.display())
             })?;
             Some(text)
         }

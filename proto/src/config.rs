@@ -37,7 +37,7 @@ pub const PRESETS: &[(&str, &str)] =
     &[("debug", include_str!("../presets/debug.toml")), ("ci", include_str!("../presets/ci.toml")), ("quickstart", include_str!("../presets/quickstart.toml"))];
 
 /// The env families an actor can host, the part of `actor.env` before the `/`.
-const ENV_FAMILIES: &[&str] = &["toy", "minatar", "dmc"];
+const ENV_FAMILIES: &[&str] = &["toy", "minatar", "dmc", "metaworld"];
 
 /// The learner's model sizes, DreamerV3's names for them.
 const MODEL_PRESETS: &[&str] = &["size12m", "size1m", "tiny"];
@@ -134,7 +134,7 @@ pub enum ObsMode {
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActorConfig {
-    /// The environment, `<family>/<name>`. Allowed: family one of `toy`, `minatar`, `dmc`; name
+    /// The environment, `<family>/<name>`. Allowed: family one of `toy`, `minatar`, `dmc`, `metaworld`; name
     /// non-empty, of ASCII letters, digits, `_`, `-`, `.`. Default `"toy/corridor"`.
     pub env: String,
     /// What the slots observe. Allowed: `"proprio"`, `"vision"`. Default `"proprio"`.

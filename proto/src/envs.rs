@@ -30,7 +30,8 @@ const fn continuous(dim: u32) -> ActionSpec {
 }
 
 /// MinAtar's grid (10 × 10 cells, one proprio value per cell and channel); vision frames are
-/// 32 × 32 RGB. DMC vision frames are 64 × 64 RGB; agents act in [-1, 1].
+/// 32 × 32 RGB. DMC and Metaworld vision frames are 64 × 64 RGB; agents act in [-1, 1] (Metaworld:
+/// the hand's x, y, z move and the gripper; proprio is the package's 39-value observation).
 pub const SPECS: &[EnvSpec] = &[
     EnvSpec { id: "toy/corridor", proprio: vector(9), vision: None, action: discrete(2) },
     EnvSpec { id: "toy/fragile", proprio: vector(9), vision: None, action: discrete(2) },
@@ -48,6 +49,14 @@ pub const SPECS: &[EnvSpec] = &[
     EnvSpec { id: "dmc/quadruped_run", proprio: vector(78), vision: image(64), action: continuous(12) },
     EnvSpec { id: "dmc/humanoid_walk", proprio: vector(67), vision: image(64), action: continuous(21) },
     EnvSpec { id: "dmc/point_mass_maze", proprio: vector(4), vision: image(64), action: continuous(2) },
+    EnvSpec { id: "metaworld/assembly", proprio: vector(39), vision: image(64), action: continuous(4) },
+    EnvSpec { id: "metaworld/basketball", proprio: vector(39), vision: image(64), action: continuous(4) },
+    EnvSpec { id: "metaworld/button-press", proprio: vector(39), vision: image(64), action: continuous(4) },
+    EnvSpec { id: "metaworld/lever-pull", proprio: vector(39), vision: image(64), action: continuous(4) },
+    EnvSpec { id: "metaworld/peg-insert-side", proprio: vector(39), vision: image(64), action: continuous(4) },
+    EnvSpec { id: "metaworld/pick-place", proprio: vector(39), vision: image(64), action: continuous(4) },
+    EnvSpec { id: "metaworld/soccer", proprio: vector(39), vision: image(64), action: continuous(4) },
+    EnvSpec { id: "metaworld/window-open", proprio: vector(39), vision: image(64), action: continuous(4) },
 ];
 
 /// The spec of env `id`, or an error listing the known ids.

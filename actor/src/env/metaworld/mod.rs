@@ -28,13 +28,15 @@
 //!   env step, and the goal (3). After a step (not at reset) the hand and finger values are clipped
 //!   to the package's hand space and the goal to the task's goal space.
 //! - **Success** comes with each step: [`Env::success`].
+//! - **Failure**: where MuJoCo finds the state diverged (and resets it), the step's observation
+//!   and reward are NaN, so that the actor ends the episode as an env failure (`env_step`).
 //!
 //! Random numbers are our own stream; the distributions are the package's (numpy's global
 //! `np.random.uniform`, as the wrapper leaves it).
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use mujoco_rs::mujoco_c::{mj_kinematics, mj_resetData, mj_step};
+use mujoco_rs::mujoco_c::{mj_kinematics, mj_resetData, mj_step, mjtWarning};
 use mujoco_rs::wrappers::mj_model::{MjtEq, MjtObjBase};
 use mujoco_rs::wrappers::{MjData, MjModel};
 use proto::config::{ObsMode, RenderPreset};
@@ -250,6 +252,13 @@ impl Arm {
     fn kinematics(&mut self) {
         // SAFETY: model and data belong together.
         unsafe { mj_kinematics(self.data.model().ffi(), self.data.ffi_mut()) };
+    }
+
+    /// How often MuJoCo has found the state non-finite or diverging (bad positions, velocities
+    /// or accelerations) since the data was made; each time it reset the data and went on.
+    fn divergences(&self) -> i64 {
+        let w = &self.data.ffi().warning;
+        [mjtWarning::mjWARN_BADQPOS, mjtWarning::mjWARN_BADQVEL, mjtWarning::mjWARN_BADQACC].iter().map(|&k| i64::from(w[k as usize].number)).sum()
     }
 
     /// `_reset_hand`: the mocap held at `pos` with the fingers opening, 50 × `frame_skip` steps.
@@ -504,9 +513,19 @@ impl MetaworldEnv {
     }
 
     /// One env step (the package's `step`): the observation clipped, its reward and success.
+    /// Physics that went non-finite ends the episode as an env failure: MuJoCo resets its data
+    /// and warns (the package then steps on from MuJoCo's reset), we return a non-finite
+    /// observation and reward, which the actor turns into an `ENV_FAILURE` step that ends the
+    /// episode, as for DMC.
     fn env_step(&mut self, action: &[f64]) -> Evaluation {
+        let divergences = self.arm.divergences();
         self.arm.move_mocap(&action[..3]);
         self.arm.simulate(action[3]);
+        if self.arm.divergences() > divergences {
+            self.obs = [f64::NAN; OBS_DIM];
+            self.path_length += 1;
+            return Evaluation { reward: f64::NAN, success: false };
+        }
         self.path_length += 1;
         self.arm.kinematics();
         let mut obs = self.observe();
@@ -535,7 +554,8 @@ impl MetaworldEnv {
             let e = self.env_step(action);
             reward += e.reward;
             self.success |= e.success;
-            if self.path_length >= MAX_PATH_LENGTH {
+            // A failed step (NaN) ends the episode; the repeat does not step on from MuJoCo's reset.
+            if self.path_length >= MAX_PATH_LENGTH || reward.is_nan() {
                 last = true;
                 break;
             }
@@ -683,5 +703,72 @@ impl Env for MetaworldEnv {
             data.step();
         }
         Some(steps as f64 / start.elapsed().as_secs_f64().max(1e-9))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env(name: &str) -> MetaworldEnv {
+        MetaworldEnv::new(name, ObsMode::Proprio, RenderPreset::Fast).unwrap()
+    }
+
+    #[test]
+    fn an_unknown_task_lists_the_eight() {
+        let err = crate::env::make("metaworld/pick-place-v3", ObsMode::Proprio).err().expect("no such task");
+        let text = err.to_string();
+        assert!(text.contains("metaworld/pick-place-v3"), "{text}");
+        for id in IDS {
+            assert!(text.contains(id), "{text} lacks {id}");
+        }
+    }
+
+    #[test]
+    fn actions_outside_the_box_act_as_the_package_clips_them() {
+        // xyz clipped to [-1, 1] before scaling; the gripper by MuJoCo's control range, and the
+        // rewards clamp it themselves: the same steps, bit for bit.
+        let (mut a, mut b) = (env("pick-place"), env("pick-place"));
+        a.start(3);
+        b.start(3);
+        for t in 0..40 {
+            let s = if t % 2 == 0 { 1.0 } else { -1.0 };
+            let (ra, _) = a.step_f64(&[3.0 * s, -1.7 * s, 1.3, 5.0 * s]);
+            let (rb, _) = b.step_f64(&[s, -s, 1.0, s]);
+            assert_eq!(ra.to_bits(), rb.to_bits(), "t={t}");
+            assert_eq!(a.observation_f64(), b.observation_f64(), "t={t}");
+        }
+    }
+
+    #[test]
+    fn non_finite_physics_ends_the_episode_with_a_non_finite_step_and_the_next_reset_is_clean() {
+        let mut env = env("soccer");
+        let mut scratch = Vec::new();
+        env.reset_into(1, &mut scratch);
+        let (info, obs) = env.step_into(&[f32::NAN, 0.0, 0.0, 0.0], &mut scratch);
+        assert!(info.reward.is_nan() && info.is_last, "{info:?}");
+        assert!(obs.chunks_exact(4).any(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_nan()));
+        let (info, obs) = env.reset_into(2, &mut scratch);
+        assert!(info.is_first && obs.chunks_exact(4).all(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()));
+        let (info, _) = env.step_into(&[0.1, 0.0, 0.0, 0.0], &mut scratch);
+        assert!(info.reward.is_finite() && !info.is_last);
+    }
+
+    #[test]
+    fn an_episode_is_250_agent_steps_and_truncated_not_terminal() {
+        let mut env = env("button-press");
+        let mut scratch = Vec::new();
+        env.reset_into(0, &mut scratch);
+        let mut steps = 0;
+        loop {
+            let (info, _) = env.step_into(&[0.0, 0.5, 0.0, 0.0], &mut scratch);
+            steps += 1;
+            assert_eq!(info.discount, 1.0);
+            assert!(!info.is_terminal);
+            if info.is_last {
+                break;
+            }
+        }
+        assert_eq!(steps, MAX_PATH_LENGTH / ACTION_REPEAT);
     }
 }
