@@ -14,8 +14,8 @@
 //!   the package reads it before the reset's last forward pass, a replayed start after it
 //!   (`replay.rs`); the next lines check the frame the package kept (their previous frame).
 //! - Starts: the mean of each observation value over 200 resets, ours (our random stream)
-//!   against the package's (numpy's), within 5 combined standard errors; values that do not vary
-//!   must be equal within 1e-9.
+//!   against the package's (numpy's), within 5 combined standard errors (plus f32 rounding, for
+//!   values that do not vary).
 //! - Rollouts (random policy, whole episodes): `metaworld_rollouts.rs`.
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -637,6 +637,21 @@ mod tests {
     use super::*;
 
     #[test]
+    fn every_study_file_that_ships_loads_and_names_hosted_tasks() {
+        let studies = Path::new(env!("CARGO_MANIFEST_DIR")).join("studies");
+        let mut files: Vec<PathBuf> =
+            std::fs::read_dir(&studies).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|x| x == "toml")).collect();
+        files.sort();
+        assert!(files.iter().any(|f| f.ends_with("paper-metaworld.toml")), "{files:?}");
+        for file in files {
+            let dir = std::env::temp_dir().join(format!("tandem-study-files-{}-{}", std::process::id(), file.file_stem().unwrap().to_string_lossy()));
+            let study = load(&file, Some(dir.clone())).unwrap_or_else(|e| panic!("{}: {e:#}", file.display()));
+            assert!(!study.experiments.is_empty(), "{}", file.display());
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
+
+    #[test]
     fn regimes_parse_into_learner_ids_and_arguments_and_bad_ones_say_what_is_allowed() {
         let p = parse_regime("passive,view=second_half,interact=ood:1.35").unwrap();
         assert_eq!(p.id, "passive-second_half-ood_1_35");
