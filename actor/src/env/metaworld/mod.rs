@@ -502,10 +502,9 @@ impl MetaworldEnv {
         // SAFETY: model and data belong together; mj_resetData only writes into the data.
         unsafe { mj_resetData(self.arm.data.model().ffi(), self.arm.data.ffi_mut()) };
         self.reset_model();
+        // The package's `reset`: this frame is also the last.
         let mut obs = self.observe();
-        let (now, _) = obs.split_at_mut(18);
-        self.prev.copy_from_slice(now);
-        obs[18..36].copy_from_slice(&self.prev);
+        obs.copy_within(..18, 18);
         self.obs = obs;
         self.path_length = 0;
         self.success = false;
@@ -695,9 +694,8 @@ impl Env for MetaworldEnv {
             if i % FRAME_SKIP == 0 {
                 let grip = rng.uniform(-1.0, 1.0);
                 data.ctrl_mut().copy_from_slice(&[grip, -grip]);
-                let pos = &mut data.mocap_pos_mut()[mocap];
-                for k in 0..3 {
-                    pos[k] = (pos[k] + rng.uniform(-1.0, 1.0) * ACTION_SCALE).clamp(self.arm.mocap_low[k], self.arm.mocap_high[k]);
+                for (k, p) in data.mocap_pos_mut()[mocap].iter_mut().enumerate() {
+                    *p = (*p + rng.uniform(-1.0, 1.0) * ACTION_SCALE).clamp(self.arm.mocap_low[k], self.arm.mocap_high[k]);
                 }
             }
             data.step();

@@ -68,7 +68,7 @@ pub(crate) fn caging(
     let xz = |a: Vec3, b: Vec3| norm(&[a[0] - b[0], a[2] - b[2]]);
     let xz_margin = xz(init, episode.init_tcp) - xz_thresh;
     let caging_xz = long_tail(xz(tcp, obj), 0.0, xz_thresh, xz_margin);
-    let gripper_closed = action[3].max(0.0).min(1.0);
+    let gripper_closed = action[3].clamp(0.0, 1.0);
     let caged = hamacher(caging_y, caging_xz);
     let gripping = if caged > 0.97 { gripper_closed } else { 0.0 };
     let caged_and_gripping = hamacher(caged, gripping);

@@ -568,7 +568,7 @@ fn own_caging(arm: &Arm, episode: &Episode, action: &[f64], obj: Vec3, obj_radiu
     let caged = hamacher(caging_y, xz_caging(arm, episode, obj, 0.005));
     match grip {
         Grip::Hamacher => {
-            let gripper_closed = action[3].max(0.0).min(1.0);
+            let gripper_closed = action[3].clamp(0.0, 1.0);
             let gripping = if caged > 0.97 { gripper_closed } else { 0.0 };
             (hamacher(caged, gripping) + caged) / 2.0
         }
