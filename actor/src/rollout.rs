@@ -138,14 +138,20 @@ const PYTHON_STEPS: u64 = 200_000;
 /// observation `state()` as our step builds it; resets included as they come), with the bootstrap
 /// venv's interpreter.
 fn python_minatar_steps_per_second(game: &str, steps: u64, seed: u64) -> Option<f64> {
-    let exe = std::env::current_exe().ok()?;
-    let python = exe.ancestors().map(|d| d.join(".deps/venv/bin/python")).find(|p| p.exists())?;
     let script = format!(
         "import time, numpy as np\nfrom minatar import Environment\nenv = Environment('{game}')\nenv.seed({seed})\nrng = np.random.default_rng({seed})\nenv.reset()\nacts = rng.integers(0, 6, size={steps}).tolist()\nn = 0\nt = time.perf_counter()\nwhile n < {steps}:\n    for a in acts[n:n + 1000]:\n        r, done = env.act(a)\n        obs = env.state()\n        if done:\n            env.reset()\n    n += len(acts[n:n + 1000])\n    if time.perf_counter() - t > 1.0:\n        break\nprint(n / (time.perf_counter() - t))\n"
     );
-    let out = std::process::Command::new(python).args(["-c", &script]).output().ok()?;
+    python_rate(&script, "minatar")
+}
+
+/// Runs `script` with the bootstrap venv's interpreter (found above the executable) and reads the
+/// rate it prints; `None`, with a warning naming the `package` baseline, if it fails.
+fn python_rate(script: &str, package: &str) -> Option<f64> {
+    let exe = std::env::current_exe().ok()?;
+    let python = exe.ancestors().map(|d| d.join(".deps/venv/bin/python")).find(|p| p.exists())?;
+    let out = std::process::Command::new(python).args(["-c", script]).output().ok()?;
     if !out.status.success() {
-        tracing::warn!(stderr = %String::from_utf8_lossy(&out.stderr), "the Python minatar baseline failed");
+        tracing::warn!(stderr = %String::from_utf8_lossy(&out.stderr), "the Python {package} baseline failed");
         return None;
     }
     String::from_utf8_lossy(&out.stdout).trim().parse().ok()
@@ -158,18 +164,11 @@ fn python_minatar_steps_per_second(game: &str, steps: u64, seed: u64) -> Option<
 /// venv's interpreter and the package's weld data written in MuJoCo 3.17's 12-entry layout
 /// (`env::metaworld::WELD_DATA`).
 fn python_metaworld_steps_per_second(task: &str, steps: u64, seed: u64) -> Option<f64> {
-    let exe = std::env::current_exe().ok()?;
-    let python = exe.ancestors().map(|d| d.join(".deps/venv/bin/python")).find(|p| p.exists())?;
     let weld = format!("{:?}", crate::env::metaworld::WELD_DATA);
     let script = format!(
         "import time, mujoco, numpy as np\nfrom metaworld.sawyer_xyz_env import SawyerMocapBase\ndef welds(self):\n    for i in range(self.model.neq):\n        if self.model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:\n            self.model.eq_data[i] = {weld}\nSawyerMocapBase.reset_mocap_welds = welds\nfrom metaworld.env_dict import ALL_V3_ENVIRONMENTS\nnp.random.seed({seed})\nenv = ALL_V3_ENVIRONMENTS['{task}-v3']()\nenv._partially_observable = False\nenv._freeze_rand_vec = False\nenv._set_task_called = True\ndel env.sawyer_observation_space\nacts = np.random.default_rng({seed}).uniform(-1, 1, size=({steps}, 4))\nt = time.perf_counter()\nenv.reset()\nn = 0\nwhile n < {steps}:\n    for _ in range(2):\n        obs, r, term, trunc, info = env.step(acts[n])\n    n += 1\n    if trunc:\n        env.reset()\n    if n % 100 == 0 and time.perf_counter() - t > 1.0:\n        break\nprint(n / (time.perf_counter() - t))\n"
     );
-    let out = std::process::Command::new(python).args(["-c", &script]).output().ok()?;
-    if !out.status.success() {
-        tracing::warn!(stderr = %String::from_utf8_lossy(&out.stderr), "the Python metaworld baseline failed");
-        return None;
-    }
-    String::from_utf8_lossy(&out.stdout).trim().parse().ok()
+    python_rate(&script, "metaworld")
 }
 
 fn median(mut v: Vec<f64>) -> Option<f64> {

@@ -18,6 +18,8 @@ use std::process::Command;
 use actor::env::{self, Observation};
 use proto::config::ObsMode;
 
+mod common;
+
 const STEPS: usize = 50;
 const REPEAT: u32 = 2;
 const RESETS: u64 = 200;
@@ -116,13 +118,6 @@ fn replay_matches_dm_control(task: &str, start: &str) {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-fn mean_and_standard_error(rows: &[Vec<f64>], i: usize) -> (f64, f64) {
-    let n = rows.len() as f64;
-    let mean = rows.iter().map(|r| r[i]).sum::<f64>() / n;
-    let var = rows.iter().map(|r| (r[i] - mean).powi(2)).sum::<f64>() / (n - 1.0);
-    (mean, (var / n).sqrt())
-}
-
 /// Our reset distribution against dm_control's, by the mean of every observation value.
 fn starts_match_dm_control(task: &str) {
     let text = reference(&["starts", "--task", task, "--seed", "0", "--resets", &RESETS.to_string()]);
@@ -135,20 +130,8 @@ fn starts_match_dm_control(task: &str) {
             Observation::Image(_) => unreachable!("proprio"),
         })
         .collect();
-    assert_eq!(ours[0].len(), theirs[0].len(), "dmc/{task}: observation length");
-    let mut worst = (0.0f64, 0usize);
-    for i in 0..ours[0].len() {
-        let (m1, s1) = mean_and_standard_error(&ours, i);
-        let (m2, s2) = mean_and_standard_error(&theirs, i);
-        let se = (s1 * s1 + s2 * s2).sqrt();
-        // f32 observations: allow their rounding where both sides hardly vary.
-        let allowed = 5.0 * se + 1e-6 * m2.abs().max(1.0);
-        assert!((m1 - m2).abs() <= allowed, "dmc/{task} obs[{i}]: mean over {RESETS} starts {m1} (±{s1}) vs dm_control {m2} (±{s2})");
-        if se > 1e-9 && (m1 - m2).abs() / se > worst.0 {
-            worst = ((m1 - m2).abs() / se, i);
-        }
-    }
-    println!("dmc/{task}: {RESETS} starts; largest mean difference {:.2} standard errors (obs[{}])", worst.0, worst.1);
+    // f32 observations: allow their rounding where both sides hardly vary.
+    common::assert_start_means_agree(&format!("dmc/{task}"), "dm_control", &ours, &theirs, 1e-6);
 }
 
 macro_rules! reference_checks {

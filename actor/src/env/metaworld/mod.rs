@@ -22,7 +22,8 @@
 //!   wrapper's `_freeze_rand_vec = False`). As the package does, a reset runs the task's
 //!   `reset_model` twice: once from the state the last episode left, then after `mj_resetData`.
 //!   Each `reset_model` first holds the mocap at the task's hand start for 50 × 5 steps
-//!   (`_reset_hand`).
+//!   (`_reset_hand`); the first one's are skipped, since `mj_resetData` wipes what they do
+//!   (`MetaworldEnv::start`).
 //! - **Observation** (39 values, goal observable as in `MT1`): hand position (3), finger opening
 //!   (1), the task's object positions and quaternions padded to 14, the same 18 of the previous
 //!   env step, and the goal (3). After a step (not at reset) the hand and finger values are clipped
@@ -485,10 +486,12 @@ impl MetaworldEnv {
         obs
     }
 
-    /// `reset_model`: the hand to its start, then the task's placement.
-    fn reset_model(&mut self) {
+    /// `reset_model`: the hand to its start (unless `settle` is false), then the task's placement.
+    fn reset_model(&mut self, settle: bool) {
         let spec = self.task.spec();
-        self.episode.init_tcp = self.arm.reset_hand(spec.hand_init_pos);
+        if settle {
+            self.episode.init_tcp = self.arm.reset_hand(spec.hand_init_pos);
+        }
         let rng = &mut self.rng;
         let mut draw = || spec.random_low.iter().zip(spec.random_high).map(|(&lo, &hi)| rng.uniform(lo, hi)).collect::<Vec<f64>>();
         self.task.reset_model(&mut self.arm, &mut self.episode, &mut draw);
@@ -496,12 +499,20 @@ impl MetaworldEnv {
 
     /// The package's `reset`: `reset_model` from where the last episode ended, `mj_resetData`,
     /// `reset_model` again; the observation with this frame as the last.
+    ///
+    /// Of the first `reset_model` only its draws and model fields outlive `mj_resetData` (and its
+    /// model fields depend on its draws alone), so its 250 settling steps are skipped: a twelfth
+    /// of an episode's physics, with the same start bit for bit (`the_first_reset_model_s_settling_changes_nothing`).
     fn start(&mut self, seed: u64) {
+        self.start_settling_first(seed, false);
+    }
+
+    fn start_settling_first(&mut self, seed: u64, settle_first: bool) {
         self.rng = Rng::new(seed);
-        self.reset_model();
+        self.reset_model(settle_first);
         // SAFETY: model and data belong together; mj_resetData only writes into the data.
         unsafe { mj_resetData(self.arm.data.model().ffi(), self.arm.data.ffi_mut()) };
-        self.reset_model();
+        self.reset_model(true);
         // The package's `reset`: this frame is also the last.
         let mut obs = self.observe();
         obs.copy_within(..18, 18);
@@ -710,6 +721,30 @@ mod tests {
 
     fn env(name: &str) -> MetaworldEnv {
         MetaworldEnv::new(name, ObsMode::Proprio, RenderPreset::Fast).unwrap()
+    }
+
+    #[test]
+    fn the_first_reset_model_s_settling_changes_nothing() {
+        // Resets from the end of an episode and from mid-episode, with and without the first
+        // `reset_model`'s 250 settling steps: the same start, bit for bit, then the same steps.
+        for id in IDS {
+            let task = id.strip_prefix("metaworld/").unwrap();
+            let (mut full, mut skipped) = (env(task), env(task));
+            for (round, seed) in [11u64, 12, 13].into_iter().enumerate() {
+                full.start_settling_first(seed, true);
+                skipped.start_settling_first(seed, false);
+                assert_eq!(full.observation_f64(), skipped.observation_f64(), "{id} seed {seed}: reset observation");
+                assert_eq!(full.arm.data.qpos(), skipped.arm.data.qpos(), "{id} seed {seed}: qpos");
+                assert_eq!(full.arm.data.qacc_warmstart(), skipped.arm.data.qacc_warmstart(), "{id} seed {seed}");
+                assert_eq!(full.episode, skipped.episode, "{id} seed {seed}: episode constants");
+                for t in 0..(40 + 100 * round) {
+                    let a = [(t as f64 * 0.7).sin(), (t as f64 * 0.3).cos(), 0.5 - (t % 3) as f64 * 0.5, 1.0 - (t % 2) as f64 * 2.0];
+                    let (rf, _) = full.step_f64(&a);
+                    let (rs, _) = skipped.step_f64(&a);
+                    assert_eq!((rf.to_bits(), full.observation_f64()), (rs.to_bits(), skipped.observation_f64()), "{id} seed {seed} t={t}");
+                }
+            }
+        }
     }
 
     #[test]

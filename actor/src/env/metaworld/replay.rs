@@ -21,7 +21,7 @@ use std::path::Path;
 use mujoco_rs::mujoco_c::mj_resetData;
 use serde::Deserialize;
 
-use super::{Field, MetaworldEnv, OBS_DIM};
+use super::{Episode, Field, MetaworldEnv, OBS_DIM};
 use crate::env::dmc::replay::{exact, exact_task, exact_vec, read_json, Actions, ReplayError, Values};
 use crate::env::EnvError;
 
@@ -57,65 +57,17 @@ fn three(what: &str, v: &[f64]) -> Result<[f64; 3], String> {
     <[f64; 3]>::try_from(v).map_err(|_| format!("{what} needs 3 values, got {}", v.len()))
 }
 
-/// Puts `env` into `start` (see the module's documentation), as if a reset had produced it.
+/// Puts `env` into `start` (see the module's documentation), as if a reset had produced it. A
+/// start that does not fit is refused before anything changes.
 pub(super) fn apply(env: &mut MetaworldEnv, start: &StartState) -> Result<(), String> {
-    let id = format!("metaworld/{}", env.name);
-    let d = &env.arm.data;
-    for (what, got, want) in [
-        ("qpos", start.qpos.len(), d.qpos().len()),
-        ("qvel", start.qvel.len(), d.qvel().len()),
-        ("qacc_warmstart", start.qacc_warmstart.len(), d.qacc_warmstart().len()),
-        ("mocap_pos", start.mocap_pos.len(), 3),
-        ("mocap_quat", start.mocap_quat.len(), 4),
-        ("prev_obs", start.prev_obs.len(), 18),
-        ("ctrl", start.ctrl.len(), if start.ctrl.is_empty() { 0 } else { d.ctrl().len() }),
-    ] {
-        if got != want {
-            return Err(format!("{what} has {got} values; {id} needs {want}"));
-        }
-    }
-    let fields = env.task.fields();
-    let extra = env.task.extra();
-    for (group, elements) in &start.task {
-        for name in elements.keys() {
-            let known = match group.as_str() {
-                "episode" => {
-                    ["obj_init_pos", "target_pos", "init_tcp", "init_left_pad", "init_right_pad"].contains(&name.as_str())
-                        || extra.is_some_and(|(n, _)| n == name)
-                }
-                g => fields.iter().any(|(f, n)| f.key() == g && n == name),
-            };
-            if !known {
-                return Err(format!(
-                    "{id} does not set {group}[{name:?}]; it sets {fields:?} and the episode constants obj_init_pos, target_pos, init_tcp{}",
-                    extra.map(|(n, _)| format!(", {n}")).unwrap_or_default()
-                ));
-            }
-        }
-    }
-    let get = |group: &str, name: &str| {
-        start.task.get(group).and_then(|m| m.get(name)).ok_or_else(|| format!("the start state's task object lacks {group}[{name:?}]"))
-    };
-    for &(field, name) in fields {
-        let pos = three(&format!("{}[{name:?}]", field.key()), get(field.key(), name)?)?;
-        let element = env.arm.id(field.object(), name)?;
+    let (fields, episode) = check(env, start)?;
+    for (field, element, pos) in fields {
         match field {
             Field::BodyPos => env.arm.set_body_pos(element, pos),
             Field::SitePos => env.arm.set_site_pos(element, pos),
         }
     }
-    let episode = &mut env.episode;
-    episode.obj_init_pos = three("obj_init_pos", get("episode", "obj_init_pos")?)?;
-    episode.target_pos = three("target_pos", get("episode", "target_pos")?)?;
-    episode.init_tcp = three("init_tcp", get("episode", "init_tcp")?)?;
-    episode.extra = [0.0; 3];
-    if let Some((name, n)) = extra {
-        let v = get("episode", name)?;
-        if v.len() != n {
-            return Err(format!("episode[{name:?}] needs {n} values, got {}", v.len()));
-        }
-        episode.extra[..n].copy_from_slice(v);
-    }
+    env.episode = episode;
     let mocap = env.arm.mocap;
     // SAFETY: model and data belong together; mj_resetData only writes into the data.
     unsafe { mj_resetData(env.arm.data.model().ffi(), env.arm.data.ffi_mut()) };
@@ -136,6 +88,68 @@ pub(super) fn apply(env: &mut MetaworldEnv, start: &StartState) -> Result<(), St
     env.success = false;
     env.render();
     Ok(())
+}
+
+/// A task's model field to set: which, the element's id, the values.
+type FieldValue = (Field, usize, [f64; 3]);
+
+/// Checks `start` against `env`'s model and task: every length, and every field and constant
+/// named (none unknown, none missing). Returns the model fields to set and the episode.
+fn check(env: &MetaworldEnv, start: &StartState) -> Result<(Vec<FieldValue>, Episode), String> {
+    let id = format!("metaworld/{}", env.name);
+    let d = &env.arm.data;
+    for (what, got, want) in [
+        ("qpos", start.qpos.len(), d.qpos().len()),
+        ("qvel", start.qvel.len(), d.qvel().len()),
+        ("qacc_warmstart", start.qacc_warmstart.len(), d.qacc_warmstart().len()),
+        ("mocap_pos", start.mocap_pos.len(), 3),
+        ("mocap_quat", start.mocap_quat.len(), 4),
+        ("prev_obs", start.prev_obs.len(), 18),
+        ("ctrl", start.ctrl.len(), if start.ctrl.is_empty() { 0 } else { d.ctrl().len() }),
+    ] {
+        if got != want {
+            return Err(format!("{what} has {got} values; {id} needs {want}"));
+        }
+    }
+    let (fields, extra) = (env.task.fields(), env.task.extra());
+    for (group, elements) in &start.task {
+        for name in elements.keys() {
+            let known = match group.as_str() {
+                "episode" => {
+                    ["obj_init_pos", "target_pos", "init_tcp", "init_left_pad", "init_right_pad"].contains(&name.as_str())
+                        || extra.is_some_and(|(n, _)| n == name)
+                }
+                g => fields.iter().any(|(f, n)| f.key() == g && n == name),
+            };
+            if !known {
+                return Err(format!(
+                    "{id} does not set {group}[{name:?}]; it sets {fields:?} and the episode constants obj_init_pos, target_pos, init_tcp{}",
+                    extra.map(|(n, _)| format!(", {n}")).unwrap_or_default()
+                ));
+            }
+        }
+    }
+    let get = |group: &str, name: &str| {
+        start.task.get(group).and_then(|m| m.get(name)).ok_or_else(|| format!("the start state's task object lacks {group}[{name:?}]"))
+    };
+    let values = fields
+        .iter()
+        .map(|&(field, name)| Ok((field, env.arm.id(field.object(), name)?, three(&format!("{}[{name:?}]", field.key()), get(field.key(), name)?)?)))
+        .collect::<Result<Vec<_>, String>>()?;
+    let mut episode = Episode {
+        obj_init_pos: three("obj_init_pos", get("episode", "obj_init_pos")?)?,
+        target_pos: three("target_pos", get("episode", "target_pos")?)?,
+        init_tcp: three("init_tcp", get("episode", "init_tcp")?)?,
+        extra: [0.0; 3],
+    };
+    if let Some((name, n)) = extra {
+        let v = get("episode", name)?;
+        if v.len() != n {
+            return Err(format!("episode[{name:?}] needs {n} values, got {}", v.len()));
+        }
+        episode.extra[..n].copy_from_slice(v);
+    }
+    Ok((values, episode))
 }
 
 /// Replays `actions` on `env` (`metaworld/<task>`) from `state`, `repeat` env steps per action,
@@ -160,4 +174,45 @@ pub fn replay(env: &str, state: &Path, actions: &Path, repeat: u32, out: &mut im
         writeln!(out, "{}", line(index + 1, reward, mw.succeeded(), mw.observation_f64()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use proto::config::{ObsMode, RenderPreset};
+
+    use super::*;
+
+    #[test]
+    fn a_start_that_does_not_fit_is_refused_by_name_before_anything_changes() {
+        let mut env = MetaworldEnv::new("pick-place", ObsMode::Proprio, RenderPreset::Fast).unwrap();
+        let d = &env.arm.data;
+        let good = serde_json::json!({
+            "qpos": d.qpos(), "qvel": d.qvel(), "qacc_warmstart": d.qacc_warmstart(), "time": 0.0,
+            "mocap_pos": [0.0, 0.6, 0.2], "mocap_quat": [1.0, 0.0, 1.0, 0.0], "prev_obs": vec![0.0; 18],
+            "task": {"site_pos": {"goal": [0.0, 0.85, 0.1]},
+                     "episode": {"obj_init_pos": [0.0, 0.6, 0.02], "target_pos": [0.0, 0.85, 0.1], "init_tcp": [0.0, 0.6, 0.2]}},
+        });
+        let parse = |v: &serde_json::Value| serde_json::from_value::<StartState>(v.clone()).unwrap();
+        env.set_start(&parse(&good)).unwrap();
+        assert_eq!(&env.observation_f64()[36..], &[0.0, 0.85, 0.1], "the goal comes from the start");
+        let before = *env.observation_f64();
+        let mut short = good.clone();
+        short["qpos"].as_array_mut().unwrap().pop();
+        let mut unknown = good.clone();
+        unknown["task"]["body_pos"] = serde_json::json!({"peg": [0.0, 0.0, 0.0]});
+        let mut missing = good.clone();
+        missing["task"]["episode"].as_object_mut().unwrap().remove("target_pos");
+        let mut wrong = good.clone();
+        wrong["task"]["site_pos"]["goal"] = serde_json::json!([0.0, 0.85]);
+        for (bad, says) in [
+            (short, "qpos has"),
+            (unknown, "does not set body_pos[\"peg\"]"),
+            (missing, "lacks episode[\"target_pos\"]"),
+            (wrong, "site_pos[\"goal\"] needs 3 values"),
+        ] {
+            let err = env.set_start(&parse(&bad)).unwrap_err();
+            assert!(err.contains(says), "{err}");
+            assert_eq!(env.observation_f64(), &before, "a refused start changes nothing");
+        }
+    }
 }
