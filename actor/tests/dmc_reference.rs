@@ -28,15 +28,9 @@ fn manifest() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn python() -> PathBuf {
-    let python = manifest().join("../.deps/venv/bin/python");
-    assert!(python.is_file(), "no Python at {}: run deploy/bootstrap (it installs dm_control 1.0.50)", python.display());
-    python
-}
-
 /// Runs the reference script and returns its stdout.
 fn reference(args: &[&str]) -> String {
-    let out = Command::new(python())
+    let out = Command::new(common::python("dm_control 1.0.50"))
         .arg(manifest().join("tests/dmc_reference.py"))
         .args(args)
         .arg("--maze-xml")
@@ -49,10 +43,7 @@ fn reference(args: &[&str]) -> String {
 }
 
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tandem-dmc-reference-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::scratch("dmc-reference", name)
 }
 
 #[derive(Debug)]

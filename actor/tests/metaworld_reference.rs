@@ -31,24 +31,19 @@ fn manifest() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn python() -> PathBuf {
-    let python = manifest().join("../.deps/venv/bin/python");
-    assert!(python.is_file(), "no Python at {}: run deploy/bootstrap (it installs metaworld 3.1.1)", python.display());
-    python
-}
-
 /// Runs the reference script and returns its stdout.
 fn reference(args: &[&str]) -> String {
-    let out = Command::new(python()).arg(manifest().join("tests/metaworld_reference.py")).args(args).output().expect("the venv's Python starts");
+    let out = Command::new(common::python("metaworld 3.1.1"))
+        .arg(manifest().join("tests/metaworld_reference.py"))
+        .args(args)
+        .output()
+        .expect("the venv's Python starts");
     assert!(out.status.success(), "metaworld_reference.py {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8(out.stdout).expect("UTF-8 output")
 }
 
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tandem-metaworld-reference-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::scratch("metaworld-reference", name)
 }
 
 #[derive(Debug)]

@@ -11,6 +11,8 @@ use std::process::Command;
 
 use proto::config::{ObsMode, RenderPreset};
 
+mod common;
+
 const EPISODES: u64 = 200;
 
 fn manifest() -> &'static Path {
@@ -19,9 +21,7 @@ fn manifest() -> &'static Path {
 
 /// The package's episodes: (return, any success, final success) each.
 fn package_episodes(task: &str) -> Vec<(f64, bool, bool)> {
-    let python = manifest().join("../.deps/venv/bin/python");
-    assert!(python.is_file(), "no Python at {}: run deploy/bootstrap (it installs metaworld 3.1.1)", python.display());
-    let out = Command::new(python)
+    let out = Command::new(common::python("metaworld 3.1.1"))
         .arg(manifest().join("tests/metaworld_reference.py"))
         .args(["rollouts", "--task", task, "--seed", "0", "--episodes", &EPISODES.to_string()])
         .output()

@@ -21,6 +21,8 @@ use actor::env::{self, Observation};
 use proto::config::{ObsMode, RenderPreset};
 use proto::control::ObsSpec;
 
+mod common;
+
 const MAX_ABS: u8 = 2;
 const MAX_DIFFERING: f64 = 0.01;
 
@@ -29,17 +31,16 @@ fn manifest() -> &'static Path {
 }
 
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("tandem-metaworld-vision-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::scratch("metaworld-vision", name)
 }
 
 fn reference(args: &[&str]) -> String {
-    let python = manifest().join("../.deps/venv/bin/python");
-    assert!(python.is_file(), "no Python at {}: run deploy/bootstrap (it installs metaworld 3.1.1)", python.display());
-    let run =
-        Command::new(python).arg(manifest().join("tests/metaworld_vision.py")).args(args).env("MUJOCO_GL", "egl").output().expect("the venv's Python starts");
+    let run = Command::new(common::python("metaworld 3.1.1"))
+        .arg(manifest().join("tests/metaworld_vision.py"))
+        .args(args)
+        .env("MUJOCO_GL", "egl")
+        .output()
+        .expect("the venv's Python starts");
     assert!(run.status.success(), "metaworld_vision.py {args:?} failed:\n{}", String::from_utf8_lossy(&run.stderr));
     String::from_utf8(run.stdout).expect("UTF-8 output")
 }

@@ -220,38 +220,7 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
         let s = finish(learner(&exp, id, "passive", &args), Duration::from_secs(600));
         assert_eq!(s["resumed"], id == "pfixed", "{s}");
         let own = stop(own);
-        let lines = assert_eval_lines(&exp, id);
-        let collections = s["collections"].as_u64().unwrap();
-        // A collection is 200 env actions (50 per slot); the steps it stores add the episode
-        // starts: the first of each slot and one after each episode end (a corridor episode
-        // takes at least 7 actions: at most 1 + 7 per slot).
-        let added = s["self_generated_steps"].as_u64().unwrap();
-        // pfixed: a collection the kill cut short counts the steps it stored (and is not taken
-        // again after the resume), so one collection may be short.
-        let least = 204 * (collections - u64::from(id == "pfixed" && collections > 0));
-        assert!((least..=232 * collections).contains(&added), "{id}: {s}");
-        // Env actions: learner.collect_steps (200) per collection, the paper's 2K (the cut-short
-        // one of pfixed counts the actions the resumed learner saw).
-        let actions = s["self_generated_actions"].as_u64().unwrap();
-        match id {
-            "pfixed" => assert!(actions <= 200 * collections, "{id}: {s}"),
-            _ => assert_eq!(actions, 200 * collections, "{id}: {s}"),
-        }
-        assert_eq!(own["train_steps"].as_u64(), Some(added), "{id}: only collections use train slots: {own}");
-        assert_eq!(dataset_steps(&exp, id).unwrap_or(0), added, "{id}: collections go into its own dataset");
-        assert_eq!(s["updates"].as_u64(), Some(updates), "{id}: {s}");
-        match interact {
-            "ood:0" => {
-                assert_eq!(collections as usize, lines.len() - 1, "{id}: a collection after every evaluation but the final one: {lines:?}");
-                assert!(lines[..lines.len() - 1].iter().all(|l| l["collect"] == true && l["decided_by"] == "ood_ratio"), "{lines:?}");
-                assert!(lines.last().unwrap().get("decided_by").is_none(), "the last evaluation decides nothing");
-                let pct = lines.last().unwrap()["self_generated_pct"].as_f64().unwrap();
-                assert!((pct - 100.0 * added as f64 / stored as f64).abs() < 1e-9, "{pct}");
-            }
-            "ood:inf" => assert_eq!(collections, 0, "{id}: {lines:?}"),
-            "offline:0" | "offline:inf" => assert_offline_checks(&exp, id, interact == "offline:0", collections, &lines),
-            _ => assert!(collections >= 1, "{id}: {s}"),
-        }
+        assert_collections(&exp, id, interact, &s, &own, updates, stored);
     }
     let ev = stop(ev);
     assert_eq!(ev["train_steps"], 0, "offline learners hold no train lease outside collections: {ev}");
@@ -273,6 +242,45 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     stop(ev);
     server.interrupt();
     server.finish(Duration::from_secs(30));
+}
+
+/// What a Passive learner with interaction `interact` (summary `s`, its own actor's summary `own`)
+/// collected: 200 env actions per collection, stored in its own dataset and nowhere else, as many
+/// updates as the Active, and collections where its trigger says (`ood:0` after every evaluation
+/// but the last, `ood:inf` never, `offline:*` see `assert_offline_checks`).
+fn assert_collections(exp: &Experiment, id: &str, interact: &str, s: &serde_json::Value, own: &serde_json::Value, updates: u64, stored: u64) {
+    let lines = assert_eval_lines(exp, id);
+    let collections = s["collections"].as_u64().unwrap();
+    // A collection is 200 env actions (50 per slot); the steps it stores add the episode
+    // starts: the first of each slot and one after each episode end (a corridor episode
+    // takes at least 7 actions: at most 1 + 7 per slot).
+    let added = s["self_generated_steps"].as_u64().unwrap();
+    // pfixed: a collection the kill cut short counts the steps it stored (and is not taken
+    // again after the resume), so one collection may be short.
+    let least = 204 * (collections - u64::from(id == "pfixed" && collections > 0));
+    assert!((least..=232 * collections).contains(&added), "{id}: {s}");
+    // Env actions: learner.collect_steps (200) per collection, the paper's 2K (the cut-short
+    // one of pfixed counts the actions the resumed learner saw).
+    let actions = s["self_generated_actions"].as_u64().unwrap();
+    match id {
+        "pfixed" => assert!(actions <= 200 * collections, "{id}: {s}"),
+        _ => assert_eq!(actions, 200 * collections, "{id}: {s}"),
+    }
+    assert_eq!(own["train_steps"].as_u64(), Some(added), "{id}: only collections use train slots: {own}");
+    assert_eq!(dataset_steps(exp, id).unwrap_or(0), added, "{id}: collections go into its own dataset");
+    assert_eq!(s["updates"].as_u64(), Some(updates), "{id}: {s}");
+    match interact {
+        "ood:0" => {
+            assert_eq!(collections as usize, lines.len() - 1, "{id}: a collection after every evaluation but the final one: {lines:?}");
+            assert!(lines[..lines.len() - 1].iter().all(|l| l["collect"] == true && l["decided_by"] == "ood_ratio"), "{lines:?}");
+            assert!(lines.last().unwrap().get("decided_by").is_none(), "the last evaluation decides nothing");
+            let pct = lines.last().unwrap()["self_generated_pct"].as_f64().unwrap();
+            assert!((pct - 100.0 * added as f64 / stored as f64).abs() < 1e-9, "{pct}");
+        }
+        "ood:inf" => assert_eq!(collections, 0, "{id}: {lines:?}"),
+        "offline:0" | "offline:inf" => assert_offline_checks(exp, id, interact == "offline:0", collections, &lines),
+        _ => assert!(collections >= 1, "{id}: {s}"),
+    }
 }
 
 /// An `offline:0` (`always`) or `offline:inf` learner's checks: a check every 250 env steps, each

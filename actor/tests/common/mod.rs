@@ -1,5 +1,25 @@
-//! What the reference checks share: comparing two sets of episode starts by the mean of every
-//! observation value.
+//! What the reference checks share: the bootstrap venv's Python, scratch folders, and comparing
+//! two sets of episode starts by the mean of every observation value.
+// Each test binary that includes this module uses part of it.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+/// The bootstrap venv's Python, which `installs` the reference package (for the message when it
+/// is missing).
+pub fn python(installs: &str) -> PathBuf {
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.deps/venv/bin/python");
+    assert!(python.is_file(), "no Python at {}: run deploy/bootstrap (it installs {installs})", python.display());
+    python
+}
+
+/// A new empty folder `tandem-<test>-<pid>-<name>` in the temp folder.
+pub fn scratch(test: &str, name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("tandem-{test}-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
 
 fn mean_and_standard_error(rows: &[Vec<f64>], i: usize) -> (f64, f64) {
     let n = rows.len() as f64;

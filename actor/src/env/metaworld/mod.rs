@@ -418,7 +418,6 @@ pub struct MetaworldEnv {
     obs: [f64; OBS_DIM],
     /// Whether the last agent step succeeded.
     success: bool,
-    action: [f64; 4],
     camera: Option<Camera>,
     frame: Vec<u8>,
 }
@@ -461,7 +460,6 @@ impl MetaworldEnv {
             prev: [0.0; 18],
             obs: [0.0; OBS_DIM],
             success: false,
-            action: [0.0; 4],
             camera,
             frame: vec![0; IMAGE_SIZE * IMAGE_SIZE * 3],
         };
@@ -650,8 +648,7 @@ impl Env for MetaworldEnv {
     }
 
     fn step(&mut self, action: &[f32]) -> Step {
-        self.action = Self::agent_action(action);
-        let (reward, last) = self.step_f64(&self.action.clone());
+        let (reward, last) = self.step_f64(&Self::agent_action(action));
         self.record(reward, false, last)
     }
 
@@ -670,8 +667,7 @@ impl Env for MetaworldEnv {
     }
 
     fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
-        self.action = Self::agent_action(action);
-        let (reward, last) = self.step_f64(&self.action.clone());
+        let (reward, last) = self.step_f64(&Self::agent_action(action));
         self.write_observation(scratch);
         (Self::info(reward, false, last), scratch)
     }
