@@ -8,6 +8,7 @@ use proto::control::{ActionSpec, ObsSpec};
 
 pub mod corridor;
 pub mod dmc;
+pub mod maze;
 pub mod metaworld;
 pub mod minatar;
 
@@ -143,7 +144,7 @@ pub enum EnvError {
 
 /// Env ids this build can host.
 pub fn available() -> Vec<&'static str> {
-    let mut ids = vec!["toy/corridor", "toy/fragile"];
+    let mut ids = vec!["toy/corridor", "toy/fragile", "toy/maze"];
     ids.extend_from_slice(minatar::IDS);
     ids.extend_from_slice(dmc::IDS);
     ids.extend_from_slice(metaworld::IDS);
@@ -166,6 +167,10 @@ pub fn make_with(id: &str, obs: ObsMode, render: RenderPreset) -> Result<Box<dyn
         },
         Some(("toy", "fragile")) => match obs {
             ObsMode::Proprio => Ok(Box::new(corridor::Fragile::default())),
+            ObsMode::Vision => Err(EnvError::UnsupportedObs { id: id.into(), mode: obs, supported: "proprio" }),
+        },
+        Some(("toy", "maze")) => match obs {
+            ObsMode::Proprio => Ok(Box::new(maze::Maze::default())),
             ObsMode::Vision => Err(EnvError::UnsupportedObs { id: id.into(), mode: obs, supported: "proprio" }),
         },
         Some(("minatar", name)) => minatar::make(name, obs).unwrap_or_else(|| Err(unknown())),
