@@ -35,7 +35,7 @@ const fn continuous(dim: u32) -> ActionSpec {
 pub const SPECS: &[EnvSpec] = &[
     EnvSpec { id: "toy/corridor", proprio: vector(9), vision: None, action: discrete(2) },
     EnvSpec { id: "toy/fragile", proprio: vector(9), vision: None, action: discrete(2) },
-    EnvSpec { id: "toy/maze", proprio: vector(82), vision: None, action: discrete(4) },
+    EnvSpec { id: "toy/maze", proprio: vector(31), vision: None, action: discrete(4) },
     EnvSpec { id: "minatar/asterix", proprio: vector(400), vision: image(32), action: discrete(6) },
     EnvSpec { id: "minatar/breakout", proprio: vector(400), vision: image(32), action: discrete(6) },
     EnvSpec { id: "minatar/freeway", proprio: vector(700), vision: image(32), action: discrete(6) },
@@ -85,6 +85,6 @@ mod tests {
         let err = spec("dmc/cheetah_fly").unwrap_err();
         assert!(err.contains("dmc/cheetah_fly") && err.contains("dmc/cheetah_run"), "{err}");
         assert!(spec("toy/corridor").unwrap().has_obs(&ObsSpec::Vector { dim: 9 }));
-        assert!(spec("toy/maze").unwrap().has_obs(&ObsSpec::Vector { dim: 82 }));
+        assert!(spec("toy/maze").unwrap().has_obs(&ObsSpec::Vector { dim: 31 }));
     }
 }

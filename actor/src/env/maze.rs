@@ -12,78 +12,70 @@
 //!   still counts).
 //! - Observation: the one-hot of the agent's cell over all `WIDTH * HEIGHT` cells (row-major, index
 //!   `y * WIDTH + x`; wall cells are never set), then the fraction of time left
-//!   `(TIME_LIMIT - t) / TIME_LIMIT`, as the corridor's: `WIDTH * HEIGHT + 1` = 82 values.
+//!   `(TIME_LIMIT - t) / TIME_LIMIT`, as the corridor's: `WIDTH * HEIGHT + 1` = 31 values.
 //! - `reset` always starts on `S` (the seed is not used). Stepping after `is_last` changes nothing
 //!   and returns the last observation with reward 0; call `reset`.
 //!
-//! **Why this shape.** The hypothesis under study: offline model-based RL degrades when the state
-//! space is much larger than what a converged online agent's data covers, and the goal is sparse.
-//! A converged online agent walks the shortest path and ends the episode at `G`, so its late data
-//! holds almost only the path's cells; the cells off the path stay reachable, but it has stopped
+//! **Why this shape.** The hypothesis under study (paper Sec. 4.1): offline model-based RL degrades
+//! when the state space is larger than what a converged online agent's data covers, and the goal is
+//! sparse. A converged online agent walks a shortest path and ends the episode at `G`, so its late
+//! data holds almost only the path's cells; the cells off it stay reachable, but it has stopped
 //! visiting them. An offline agent trained on those data whose policy drifts by one wrong turn
-//! leaves the path and meets states its world model has (almost) never seen. The layout is built
-//! so that this can happen everywhere along the way:
-//! - The free cells form a tree (no loops), so the shortest path from `S` to `G` is unique and
-//!   "off the path" is well defined: [`SHORTEST_PATH`] = 16 moves (17 cells), and 32 of the 49
-//!   free cells (65 %) lie off it.
-//! - Five dead-end branches leave the path, with [`DEAD_ENDS`] = 6 dead ends in all: a 6-cell
-//!   corridor right at `S` (the first wrong turn an agent can take) and a 2-cell one 2 moves
-//!   later; a 16-cell region with two dead ends halfway (10 moves from `S`), the bulk of the
-//!   unvisited states; and two 4-cell branches 4 and 2 moves before `G`, where a drifting policy
-//!   can still miss the goal at the last turns.
-//! - `G` is itself a dead end (one free neighbour), so no free cell lies beyond the goal: every
-//!   free cell can be visited within an episode.
-//! - The reward is sparse (only at `G`) but must be findable by chance, or no agent learns
-//!   anything. With [`TIME_LIMIT`] = 300 a uniformly random policy reaches `G` in 9.44 % of
-//!   episodes, measured over 20,000 episodes (1,888 reached `G`; [`proto::rng::SplitMix64`] seed
-//!   `0x6d617a65`, standard error 0.21 %); the exact rate, from the walk's distribution over the
-//!   cells propagated step by step, is 9.48 %. Both are checked by
-//!   `a_random_policy_reaches_the_goal_in_about_one_episode_in_ten`. That is inside the band of
-//!   5–20 % the design asked for, while the optimal policy
-//!   needs 16 steps, so a random policy's episodes are long and cover the whole maze.
+//! leaves the path and meets states its world model has seen only in the early, exploratory data.
+//! - The first wrong turn is at `S` itself: right, into a 5-cell branch ending in a dead end at
+//!   (4, 1); a second dead end, (0, 4), hangs off the middle of the path.
+//! - From (1, 3) on there are two routes of equal length to `G` (a loop of 8 cells, and a square
+//!   of 4 before `G`), so the
+//!   Active's data ends up concentrated on whichever one its policy settles on.
+//! - Shortest path [`SHORTEST_PATH`] = 9 moves; 20 free cells, 6 of them on no shortest path.
+//! - The reward is sparse (only at `G`) but must be findable by chance, or no agent learns anything
+//!   at CPU scale: a uniformly random policy reaches `G` within [`TIME_LIMIT`] = 50 steps in 10.0 %
+//!   of episodes (exact, from the walk's distribution over the cells; 10.2 % in 20,000 Monte Carlo
+//!   episodes of seed `0x6d617a65`; both checked in
+//!   `a_random_policy_reaches_the_goal_in_about_one_episode_in_ten`), about 2 goal visits per
+//!   1000 random steps — the rate of `toy/corridor` (2.0), which the `tiny` agent solves in under
+//!   2000 env steps.
+//!
+//! The first layout tried (variant v1, docs/results.md) was a 9 × 9 tree with a 16-move path and
+//! a 300-step limit: its goal rate per random step is 6 times lower, and no Active pilot learned it
+//! within 8000 env steps.
 //!
 //! ```text
-//! S......#.
-//! .#######.
-//! .......#.
-//! .#####.#.
-//! .#.......
-//! ##.#####.
-//! ...#.#...
-//! .#.#.#.#.
-//! .#...#.#G
+//! S...#
+//! .##..
+//! ..###
+//! #...#
+//! ..#..
+//! #...G
 //! ```
 //!
-//! Shortest path: down 2, right 6, down 2, right 2, down 4.
+//! A shortest path: down 2, right, down, right 2, down, right, down.
 use proto::control::{ActionSpec, ObsSpec};
 
 use super::{Env, Observation, Step};
 
-pub const WIDTH: usize = 9;
-pub const HEIGHT: usize = 9;
-pub const TIME_LIMIT: u32 = 300;
+pub const WIDTH: usize = 5;
+pub const HEIGHT: usize = 6;
+pub const TIME_LIMIT: u32 = 50;
 
 /// The maze, row by row from the top (`y` = 0): `#` wall, `.` free, `S` start, `G` goal.
 pub const LAYOUT: [&str; HEIGHT] = [
-    "S......#.", //
-    ".#######.", //
-    ".......#.", //
-    ".#####.#.", //
-    ".#.......", //
-    "##.#####.", //
-    "...#.#...", //
-    ".#.#.#.#.", //
-    ".#...#.#G", //
+    "S...#", //
+    ".##..", //
+    "..###", //
+    "#...#", //
+    "..#..", //
+    "#...G", //
 ];
 
 /// The start cell `S`, as (x, y).
 pub const START: (usize, usize) = (0, 0);
 /// The goal cell `G`, as (x, y).
-pub const GOAL: (usize, usize) = (8, 8);
-/// Moves on the (unique) shortest path from [`START`] to [`GOAL`].
-pub const SHORTEST_PATH: u32 = 16;
+pub const GOAL: (usize, usize) = (4, 5);
+/// Moves on a shortest path from [`START`] to [`GOAL`].
+pub const SHORTEST_PATH: u32 = 9;
 /// Free cells other than `S` and `G` with a single free neighbour.
-pub const DEAD_ENDS: usize = 6;
+pub const DEAD_ENDS: usize = 2;
 
 /// The maze's rows ([`LAYOUT`]).
 pub fn layout() -> &'static [&'static str] {
@@ -248,10 +240,27 @@ mod tests {
         Maze { cell, t, over: false }
     }
 
+    /// BFS distances from `S` (not through `G`: entering it ends the episode).
+    fn distances(from: (usize, usize)) -> std::collections::HashMap<(usize, usize), u32> {
+        let mut dist = std::collections::HashMap::from([(from, 0)]);
+        let mut queue = VecDeque::from([from]);
+        while let Some(c) = queue.pop_front() {
+            if c == GOAL && from != GOAL {
+                continue;
+            }
+            for n in neighbours(c) {
+                if !dist.contains_key(&n) {
+                    dist.insert(n, dist[&c] + 1);
+                    queue.push_back(n);
+                }
+            }
+        }
+        dist
+    }
+
     #[test]
     fn the_layout_parses_with_one_start_one_goal_and_every_free_cell_reachable() {
         assert_eq!(layout().len(), HEIGHT);
-        const { assert!(WIDTH * HEIGHT <= 100) };
         for row in layout() {
             assert_eq!(row.len(), WIDTH, "rectangular: {row:?}");
             assert!(row.bytes().all(|b| b"#.SG".contains(&b)), "{row:?}");
@@ -262,45 +271,30 @@ mod tests {
         assert_eq!(find(b'S'), vec![START]);
         assert_eq!(find(b'G'), vec![GOAL]);
         let free = free_cells();
-        assert_eq!(free.len(), 49);
-        let reached = bfs();
-        assert_eq!(reached.len(), free.len(), "every free cell is reachable from S without passing G");
-        assert_eq!(neighbours(GOAL).len(), 1, "G is a dead end: nothing lies beyond it");
+        assert_eq!(free.len(), 20);
+        assert_eq!(bfs().len(), free.len(), "every free cell is reachable from S without passing G");
     }
 
     #[test]
-    fn the_path_dead_ends_and_off_path_share_are_as_documented() {
+    fn the_path_dead_ends_and_off_path_cells_are_as_documented() {
         let free = free_cells();
-        // A tree: connected (above) with one edge fewer than cells, so the shortest path is unique.
+        let (from_s, from_g) = (distances(START), distances(GOAL));
+        assert_eq!(from_s[&GOAL], SHORTEST_PATH);
+        // A cell lies on some shortest path when its distances to S and to G add up to it.
+        let off: Vec<(usize, usize)> = free.iter().copied().filter(|c| from_s[c] + from_g[c] != SHORTEST_PATH).collect();
+        assert_eq!(off, vec![(1, 0), (2, 0), (3, 0), (3, 1), (4, 1), (0, 4)]);
+        let dead_ends: Vec<(usize, usize)> = free.iter().copied().filter(|&c| c != START && c != GOAL && neighbours(c).len() == 1).collect();
+        assert_eq!(dead_ends, vec![(4, 1), (0, 4)]);
+        assert_eq!(dead_ends.len(), DEAD_ENDS);
+        // Two loops (the two routes from (1, 3), and the square before G): two edges more than a tree.
         let edges: usize = free.iter().map(|&c| neighbours(c).len()).sum::<usize>() / 2;
-        assert_eq!(edges, free.len() - 1);
-        let path = shortest_path();
-        assert_eq!((path[0], *path.last().unwrap()), (START, GOAL));
-        assert_eq!(path.len() as u32 - 1, SHORTEST_PATH);
-        const { assert!(SHORTEST_PATH >= 10) };
-        let off = free.len() - path.len();
-        assert_eq!(off, 32);
-        assert!(2 * off >= free.len(), "at least half the free cells lie off the path");
-        let dead_ends = free.iter().filter(|&&c| c != START && c != GOAL && neighbours(c).len() == 1).count();
-        assert_eq!(dead_ends, DEAD_ENDS);
-        // The branches: (moves from S of the junction, cells in the branch).
-        let mut branches = Vec::new();
-        for (k, &c) in path.iter().enumerate() {
-            for n in neighbours(c).into_iter().filter(|n| !path.contains(n)) {
-                let (mut seen, mut stack) = (vec![c, n], vec![n]);
-                while let Some(u) = stack.pop() {
-                    for v in neighbours(u) {
-                        if !seen.contains(&v) {
-                            seen.push(v);
-                            stack.push(v);
-                        }
-                    }
-                }
-                branches.push((k, seen.len() - 1));
-            }
+        assert_eq!(edges, free.len() + 1);
+        let on_both_routes = [(1, 3), (4, 5)];
+        let route_a = [(2, 3), (3, 3), (3, 4), (4, 4)];
+        let route_b = [(1, 4), (1, 5), (2, 5), (3, 5)];
+        for c in on_both_routes.iter().chain(&route_a).chain(&route_b) {
+            assert_eq!(from_s[c] + from_g[c], SHORTEST_PATH, "{c:?} is on a shortest path");
         }
-        assert_eq!(branches, vec![(0, 6), (2, 2), (10, 16), (12, 4), (14, 4)]);
-        assert_eq!(branches.iter().map(|b| b.1).sum::<usize>(), off);
     }
 
     #[test]
@@ -314,21 +308,21 @@ mod tests {
         assert_eq!(env.cell, (1, 0));
         assert_eq!(decode_obs(&s), (index((1, 0)), (TIME_LIMIT - 2) as f32 / TIME_LIMIT as f32));
         assert_eq!((s.reward, s.discount, s.is_last, s.is_terminal), (0.0, 1.0, false, false));
-        // In the middle: (4, 2) has walls above and below.
-        for (action, expect) in [(UP, (4, 2)), (DOWN, (4, 2)), (LEFT, (3, 2)), (RIGHT, (5, 2))] {
-            let mut env = at((4, 2), 5);
+        // In the middle: (2, 3) has walls above and below.
+        for (action, expect) in [(UP, (2, 3)), (DOWN, (2, 3)), (LEFT, (1, 3)), (RIGHT, (3, 3))] {
+            let mut env = at((2, 3), 5);
             let s = env.step(&[action]);
             assert_eq!((env.cell, decode_obs(&s).0), (expect, index(expect)), "action {action}");
         }
-        // The wall at (7, 0) ends the top corridor.
-        let mut env = at((6, 0), 0);
+        // The wall at (4, 0) ends the top corridor.
+        let mut env = at((3, 0), 0);
         let s = env.step(&[RIGHT]);
-        assert_eq!((env.cell, decode_obs(&s).0), ((6, 0), index((6, 0))));
+        assert_eq!((env.cell, decode_obs(&s).0), ((3, 0), index((3, 0))));
     }
 
     #[test]
     fn moving_off_the_grid_edge_stays() {
-        let cases = [((0, 0), UP), ((0, 0), LEFT), ((8, 0), UP), ((8, 0), RIGHT), ((0, 8), DOWN), ((0, 8), LEFT), ((8, 4), RIGHT), ((3, 8), DOWN)];
+        let cases = [((0, 0), UP), ((0, 0), LEFT), ((3, 0), UP), ((4, 1), RIGHT), ((0, 4), LEFT), ((1, 5), DOWN), ((4, 4), RIGHT), ((3, 5), DOWN)];
         for (cell, action) in cases {
             let mut env = at(cell, 7);
             let s = env.step(&[action]);
@@ -342,42 +336,43 @@ mod tests {
     fn walking_into_a_dead_end_and_back() {
         let mut env = Maze::default();
         env.reset(0);
-        // The top corridor right of S: six cells, then the wall at (7, 0).
-        for x in 1..=6 {
-            let s = env.step(&[RIGHT]);
-            assert_eq!(decode_obs(&s).0, index((x, 0)));
+        // The branch right of S: three cells, down one, right one, then walls.
+        let into = [(RIGHT, (1, 0)), (RIGHT, (2, 0)), (RIGHT, (3, 0)), (DOWN, (3, 1)), (RIGHT, (4, 1))];
+        for (a, cell) in into {
+            let s = env.step(&[a]);
+            assert_eq!(decode_obs(&s).0, index(cell));
             assert!(s.reward == 0.0 && !s.is_last);
         }
-        assert_eq!(neighbours((6, 0)), vec![(5, 0)], "(6, 0) is a dead end");
+        assert_eq!(neighbours((4, 1)), vec![(3, 1)], "(4, 1) is a dead end");
         for action in [RIGHT, UP, DOWN] {
             env.step(&[action]);
-            assert_eq!(env.cell, (6, 0));
+            assert_eq!(env.cell, (4, 1));
         }
-        for x in (0..=5).rev() {
-            let s = env.step(&[LEFT]);
-            assert_eq!(decode_obs(&s).0, index((x, 0)));
+        for (a, cell) in [(LEFT, (3, 1)), (UP, (3, 0)), (LEFT, (2, 0)), (LEFT, (1, 0)), (LEFT, START)] {
+            let s = env.step(&[a]);
+            assert_eq!(decode_obs(&s).0, index(cell));
             assert!(s.reward == 0.0 && !s.is_last);
         }
-        assert_eq!((env.cell, env.t), (START, 15));
+        assert_eq!((env.cell, env.t), (START, 13));
     }
 
     #[test]
-    fn the_shortest_action_sequence_reaches_the_goal_in_sixteen_steps_as_terminal() {
+    fn a_shortest_action_sequence_reaches_the_goal_in_nine_steps_as_terminal() {
         let path = shortest_path();
         let actions: Vec<f32> = path.windows(2).map(|w| action_between(w[0], w[1])).collect();
-        let by_hand: Vec<f32> = [(DOWN, 2), (RIGHT, 6), (DOWN, 2), (RIGHT, 2), (DOWN, 4)].iter().flat_map(|&(a, n)| std::iter::repeat_n(a, n)).collect();
-        assert_eq!(actions, by_hand, "the documented path");
         assert_eq!(actions.len() as u32, SHORTEST_PATH);
-        let mut env = Maze::default();
-        assert!(env.reset(0).is_first);
-        for (k, a) in actions.iter().enumerate() {
-            let s = env.step(&[*a]);
-            assert_eq!(decode_obs(&s).0, index(path[k + 1]));
-            if k + 1 < actions.len() {
-                assert_eq!((s.reward, s.discount, s.is_first, s.is_last, s.is_terminal), (0.0, 1.0, false, false, false), "step {}", k + 1);
-            } else {
-                assert_eq!((s.reward, s.discount, s.is_first, s.is_last, s.is_terminal), (1.0, 0.0, false, true, true));
-                assert_eq!(env.t, SHORTEST_PATH);
+        let by_hand = [DOWN, DOWN, RIGHT, DOWN, RIGHT, RIGHT, DOWN, RIGHT, DOWN];
+        for route in [actions.as_slice(), &by_hand[..]] {
+            let mut env = Maze::default();
+            assert!(env.reset(0).is_first);
+            for (k, a) in route.iter().enumerate() {
+                let s = env.step(&[*a]);
+                if k + 1 < route.len() {
+                    assert_eq!((s.reward, s.discount, s.is_first, s.is_last, s.is_terminal), (0.0, 1.0, false, false, false), "step {}", k + 1);
+                } else {
+                    assert_eq!((s.reward, s.discount, s.is_first, s.is_last, s.is_terminal), (1.0, 0.0, false, true, true));
+                    assert_eq!((env.t, env.cell), (SHORTEST_PATH, GOAL));
+                }
             }
         }
     }
@@ -399,68 +394,68 @@ mod tests {
     #[test]
     fn the_observation_is_the_one_hot_cell_then_the_time_left() {
         let mut env = Maze::default();
-        assert_eq!(env.obs_spec(), ObsSpec::Vector { dim: 82 });
+        assert_eq!(env.obs_spec(), ObsSpec::Vector { dim: 31 });
         assert_eq!(env.action_spec(), ActionSpec::Discrete { n: 4 });
         let s = env.reset(0);
         assert_eq!((s.reward, s.discount, s.is_first, s.is_last, s.is_terminal), (0.0, 1.0, true, false, false));
-        let mut expect = vec![0.0f32; 82];
+        let mut expect = vec![0.0f32; 31];
         expect[0] = 1.0;
-        expect[81] = 1.0;
+        expect[30] = 1.0;
         assert_eq!(s.obs, Observation::Vector(expect));
         env.step(&[DOWN]);
         env.step(&[DOWN]);
         let s = env.step(&[RIGHT]);
-        // (1, 2): index 2 * 9 + 1 = 19, after 3 of 300 steps.
-        let mut expect = vec![0.0f32; 82];
-        expect[19] = 1.0;
-        expect[81] = 297.0 / 300.0;
+        // (1, 2): index 2 * 5 + 1 = 11, after 3 of 50 steps.
+        let mut expect = vec![0.0f32; 31];
+        expect[11] = 1.0;
+        expect[30] = 47.0 / 50.0;
         assert_eq!(s.obs, Observation::Vector(expect));
         // The bytes a step record carries are the same values.
         let mut scratch = Vec::new();
-        let mut env = at((1, 2), 2);
+        let mut env = at((1, 3), 2);
         let (info, bytes) = env.step_into(&[UP], &mut scratch);
         assert!(!info.is_last);
         let values: Vec<f32> = bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-        assert_eq!(values.len(), 82);
-        assert_eq!((values[19], values[81]), (1.0, 297.0 / 300.0));
+        assert_eq!(values.len(), 31);
+        assert_eq!((values[11], values[30]), (1.0, 47.0 / 50.0));
     }
 
     #[test]
     fn actions_are_the_rounded_clamped_index_and_nan_moves_nowhere() {
         let cases: [(&[f32], (usize, usize)); 9] = [
-            (&[0.0], (4, 2)),
-            (&[1.0], (5, 2)),
-            (&[0.6], (5, 2)),
-            (&[1.4], (5, 2)),
-            (&[3.0], (3, 2)),
-            (&[9.0], (3, 2)),
-            (&[-4.0], (4, 2)),
-            (&[f32::NAN], (4, 2)),
-            (&[], (4, 2)),
+            (&[0.0], (2, 3)),
+            (&[1.0], (3, 3)),
+            (&[0.6], (3, 3)),
+            (&[1.4], (3, 3)),
+            (&[3.0], (1, 3)),
+            (&[9.0], (1, 3)),
+            (&[-4.0], (2, 3)),
+            (&[f32::NAN], (2, 3)),
+            (&[], (2, 3)),
         ];
         for (action, expect) in cases {
-            let mut env = at((4, 2), 0);
+            let mut env = at((2, 3), 0);
             env.step(action);
             assert_eq!((env.cell, env.t), (expect, 1), "{action:?}");
         }
-        let mut env = at((6, 3), 0);
+        let mut env = at((3, 3), 0);
         env.step(&[2.0]);
-        assert_eq!(env.cell, (6, 4), "2 is down");
+        assert_eq!(env.cell, (3, 4), "2 is down");
     }
 
     #[test]
     fn stepping_after_the_end_changes_nothing() {
-        let mut env = at((8, 7), 40);
+        let mut env = at((4, 4), 40);
         let end = env.step(&[DOWN]);
         assert!(end.is_terminal);
         let again = env.step(&[UP]);
         assert_eq!(again, Step { reward: 0.0, ..end });
         assert_eq!(env.cell, GOAL);
-        let mut env = at((4, 2), TIME_LIMIT - 1);
+        let mut env = at((2, 3), TIME_LIMIT - 1);
         let end = env.step(&[LEFT]);
         assert!(end.is_last && !end.is_terminal);
         assert_eq!(env.step(&[LEFT]), end);
-        assert_eq!(env.cell, (3, 2));
+        assert_eq!(env.cell, (1, 3));
         assert!(env.reset(3).is_first);
         assert_eq!((env.cell, env.t), (START, 0));
     }
@@ -502,7 +497,7 @@ mod tests {
     #[test]
     fn a_random_policy_reaches_the_goal_in_about_one_episode_in_ten() {
         let exact = exact_random_goal_rate();
-        assert!((0.0947..0.0949).contains(&exact), "the documented 9.48 %: {exact}");
+        assert!((0.0995..0.1005).contains(&exact), "the documented 10.0 %: {exact}");
         let episodes = 20_000;
         let mut rng = SplitMix64::new(0x6d61_7a65);
         let mut env = Maze::default();
@@ -522,6 +517,6 @@ mod tests {
         let se = (exact * (1.0 - exact) / episodes as f64).sqrt();
         assert!((0.05..=0.20).contains(&rate), "random-policy goal rate {rate} outside 5–20 %");
         assert!((rate - exact).abs() < 4.0 * se, "Monte Carlo {rate} vs exact {exact} (se {se})");
-        assert_eq!(reached, 1888, "the documented 9.44 % of this seed's draws");
+        assert_eq!(reached, 2033, "the documented 10.2 % of this seed's draws");
     }
 }
