@@ -139,6 +139,7 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
         }
         Command::Study { command: StudyCommand::Run { file, run_dir, backend } } => {
             let study = study::load(&file, run_dir)?;
+            study.claim()?;
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             let code = match backend {
                 Backend::Local => runtime.block_on(study::run(study)),
@@ -149,6 +150,7 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
         }
         Command::Study { command: StudyCommand::Job { file, run_dir, experiment, phase } } => {
             let study = study::load(&file, run_dir)?;
+            study.claim()?;
             let e = study.experiments.iter().find(|e| e.label() == experiment).with_context(|| {
                 let all: Vec<String> = study.experiments.iter().map(|e| e.label()).collect();
                 format!("{}: no experiment {experiment}; it has {}", file.display(), all.join(", "))
@@ -164,7 +166,13 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
             return Ok(0);
         }
         Command::Study { command: StudyCommand::Status { file, run_dir, json } } => {
+            // Reads only: a study not run yet shows its learners pending, and no folder is made.
             let study = study::load(&file, run_dir)?;
+            if !study.dir.exists() {
+                eprintln!("tandem: study {} has not run yet (no run folder {}): every learner is pending", study.name, study.dir.display());
+            } else if let Err(e) = study.check_budget() {
+                eprintln!("tandem: note: {e:#}");
+            }
             print_status(&study::status(&study), json);
             return Ok(0);
         }
@@ -248,6 +256,7 @@ fn active_group(
             ready: Ready::ServerAnswers,
             after: Vec::new(),
             finished_mark: None,
+            finished_record: None,
         },
         ProcSpec {
             name: "actor-a0".into(),
@@ -258,6 +267,7 @@ fn active_group(
             ready: Ready::ActorRegistered("a0".into()),
             after: Vec::new(),
             finished_mark: None,
+            finished_record: None,
         },
         ProcSpec {
             name: "learner-active".into(),
@@ -268,6 +278,7 @@ fn active_group(
             ready: Ready::Started,
             after: Vec::new(),
             finished_mark: None,
+            finished_record: None,
         },
     ];
     tracing::info!(%env, %obs, run_dir = %run_dir.display(), namespace = %namespace, learner_cores = n, "active run; curve in {}/active/metrics.jsonl", run_dir.display());

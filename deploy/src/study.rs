@@ -24,12 +24,17 @@
 //! learners all finished is skipped; an interrupted one resumes (its learners from their
 //! checkpoints). Each experiment has its own namespace, derived from the study's folder, so two
 //! studies on one machine never see each other.
+//!
+//! A study file is checked whole (every experiment's config resolved) before anything is written;
+//! the run folder is claimed (`study.json`) only by a run that will start. Each learner's finished
+//! mark records its [`Budget`]: a later run whose file gives another budget is refused, since the
+//! finished learners would be skipped and the study would mix two budgets.
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use proto::names::Namespace;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use tokio::signal::unix::{signal, SignalKind};
 
 use crate::supervisor::{self, sibling, Group, Outcome, ProcSpec, Ready, Role};
@@ -164,6 +169,8 @@ pub struct Study {
     pub file: PathBuf,
     /// `[slurm]`: each job's resources under `--backend slurm`.
     pub slurm: crate::slurm::Resources,
+    /// Recorded in every finished mark.
+    budget: Budget,
 }
 
 /// Which learners of an experiment a group runs. Locally an experiment is one group (`All`);
@@ -237,9 +244,19 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
     let at = |what: String| anyhow::anyhow!("{}: {what}", path.display());
     let s = file.study;
     proto::names::check_name("study.name", &s.name).map_err(at)?;
+    if s.max_env_steps == 0 {
+        return Err(at("study.max_env_steps = 0: the Active would stop before its first step; give it the env steps to train for (e.g. 1500)".into()));
+    }
     let m = file.matrix;
     if m.tasks.is_empty() || m.regimes.is_empty() || m.seeds.is_empty() {
         return Err(at("matrix.tasks, matrix.regimes and matrix.seeds each need at least one entry".into()));
+    }
+    // Two equal entries would be two groups in one folder.
+    if let Some(task) = repeated(m.tasks.iter()) {
+        return Err(at(format!("matrix.tasks: {task:?} is listed twice: list each task once")));
+    }
+    if let Some(seed) = repeated(m.seeds.iter()) {
+        return Err(at(format!("matrix.seeds: {seed} is listed twice: list each seed once")));
     }
     for task in &m.tasks {
         proto::envs::spec(task).map_err(|e| at(format!("matrix.tasks: {e}")))?;
@@ -249,16 +266,18 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
     }
     let learners: Vec<LearnerPlan> =
         m.regimes.iter().map(|r| parse_regime(r).map_err(|e| at(format!("matrix.regimes: {e}")))).collect::<anyhow::Result<_>>()?;
+    for (i, l) in learners.iter().enumerate() {
+        if let Some(first) = learners[..i].iter().position(|k| k.id == l.id) {
+            let (a, b) = (&m.regimes[first], &m.regimes[i]);
+            let entries = if a == b { format!("{a:?} is listed twice") } else { format!("{a:?} and {b:?} are the same learner") };
+            return Err(at(format!("matrix.regimes: {entries} (learner id {}, one folder): list each regime once", l.id)));
+        }
+    }
     if learners.first().is_none_or(|l| l.id != "active") || learners.iter().skip(1).any(|l| l.id == "active") {
         return Err(at("matrix.regimes: the first regime is `active` (the others train on its data), and only the first".into()));
     }
-    let mut ids: Vec<&str> = learners.iter().map(|l| l.id.as_str()).collect();
-    ids.sort();
-    if let Some(w) = ids.windows(2).find(|w| w[0] == w[1]) {
-        return Err(at(format!("matrix.regimes: {} is listed twice", w[0])));
-    }
     let dir = run_dir.or(s.run_dir).unwrap_or_else(|| PathBuf::from("runs/studies").join(&s.name));
-    claim_folder(&dir, &s.name, path)?;
+    check_folder(&dir, &s.name, path)?;
     let mut config = Vec::new();
     for p in &s.presets {
         config.extend(["--preset".to_owned(), p.clone()]);
@@ -266,10 +285,6 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
     for set in &s.sets {
         config.extend(["--set".to_owned(), set.clone()]);
     }
-    // The config of every process must load; checked once here.
-    let mut probe = proto::cli::ConfigArgs { config: None, presets: s.presets.clone(), sets: s.sets.clone() };
-    probe.sets.push(format!("actor.env=\"{}\"", m.tasks[0]));
-    probe.load().map_err(|e| at(format!("study.presets / study.sets: {e}")))?;
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let learner_cores = s.learner_cores.clamp(1, cpus);
     let parallel = s.parallel.unwrap_or(cpus / learner_cores).max(1);
@@ -277,13 +292,14 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
     for task in &m.tasks {
         for &seed in &m.seeds {
             let dir = dir.join(task.replace('/', "-")).join(format!("seed{seed}"));
-            let analysis = task == "dmc/point_mass_maze" && m.obs == "proprio";
+            let analysis = ["dmc/point_mass_maze", "toy/maze"].contains(&task.as_str()) && m.obs == "proprio";
             experiments.push(Experiment { task: task.clone(), seed, dir, learners: learners.clone(), analysis });
         }
     }
     let file_abs = std::path::absolute(path).unwrap_or_else(|_| path.to_owned());
     file.slurm.check().map_err(|e| at(format!("slurm: {e}")))?;
-    Ok(Study {
+    let budget = Budget { max_env_steps: s.max_env_steps, obs: m.obs.clone(), presets: s.presets.clone(), sets: budget_sets(&s.sets) };
+    let study = Study {
         name: s.name,
         dir,
         experiments,
@@ -295,22 +311,86 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
         max_restarts: s.max_restarts,
         file: file_abs,
         slurm: file.slurm,
-    })
+        budget,
+    };
+    // The config of every process of every experiment must load, before anything is written.
+    for e in &study.experiments {
+        let (_, common) = study.common(e)?;
+        load_config(&common).map_err(|err| at(format!("study.presets / study.sets ({}): {err:#}", e.label())))?;
+    }
+    Ok(study)
 }
 
-/// Makes `dir` this study's folder; a folder that holds another study is refused.
-fn claim_folder(dir: &Path, name: &str, file: &Path) -> anyhow::Result<()> {
+/// The first entry that comes again.
+fn repeated<T: PartialEq + Copy>(entries: impl Iterator<Item = T>) -> Option<T> {
+    let mut seen = Vec::new();
+    for x in entries {
+        if seen.contains(&x) {
+            return Some(x);
+        }
+        seen.push(x);
+    }
+    None
+}
+
+/// Refuses `dir` where it holds another study (`study.json` names it). Reads only.
+fn check_folder(dir: &Path, name: &str, file: &Path) -> anyhow::Result<()> {
     let mark = dir.join("study.json");
     if let Ok(text) = std::fs::read_to_string(&mark) {
         let held: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
         if held["name"] != name {
             bail!("{}: the run folder {} holds study {} : give this study another name or study.run_dir", file.display(), dir.display(), held["name"]);
         }
-        return Ok(());
     }
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create the study folder {}", dir.display()))?;
-    std::fs::write(&mark, serde_json::to_vec_pretty(&serde_json::json!({ "name": name, "file": file }))?)
-        .with_context(|| format!("cannot write {}", mark.display()))
+    Ok(())
+}
+
+/// What defines how much the learners train, beyond their regime, task and seed: recorded in each
+/// finished mark, and compared when the study runs again (a finished learner is not trained again,
+/// so a run under another budget would mix two budgets in one study).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Budget {
+    /// `study.max_env_steps`: the Active's env steps (the offline learners match its updates).
+    pub max_env_steps: u64,
+    /// `matrix.obs`.
+    pub obs: String,
+    /// `study.presets`, in order.
+    pub presets: Vec<String>,
+    /// `study.sets`, in order, less `telemetry.*` (where logs and metrics go changes no result).
+    pub sets: Vec<String>,
+}
+
+/// The `sets` a budget holds: all but the `telemetry.` ones, trimmed.
+fn budget_sets(sets: &[String]) -> Vec<String> {
+    sets.iter().map(|s| s.trim().to_owned()).filter(|s| !s.starts_with("telemetry.")).collect()
+}
+
+/// How `new` differs from `old`, one entry per field, naming the study file's key and both values;
+/// empty when they are the same.
+pub fn budget_changes(old: &Budget, new: &Budget) -> Vec<String> {
+    let mut changes = Vec::new();
+    let list = |v: &[String]| format!("{v:?}");
+    if old.max_env_steps != new.max_env_steps {
+        changes.push(format!("study.max_env_steps was {}, is now {}", old.max_env_steps, new.max_env_steps));
+    }
+    if old.obs != new.obs {
+        changes.push(format!("matrix.obs was {:?}, is now {:?}", old.obs, new.obs));
+    }
+    if old.presets != new.presets {
+        changes.push(format!("study.presets was {}, is now {}", list(&old.presets), list(&new.presets)));
+    }
+    if old.sets != new.sets {
+        changes.push(format!("study.sets was {}, is now {} (telemetry.* aside)", list(&old.sets), list(&new.sets)));
+    }
+    changes
+}
+
+/// What a finished mark says of its budget: `None` for a mark from before budgets were recorded
+/// (its text is the exit alone) or one that cannot be read.
+fn recorded_budget(mark: &Path) -> Option<Budget> {
+    let text = std::fs::read_to_string(mark).ok()?;
+    let doc: serde_json::Value = serde_json::from_str(text.trim()).ok()?;
+    serde_json::from_value(doc.get("record")?.clone()).ok()
 }
 
 /// The namespace of an experiment: a hash of the study folder's absolute path, the task and seed.
@@ -327,17 +407,55 @@ impl Study {
         self.max_env_steps
     }
 
-    /// The cores each experiment's learners get.
-    pub fn learner_cores(&self) -> usize {
-        self.learner_cores
+    /// Refuses a study whose budget differs from the one its finished learners trained with: they
+    /// would be skipped as finished, and the study would hold two budgets. Marks from before
+    /// budgets were recorded are not compared (logged). Reads only.
+    pub fn check_budget(&self) -> anyhow::Result<()> {
+        let (mut differ, mut unknown) = (Vec::new(), 0);
+        for e in &self.experiments {
+            for id in e.learners.iter().map(|l| l.id.as_str()).chain(e.analysis.then_some(ANALYSIS)) {
+                let mark = e.finished_mark(id);
+                if !mark.exists() {
+                    continue;
+                }
+                match recorded_budget(&mark) {
+                    Some(old) if old != self.budget => differ.push((format!("{}/{id}", e.label()), old)),
+                    Some(_) => {}
+                    None => unknown += 1,
+                }
+            }
+        }
+        if unknown > 0 {
+            tracing::warn!(learners = unknown, folder = %self.dir.display(), "finished before budgets were recorded in the marks: their budget is not compared");
+        }
+        let Some((first, old)) = differ.first() else { return Ok(()) };
+        let others = match differ.len() {
+            1 => String::new(),
+            n => format!(" and {} other finished learner(s)", n - 1),
+        };
+        bail!(
+            "{}: the budget differs from the one {first}{others} in {} finished with: {}. Finished learners are not trained again, so this run would mix two budgets: to train with the new budget, give the study a new run folder (`--run-dir DIR` or study.run_dir); to go on in this folder, put the old values back in the study file",
+            self.file.display(),
+            self.dir.display(),
+            budget_changes(old, &self.budget).join("; ")
+        )
     }
 
-    /// The supervised group of experiment `e`'s learners of `phase`, pinned to `cores`. The
-    /// offline phase starts only once the online one finished (it trains on the Active's data).
-    pub fn group(&self, e: &Experiment, cores: Vec<usize>, phase: Phase) -> anyhow::Result<Group> {
-        if phase == Phase::Offline && !e.phase_done(Phase::Online) {
-            bail!("{}: the offline learners need the Active (and its Tandems) finished first; run the online phase", e.label());
+    /// Makes the run folder this study's, for a run that starts now: its budget checked against
+    /// the finished learners' ([`Self::check_budget`]), `study.json` written if it is not there.
+    pub fn claim(&self) -> anyhow::Result<()> {
+        self.check_budget()?;
+        let mark = self.dir.join("study.json");
+        if mark.exists() {
+            return Ok(());
         }
+        std::fs::create_dir_all(&self.dir).with_context(|| format!("cannot create the study folder {}", self.dir.display()))?;
+        std::fs::write(&mark, serde_json::to_vec_pretty(&serde_json::json!({ "name": self.name, "file": self.file }))?)
+            .with_context(|| format!("cannot write {}", mark.display()))
+    }
+
+    /// The namespace of experiment `e` and the config arguments every process of it gets.
+    fn common(&self, e: &Experiment) -> anyhow::Result<(Namespace, Vec<String>)> {
         let ns = namespace(&self.dir, e)?;
         let mut common = self.config.clone();
         for set in [
@@ -349,6 +467,21 @@ impl Study {
         ] {
             common.extend(["--set".to_owned(), set]);
         }
+        Ok((ns, common))
+    }
+
+    /// The cores each experiment's learners get.
+    pub fn learner_cores(&self) -> usize {
+        self.learner_cores
+    }
+
+    /// The supervised group of experiment `e`'s learners of `phase`, pinned to `cores`. The
+    /// offline phase starts only once the online one finished (it trains on the Active's data).
+    pub fn group(&self, e: &Experiment, cores: Vec<usize>, phase: Phase) -> anyhow::Result<Group> {
+        if phase == Phase::Offline && !e.phase_done(Phase::Online) {
+            bail!("{}: the offline learners need the Active (and its Tandems) finished first; run the online phase", e.label());
+        }
+        let (ns, common) = self.common(e)?;
         let loaded = load_config(&common)?;
         let with = |head: Vec<String>| -> Vec<String> { head.into_iter().chain(common.iter().cloned()).collect() };
         let server = ProcSpec {
@@ -360,6 +493,7 @@ impl Study {
             ready: Ready::ServerAnswers,
             after: Vec::new(),
             finished_mark: None,
+            finished_record: None,
         };
         let mut procs = vec![server];
         procs.extend(actors(e, &loaded, phase, &with)?);
@@ -407,10 +541,11 @@ impl Study {
                 ready: Ready::Started,
                 after: if l.live { Vec::new() } else { previous.replace(name).into_iter().collect() },
                 finished_mark: Some(e.finished_mark(&l.id)),
+                finished_record: Some(serde_json::to_value(&self.budget)?),
             });
         }
         if e.analysis_in(phase) {
-            out.push(analysis(e, cores, out.iter().map(|p| p.name.clone()).collect(), with)?);
+            out.push(analysis(e, cores, out.iter().map(|p| p.name.clone()).collect(), with, serde_json::to_value(&self.budget)?)?);
         }
         Ok(out)
     }
@@ -418,7 +553,13 @@ impl Study {
 
 /// `learner analyze` of every learner's final policy, after all of them (`after`), from the lease
 /// seed of the experiment: one episode each from the same start.
-fn analysis(e: &Experiment, cores: &[usize], after: Vec<String>, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<ProcSpec> {
+fn analysis(
+    e: &Experiment,
+    cores: &[usize],
+    after: Vec<String>,
+    with: &dyn Fn(Vec<String>) -> Vec<String>,
+    budget: serde_json::Value,
+) -> anyhow::Result<ProcSpec> {
     let dir = e.dir.join(ANALYSIS);
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let ids: Vec<&str> = e.learners.iter().map(|l| l.id.as_str()).collect();
@@ -433,6 +574,7 @@ fn analysis(e: &Experiment, cores: &[usize], after: Vec<String>, with: &dyn Fn(V
         ready: Ready::Started,
         after,
         finished_mark: Some(e.finished_mark(ANALYSIS)),
+        finished_record: Some(budget),
     })
 }
 
@@ -452,6 +594,7 @@ fn actors(e: &Experiment, loaded: &proto::config::Config, phase: Phase, with: &d
                 ready: Ready::ActorRegistered(id),
                 after: Vec::new(),
                 finished_mark: None,
+                finished_record: None,
             })
         })
         .collect()
@@ -606,15 +749,7 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
                 std::fs::read(e.dir.join(&l.id).join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
             let (env_steps, updates) =
                 if summary.is_null() { (&last_train["env_steps"], &last_train["updates"]) } else { (&summary["env_steps"], &summary["updates"]) };
-            let state = if e.finished_mark(&l.id).exists() {
-                "done".to_owned()
-            } else {
-                match (proc["state"].as_str(), sup["outcome"].is_null()) {
-                    (Some(s), true) => s.to_owned(),
-                    (Some(_), false) | (None, false) => "interrupted".to_owned(),
-                    (None, true) => "pending".to_owned(),
-                }
-            };
+            let state = learner_state(e.finished_mark(&l.id).exists(), &sup, &proc);
             rows.push(serde_json::json!({
                 "experiment": e.label(),
                 "task": e.task,
@@ -630,6 +765,40 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
         }
     }
     rows
+}
+
+/// A learner's state for `study status`, from its finished mark, its group's `supervisor.json`
+/// (`sup`) and its line there (`proc`): `done` once it finished; `pending` where no group ran it;
+/// the state its supervisor recorded while that supervisor runs; `interrupted` once it ended
+/// without finishing the learner, or died before it could record its end (killed with SIGKILL,
+/// the machine rebooted): see [`supervisor_alive`].
+fn learner_state(finished: bool, sup: &serde_json::Value, proc: &serde_json::Value) -> String {
+    if finished {
+        return "done".to_owned();
+    }
+    match (proc["state"].as_str(), sup["outcome"].is_null()) {
+        (Some(s), true) if supervisor_alive(sup) => s.to_owned(),
+        (Some(_), _) | (None, false) => "interrupted".to_owned(),
+        (None, true) => "pending".to_owned(),
+    }
+}
+
+/// Whether the supervisor that wrote `sup` still runs: its recorded pid is alive and (where
+/// recorded) started when it did, so a later process given the same pid does not count. A
+/// supervisor on another host (a Slurm job's node) cannot be checked from here: its record is
+/// trusted. A file from before the supervisor recorded itself: alive while one of its recorded
+/// processes is (they stop with their supervisor).
+fn supervisor_alive(sup: &serde_json::Value) -> bool {
+    if sup["host"].as_str().is_some_and(|h| h != supervisor::host_name()) {
+        return true;
+    }
+    let alive = |pid: u64| u32::try_from(pid).is_ok_and(supervisor::pid_alive);
+    match sup["supervisor_pid"].as_u64() {
+        Some(pid) => {
+            alive(pid) && sup["supervisor_start"].as_u64().is_none_or(|start| u32::try_from(pid).ok().and_then(supervisor::process_start) == Some(start))
+        }
+        None => sup["processes"].as_array().into_iter().flatten().filter_map(|p| p["pid"].as_u64()).any(alive),
+    }
 }
 
 #[cfg(test)]
@@ -689,5 +858,141 @@ mod tests {
         ] {
             assert_ne!(a, other);
         }
+    }
+
+    /// A study file in a fresh folder of its own (`tag`), its run folder `<folder>/run`; `edit`
+    /// changes its text.
+    fn study_file(tag: &str, edit: impl Fn(String) -> String) -> (PathBuf, PathBuf) {
+        let dir = std::env::temp_dir().join(format!("tandem-study-unit-{}-{tag}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let text = r#"[study]
+name = "unit"
+max_env_steps = 600
+presets = ["ci"]
+sets = ["learner.eval_every_env_steps=300", "telemetry.log=\"info\""]
+
+[matrix]
+tasks = ["toy/corridor"]
+regimes = ["active", "passive"]
+seeds = [0, 1]
+"#;
+        let file = dir.join("study.toml");
+        std::fs::write(&file, edit(text.to_owned())).unwrap();
+        (file, dir.join("run"))
+    }
+
+    fn load_err(tag: &str, edit: impl Fn(String) -> String) -> String {
+        let (file, run) = study_file(tag, edit);
+        let err = format!("{:#}", load(&file, Some(run.clone())).unwrap_err());
+        assert!(err.contains(&file.display().to_string()), "{err}");
+        assert!(!run.exists(), "{tag}: a refused study makes no folder");
+        let _ = std::fs::remove_dir_all(file.parent().unwrap());
+        err
+    }
+
+    #[test]
+    fn a_seed_task_or_regime_listed_twice_is_refused_naming_the_field_and_the_entry() {
+        let err = load_err("seeds", |t| t.replace("seeds = [0, 1]", "seeds = [0, 0]"));
+        assert!(err.contains("matrix.seeds: 0 is listed twice"), "{err}");
+        let err = load_err("seeds3", |t| t.replace("seeds = [0, 1]", "seeds = [4, 1, 4]"));
+        assert!(err.contains("matrix.seeds: 4 is listed twice"), "{err}");
+        let err = load_err("tasks", |t| t.replace(r#"tasks = ["toy/corridor"]"#, r#"tasks = ["toy/corridor", "toy/corridor"]"#));
+        assert!(err.contains(r#"matrix.tasks: "toy/corridor" is listed twice"#), "{err}");
+        let err = load_err("regimes", |t| t.replace(r#"["active", "passive"]"#, r#"["active", "passive", "passive"]"#));
+        assert!(err.contains(r#"matrix.regimes: "passive" is listed twice (learner id passive"#), "{err}");
+        let err = load_err("regimes-same-id", |t| t.replace(r#"["active", "passive"]"#, r#"["active", "passive,view=full", "passive, view=full"]"#));
+        assert!(err.contains(r#"matrix.regimes: "passive,view=full" and "passive, view=full" are the same learner (learner id passive-full"#), "{err}");
+        let err = load_err("actives", |t| t.replace(r#"["active", "passive"]"#, r#"["active", "active"]"#));
+        assert!(err.contains(r#"matrix.regimes: "active" is listed twice"#), "{err}");
+    }
+
+    #[test]
+    fn max_env_steps_zero_is_refused_naming_the_field() {
+        let err = load_err("zero", |t| t.replace("max_env_steps = 600", "max_env_steps = 0"));
+        assert!(err.contains("study.max_env_steps = 0"), "{err}");
+    }
+
+    #[test]
+    fn loading_writes_nothing_and_a_bad_set_is_refused_before_any_folder_is_made() {
+        let err = load_err("badset", |t| t.replace("learner.eval_every_env_steps=300", "learner.eval_every_env_stepz=300"));
+        assert!(err.contains("study.presets / study.sets (toy/corridor/seed0)") && err.contains("eval_every_env_stepz"), "{err}");
+        let (file, run) = study_file("good", |t| t);
+        let study = load(&file, Some(run.clone())).unwrap();
+        assert!(!run.exists(), "loading alone (as `status` does) makes no folder");
+        study.claim().unwrap();
+        assert!(run.join("study.json").exists(), "a run claims the folder");
+        let _ = std::fs::remove_dir_all(file.parent().unwrap());
+    }
+
+    #[test]
+    fn budget_changes_name_each_field_with_its_old_and_new_value() {
+        let old = Budget { max_env_steps: 0, obs: "proprio".into(), presets: vec!["ci".into()], sets: vec!["learner.lr=0.001".into()] };
+        assert!(budget_changes(&old, &old.clone()).is_empty());
+        let new = Budget { max_env_steps: 1500, ..old.clone() };
+        assert_eq!(budget_changes(&old, &new), ["study.max_env_steps was 0, is now 1500"]);
+        let new = Budget { obs: "vision".into(), presets: vec![], sets: vec!["learner.lr=0.002".into()], ..old.clone() };
+        let changes = budget_changes(&old, &new);
+        assert_eq!(changes.len(), 3, "{changes:?}");
+        assert!(changes[0].contains(r#"matrix.obs was "proprio", is now "vision""#), "{changes:?}");
+        assert!(changes[1].contains(r#"study.presets was ["ci"], is now []"#), "{changes:?}");
+        assert!(changes[2].contains(r#"study.sets was ["learner.lr=0.001"], is now ["learner.lr=0.002"]"#), "{changes:?}");
+        // Where logs go is no part of a budget.
+        assert_eq!(budget_sets(&[" telemetry.log=\"debug\"".into(), "learner.lr=0.001 ".into()]), ["learner.lr=0.001"]);
+    }
+
+    #[test]
+    fn a_run_whose_budget_differs_from_its_finished_learners_is_refused_naming_both_values() {
+        let (file, run) = study_file("budget", |t| t);
+        let study = load(&file, Some(run.clone())).unwrap();
+        let e = &study.experiments[1];
+        std::fs::create_dir_all(e.dir.join("active")).unwrap();
+        // A mark from before budgets were recorded is not compared.
+        std::fs::write(e.finished_mark("active"), "exit code 0\n").unwrap();
+        study.check_budget().unwrap();
+        // The mark the supervisor writes, with the budget it trained with.
+        let mark = |b: &Budget| format!("{}\n", serde_json::json!({ "exit": "exit code 0", "record": b }));
+        std::fs::write(e.finished_mark("active"), mark(&study.budget)).unwrap();
+        study.check_budget().unwrap();
+        study.claim().unwrap();
+        let zero = Budget { max_env_steps: 0, ..study.budget.clone() };
+        std::fs::write(e.finished_mark("active"), mark(&zero)).unwrap();
+        let err = format!("{:#}", study.claim().unwrap_err());
+        assert!(err.contains("toy/corridor/seed1/active") && err.contains("study.max_env_steps was 0, is now 600"), "{err}");
+        assert!(err.contains("--run-dir") && err.contains(&file.display().to_string()), "{err}");
+        // Where telemetry goes may change.
+        let moved = study_file("budget-telemetry", |t| t.replace(r#""telemetry.log=\"info\"""#, r#""telemetry.log=\"debug\"""#)).0;
+        let moved = load(&moved, Some(run.clone())).unwrap();
+        std::fs::write(e.finished_mark("active"), mark(&study.budget)).unwrap();
+        moved.check_budget().unwrap();
+        let _ = std::fs::remove_dir_all(file.parent().unwrap());
+        let _ = std::fs::remove_dir_all(moved.file.parent().unwrap());
+    }
+
+    #[test]
+    fn a_learner_of_a_supervisor_that_is_gone_is_interrupted_not_running() {
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let dead = child.id();
+        child.wait().unwrap();
+        assert!(!supervisor::pid_alive(dead));
+        let me = std::process::id();
+        assert!(supervisor::pid_alive(me));
+        let sup = |pid: u32, start: Option<u64>, host: String| serde_json::json!({ "supervisor_pid": pid, "supervisor_start": start, "host": host, "processes": [], "outcome": null });
+        let running = serde_json::json!({ "name": "learner-active", "pid": me, "state": "running" });
+        let here = supervisor::host_name();
+        let start = supervisor::process_start(me);
+        assert!(start.is_some());
+        assert_eq!(learner_state(false, &sup(me, start, here.clone()), &running), "running");
+        assert_eq!(learner_state(false, &sup(dead, None, here.clone()), &running), "interrupted", "a supervisor killed before it wrote its outcome");
+        assert_eq!(learner_state(false, &sup(me, start.map(|s| s + 1), here.clone()), &running), "interrupted", "its pid given to another process");
+        assert_eq!(learner_state(false, &sup(dead, None, format!("{here}-elsewhere")), &running), "running", "another host's record is trusted");
+        assert_eq!(learner_state(true, &sup(dead, None, here.clone()), &running), "done");
+        assert_eq!(learner_state(false, &serde_json::Value::Null, &serde_json::Value::Null), "pending");
+        let ended = serde_json::json!({ "supervisor_pid": me, "outcome": { "interrupted_by_signal": 2 } });
+        assert_eq!(learner_state(false, &ended, &running), "interrupted");
+        // A file from before the supervisor recorded itself: its processes tell.
+        let old = |pid: u32| serde_json::json!({ "processes": [{ "name": "learner-active", "pid": pid, "state": "running" }], "outcome": null });
+        assert_eq!(learner_state(false, &old(me), &running), "running");
+        assert_eq!(learner_state(false, &old(dead), &running), "interrupted");
     }
 }

@@ -68,6 +68,9 @@ pub struct ProcSpec {
     /// A learner's mark of having finished: written when it exits with success on its own; a
     /// learner whose mark exists counts as done and is not started (a study run again skips it).
     pub finished_mark: Option<PathBuf>,
+    /// Written into the finished mark beside the exit, `{"exit": "exit code 0", "record": …}`
+    /// (a study records the budget the learner trained with); `None`: the mark is the exit alone.
+    pub finished_record: Option<serde_json::Value>,
 }
 
 /// An experiment's process group, in start order.
@@ -339,7 +342,11 @@ impl Supervisor {
         let finished = !self.stopping && m.spec.role == Role::Learner && exit.status.as_ref().is_ok_and(|s| s.success());
         m.state = if finished { State::Done } else { State::Failed };
         if let Some(mark) = m.spec.finished_mark.as_ref().filter(|_| finished) {
-            if let Err(e) = std::fs::write(mark, format!("{what}\n")) {
+            let text = match &m.spec.finished_record {
+                Some(record) => format!("{}\n", serde_json::json!({ "exit": what, "record": record })),
+                None => format!("{what}\n"),
+            };
+            if let Err(e) = std::fs::write(mark, text) {
                 tracing::warn!(file = %mark.display(), error = %e, "cannot mark the learner finished; a study run again starts it again");
             }
         }
@@ -455,7 +462,10 @@ impl Supervisor {
         self.logs.join(format!("{}.log", self.members[slot].spec.name))
     }
 
-    /// Rewrites `<run_dir>/supervisor.json`: every process, its state and restarts, and the outcome.
+    /// Rewrites `<run_dir>/supervisor.json`: every process, its state and restarts, and the outcome;
+    /// and the supervisor itself (`supervisor_pid`, its `supervisor_start` and `host`), so that a
+    /// reader can tell a group still running from one whose supervisor was killed before it could
+    /// write an outcome.
     fn write_status(&self, outcome: Option<&Outcome>) {
         let procs: Vec<StatusLine> = self
             .members
@@ -467,7 +477,16 @@ impl Supervisor {
             Outcome::Interrupted(sig) => serde_json::json!({ "interrupted_by_signal": sig, "exit_code": o.exit_code() }),
             Outcome::Failed(why) => serde_json::json!({ "failed": why, "exit_code": 1 }),
         });
-        let doc = serde_json::json!({ "namespace": self.group.namespace.as_str(), "run_dir": self.group.run_dir, "processes": procs, "outcome": outcome });
+        let me = std::process::id();
+        let doc = serde_json::json!({
+            "namespace": self.group.namespace.as_str(),
+            "run_dir": self.group.run_dir,
+            "supervisor_pid": me,
+            "supervisor_start": process_start(me),
+            "host": host_name(),
+            "processes": procs,
+            "outcome": outcome,
+        });
         let path = self.group.run_dir.join("supervisor.json");
         let tmp = path.with_extension("json.tmp");
         let written = std::fs::write(&tmp, serde_json::to_vec_pretty(&doc).expect("status serialises")).and_then(|()| std::fs::rename(&tmp, &path));
@@ -523,6 +542,42 @@ fn probe_ready(ns: &Namespace, ready: &Ready, timeout: Duration, cancel: &Atomic
         std::thread::sleep(Duration::from_millis(100));
     }
     Err(format!("not within {:?} ({last})", timeout))
+}
+
+/// When process `pid` started, in clock ticks after boot (`/proc/<pid>/stat`'s 22nd field): with
+/// the pid it names one process, not a later one that was given the same pid. `None` where it is
+/// not running or `/proc` cannot tell.
+pub fn process_start(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The fields after the command name, which is in parentheses and may hold anything.
+    let rest = stat.rsplit_once(')')?.1;
+    rest.split_whitespace().nth(19)?.parse().ok()
+}
+
+/// Whether process `pid` is alive: it exists and is no zombie (a killed process its parent has not
+/// waited for yet is a zombie, and dead).
+pub fn pid_alive(pid: u32) -> bool {
+    let Ok(pid_t) = libc::pid_t::try_from(pid) else { return false };
+    if pid_t <= 0 {
+        return false;
+    }
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().next()).is_some_and(|state| state != "Z" && state != "X"),
+        Err(_) if Path::new("/proc/self/stat").exists() => false,
+        // SAFETY: signal 0 sends nothing; it only asks whether the process exists.
+        Err(_) => unsafe { libc::kill(pid_t, 0) == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM) },
+    }
+}
+
+/// This machine's host name (empty if it cannot be read).
+pub fn host_name() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: gethostname writes at most `buf.len()` bytes into `buf`.
+    if unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) } != 0 {
+        return String::new();
+    }
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+    String::from_utf8_lossy(&buf[..end]).into_owned()
 }
 
 /// The repository this executable was built in: the first folder above it holding `deploy/`.

@@ -104,6 +104,15 @@ fn a_study_runs_two_experiments_at_once_in_regime_order_and_a_second_run_skips_t
     assert_eq!(again.status.code(), Some(0), "{log}");
     assert_eq!(log.matches("finished before; skipped").count(), 2, "{log}");
     assert!(!log.contains(" started"), "{log}");
+
+    // Another budget: refused (the finished learners would be skipped), naming both values.
+    let text = std::fs::read_to_string(&file).unwrap().replace("max_env_steps = 600", "max_env_steps = 700");
+    std::fs::write(&file, text).unwrap();
+    let changed = study(&["run"], &file, Duration::from_secs(60));
+    let log = String::from_utf8_lossy(&changed.stderr);
+    assert_eq!(changed.status.code(), Some(2), "{log}");
+    assert!(log.contains("study.max_env_steps was 600, is now 700") && log.contains("--run-dir"), "{log}");
+    assert!(!log.contains(" started") && !log.contains("skipped"), "{log}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -111,28 +120,58 @@ fn a_study_runs_two_experiments_at_once_in_regime_order_and_a_second_run_skips_t
 fn a_bad_study_file_is_refused_before_anything_starts_naming_the_file_and_the_allowed_values() {
     let dir = std::env::temp_dir().join(tests::unique_namespace("badstudy"));
     let _ = std::fs::remove_dir_all(&dir);
-    let cases = [
-        ("regime", r#"["active", "pasive"]"#, r#"["toy/corridor"]"#, vec!["pasive", "active, tandem, tandem_same_wm, passive, passive_same_wm"]),
-        ("task", r#"["active"]"#, r#"["dmc/cheetah_fly"]"#, vec!["dmc/cheetah_fly", "dmc/cheetah_run"]),
-        ("option", r#"["active", "passive,interact=ood:x"]"#, r#"["toy/corridor"]"#, vec!["ood:x", "ood:T"]),
-        ("order", r#"["passive", "active"]"#, r#"["toy/corridor"]"#, vec!["first regime is `active`"]),
+    let same = |t: String| t;
+    let cases: [(&str, &str, &str, &dyn Fn(String) -> String, Vec<&str>); 9] = [
+        ("regime", r#"["active", "pasive"]"#, r#"["toy/corridor"]"#, &same, vec!["pasive", "active, tandem, tandem_same_wm, passive, passive_same_wm"]),
+        ("task", r#"["active"]"#, r#"["dmc/cheetah_fly"]"#, &same, vec!["dmc/cheetah_fly", "dmc/cheetah_run"]),
+        ("option", r#"["active", "passive,interact=ood:x"]"#, r#"["toy/corridor"]"#, &same, vec!["ood:x", "ood:T"]),
+        ("order", r#"["passive", "active"]"#, r#"["toy/corridor"]"#, &same, vec!["first regime is `active`"]),
+        // Two groups in one folder.
+        (
+            "seeds",
+            r#"["active"]"#,
+            r#"["toy/corridor"]"#,
+            &|t: String| t.replace("seeds = [0, 1]", "seeds = [0, 0]"),
+            vec!["matrix.seeds", "0 is listed twice"],
+        ),
+        ("tasks", r#"["active"]"#, r#"["toy/corridor", "toy/corridor"]"#, &same, vec!["matrix.tasks", "\"toy/corridor\" is listed twice"]),
+        ("twice", r#"["active", "passive", "passive"]"#, r#"["toy/corridor"]"#, &same, vec!["matrix.regimes", "\"passive\" is listed twice"]),
+        ("zero", r#"["active"]"#, r#"["toy/corridor"]"#, &|t: String| t.replace("max_env_steps = 600", "max_env_steps = 0"), vec!["study.max_env_steps = 0"]),
+        // A set that does not load: refused before the run folder is claimed.
+        (
+            "set",
+            r#"["active"]"#,
+            r#"["toy/corridor"]"#,
+            &|t: String| t.replace("learner.eval_episodes=2", "learner.eval_episodez=2"),
+            vec!["study.sets", "eval_episodez"],
+        ),
     ];
-    for (name, regimes, tasks, expect) in cases {
+    for (name, regimes, tasks, edit, expect) in cases {
         let file = write_study(&dir, name, regimes, tasks);
+        std::fs::write(&file, edit(std::fs::read_to_string(&file).unwrap())).unwrap();
         let out = study(&["run"], &file, Duration::from_secs(30));
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{name}: {err}");
         assert!(err.contains(&file.display().to_string()) && expect.iter().all(|e| err.contains(e)), "{name}: {err}");
-        assert!(!dir.join("run/toy-corridor").exists(), "{name}: nothing started");
+        assert!(!dir.join("run").exists(), "{name}: nothing started, nothing written");
     }
-    // A folder that holds another study.
-    let other = write_study(&dir, "first", r#"["active"]"#, r#"["toy/corridor"]"#);
-    let out = study(&["status"], &other, Duration::from_secs(30));
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let second = write_study(&dir, "second", r#"["active"]"#, r#"["toy/corridor"]"#);
-    let out = study(&["run"], &second, Duration::from_secs(30));
+    // The status of a study not run yet: its learners pending, and no folder made.
+    let first = write_study(&dir, "first", r#"["active"]"#, r#"["toy/corridor"]"#);
+    let out = study(&["status", "--json"], &first, Duration::from_secs(30));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.code() == Some(2) && err.contains("holds study") && err.contains("first"), "{err}");
+    assert!(out.status.success() && err.contains("has not run yet"), "{err}");
+    let rows: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(rows.len() == 2 && rows.iter().all(|r| r["state"] == "pending"), "{rows:?}");
+    assert!(!dir.join("run").exists(), "status writes nothing");
+    // A folder that holds another study (as a run of `first` claims it).
+    std::fs::create_dir_all(dir.join("run")).unwrap();
+    std::fs::write(dir.join("run/study.json"), serde_json::json!({ "name": "first", "file": first }).to_string()).unwrap();
+    let second = write_study(&dir, "second", r#"["active"]"#, r#"["toy/corridor"]"#);
+    for command in ["run", "status"] {
+        let out = study(&[command], &second, Duration::from_secs(30));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.code() == Some(2) && err.contains("holds study") && err.contains("first"), "{command}: {err}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -190,6 +229,55 @@ fn ctrl_c_stops_every_experiment_of_a_study_and_the_next_run_resumes_them() {
         let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(e.join("active/summary.json")).unwrap()).unwrap();
         assert_eq!(summary["resumed"], true, "{summary}");
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_learners_of_a_study_whose_supervisor_was_killed_show_as_interrupted_not_running() {
+    use std::os::unix::process::ExitStatusExt;
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = std::env::temp_dir().join(tests::unique_namespace("studykill"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let file = write_study(&dir, "killed", r#"["active", "passive"]"#, r#"["toy/corridor"]"#);
+    let text = std::fs::read_to_string(&file).unwrap().replace("seeds = [0, 1]", "seeds = [0]").replace("max_env_steps = 600", "max_env_steps = 100000");
+    std::fs::write(&file, text).unwrap();
+    let exp = dir.join("run/toy-corridor/seed0");
+    let run = Proc::spawn("tandem study run", Command::new(bin("tandem")).args(["study", "run"]).arg(&file));
+    let deadline = std::time::Instant::now() + Duration::from_secs(180);
+    let active_running =
+        |sup: &serde_json::Value| sup["processes"].as_array().is_some_and(|p| p.iter().any(|p| p["name"] == "learner-active" && p["state"] == "running"));
+    while !active_running(&supervisor_json(&exp)) {
+        assert!(std::time::Instant::now() < deadline, "the Active runs: {}", supervisor_json(&exp));
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let sup = supervisor_json(&exp);
+    assert_eq!(sup["supervisor_pid"].as_u64(), Some(run.pid() as u64), "the supervisor records itself: {sup}");
+    let states = |file: &Path| -> Vec<String> {
+        let out = study(&["status", "--json"], file, Duration::from_secs(30));
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["state"].as_str().unwrap().to_owned())
+            .collect()
+    };
+    assert_eq!(states(&file), ["running", "waiting"], "while the supervisor runs");
+
+    // SIGKILL: the supervisor writes no outcome; its children stop on their own.
+    let _ = Command::new("kill").args(["-KILL", &run.pid().to_string()]).status();
+    let out = run.finish(Duration::from_secs(30));
+    assert_eq!(out.status.signal(), Some(libc::SIGKILL), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(supervisor_json(&exp)["outcome"].is_null(), "no outcome written");
+    assert_eq!(states(&file), ["interrupted", "interrupted"], "the supervisor is gone");
+
+    // Its children stop on the SIGTERM of its death (killed here if they do not).
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while pids_of(&sup).iter().any(|&p| running(p)) && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    for p in pids_of(&sup).into_iter().filter(|&p| running(p)) {
+        let _ = Command::new("kill").args(["-KILL", &p.to_string()]).status();
+    }
+    tests::remove_namespace_files(sup["namespace"].as_str().unwrap());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
