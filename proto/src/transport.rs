@@ -174,6 +174,7 @@ impl Transport {
         let node_name = NodeName::new(process).map_err(|e| setup("node name", process, e))?;
         let mode = if handle_signals { SignalHandlingMode::HandleTerminationRequests } else { SignalHandlingMode::Disabled };
         let node = NodeBuilder::new().name(&node_name).config(&config).signal_handling_mode(mode).create::<Ipc>().map_err(|e| setup("node", process, e))?;
+        restrict_shm_files(namespace.as_str());
         if handle_signals {
             install_termination_flag();
         }
@@ -366,6 +367,7 @@ pub fn sweep_stale_namespaces() -> Sweep {
         // A node of our own in the domain removes the dead ones as it is created.
         config.global.node.cleanup_dead_nodes_on_creation = false;
         if let Ok(node) = NodeBuilder::new().config(&config).signal_handling_mode(SignalHandlingMode::Disabled).create::<Ipc>() {
+            restrict_shm_files(&ns);
             // Waits for another process (another starting server) cleaning the same dead node.
             sweep.dead_nodes += node.blocking_cleanup_dead_nodes(Duration::from_secs(2)).cleanups;
             let own = node.id().value();
@@ -395,6 +397,35 @@ fn shm_namespace(name: &str) -> Option<&str> {
         at += part.len() + 1;
     }
     None
+}
+
+/// Takes the group and other permission bits off the shared-memory files of `namespace` that this
+/// user owns. iceoryx2 (0.10, no setting for it) makes the namespace's management file, the node
+/// counter `tandem_<ns>_…_node.<version>.global_mgmt`, readable and writable by every local user
+/// (`enable_global_access`), while all its other files are the owner's only. Called right after a
+/// node is created, which creates that file if it was not there. Symbolic links and files of other
+/// users are left alone.
+fn restrict_shm_files(namespace: &str) {
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt, PermissionsExt};
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    for entry in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+        if entry.file_name().to_str().and_then(shm_namespace) != Some(namespace) {
+            continue;
+        }
+        // Opened without following a link, the mode changed through the descriptor: the file
+        // checked is the file changed.
+        let opened = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK).open(entry.path());
+        let Ok(file) = opened else { continue };
+        let Ok(meta) = file.metadata() else { continue };
+        let mode = meta.permissions().mode() & 0o7777;
+        if !meta.is_file() || meta.uid() != me || mode & 0o077 == 0 {
+            continue;
+        }
+        if let Err(e) = file.set_permissions(std::fs::Permissions::from_mode(mode & !0o077)) {
+            tracing::warn!(file = %entry.path().display(), error = %e, "could not make a shared-memory file of the namespace private");
+        }
+    }
 }
 
 /// Removes the files of `namespace` left in the shared-memory folder (e.g. a data segment whose
@@ -1296,6 +1327,23 @@ fn random_u64() -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_shared_memory_file_of_an_opened_namespace_is_private_to_its_user() {
+        use std::os::unix::fs::PermissionsExt;
+        let ns = Namespace::new(&format!("t{}perm", std::process::id())).unwrap();
+        let transport = Transport::open_leaving_signals(&ns, "perm").unwrap();
+        let files: Vec<(String, u32)> = std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_str().and_then(shm_namespace) == Some(ns.as_str()))
+            .map(|e| (e.file_name().into_string().unwrap(), e.metadata().unwrap().permissions().mode() & 0o777))
+            .collect();
+        assert!(files.iter().any(|(name, _)| name.ends_with("global_mgmt")), "the management file is there: {files:?}");
+        let open: Vec<String> = files.iter().filter(|(_, mode)| mode & 0o077 != 0).map(|(name, mode)| format!("{name} {mode:o}")).collect();
+        assert!(open.is_empty(), "files others can read or write: {open:?}");
+        drop(transport);
+    }
 
     #[test]
     fn shared_memory_file_names_give_their_namespace() {
