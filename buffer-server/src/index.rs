@@ -39,30 +39,41 @@ impl Index {
 
     /// [`Index::load`], also returning the damaged stretches found, by segment file, and the closed
     /// segments that had to be scanned for want of a usable index file (write theirs with
-    /// [`Unindexed::write`] once the dataset is accepted). A closed segment's records come from its
-    /// index file when that is whole and describes the segment as it is ([`segment_index`]); the
-    /// newest segment is always scanned.
+    /// [`Unindexed::write`] once the dataset is accepted). Segments are read in the order of their
+    /// numbers; a break in their sequence is damage of the segment after it
+    /// ([`store::DamageKind::AfterGap`]), and the segments on both sides are read. A closed
+    /// segment's records come from its index file when that is whole and describes the segment as
+    /// it is ([`segment_index`]); the newest segment is always scanned.
     pub fn load_checked(dir: &Path) -> Result<(Self, Vec<SegmentDamage>, Unindexed), StoreError> {
         let mut index = Self::default();
         let mut damaged = Vec::new();
         let mut unindexed = Unindexed::default();
-        let segments = store::segments(dir)?;
-        for (i, seg) in segments.iter().enumerate() {
-            let segment = segment_number(seg).unwrap_or(i as u32);
+        let listed = store::segment_files(dir)?;
+        let gaps = listed.gaps();
+        let segments = &listed.files;
+        for (i, (segment, seg)) in segments.iter().enumerate() {
+            let segment = *segment;
+            let mut found: Vec<store::Damage> = gaps.iter().filter(|g| g.number == segment).map(|g| g.as_damage()).collect();
+            if !found.is_empty() {
+                tracing::error!(segment = %seg.display(), damage = %store::describe_damage(&found), "a break in the segments' sequence");
+            }
             let closed = i + 1 < segments.len();
             if let Some(records) = closed.then(|| segment_index::read(seg, segment)).flatten() {
                 index.add(&records);
                 unindexed.read += 1;
-                continue;
+            } else {
+                let mut records = Vec::new();
+                let report = store::scan_segment(seg, |r| records.extend(r.as_written(segment)))?;
+                let report = if closed { report.of_closed_segment() } else { report };
+                index.add(&records);
+                if !report.damaged.is_empty() {
+                    found.extend(report.damaged);
+                } else if closed {
+                    unindexed.scanned.push((seg.clone(), records));
+                }
             }
-            let mut records = Vec::new();
-            let report = store::scan_segment(seg, |r| records.extend(r.as_written(segment)))?;
-            let report = if closed { report.of_closed_segment() } else { report };
-            index.add(&records);
-            if !report.damaged.is_empty() {
-                damaged.push((seg.clone(), report.damaged));
-            } else if closed {
-                unindexed.scanned.push((seg.clone(), records));
+            if !found.is_empty() {
+                damaged.push((seg.clone(), found));
             }
         }
         Ok((index, damaged, unindexed))
@@ -135,8 +146,9 @@ impl Unindexed {
     }
 }
 
+#[cfg(test)]
 fn segment_number(path: &Path) -> Option<u32> {
-    path.file_stem()?.to_str()?.strip_prefix("segment-")?.parse().ok()
+    store::segment_number(path.file_name()?.to_str()?)
 }
 
 /// Memory maps of a dataset's segments, remapped when a segment grew.

@@ -6,6 +6,13 @@
 //! (CRC over the entry before it; `part` 0: the base dataset, 1: the overlay of a `with_overlay`
 //! view). `<name>.json` holds the dataset, view and shape. Windows are stored by sequence number,
 //! which stays valid however the dataset index is rebuilt and whatever has been evicted since.
+//!
+//! Each entry is written in one append and synced before the batch counts as recorded, so a write
+//! that did not finish leaves only an entry cut short by the end of the file: that is the torn
+//! tail, dropped (and cut) when the recording is loaded. An entry whose bytes are all there but
+//! that fails its checksum is damage, the last entry included: it is reported naming the file,
+//! the entry and its offset ([`Recording::damage`]), a replay of it fails with that message, and
+//! the file is never cut or appended to.
 use std::fs::{self, File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -44,8 +51,8 @@ pub struct Recording {
     file: File,
     /// The entries before any damage.
     pub entries: Vec<Vec<RecordedWindow>>,
-    /// Where the file is damaged (a bad entry with valid ones after it), if it is: batches from
-    /// `entries.len()` on cannot be replayed, and nothing is appended.
+    /// Where the file is damaged (a whole entry that fails its check, the last one included), if
+    /// it is: batches from `entries.len()` on cannot be replayed, and nothing is appended or cut.
     pub damage: Option<String>,
 }
 
@@ -83,9 +90,12 @@ impl Recording {
         Ok(Self { meta, path, file, entries: Vec::new(), damage: None })
     }
 
-    /// Loads an existing recording (for replay), dropping a torn last entry (an incomplete one,
-    /// or a last one that fails its checksum: nothing valid after it). A bad entry *followed* by
-    /// valid ones is damage: an error naming the entry; nothing is truncated.
+    /// Loads an existing recording (for replay), dropping a torn tail: an incomplete last entry
+    /// (cut short by the end of the file), which is all a write that did not finish leaves. An
+    /// entry whose bytes are all there but that fails its checksum (or holds another index) is
+    /// damage, wherever it is, the last one included (each entry is synced as it is appended):
+    /// [`Recording::damage`] names the file, the entry and its offset, the entries before it
+    /// replay, and nothing is truncated or appended.
     pub fn load(dir: &Path, name: &str) -> Result<Self, StoreError> {
         let path = dir.join(format!("{name}.rec"));
         let meta_path = dir.join(format!("{name}.json"));
@@ -99,35 +109,36 @@ impl Recording {
         let size = entry_bytes(meta.batch_size);
         let mut entries = Vec::new();
         let mut pos = MAGIC.len();
-        let valid = |at: usize, i: usize| {
+        // What is wrong with the whole entry at `at` if it is not entry `i`.
+        let fault = |at: usize, i: usize| {
             let e = &bytes[at..at + size];
             let crc = u32::from_le_bytes(e[size - 4..].try_into().expect("4 bytes"));
-            crc32fast::hash(&e[..size - 4]) == crc && u64::from_le_bytes(e[0..8].try_into().expect("8 bytes")) == i as u64
+            let index = u64::from_le_bytes(e[0..8].try_into().expect("8 bytes"));
+            if crc32fast::hash(&e[..size - 4]) != crc {
+                Some("fails its checksum".to_owned())
+            } else {
+                (index != i as u64).then(|| format!("holds index {index}"))
+            }
         };
         while pos + size <= bytes.len() {
-            if !valid(pos, entries.len()) {
-                let after = (pos + size..)
-                    .step_by(size)
-                    .take_while(|at| at + size <= bytes.len())
-                    .enumerate()
-                    .filter(|&(k, at)| valid(at, entries.len() + 1 + k))
-                    .count();
-                if after > 0 {
-                    let detail = format!(
-                        "recording {}: entry {} (bytes {}..{}) fails its checksum and {after} valid entries follow: batches 0..{} replay, batch {} and later cannot; \
-                         restore the file from a backup, or record anew under another name (the file is kept as it is)",
-                        path.display(),
-                        entries.len(),
-                        pos,
-                        pos + size,
-                        entries.len(),
-                        entries.len()
-                    );
-                    tracing::error!(recording = name, %detail, "damaged recording");
-                    let file = OpenOptions::new().write(true).open(&path).map_err(io(&path))?;
-                    return Ok(Self { meta, path, file, entries, damage: Some(detail) });
-                }
-                break;
+            if let Some(why) = fault(pos, entries.len()) {
+                let at = entries.len();
+                let after =
+                    (pos + size..).step_by(size).take_while(|a| a + size <= bytes.len()).enumerate().filter(|&(k, a)| fault(a, at + 1 + k).is_none()).count();
+                let follow = if after > 0 {
+                    format!("and {after} valid entries follow")
+                } else {
+                    "though all its bytes are there (each entry is synced as it is appended, so this is damage, not a torn write)".to_owned()
+                };
+                let detail = format!(
+                    "recording {}: entry {at} at offset {pos} (bytes {pos}..{}) {why} {follow}: batches 0..{at} replay, batch {at} and later cannot; \
+                     restore the file from a backup, or record anew under another name (the file is kept as it is)",
+                    path.display(),
+                    pos + size,
+                );
+                tracing::error!(recording = name, %detail, "damaged recording");
+                let file = OpenOptions::new().write(true).open(&path).map_err(io(&path))?;
+                return Ok(Self { meta, path, file, entries, damage: Some(detail) });
             }
             let e = &bytes[pos..pos + size];
             // A hole (row count 0): a batch the learner got whose entry the server lost.
@@ -148,7 +159,8 @@ impl Recording {
         }
         let file = OpenOptions::new().write(true).open(&path).map_err(io(&path))?;
         if pos < bytes.len() {
-            tracing::warn!(recording = name, bytes = bytes.len() - pos, "truncating a torn recording tail");
+            // Less than an entry is left: an append that did not finish.
+            tracing::warn!(recording = %path.display(), entry = entries.len(), offset = pos, bytes = bytes.len() - pos, "truncating a torn recording tail (an entry cut short by the end of the file)");
             file.set_len(pos as u64).map_err(io(&path))?;
         }
         Ok(Self { meta, path, file, entries, damage: None })
@@ -157,6 +169,9 @@ impl Recording {
     /// Keeps batches `..at` only: the file as it was is copied to `<name>.rec.from-<at>` first
     /// (nothing recorded is deleted), then cut to `at` entries. Returns the copy's path.
     pub fn set_aside_from(&mut self, at: u64) -> Result<PathBuf, StoreError> {
+        if let Some(detail) = &self.damage {
+            return Err(StoreError::Meta { path: self.path.clone(), detail: format!("nothing is cut from a damaged recording: {detail}") });
+        }
         let name = self.path.file_name().expect("a recording file").to_string_lossy().into_owned();
         let copy = self.path.with_file_name(format!("{name}.from-{at}"));
         fs::copy(&self.path, &copy).map_err(io(&copy))?;
@@ -255,11 +270,59 @@ mod tests {
         assert!(err.contains("damaged recording") && err.contains("entry 2"), "{err}");
         drop(rec);
         assert_eq!(fs::read(&path).unwrap(), bad, "nothing cut, nothing appended");
-        // The same flip in the last entry is a torn tail: nothing valid after it.
-        let mut last = good.clone();
-        last[MAGIC.len() + 4 * size + 20] ^= 1;
-        fs::write(&path, &last).unwrap();
-        assert_eq!(Recording::load(&dir, "r").unwrap().entries.len(), 4);
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_whole_last_entry_that_fails_its_checksum_is_damage_not_a_torn_tail() {
+        let dir = std::env::temp_dir().join(format!("tandem-rec-badlast-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
+        let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: s }; 2];
+        let mut rec = Recording::open(&dir, meta.clone()).unwrap();
+        for i in 0..5 {
+            rec.append(w(i)).unwrap();
+        }
+        drop(rec);
+        let path = dir.join("r.rec");
+        let good = fs::read(&path).unwrap();
+        let size = entry_bytes(2);
+        let at = MAGIC.len() + 4 * size;
+        // A flip in the last entry, and the same entry followed by an append cut short.
+        let mut flipped = good.clone();
+        flipped[at + 20] ^= 1;
+        let mut flipped_then_torn = flipped.clone();
+        flipped_then_torn.extend_from_slice(&good[at..at + 7]);
+        for bad in [flipped, flipped_then_torn] {
+            fs::write(&path, &bad).unwrap();
+            for mut rec in [Recording::load(&dir, "r").unwrap(), Recording::open(&dir, meta.clone()).unwrap()] {
+                assert_eq!(rec.entries, (0..4).map(w).collect::<Vec<_>>(), "the entries before it replay");
+                let damage = rec.damage.clone().expect("damage, not a torn tail");
+                assert!(damage.contains("r.rec") && damage.contains("entry 4") && damage.contains(&format!("offset {at}")), "{damage}");
+                assert!(damage.contains("not a torn write") && damage.contains("batch 4 and later cannot"), "{damage}");
+                let err = rec.append(w(5)).unwrap_err().to_string();
+                assert!(err.contains("damaged recording") && err.contains("entry 4"), "{err}");
+                let err = rec.set_aside_from(2).unwrap_err().to_string();
+                assert!(err.contains("damaged recording") && err.contains("entry 4"), "{err}");
+            }
+            assert_eq!(fs::read(&path).unwrap(), bad, "nothing cut, nothing appended");
+            assert!(!dir.join("r.rec.from-2").exists(), "nothing set aside");
+        }
+        // An entry that holds another index (e.g. one written twice) is damage too.
+        let mut twice = good.clone();
+        twice.extend_from_slice(&good[at..at + size]);
+        fs::write(&path, &twice).unwrap();
+        let rec = Recording::load(&dir, "r").unwrap();
+        let damage = rec.damage.clone().expect("damage");
+        assert!(rec.entries.len() == 5 && damage.contains("entry 5") && damage.contains("holds index 4"), "{damage}");
+        // Only an entry cut short by the end of the file is a torn tail: dropped and cut.
+        let mut torn = good.clone();
+        torn.truncate(at + size - 3);
+        fs::write(&path, &torn).unwrap();
+        let mut rec = Recording::load(&dir, "r").unwrap();
+        assert_eq!((rec.entries.len(), rec.damage.clone()), (4, None));
+        assert_eq!(fs::metadata(&path).unwrap().len() as usize, at, "the torn entry is cut");
+        assert_eq!(rec.append(w(40)).unwrap(), 4);
         let _ = fs::remove_dir_all(&dir);
     }
 

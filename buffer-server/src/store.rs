@@ -8,11 +8,31 @@
 //! record       : source u16 | reserved u16 | frame_len u32 | FrameHeader (40 B) | payload
 //! ```
 //!
-//! A chunk is whole and matching its CRC, or damaged. Bad bytes with no valid chunk after them
-//! are a torn tail (a write that did not finish; opening the segment for append truncates it);
-//! bad bytes *followed* by a valid chunk are damage: the scan reports them (offset, length) and
-//! reads on from the next valid chunk, and nothing there is truncated. `source` indexes the
-//! dataset's `meta.json` list of producers (actor ids). Records are appended in arrival order.
+//! A chunk is whole and matching its CRC, or damaged. Every chunk's body is in the file before
+//! its header's magic (written last), so a write that a crash stopped leaves only one thing behind:
+//! bytes at the end of the newest segment that are *cut short by the end of the file* — a
+//! placeholder header (no magic), an incomplete header, or a header whose declared length runs
+//! past the end. That, and only that, is a torn tail (never acknowledged; opening the segment for
+//! append truncates it, and [`ScanReport`] names the file and the offset where it starts).
+//! Everything else that fails is damage, reported by offset and length and never truncated (a
+//! power loss before the last chunk's sync, which lets the disk keep its header but not all of its
+//! body, reads as damage too: `buffer.on_damage = "new_segment"` goes on past it):
+//! - bad bytes *followed* by a valid chunk (the scan reads on from the next valid chunk);
+//! - a chunk whose bytes are all there (its declared length fits in the file) but that fails its
+//!   CRC, even the last one of the newest segment: it was written whole, so this is corruption,
+//!   not a torn write;
+//! - bad bytes at the end of a closed segment (nothing is written to a closed segment);
+//! - a segment missing from the sequence (below).
+//!
+//! Segments are `segment-NNNNNN.tds` (the number in six or more digits), numbered 0, 1, 2, … as
+//! they are written, and read in the order of their numbers (not of their names: `segment-1000000`
+//! comes after `segment-999999`). A name in the dataset folder that looks like a segment but does
+//! not parse is refused ([`StoreError::BadSegmentName`]). A break in the sequence (a segment
+//! missing, or a stray file far from the others) is damage of the segment after it: opening the
+//! dataset for append refuses it ([`StoreError::OutOfSequence`]) unless
+//! `buffer.on_damage = "new_segment"`, and the dataset's index reports it ([`SegmentFiles::gaps`]).
+//! `source` indexes the dataset's `meta.json` list of producers (actor ids). Records are appended
+//! in arrival order.
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -44,15 +64,64 @@ pub enum StoreError {
     NotASegment { path: PathBuf },
     #[error("{path}: {detail}")]
     Meta { path: PathBuf, detail: String },
-    /// The newest segment has damage in the middle (valid chunks after it).
+    /// The newest segment is damaged (anywhere, its last chunk included: module header).
     #[error("segment {path} is damaged: {detail}; its valid chunks stay readable, but nothing is appended to it: set buffer.on_damage = \"new_segment\" to append into a new segment (the damaged file is kept as it is), or restore the file from a backup")]
     Damaged { path: PathBuf, detail: String },
+    /// A file of the dataset folder looks like a segment but its name does not parse.
+    #[error("{path} looks like a segment file but is not named as the buffer-server names segments (segment-NNNNNN.tds: the segment's number in six or more digits), so its place among the segments is unknown: move it out of the dataset folder, or give it its segment's name")]
+    BadSegmentName { path: PathBuf },
+    /// The segments' numbers are not 0, 1, 2, …: a segment is missing, or a file does not belong.
+    #[error("{path}: {detail}")]
+    OutOfSequence { path: PathBuf, detail: String },
 }
 
-/// `offset +bytes, …` of damaged stretches, for messages.
+/// What a damaged stretch of a segment is, for messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DamageKind {
+    /// Bytes that hold no valid chunk, with valid chunks after them.
+    Unreadable,
+    /// A whole chunk (its declared length fits in the file) that fails its CRC or whose records do
+    /// not parse, with no valid chunk after it.
+    BadChunk,
+    /// Bytes at the end of a closed segment that hold no valid chunk.
+    ClosedTail,
+    /// The segment (offset and bytes 0) follows a break in the sequence: segments
+    /// `missing_from..number` are not in the folder.
+    AfterGap { missing_from: u32, number: u32 },
+}
+
+/// One damaged stretch, in words.
+fn describe_one(d: &Damage) -> String {
+    let (offset, bytes) = (d.offset, d.bytes);
+    match d.kind {
+        DamageKind::Unreadable => format!("{bytes} bytes at offset {offset} hold no valid chunk and valid chunks follow (corruption, not a torn write)"),
+        DamageKind::BadChunk => format!(
+            "the chunk at offset {offset} ({bytes} bytes) is whole (its declared length fits in the file) but fails its CRC check: corruption, not a torn write (a torn write is cut short by the end of the file)"
+        ),
+        DamageKind::ClosedTail => format!(
+            "{bytes} bytes at offset {offset}, at the end of a closed segment, hold no valid chunk (written data lost, not a torn write: nothing is written to a closed segment)"
+        ),
+        DamageKind::AfterGap { missing_from, number } => gap_detail(missing_from, number),
+    }
+}
+
+/// Damaged stretches, in words (each with its offset), for messages.
 pub fn describe_damage(damage: &[Damage]) -> String {
-    let parts: Vec<String> = damage.iter().map(|d| format!("{} bytes at offset {}", d.bytes, d.offset)).collect();
-    format!("{} hold no valid chunk and valid chunks follow (corruption, not a torn write)", parts.join(", "))
+    damage.iter().map(describe_one).collect::<Vec<_>>().join("; ")
+}
+
+/// Why segment `number` after a break in the sequence is refused, and what to do.
+fn gap_detail(missing_from: u32, number: u32) -> String {
+    let missing = if missing_from + 1 == number {
+        format!("{} is", segment_name(missing_from))
+    } else {
+        format!("{} to {} ({} segments) are", segment_name(missing_from), segment_name(number - 1), number - missing_from)
+    };
+    format!(
+        "it is segment {number}, but {missing} missing before it: segments are numbered 0, 1, 2, … as they are written, so either segments were lost \
+         (deleted or moved: restore them from a backup) or this file does not belong to the dataset (a stray, e.g. copied in: move it out of the dataset folder)"
+    )
 }
 
 fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
@@ -178,16 +247,101 @@ fn sync_dir(dir: &Path) -> Result<(), StoreError> {
     File::open(dir).and_then(|f| f.sync_all()).map_err(io_err(dir))
 }
 
-fn segment_path(dir: &Path, index: u32) -> PathBuf {
-    dir.join(format!("segment-{index:06}.tds"))
+fn segment_name(index: u32) -> String {
+    format!("segment-{index:06}.tds")
 }
 
-/// Segment files of a dataset folder, in order.
+fn segment_path(dir: &Path, index: u32) -> PathBuf {
+    dir.join(segment_name(index))
+}
+
+/// The number of a segment file named as the writer names them (`segment-NNNNNN.tds`, six or more
+/// digits, no other leading zeros); `None` for any other name.
+pub fn segment_number(name: &str) -> Option<u32> {
+    let digits = name.strip_prefix("segment-")?.strip_suffix(".tds")?;
+    let n: u32 = digits.bytes().all(|b| b.is_ascii_digit()).then(|| digits.parse().ok()).flatten()?;
+    (segment_name(n) == name).then_some(n)
+}
+
+/// Whether a name in a dataset folder looks like a segment file (so it must parse as one): a
+/// `.tds` extension in any case, or `segment-…` with any extension but the index files' (`.idx`,
+/// `.idx.tmp`).
+fn looks_like_a_segment(name: &str) -> bool {
+    let lower = name.to_ascii_lowercase();
+    lower.ends_with(".tds") || (lower.starts_with("segment-") && !lower.ends_with(".idx") && !lower.ends_with(".idx.tmp"))
+}
+
+/// The segment files of a dataset folder, in the order of their numbers.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct SegmentFiles {
+    /// `(number, path)`, numbers ascending.
+    pub files: Vec<(u32, PathBuf)>,
+}
+
+/// A break in the segments' sequence 0, 1, 2, …: segment `number` (file `path`) follows segments
+/// `missing_from..number` that are not there.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SegmentGap {
+    pub path: PathBuf,
+    pub number: u32,
+    pub missing_from: u32,
+}
+
+impl SegmentGap {
+    /// The break as damage of the segment after it.
+    pub fn as_damage(&self) -> Damage {
+        Damage { offset: 0, bytes: 0, kind: DamageKind::AfterGap { missing_from: self.missing_from, number: self.number } }
+    }
+
+    /// The break as an error naming the file after it and what to do.
+    pub fn error(&self) -> StoreError {
+        StoreError::OutOfSequence { path: self.path.clone(), detail: gap_detail(self.missing_from, self.number) }
+    }
+}
+
+impl SegmentFiles {
+    /// The breaks in the sequence 0, 1, 2, … (a missing first segment included), in order.
+    pub fn gaps(&self) -> Vec<SegmentGap> {
+        let mut expected = 0u32;
+        let mut out = Vec::new();
+        for (n, path) in &self.files {
+            if *n != expected {
+                out.push(SegmentGap { path: path.clone(), number: *n, missing_from: expected });
+            }
+            expected = n.saturating_add(1);
+        }
+        out
+    }
+
+    pub fn paths(&self) -> Vec<PathBuf> {
+        self.files.iter().map(|(_, p)| p.clone()).collect()
+    }
+}
+
+/// The segment files of a dataset folder in the order of their numbers, breaks in the sequence
+/// included ([`SegmentFiles::gaps`]); a name that looks like a segment but does not parse is
+/// refused ([`StoreError::BadSegmentName`]).
+pub fn segment_files(dir: &Path) -> Result<SegmentFiles, StoreError> {
+    let mut files = Vec::new();
+    for entry in fs::read_dir(dir).map_err(io_err(dir))? {
+        let path = entry.map_err(io_err(dir))?.path();
+        let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned()) else { continue };
+        match segment_number(&name) {
+            Some(n) => files.push((n, path)),
+            None if looks_like_a_segment(&name) => return Err(StoreError::BadSegmentName { path }),
+            None => {}
+        }
+    }
+    files.sort();
+    Ok(SegmentFiles { files })
+}
+
+/// Segment files of a dataset folder, in the order of their numbers (breaks in the sequence
+/// passed over: [`segment_files`] lists them; [`crate::index::Index::load_checked`] reports them
+/// as damage and [`DatasetWriter::open`] refuses them); a name that looks like a segment but does
+/// not parse is refused, naming the file ([`StoreError::BadSegmentName`]).
 pub fn segments(dir: &Path) -> Result<Vec<PathBuf>, StoreError> {
-    let mut out: Vec<PathBuf> =
-        fs::read_dir(dir).map_err(io_err(dir))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "tds")).collect();
-    out.sort();
-    Ok(out)
+    Ok(segment_files(dir)?.paths())
 }
 
 /// One stored record, borrowed from a scanned chunk.
@@ -237,21 +391,27 @@ pub struct WrittenRecord {
 /// What a scan of one segment found.
 #[derive(Debug, Default, Clone, PartialEq, Eq, Serialize)]
 pub struct ScanReport {
+    /// The segment file scanned.
+    pub segment: PathBuf,
     pub chunks: u64,
     pub records: u64,
-    /// Bytes after the last good chunk, with no valid chunk after them (a torn write).
+    /// Bytes at the end of the file that a write did not finish (cut short by the end of the
+    /// file: module header), from `torn_tail_offset` on.
     pub torn_tail_bytes: u64,
-    /// Byte offset where the good data ends.
+    /// Byte offset where the torn tail starts (the file's length when there is none).
+    pub torn_tail_offset: u64,
+    /// Byte offset where the good data ends (the end of the last valid chunk).
     pub valid_end: u64,
-    /// Damaged stretches with valid chunks after them (corruption, not a torn tail).
+    /// Damaged stretches (corruption, not a torn tail), in file order.
     pub damaged: Vec<Damage>,
 }
 
-/// Bytes of a segment that hold no valid chunk, with valid chunks after them.
+/// A damaged stretch of a segment: bytes that hold no valid chunk and are not a torn tail.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct Damage {
     pub offset: u64,
     pub bytes: u64,
+    pub kind: DamageKind,
 }
 
 /// `body_offset` is the file offset of the chunk body, so records know where their frames lie.
@@ -288,6 +448,17 @@ fn chunk_at(data: &[u8], pos: usize) -> Option<(u32, usize)> {
     (crc32fast::hash(body) == crc && parse_chunk_records(body, start as u64, count, |_| {})).then_some((count, start + body_len))
 }
 
+/// The length of the chunk at `pos` if its bytes are all in `data` (a chunk header with its magic,
+/// whose declared body fits before the end), valid or not; `None` for anything cut short by the
+/// end (a torn write) or without a chunk's magic.
+fn whole_chunk_len(data: &[u8], pos: usize) -> Option<usize> {
+    let h = data.get(pos..pos.checked_add(CHUNK_HEADER_BYTES)?)?;
+    let magic = u32::from_le_bytes([h[0], h[1], h[2], h[3]]);
+    let body_len = u32::from_le_bytes([h[8], h[9], h[10], h[11]]) as usize;
+    let len = CHUNK_HEADER_BYTES + body_len;
+    (magic == CHUNK_MAGIC && body_len <= MAX_CHUNK_BYTES && pos + len <= data.len()).then_some(len)
+}
+
 /// The first valid chunk at or after `from`.
 fn next_chunk(data: &[u8], from: usize) -> Option<usize> {
     let magic = CHUNK_MAGIC.to_le_bytes();
@@ -308,10 +479,24 @@ impl ScanReport {
     /// bytes at its end are acknowledged data lost, not a torn tail.
     pub fn of_closed_segment(mut self) -> Self {
         if self.torn_tail_bytes > 0 {
-            self.damaged.push(Damage { offset: self.valid_end, bytes: self.torn_tail_bytes });
+            self.damaged.push(Damage { offset: self.torn_tail_offset, bytes: self.torn_tail_bytes, kind: DamageKind::ClosedTail });
+            self.torn_tail_offset += self.torn_tail_bytes;
             self.torn_tail_bytes = 0;
         }
         self
+    }
+
+    /// The torn tail in words, naming the file and the offset where it starts; `None` if there is
+    /// none.
+    pub fn describe_torn_tail(&self) -> Option<String> {
+        (self.torn_tail_bytes > 0).then(|| {
+            format!(
+                "{}: {} bytes from offset {} are a torn tail (a chunk cut short by the end of the file: a write that did not finish, never acknowledged)",
+                self.segment.display(),
+                self.torn_tail_bytes,
+                self.torn_tail_offset
+            )
+        })
     }
 }
 
@@ -322,12 +507,12 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
     let f = File::open(path).map_err(io_err(path))?;
     let len = f.metadata().map_err(io_err(path))?.len();
     if len == 0 {
-        return Ok(ScanReport::default());
+        return Ok(ScanReport { segment: path.to_owned(), ..Default::default() });
     }
     // SAFETY: segments are only appended to (by this process's writer, after the scan) or
     // truncated past what was scanned; the map is read-only and dropped before we return.
     let data = unsafe { memmap2::Mmap::map(&f) }.map_err(io_err(path))?;
-    let mut report = ScanReport { valid_end: 8, ..Default::default() };
+    let mut report = ScanReport { segment: path.to_owned(), valid_end: 8, ..Default::default() };
     let mut pos = 8usize;
     if len < 8 || &data[..8] != SEGMENT_MAGIC {
         // A damaged magic with our chunks after it is damage like any other; a file with none is
@@ -336,7 +521,7 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
             return Err(StoreError::NotASegment { path: path.to_owned() });
         };
         tracing::error!(segment = %path.display(), bytes = first, "damaged segment magic; reading on from the first valid chunk");
-        report.damaged.push(Damage { offset: 0, bytes: first as u64 });
+        report.damaged.push(Damage { offset: 0, bytes: first as u64, kind: DamageKind::Unreadable });
         pos = first;
     }
     while pos < data.len() {
@@ -344,11 +529,21 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
             match next_chunk(&data, pos + 1) {
                 Some(next) => {
                     tracing::error!(segment = %path.display(), offset = pos, bytes = next - pos, "damaged bytes inside a segment; reading on from the next valid chunk");
-                    report.damaged.push(Damage { offset: pos as u64, bytes: (next - pos) as u64 });
+                    report.damaged.push(Damage { offset: pos as u64, bytes: (next - pos) as u64, kind: DamageKind::Unreadable });
                     pos = next;
                     continue;
                 }
-                None => break,
+                None => match whole_chunk_len(&data, pos) {
+                    // Written whole (and its header's magic last), so not a torn write.
+                    Some(bytes) => {
+                        tracing::error!(segment = %path.display(), offset = pos, bytes, "a whole chunk fails its CRC check with no valid chunk after it: damage, not a torn tail");
+                        report.damaged.push(Damage { offset: pos as u64, bytes: bytes as u64, kind: DamageKind::BadChunk });
+                        pos += bytes;
+                        continue;
+                    }
+                    // Cut short by the end of the file: the torn tail.
+                    None => break,
+                },
             }
         };
         let body_offset = pos + CHUNK_HEADER_BYTES;
@@ -358,7 +553,8 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
         pos = end;
         report.valid_end = pos as u64;
     }
-    report.torn_tail_bytes = len - report.valid_end;
+    report.torn_tail_offset = pos.min(data.len()) as u64;
+    report.torn_tail_bytes = len - report.torn_tail_offset;
     Ok(report)
 }
 
@@ -366,8 +562,9 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
 ///
 /// A chunk is written as its records come: its place in the file starts with a placeholder header
 /// (zeros, never a valid chunk), the records follow (gathered into writes of about a MiB), and [`DatasetWriter::write_chunk`] puts the real
-/// header (count, length, CRC) in the placeholder's place. Until then the chunk reads as a torn
-/// tail, which the next open truncates: a record counts as stored only once its chunk is whole.
+/// header (count, length, CRC) in the placeholder's place, its magic last. Until then the chunk
+/// reads as a torn tail (no magic), which the next open truncates: a record counts as stored only
+/// once its chunk is whole.
 pub struct DatasetWriter {
     dir: PathBuf,
     segment_index: u32,
@@ -421,31 +618,40 @@ fn chunk_header(count: u32, body_len: usize, crc: u32) -> [u8; CHUNK_HEADER_BYTE
 }
 
 impl DatasetWriter {
-    /// Opens the dataset folder for appending, truncating a torn tail of its last segment; a last
-    /// segment damaged in the middle is refused ([`StoreError::Damaged`]).
+    /// Opens the dataset folder for appending, truncating a torn tail of its last segment (a chunk
+    /// cut short by the end of the file); a last segment with damage anywhere (a whole last chunk
+    /// that fails its CRC included) is refused ([`StoreError::Damaged`]), and so is a break in the
+    /// segments' sequence ([`StoreError::OutOfSequence`]).
     pub fn open(dir: &Path, chunk_records: u32, fsync: FsyncPolicy) -> Result<(Self, ScanReport), StoreError> {
         Self::open_with(dir, chunk_records, fsync, false)
     }
 
-    /// [`DatasetWriter::open`]; with `new_segment_on_damage` a last segment damaged in the middle
-    /// is left as it is and appending goes into a new segment.
+    /// [`DatasetWriter::open`]; with `new_segment_on_damage` a damaged last segment, or one that
+    /// follows a break in the sequence, is left as it is and appending goes into a new segment
+    /// (numbered after it); a break earlier in the sequence is logged and passed over.
     pub fn open_with(dir: &Path, chunk_records: u32, fsync: FsyncPolicy, new_segment_on_damage: bool) -> Result<(Self, ScanReport), StoreError> {
         fs::create_dir_all(dir).map_err(io_err(dir))?;
-        let existing = segments(dir)?;
-        let (index, report, records) = match existing.last() {
-            Some(last) => {
-                let index = last
-                    .file_stem()
-                    .and_then(|s| s.to_str())
-                    .and_then(|s| s.strip_prefix("segment-"))
-                    .and_then(|s| s.parse().ok())
-                    .unwrap_or(existing.len() as u32 - 1);
+        let listed = segment_files(dir)?;
+        let gaps = listed.gaps();
+        if let Some(gap) = gaps.first() {
+            if !new_segment_on_damage {
+                return Err(gap.error());
+            }
+            for gap in &gaps {
+                tracing::error!(segment = %gap.path.display(), detail = %gap_detail(gap.missing_from, gap.number), "reading on past a break in the segments' sequence (buffer.on_damage = new_segment)");
+            }
+        }
+        let (index, mut report, records) = match listed.files.last() {
+            Some((index, last)) => {
                 let mut records = Vec::new();
-                let report = scan_segment(last, |r| records.extend(r.as_written(index)))?;
-                (index, report, records)
+                let report = scan_segment(last, |r| records.extend(r.as_written(*index)))?;
+                (*index, report, records)
             }
             None => (0, ScanReport::default(), Vec::new()),
         };
+        if let Some(gap) = gaps.last().filter(|g| g.number == index) {
+            report.damaged.insert(0, gap.as_damage());
+        }
         let (index, report, records) = if report.damaged.is_empty() {
             (index, report, records)
         } else {
@@ -454,7 +660,11 @@ impl DatasetWriter {
                 return Err(StoreError::Damaged { path: damaged, detail: describe_damage(&report.damaged) });
             }
             tracing::warn!(segment = %damaged.display(), damage = %describe_damage(&report.damaged), "damaged segment kept as it is; appending into a new segment");
-            (index + 1, ScanReport::default(), Vec::new())
+            let next = index.checked_add(1).ok_or_else(|| StoreError::OutOfSequence {
+                path: damaged.clone(),
+                detail: "the last segment number there is: no new segment can follow it".into(),
+            })?;
+            (next, ScanReport::default(), Vec::new())
         };
         let path = segment_path(dir, index);
         let mut file = OpenOptions::new().create(true).read(true).write(true).truncate(false).open(&path).map_err(io_err(&path))?;
@@ -464,7 +674,13 @@ impl DatasetWriter {
             file.write_all(SEGMENT_MAGIC).map_err(io_err(&path))?;
             file_len = SEGMENT_MAGIC.len() as u64;
         } else if report.torn_tail_bytes > 0 {
-            tracing::warn!(segment = %path.display(), bytes = report.torn_tail_bytes, "truncating a torn tail");
+            debug_assert_eq!(report.torn_tail_offset, file_len, "no damage: the torn tail starts where the valid chunks end");
+            tracing::warn!(
+                segment = %path.display(),
+                offset = report.torn_tail_offset,
+                bytes = report.torn_tail_bytes,
+                "truncating a torn tail (a chunk cut short by the end of the file: a write that did not finish, never acknowledged)"
+            );
             file.set_len(file_len).map_err(io_err(&path))?;
             file.sync_all().map_err(io_err(&path))?;
         }
@@ -540,13 +756,17 @@ impl DatasetWriter {
         };
         let header = chunk_header(self.count, self.body_len, std::mem::take(&mut self.crc).finalize());
         if start == self.file_len {
-            // Nothing of the chunk reached the file yet: header and records go in one write.
+            // Nothing of the chunk reached the file yet: header and records go in one write (one
+            // that stops part way leaves a header whose declared length runs past the end: torn).
             self.gathered[..CHUNK_HEADER_BYTES].copy_from_slice(&header);
             self.write_gathered()?;
         } else {
             self.write_gathered()?;
+            // The body is in the file: the header goes over the placeholder, its magic last, so a
+            // write that stops part way (a kill between two pages) leaves no magic, a torn tail,
+            // never a whole chunk that fails its CRC (which is damage).
             use std::os::unix::fs::FileExt;
-            let written = self.file.write_all_at(&header, start);
+            let written = self.file.write_all_at(&header[4..], start + 4).and_then(|_| self.file.write_all_at(&header[..4], start));
             written.map_err(|e| self.fail(e))?;
         }
         if durable || self.fsync == FsyncPolicy::Chunk {
@@ -804,16 +1024,252 @@ mod tests {
         let report = scan_segment(&seg, |r| seqs.push(r.header.seq)).unwrap();
         assert_eq!(seqs, vec![0, 2], "the chunk after the damage is read");
         assert_eq!((report.chunks, report.torn_tail_bytes), (2, 0));
-        assert_eq!(report.damaged, vec![Damage { offset: at, bytes: 16 + 8 + 40 + 4 }]);
+        assert_eq!(report.damaged, vec![Damage { offset: at, bytes: 16 + 8 + 40 + 4, kind: DamageKind::Unreadable }]);
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    const ONE_RECORD_CHUNK: u64 = 16 + 8 + 40 + 4;
+
+    #[test]
+    fn a_whole_last_chunk_that_fails_its_crc_is_damage_refused_or_passed_over_into_a_new_segment_and_never_cut() {
+        let (dir, seg, at) = three_chunks_one_flipped("crclast", 2);
+        let before = fs::read(&seg).unwrap();
+        assert_eq!(before.len() as u64, at + ONE_RECORD_CHUNK, "the bad chunk is the last, and all its bytes are there");
+        let mut seqs = Vec::new();
+        let report = scan_segment(&seg, |r| seqs.push(r.header.seq)).unwrap();
+        assert_eq!((seqs, report.chunks, report.valid_end), (vec![0, 1], 2, at));
+        assert_eq!(report.damaged, vec![Damage { offset: at, bytes: ONE_RECORD_CHUNK, kind: DamageKind::BadChunk }]);
+        assert_eq!((report.torn_tail_bytes, report.torn_tail_offset, report.describe_torn_tail()), (0, before.len() as u64, None), "not a torn tail");
+        // The index of the dataset sees it too (the server refuses a dataset with damage).
+        let (_, damaged, _) = crate::index::Index::load_checked(&dir).unwrap();
+        assert_eq!(damaged, vec![(seg.clone(), report.damaged.clone())]);
+        // By default the dataset is refused, naming the file and the offset; nothing is cut.
+        let err = DatasetWriter::open(&dir, 1, FsyncPolicy::Chunk).err().expect("refused");
+        assert!(matches!(err, StoreError::Damaged { .. }), "{err}");
+        let err = err.to_string();
+        assert!(
+            err.contains(&seg.display().to_string()) && err.contains(&format!("offset {at}")) && err.contains("not a torn write") && err.contains("on_damage"),
+            "{err}"
+        );
+        assert_eq!(fs::read(&seg).unwrap(), before, "nothing truncated");
+        // Told to, the writer appends into a new segment and keeps the damaged one byte for byte.
+        let (mut w, report) = DatasetWriter::open_with(&dir, 1, FsyncPolicy::Chunk, true).unwrap();
+        assert_eq!(report.torn_tail_bytes, 0);
+        w.append(0, 0, &header(3, 4), &[1, 2, 3, 4]).unwrap();
+        w.write_chunk(true).unwrap();
+        drop(w);
+        assert_eq!(fs::read(&seg).unwrap(), before, "the damaged file is kept as it is");
+        assert_eq!(segments(&dir).unwrap().len(), 2);
+        assert_eq!(read_all(&dir).iter().map(|r| r.1).collect::<Vec<_>>(), vec![0, 1, 3]);
+        // A closed segment now: still damage, at the same place.
+        let (_, damaged, _) = crate::index::Index::load_checked(&dir).unwrap();
+        assert_eq!(damaged, vec![(seg.clone(), vec![Damage { offset: at, bytes: ONE_RECORD_CHUNK, kind: DamageKind::BadChunk }])]);
         let _ = fs::remove_dir_all(&dir);
     }
 
     #[test]
-    fn a_bad_last_chunk_is_a_torn_tail() {
-        let (dir, seg, _) = three_chunks_one_flipped("crclast", 2);
+    fn only_a_chunk_cut_short_by_the_end_of_the_file_is_a_torn_tail_named_by_file_and_offset() {
+        type Cut = (&'static str, fn(&mut Vec<u8>, usize));
+        let cuts: [Cut; 4] = [
+            ("the body cut short", |b, _| b.truncate(b.len() - 3)),
+            ("the header cut short", |b, at| b.truncate(at + 10)),
+            ("the declared length past the end", |b, at| b[at + 8] = b[at + 8].wrapping_add(1)),
+            // The writer writes a header over the placeholder magic last: a write that stopped
+            // between the two left the rest of the header but no magic.
+            ("no magic yet", |b, at| b[at..at + 4].fill(0)),
+        ];
+        for (what, cut) in cuts {
+            let (dir, seg, at) = three_chunks_one_flipped("cut", 0);
+            // Chunk 0's flip undone: the file is clean but for what `cut` does to the last chunk.
+            let mut bytes = fs::read(&seg).unwrap();
+            bytes[8 + 16 + 10] ^= 0x10;
+            let last = at as usize + 2 * ONE_RECORD_CHUNK as usize;
+            cut(&mut bytes, last);
+            fs::write(&seg, &bytes).unwrap();
+            let report = scan_segment(&seg, |_| {}).unwrap();
+            assert!(report.damaged.is_empty(), "{what}: {report:?}");
+            assert_eq!((report.records, report.torn_tail_offset, report.torn_tail_bytes), (2, last as u64, (bytes.len() - last) as u64), "{what}");
+            let said = report.describe_torn_tail().expect("a torn tail");
+            assert!(said.contains(&seg.display().to_string()) && said.contains(&format!("offset {last}")), "{what}: {said}");
+            // Opening for append cuts it, and appending goes on in the same segment.
+            let (mut w, opened) = DatasetWriter::open(&dir, 1, FsyncPolicy::Chunk).unwrap();
+            assert_eq!((opened.segment.clone(), opened.torn_tail_offset), (seg.clone(), last as u64), "{what}");
+            assert_eq!(fs::metadata(&seg).unwrap().len(), last as u64, "{what}: cut where the torn tail starts");
+            w.append(0, 0, &header(2, 4), &[1, 2, 3, 4]).unwrap();
+            w.write_chunk(true).unwrap();
+            drop(w);
+            assert_eq!(read_all(&dir).iter().map(|r| r.1).collect::<Vec<_>>(), vec![0, 1, 2], "{what}");
+            assert_eq!(segments(&dir).unwrap().len(), 1, "{what}");
+            let _ = fs::remove_dir_all(&dir);
+        }
+    }
+
+    #[test]
+    fn a_torn_tail_of_a_closed_segment_is_damage_at_the_offset_where_it_starts() {
+        let (dir, seg, at) = three_chunks_one_flipped("closedtail", 2);
+        let mut bytes = fs::read(&seg).unwrap();
+        bytes.truncate(bytes.len() - 5);
+        fs::write(&seg, &bytes).unwrap();
         let report = scan_segment(&seg, |_| {}).unwrap();
-        assert_eq!((report.chunks, report.records), (2, 2));
-        assert!(report.damaged.is_empty() && report.torn_tail_bytes == 16 + 8 + 40 + 4, "{report:?}");
+        assert_eq!((report.torn_tail_offset, report.torn_tail_bytes), (at, ONE_RECORD_CHUNK - 5));
+        let closed = report.of_closed_segment();
+        assert_eq!((closed.torn_tail_bytes, closed.describe_torn_tail()), (0, None));
+        assert_eq!(closed.damaged, vec![Damage { offset: at, bytes: ONE_RECORD_CHUNK - 5, kind: DamageKind::ClosedTail }]);
+        assert!(describe_damage(&closed.damaged).contains(&format!("offset {at}")));
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn segment_names_parse_only_as_the_writer_writes_them() {
+        assert_eq!(segment_number("segment-000000.tds"), Some(0));
+        assert_eq!(segment_number("segment-999999.tds"), Some(999_999));
+        assert_eq!(segment_number("segment-1000000.tds"), Some(1_000_000));
+        assert_eq!(segment_number(&segment_name(u32::MAX)), Some(u32::MAX));
+        for bad in
+            ["segment-12.tds", "segment-0000001.tds", "segment-+00001.tds", "segment-abcdef.tds", "segment-4294967296.tds", "segment-000001.TDS", "x.tds"]
+        {
+            assert_eq!(segment_number(bad), None, "{bad}");
+        }
+    }
+
+    /// A step of slot 0 (the index skips records that are not steps).
+    fn step() -> Vec<u8> {
+        use proto::wire::{encode_step, ActionKind, ObsKind, StepMeta};
+        let meta = StepMeta {
+            lease_id: 0,
+            episode: 0,
+            step_in_episode: 0,
+            slot: 0,
+            reward: 0.0,
+            discount: 1.0,
+            flags: 0,
+            obs_kind: ObsKind::F32Vector,
+            action_kind: ActionKind::Discrete,
+            obs_len: 4,
+            action_len: 1,
+        };
+        let mut payload = vec![0u8; meta.payload_len()];
+        encode_step(&meta, &[0u8; 4], &[1.0], &mut payload).unwrap();
+        payload
+    }
+
+    /// Appends steps `seqs` one per chunk, one chunk per segment.
+    fn append_one_per_segment(w: &mut DatasetWriter, seqs: std::ops::Range<u64>) {
+        w.set_segment_bytes(8);
+        let payload = step();
+        for i in seqs {
+            w.append(0, 0, &header(i, payload.len()), &payload).unwrap();
+            w.write_chunk(false).unwrap();
+        }
+    }
+
+    /// Writes steps `0..n`, one chunk per segment.
+    fn one_chunk_segments(dir: &Path, n: u64) {
+        let (mut w, _) = DatasetWriter::open(dir, 1, FsyncPolicy::Never).unwrap();
+        append_one_per_segment(&mut w, 0..n);
+    }
+
+    #[test]
+    fn segments_are_read_in_the_order_of_their_numbers_and_a_stray_far_from_them_is_refused() {
+        let dir = tmpdir("stray");
+        one_chunk_segments(&dir, 3);
+        assert_eq!(segments(&dir).unwrap(), (0..3).map(|i| segment_path(&dir, i)).collect::<Vec<_>>());
+        // A stray empty segment far from the others.
+        let stray = segment_path(&dir, 999_999);
+        fs::write(&stray, b"").unwrap();
+        let listing =
+            |dir: &Path| fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect::<std::collections::BTreeSet<_>>();
+        let before = listing(&dir);
+        let gaps = segment_files(&dir).unwrap().gaps();
+        assert_eq!(gaps, vec![SegmentGap { path: stray.clone(), number: 999_999, missing_from: 3 }]);
+        for err in [gaps[0].error(), DatasetWriter::open(&dir, 1, FsyncPolicy::Never).err().expect("refused")] {
+            assert!(matches!(err, StoreError::OutOfSequence { .. }), "{err}");
+            let err = err.to_string();
+            assert!(
+                err.contains(&stray.display().to_string()) && err.contains("segment-000003.tds to segment-999998.tds") && err.contains("move it out"),
+                "{err}"
+            );
+        }
+        assert_eq!((listing(&dir), fs::metadata(&stray).unwrap().len()), (before, 0), "nothing written");
+        // The server's index reads on past it, as damage of the stray (refused by default).
+        let (index, damaged, _) = crate::index::Index::load_checked(&dir).unwrap();
+        assert_eq!(index.len, 3);
+        assert_eq!(damaged, vec![(stray.clone(), vec![Damage { offset: 0, bytes: 0, kind: DamageKind::AfterGap { missing_from: 3, number: 999_999 } }])]);
+        // Told to go on, the writer appends into a new segment after the stray, which is kept;
+        // segment-1000000 sorts before segment-999999 as a name, not as a number.
+        let (mut w, _) = DatasetWriter::open_with(&dir, 1, FsyncPolicy::Never, true).unwrap();
+        append_one_per_segment(&mut w, 3..5);
+        drop(w);
+        assert_eq!(fs::metadata(&stray).unwrap().len(), 0, "the stray is kept as it is");
+        let numbers: Vec<u32> = segment_files(&dir).unwrap().files.iter().map(|f| f.0).collect();
+        assert_eq!(numbers, vec![0, 1, 2, 999_999, 1_000_000, 1_000_001]);
+        let mut seqs = Vec::new();
+        for (_, seg) in segment_files(&dir).unwrap().files {
+            scan_segment(&seg, |r| seqs.push(r.header.seq)).unwrap();
+        }
+        assert_eq!(seqs, vec![0, 1, 2, 3, 4], "read in the order they were written");
+        let (index, damaged, _) = crate::index::Index::load_checked(&dir).unwrap();
+        assert_eq!((index.len, damaged.len()), (5, 1));
+        assert_eq!((0..index.stream_len(0)).map(|p| index.seq(0, p)).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
+        // The newest segment no longer follows the break: the next writer goes on in it.
+        let (mut w, _) = DatasetWriter::open_with(&dir, 1, FsyncPolicy::Never, true).unwrap();
+        w.append(0, 0, &header(5, 1), &[5]).unwrap();
+        w.write_chunk(true).unwrap();
+        drop(w);
+        assert_eq!(fs::metadata(&stray).unwrap().len(), 0);
+        assert_eq!(segment_files(&dir).unwrap().files.len(), 6, "no segment added");
+        let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_missing_segment_is_a_break_in_the_sequence_named_by_the_segment_after_it() {
+        for gone in [0u32, 1] {
+            let dir = tmpdir(&format!("gone{gone}"));
+            one_chunk_segments(&dir, 4);
+            fs::remove_file(segment_path(&dir, gone)).unwrap();
+            let after = segment_path(&dir, gone + 1);
+            let err = DatasetWriter::open(&dir, 1, FsyncPolicy::Never).err().expect("refused").to_string();
+            assert!(err.contains(&after.display().to_string()) && err.contains(&format!("segment-{gone:06}.tds is missing")), "{err}");
+            assert_eq!(segments(&dir).unwrap().len(), 3, "listed in order, the break passed over");
+            let (index, damaged, _) = crate::index::Index::load_checked(&dir).unwrap();
+            assert_eq!(index.len, 3);
+            assert_eq!(damaged, vec![(after, vec![Damage { offset: 0, bytes: 0, kind: DamageKind::AfterGap { missing_from: gone, number: gone + 1 } }])]);
+            // Told to go on, appending continues in the newest segment (it does not follow the break).
+            let (mut w, _) = DatasetWriter::open_with(&dir, 1, FsyncPolicy::Never, true).unwrap();
+            w.append(0, 0, &header(4, 1), &[4]).unwrap();
+            w.write_chunk(true).unwrap();
+            drop(w);
+            assert_eq!(segment_files(&dir).unwrap().files.last().map(|f| f.0), Some(3));
+            let _ = fs::remove_dir_all(&dir);
+        }
+    }
+
+    #[test]
+    fn names_that_look_like_segments_but_do_not_parse_are_refused_naming_them() {
+        for bad in ["segment-12.tds", "segment-0000001.tds", "segment-abc.tds", "notes.TDS", "segment-000001.tds.bak", "segment-000001"] {
+            let dir = tmpdir("badname");
+            one_chunk_segments(&dir, 2);
+            let path = dir.join(bad);
+            fs::write(&path, SEGMENT_MAGIC).unwrap();
+            let errors = [
+                segments(&dir).unwrap_err(),
+                DatasetWriter::open_with(&dir, 1, FsyncPolicy::Never, true).err().expect("refused"),
+                crate::index::Index::load_checked(&dir).expect_err("refused"),
+            ];
+            for err in errors {
+                assert!(matches!(err, StoreError::BadSegmentName { .. }), "{bad}: {err}");
+                let err = err.to_string();
+                assert!(err.contains(&path.display().to_string()) && err.contains("move it out"), "{bad}: {err}");
+            }
+            let _ = fs::remove_dir_all(&dir);
+        }
+        // What else a dataset folder holds is no segment and is left alone.
+        let dir = tmpdir("goodnames");
+        one_chunk_segments(&dir, 2);
+        for other in ["segment-000000.idx", "segment-000001.idx.tmp", "meta.json.tmp", "notes.txt"] {
+            fs::write(dir.join(other), b"x").unwrap();
+        }
+        assert_eq!(segments(&dir).unwrap().len(), 2);
         let _ = fs::remove_dir_all(&dir);
     }
 
