@@ -84,11 +84,22 @@ pub struct LeaseBook {
     /// Each learner's process instance, as its requests and heartbeats name it.
     instances: HashMap<String, u64>,
     waiting: Vec<Waiting>,
+    /// Datasets of train leases that ended since [`LeaseBook::take_ended_train`] was last called.
+    ended_train: Vec<String>,
 }
 
 impl LeaseBook {
     pub fn new(timeout: Duration) -> Self {
-        Self { timeout, next_id: 1, actors: BTreeMap::new(), leases: BTreeMap::new(), learners: HashMap::new(), instances: HashMap::new(), waiting: Vec::new() }
+        Self {
+            timeout,
+            next_id: 1,
+            actors: BTreeMap::new(),
+            leases: BTreeMap::new(),
+            learners: HashMap::new(),
+            instances: HashMap::new(),
+            waiting: Vec::new(),
+            ended_train: Vec::new(),
+        }
     }
 
     /// A leasable actor (re)registered: any leases it held are over (it restarted).
@@ -258,7 +269,22 @@ impl LeaseBook {
 
     /// Ends a lease (the holder or the actor gave it back). Returns whether it existed.
     pub fn release(&mut self, lease_id: u64) -> bool {
-        self.leases.remove(&lease_id).is_some()
+        let lease = self.leases.remove(&lease_id);
+        if let Some(LeaseMode::Train { dataset }) = lease.as_ref().map(|l| &l.assignment.mode) {
+            self.ended_train.push(dataset.clone());
+        }
+        lease.is_some()
+    }
+
+    /// The datasets whose train leases ended (released, or ended by the book) since the last call:
+    /// their learner stopped feeding them, so their open chunk need not wait to fill.
+    pub fn take_ended_train(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.ended_train)
+    }
+
+    /// Whether a live train lease stores into `dataset`.
+    pub fn trains_into(&self, dataset: &str) -> bool {
+        self.leases.values().any(|l| matches!(&l.assignment.mode, LeaseMode::Train { dataset: d } if d == dataset))
     }
 
     /// Ends the leases of silent learners and silent actors.
@@ -282,7 +308,9 @@ impl LeaseBook {
     fn end_where(&mut self, pred: impl Fn(&Lease) -> bool, reason: EndReason) -> Vec<(u64, EndReason)> {
         let ids: Vec<u64> = self.leases.iter().filter(|(_, l)| pred(l)).map(|(id, _)| *id).collect();
         for id in &ids {
-            self.leases.remove(id);
+            if let Some(LeaseMode::Train { dataset }) = self.leases.remove(id).map(|l| l.assignment.mode) {
+                self.ended_train.push(dataset);
+            }
         }
         ids.into_iter().map(|id| (id, reason)).collect()
     }

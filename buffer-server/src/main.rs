@@ -120,6 +120,12 @@ fn main() -> anyhow::Result<()> {
                         s.meta_steps, s.steps, s.missing_steps
                     );
                 }
+                if let Some(first) = &s.foreign_first {
+                    eprintln!(
+                        "buffer-server summary: dataset {dataset:?}: meta.json says env {}, but {} stored steps have another layout, the first at {first}: this meta.json is not this dataset's; restore its own",
+                        s.env, s.foreign_steps
+                    );
+                }
                 if s.gaps > 0 || s.duplicates > 0 {
                     eprintln!("buffer-server summary: dataset {dataset:?}: {} steps missing from the slots' sequences (gaps, up to each slot's high-water mark in meta.json), {} stored twice (duplicates)", s.gaps, s.duplicates);
                 }

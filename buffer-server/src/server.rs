@@ -37,6 +37,10 @@ pub enum ServerError {
 const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(30);
 /// Frames drained from one stream per turn, so control requests are never starved.
 const DRAIN_PER_TURN: usize = 4096;
+/// How long after a dataset's last train lease ended its open chunk is written: the steps the
+/// actor published before the end are drained by then. An offline learner's budget counts every
+/// step the online learner trained with; a partial chunk that waited to fill would hide them.
+const FLUSH_AFTER: Duration = Duration::from_millis(200);
 
 struct Dataset {
     dir: PathBuf,
@@ -126,6 +130,9 @@ pub struct BufferServer {
     recordings: HashMap<String, Recording>,
     parked: Vec<Parked>,
     leases: LeaseBook,
+    /// Datasets whose last train lease ended, and when: their open chunk is written once the
+    /// steps in flight have been drained ([`FLUSH_AFTER`]).
+    to_flush: HashMap<String, Instant>,
     metrics: BufferMetrics,
     /// [`proto::names::run_dir_identity`] of the run folder, taken at the first request that
     /// names one (the folder exists by then).
@@ -151,6 +158,7 @@ impl BufferServer {
             learners: HashMap::new(),
             recordings: HashMap::new(),
             parked: Vec::new(),
+            to_flush: HashMap::new(),
             leases: LeaseBook::new(Duration::from_millis(config.buffer.lease_timeout_ms)),
             config,
             metrics,
@@ -268,7 +276,32 @@ impl BufferServer {
         for name in &names {
             busy |= self.drain_actor(name, DRAIN_PER_TURN)? > 0;
         }
+        busy |= self.flush_ended()?;
         Ok(busy)
+    }
+
+    /// Writes the open chunk of every dataset whose train leases all ended [`FLUSH_AFTER`] ago.
+    fn flush_ended(&mut self) -> Result<bool, ServerError> {
+        let now = Instant::now();
+        for dataset in self.leases.take_ended_train() {
+            self.to_flush.insert(dataset, now);
+        }
+        let due: Vec<String> = self.to_flush.iter().filter(|(_, t)| now.duration_since(**t) >= FLUSH_AFTER).map(|(d, _)| d.clone()).collect();
+        for dataset in &due {
+            self.to_flush.remove(dataset);
+            if self.leases.trains_into(dataset) {
+                continue;
+            }
+            let buffered = self.datasets.get(dataset).map_or(0, |d| d.writer.buffered());
+            if buffered > 0 {
+                self.write_chunk(dataset, self.config.buffer.fsync != FsyncPolicy::Never)?;
+                if let Some(ds) = self.datasets.get_mut(dataset) {
+                    ds.save_meta()?;
+                }
+                tracing::info!(dataset, steps = buffered, "the dataset's train leases ended: its open chunk is written");
+            }
+        }
+        Ok(!due.is_empty())
     }
 
     /// Writes the producing regime into a dataset's metadata (the first one stays; a second
@@ -694,7 +727,8 @@ impl BufferServer {
             "opened dataset"
         );
         unindexed.write();
-        let maps = SegmentMaps::new(&dir);
+        let mut maps = SegmentMaps::new(&dir);
+        check_identity(&dir, name, &meta, &index, &mut maps, &self.config.experiment.run_dir, &self.transport.namespace().to_string())?;
         self.metrics.dataset_steps.with_label_values(&[name]).set(index.len as i64);
         // The segments are the truth: counts a killed server did not get to save are corrected here.
         let stale = (meta.steps, meta.episodes) != (index.len, index.episodes);
@@ -980,6 +1014,76 @@ struct BatchSource {
     dataset: String,
     view_name: String,
     view: View,
+}
+
+/// Refuses a `meta.json` that is not this dataset's: another dataset's name, another live run's
+/// folder, or a layout (observation, action, producers) that the stored records do not have. The
+/// first and last record of every stream are read; nothing is written.
+fn check_identity(
+    dir: &std::path::Path,
+    name: &str,
+    meta: &DatasetMeta,
+    index: &Index,
+    maps: &mut SegmentMaps,
+    run_dir: &std::path::Path,
+    namespace: &str,
+) -> Result<(), StoreError> {
+    let path = dir.join("meta.json");
+    let refuse = |detail: String| {
+        Err(StoreError::Meta {
+            path: path.clone(),
+            detail: format!(
+                "{detail}: this meta.json is not this dataset's; restore the dataset's own meta.json, or move the folder out of the datasets folder"
+            ),
+        })
+    };
+    if meta.name != name {
+        return refuse(format!("names dataset {:?}, but the folder is {name:?}", meta.name));
+    }
+    // A folder moved with its run keeps its old path in meta.json, which then no longer exists;
+    // a path that exists and is another run's is a copied meta.json.
+    let theirs = std::path::Path::new(&meta.run.run_dir);
+    let other_run = meta.run.namespace != "import"
+        && !meta.run.run_dir.is_empty()
+        && meta.run.namespace != namespace
+        && theirs.is_dir()
+        && std::fs::canonicalize(theirs).ok() != std::fs::canonicalize(run_dir).ok();
+    if other_run {
+        return refuse(format!(
+            "was written by run {} (namespace {:?}), which exists and is not this run {}",
+            meta.run.run_dir,
+            meta.run.namespace,
+            run_dir.display()
+        ));
+    }
+    let want = (meta.obs.kind(), meta.obs.bytes(), meta.action.kind(), meta.action.values());
+    for (s, &(source, slot)) in index.streams.iter().enumerate() {
+        let n = index.stream_len(s);
+        if (source as usize) >= meta.sources.len() && n > 0 {
+            return refuse(format!("lists {} producers, but records of producer {source} (slot {slot}) are stored", meta.sources.len()));
+        }
+        for position in [0, n.saturating_sub(1)].into_iter().filter(|_| n > 0) {
+            let loc = index.loc(s, position);
+            let step = match maps.step(loc) {
+                Ok((_, step)) => step,
+                Err(e) => return Err(StoreError::Meta { path: path.clone(), detail: format!("cannot read a stored record to check the layout: {e}") }),
+            };
+            let m = &step.meta;
+            let have = (m.obs_kind, m.obs_len, m.action_kind, m.action_len);
+            let index_ok = match meta.action {
+                proto::control::ActionSpec::Discrete { n } => step.action().all(|a| !a.is_finite() || a < n as f32),
+                proto::control::ActionSpec::Continuous { .. } => true,
+            };
+            if have != want || !index_ok {
+                return refuse(format!(
+                    "says env {} with {:?} observations and {:?} actions ({:?} of {} bytes, {:?} of {} values), but the record at segment {} offset {} \
+                     holds {:?} of {} bytes and a {:?} action of {} values",
+                    meta.env, meta.obs, meta.action, want.0, want.1, want.2, want.3, loc.segment, loc.offset, have.0, have.1, have.2, have.3
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The windows of a batch: sampled from the view within the train ratio (`Sample`, `Record`),

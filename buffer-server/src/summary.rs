@@ -38,6 +38,11 @@ pub struct DatasetSummary {
     pub meta_steps: u64,
     /// `meta_steps − steps` when positive: steps the segments lost (deleted, emptied, damaged).
     pub missing_steps: u64,
+    /// Valid steps whose layout is not the one `meta.json` names (observation kind and bytes,
+    /// action kind and values): a `meta.json` of another dataset.
+    pub foreign_steps: u64,
+    /// The first of them: where it lies and what it holds.
+    pub foreign_first: Option<String>,
 }
 
 /// One damaged stretch of one segment file.
@@ -53,7 +58,7 @@ impl DatasetSummary {
     /// acknowledged). The server stores each step once and in order, so a gap or a duplicate in
     /// the segments is a loss or a tampered file, never a clean dataset.
     pub fn damaged(&self) -> bool {
-        !self.damaged.is_empty() || self.missing_steps > 0 || self.gaps > 0 || self.duplicates > 0
+        !self.damaged.is_empty() || self.missing_steps > 0 || self.gaps > 0 || self.duplicates > 0 || self.foreign_steps > 0
     }
 }
 
@@ -85,7 +90,10 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
         damaged: Vec::new(),
         meta_steps: meta.steps,
         missing_steps: 0,
+        foreign_steps: 0,
+        foreign_first: None,
     };
+    let want = (meta.obs.kind(), meta.obs.bytes(), meta.action.kind(), meta.action.values());
     let segments = store::segments(dir)?;
     for (i, seg) in segments.iter().enumerate() {
         let seg = seg.clone();
@@ -99,6 +107,25 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
                     return;
                 }
             };
+            let m = &step.meta;
+            if (m.obs_kind, m.obs_len, m.action_kind, m.action_len) != want || r.source as usize >= meta.sources.len() {
+                s.foreign_steps += 1;
+                s.foreign_first.get_or_insert_with(|| {
+                    format!(
+                        "{} offset {}: producer {} of {}, {:?} observation of {} bytes, {:?} action of {} values (meta.json: {:?}, {:?})",
+                        seg.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+                        r.frame_offset,
+                        r.source,
+                        meta.sources.len(),
+                        m.obs_kind,
+                        m.obs_len,
+                        m.action_kind,
+                        m.action_len,
+                        meta.obs,
+                        meta.action
+                    )
+                });
+            }
             let key = (r.source, step.meta.slot);
             let expected = next_seq.entry(key).or_insert(0);
             let seq = r.header.seq;

@@ -20,7 +20,7 @@
 //! regimes one after the other (the Active first; the others train on its data). A regime is
 //! `active`, `tandem`, `tandem_same_wm`, `passive` or `passive_same_wm`, with options after commas:
 //! `view=full|second_half|first_half|uniform_half` (Passive), `interact=ood:T|offline:T|fixed:N` (Passive,
-//! which then gets an actor of its own), `init=same` (offline learners). An experiment whose
+//! which then gets an actor of its own), `init=same` or `init=mix:α` (offline learners: the Active's update-0 weights, or (1 − α) of them plus α of the learner's own). An experiment whose
 //! learners all finished is skipped; an interrupted one resumes (its learners from their
 //! checkpoints). Each experiment has its own namespace, derived from the study's folder, so two
 //! studies on one machine never see each other.
@@ -120,7 +120,8 @@ pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
     let mut args = vec!["--regime".to_owned(), regime.to_owned()];
     let mut collects = false;
     for option in parts {
-        let (key, value) = option.split_once('=').ok_or_else(|| format!("option {option:?} of {entry:?}: write key=value (view=…, interact=…, init=same)"))?;
+        let (key, value) =
+            option.split_once('=').ok_or_else(|| format!("option {option:?} of {entry:?}: write key=value (view=…, interact=…, init=same|mix:α)"))?;
         let offline = regime != "active";
         match key {
             "view" if regime.starts_with("passive") => {
@@ -143,8 +144,20 @@ pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
                 args.extend(["--interact".to_owned(), value.to_owned()]);
                 collects = true;
             }
-            "init" if offline && value == "same" => args.extend(["--init".to_owned(), "same".to_owned()]),
-            _ => return Err(format!("option {option:?} does not apply to {regime}: view= (passive), interact= (passive), init=same (offline regimes)")),
+            "init" if offline => {
+                let alpha = value.strip_prefix("mix:").map(|a| a.parse::<f64>().ok().filter(|a| (0.0..=1.0).contains(a)));
+                if !(value == "same" || value == "own" || matches!(alpha, Some(Some(_)))) {
+                    return Err(format!(
+                        "init {value:?} of {entry:?}: use same, own, or mix:α with α in [0, 1] (the Active's update-0 weights mixed with the learner's own)"
+                    ));
+                }
+                args.extend(["--init".to_owned(), value.to_owned()]);
+            }
+            _ => {
+                return Err(format!(
+                    "option {option:?} does not apply to {regime}: view= (passive), interact= (passive), init=same|own|mix:α (offline regimes)"
+                ))
+            }
         }
         let tag: String = value.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
         id.push('-');
@@ -831,6 +844,8 @@ mod tests {
         assert_eq!(off.args, ["--regime", "passive", "--interact", "offline:1.02"]);
         let t = parse_regime("tandem,init=same").unwrap();
         assert_eq!((t.id.as_str(), t.live, t.collects), ("tandem-same", true, false));
+        let m = parse_regime("passive,init=mix:0.1").unwrap();
+        assert_eq!((m.id.as_str(), m.args.as_slice()), ("passive-mix_0_1", &["--regime", "passive", "--init", "mix:0.1"][..]));
         assert_eq!(parse_regime("active").unwrap().args, ["--regime", "active"]);
         for (bad, says) in [
             ("pasive", "active, tandem"),
@@ -840,6 +855,8 @@ mod tests {
             ("passive,interact=offline:x", "offline:T"),
             ("passive,view=half", "second_half"),
             ("passive,view", "key=value"),
+            ("passive,init=mix:2", "mix:α"),
+            ("tandem,init=half", "mix:α"),
         ] {
             let err = parse_regime(bad).unwrap_err();
             assert!(err.contains(says), "{bad}: {err}");

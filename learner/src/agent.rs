@@ -334,6 +334,23 @@ impl Agent {
         Ok(())
     }
 
+    /// The paper's initialisation experiment (App. "Different model initialization"): every
+    /// weight becomes `(1 − alpha)·theirs + alpha·mine` (`alpha` 0: theirs exactly, 1: mine).
+    pub fn mix_weights_from(&mut self, other: &Agent, alpha: f64) -> Result<(), AgentError> {
+        let theirs = other.vs.variables();
+        tch::no_grad(|| -> Result<(), AgentError> {
+            for (name, mut mine) in self.vs.variables() {
+                let src = theirs.get(&name).ok_or_else(|| shape_err(&format!("variable {name}"), "present in both agents", "missing"))?;
+                if src.size() != mine.size() {
+                    return Err(shape_err(&format!("variable {name}"), mine.size(), src.size()));
+                }
+                let mixed = src.f_mul_scalar(1.0 - alpha)?.f_add(&mine.f_mul_scalar(alpha)?)?;
+                mine.f_copy_(&mixed)?;
+            }
+            Ok(())
+        })
+    }
+
     /// Freezes the world model: from now on updates compute its loss for the metrics (without
     /// gradients) and train the actor-critic only. Its weights never change: no gradient reaches
     /// them, and LaProp's step of a parameter whose gradient was always zero is zero.

@@ -56,6 +56,7 @@ pub struct BatchClient {
     running_hash: u64,
     /// [`proto::names::run_dir_identity`] of the learner's run folder.
     run_dir: String,
+    last_not_ready: String,
 }
 
 impl BatchClient {
@@ -70,7 +71,7 @@ impl BatchClient {
         let reader = Self::connect(transport, &client, learner, running_hash, &run_dir)?;
         // From here on the server is known: a restart of it is ridden out, not an error.
         let client = client.fail_without_server(proto::transport::SERVER_RESTART_GRACE);
-        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash, run_dir })
+        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash, run_dir, last_not_ready: String::new() })
     }
 
     /// `OpenBatches` and a reader of the stream it names.
@@ -83,6 +84,11 @@ impl BatchClient {
             other => return Err(BatchError::Layout("open".into(), format!("unexpected reply {other:?}"))),
         };
         Ok(StreamReader::connect(transport, &service, services::BUFFER_SERVER_PROCESS, &StreamOptions::for_batches(), CONTROL_TIMEOUT)?)
+    }
+
+    /// Why the server had no batch at the last request that got none.
+    pub fn last_not_ready(&self) -> &str {
+        &self.last_not_ready
     }
 
     /// The running hash of the batches received so far.
@@ -121,7 +127,10 @@ impl BatchClient {
             let reply = self.client.call(transport, &control::encode(self.next_id, &request), wait)?;
             match control::decode::<Reply>(&reply)?.body {
                 Reply::Batch(r) => break r,
-                Reply::Error(e) if e.code == ErrorCode::Timeout => return Ok(None),
+                Reply::Error(e) if e.code == ErrorCode::Timeout => {
+                    self.last_not_ready = e.message;
+                    return Ok(None);
+                }
                 // A restarted server knows no stream of ours: open it again, continuing our hash.
                 Reply::Error(e) if e.code == ErrorCode::NoBatchStream && !reopened => {
                     tracing::warn!(learner = %self.learner, "the buffer-server has no batch stream of ours (it restarted?); opening it again");

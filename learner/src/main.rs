@@ -52,9 +52,10 @@ enum Command {
         /// Offline: updates to run (default: as many as the Active made).
         #[arg(long)]
         max_updates: Option<u64>,
-        /// Offline: `own` initial weights (own seed), or `same` as the Active's update-0 weights.
-        #[arg(long, default_value = "own", value_parser = ["own", "same"])]
-        init: String,
+        /// Offline: `own` initial weights (own seed), `same` as the Active's update-0 weights, or
+        /// `mix:α`, the paper's (1 − α)·Active + α·own (`mix:0` = `same`, `mix:1` = `own`).
+        #[arg(long, default_value = "own")]
+        init: learner::regime::Init,
         /// Passive: collect `learner.collect_steps` steps of its own policy into dataset `<id>`:
         /// never, fixed:<every N env steps>, ood:<OOD-ratio threshold> (checked at each evaluation).
         #[arg(long, default_value = "never")]
@@ -146,7 +147,7 @@ fn main() -> anyhow::Result<()> {
             let metrics = learner::run::LearnerMetrics::new();
             let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.learner_metrics_port, "learner")?;
             server.write_address(&config.experiment.run_dir, &format!("learner-{id}"), &config.telemetry.prometheus_targets)?;
-            let opts = learner::regime::Options { regime, from_run, dataset, view, max_updates, init_same: init == "same", interact, seed, max_env_steps };
+            let opts = learner::regime::Options { regime, from_run, dataset, view, max_updates, init, interact, seed, max_env_steps };
             let summary = learner::regime::run(&config, &id, opts, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }

@@ -89,6 +89,10 @@ pub struct RunSummary {
     pub self_generated_actions: u64,
     pub resumed: bool,
     pub seconds: f64,
+    /// True only when the run reached its end (its budget and the last evaluation); a stop by a
+    /// signal or an error writes `false`. Offline learners take their budget from an Active's
+    /// summary only when this is true, so a summary left by an interrupted Active is never a budget.
+    pub finished: bool,
 }
 
 /// Maps the env's specs onto the agent's spaces.

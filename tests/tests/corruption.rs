@@ -262,6 +262,33 @@ fn a_duplicated_segment_or_a_broken_meta_json_is_reported_and_nothing_is_deleted
 }
 
 #[test]
+fn another_envs_meta_json_is_refused_naming_both_layouts_and_nothing_is_appended() {
+    let exp = damaged(|run| {
+        let path = dataset(run).join("meta.json");
+        let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        meta["env"] = "minatar/breakout".into();
+        meta["obs"] = serde_json::json!({"Image": {"height": 10, "width": 10, "channels": 4}});
+        meta["action"] = serde_json::json!({"Discrete": {"n": 3}});
+        std::fs::write(&path, serde_json::to_vec(&meta).unwrap()).unwrap();
+    });
+    let out = summary(&exp.run_dir);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the audit of records under another env's meta.json is not clean: {}", String::from_utf8_lossy(&out.stdout));
+    assert!(err.contains("minatar/breakout") && err.contains("segment-") && err.contains("Vector"), "it names meta's env and the record's layout: {err}");
+    let server = exp.server();
+    let actor = exp.pipeline_actor(&[]).finish(Duration::from_secs(60));
+    server.interrupt();
+    assert!(server.finish(Duration::from_secs(30)).status.success(), "the server survives");
+    let err = String::from_utf8_lossy(&actor.stderr);
+    assert!(!actor.status.success(), "the server refuses to append to it");
+    assert!(err.contains("meta.json") && err.contains("minatar/breakout") && err.contains("F32Vector"), "the refusal names both: {err}");
+    for (seg, orig) in segments(&exp.run_dir).iter().zip(segments(fixture())) {
+        assert_eq!(std::fs::read(seg).unwrap(), std::fs::read(orig).unwrap(), "{} kept byte for byte", seg.display());
+    }
+    assert_eq!(segments(&exp.run_dir).len(), segments(fixture()).len(), "no segment added");
+}
+
+#[test]
 fn a_damaged_recording_fails_its_replay_naming_the_recording_and_the_batch() {
     // `TDREC\0v1`, then 8 entries of 16 + 16 × 4 rows + 4 (crc) bytes. (damage, first batch that
     // cannot be replayed: the ones before it replay).

@@ -119,7 +119,11 @@ fn the_active_learner_beats_the_random_policy_on_the_corridor() {
     for pair in regular.windows(2) {
         assert!((496..=507).contains(&(pair[1] - pair[0])), "evaluations at {evals:?} env steps");
     }
-    assert!(exp.run_dir.join("recordings").join("active.rec").exists(), "the batches were recorded for a Tandem learner");
+    let recorded = std::fs::read_dir(exp.run_dir.join("recordings")).unwrap().any(|e| {
+        let name = e.unwrap().file_name().to_string_lossy().into_owned();
+        name.starts_with("active-") && name.ends_with(".rec")
+    });
+    assert!(recorded, "the batches were recorded for a Tandem learner (recordings/active-<history>.rec)");
     assert!(exp.run_dir.join("active").join("checkpoint").join("meta.json").exists());
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(exp.run_dir.join("datasets").join("active").join("meta.json")).unwrap()).unwrap();

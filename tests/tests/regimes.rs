@@ -150,7 +150,10 @@ fn offline_regimes_train_on_the_active_runs_data_and_hold_no_train_lease() {
     assert_eq!(active["resumed"], true, "{active}");
     let set_aside = std::fs::read_dir(exp.run_dir.join("recordings"))
         .unwrap()
-        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("active.rec.from-"))
+        .filter(|e| {
+            let name = e.as_ref().unwrap().file_name().to_string_lossy().into_owned();
+            name.starts_with("active-") && name.contains(".rec.from-")
+        })
         .count();
     assert_eq!(set_aside, 1, "the lost updates' batches are kept aside: {:?}", std::fs::read_dir(exp.run_dir.join("recordings")).unwrap().collect::<Vec<_>>());
     let a0 = stop(a0);
@@ -394,7 +397,7 @@ fn tandem_and_tandem_same_wm_beside_a_running_active_replay_every_batch_as_it_is
         "the Active times its world-model publishing: {train:?}"
     );
     let err = refused(&exp, "tsame2", "tandem_same_wm", &[]);
-    assert!(err.contains("has stopped") && err.contains("live"), "{err}");
+    assert!(err.contains("has finished") && err.contains("live"), "{err}");
     stop(a0);
     server.interrupt();
     server.finish(Duration::from_secs(30));
@@ -417,7 +420,12 @@ fn an_active_killed_before_its_first_checkpoint_starts_again_clean_on_its_folder
     let train: Vec<u64> = metrics(&exp, "active").iter().filter(|m| m["kind"] == "train").map(|m| m["updates"].as_u64().unwrap()).collect();
     assert!(!train.is_empty() && train.windows(2).all(|w| w[0] < w[1]), "one curve: {train:?}");
     assert!(exp.run_dir.join("active/metrics.jsonl.after-0").exists(), "the first curve is kept aside");
-    assert!(exp.run_dir.join("recordings/active.rec.from-0").exists(), "the first recording is kept aside");
+    let recordings: Vec<String> = std::fs::read_dir(exp.run_dir.join("recordings"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("active-") && n.ends_with(".rec"))
+        .collect();
+    assert_eq!(recordings.len(), 2, "the first history's recording is kept beside the new one's: {recordings:?}");
     let updates = active["updates"].as_u64().unwrap();
     assert_eq!(std::fs::metadata(exp.run_dir.join("active/batch_hashes.bin")).unwrap().len(), 8 * updates);
     let ev = actor(&exp, "ev", "evalonly", 2);

@@ -13,7 +13,7 @@ use crate::leasing::{Held, LeaseClient};
 
 pub(super) fn parts(s: &Setup, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Held)> {
     anyhow::ensure!(
-        s.opts.from_run.is_none() && !s.opts.init_same && s.opts.max_updates.is_none(),
+        s.opts.from_run.is_none() && s.opts.init == super::Init::Own && s.opts.max_updates.is_none(),
         "--from-run, --init and --max-updates are for offline regimes"
     );
     let dataset = s.config.learner.dataset.clone();
@@ -29,11 +29,15 @@ pub(super) fn parts(s: &Setup, transport: &Transport, leases: &mut LeaseClient) 
         obs: g.obs.clone(),
         action: g.action.clone(),
         dataset: dataset.clone(),
+        // Named after the learner and its history by `Run::open`.
         recording: Some(s.id.to_owned()),
         batch_size,
         batch_length,
         seed,
         world_model_readers: s.config.learner.world_model_readers,
+        // Set by `Run::open` once it knows whether this Active resumes.
+        history: 0,
+        threads: 0,
     };
     let source = BatchSource::Record { dataset, recording: s.id.to_owned() };
     Ok((Parts { info, source, schedule: s.schedule(true, Interaction::Never), max_updates: None, active: None, collect_dataset: None, twin: None }, held))

@@ -7,7 +7,8 @@
 //! run.json            what this learner trains on: regime, env specs, dataset, recording, shape
 //! init/               the Active's update-0 weights (`--init same` of offline learners)
 //! batch_hashes.bin    the Active's running batch hash after each update (u64 LE; Tandem checks)
-//! summary.json        written at every stop, removed at start (offline learners see a finished Active)
+//! summary.json        written at every stop, removed at start; `finished` is true only at a real
+//!                     end (offline learners take a budget only from a finished Active)
 //! ```
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -36,6 +37,15 @@ pub struct RunInfo {
     /// Active: the `tandem_same_wm` learners it streams its world model to.
     #[serde(default)]
     pub world_model_readers: u32,
+    /// The Active's training history: drawn when an Active starts from update 0, kept across its
+    /// resumes; a Tandem's is the history it replays. A Tandem whose checkpoint followed another
+    /// history than the Active's now starts over (0: a folder of an earlier version, unknown).
+    #[serde(default)]
+    pub history: u64,
+    /// libtorch's intra-op threads it trained with: an exact replay (`--init same` with the
+    /// Active's seed) needs the same count (0: unknown).
+    #[serde(default)]
+    pub threads: i32,
 }
 
 /// The paths of one learner folder.
@@ -109,18 +119,34 @@ impl Folder {
         serde_json::from_slice(&text).with_context(|| format!("{} is not a learner's run.json", path.display()))
     }
 
-    /// The updates of a stopped learner (`summary.json`), or `None` while it runs.
+    /// The updates of a learner that reached its end (`summary.json` with `finished`), or `None`
+    /// while it runs or after a stop short of its end (a signal, a crash): such a summary is stale
+    /// the moment the learner is resumed, so it is never a budget.
     pub fn finished_updates(&self) -> anyhow::Result<Option<u64>> {
+        Ok(self.stopped()?.filter(|s| s.finished).map(|s| s.updates))
+    }
+
+    /// What `summary.json` says of the last stop, if there is one.
+    pub fn stopped(&self) -> anyhow::Result<Option<Stopped>> {
         let path = self.summary();
         match std::fs::read(&path) {
             Ok(text) => {
-                let v: serde_json::Value = serde_json::from_slice(&text).with_context(|| format!("{} is not a run summary", path.display()))?;
-                Ok(Some(v["updates"].as_u64().with_context(|| format!("{} has no `updates`", path.display()))?))
+                let s: Stopped = serde_json::from_slice(&text).with_context(|| format!("{} is not a run summary", path.display()))?;
+                Ok(Some(s))
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
         }
     }
+}
+
+/// The part of a learner's `summary.json` other learners read.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Stopped {
+    pub updates: u64,
+    /// Absent in summaries of earlier versions, which wrote one at every stop: not a real end.
+    #[serde(default)]
+    pub finished: bool,
 }
 
 /// The Active's running batch hashes, one u64 per update, appended as it trains.

@@ -65,8 +65,8 @@ pub struct Options {
     pub view: View,
     /// Offline: the update budget (default: the Active's updates when it stopped).
     pub max_updates: Option<u64>,
-    /// Offline: start from the Active's update-0 weights (`--init same`).
-    pub init_same: bool,
+    /// Offline: the initial weights (`--init own|same|mix:α`).
+    pub init: Init,
     /// Passive: when to collect data of its own.
     pub interact: Interaction,
     /// The agent's seed (default: the experiment's for the Active, a mix of it and the learner
@@ -74,6 +74,39 @@ pub struct Options {
     pub seed: Option<u64>,
     /// Active: stop after this many env steps.
     pub max_env_steps: Option<u64>,
+}
+
+/// An offline learner's initial weights (`--init`): its own (`own`, seeded with its own seed), the
+/// Active's update-0 weights (`same` = `mix:0`), or the paper's mix `(1 − α)·Active + α·own`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    Own,
+    Mix(f64),
+}
+
+impl Init {
+    /// Whether the Active's update-0 weights take part.
+    pub fn uses_active(self) -> bool {
+        !matches!(self, Init::Own | Init::Mix(1.0))
+    }
+}
+
+impl std::str::FromStr for Init {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("--init {s:?}: expected own, same, or mix:α with α in [0, 1] (mix:0 = same, mix:1 = own)");
+        match s {
+            "own" => Ok(Init::Own),
+            "same" => Ok(Init::Mix(0.0)),
+            _ => {
+                let alpha: f64 = s.strip_prefix("mix:").ok_or_else(bad)?.parse().map_err(|_| bad())?;
+                if !(0.0..=1.0).contains(&alpha) {
+                    return Err(bad());
+                }
+                Ok(if alpha == 1.0 { Init::Own } else { Init::Mix(alpha) })
+            }
+        }
+    }
 }
 
 /// The side file of a learner's checkpoint with its [`RunState`].
@@ -92,6 +125,9 @@ struct RunState {
     batch_hash: u64,
     #[serde(default)]
     collections: Collections,
+    /// The Active history these weights belong to ([`RunInfo::history`]).
+    #[serde(default)]
+    history: u64,
 }
 
 /// What differs between regimes, resolved from the options before the loop starts.
@@ -172,11 +208,104 @@ pub struct Run<'a> {
     hold_every: Duration,
     lag_updates: u64,
     max_env_steps: Option<u64>,
+    waiting: Waiting,
 }
 
-/// Runs learner `id` in the regime of `opts` until SIGINT/SIGTERM or its end.
+/// Runs learner `id` in the regime of `opts` until SIGINT/SIGTERM or its end. A Tandem that
+/// learns, mid-run, that the Active history its checkpoint followed is gone starts over once.
 pub fn run(config: &Config, id: &str, opts: Options, metrics: &LearnerMetrics) -> anyhow::Result<RunSummary> {
-    Run::open(config, id, opts, metrics)?.run()
+    match Run::open(config, id, opts.clone(), metrics)?.run() {
+        Err(e) if e.downcast_ref::<HistoryGone>().is_some() => {
+            tracing::warn!("{e}");
+            Run::open(config, id, opts, metrics)?.run()
+        }
+        other => other,
+    }
+}
+
+/// A Tandem's checkpoint replays an Active history that no longer exists (the Active started
+/// over from update 0 after a kill before its first checkpoint). Its checkpoint and metrics lines
+/// were set aside; the learner starts over.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "{learner}: its checkpoint (env step {env_steps}) replays Active history {ours:016x}, but the Active now trains history {now:016x} \
+     (it started over): the checkpoint is set aside as {aside} and this learner starts over from update 0"
+)]
+pub struct HistoryGone {
+    learner: String,
+    env_steps: u64,
+    ours: u64,
+    now: u64,
+    aside: String,
+}
+
+/// After this long without a batch, a learner says what it waits for, once per this interval.
+const WAIT_LOG_EVERY: Duration = Duration::from_secs(60);
+
+/// A learner that gets no batch: since when, and when it last said why.
+#[derive(Debug)]
+struct Waiting {
+    every: Duration,
+    since: Option<Instant>,
+    logged: Option<Instant>,
+}
+
+impl Default for Waiting {
+    fn default() -> Self {
+        Self { every: WAIT_LOG_EVERY, since: None, logged: None }
+    }
+}
+
+impl Waiting {
+    fn got_batch(&mut self) {
+        (self.since, self.logged) = (None, None);
+    }
+
+    /// Logs `why` once per `every` after the first `every` of waiting; returns whether it did.
+    fn no_batch(&mut self, why: impl FnOnce() -> String) -> bool {
+        let now = Instant::now();
+        let since = *self.since.get_or_insert(now);
+        let last = self.logged.unwrap_or(since);
+        if now.duration_since(last) < self.every {
+            return false;
+        }
+        self.logged = Some(now);
+        tracing::warn!(waited_s = now.duration_since(since).as_secs(), "no batch for this learner yet: {}", why());
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn init_parses_own_same_and_the_papers_mix_and_refuses_the_rest() {
+        let parse = |s: &str| s.parse::<Init>();
+        assert_eq!(parse("own"), Ok(Init::Own));
+        assert_eq!(parse("same"), Ok(Init::Mix(0.0)));
+        assert_eq!(parse("mix:0"), Ok(Init::Mix(0.0)));
+        assert_eq!(parse("mix:0.01"), Ok(Init::Mix(0.01)));
+        assert_eq!(parse("mix:1"), Ok(Init::Own), "mix:1 is own");
+        for bad in ["mix:1.5", "mix:-0.1", "mix:", "mix:x", "half", ""] {
+            let err = parse(bad).unwrap_err();
+            assert!(err.contains("mix:α") && err.contains(bad), "{bad}: {err}");
+        }
+        assert!(Init::Mix(0.5).uses_active() && !Init::Own.uses_active());
+    }
+
+    #[test]
+    fn a_learner_without_batches_says_why_once_per_interval_after_the_first() {
+        let mut w = Waiting { every: Duration::from_millis(60), ..Waiting::default() };
+        assert!(!w.no_batch(|| "limiter".into()), "not at once");
+        std::thread::sleep(Duration::from_millis(70));
+        assert!(w.no_batch(|| "limiter".into()), "after one interval");
+        assert!(!w.no_batch(|| "limiter".into()), "at most once per interval");
+        std::thread::sleep(Duration::from_millis(70));
+        assert!(w.no_batch(|| "limiter".into()));
+        w.got_batch();
+        assert!(!w.no_batch(|| "limiter".into()), "a batch starts the wait anew");
+    }
 }
 
 impl<'a> Run<'a> {
@@ -192,7 +321,29 @@ impl<'a> Run<'a> {
         let heartbeats = HeartbeatThread::spawn(&ns, id);
         let (parts, train_held) = Self::parts(config, id, &opts, &transport, &mut leases)?;
         // The complete checkpoint: `checkpoint/`, or its `.previous` after a crash mid-save.
-        let resume_from = crate::checkpoint::complete(&folder.checkpoint());
+        let mut resume_from = crate::checkpoint::complete(&folder.checkpoint());
+        if let (Some(dir), Some(_)) = (&resume_from, &parts.active) {
+            let ours = saved_state(dir, &folder)?.history;
+            if ours != 0 && parts.info.history != 0 && ours != parts.info.history && matches!(parts.info.regime, Regime::Tandem | Regime::TandemSameWm) {
+                let gone = set_aside_history(&folder, id, ours, parts.info.history)?;
+                tracing::warn!("{gone}");
+                resume_from = None;
+            }
+        }
+        if resume_from.is_none() {
+            // Every stop writes its checkpoint before its summary: a summary without one is a
+            // checkpoint lost, not a fresh start (which would throw the recorded history away).
+            if let Some(stopped) = folder.stopped()? {
+                anyhow::bail!(
+                    "{} is missing, but {} says this learner stopped at update {} (a stop writes its checkpoint first): restore checkpoint/ \
+                     (or .checkpoint.previous) from a backup, or move the folder {} aside to start this learner over deliberately",
+                    folder.checkpoint().display(),
+                    folder.summary().display(),
+                    stopped.updates,
+                    folder.dir.display()
+                );
+            }
+        }
         let state_exists = resume_from.is_some();
         let mut agent = Self::agent(config, &opts, &parts.info, state_exists)?;
         // Only a learner whose inputs all check out gets a folder.
@@ -201,9 +352,7 @@ impl<'a> Run<'a> {
         if let Some(dir) = &resume_from {
             agent.load(dir).with_context(|| format!("cannot resume from {}", dir.display()))?;
             // The counters saved with these weights (older folders kept them in state.json).
-            let path = Some(dir.join(RUN_STATE)).filter(|p| p.exists()).unwrap_or_else(|| folder.state());
-            state = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("checkpoint without {}", path.display()))?)
-                .with_context(|| format!("{} is not a learner state file", path.display()))?;
+            state = saved_state(dir, &folder)?;
             let was = state.regime.unwrap_or(Regime::Active);
             anyhow::ensure!(was == opts.regime, "{} holds a {was} learner; this is --regime {}: use another --id", folder.dir.display(), opts.regime);
             tracing::info!(updates = agent.updates(), env_steps = state.env_steps, "resumed from the checkpoint");
@@ -228,6 +377,21 @@ impl<'a> Run<'a> {
                 "metrics.jsonl: lines written after the checkpoint (by a run that was killed) are set aside in metrics.jsonl.after-<updates>"
             );
         }
+        // The Active's history: kept by a resumed Active, drawn anew at update 0 (a Tandem's is
+        // the Active's it replays, from the Active's run.json).
+        let mut parts = parts;
+        if opts.regime == Regime::Active {
+            parts.info.history = match state.history {
+                0 => fresh_history(id),
+                h => h,
+            };
+            // One recording per history: a Tandem never replays a batch of a history that is gone.
+            let recording = format!("{id}-{:016x}", parts.info.history);
+            parts.info.recording = Some(recording.clone());
+            parts.source = BatchSource::Record { dataset: parts.info.dataset.clone(), recording };
+        }
+        state.history = parts.info.history;
+        parts.info.threads = tch::get_num_threads();
         Folder::write_json(&folder.run_info(), &parts.info)?;
         let _ = std::fs::remove_file(folder.summary());
         let batches = BatchClient::open(&transport, id, if state_exists { state.batch_hash } else { proto::wire::HASH_START }, &config.experiment.run_dir)?;
@@ -278,6 +442,7 @@ impl<'a> Run<'a> {
             hold_every: Duration::from_millis((config.actor.action_timeout_ms / 4).clamp(1, 10_000)),
             lag_updates: 2 * (config.buffer.chunk_steps as f64 * config.buffer.train_ratio / batch_steps).ceil() as u64 + 2,
             max_env_steps: opts.max_env_steps,
+            waiting: Waiting::default(),
         })
     }
 
@@ -306,16 +471,24 @@ impl<'a> Run<'a> {
         let mut agent = fresh_agent(config, info)?;
         let opt = optimizer(config);
         let active_dir = opts.from_run.clone().unwrap_or_else(|| config.experiment.run_dir.join("active"));
-        if opts.init_same && !resuming {
+        if let (Init::Mix(alpha), false) = (opts.init, resuming) {
             let init = Folder::new(active_dir.clone()).init();
             anyhow::ensure!(
                 init.join("meta.json").exists(),
-                "--init same: {} holds no update-0 weights of the Active (init/meta.json); it is written when an Active starts fresh",
+                "--init mix:{alpha}: {} holds no update-0 weights of the Active (init/meta.json); it is written when an Active starts fresh",
                 init.display()
             );
-            agent.load(&init).with_context(|| format!("--init same: cannot load {}", init.display()))?;
+            if alpha == 0.0 {
+                // Exactly the Active's weights (and its optimizer's update-0 state).
+                agent.load(&init).with_context(|| format!("--init same: cannot load {}", init.display()))?;
+            } else {
+                let mut active = fresh_agent(config, info)?;
+                active.load(&init).with_context(|| format!("--init mix:{alpha}: cannot load {}", init.display()))?;
+                agent.mix_weights_from(&active, alpha)?;
+            }
             agent.set_seed(info.seed);
-            tracing::info!(from = %init.display(), "starting from the Active's update-0 weights");
+            same_threads(&Folder::new(active_dir.clone()), info);
+            tracing::info!(from = %init.display(), alpha, "starting from (1 − α)·the Active's update-0 weights + α·its own");
         }
         if opts.regime == Regime::TandemSameWm {
             // Its world model is the Active's of each update (wm_stream), never trained here.
@@ -336,21 +509,38 @@ impl<'a> Run<'a> {
 
     /// The loop (module header).
     pub fn run(mut self) -> anyhow::Result<RunSummary> {
+        let mut finished = false;
         while !self.transport.termination_requested() {
             if self.at_end() {
+                finished = true;
                 break;
             }
-            let mut busy = self.receive()?;
-            busy |= self.act()?;
-            busy |= self.finish_evaluation()?;
-            self.take_back_ended()?;
-            self.start_due()?;
-            busy |= self.train_burst()?;
-            if !busy {
-                self.leases.wait(&self.transport, Duration::from_millis(5))?;
+            match self.turn() {
+                Ok(()) => {}
+                // Told to stop while a peer was already gone (a whole process group gets SIGTERM
+                // at once): the checkpoint is written all the same.
+                Err(e) if self.transport.termination_requested() && e.downcast_ref::<HistoryGone>().is_none() => {
+                    tracing::info!(error = %e, "stopping: a call failed after termination was requested");
+                    break;
+                }
+                Err(e) => return Err(e),
             }
         }
-        self.stop()
+        self.stop(finished)
+    }
+
+    /// One turn of the loop: steps in, actions out, evaluations, leases, training.
+    fn turn(&mut self) -> anyhow::Result<()> {
+        let mut busy = self.receive()?;
+        busy |= self.act()?;
+        busy |= self.finish_evaluation()?;
+        self.take_back_ended()?;
+        self.start_due()?;
+        busy |= self.train_burst()?;
+        if !busy {
+            self.leases.wait(&self.transport, Duration::from_millis(5))?;
+        }
+        Ok(())
     }
 
     /// An offline learner holds a train lease only while it collects.
@@ -705,36 +895,37 @@ impl<'a> Run<'a> {
         let device = self.agent.config().device;
         let transport = &self.transport;
         let stop = || transport.termination_requested();
-        let fetched = self.parts.source.fetch(
-            &mut self.batches,
-            transport,
-            self.agent.updates(),
-            (b, t),
-            &self.parts.info.obs,
-            &self.parts.info.action,
-            device,
-            &stop,
-        )?;
+        let fetched =
+            self.parts.source.fetch(&mut self.batches, transport, self.agent.updates(), (b, t), &self.parts.info.obs, &self.parts.info.action, device, &stop);
+        let fetched = match fetched {
+            Err(e) if e.downcast_ref::<source::Diverged>().is_some() => return Err(self.history_gone(e)),
+            other => other?,
+        };
         let Some(fetched) = fetched else {
             self.follow_active()?;
+            let (batches, max_updates, updates) = (&self.batches, self.parts.max_updates, self.agent.updates());
+            self.waiting.no_batch(|| format!("update {updates} of {max_updates:?}: the buffer-server says: {}", batches.last_not_ready()));
             return Ok(false);
         };
+        self.waiting.got_batch();
         self.metrics.fetch_seconds.observe(tf.elapsed().as_secs_f64());
         let tt = Instant::now();
         let mut m = self.agent.train(&fetched.batch)?;
         self.metrics.train_seconds.observe(tt.elapsed().as_secs_f64());
-        if let Some(p) = self.wm_publisher.as_mut() {
-            let (train, leases, transport, hold_every) = (&mut self.train, &mut self.leases, &self.transport, self.hold_every);
-            // While a slower twin holds us up, the waiting train steps are held as in a burst.
-            let hold = || train.as_mut().map_or(Ok(()), |t| t.hold(leases, transport, hold_every).map_err(Into::into));
-            m.insert("time/wm_publish".into(), p.publish(transport, &self.agent, hold)?);
-        }
         self.metrics.updates.inc();
         if let Some(log) = self.hash_log.as_mut() {
             log.push(self.batches.running_hash())?;
         }
         let u = self.agent.updates();
         self.state.env_steps = self.parts.schedule.env_steps_after_update(self.state.env_steps, u, self.collecting());
+        // After the update's bookkeeping: a publish cut short by a stop leaves a consistent
+        // checkpoint behind.
+        if let Some(p) = self.wm_publisher.as_mut() {
+            let (train, leases, transport, hold_every) = (&mut self.train, &mut self.leases, &self.transport, self.hold_every);
+            // While a slower twin holds us up, the waiting train steps are held as in a burst.
+            let hold = || train.as_mut().map_or(Ok(()), |t| t.hold(leases, transport, hold_every).map_err(Into::into));
+            m.insert("time/wm_publish".into(), p.publish(transport, &self.agent, hold)?);
+        }
         for (k, v) in m {
             let e = self.sums.entry(k).or_insert((0.0, 0));
             e.0 += v;
@@ -752,6 +943,24 @@ impl<'a> Run<'a> {
             self.save()?;
         }
         Ok(true)
+    }
+
+    /// A replay that diverged from the Active: the Active history this learner follows is gone
+    /// (the Active started over), or — the same history — the recording or hashes are damaged.
+    fn history_gone(&self, diverged: anyhow::Error) -> anyhow::Error {
+        let Some(active) = &self.parts.active else { return diverged };
+        let now = match active.wait_run_info(Duration::ZERO, || false) {
+            Ok(info) => info.history,
+            Err(_) => return diverged,
+        };
+        let ours = self.state.history;
+        if ours == 0 || now == 0 || ours == now {
+            return diverged;
+        }
+        match set_aside_history(&self.folder, &self.id, ours, now) {
+            Ok(gone) => gone.into(),
+            Err(e) => e.context(diverged.to_string()),
+        }
     }
 
     /// A Tandem without an update budget learns it when its Active stops.
@@ -775,7 +984,7 @@ impl<'a> Run<'a> {
     }
 
     /// Ctrl-C or the end: a last checkpoint, the leases given back, the summary.
-    fn stop(mut self) -> anyhow::Result<RunSummary> {
+    fn stop(mut self, finished: bool) -> anyhow::Result<RunSummary> {
         tracing::info!(updates = self.agent.updates(), env_steps = self.state.env_steps, "stopping: writing a checkpoint and giving the leases back");
         self.save()?;
         let ids: Vec<u64> = self.leases.held().keys().copied().collect();
@@ -804,10 +1013,65 @@ impl<'a> Run<'a> {
             self_generated_actions: c.added_actions,
             resumed: self.resumed,
             seconds: self.started.elapsed().as_secs_f64(),
+            finished,
         };
         Folder::write_json(&self.folder.summary(), &summary)?;
         Ok(summary)
     }
+}
+
+/// `--init same` with the Active's seed replays the Active bit for bit only on as many libtorch
+/// threads as it trained with (its `run.json`): take its count, and say so.
+fn same_threads(active: &Folder, info: &RunInfo) {
+    let Ok(theirs) = active.wait_run_info(Duration::ZERO, || false) else { return };
+    let (ours, want) = (tch::get_num_threads(), theirs.threads);
+    if theirs.seed == info.seed && want > 0 && want != ours {
+        tch::set_num_threads(want);
+        tracing::warn!(
+            active_threads = want,
+            threads_before = ours,
+            "the Active's seed and weights: using its libtorch thread count, so the replay is exact (other counts drift in the last bits)"
+        );
+    }
+}
+
+/// The counters saved with the checkpoint in `dir` (older folders kept them in `state.json`).
+fn saved_state(dir: &std::path::Path, folder: &Folder) -> anyhow::Result<RunState> {
+    let path = Some(dir.join(RUN_STATE)).filter(|p| p.exists()).unwrap_or_else(|| folder.state());
+    serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("checkpoint without {}", path.display()))?)
+        .with_context(|| format!("{} is not a learner state file", path.display()))
+}
+
+/// Moves a checkpoint of a gone Active history (and its `.previous`) and every metrics line aside
+/// as `*.stale-<history>`, so the learner starts over; nothing is deleted.
+fn set_aside_history(folder: &Folder, id: &str, ours: u64, now: u64) -> anyhow::Result<HistoryGone> {
+    let ckpt = folder.checkpoint();
+    let env_steps = crate::checkpoint::complete(&ckpt).and_then(|d| saved_state(&d, folder).ok()).map_or(0, |s| s.env_steps);
+    let aside = folder.dir.join(format!("checkpoint.stale-{ours:016x}"));
+    let _ = std::fs::remove_dir_all(&aside);
+    if ckpt.exists() {
+        std::fs::rename(&ckpt, &aside).with_context(|| format!("cannot move {} aside to {}", ckpt.display(), aside.display()))?;
+    }
+    let previous = folder.dir.join(".checkpoint.previous");
+    if previous.exists() {
+        let to = folder.dir.join(format!("checkpoint.stale-{ours:016x}.previous"));
+        let _ = std::fs::remove_dir_all(&to);
+        std::fs::rename(&previous, &to).with_context(|| format!("cannot move {} aside", previous.display()))?;
+    }
+    keep_jsonl(&folder.metrics(), &format!("stale-{ours:016x}"), |_| false)?;
+    let _ = std::fs::remove_file(folder.run_info());
+    if folder.summary().exists() {
+        let to = folder.dir.join(format!("summary.json.stale-{ours:016x}"));
+        std::fs::rename(folder.summary(), &to).with_context(|| format!("cannot move {} aside", folder.summary().display()))?;
+    }
+    Ok(HistoryGone { learner: id.to_owned(), env_steps, ours, now, aside: aside.display().to_string() })
+}
+
+/// A new Active history's id: unique per start (time, process, learner).
+fn fresh_history(id: &str) -> u64 {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    let h = proto::wire::batch_hash(proto::wire::HASH_START, format!("{id}/{}/{nanos}", std::process::id()).as_bytes());
+    h.max(1)
 }
 
 fn optimizer(config: &Config) -> crate::optim::LaPropConfig {

@@ -3,7 +3,6 @@
 //! `--interact fixed:N|ood:T` it collects data of its own policy into the dataset named after it,
 //! sampled together with the original (`with_overlay`) from the first collection on.
 //! `passive_same_wm` is the same with the Active's final world model, frozen (paper Alg. 2).
-use anyhow::Context;
 use proto::regime::Interaction;
 use std::time::Duration;
 
@@ -20,9 +19,17 @@ pub(super) fn parts(s: &Setup) -> anyhow::Result<Parts> {
     let meta = dataset_meta(&s.config.experiment.run_dir, &dataset)?;
     let max_updates = match s.opts.max_updates {
         Some(m) => m,
-        None => active.finished_updates()?.with_context(|| {
-            format!("the Active in {} has not stopped (no summary.json): give --max-updates, or wait for it to finish", active.dir.display())
-        })?,
+        None => match (active.finished_updates()?, active.stopped()?) {
+            (Some(u), _) => u,
+            (None, Some(s)) => anyhow::bail!(
+                "the Active in {} stopped at update {} before its end (summary.json has finished: false): resume it to its end, or give --max-updates",
+                active.dir.display(),
+                s.updates
+            ),
+            (None, None) => {
+                anyhow::bail!("the Active in {} has not finished (no summary.json): give --max-updates, or wait for it to finish", active.dir.display())
+            }
+        },
     };
     let (batch_size, batch_length) = s.shape();
     let info = RunInfo {
@@ -37,6 +44,8 @@ pub(super) fn parts(s: &Setup) -> anyhow::Result<Parts> {
         batch_length,
         seed: s.offline_seed(),
         world_model_readers: 0,
+        history: 0,
+        threads: 0,
     };
     let collect_dataset = (s.opts.interact != Interaction::Never).then(|| s.id.to_owned());
     // A resumed learner's earlier collections are overlaid at once.

@@ -27,6 +27,21 @@ pub enum BatchSource {
     Replay { recording: String, dataset: String, hashes: PathBuf },
 }
 
+/// A replayed batch whose running hash is not the Active's of that update.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "Tandem diverged from its Active twin at batch {update} of recording {recording:?}: running batch hash {here:016x} here, {active:016x} in {}; \
+     the recording and the Active's training no longer match (was the Active resumed after a crash, or the recording damaged?)",
+    hashes.display()
+)]
+pub struct Diverged {
+    pub update: u64,
+    pub recording: String,
+    pub here: u64,
+    pub active: u64,
+    pub hashes: std::path::PathBuf,
+}
+
 impl BatchSource {
     /// The dataset and view the agent samples from now, as the server names them (also the
     /// training data of the OOD ratio's reference loss).
@@ -75,13 +90,9 @@ impl BatchSource {
                 );
                 std::thread::sleep(Duration::from_millis(5));
             };
-            anyhow::ensure!(
-                active == client.running_hash(),
-                "Tandem diverged from its Active twin at batch {update} of recording {recording:?}: running batch hash {:016x} here, {active:016x} in {}; \
-                 the recording and the Active's training no longer match (was the Active resumed after a crash, or the recording damaged?)",
-                client.running_hash(),
-                hashes.display()
-            );
+            if active != client.running_hash() {
+                return Err(Diverged { update, recording: recording.clone(), here: client.running_hash(), active, hashes: hashes.clone() }.into());
+            }
         }
         Ok(Some(fetched))
     }

@@ -39,7 +39,7 @@ pub(super) fn parts(s: &Setup, transport: &Transport) -> anyhow::Result<Parts> {
         );
         anyhow::ensure!(
             finished.is_none(),
-            "the Active {:?} has stopped ({} holds summary.json): tandem_same_wm takes its world model live, beside a running Active",
+            "the Active {:?} has finished ({} holds summary.json): tandem_same_wm takes its world model live, beside a running Active",
             twin.learner,
             active.dir.display()
         );
