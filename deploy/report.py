@@ -7,9 +7,10 @@ task, curves-<task>.png/.svg (episode score, world-model loss on the eval trajec
 with the paper's 1.35 threshold, value error; mean and +-1 std over seeds against env steps),
 self_generated.png/.svg (the share of self-generated data of each collecting learner, per task)
 summary.md (final score per learner and task, mean +- std over seeds, and the mean across
-tasks normalised by the Active's score on each task) and, for each dmc/point_mass_maze experiment,
-maze-<task>-seed<S>.png/.svg: each final agent's path from the same start over the replay
-buffer's visitation counts and coloured by the world model's loss (the paper's toy figure), and
+tasks normalised by the Active's score on each task) and, for each dmc/point_mass_maze or toy/maze
+experiment, maze-<task>-seed<S>.png/.svg: each final agent's path from the same start over the
+replay buffer's visitation counts and coloured by the world model's loss (the paper's toy
+figures; on toy/maze the grid's cells), and
 calibration.png/.svg/.md: the imagination OOD ratio against the OOD ratio at every evaluation,
 their correlation, and the offline threshold that fires as often as the online 1.35.
 """
@@ -171,6 +172,8 @@ def maze(out, folder):
     learners = order(steps)
     if not learners:
         return
+    if "cell" in steps[learners[0]][0]:
+        return grid_maze(out, folder, steps)
     replay = maze_replay_positions(folder)
     edges = np.linspace(-MAZE_EXTENT, MAZE_EXTENT, MAZE_CELLS + 1)
     counts, _, _ = np.histogram2d(replay[:, 0], replay[:, 1], bins=[edges, edges])
@@ -208,6 +211,106 @@ def maze(out, folder):
     fig.colorbar(sc_wm, ax=list(axes[1]), label="world-model loss on the state", shrink=0.85)
     axes[0, 0].legend(loc="lower left", fontsize=7, frameon=False)
     fig.suptitle(f"{folder.name}: each final agent's path from the same start (grey: all replay visits)", fontsize=10)
+    save(fig, out, f"maze-{folder.name}")
+
+
+# toy/maze's grid, row by row from the top (y = 0, y growing downwards): `#` wall, `.` free, `S`
+# start, `G` goal. A copy of LAYOUT in actor/src/env/maze.rs: neither the learner nor deploy
+# depends on the actor crate, so a JSON written by the Rust side would be a copy too, with more
+# machinery; `grid_replay_cells` raises if the replay buffer visits a wall cell or the
+# observation is not WIDTH * HEIGHT + 1 values, which a stale copy would show.
+GRID_LAYOUT = [
+    "S...#",
+    ".##..",
+    "..###",
+    "#...#",
+    "..#..",
+    "#...G",
+]
+GRID_W, GRID_H = len(GRID_LAYOUT[0]), len(GRID_LAYOUT)
+
+
+def grid_find(c):
+    return next((x, y) for y, row in enumerate(GRID_LAYOUT) for x, ch in enumerate(row) if ch == c)
+
+
+def grid_replay_counts(folder):
+    """Visits per cell, (GRID_H, GRID_W), of every step in the Active's replay buffer (the .npz
+    episodes `tandem report` exported), from the argmax of each observation's one-hot."""
+    counts = np.zeros((GRID_H, GRID_W))
+    walls = np.array([[ch == "#" for ch in row] for row in GRID_LAYOUT])
+    for f in sorted((folder / "replay").glob("*.npz")):
+        obs = np.load(f)["vector"]
+        if obs.shape[1] != GRID_W * GRID_H + 1:
+            raise ValueError(f"{f}: {obs.shape[1]} values per observation, toy/maze's GRID_LAYOUT has {GRID_W * GRID_H} cells + time left: update it from actor/src/env/maze.rs")
+        i = obs[:, : GRID_W * GRID_H].argmax(1)
+        np.add.at(counts, (i // GRID_W, i % GRID_W), 1)
+    if (counts * walls).any():
+        raise ValueError(f"{folder}: the replay buffer visits wall cells of GRID_LAYOUT: update it from actor/src/env/maze.rs")
+    return counts
+
+
+def grid_maze(out, folder, steps):
+    """toy/maze (the paper's Fig. 2): each final agent's path from S through the cell centres over
+    the Active's replay visits per cell (top, with each cell's count) and coloured by the world
+    model's loss on each step (bottom), one column per learner; each title gives the learner, its
+    return in that episode and the median replay visit count of the cells along its path."""
+    learners = order(steps)
+    counts = grid_replay_counts(folder)
+    walls = np.array([[ch == "#" for ch in row] for row in GRID_LAYOUT])
+    wm_all = [r["wm"] for l in learners for r in steps[l]]
+    wm_norm = matplotlib.colors.Normalize(vmin=min(wm_all), vmax=max(wm_all))
+    visit_norm = matplotlib.colors.LogNorm(vmin=1, vmax=max(counts.max(), 1))
+    extent = (-0.5, GRID_W - 0.5, GRID_H - 0.5, -0.5)  # cell (x, y) centred on (x, y); row 0 on top
+    fig, axes = plt.subplots(2, len(learners), figsize=(2.6 * len(learners) + 1.8, 6.6), squeeze=False, layout="constrained")
+    for col, learner in enumerate(learners):
+        rows = sorted(steps[learner], key=lambda r: r["t"])
+        path = np.array([r["cell"] for r in rows], dtype=float)
+        wm = np.array([r["wm"] for r in rows])
+        cells = path.astype(int)
+        visits = counts[cells[:, 1], cells[:, 0]]
+        ret = sum(r["reward"] for r in rows)
+        for row, ax in enumerate(axes[:, col]):
+            if row == 0:
+                heat = ax.imshow(np.ma.masked_equal(counts, 0), extent=extent, cmap="YlGnBu", norm=visit_norm)
+                for (y, x), n in np.ndenumerate(counts):
+                    if not walls[y, x]:
+                        dark = n >= 1 and visit_norm(n) > 0.6
+                        ax.text(x + 0.45, y + 0.45, f"{n:.0f}", ha="right", va="bottom", fontsize=6, color="white" if dark else "dimgrey")
+                # The line hides an agent's returns to a cell: how many of its steps each took.
+                stays = defaultdict(int)
+                for x, y in cells:
+                    stays[(x, y)] += 1
+                for (x, y), k in stays.items():
+                    if k > 1:
+                        ax.text(x - 0.45, y - 0.45, f"×{k}", ha="left", va="top", fontsize=7, color="crimson", fontweight="bold", zorder=7)
+            else:
+                ax.imshow(np.ma.masked_equal(counts, 0), extent=extent, cmap="Greys", norm=visit_norm, alpha=0.3)
+            ax.imshow(np.ma.masked_equal(walls, 0), extent=extent, cmap=matplotlib.colors.ListedColormap(["#3b2f2f"]), vmin=0, vmax=1)
+            for k in range(GRID_W + 1):
+                ax.axvline(k - 0.5, color="lightgrey", lw=0.5)
+            for k in range(GRID_H + 1):
+                ax.axhline(k - 0.5, color="lightgrey", lw=0.5)
+            ax.plot(path[:, 0], path[:, 1], color="crimson" if row == 0 else "k", lw=2.0 if row == 0 else 0.8, alpha=0.85, zorder=3)
+            if row == 1:
+                sc_wm = ax.scatter(path[:, 0], path[:, 1], c=wm, cmap="magma", norm=wm_norm, s=28, edgecolor="k", linewidth=0.3, zorder=4)
+            ax.text(*grid_find("G"), "G", ha="center", va="center", fontsize=9, fontweight="bold", color="darkgreen", zorder=5)
+            ax.scatter(*path[0], marker="o", s=90, facecolor="gold", edgecolor="k", zorder=6, label="start")
+            ax.scatter(*path[-1], marker="X", s=90, facecolor="white", edgecolor="k", zorder=6, label="end")
+            ax.set_xlim(-0.5, GRID_W - 0.5)
+            ax.set_ylim(GRID_H - 0.5, -0.5)
+            ax.set_aspect("equal")
+            ax.set_xticks(range(GRID_W))
+            ax.set_yticks(range(GRID_H))
+            ax.tick_params(labelsize=6, length=0)
+        axes[0, col].set_title(f"{label(learner)}\nreturn {ret:.1f} · {len(rows) - 1} steps · median visits {np.median(visits):.0f}", fontsize=9)
+        axes[1, col].set_title(f"mean WM loss {wm.mean():.2f}", fontsize=9)
+    axes[0, 0].set_ylabel("y (path over the replay visits per cell)", fontsize=8)
+    axes[1, 0].set_ylabel("y (path coloured by world-model loss)", fontsize=8)
+    fig.colorbar(heat, ax=list(axes[0]), label="visits of the cell in the Active's replay buffer", shrink=0.85)
+    fig.colorbar(sc_wm, ax=list(axes[1]), label="world-model loss on the step", shrink=0.85)
+    axes[0, 0].legend(loc="lower left", fontsize=7, framealpha=0.8)
+    fig.suptitle(f"{folder.name}: each final agent's path from S ({counts.sum():.0f} replay steps; walls dark)", fontsize=10)
     save(fig, out, f"maze-{folder.name}")
 
 

@@ -9,6 +9,9 @@
 //!   deciding evaluations' episodes; `offline:T`: none) and an offline check's mean seconds.
 //! - `report/calibration.{png,svg,md}` (from `deploy/report.py`): the imagination OOD ratio
 //!   against the OOD ratio at every evaluation, and the offline threshold matched to `ood:1.35`.
+//! - `report/maze-<task>-seed<S>.{png,svg}` (from `deploy/report.py`), for each `dmc/point_mass_maze`
+//!   (proprio) or `toy/maze` experiment: each final learner's path from the same start over the
+//!   Active's replay visits, and the world model's loss along it (the paper's toy figures).
 //! - Figures and the Markdown summary come from `deploy/report.py` (matplotlib, the project's venv).
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -91,9 +94,11 @@ fn decisions(dir: &Path) -> [String; 3] {
     [deciding.len().to_string(), format!("{}", steps.round() as u64), mean]
 }
 
-/// For each experiment with an analysis (`dmc/point_mass_maze`, proprio): its trajectories and the
-/// Active's replay buffer as `.npz` episodes (`buffer-server export`), in `report/maze/<task>-seed<S>/`,
-/// for the figure of each final agent's path over the buffer's visitation counts.
+/// For each experiment with an analysis (`dmc/point_mass_maze` proprio, `toy/maze`): its
+/// trajectories and the Active's replay buffer as `.npz` episodes (`buffer-server export`), in
+/// `report/maze/<task>-seed<S>/`, for the figure of each final agent's path over the buffer's
+/// visitation counts (report.py tells the two envs apart by the trajectories' `position` or
+/// `cell` key).
 fn maze_inputs(study_dir: &Path, out: &Path) -> anyhow::Result<()> {
     let server = crate::supervisor::sibling("buffer-server")?;
     for seed_dir in

@@ -3,7 +3,7 @@
 //! every step of it is scored without updating anything: reward, the world model's loss of that
 //! step (total and per term, the whole episode observed from the zero state), the policy-input
 //! autoencoder's reconstruction loss (App. A.8) and, on `dmc/point_mass_maze` (proprio), the
-//! point's position.
+//! point's position, on `toy/maze` the agent's cell.
 //!
 //! Identical starts: each episode runs on a one-slot `eval` lease with the same seed, and the
 //! actor seeds an episode from the lease seed and the slot's position in the lease, so every
@@ -12,7 +12,8 @@
 //! fields) starts every episode at that state instead: the lease carries it to the actor.
 //!
 //! Output: one JSON line per step in `--out` (keys `learner`, `t`, `reward`, `wm`, `wm/<term>`,
-//! `policy_input`, `position`), and a JSON summary per learner on stdout.
+//! `policy_input`, `position` on `dmc/point_mass_maze`, `cell` = `[x, y]` on `toy/maze`), and a
+//! JSON summary per learner on stdout.
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -32,6 +33,24 @@ use crate::run::LearnerMetrics;
 
 /// How long one episode may take before the analysis gives up.
 const EPISODE_TIMEOUT: Duration = Duration::from_secs(600);
+
+/// `toy/maze`'s grid width (`WIDTH` in actor/src/env/maze.rs; the learner does not depend on
+/// the actor crate): its observation is the one-hot of the cell `y * WIDTH + x`, then the
+/// fraction of time left.
+const TOY_MAZE_WIDTH: usize = 5;
+/// `toy/maze`'s cells (`WIDTH * HEIGHT` in actor/src/env/maze.rs): the one-hot's length.
+const TOY_MAZE_CELLS: usize = 30;
+
+/// The (x, y) of a `toy/maze` observation (little-endian f32 bytes): the argmax of its one-hot
+/// (the first of equal values); `None` if it holds fewer than [`TOY_MAZE_CELLS`] values.
+fn toy_maze_cell(obs: &[u8]) -> Option<[usize; 2]> {
+    let values: Vec<f32> = obs.chunks_exact(4).take(TOY_MAZE_CELLS).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+    if values.len() < TOY_MAZE_CELLS {
+        return None;
+    }
+    let i = (0..TOY_MAZE_CELLS).fold(0, |best, i| if values[i] > values[best] { i } else { best });
+    Some([i % TOY_MAZE_WIDTH, i / TOY_MAZE_WIDTH])
+}
 
 /// What `learner analyze` was asked for.
 pub struct Options {
@@ -188,6 +207,7 @@ fn score(agent: &Agent, info: &RunInfo, episode: &Finished) -> anyhow::Result<Ve
         Ok((losses, host(&agent.pae.loss(&feats))?))
     })?;
     let maze = info.env == "dmc/point_mass_maze" && matches!(info.obs, ObsSpec::Vector { .. });
+    let grid = info.env == "toy/maze" && matches!(info.obs, ObsSpec::Vector { .. });
     let rows = episode
         .window
         .iter()
@@ -202,8 +222,37 @@ fn score(agent: &Agent, info: &RunInfo, episode: &Finished) -> anyhow::Result<Ve
                 let f = |i: usize| f32::from_le_bytes(step.obs[4 * i..4 * i + 4].try_into().expect("4 bytes"));
                 row["position"] = serde_json::json!([f(0), f(1)]);
             }
+            if grid {
+                row["cell"] = serde_json::json!(toy_maze_cell(&step.obs));
+            }
             row
         })
         .collect();
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A `toy/maze` observation as the actor writes it: one-hot of `y * 5 + x`, then time left.
+    fn obs(x: usize, y: usize, left: f32) -> Vec<u8> {
+        let mut v = [0.0f32; TOY_MAZE_CELLS + 1];
+        v[y * TOY_MAZE_WIDTH + x] = 1.0;
+        v[TOY_MAZE_CELLS] = left;
+        v.iter().flat_map(|f| f.to_le_bytes()).collect()
+    }
+
+    #[test]
+    fn toy_maze_cells_decode_from_the_one_hot() {
+        // Start, goal (bottom-right), a cell in the middle; the time-left value never wins the
+        // argmax, even at 1.0 (it is not among the first 30 values).
+        assert_eq!(toy_maze_cell(&obs(0, 0, 1.0)), Some([0, 0]));
+        assert_eq!(toy_maze_cell(&obs(4, 5, 0.02)), Some([4, 5]));
+        assert_eq!(toy_maze_cell(&obs(3, 1, 0.5)), Some([3, 1]));
+        for i in 0..TOY_MAZE_CELLS {
+            assert_eq!(toy_maze_cell(&obs(i % 5, i / 5, 1.0)), Some([i % 5, i / 5]), "cell {i}");
+        }
+        assert_eq!(toy_maze_cell(&obs(1, 2, 0.0)[..4 * 29]), None, "too short");
+    }
 }
