@@ -205,7 +205,7 @@ pub struct Experiment {
     pub seed: u64,
     pub dir: PathBuf,
     pub learners: Vec<LearnerPlan>,
-    /// `dmc/point_mass_maze` (proprio): once every learner is done, `learner analyze` plays each
+    /// `dmc/point_mass_maze` and `toy/maze` (proprio): once every learner is done, `learner analyze` plays each
     /// final policy from the same start, for the report's trajectory figure (the paper's toy
     /// figure).
     pub analysis: bool,
@@ -845,7 +845,8 @@ mod tests {
         let t = parse_regime("tandem,init=same").unwrap();
         assert_eq!((t.id.as_str(), t.live, t.collects), ("tandem-same", true, false));
         let m = parse_regime("passive,init=mix:0.1").unwrap();
-        assert_eq!((m.id.as_str(), m.args.as_slice()), ("passive-mix_0_1", &["--regime", "passive", "--init", "mix:0.1"][..]));
+        assert_eq!(m.id, "passive-mix_0_1");
+        assert_eq!(m.args, ["--regime", "passive", "--init", "mix:0.1"]);
         assert_eq!(parse_regime("active").unwrap().args, ["--regime", "active"]);
         for (bad, says) in [
             ("pasive", "active, tandem"),
