@@ -3,7 +3,8 @@
 
     .deps/venv/bin/python deploy/claims.py runs/studies/toy-maze [--out docs/data/toy-maze-claims.md]
 
-Reads every learner's metrics.jsonl (<study>/<task>/seed<S>/<learner>/metrics.jsonl) and prints,
+Reads the metrics.jsonl of every learner that finished (its summary.json says `finished: true`;
+<study>/<task>/seed<S>/<learner>/) and prints,
 as Markdown:
 - per regime: the final score (the last evaluation's mean return) as mean ± std over seeds, its
   eval world-model loss, largest OOD ratio, value error and self-generated share;
@@ -33,6 +34,9 @@ def load(study):
     runs = {}
     for metrics in sorted(study.glob("*/seed*/*/metrics.jsonl")):
         learner, seed = metrics.parent.name, int(metrics.parent.parent.name.removeprefix("seed"))
+        summary = metrics.parent / "summary.json"
+        if not summary.exists() or not json.loads(summary.read_text()).get("finished"):
+            continue  # still running, or stopped short of its end: its last evaluation is no final score
         e = evals(metrics)
         if e:
             runs.setdefault(learner, {})[seed] = e

@@ -110,7 +110,7 @@ fn main() -> anyhow::Result<()> {
                 // The JSON above says where; the exit code says that the audit failed.
                 for d in &s.damaged {
                     eprintln!(
-                        "buffer-server summary: dataset {dataset:?}: segment {} is damaged: {} bytes at offset {} (valid chunks follow)",
+                        "buffer-server summary: dataset {dataset:?}: segment {} is damaged: {} bytes at offset {} (a chunk that fails its checksum, bad bytes, or — 0 bytes at offset 0 — a break in the segments' numbering before it)",
                         d.segment, d.bytes, d.offset
                     );
                 }

@@ -95,6 +95,12 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
     };
     let want = (meta.obs.kind(), meta.obs.bytes(), meta.action.kind(), meta.action.values());
     let segments = store::segments(dir)?;
+    // A break in the segments' numbering (one missing, or a stray far from the others) is damage
+    // of the segment after it, as the server's open path counts it.
+    for gap in store::segment_files(dir)?.gaps() {
+        let name = gap.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        s.damaged.push(SegmentDamage { segment: name, offset: 0, bytes: 0 });
+    }
     for (i, seg) in segments.iter().enumerate() {
         let seg = seg.clone();
         s.segments += 1;

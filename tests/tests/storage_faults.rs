@@ -153,6 +153,10 @@ fn a_stray_segment_far_from_the_others_is_refused_naming_it_and_passed_over_when
     let original = std::fs::read(&seg).unwrap();
     let stray = dataset(&exp).join("segment-999999.tds");
     std::fs::write(&stray, b"").unwrap();
+    // The audit sees the break in the numbering too.
+    let audit = summary(&exp);
+    let err = String::from_utf8_lossy(&audit.stderr);
+    assert!(!audit.status.success() && err.contains("segment-999999.tds"), "the audit fails naming the stray: {err}");
 
     let server = exp.server();
     let refused = exp.pipeline_actor(&[]).finish(Duration::from_secs(60));
