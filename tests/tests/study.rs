@@ -121,7 +121,8 @@ fn a_bad_study_file_is_refused_before_anything_starts_naming_the_file_and_the_al
     let dir = std::env::temp_dir().join(tests::unique_namespace("badstudy"));
     let _ = std::fs::remove_dir_all(&dir);
     let same = |t: String| t;
-    let cases: [(&str, &str, &str, &dyn Fn(String) -> String, Vec<&str>); 9] = [
+    type Case<'a> = (&'a str, &'a str, &'a str, &'a dyn Fn(String) -> String, Vec<&'a str>);
+    let cases: [Case; 9] = [
         ("regime", r#"["active", "pasive"]"#, r#"["toy/corridor"]"#, &same, vec!["pasive", "active, tandem, tandem_same_wm, passive, passive_same_wm"]),
         ("task", r#"["active"]"#, r#"["dmc/cheetah_fly"]"#, &same, vec!["dmc/cheetah_fly", "dmc/cheetah_run"]),
         ("option", r#"["active", "passive,interact=ood:x"]"#, r#"["toy/corridor"]"#, &same, vec!["ood:x", "ood:T"]),
