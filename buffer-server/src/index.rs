@@ -107,6 +107,22 @@ impl Index {
         (g.partition_point(|&x| x < from) as u64, g.partition_point(|&x| x < to) as u64)
     }
 
+    /// The first and last stored record of every segment (by offset), over all streams: what a
+    /// layout check reads so that every segment file is checked, a replaced one included.
+    pub fn segment_ends(&self) -> Vec<(FrameLoc, FrameLoc)> {
+        let mut ends: std::collections::BTreeMap<u32, (FrameLoc, FrameLoc)> = std::collections::BTreeMap::new();
+        for loc in self.locs.iter().flatten() {
+            let e = ends.entry(loc.segment).or_insert((*loc, *loc));
+            if loc.offset < e.0.offset {
+                e.0 = *loc;
+            }
+            if loc.offset > e.1.offset {
+                e.1 = *loc;
+            }
+        }
+        ends.into_values().collect()
+    }
+
     pub fn loc(&self, stream: usize, position: u64) -> FrameLoc {
         self.locs[stream][position as usize]
     }

@@ -1018,7 +1018,7 @@ struct BatchSource {
 
 /// Refuses a `meta.json` that is not this dataset's: another dataset's name, another live run's
 /// folder, or a layout (observation, action, producers) that the stored records do not have. The
-/// first and last record of every stream are read; nothing is written.
+/// first and last record of every segment are read; nothing is written.
 fn check_identity(
     dir: &std::path::Path,
     name: &str,
@@ -1058,12 +1058,14 @@ fn check_identity(
     }
     let want = (meta.obs.kind(), meta.obs.bytes(), meta.action.kind(), meta.action.values());
     for (s, &(source, slot)) in index.streams.iter().enumerate() {
-        let n = index.stream_len(s);
-        if (source as usize) >= meta.sources.len() && n > 0 {
+        if (source as usize) >= meta.sources.len() && index.stream_len(s) > 0 {
             return refuse(format!("lists {} producers, but records of producer {source} (slot {slot}) are stored", meta.sources.len()));
         }
-        for position in [0, n.saturating_sub(1)].into_iter().filter(|_| n > 0) {
-            let loc = index.loc(s, position);
+    }
+    // The first and last record of every segment: a segment replaced by another dataset's is
+    // caught at open, not at the first batch that touches it.
+    for (first, last) in index.segment_ends() {
+        for loc in [first, last] {
             let step = match maps.step(loc) {
                 Ok((_, step)) => step,
                 Err(e) => return Err(StoreError::Meta { path: path.clone(), detail: format!("cannot read a stored record to check the layout: {e}") }),

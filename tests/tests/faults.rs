@@ -194,10 +194,7 @@ const CASES: &[Case] = &[
     row(Segment(Closed), LastChunk, Truncate, ServeRefuses { names: SEGMENT_AT }),
     row(Segment(Closed), FirstChunk, Rot, AuditFails { names: SEGMENT_AT }),
     row(Segment(Closed), Whole, Delete, ServeRefuses { names: &["{next}"] }),
-    row(Segment(Closed), Whole, Replace, ServeRefuses { names: FOREIGN }).defect(
-        "serve takes the dataset and appends to it: the layout check at open reads only each slot's first and last record, though the \
-         changed segment was scanned whole; the foreign steps fail later, in the batches that touch them (\"stored frame at 3:… is corrupt\")",
-    ),
+    row(Segment(Closed), Whole, Replace, ServeRefuses { names: FOREIGN }),
     // The newest segment: only bytes after the acknowledged ones are a torn tail.
     row(Segment(Last), Magic, Flip, ServeRefuses { names: &["{file}"] }),
     row(Segment(Last), Magic, Truncate, ServeRefuses { names: &["{file}"] }),
