@@ -320,30 +320,7 @@ impl<'a> Run<'a> {
         leases.set_regime(opts.regime.as_str());
         let heartbeats = HeartbeatThread::spawn(&ns, id);
         let (parts, train_held) = Self::parts(config, id, &opts, &transport, &mut leases)?;
-        // The complete checkpoint: `checkpoint/`, or its `.previous` after a crash mid-save.
-        let mut resume_from = crate::checkpoint::complete(&folder.checkpoint());
-        if let (Some(dir), Some(_)) = (&resume_from, &parts.active) {
-            let ours = saved_state(dir, &folder)?.history;
-            if ours != 0 && parts.info.history != 0 && ours != parts.info.history && matches!(parts.info.regime, Regime::Tandem | Regime::TandemSameWm) {
-                let gone = set_aside_history(&folder, id, ours, parts.info.history)?;
-                tracing::warn!("{gone}");
-                resume_from = None;
-            }
-        }
-        if resume_from.is_none() {
-            // Every stop writes its checkpoint before its summary: a summary without one is a
-            // checkpoint lost, not a fresh start (which would throw the recorded history away).
-            if let Some(stopped) = folder.stopped()? {
-                anyhow::bail!(
-                    "{} is missing, but {} says this learner stopped at update {} (a stop writes its checkpoint first): restore checkpoint/ \
-                     (or .checkpoint.previous) from a backup, or move the folder {} aside to start this learner over deliberately",
-                    folder.checkpoint().display(),
-                    folder.summary().display(),
-                    stopped.updates,
-                    folder.dir.display()
-                );
-            }
-        }
+        let resume_from = resume_point(&folder, id, &parts)?;
         let state_exists = resume_from.is_some();
         let mut agent = Self::agent(config, &opts, &parts.info, state_exists)?;
         // Only a learner whose inputs all check out gets a folder.
@@ -954,7 +931,7 @@ impl<'a> Run<'a> {
             Err(_) => return diverged,
         };
         let ours = self.state.history;
-        if ours == 0 || now == 0 || ours == now {
+        if !other_history(ours, now) {
             return diverged;
         }
         match set_aside_history(&self.folder, &self.id, ours, now) {
@@ -1033,6 +1010,39 @@ fn same_threads(active: &Folder, info: &RunInfo) {
             "the Active's seed and weights: using its libtorch thread count, so the replay is exact (other counts drift in the last bits)"
         );
     }
+}
+
+/// The checkpoint to resume from: `checkpoint/`, or `.checkpoint.previous` when that is the one
+/// whose checksums hold (`checkpoint::complete`); none for a fresh start. A Tandem's checkpoint of
+/// an Active history that is gone is set aside (it starts over); a summary without a checkpoint
+/// is refused (every stop writes its checkpoint first, so it was lost).
+fn resume_point(folder: &Folder, id: &str, parts: &Parts) -> anyhow::Result<Option<std::path::PathBuf>> {
+    let mut resume_from = crate::checkpoint::complete(&folder.checkpoint());
+    if let (Some(dir), true) = (&resume_from, matches!(parts.info.regime, Regime::Tandem | Regime::TandemSameWm)) {
+        let ours = saved_state(dir, folder)?.history;
+        if other_history(ours, parts.info.history) {
+            tracing::warn!("{}", set_aside_history(folder, id, ours, parts.info.history)?);
+            resume_from = None;
+        }
+    }
+    if resume_from.is_none() {
+        if let Some(stopped) = folder.stopped()? {
+            anyhow::bail!(
+                "{} is missing, but {} says this learner stopped at update {} (a stop writes its checkpoint first): restore checkpoint/ \
+                 (or .checkpoint.previous) from a backup, or move the folder {} aside to start this learner over deliberately",
+                folder.checkpoint().display(),
+                folder.summary().display(),
+                stopped.updates,
+                folder.dir.display()
+            );
+        }
+    }
+    Ok(resume_from)
+}
+
+/// Whether two Active history ids are known (0: a folder of an earlier version) and differ.
+fn other_history(ours: u64, now: u64) -> bool {
+    ours != 0 && now != 0 && ours != now
 }
 
 /// The counters saved with the checkpoint in `dir` (older folders kept them in `state.json`).
