@@ -4,7 +4,9 @@ Drives the real `metaworld` 3.1.1 package (on MuJoCo 3.17) in the setting of the
 wrapper: goal observable (as in MT1), a fresh random task vector at every reset drawn from numpy's
 global RNG (`np.random.seed(seed)` first), reward version v2, action repeat 2 (one agent step = two
 env steps with the same action: rewards summed, success = max, observation of the second), 250
-agent steps = 500 env steps per episode.
+agent steps = 500 env steps per episode. `trajectory` also takes another repeat (`--action-repeat
+1`: one env step per agent step, 500 per episode, so that step 1 shows the reset's frame as its
+previous frame).
 
 Modes:
   trajectory  reset, write DIR/S.json (start state, numbers as exact decimal strings), DIR/A.json
@@ -41,7 +43,8 @@ from metaworld.sawyer_xyz_env import SawyerMocapBase
 warnings.filterwarnings("ignore")  # the scripted policies warn about their own gains
 
 ACTION_REPEAT = 2
-EPISODE_AGENT_STEPS = 250  # the package truncates at max_path_length = 500 env steps
+MAX_PATH_LENGTH = 500  # env steps: the package refuses a step beyond
+EPISODE_AGENT_STEPS = MAX_PATH_LENGTH // ACTION_REPEAT
 
 # MuJoCo 3.17 weld eq_data (mjNEQDATA = 12): [0:3] anchor (in body2's frame), [3:6] relpose
 # position, [6:10] relpose quaternion (w, x, y, z), [10] torquescale, [11] a flag the compiler sets
@@ -89,10 +92,10 @@ def make(task):
     return env
 
 
-def agent_step(env, action):
-    """Two env steps with the same action: (obs of the 2nd, summed reward, max success)."""
+def agent_step(env, action, repeat=ACTION_REPEAT):
+    """`repeat` env steps with the same action: (obs of the last, summed reward, max success)."""
     reward, success = 0.0, False
-    for _ in range(ACTION_REPEAT):
+    for _ in range(repeat):
         obs, r, _, _, info = env.step(action)
         reward += float(r)
         success = success or bool(info["success"])
@@ -183,8 +186,11 @@ def reset(task, seed):
 
 
 def cmd_trajectory(args):
-    if args.steps > EPISODE_AGENT_STEPS:
-        raise SystemExit(f"--steps must be <= {EPISODE_AGENT_STEPS} (one episode)")
+    if args.action_repeat < 1:
+        raise SystemExit("--action-repeat must be >= 1")
+    most = MAX_PATH_LENGTH // args.action_repeat
+    if args.steps > most:
+        raise SystemExit(f"--steps must be <= {most} (one episode at action repeat {args.action_repeat})")
     env, obs = reset(args.task, args.seed)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "S.json"), "w") as fh:
@@ -195,7 +201,7 @@ def cmd_trajectory(args):
     for t in range(1, args.steps + 1):
         a = act(obs)
         actions.append(strs(a))
-        obs, reward, success = agent_step(env, a)
+        obs, reward, success = agent_step(env, a, args.action_repeat)
         lines.append({"t": t, "reward": reward, "success": success, "obs": obs.tolist(),
                       "qpos": env.data.qpos.tolist(), "mocap_pos": env.data.mocap_pos[0].tolist()})
     with open(os.path.join(args.out, "A.json"), "w") as fh:
@@ -292,7 +298,8 @@ def main():
         p.set_defaults(fn=fn)
 
     add("trajectory", cmd_trajectory, steps={"type": int, "required": True},
-        out={"required": True}, policy={"choices": ["random", "expert"], "default": "random"})
+        out={"required": True}, policy={"choices": ["random", "expert"], "default": "random"},
+        **{"action-repeat": {"type": int, "default": ACTION_REPEAT}})
     add("selfcheck", cmd_selfcheck)
     add("starts", cmd_starts, resets={"type": int, "required": True})
     add("rollouts", cmd_rollouts, episodes={"type": int, "required": True})

@@ -2,17 +2,20 @@
 //! on MuJoCo 3.17 with the package's weld data in 3.17's layout).
 //!
 //! - Replay: `tests/metaworld_reference.py` resets the task in the package with a seed, writes
-//!   the start state, a whole episode of actions (250 agent steps: uniform in [−1.3, 1.3], so that
+//!   the start state, a whole episode of actions (500 env steps: uniform in [−1.3, 1.3], so that
 //!   clipping is exercised, or the package's scripted expert with noise, so that grasps, rewards
 //!   of every stage and success are) and what the package returns for them; the real
-//!   `actor replay` binary runs the same start and actions. Every agent step must agree: success
+//!   `actor replay` binary runs the same start and actions. Both at action repeat 2 (250 agent
+//!   steps, the wrapper's setting) and 1 (500 agent steps: only there does step 1's previous
+//!   frame show the start's `prev_obs`, which for lever-pull and window-open differs from the
+//!   frame a forward pass recomputes). Every agent step must agree: success
 //!   exactly, reward and every observation value within |a − b| ≤ 1e-12·max(1, |b|). Both sides run
 //!   the same libmujoco, so the physics is bit for bit the same; what is left is the order of
 //!   floating-point operations in norms and quaternions (at most 1.1e-16 measured), and 1e-12 catches any
 //!   wrong constant, step or index.
 //!   At t = 0 lever-pull's and window-open's current frame (hand, fingers, object) is left out:
 //!   the package reads it before the reset's last forward pass, a replayed start after it
-//!   (`replay.rs`); the next lines check the frame the package kept (their previous frame).
+//!   (`replay.rs`); at repeat 1, line 1 checks the frame the package kept (its previous frame).
 //! - Starts: the mean of each observation value over 200 resets, ours (our random stream)
 //!   against the package's (numpy's), within 5 combined standard errors (plus f32 rounding, for
 //!   values that do not vary).
@@ -26,6 +29,9 @@ use proto::config::ObsMode;
 mod common;
 
 const RESETS: u64 = 200;
+
+/// Env steps per episode: the package refuses a step beyond.
+const MAX_PATH_LENGTH: u32 = actor::env::metaworld::MAX_PATH_LENGTH;
 
 fn manifest() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -77,11 +83,14 @@ fn stale_at_reset(task: &str, i: usize) -> bool {
     matches!(task, "lever-pull" | "window-open") && i < 18
 }
 
-/// Drives one episode through the package and `actor replay` and compares every agent step.
-fn replay_matches_the_package(task: &str, policy: &str, seed: u64) {
-    let dir = scratch(&format!("{task}-{policy}"));
+/// Drives one episode through the package and `actor replay`, `repeat` env steps per agent step,
+/// and compares every agent step.
+fn replay_matches_the_package(task: &str, policy: &str, seed: u64, repeat: u32) {
+    let steps = (MAX_PATH_LENGTH / repeat) as usize;
+    let dir = scratch(&format!("{task}-{policy}-x{repeat}"));
     let dir_s = dir.to_str().unwrap();
-    reference(&["trajectory", "--task", task, "--seed", &seed.to_string(), "--steps", "250", "--policy", policy, "--out", dir_s]);
+    let (seed_s, steps_s, repeat_s) = (seed.to_string(), steps.to_string(), repeat.to_string());
+    reference(&["trajectory", "--task", task, "--seed", &seed_s, "--steps", &steps_s, "--policy", policy, "--action-repeat", &repeat_s, "--out", dir_s]);
     let expected = parse_lines(&std::fs::read_to_string(dir.join("expected.jsonl")).unwrap(), "metaworld");
     let out = Command::new(env!("CARGO_BIN_EXE_actor"))
         .args(["replay", "--env", &format!("metaworld/{task}")])
@@ -89,23 +98,24 @@ fn replay_matches_the_package(task: &str, policy: &str, seed: u64) {
         .arg(dir.join("S.json"))
         .arg("--actions")
         .arg(dir.join("A.json"))
+        .args(["--action-repeat", &repeat_s])
         .output()
         .unwrap();
     assert!(out.status.success(), "actor replay failed:\n{}", String::from_utf8_lossy(&out.stderr));
     let got = parse_lines(&String::from_utf8(out.stdout).unwrap(), "actor replay");
-    assert_eq!(got.len(), 251, "actor replay printed {} lines, expected the start and 250 steps", got.len());
+    assert_eq!(got.len(), steps + 1, "actor replay printed {} lines, expected the start and {steps} steps", got.len());
     assert_eq!(expected.len(), got.len());
     let (mut max_obs, mut max_reward) = (0.0f64, 0.0f64);
     for (g, e) in got.iter().zip(&expected) {
         assert_eq!(g.t, e.t);
         assert_eq!(g.obs.len(), 39, "metaworld/{task} t={}: observation length", e.t);
-        assert!(close(g.reward, e.reward), "metaworld/{task} ({policy}) t={}: reward {} vs the package's {}", e.t, g.reward, e.reward);
-        assert_eq!(g.success, e.success, "metaworld/{task} ({policy}) t={}: success", e.t);
+        assert!(close(g.reward, e.reward), "metaworld/{task} ({policy}, repeat {repeat}) t={}: reward {} vs the package's {}", e.t, g.reward, e.reward);
+        assert_eq!(g.success, e.success, "metaworld/{task} ({policy}, repeat {repeat}) t={}: success", e.t);
         for (i, (a, b)) in g.obs.iter().zip(&e.obs).enumerate() {
             if e.t == 0 && stale_at_reset(task, i) {
                 continue;
             }
-            assert!(close(*a, *b), "metaworld/{task} ({policy}) t={} obs[{i}]: {a} vs the package's {b}", e.t);
+            assert!(close(*a, *b), "metaworld/{task} ({policy}, repeat {repeat}) t={} obs[{i}]: {a} vs the package's {b}", e.t);
             max_obs = max_obs.max((a - b).abs());
         }
         max_reward = max_reward.max((g.reward - e.reward).abs());
@@ -113,7 +123,7 @@ fn replay_matches_the_package(task: &str, policy: &str, seed: u64) {
     let successes = expected.iter().filter(|e| e.success).count();
     let total: f64 = expected.iter().map(|e| e.reward).sum();
     println!(
-        "metaworld/{task} ({policy}): 250 agent steps, return {total:.3}, {successes} successful; max |Δobs| = {max_obs:e}, max |Δreward| = {max_reward:e}"
+        "metaworld/{task} ({policy}, repeat {repeat}): {steps} agent steps, return {total:.3}, {successes} successful; max |Δobs| = {max_obs:e}, max |Δreward| = {max_reward:e}"
     );
     if policy == "expert" {
         // The scripted policy must reach the stages the check is for.
@@ -148,10 +158,16 @@ macro_rules! reference_checks {
         /// The tasks this file checks, in registry order.
         const CHECKED: &[&str] = &[$(concat!("metaworld/", $task)),*];
         mod replays_random_actions_as_the_package_does {
-            $(#[test] fn $name() { super::replay_matches_the_package($task, "random", 1); })*
+            $(#[test] fn $name() { super::replay_matches_the_package($task, "random", 1, 2); })*
         }
         mod replays_the_scripted_expert_as_the_package_does {
-            $(#[test] fn $name() { super::replay_matches_the_package($task, "expert", 2); })*
+            $(#[test] fn $name() { super::replay_matches_the_package($task, "expert", 2, 2); })*
+        }
+        mod replays_random_actions_one_env_step_each_as_the_package_does {
+            $(#[test] fn $name() { super::replay_matches_the_package($task, "random", 1, 1); })*
+        }
+        mod replays_the_scripted_expert_one_env_step_each_as_the_package_does {
+            $(#[test] fn $name() { super::replay_matches_the_package($task, "expert", 2, 1); })*
         }
         mod starts_are_distributed_as_the_package_s {
             $(#[test] fn $name() { super::starts_match_the_package($task); })*

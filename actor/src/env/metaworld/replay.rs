@@ -84,6 +84,9 @@ pub(super) fn apply(env: &mut MetaworldEnv, start: &StartState) -> Result<(), St
     env.arm.forward();
     env.prev.copy_from_slice(&start.prev_obs);
     env.obs = env.observe();
+    // `observe` made the recomputed frame the last; the next step's previous frame is the one the
+    // start recorded (after lever-pull's and window-open's resets the two differ).
+    env.prev.copy_from_slice(&start.prev_obs);
     env.path_length = 0;
     env.success = false;
     env.render();
