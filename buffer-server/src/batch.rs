@@ -36,8 +36,12 @@ impl Pool<'_> {
     /// Step `k` of window `w`, validated: (its location, its sequence number, the step).
     pub fn step(&mut self, w: &WindowStart, k: u64) -> Result<(FrameLoc, u64, proto::wire::StepView<'_>), ReadError> {
         let (index, maps) = self.part(w.overlay);
-        let loc = index.loc(w.stream, w.start + k);
-        let (seq, step) = maps.step(loc)?;
+        let (position, slot) = (w.start + k, index.streams[w.stream].1);
+        let (loc, seq) = (index.loc(w.stream, position), index.seq(w.stream, position));
+        let (found_seq, step) = maps.step(loc)?;
+        if (found_seq, step.meta.slot) != (seq, slot) {
+            return Err(ReadError::NotIndexed { segment: loc.segment, offset: loc.offset, slot, seq, found_slot: step.meta.slot, found_seq });
+        }
         Ok((loc, seq, step))
     }
 }

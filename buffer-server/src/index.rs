@@ -58,7 +58,14 @@ impl Index {
                 tracing::error!(segment = %seg.display(), damage = %store::describe_damage(&found), "a break in the segments' sequence");
             }
             let closed = i + 1 < segments.len();
-            if let Some(records) = closed.then(|| segment_index::read(seg, segment)).flatten() {
+            let indexed = closed.then(|| segment_index::read(seg, segment)).flatten().filter(|records| {
+                let matches = matches_segment(seg, records);
+                if !matches {
+                    tracing::warn!(index = %segment_index::path_of(seg).display(), "the index file does not describe its segment (another dataset's?): scanning the segment instead");
+                }
+                matches
+            });
+            if let Some(records) = indexed {
                 index.add(&records);
                 unindexed.read += 1;
             } else {
@@ -162,6 +169,33 @@ impl Unindexed {
     }
 }
 
+/// Index entries checked against their segment when an index file is used.
+const SPOT_CHECKS: usize = 16;
+
+/// Whether the steps at evenly spread entries of an index file (the first and last among them)
+/// are the steps the entries name: their slot and per-slot sequence number. An index file copied
+/// from another dataset's segment of the same length, with its modification time, fails here.
+fn matches_segment(segment: &Path, records: &[WrittenRecord]) -> bool {
+    use std::os::unix::fs::FileExt;
+    let Ok(file) = File::open(segment) else { return false };
+    let n = records.len();
+    let picks = (0..SPOT_CHECKS.min(n)).map(|k| if SPOT_CHECKS.min(n) == 1 { 0 } else { k * (n - 1) / (SPOT_CHECKS.min(n) - 1) });
+    let mut buf = Vec::new();
+    for i in picks {
+        let r = &records[i];
+        buf.resize(r.loc.len as usize, 0);
+        if file.read_exact_at(&mut buf, r.loc.offset).is_err() {
+            return false;
+        }
+        let Ok((header, _, payload)) = decode_frame(&buf) else { return false };
+        match StepView::decode(payload) {
+            Ok(step) if header.seq == r.seq && step.meta.slot == r.slot => {}
+            _ => return false,
+        }
+    }
+    true
+}
+
 #[cfg(test)]
 fn segment_number(path: &Path) -> Option<u32> {
     store::segment_number(path.file_name()?.to_str()?)
@@ -179,6 +213,11 @@ pub struct SegmentMaps {
 pub enum ReadError {
     #[error(transparent)]
     Store(#[from] StoreError),
+    #[error(
+        "stored frame at {segment}:{offset} is step {found_seq} of slot {found_slot}, but the dataset's index says step {seq} of slot {slot}: \
+         segment-{segment:06}.idx does not describe its segment; delete that file and start the server again (the segment is scanned)"
+    )]
+    NotIndexed { segment: u32, offset: u64, slot: u32, seq: u64, found_slot: u32, found_seq: u64 },
     #[error("stored frame at {segment}:{offset} is corrupt: {source}")]
     Corrupt {
         segment: u32,
@@ -233,12 +272,18 @@ mod tests {
 
     /// A dataset of 2 slots × 40 small steps over several segments, written as the server writes.
     fn dataset(name: &str) -> PathBuf {
+        dataset_in_slot_order(name, [0, 1])
+    }
+
+    /// [`dataset`] with the slots' steps of each sequence number stored in `order`: another
+    /// dataset of the same shape, whose segments have the same lengths.
+    fn dataset_in_slot_order(name: &str, order: [u32; 2]) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("tandem-index-{name}-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
         let (mut w, _) = DatasetWriter::open(&dir, 4, FsyncPolicy::Never).unwrap();
         w.set_segment_bytes(2000);
         for seq in 0..40u64 {
-            for slot in 0..2u32 {
+            for slot in order {
                 let meta = StepMeta {
                     lease_id: 0,
                     episode: 0,
@@ -289,14 +334,15 @@ mod tests {
         assert_eq!((unindexed.read, unindexed.scanned()), (segs.len() - 1, 0), "the writer sealed every closed segment's file");
         assert_eq!(index, truth);
 
-        // The files are what is read: a closed segment garbled behind an unchanged length and
-        // modification time still loads from its index file (the audit reads every byte).
+        // A closed segment garbled behind an unchanged length and modification time: the index
+        // file's spot checks do not find their steps, so the segment is scanned and its damage found.
         let mid = &segs[1];
         let (bytes, mtime) = (fs::read(mid).unwrap(), fs::metadata(mid).unwrap().modified().unwrap());
         let garbled = [&bytes[..8], &vec![0u8; bytes.len() - 8][..]].concat();
         fs::write(mid, &garbled).unwrap();
         fs::File::options().write(true).open(mid).unwrap().set_modified(mtime).unwrap();
-        assert_eq!(Index::load_checked(&dir).unwrap().0, truth);
+        let (_, damaged, unindexed) = Index::load_checked(&dir).unwrap();
+        assert_eq!((damaged.len(), unindexed.scanned()), (1, 0), "garbled under its old stamp: {damaged:?}");
 
         // Changed for real (new modification time): the index file is stale, the damage is found.
         std::thread::sleep(std::time::Duration::from_millis(20));
@@ -314,6 +360,38 @@ mod tests {
         let (index, _, unindexed) = Index::load_checked(&dir).unwrap();
         assert_eq!((unindexed.read, unindexed.scanned(), index), (segs.len() - 1, 0, truth));
         let _ = fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn another_datasets_index_file_under_a_copied_stamp_is_not_trusted_and_a_read_step_is_checked_against_its_entry() {
+        let (ours, theirs) = (dataset("ours"), dataset_in_slot_order("theirs", [1, 0]));
+        let truth = scanned(&ours);
+        let (seg, foreign) = (&store::segments(&ours).unwrap()[1], &store::segments(&theirs).unwrap()[1]);
+        assert_eq!(fs::metadata(seg).unwrap().len(), fs::metadata(foreign).unwrap().len(), "the same shape");
+        // Their index file over ours, and our segment given their segment's modification time:
+        // length and stamp agree, the entries name other slots at every offset.
+        fs::copy(segment_index::path_of(foreign), segment_index::path_of(seg)).unwrap();
+        let their_mtime = fs::metadata(foreign).unwrap().modified().unwrap();
+        fs::File::options().write(true).open(seg).unwrap().set_modified(their_mtime).unwrap();
+        assert!(segment_index::read(seg, segment_number(seg).unwrap()).is_some(), "the file itself is whole and its stamp matches");
+        let (index, damaged, unindexed) = Index::load_checked(&ours).unwrap();
+        assert!(damaged.is_empty());
+        assert_eq!((unindexed.scanned(), &index), (1, &truth), "the foreign index file is set aside and the segment scanned");
+
+        // An index that does not describe the segments (here: theirs, read against ours) fails the
+        // read of the first step whose slot or sequence number differs, naming the file to delete.
+        let wrong = scanned(&theirs);
+        let mut maps = SegmentMaps::new(&ours);
+        let mut pool = crate::batch::Pool { base: (&wrong, &mut maps), overlay: None };
+        let w = crate::sampler::WindowStart { overlay: false, stream: 0, start: 0 };
+        let err = pool.step(&w, 0).map(|_| ()).unwrap_err();
+        assert!(matches!(err, ReadError::NotIndexed { slot: 1, found_slot: 0, .. }), "{err:?}");
+        assert!(err.to_string().contains("segment-000000.idx does not describe its segment; delete that file"), "{err}");
+        let mut maps = SegmentMaps::new(&ours);
+        let mut pool = crate::batch::Pool { base: (&truth, &mut maps), overlay: None };
+        assert!(pool.step(&w, 0).is_ok());
+        let _ = fs::remove_dir_all(&ours);
+        let _ = fs::remove_dir_all(&theirs);
     }
 
     #[test]

@@ -305,6 +305,42 @@ impl ImportedEpisode {
     }
 }
 
+/// The observations of an episode of `len` steps: `image` (L,H,W,C) uint8 or `vector` (L,D).
+/// An error names the array at fault and its shape or dtype.
+fn read_observations(image: Option<&Array>, vector: Option<&Array>, len: usize) -> Result<(ObsSpec, Vec<u8>), String> {
+    let steps = |name: &str, a: &Array| match a.shape.first() {
+        Some(&n) if n == len => Ok(()),
+        _ => {
+            Err(format!("array {name:?} has shape {:?}, so not the {len} steps of array \"reward\": every array of an episode has one entry per step", a.shape))
+        }
+    };
+    match (image, vector) {
+        (Some(_), Some(_)) => Err("has both `image` and `vector`: an episode holds one observation array".to_owned()),
+        (None, None) => Err(format!("missing the observations: array `image` ({len},H,W,C) uint8 or `vector` ({len},D)")),
+        (Some(img), None) => {
+            steps("image", img)?;
+            let [_, h, w, c] = img.shape[..] else {
+                return Err(format!("array \"image\" has shape {:?}: images are ({len},H,W,C)", img.shape));
+            };
+            if img.descr != "|u1" {
+                return Err(format!("array \"image\" has dtype {}: images are uint8 (|u1)", img.descr));
+            }
+            Ok((ObsSpec::Image { height: h as u32, width: w as u32, channels: c as u32 }, img.data.clone()))
+        }
+        (None, Some(vec)) => {
+            steps("vector", vec)?;
+            let [_, dim] = vec.shape[..] else {
+                return Err(format!("array \"vector\" has shape {:?}: vector observations are ({len},D)", vec.shape));
+            };
+            let values = vec.to_f32();
+            if let Some(i) = values.iter().position(|x| !x.is_finite()) {
+                return Err(format!("array \"vector\" step {}: value {} is not finite", i / dim.max(1), values[i]));
+            }
+            Ok((ObsSpec::Vector { dim: dim as u32 }, values.iter().flat_map(|x| x.to_le_bytes()).collect()))
+        }
+    }
+}
+
 /// Reads `path` and checks it is one whole episode of `env` with action space `action`.
 fn read_episode(path: &Path, env: &proto::envs::EnvSpec, action: &ActionSpec) -> Result<ImportedEpisode, NpzError> {
     let arrays = read_npz(path)?;
@@ -319,20 +355,7 @@ fn read_episode(path: &Path, env: &proto::envs::EnvSpec, action: &ActionSpec) ->
         [len] if len >= 2 => len,
         _ => return Err(bad(format!("array \"reward\" has shape {:?}: an episode is (L,) with L >= 2 steps", reward_array.shape))),
     };
-    let (obs_spec, obs) = match (arrays.get("image"), arrays.get("vector")) {
-        (Some(img), None) if img.descr == "|u1" && img.shape.len() == 4 && img.shape[0] == len => {
-            let [_, h, w, c] = img.shape[..] else { unreachable!() };
-            (ObsSpec::Image { height: h as u32, width: w as u32, channels: c as u32 }, img.data.clone())
-        }
-        (None, Some(vec)) if vec.shape.len() == 2 && vec.shape[0] == len => {
-            let values = vec.to_f32();
-            if let Some(i) = values.iter().position(|x| !x.is_finite()) {
-                return Err(bad(format!("array \"vector\" step {}: value {} is not finite", i / vec.shape[1], values[i])));
-            }
-            (ObsSpec::Vector { dim: vec.shape[1] as u32 }, values.iter().flat_map(|x| x.to_le_bytes()).collect())
-        }
-        _ => return Err(bad(format!("needs `image` ({len},H,W,C) uint8 or `vector` ({len},D), not both"))),
-    };
+    let (obs_spec, obs) = read_observations(arrays.get("image"), arrays.get("vector"), len).map_err(bad)?;
     if !env.has_obs(&obs_spec) {
         let vision = env.vision.as_ref().map_or(String::new(), |v| format!(" or {v:?}"));
         return Err(bad(format!("observations {obs_spec:?} are not {}'s ({:?}{vision}): data of another env?", env.id, env.proprio)));
@@ -518,6 +541,37 @@ mod tests {
         std::fs::remove_file(from.join("b.npz")).unwrap();
         assert_eq!(import(&from, &dir, "d", "toy/corridor", Some(spec)).unwrap(), (1, 3));
         assert_eq!(DatasetMeta::load(&dir).unwrap().unwrap().steps, 3);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn a_shape_error_names_the_array_at_fault_and_its_shape() {
+        let root = std::env::temp_dir().join(format!("tandem-npz-shapes-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let f32s = |n: usize| (0..n).flat_map(|_| 0.5f32.to_le_bytes()).collect::<Vec<u8>>();
+        let flags = |n: usize| Array::new("|b1", vec![n], (0..n).map(|i| (i + 1 == n) as u8).collect());
+        let import_one = |case: &str, obs: (&str, Array), reward_steps: usize| {
+            let (from, dir) = (root.join(case), root.join("datasets").join(case));
+            std::fs::create_dir_all(&from).unwrap();
+            let episode = [
+                obs,
+                ("action", Array::new("<i4", vec![6], [0i32; 6].iter().flat_map(|a| a.to_le_bytes()).collect())),
+                ("reward", Array::new("<f4", vec![reward_steps], f32s(reward_steps))),
+                ("is_first", flags(6)),
+                ("is_last", flags(6)),
+                ("is_terminal", flags(6)),
+            ];
+            write_npz(&from.join("a.npz"), &episode).unwrap();
+            import(&from, &dir, case, "toy/corridor", Some(ActionSpec::Discrete { n: 2 })).unwrap_err().to_string()
+        };
+        let err = import_one("rank", ("vector", Array::new("<f4", vec![6, 9, 1], f32s(54))), 6);
+        assert!(err.contains("array \"vector\" has shape [6, 9, 1]") && err.contains("(6,D)"), "{err}");
+        let err = import_one("short", ("vector", Array::new("<f4", vec![6, 9], f32s(54))), 3);
+        assert!(err.contains("array \"vector\" has shape [6, 9], so not the 3 steps of array \"reward\""), "{err}");
+        let err = import_one("dtype", ("image", Array::new("<f4", vec![6, 2, 2, 1], f32s(24))), 6);
+        assert!(err.contains("array \"image\" has dtype <f4"), "{err}");
+        let err = import_one("none", ("observation", Array::new("<f4", vec![6, 9], f32s(54))), 6);
+        assert!(err.contains("missing the observations"), "{err}");
         let _ = std::fs::remove_dir_all(&root);
     }
 }

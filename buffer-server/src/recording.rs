@@ -33,6 +33,11 @@ pub struct RecordingMeta {
     pub batch_length: u32,
     /// The learner that recorded it.
     pub learner: String,
+    /// Drawn when the recording is created; every entry's checksum covers it, so entries of
+    /// another recording (a `.rec` replaced or copied from another run) fail their check. Absent
+    /// in recordings written before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub id: Option<u64>,
 }
 
 /// One window of a recorded batch.
@@ -64,10 +69,20 @@ fn entry_bytes(rows: u32) -> usize {
     16 + 16 * rows as usize + 4
 }
 
+/// The checksum of an entry's bytes before it: over the recording's id, then the bytes.
+fn entry_crc(id: Option<u64>, body: &[u8]) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    if let Some(id) = id {
+        h.update(&id.to_le_bytes());
+    }
+    h.update(body);
+    h.finalize()
+}
+
 impl Recording {
     /// Opens `name` under `dir`, creating it with `meta` if it does not exist. An existing
     /// recording must have the same dataset, view and shape.
-    pub fn open(dir: &Path, meta: RecordingMeta) -> Result<Self, StoreError> {
+    pub fn open(dir: &Path, mut meta: RecordingMeta) -> Result<Self, StoreError> {
         fs::create_dir_all(dir).map_err(io(dir))?;
         let path = dir.join(format!("{}.rec", meta.name));
         let meta_path = dir.join(format!("{}.json", meta.name));
@@ -84,6 +99,7 @@ impl Recording {
             }
             return Self::load(dir, &meta.name);
         }
+        meta.id = Some(proto::transport::random_u64());
         fs::write(&meta_path, serde_json::to_vec_pretty(&meta).expect("meta serialises")).map_err(io(&meta_path))?;
         let mut file = File::create(&path).map_err(io(&path))?;
         file.write_all(MAGIC).and_then(|_| file.sync_all()).map_err(io(&path))?;
@@ -114,7 +130,7 @@ impl Recording {
             let e = &bytes[at..at + size];
             let crc = u32::from_le_bytes(e[size - 4..].try_into().expect("4 bytes"));
             let index = u64::from_le_bytes(e[0..8].try_into().expect("8 bytes"));
-            if crc32fast::hash(&e[..size - 4]) != crc {
+            if entry_crc(meta.id, &e[..size - 4]) != crc {
                 Some("fails its checksum".to_owned())
             } else {
                 (index != i as u64).then(|| format!("holds index {index}"))
@@ -125,8 +141,16 @@ impl Recording {
                 let at = entries.len();
                 let after =
                     (pos + size..).step_by(size).take_while(|a| a + size <= bytes.len()).enumerate().filter(|&(k, a)| fault(a, at + 1 + k).is_none()).count();
+                let whole = (bytes.len() - MAGIC.len()) / size;
                 let follow = if after > 0 {
                     format!("and {after} valid entries follow")
+                } else if at == 0 && whole > 1 && meta.id.is_some() {
+                    format!(
+                        "and so do all {whole} entries: none is of this recording ({} has id {:016x}), so the file is most likely another run's \
+                         (replaced or copied)",
+                        meta_path.display(),
+                        meta.id.unwrap_or_default()
+                    )
                 } else {
                     "though all its bytes are there (each entry is synced as it is appended, so this is damage, not a torn write)".to_owned()
                 };
@@ -208,7 +232,7 @@ impl Recording {
         }
         // Entries are all of one size: a hole is padded.
         e.resize(entry_bytes(self.meta.batch_size) - 4, 0);
-        let crc = crc32fast::hash(&e);
+        let crc = entry_crc(self.meta.id, &e);
         e.extend_from_slice(&crc.to_le_bytes());
         use std::io::Seek;
         self.file.seek(std::io::SeekFrom::End(0)).map_err(io(&self.path))?;
@@ -226,7 +250,7 @@ mod tests {
     fn a_recording_survives_reopening_and_a_torn_entry_is_dropped() {
         let dir = std::env::temp_dir().join(format!("tandem-rec-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
-        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into(), id: None };
         let w = |s: u64| {
             vec![RecordedWindow { overlay: false, source: 0, slot: 1, first_seq: s }, RecordedWindow { overlay: true, source: 1, slot: 0, first_seq: s + 1 }]
         };
@@ -247,10 +271,47 @@ mod tests {
     }
 
     #[test]
+    fn another_recordings_file_of_the_same_shape_is_refused_not_replayed() {
+        let root = std::env::temp_dir().join(format!("tandem-rec-foreign-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&root);
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into(), id: None };
+        let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: s }; 2];
+        let (ours, theirs) = (root.join("ours"), root.join("theirs"));
+        for (dir, from) in [(&ours, 0), (&theirs, 100)] {
+            let mut rec = Recording::open(dir, meta.clone()).unwrap();
+            for i in 0..4 {
+                rec.append(w(from + i)).unwrap();
+            }
+        }
+        assert_ne!(Recording::load(&ours, "r").unwrap().meta.id, Recording::load(&theirs, "r").unwrap().meta.id, "each recording draws its id");
+        fs::copy(theirs.join("r.rec"), ours.join("r.rec")).unwrap();
+        let rec = Recording::load(&ours, "r").unwrap();
+        let damage = rec.damage.clone().expect("refused");
+        assert!(rec.entries.is_empty(), "no batch of theirs replays: {:?}", rec.entries);
+        assert!(damage.contains("r.rec") && damage.contains("entry 0") && damage.contains("all 4 entries") && damage.contains("another run's"), "{damage}");
+        // A recording written before ids existed (no id in its .json) still loads.
+        let old = root.join("old");
+        let mut rec = Recording::open(&old, meta.clone()).unwrap();
+        rec.append(w(1)).unwrap();
+        drop(rec);
+        let mut json: serde_json::Value = serde_json::from_slice(&fs::read(old.join("r.json")).unwrap()).unwrap();
+        json.as_object_mut().unwrap().remove("id");
+        fs::write(old.join("r.json"), serde_json::to_vec(&json).unwrap()).unwrap();
+        let body = fs::read(old.join("r.rec")).unwrap();
+        let size = entry_bytes(2);
+        let mut v1 = body[..MAGIC.len() + size - 4].to_vec();
+        v1.extend_from_slice(&crc32fast::hash(&body[MAGIC.len()..MAGIC.len() + size - 4]).to_le_bytes());
+        fs::write(old.join("r.rec"), &v1).unwrap();
+        let rec = Recording::load(&old, "r").unwrap();
+        assert_eq!((rec.entries, rec.damage, rec.meta.id), (vec![w(1)], None, None));
+        let _ = fs::remove_dir_all(&root);
+    }
+
+    #[test]
     fn a_bad_entry_with_valid_ones_after_it_ends_the_replayable_part_naming_it_and_nothing_is_cut() {
         let dir = std::env::temp_dir().join(format!("tandem-rec-bad-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
-        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into(), id: None };
         let mut rec = Recording::open(&dir, meta).unwrap();
         for i in 0..5 {
             rec.append(vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: i }; 2]).unwrap();
@@ -277,7 +338,7 @@ mod tests {
     fn a_whole_last_entry_that_fails_its_checksum_is_damage_not_a_torn_tail() {
         let dir = std::env::temp_dir().join(format!("tandem-rec-badlast-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
-        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into(), id: None };
         let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: s }; 2];
         let mut rec = Recording::open(&dir, meta.clone()).unwrap();
         for i in 0..5 {
@@ -330,7 +391,7 @@ mod tests {
     fn batches_set_aside_from_an_index_are_copied_first_and_recording_goes_on_from_there() {
         let dir = std::env::temp_dir().join(format!("tandem-rec-aside-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
-        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 1, batch_length: 4, learner: "a".into() };
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 1, batch_length: 4, learner: "a".into(), id: None };
         let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: s }];
         let mut rec = Recording::open(&dir, meta).unwrap();
         for i in 0..5 {
@@ -350,7 +411,7 @@ mod tests {
     fn a_hole_keeps_the_indices_and_reads_back_as_an_empty_entry() {
         let dir = std::env::temp_dir().join(format!("tandem-rec-hole-{}", std::process::id()));
         let _ = fs::remove_dir_all(&dir);
-        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into() };
+        let meta = RecordingMeta { name: "r".into(), dataset: "d".into(), view: "full".into(), batch_size: 2, batch_length: 4, learner: "a".into(), id: None };
         let w = |s: u64| vec![RecordedWindow { overlay: false, source: 0, slot: 0, first_seq: s }; 2];
         let mut rec = Recording::open(&dir, meta).unwrap();
         rec.append(w(0)).unwrap();

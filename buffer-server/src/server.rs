@@ -1191,6 +1191,7 @@ fn record_entry(
                 batch_size: req.batch_size,
                 batch_length: req.batch_length,
                 learner: req.learner.clone(),
+                id: None,
             };
             match Recording::open(&dir, meta) {
                 Ok(r) => v.insert(r),

@@ -512,6 +512,10 @@ pub fn scan_segment(path: &Path, mut each: impl FnMut(StoredRecord<'_>)) -> Resu
     // SAFETY: segments are only appended to (by this process's writer, after the scan) or
     // truncated past what was scanned; the map is read-only and dropped before we return.
     let data = unsafe { memmap2::Mmap::map(&f) }.map_err(io_err(path))?;
+    if len < 8 && SEGMENT_MAGIC.starts_with(&data[..]) {
+        // A roll cut short inside its 8-byte magic: nothing was ever stored here, a torn tail.
+        return Ok(ScanReport { segment: path.to_owned(), torn_tail_bytes: len, ..Default::default() });
+    }
     let mut report = ScanReport { segment: path.to_owned(), valid_end: 8, ..Default::default() };
     let mut pos = 8usize;
     if len < 8 || &data[..8] != SEGMENT_MAGIC {
@@ -669,11 +673,7 @@ impl DatasetWriter {
         let path = segment_path(dir, index);
         let mut file = OpenOptions::new().create(true).read(true).write(true).truncate(false).open(&path).map_err(io_err(&path))?;
         let mut file_len = report.valid_end;
-        if file_len == 0 {
-            file.set_len(0).map_err(io_err(&path))?;
-            file.write_all(SEGMENT_MAGIC).map_err(io_err(&path))?;
-            file_len = SEGMENT_MAGIC.len() as u64;
-        } else if report.torn_tail_bytes > 0 {
+        if report.torn_tail_bytes > 0 {
             debug_assert_eq!(report.torn_tail_offset, file_len, "no damage: the torn tail starts where the valid chunks end");
             tracing::warn!(
                 segment = %path.display(),
@@ -681,6 +681,13 @@ impl DatasetWriter {
                 bytes = report.torn_tail_bytes,
                 "truncating a torn tail (a chunk cut short by the end of the file: a write that did not finish, never acknowledged)"
             );
+        }
+        if file_len == 0 {
+            // Empty, or a roll cut short inside the magic: the magic is written anew.
+            file.set_len(0).map_err(io_err(&path))?;
+            file.write_all(SEGMENT_MAGIC).map_err(io_err(&path))?;
+            file_len = SEGMENT_MAGIC.len() as u64;
+        } else if report.torn_tail_bytes > 0 {
             file.set_len(file_len).map_err(io_err(&path))?;
             file.sync_all().map_err(io_err(&path))?;
         }
@@ -1242,6 +1249,30 @@ mod tests {
             assert_eq!(segment_files(&dir).unwrap().files.last().map(|f| f.0), Some(3));
             let _ = fs::remove_dir_all(&dir);
         }
+    }
+
+    #[test]
+    fn a_roll_cut_inside_the_new_segments_magic_is_a_torn_tail_and_other_short_bytes_are_not_a_segment() {
+        for cut in 1..SEGMENT_MAGIC.len() {
+            let dir = tmpdir("magiccut");
+            one_chunk_segments(&dir, 2);
+            let new = segment_path(&dir, 2);
+            fs::write(&new, &SEGMENT_MAGIC[..cut]).unwrap();
+            let (mut w, report) = DatasetWriter::open(&dir, 1, FsyncPolicy::Never).unwrap();
+            assert_eq!((report.torn_tail_bytes, report.valid_end, report.damaged.len()), (cut as u64, 0, 0), "{cut} bytes of the magic");
+            let payload = step();
+            w.append(0, 0, &header(2, payload.len()), &payload).unwrap();
+            w.write_chunk(true).unwrap();
+            drop(w);
+            assert_eq!(&fs::read(&new).unwrap()[..8], SEGMENT_MAGIC, "the magic written anew");
+            assert_eq!(crate::index::Index::load(&dir).unwrap().len, 3, "nothing stored is lost");
+            let _ = fs::remove_dir_all(&dir);
+        }
+        let dir = tmpdir("shortjunk");
+        one_chunk_segments(&dir, 2);
+        fs::write(segment_path(&dir, 2), b"TDX").unwrap();
+        assert!(matches!(DatasetWriter::open(&dir, 1, FsyncPolicy::Never).err(), Some(StoreError::NotASegment { .. })));
+        let _ = fs::remove_dir_all(&dir);
     }
 
     #[test]

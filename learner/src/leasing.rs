@@ -143,6 +143,38 @@ pub struct LeaseClient {
     /// Steps read while ending leases (a heartbeat drains the streams before it drops a lease,
     /// so the steps an actor published before giving the lease back are not lost).
     backlog: Vec<LeasedStep>,
+    /// The newest per-slot sequence number read of each leased slot's train steps.
+    seen: SeenSeqs,
+}
+
+/// The newest per-slot sequence number read of each actor slot's train steps, by the actor's
+/// stream epoch (one per actor process): an actor that lost its buffer-server publishes its
+/// unacknowledged train steps again (new `stream_seq`, same `seq`), and a learner that already
+/// read them must not count them twice. A restarted actor writes under a new epoch.
+#[derive(Debug, Default)]
+struct SeenSeqs {
+    newest: BTreeMap<(u64, u32), u64>,
+    /// Republished steps dropped so far.
+    dropped: u64,
+}
+
+impl SeenSeqs {
+    /// Whether the train step `seq` of slot `slot` of the writer `epoch` is read for the first time.
+    fn first_read(&mut self, epoch: u64, slot: u32, seq: u64) -> bool {
+        match self.newest.get(&(epoch, slot)) {
+            Some(&newest) if seq <= newest => {
+                self.dropped += 1;
+                if self.dropped == 1 {
+                    tracing::info!(slot, seq, newest, "dropping steps an actor published again after losing its buffer-server (read before)");
+                }
+                false
+            }
+            _ => {
+                self.newest.insert((epoch, slot), seq);
+                true
+            }
+        }
+    }
 }
 
 impl LeaseClient {
@@ -166,6 +198,7 @@ impl LeaseClient {
             last_heartbeat: Instant::now(),
             payload: Vec::new(),
             backlog: Vec::new(),
+            seen: SeenSeqs::default(),
             regime: None,
             run_dir: proto::names::run_dir_identity(run_dir),
         })
@@ -274,6 +307,10 @@ impl LeaseClient {
                     continue;
                 }
                 let f = step.meta.flags;
+                // Eval steps are not stored and take no sequence number of their own.
+                if f & step_flags::EVAL == 0 && !self.seen.first_read(frame.header().epoch, step.meta.slot, frame.header().seq) {
+                    continue;
+                }
                 out.push(LeasedStep {
                     lease_id: step.meta.lease_id,
                     slot: step.meta.slot,
@@ -374,5 +411,24 @@ impl LeaseClient {
             Reply::LeaseReleased { .. } => Ok(()),
             other => Err(LeaseError::Unexpected(format!("{other:?}"))),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::SeenSeqs;
+
+    #[test]
+    fn a_republished_train_step_is_read_once_and_a_restarted_actor_starts_afresh() {
+        let mut seen = SeenSeqs::default();
+        for seq in 0..5 {
+            assert!(seen.first_read(7, 0, seq) && seen.first_read(7, 1, seq));
+        }
+        // The server restarted: the actor publishes seq 3 and 4 of both slots again, then goes on.
+        assert!(!seen.first_read(7, 0, 3) && !seen.first_read(7, 0, 4) && !seen.first_read(7, 1, 4));
+        assert!(seen.first_read(7, 0, 5) && seen.first_read(7, 1, 5));
+        assert_eq!(seen.dropped, 3);
+        // A restarted actor (a new stream epoch) may continue from a lower sequence number.
+        assert!(seen.first_read(8, 0, 2));
     }
 }

@@ -1314,8 +1314,8 @@ pub fn process_instance() -> u64 {
     *INSTANCE.get_or_init(|| random_u64().max(1))
 }
 
-/// A random u64 from the OS, for writer epochs.
-fn random_u64() -> u64 {
+/// A random u64 from the OS, for writer epochs and file identities.
+pub fn random_u64() -> u64 {
     let mut buf = [0u8; 8];
     if std::fs::File::open("/dev/urandom").and_then(|mut f| std::io::Read::read_exact(&mut f, &mut buf)).is_ok() {
         return u64::from_le_bytes(buf);

@@ -168,6 +168,8 @@ const fn row(file: File, at: At, action: Action, expect: Expect) -> Case {
 }
 
 impl Case {
+    /// Marks a row as a known defect (none is today): kept so that marking one takes a line.
+    #[allow(dead_code)]
     const fn defect(self, what: &'static str) -> Case {
         Case { known_defect: Some(what), ..self }
     }
@@ -187,7 +189,8 @@ const FOREIGN: &[&str] = &["{file}|segment {n} offset", "toy/corridor"];
 /// contract promises.
 const CASES: &[Case] = &[
     // A closed segment: every damage is named by file (and offset) and refused; bit rot under an
-    // unchanged length and modification time is the audit's to find (the sealed index is trusted).
+    // unchanged length and modification time is the audit's to find (the sealed index is trusted
+    // once its spot checks find the steps it names).
     row(Segment(Closed), Magic, Flip, ServeRefuses { names: &["{file}"] }),
     row(Segment(Closed), Magic, Truncate, ServeRefuses { names: &["{file}"] }),
     row(Segment(Closed), FirstChunk, Flip, ServeRefuses { names: SEGMENT_AT }),
@@ -197,7 +200,9 @@ const CASES: &[Case] = &[
     row(Segment(Closed), Whole, Replace, ServeRefuses { names: FOREIGN }),
     // The newest segment: only bytes after the acknowledged ones are a torn tail.
     row(Segment(Last), Magic, Flip, ServeRefuses { names: &["{file}"] }),
-    row(Segment(Last), Magic, Truncate, ServeRefuses { names: &["{file}"] }),
+    // Cut inside its magic, the newest segment looks like a roll cut short: its steps are missed
+    // against meta.json's count, as when the file is deleted.
+    row(Segment(Last), Magic, Truncate, ServeRefuses { names: MISSING }),
     row(Segment(Last), LastChunk, Flip, ServeRefuses { names: SEGMENT_AT }),
     row(Segment(Last), LastChunk, Truncate, ServeRefuses { names: MISSING }),
     row(Segment(Last), LastChunk, Tear, TornTailCut),
@@ -205,11 +210,7 @@ const CASES: &[Case] = &[
     row(Segment(Last), Whole, Replace, ServeRefuses { names: FOREIGN }),
     // A roll cut short: the new segment empty, or holding part of its magic.
     row(Segment(New), Start, Tear, TornTailCut),
-    row(Segment(New), Magic, Tear, TornTailCut).defect(
-        "the audit and serve refuse the dataset (\"segment-NNNNNN.tds is not a tandem segment file (bad magic); move it out of the dataset \
-         folder\"): a newest segment of 1 to 7 bytes, a prefix of the magic that the roll's 8-byte write left, is not taken for a torn tail, \
-         though it holds nothing acknowledged (an empty one is)",
-    ),
+    row(Segment(New), Magic, Tear, TornTailCut),
     // Index files are a cache.
     row(SegmentIndex(Closed), Middle, Flip, Rebuilt),
     row(SegmentIndex(Closed), Middle, Truncate, Rebuilt),
@@ -228,11 +229,7 @@ const CASES: &[Case] = &[
     row(Recording, FirstEntry, Truncate, ReplayFails { batch: 0, names: &["batch 0 of recording", "not recorded"] }),
     row(Recording, LastEntry, Truncate, ReplayFails { batch: 7, names: &["batch 7 of recording", "not recorded"] }),
     row(Recording, Whole, Delete, ReplayFails { batch: 0, names: &["r1", "does not exist"] }),
-    row(Recording, Whole, Replace, ReplayFails { batch: 0, names: &["r1"] }).defect(
-        "another run's r1.rec of the same shape replays silently: all 8 batches come back, none of them the recorded one; a .rec holds \
-         windows (source, slot, seq) and no identity of the run or dataset they were cut from (a Tandem's check of the Active's \
-         batch_hashes.bin is what would notice)",
-    ),
+    row(Recording, Whole, Replace, ReplayFails { batch: 0, names: &["r1.rec", "entry 0", "another run's"] }),
     // A learner's checkpoint: a damaged file gives way to .checkpoint.previous; with both damaged
     // the learner refuses, naming the file.
     row(Weights(One), Middle, Flip, CheckpointFallsBack),

@@ -182,6 +182,11 @@ fn the_active_learner_goes_on_when_the_buffer_server_is_killed_and_started_again
     let summary = last_json("learner run", &out);
     assert!(summary["updates"].as_u64().unwrap() >= before + 60, "{summary}");
     stop(actor, server);
+    // The actor published its unacknowledged steps again to the new server (same per-slot seq);
+    // the learner had read them already, so its env-step clock never runs ahead of the data.
+    let stored = exp.stored("active")["steps"].as_u64().unwrap_or(0);
+    let counted = summary["env_steps"].as_u64().unwrap();
+    assert!(counted <= stored, "the learner counted {counted} env steps but the dataset holds {stored}: republished steps counted twice");
 }
 
 #[test]
