@@ -142,6 +142,8 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Run { config, id, regime, max_env_steps, from_run, dataset, view, max_updates, init, interact, seed } => {
             let config = config.load()?;
+            // A device this machine cannot give stops the learner before it writes or connects.
+            learner::check_device(&config.learner.device).map_err(|e| anyhow::anyhow!("learner.device: {e}"))?;
             proto::telemetry::init_tracing(&config.telemetry.log);
             config.write_resolved(&config.experiment.run_dir, &format!("learner-{id}"))?;
             let metrics = learner::run::LearnerMetrics::new();
@@ -153,11 +155,12 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Bench { preset, device, steps, json: _, default_malloc: _ } => {
             proto::telemetry::init_tracing("warn");
-            let report = learner::bench::run(&preset, learner::parse_device(&device)?, steps)?;
+            let report = learner::bench::run(&preset, learner::check_device(&device)?, steps)?;
             println!("{}", serde_json::to_string(&report)?);
         }
         Command::Analyze { config, learners, seed, out, start, id } => {
             let config = config.load()?;
+            learner::check_device(&config.learner.device).map_err(|e| anyhow::anyhow!("learner.device: {e}"))?;
             proto::telemetry::init_tracing(&config.telemetry.log);
             let report = learner::analyze::run(&config, &learner::analyze::Options { id, learners, seed, out, start })?;
             println!("{}", serde_json::to_string(&report)?);

@@ -315,3 +315,24 @@ fn every_process_is_a_prometheus_target_and_the_dashboard_plots_only_what_they_e
         assert!(plotted.iter().any(|m| m.starts_with(process)), "the dashboard shows no {process}* metric");
     }
 }
+
+#[test]
+fn a_learner_asked_for_a_gpu_this_machine_cannot_give_stops_before_it_writes_or_connects() {
+    // No buffer-server runs: a learner that got past its device check would wait for one.
+    let exp = Experiment::new("nogpu");
+    for device in ["cuda", "cuda:7"] {
+        let started = Instant::now();
+        let out = Command::new(bin("learner"))
+            .arg("run")
+            .args(exp.args(&["--set", &format!("learner.device=\"{device}\""), "--id", "active"]))
+            .output()
+            .expect("learner runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{device}: {err}");
+        assert!(started.elapsed() < Duration::from_secs(30), "{device}: it stopped at once");
+        assert!(err.contains("learner.device") && err.contains(device) && err.contains("CUDA device"), "{device}: {err}");
+        assert!(!err.contains("panicked"), "{device}: {err}");
+        let written: Vec<_> = std::fs::read_dir(&exp.run_dir).map(|d| d.flatten().map(|e| e.file_name()).collect()).unwrap_or_default();
+        assert!(written.is_empty(), "{device}: nothing is written before the check: {written:?}");
+    }
+}

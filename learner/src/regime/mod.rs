@@ -1091,7 +1091,7 @@ fn optimizer(config: &Config) -> crate::optim::LaPropConfig {
 /// A fresh agent of the config's preset, device and behaviour for a learner of `info`'s specs
 /// and seed (what a checkpoint of that learner loads into).
 pub(crate) fn fresh_agent(config: &Config, info: &RunInfo) -> anyhow::Result<Agent> {
-    let device = crate::parse_device(&config.learner.device)?;
+    let device = crate::check_device(&config.learner.device)?;
     let preset = Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?;
     let (obs, act) = spaces(&info.obs, &info.action);
     let explore = (config.learner.behavior == "plan2explore").then_some((1.0 - config.learner.w_expl, config.learner.w_expl));
