@@ -20,7 +20,9 @@
 //! regimes one after the other (the Active first; the others train on its data). A regime is
 //! `active`, `tandem`, `tandem_same_wm`, `passive` or `passive_same_wm`, with options after commas:
 //! `view=full|second_half|first_half|uniform_half` (Passive), `interact=ood:T|offline:T|fixed:N` (Passive,
-//! which then gets an actor of its own), `init=same` or `init=mix:α` (offline learners: the Active's update-0 weights, or (1 − α) of them plus α of the learner's own). An experiment whose
+//! which then gets an actor of its own), `init=same` or `init=mix:α` (offline learners: the Active's update-0 weights, or (1 − α) of them plus α of the learner's own),
+//! `seed=active` (offline learners: the Active's seed instead of their own; with `init=same` the
+//! exact replay that controls the initialisation experiment). An experiment whose
 //! learners all finished is skipped; an interrupted one resumes (its learners from their
 //! checkpoints). Each experiment has its own namespace, derived from the study's folder, so two
 //! studies on one machine never see each other.
@@ -100,6 +102,9 @@ pub struct LearnerPlan {
     /// Tandem regimes run beside the Active (replaying each batch as it is recorded); the others
     /// start once it is done.
     pub live: bool,
+    /// `seed=active`: the learner takes the Active's seed (the experiment's) instead of its own,
+    /// so `init=same` replays the Active exactly (the initialisation experiment's control).
+    pub active_seed: bool,
 }
 
 impl LearnerPlan {
@@ -118,7 +123,7 @@ pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
     }
     let mut id = regime.to_owned();
     let mut args = vec!["--regime".to_owned(), regime.to_owned()];
-    let mut collects = false;
+    let (mut collects, mut active_seed) = (false, false);
     for option in parts {
         let (key, value) =
             option.split_once('=').ok_or_else(|| format!("option {option:?} of {entry:?}: write key=value (view=…, interact=…, init=same|mix:α)"))?;
@@ -153,9 +158,15 @@ pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
                 }
                 args.extend(["--init".to_owned(), value.to_owned()]);
             }
+            "seed" if offline => {
+                if value != "active" {
+                    return Err(format!("seed {value:?} of {entry:?}: use seed=active (the Active's seed; without it each learner draws its own)"));
+                }
+                active_seed = true;
+            }
             _ => {
                 return Err(format!(
-                    "option {option:?} does not apply to {regime}: view= (passive), interact= (passive), init=same|own|mix:α (offline regimes)"
+                    "option {option:?} does not apply to {regime}: view= (passive), interact= (passive), init=same|own|mix:α and seed=active (offline regimes)"
                 ))
             }
         }
@@ -163,7 +174,7 @@ pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
         id.push('-');
         id.push_str(&tag);
     }
-    Ok(LearnerPlan { id, args, collects, live: regime.starts_with("tandem") })
+    Ok(LearnerPlan { id, args, collects, live: regime.starts_with("tandem"), active_seed })
 }
 
 /// A study, loaded and checked.
@@ -530,6 +541,10 @@ impl Study {
             let mut head = strings(&["run", "--id", &l.id]);
             head.extend(l.args.iter().cloned());
             let beside = l.online();
+            if l.active_seed {
+                // The Active's seed is the experiment's (it is given none of its own).
+                head.extend(["--seed".to_owned(), e.seed.to_string()]);
+            }
             if l.id == "active" {
                 head.extend(["--max-env-steps".to_owned(), self.max_env_steps.to_string()]);
                 if readers > 0 {
@@ -846,6 +861,11 @@ mod tests {
         assert_eq!((t.id.as_str(), t.live, t.collects), ("tandem-same", true, false));
         let m = parse_regime("passive,init=mix:0.1").unwrap();
         assert_eq!(m.id, "passive-mix_0_1");
+        let c = parse_regime("tandem,init=mix:0,seed=active").unwrap();
+        assert_eq!((c.id.as_str(), c.active_seed, m.active_seed), ("tandem-mix_0-active", true, false));
+        for bad in ["tandem,seed=7", "active,seed=active"] {
+            assert!(parse_regime(bad).unwrap_err().contains("seed"), "{bad}");
+        }
         assert_eq!(m.args, ["--regime", "passive", "--init", "mix:0.1"]);
         assert_eq!(parse_regime("active").unwrap().args, ["--regime", "active"]);
         for (bad, says) in [

@@ -76,6 +76,17 @@ pub struct Options {
     pub max_env_steps: Option<u64>,
 }
 
+/// How often a due evaluation that found no free slots is tried again, and for how long.
+const EVAL_RETRY: Duration = Duration::from_millis(200);
+const EVAL_GIVE_UP: Duration = Duration::from_secs(120);
+
+/// A due evaluation waiting for free slots.
+#[derive(Debug, Clone, Copy)]
+struct PendingEval {
+    since: Instant,
+    next_try: Instant,
+}
+
 /// An offline learner's initial weights (`--init`): its own (`own`, seeded with its own seed), the
 /// Active's update-0 weights (`same` = `mix:0`), or the paper's mix `(1 − α)·Active + α·own`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -196,6 +207,8 @@ pub struct Run<'a> {
     /// The train lease: the Active's for the whole run, an offline learner's while it collects.
     train: Option<Lockstep>,
     evaluating: Option<Lockstep>,
+    /// A due evaluation that found no free slots: tried again every [`EVAL_RETRY`].
+    eval_pending: Option<PendingEval>,
     /// At the end (`--max-env-steps`, the update budget): a last evaluation, then stop.
     finishing: bool,
     final_eval: Option<f64>,
@@ -408,6 +421,7 @@ impl<'a> Run<'a> {
             eval,
             train,
             evaluating: None,
+            eval_pending: None,
             finishing: false,
             final_eval: None,
             evals: Vec::new(),
@@ -710,33 +724,9 @@ impl<'a> Run<'a> {
         Ok(())
     }
 
-    /// Starts an evaluation when one is due (skipped with a warning if no slots are free), and a
-    /// `fixed:N` collection.
+    /// Starts an evaluation when one is due, and a `fixed:N` collection.
     fn start_due(&mut self) -> anyhow::Result<()> {
-        if self.evaluating.is_none() && self.state.env_steps >= self.state.next_eval {
-            // Tandem_sameWM evaluates with the Active's world model of the same update count.
-            if let Some(f) = self.wm_follower.as_mut() {
-                if !f.take(&self.transport, &mut self.agent)? {
-                    return Ok(());
-                }
-            }
-            self.state.next_eval = self.state.env_steps + self.config.learner.eval_every_env_steps;
-            let l = &self.config.learner;
-            let per_slot = l.eval_episodes.div_ceil(l.eval_slots) as u64;
-            let seed = self.parts.info.seed ^ 0xE7A1 ^ self.state.env_steps;
-            match self.leases.lease(&self.transport, l.eval_slots, LeaseMode::Eval, LeaseAmount::Episodes(per_slot), seed, Duration::from_secs(2)) {
-                Ok(held) => {
-                    self.check_specs(&held)?;
-                    self.evaluating = Some(Lockstep::for_agent(&self.agent, held, PolicyMode::Eval, true));
-                }
-                Err(e) => {
-                    tracing::warn!(error = %e, "no slots for an evaluation (give the actor learner.slots + learner.eval_slots slots); skipped");
-                    if self.finishing {
-                        self.state.next_eval = self.state.env_steps + 1;
-                    }
-                }
-            }
-        }
+        self.start_evaluation_if_due()?;
         if !self.finishing
             && self.train.is_none()
             && !self.parts.schedule.online
@@ -754,6 +744,55 @@ impl<'a> Run<'a> {
             self.offline_check()?;
         }
         Ok(())
+    }
+
+    /// Starts an evaluation when one is due. Without free slots (other learners of the experiment
+    /// evaluating on the same actor) it is tried again every [`EVAL_RETRY`], for up to
+    /// [`EVAL_GIVE_UP`], and an offline learner does not train meanwhile, so its evaluation
+    /// happens at the update it was due (the Active acts and trains on and evaluates when slots
+    /// free up). Only past [`EVAL_GIVE_UP`] is an evaluation skipped, with a warning.
+    fn start_evaluation_if_due(&mut self) -> anyhow::Result<()> {
+        if self.evaluating.is_some() || self.state.env_steps < self.state.next_eval || self.eval_pending.is_some_and(|p| Instant::now() < p.next_try) {
+            return Ok(());
+        }
+        // Tandem_sameWM evaluates with the Active's world model of the same update count.
+        if let Some(f) = self.wm_follower.as_mut() {
+            if !f.take(&self.transport, &mut self.agent)? {
+                return Ok(());
+            }
+        }
+        let l = &self.config.learner;
+        let per_slot = l.eval_episodes.div_ceil(l.eval_slots) as u64;
+        let seed = self.parts.info.seed ^ 0xE7A1 ^ self.state.env_steps;
+        let wait = if self.eval_pending.is_some() { Duration::ZERO } else { Duration::from_secs(2) };
+        match self.leases.lease(&self.transport, l.eval_slots, LeaseMode::Eval, LeaseAmount::Episodes(per_slot), seed, wait) {
+            Ok(held) => {
+                self.state.next_eval = self.state.env_steps + self.config.learner.eval_every_env_steps;
+                self.eval_pending = None;
+                self.check_specs(&held)?;
+                self.evaluating = Some(Lockstep::for_agent(&self.agent, held, PolicyMode::Eval, true));
+            }
+            Err(e) => {
+                let now = Instant::now();
+                let since = self.eval_pending.map_or(now, |p| p.since);
+                if now.duration_since(since) >= EVAL_GIVE_UP {
+                    tracing::warn!(error = %e, env_steps = self.state.env_steps, "no slots for an evaluation for {EVAL_GIVE_UP:?} (give the actor learner.slots + learner.eval_slots slots per learner that evaluates at once); skipped");
+                    self.state.next_eval = self.state.env_steps + if self.finishing { 1 } else { self.config.learner.eval_every_env_steps };
+                    self.eval_pending = None;
+                } else {
+                    if self.eval_pending.is_none() {
+                        tracing::info!(env_steps = self.state.env_steps, "an evaluation is due but no slots are free; trying again every {EVAL_RETRY:?}");
+                    }
+                    self.eval_pending = Some(PendingEval { since, next_try: now + EVAL_RETRY });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// An offline learner whose evaluation is due waits for it before it trains on.
+    fn waits_for_evaluation(&self) -> bool {
+        self.eval_pending.is_some() && !self.parts.schedule.online
     }
 
     /// `offline:T`: the imagination OOD ratio of the current policy on a replay batch of the
@@ -817,6 +856,7 @@ impl<'a> Run<'a> {
         let mut busy = false;
         while !self.finishing
             && self.evaluating.is_none()
+            && !self.waits_for_evaluation()
             && self.agent.updates() < self.allowed()
             && self.wm_readers_ready()?
             && Instant::now() >= self.next_fetch
