@@ -29,7 +29,7 @@ fn bench_ingest_measures_the_server_ingest_path_against_a_storing_subscriber_in_
 #[test]
 fn bench_without_a_subcommand_prints_all_three_targets() {
     let r = report(&["bench", "--json", "--rounds", "1", "--seconds", "0.2", "--open-steps", "30000"]);
-    for key in ["ingest_vs_storing_subscriber", "sampling_vs_memcpy", "storage_vs_raw"] {
+    for key in ["ingest_vs_storing_subscriber", "sampling_vs_gather", "sampling_vs_memcpy", "storage_vs_raw"] {
         positive(&r["targets"][key], "value");
     }
     assert!(r["targets"]["met"].is_boolean(), "{r}");

@@ -276,7 +276,9 @@ fn bench_ipc_measures_ours_and_every_baseline_in_one_run() {
 fn bench_store_measures_batch_cutting_against_memcpy_and_the_bytes_per_stored_step() {
     let out = Command::new(bin("buffer-server")).args(["bench", "store", "--json", "--rounds", "1"]).output().unwrap();
     let report = last_json_object(&out);
-    for key in ["sampling_gb_per_s", "memcpy_gb_per_s", "sampling_vs_memcpy", "storage_vs_raw", "running_hash_gb_per_s"] {
+    for key in
+        ["sampling_gb_per_s", "gather_gb_per_s", "sampling_vs_gather", "memcpy_gb_per_s", "sampling_vs_memcpy", "storage_vs_raw", "running_hash_gb_per_s"]
+    {
         assert!(report[key].as_f64().is_some_and(|v| v.is_finite() && v > 0.0), "{key}: {report}");
     }
     assert_eq!(report["raw_bytes_per_step"], 64 * 64 * 3 + 4 * 6 + 4 + 3);

@@ -41,7 +41,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, AgentConfig, PolicyMode};
 use crate::batch::BatchClient;
-use crate::leasing::{HeartbeatThread, Held, LeaseClient};
+use crate::leasing::{HeartbeatThread, Held, LeaseClient, LeaseError};
 use crate::preset::Preset;
 use crate::run::{spaces, LearnerMetrics, RunSummary};
 use folder::{append_jsonl, keep_jsonl, Folder, HashLog, RunInfo};
@@ -746,11 +746,11 @@ impl<'a> Run<'a> {
         Ok(())
     }
 
-    /// Starts an evaluation when one is due. Without free slots (other learners of the experiment
-    /// evaluating on the same actor) it is tried again every [`EVAL_RETRY`], for up to
-    /// [`EVAL_GIVE_UP`], and an offline learner does not train meanwhile, so its evaluation
-    /// happens at the update it was due (the Active acts and trains on and evaluates when slots
-    /// free up). Only past [`EVAL_GIVE_UP`] is an evaluation skipped, with a warning.
+    /// Starts an evaluation when one is due. An offline learner that holds no train lease and
+    /// finds no free slots (other learners of the experiment evaluating on the same actor) tries
+    /// again every [`EVAL_RETRY`], for up to [`EVAL_GIVE_UP`], and does not train meanwhile, so
+    /// its evaluation happens at the update it was due. Otherwise (the Active, a collecting
+    /// Passive, or past [`EVAL_GIVE_UP`]) the evaluation is skipped, with a warning.
     fn start_evaluation_if_due(&mut self) -> anyhow::Result<()> {
         if self.evaluating.is_some() || self.state.env_steps < self.state.next_eval || self.eval_pending.is_some_and(|p| Instant::now() < p.next_try) {
             return Ok(());
@@ -775,8 +775,14 @@ impl<'a> Run<'a> {
             Err(e) => {
                 let now = Instant::now();
                 let since = self.eval_pending.map_or(now, |p| p.since);
-                if now.duration_since(since) >= EVAL_GIVE_UP {
-                    tracing::warn!(error = %e, env_steps = self.state.env_steps, "no slots for an evaluation for {EVAL_GIVE_UP:?} (give the actor learner.slots + learner.eval_slots slots per learner that evaluates at once); skipped");
+                // Only slots that others hold free up: a learner that holds a train lease (the
+                // Active, a collecting Passive) may itself hold the slots it lacks, and with no
+                // actor at all (or another error) there is nothing to wait for.
+                let taken = matches!(&e, LeaseError::NoSlots { why, .. } if !why.contains("no leasable actor"));
+                let may_wait = taken && !self.parts.schedule.online && !self.collecting();
+                if !may_wait || now.duration_since(since) >= EVAL_GIVE_UP {
+                    let waited = now.duration_since(since);
+                    tracing::warn!(error = %e, env_steps = self.state.env_steps, ?waited, "no slots for an evaluation (give the actor learner.slots + learner.eval_slots slots per learner that evaluates at once); skipped");
                     self.state.next_eval = self.state.env_steps + if self.finishing { 1 } else { self.config.learner.eval_every_env_steps };
                     self.eval_pending = None;
                 } else {
