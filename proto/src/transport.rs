@@ -461,10 +461,16 @@ fn remove_event_sockets(namespace: &str) {
     }
 }
 
+/// How long a process waits for a service that another process is creating. iceoryx2's default
+/// (1 s) fails a stream's set-up with `HangsInCreation` when the creator is merely slow: two busy
+/// cores, a dozen processes starting at once, a data segment being zeroed.
+const SERVICE_CREATION_TIMEOUT: Duration = Duration::from_secs(15);
+
 /// iceoryx2's config of the files of `namespace` (their prefix).
 fn domain_config(namespace: &Namespace) -> Result<iceoryx2::config::Config, TransportError> {
     let mut config = iceoryx2::config::Config::default();
     config.global.prefix = FileName::new(namespace.iceoryx_prefix().as_bytes()).map_err(|e| setup("iceoryx2 prefix", &namespace.iceoryx_prefix(), e))?;
+    config.global.creation_timeout = SERVICE_CREATION_TIMEOUT;
     Ok(config)
 }
 
