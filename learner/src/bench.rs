@@ -1,6 +1,8 @@
 //! `learner bench`: seconds per train step of the agent on the input the reference stacks were
 //! measured with — a batch of 16 sequences × 64 steps of a 64×64×3 u8 image and a 7-dim f32
-//! vector, 6-dim continuous actions — with the parts of one step timed apart:
+//! vector, 6-dim continuous actions (`--input corridor`: the quickstart's 8×16 batches of
+//! `toy/corridor`, where the update is overhead, not arithmetic) — with the parts of one step
+//! timed apart:
 //!
 //! - `batch_fetch`: a batch as the buffer-server hands it over (u8 images, f32 vectors, actions
 //!   and rewards, u8 flags, all laid out `[B, T, ..]` in host memory) copied into tensors
@@ -41,6 +43,9 @@ pub enum BenchError {
     /// The preset name is unknown.
     #[error("{0}")]
     Preset(String),
+    /// The input name is unknown.
+    #[error("{0}")]
+    Input(String),
     /// `steps` was 0.
     #[error("bench needs at least one measured step, got 0")]
     NoSteps,
@@ -55,15 +60,31 @@ pub enum BenchError {
 /// The benchmark input's sizes.
 #[derive(Debug, Clone, Copy)]
 struct Input {
+    name: &'static str,
     batch: i64,
     length: i64,
-    image: (i64, i64, i64),
+    image: Option<(i64, i64, i64)>,
     vector: i64,
-    action: i64,
+    action: ActSpace,
 }
 
 /// The input the reference stacks were measured with.
-const REFERENCE_INPUT: Input = Input { batch: 16, length: 64, image: (64, 64, 3), vector: 7, action: 6 };
+const REFERENCE_INPUT: Input = Input { name: "reference", batch: 16, length: 64, image: Some((64, 64, 3)), vector: 7, action: ActSpace::Continuous(6) };
+
+/// `toy/corridor` at the quickstart's batch shape: 8×16 of a 9-dim vector (the one-hot cell and
+/// the time left), two discrete actions. What every CPU-scale study's update costs.
+const CORRIDOR_INPUT: Input = Input { name: "corridor", batch: 8, length: 16, image: None, vector: 9, action: ActSpace::Discrete(2) };
+
+/// The inputs `learner bench --input` names.
+pub const INPUT_NAMES: &[&str] = &["reference", "corridor"];
+
+fn input_by_name(name: &str) -> Result<Input, BenchError> {
+    match name {
+        "reference" => Ok(REFERENCE_INPUT),
+        "corridor" => Ok(CORRIDOR_INPUT),
+        _ => Err(BenchError::Input(format!("unknown bench input {name:?}: use one of {}", INPUT_NAMES.join(", ")))),
+    }
+}
 
 /// A batch in host memory, as the buffer-server delivers it.
 struct RawBatch {
@@ -81,11 +102,21 @@ impl RawBatch {
     fn random(input: &Input, seed: u64) -> RawBatch {
         let mut s = proto::rng::SplitMix64::new(seed);
         let (b, t) = (input.batch as usize, input.length as usize);
-        let (h, w, c) = input.image;
-        let image = (0..b * t * (h * w * c) as usize).map(|_| s.next_u64() as u8).collect();
+        let pixels = input.image.map_or(0, |(h, w, c)| (h * w * c) as usize);
+        let image = (0..b * t * pixels).map(|_| s.next_u64() as u8).collect();
         let mut uniform = |n: usize| -> Vec<f32> { (0..n).map(|_| (s.next_u64() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0).collect() };
         let vector = uniform(b * t * input.vector as usize);
-        let action = uniform(b * t * input.action as usize);
+        let action = match input.action {
+            ActSpace::Continuous(n) => uniform(b * t * n as usize),
+            // One-hot, as the buffer-server hands discrete actions to the learner.
+            ActSpace::Discrete(n) => uniform(b * t)
+                .iter()
+                .flat_map(|u| {
+                    let pick = (((u + 1.0) / 2.0 * n as f32) as i64).min(n - 1);
+                    (0..n).map(move |k| f32::from(k == pick))
+                })
+                .collect(),
+        };
         let reward = uniform(b * t);
         let flag = |at: usize| (0..b * t).map(|i| u8::from(i % t == at)).collect::<Vec<u8>>();
         RawBatch { image, vector, action, reward, is_first: flag(0), is_last: flag(t - 1), is_terminal: vec![0; b * t] }
@@ -94,12 +125,11 @@ impl RawBatch {
     /// The measured conversion into a [`TrainBatch`] on `device`.
     fn to_train_batch(&self, input: &Input, device: Device) -> TrainBatch {
         let (b, t) = (input.batch, input.length);
-        let (h, w, c) = input.image;
         let flag = |x: &[u8]| Tensor::from_slice(x).view([b, t]).to_device(device).to_kind(Kind::Bool);
         TrainBatch {
-            image: Some(Tensor::from_slice(&self.image).view([b, t, h, w, c]).to_device(device)),
+            image: input.image.map(|(h, w, c)| Tensor::from_slice(&self.image).view([b, t, h, w, c]).to_device(device)),
             vector: Some(Tensor::from_slice(&self.vector).view([b, t, input.vector]).to_device(device)),
-            prev_action: Tensor::from_slice(&self.action).view([b, t, input.action]).to_device(device),
+            prev_action: Tensor::from_slice(&self.action).view([b, t, input.action.dim()]).to_device(device),
             reward: Tensor::from_slice(&self.reward).view([b, t]).to_device(device),
             is_first: flag(&self.is_first),
             is_last: flag(&self.is_last),
@@ -134,10 +164,10 @@ fn reference_seconds(preset: &str) -> Option<(f64, f64)> {
     }
 }
 
-/// Runs `steps` measured train steps (after one warm-up) of `preset` on `device` and reports
-/// the JSON of the module header.
-pub fn run(preset: &str, device: Device, steps: usize) -> Result<Value, BenchError> {
-    measure(preset, device, steps, REFERENCE_INPUT)
+/// Runs `steps` measured train steps (after one warm-up) of `preset` on `device`, on the input
+/// `input` names ([`INPUT_NAMES`]), and reports the JSON of the module header.
+pub fn run(preset: &str, device: Device, steps: usize, input: &str) -> Result<Value, BenchError> {
+    measure(preset, device, steps, input_by_name(input)?)
 }
 
 const FIELDS: [&str; 8] = [
@@ -156,13 +186,12 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         return Err(BenchError::NoSteps);
     }
     let preset = Preset::by_name(preset_name).map_err(BenchError::Preset)?;
-    let obs = ObsSpace { image: Some(input.image), vector: Some(input.vector) };
-    let act = ActSpace::Continuous(input.action);
+    let obs = ObsSpace { image: input.image, vector: Some(input.vector) };
+    let act = input.action;
     let mut agent = Agent::new(AgentConfig { preset, obs, act, device, seed: 0, explore: None })?;
     let raw = RawBatch::random(&input, 1);
     let slots = 4usize;
-    let (h, w, c) = input.image;
-    let act_image = Tensor::from_slice(&raw.image[..slots * (h * w * c) as usize]).view([slots as i64, h, w, c]);
+    let act_image = input.image.map(|(h, w, c)| Tensor::from_slice(&raw.image[..slots * (h * w * c) as usize]).view([slots as i64, h, w, c]));
     let act_vector = Tensor::from_slice(&raw.vector[..slots * input.vector as usize]).view([slots as i64, input.vector]);
     let mut state = agent.initial_state(slots);
 
@@ -178,7 +207,7 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         let train = t1.elapsed().as_secs_f64();
         let t2 = Instant::now();
         let first = vec![step == 0; slots];
-        let _ = agent.policy(Some(&act_image), Some(&act_vector), &first, &mut state, PolicyMode::Explore)?;
+        let _ = agent.policy(act_image.as_ref(), Some(&act_vector), &first, &mut state, PolicyMode::Explore)?;
         let acting = t2.elapsed().as_secs_f64();
         if step == 0 {
             continue;
@@ -191,7 +220,8 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
     let medians: Vec<f64> = samples.iter_mut().map(|s| median(s)).collect();
     let seconds: serde_json::Map<String, Value> = FIELDS.iter().zip(&medians).map(|(k, v)| (k.to_string(), json!(v))).collect();
     let total = medians[7];
-    let reference = reference_seconds(preset_name);
+    // The reference figures were measured on the reference input only.
+    let reference = if input.name == REFERENCE_INPUT.name { reference_seconds(preset_name) } else { None };
     let mut twin = Agent::new(agent.config().clone())?;
     let mut stream = crate::regime::wm_stream::bench(&agent, &mut twin, steps).map_err(BenchError::Stream)?;
     stream["publish_share_of_train_update"] = json!(stream["publish_seconds"].as_f64().unwrap_or(0.0) / medians[5]);
@@ -201,11 +231,15 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         "threads": tch::get_num_threads(),
         "allocator": crate::alloc::policy(),
         "input": {
+            "name": input.name,
             "batch": input.batch,
             "length": input.length,
-            "image": [input.image.0, input.image.1, input.image.2],
+            "image": input.image.map(|(h, w, c)| [h, w, c]),
             "vector": input.vector,
-            "action": format!("continuous {}", input.action),
+            "action": match input.action {
+                ActSpace::Continuous(n) => format!("continuous {n}"),
+                ActSpace::Discrete(n) => format!("discrete {n}"),
+            },
             "dtype": "f32",
         },
         "steps": steps,
@@ -228,7 +262,7 @@ mod tests {
     #[test]
     fn bench_reports_every_part_and_the_reference_figures_only_as_labelled_context() {
         // A small input keeps this fast; `run` uses the reference's 16×64 of 64×64×3 + 7.
-        let small = Input { batch: 2, length: 4, image: (16, 16, 3), vector: 7, action: 6 };
+        let small = Input { name: "small", batch: 2, length: 4, image: Some((16, 16, 3)), vector: 7, action: ActSpace::Continuous(6) };
         let v = measure("tiny", Device::Cpu, 2, small).unwrap();
         let s = &v["seconds_per_step_median"];
         for field in FIELDS {
@@ -249,5 +283,18 @@ mod tests {
         );
         assert_eq!(reference_seconds("size1m"), Some((10.0, 3.2)));
         assert!(matches!(measure("huge", Device::Cpu, 1, small), Err(BenchError::Preset(_))));
+    }
+
+    #[test]
+    fn the_corridor_input_is_a_vector_and_discrete_actions_at_the_quickstarts_batch_shape() {
+        let v = run("tiny", Device::Cpu, 1, "corridor").unwrap();
+        assert_eq!(v["input"]["name"], "corridor");
+        assert_eq!((v["input"]["batch"].as_i64(), v["input"]["length"].as_i64()), (Some(8), Some(16)));
+        assert!(v["input"]["image"].is_null() && v["input"]["action"] == "discrete 2", "{v}");
+        assert!(v["seconds_per_step_median"]["train_update"].as_f64().is_some_and(|x| x > 0.0), "{v}");
+        let one_hot = RawBatch::random(&CORRIDOR_INPUT, 3).action;
+        assert!(one_hot.chunks(2).all(|a| a.iter().sum::<f32>() == 1.0 && a.iter().all(|x| *x == 0.0 || *x == 1.0)));
+        let err = run("tiny", Device::Cpu, 1, "cartpole").unwrap_err().to_string();
+        assert!(err.contains("cartpole") && err.contains("reference") && err.contains("corridor"), "{err}");
     }
 }

@@ -75,6 +75,10 @@ enum Command {
         /// Timed train steps (after one warm-up step).
         #[arg(long, default_value_t = 3)]
         steps: usize,
+        /// The batch: `reference` (16×64, 64×64×3 image + 7-dim vector, 6 continuous actions) or
+        /// `corridor` (8×16 of toy/corridor: a 9-dim vector, 2 discrete actions).
+        #[arg(long, default_value = "reference")]
+        input: String,
         /// Print JSON (the only format).
         #[arg(long)]
         json: bool,
@@ -153,9 +157,9 @@ fn main() -> anyhow::Result<()> {
             let summary = learner::regime::run(&config, &id, opts, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Bench { preset, device, steps, json: _, default_malloc: _ } => {
+        Command::Bench { preset, device, steps, input, json: _, default_malloc: _ } => {
             proto::telemetry::init_tracing("warn");
-            let report = learner::bench::run(&preset, learner::check_device(&device)?, steps)?;
+            let report = learner::bench::run(&preset, learner::check_device(&device)?, steps, &input)?;
             println!("{}", serde_json::to_string(&report)?);
         }
         Command::Analyze { config, learners, seed, out, start, id } => {
