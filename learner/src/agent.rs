@@ -421,7 +421,9 @@ impl Agent {
         };
         let pae_loss = self.pae.loss(&self.wm.rssm.feat(&post)).mean(Kind::Float);
         let total = if self.wm_frozen { ac_loss } else { wm_loss + ac_loss } + &pae_loss;
-        let stats = self.opt.step(&total);
+        self.opt.backward(&total);
+        let t_backward = clock.lap();
+        let stats = self.opt.apply();
         match &mut self.beh {
             Behaviors::Single(beh) => beh.update_slow(),
             Behaviors::Explore(p2e) => p2e.update_slow(),
@@ -436,7 +438,9 @@ impl Agent {
         metrics.insert("time/world_model".into(), t_wm);
         metrics.insert("time/imagination".into(), spans[0]);
         metrics.insert("time/actor_critic".into(), spans[1]);
-        metrics.insert("time/backward_step".into(), t_step);
+        metrics.insert("time/backward_step".into(), t_backward + t_step);
+        metrics.insert("time/backward".into(), t_backward);
+        metrics.insert("time/optimizer".into(), t_step);
         metrics.insert("time/train".into(), start.elapsed().as_secs_f64());
         Ok(metrics)
     }

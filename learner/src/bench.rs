@@ -13,6 +13,8 @@
 //! - `actor_critic_forward`: the policy, critic and replay-critic losses, forward only.
 //! - `backward_and_optimizer_step`: the one backward pass through the summed loss, the LaProp
 //!   update and the slow-critic update.
+//!   Apart (`backward`, `optimizer_step`): the backward pass alone, and the LaProp update with
+//!   the slow critic's.
 //! - `train_update`: the whole `Agent::train` call (the four above and the metric copies).
 //! - `acting_4_slots`: one `Agent::policy` call for 4 slots (host observations in, host actions
 //!   out).
@@ -170,7 +172,7 @@ pub fn run(preset: &str, device: Device, steps: usize, input: &str) -> Result<Va
     measure(preset, device, steps, input_by_name(input)?)
 }
 
-const FIELDS: [&str; 8] = [
+const FIELDS: [&str; 10] = [
     "batch_fetch",
     "world_model_forward",
     "imagination_forward",
@@ -179,6 +181,8 @@ const FIELDS: [&str; 8] = [
     "train_update",
     "acting_4_slots",
     "total",
+    "backward",
+    "optimizer_step",
 ];
 
 fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Result<Value, BenchError> {
@@ -212,7 +216,18 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
         if step == 0 {
             continue;
         }
-        let row = [fetch, m["time/world_model"], m["time/imagination"], m["time/actor_critic"], m["time/backward_step"], train, acting, fetch + train + acting];
+        let row = [
+            fetch,
+            m["time/world_model"],
+            m["time/imagination"],
+            m["time/actor_critic"],
+            m["time/backward_step"],
+            train,
+            acting,
+            fetch + train + acting,
+            m["time/backward"],
+            m["time/optimizer"],
+        ];
         for (s, x) in samples.iter_mut().zip(row) {
             s.push(x);
         }
@@ -259,8 +274,12 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
 mod tests {
     use super::*;
 
+    /// The world-model stream part of a bench takes this process's bench namespace: one at a time.
+    static ONE_BENCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
     #[test]
     fn bench_reports_every_part_and_the_reference_figures_only_as_labelled_context() {
+        let _one = ONE_BENCH.lock().unwrap_or_else(|e| e.into_inner());
         // A small input keeps this fast; `run` uses the reference's 16×64 of 64×64×3 + 7.
         let small = Input { name: "small", batch: 2, length: 4, image: Some((16, 16, 3)), vector: 7, action: ActSpace::Continuous(6) };
         let v = measure("tiny", Device::Cpu, 2, small).unwrap();
@@ -287,6 +306,7 @@ mod tests {
 
     #[test]
     fn the_corridor_input_is_a_vector_and_discrete_actions_at_the_quickstarts_batch_shape() {
+        let _one = ONE_BENCH.lock().unwrap_or_else(|e| e.into_inner());
         let v = run("tiny", Device::Cpu, 1, "corridor").unwrap();
         assert_eq!(v["input"]["name"], "corridor");
         assert_eq!((v["input"]["batch"].as_i64(), v["input"]["length"].as_i64()), (Some(8), Some(16)));

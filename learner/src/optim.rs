@@ -133,11 +133,16 @@ impl LaProp {
 
     /// Zeroes the gradients, back-propagates `loss` (a scalar) and applies one update.
     pub fn step(&mut self, loss: &Tensor) -> OptStats {
+        self.backward(loss);
+        self.apply()
+    }
+
+    /// The first half of [`LaProp::step`]: zeroes the gradients and back-propagates `loss`.
+    pub fn backward(&self, loss: &Tensor) {
         for p in &self.params {
             p.shallow_clone().zero_grad();
         }
         loss.backward();
-        self.apply()
     }
 
     /// Applies one update from the gradients already accumulated on the parameters (those
