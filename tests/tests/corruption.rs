@@ -308,7 +308,8 @@ fn a_damaged_recording_fails_its_replay_naming_the_recording_and_the_batch() {
             Proc::spawn("replay", Command::new(bin("stream-peer")).args(["batch", &exp.ns, "rep", "pipeline", "full", "replay:r1", "8", "4", "16", "3000"]))
                 .finish(Duration::from_secs(60));
         server.interrupt();
-        assert!(server.finish(Duration::from_secs(30)).status.success(), "{case}: the server survives");
+        let s = server.finish(Duration::from_secs(30));
+        assert!(s.status.success(), "{case}: the server survives: {}", String::from_utf8_lossy(&s.stderr));
         let err = String::from_utf8_lossy(&replay.stderr);
         assert!(!replay.status.success(), "{case}: the replay of a damaged recording succeeded");
         let names = err.contains("r1") && err.contains(&format!("batch {bad}:")) && err.contains(&format!("batch {bad} of recording"));
