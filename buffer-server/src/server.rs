@@ -351,8 +351,17 @@ impl BufferServer {
             self.metrics.control_errors.inc();
             tracing::warn!(code = ?e.code, message = %e.message, "control request refused");
         }
-        call.reply(&self.transport, &control::encode(id, &reply))?;
+        self.deliver(call, id, &reply);
         Ok(())
+    }
+
+    /// Sends a control reply. A client that went away before its answer (a learner killed while
+    /// its batch request was parked) is logged; the server serves on.
+    fn deliver(&self, call: ControlCall, id: u64, reply: &Reply) {
+        if let Err(e) = call.reply(&self.transport, &control::encode(id, reply)) {
+            self.metrics.control_errors.inc();
+            tracing::warn!(error = %e, "a control reply could not be delivered (its client is gone?); serving on");
+        }
     }
 
     fn handle(&mut self, request: Request) -> Result<Reply, ServerError> {
@@ -781,7 +790,7 @@ impl BufferServer {
                     // learner to come back later.
                     tracing::debug!(learner = %p.request.learner, %msg, "batch not ready");
                     self.metrics.batch_not_ready.inc();
-                    p.call.reply(&self.transport, &control::encode(p.id, &error(ErrorCode::Timeout, msg)))?;
+                    self.deliver(p.call, p.id, &error(ErrorCode::Timeout, msg));
                 }
                 BatchOutcome::NotYet(_) => self.parked.push(p),
             }

@@ -316,3 +316,26 @@ fn a_damaged_recording_fails_its_replay_naming_the_recording_and_the_batch() {
         assert!(names, "{case}: batches before {bad} replay, and the error names the recording and batch {bad}: {err}");
     }
 }
+
+#[test]
+fn a_learner_killed_while_its_batch_request_waits_does_not_stop_the_server() {
+    // The recording holds 8 batches; a replay of 12 parks its 9th request (not recorded yet) for
+    // its timeout. The client is killed meanwhile, so the server's answer at the deadline finds
+    // nobody: the server must serve on and stop cleanly.
+    let exp = damaged(|_| {});
+    let server = exp.server();
+    let replay =
+        Proc::spawn("replay", Command::new(bin("stream-peer")).args(["batch", &exp.ns, "rep", "pipeline", "full", "replay:r1", "12", "4", "16", "4000"]));
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while !exp.run_dir.join("recordings").exists() && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    let _ = Command::new("kill").args(["-KILL", &replay.pid().to_string()]).status();
+    drop(replay);
+    // Past the parked request's deadline.
+    std::thread::sleep(Duration::from_secs(5));
+    server.interrupt();
+    let s = server.finish(Duration::from_secs(30));
+    assert!(s.status.success(), "the server survives a client that died before its answer: {}", String::from_utf8_lossy(&s.stderr));
+}
