@@ -462,23 +462,12 @@ pub fn ipc(duration: Duration, rounds: usize) -> anyhow::Result<Value> {
     }))
 }
 
-/// `bench store`: cutting 16×64 batches of 64×64×3 image steps from stored segments, against a
-/// memcpy gather of the same rows from a source as large as the stored steps (and, as context, a
-/// cache-resident memcpy of one batch), and the bytes each stored step costs on disk and in
-/// the index, against its raw bytes (observation + action + reward + 3 flags).
-pub fn store(rounds: usize) -> anyhow::Result<Value> {
-    use crate::index::{Index, SegmentMaps};
-    use crate::sampler::WindowSampler;
-    use crate::store::DatasetWriter;
-    use proto::wire::{encode_step, step_flags, ActionKind, BatchLayout, BatchMeta, ObsKind, StepMeta};
-
-    let (b, t, obs_bytes, action_len) = (16usize, 64usize, 64 * 64 * 3, 6usize);
-    let steps_per_slot = 2048u64;
-    let slots = 4u32;
-    let dir = std::env::temp_dir().join(format!("tandem-bench-store-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let (mut writer, _) = DatasetWriter::open(&dir, 256, proto::config::FsyncPolicy::Never)?;
-    let mut index = Index::default();
+/// A dataset of `slots` × `steps_per_slot` image steps (`obs_bytes` u8, `action_len` f32
+/// actions) written into `dir` as the server writes, and its index.
+fn write_image_steps(dir: &std::path::Path, slots: u32, steps_per_slot: u64, obs_bytes: usize, action_len: usize) -> anyhow::Result<crate::index::Index> {
+    use proto::wire::{encode_step, step_flags, ActionKind, ObsKind, StepMeta};
+    let (mut writer, _) = crate::store::DatasetWriter::open(dir, 256, proto::config::FsyncPolicy::Never)?;
+    let mut index = crate::index::Index::default();
     let mut payload = Vec::new();
     let obs: Vec<u8> = (0..obs_bytes).map(|i| (i % 251) as u8).collect();
     let action = vec![0.25f32; action_len];
@@ -507,6 +496,59 @@ pub fn store(rounds: usize) -> anyhow::Result<Value> {
         }
     }
     index.add(&writer.write_chunk(true)?);
+    Ok(index)
+}
+
+/// The sizes [`gather_rows`] copies with: bytes per stored row, slots interleaved per step,
+/// steps per window, observation bytes and action length.
+#[derive(Clone, Copy)]
+struct GatherShape {
+    row: usize,
+    slots: usize,
+    t: usize,
+    obs_bytes: usize,
+    action_len: usize,
+}
+
+/// The fair baseline of the batch cut: the observations and actions of the rows `windows`
+/// names, memcpy'd from `source` (rows laid out as stored: step-major, the slots interleaved)
+/// into the batch layout's places.
+fn gather_rows(
+    index: &crate::index::Index,
+    windows: &[crate::sampler::WindowStart],
+    source: &[u8],
+    g: GatherShape,
+    layout: &proto::wire::BatchLayout,
+    dst: &mut [u8],
+) {
+    let act = 4 * g.action_len;
+    for (i, w) in windows.iter().enumerate() {
+        let slot = index.streams[w.stream].1 as usize;
+        for k in 0..g.t {
+            let seq = index.seq(w.stream, w.start + k as u64) as usize;
+            let from = (seq * g.slots + slot) * g.row;
+            let to = (i * g.t + k) * g.obs_bytes;
+            dst[to..to + g.obs_bytes].copy_from_slice(&source[from..from + g.obs_bytes]);
+            let a = layout.action.start + (i * g.t + k) * act;
+            dst[a..a + act].copy_from_slice(&source[from + g.obs_bytes..from + g.obs_bytes + act]);
+        }
+    }
+}
+
+/// `bench store`: cutting 16×64 batches of 64×64×3 image steps from stored segments, against a
+/// memcpy gather of the same rows from a source as large as the stored steps (and, as context, a
+/// cache-resident memcpy of one batch), and the bytes each stored step costs on disk and in
+/// the index, against its raw bytes (observation + action + reward + 3 flags).
+pub fn store(rounds: usize) -> anyhow::Result<Value> {
+    use crate::index::SegmentMaps;
+    use crate::sampler::WindowSampler;
+    use proto::wire::{ActionKind, BatchLayout, BatchMeta, ObsKind};
+
+    let (b, t, obs_bytes, action_len) = (16usize, 64usize, 64 * 64 * 3, 6usize);
+    let slots = 4u32;
+    let dir = std::env::temp_dir().join(format!("tandem-bench-store-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let index = write_image_steps(&dir, slots, 2048, obs_bytes, action_len)?;
     let mut maps = SegmentMaps::new(&dir);
     let mut sampler = WindowSampler::new(1);
     sampler.set_spans(crate::views::spans(&crate::views::View::Full, "bench", &index, None, u64::MAX, 0));
@@ -542,17 +584,7 @@ pub fn store(rounds: usize) -> anyhow::Result<Value> {
         ours.push(n as f64 * layout.total as f64 / start.elapsed().as_secs_f64() / 1e9);
         let start = Instant::now();
         for windows in &drawn {
-            for (i, w) in windows.iter().enumerate() {
-                let slot = index.streams[w.stream].1 as usize;
-                for k in 0..t {
-                    let seq = index.seq(w.stream, w.start + k as u64) as usize;
-                    let from = (seq * slots as usize + slot) * row;
-                    let to = (i * t + k) * obs_bytes;
-                    dst[to..to + obs_bytes].copy_from_slice(&source[from..from + obs_bytes]);
-                    let a = layout.action.start + (i * t + k) * 4 * action_len;
-                    dst[a..a + 4 * action_len].copy_from_slice(&source[from + obs_bytes..from + obs_bytes + 4 * action_len]);
-                }
-            }
+            gather_rows(&index, windows, &source, GatherShape { row, slots: slots as usize, t, obs_bytes, action_len }, &layout, &mut dst);
             std::hint::black_box(&mut dst);
         }
         gather.push(n as f64 * layout.total as f64 / start.elapsed().as_secs_f64() / 1e9);

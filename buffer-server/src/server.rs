@@ -355,8 +355,9 @@ impl BufferServer {
         Ok(())
     }
 
-    /// Sends a control reply. A client that went away before its answer (a learner killed while
-    /// its batch request was parked) is logged; the server serves on.
+    /// Sends a control reply. A reply iceoryx2 cannot loan or send is logged and counted, and the
+    /// server serves on. (A reply to a client killed while its request was parked is not such a
+    /// case: it is sent without error; tests/tests/corruption.rs checks the server survives it.)
     fn deliver(&self, call: ControlCall, id: u64, reply: &Reply) {
         if let Err(e) = call.reply(&self.transport, &control::encode(id, reply)) {
             self.metrics.control_errors.inc();
