@@ -78,6 +78,9 @@ enum File {
     RunState(Copies),
     /// `active/checkpoint/meta.json`: the checkpoint's settings and checksums.
     CheckpointMeta(Copies),
+    /// Both checkpoint folders and `active/summary.json`: a folder whose checkpoint is lost
+    /// without a trace but the mark `checkpointed.json`.
+    Checkpoints,
 }
 
 /// Where in the file (the offset rule).
@@ -249,6 +252,8 @@ const CASES: &[Case] = &[
     row(Weights(Both), Middle, Flip, CheckpointRefused { names: &["weights.safetensors", "damaged"] }),
     row(State(Both), Whole, Delete, CheckpointRefused { names: &["state.safetensors"] }),
     row(RunState(Both), Whole, Replace, CheckpointRefused { names: &["run_state.json", "damaged"] }),
+    // Every checkpoint and the summary gone: the learner does not start over on its old data.
+    row(Checkpoints, Whole, Delete, CheckpointRefused { names: &["checkpointed.json", "update", "aside"] }),
 ];
 
 // ---------------------------------------------------------------------------------------------
@@ -460,7 +465,7 @@ impl Damage {
 /// Runs one row: copies its fixture into a fresh experiment, damages the file, checks the
 /// outcome. `Err` says what happened instead.
 fn check(case: &Case) -> Result<(), String> {
-    let of_learner = matches!(case.file, Weights(_) | State(_) | RunState(_) | CheckpointMeta(_));
+    let of_learner = matches!(case.file, Weights(_) | State(_) | RunState(_) | CheckpointMeta(_) | Checkpoints);
     let (exp, fixture, other, subs): (_, &Path, &Path, &[&str]) = if of_learner {
         (Experiment::new("faultckpt").with_sets(&LEARNER_SETS), &learned().0.dir, &learned().1.dir, &["datasets", "recordings", "active"])
     } else {
@@ -510,12 +515,23 @@ fn damage(case: &Case, run: &Path, other: &Path) -> Result<Damage, String> {
         State(c) => ckpt("state.safetensors", c),
         RunState(c) => ckpt("run_state.json", c),
         CheckpointMeta(c) => ckpt("meta.json", c),
+        Checkpoints => ["checkpoint", ".checkpoint.previous", "summary.json"].iter().map(|f| run.join("active").join(f)).collect(),
     };
     if case.file == Segment(New) {
         // The bytes of the magic (any segment's) a cut-short roll wrote.
         let (at, _) = offset(case.at, &[])?;
         fs::write(&paths[0], &fs::read(run.join("datasets/pipeline/segment-000000.tds")).unwrap()[..at]).unwrap();
         return Ok(Damage { before: Vec::new(), after: fs::read(&paths[0]).ok(), paths, chunk: 0, next, number });
+    }
+    if let (Delete, true) = (case.action, paths[0].is_dir()) {
+        for path in &paths {
+            match path.is_dir() {
+                true => fs::remove_dir_all(path),
+                false => fs::remove_file(path),
+            }
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        }
+        return Ok(Damage { paths, before: Vec::new(), after: None, chunk: 0, next, number });
     }
     let before = fs::read(&paths[0]).map_err(|e| format!("{}: {e}", paths[0].display()))?;
     let mut chunk = 0;
@@ -843,7 +859,7 @@ fn nothing_deleted(exp: &Experiment, d: &Damage) -> Result<(), String> {
     for dir in ["checkpoint", ".checkpoint.previous"] {
         for f in ["meta.json", "weights.safetensors", "state.safetensors", "run_state.json"] {
             let p = exp.run_dir.join("active").join(dir).join(f);
-            if !p.exists() && !d.paths.contains(&p) {
+            if !p.exists() && !d.paths.iter().any(|gone| p.starts_with(gone)) {
                 return Err(format!("{} was deleted", p.display()));
             }
         }
@@ -941,7 +957,7 @@ fn every_checkpoint_row_of_the_fault_matrix_holds() {
         || {
             learned();
         },
-        |c| matches!(c.file, Weights(_) | State(_) | RunState(_) | CheckpointMeta(_)),
+        |c| matches!(c.file, Weights(_) | State(_) | RunState(_) | CheckpointMeta(_) | Checkpoints),
     );
 }
 

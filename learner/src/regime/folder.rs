@@ -9,6 +9,8 @@
 //! batch_hashes.bin    the Active's running batch hash after each update (u64 LE; Tandem checks)
 //! summary.json        written at every stop, removed at start; `finished` is true only at a real
 //!                     end (offline learners take a budget only from a finished Active)
+//! checkpointed.json   the update and env step of the last checkpoint written: a folder that has
+//!                     it but no checkpoint lost its checkpoint (refused, not started over)
 //! ```
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -81,6 +83,20 @@ impl Folder {
     pub fn run_info(&self) -> PathBuf {
         self.dir.join("run.json")
     }
+    /// The mark of the last checkpoint written ([`Checkpointed`]).
+    pub fn checkpointed(&self) -> PathBuf {
+        self.dir.join("checkpointed.json")
+    }
+
+    /// What the mark of the last checkpoint written says, if there is one.
+    pub fn last_checkpointed(&self) -> anyhow::Result<Option<Checkpointed>> {
+        let path = self.checkpointed();
+        match std::fs::read(&path) {
+            Ok(text) => Ok(Some(serde_json::from_slice(&text).with_context(|| format!("{} is not a checkpoint mark", path.display()))?)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
+        }
+    }
 
     /// The learner's name: the folder's.
     pub fn learner(&self) -> String {
@@ -147,6 +163,14 @@ pub struct Stopped {
     /// Absent in summaries of earlier versions, which wrote one at every stop: not a real end.
     #[serde(default)]
     pub finished: bool,
+}
+
+/// Written after every checkpoint (`checkpointed.json`), outside the checkpoint: a folder whose
+/// checkpoint is gone while this mark is there lost it, and is not started over silently.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Checkpointed {
+    pub updates: u64,
+    pub env_steps: u64,
 }
 
 /// The Active's running batch hashes, one u64 per update, appended as it trains.

@@ -44,7 +44,7 @@ use crate::batch::BatchClient;
 use crate::leasing::{HeartbeatThread, Held, LeaseClient, LeaseError};
 use crate::preset::Preset;
 use crate::run::{spaces, LearnerMetrics, RunSummary};
-use folder::{append_jsonl, keep_jsonl, Folder, HashLog, RunInfo};
+use folder::{append_jsonl, keep_jsonl, Checkpointed, Folder, HashLog, RunInfo};
 use lockstep::Lockstep;
 use schedule::{Collections, Schedule};
 use source::BatchSource;
@@ -1003,7 +1003,8 @@ impl<'a> Run<'a> {
     fn save(&mut self) -> anyhow::Result<()> {
         self.state.batch_hash = self.batches.running_hash();
         let state = serde_json::to_vec_pretty(&self.state)?;
-        Ok(self.agent.save_with(&self.folder.checkpoint(), &[(RUN_STATE, state)])?)
+        self.agent.save_with(&self.folder.checkpoint(), &[(RUN_STATE, state)])?;
+        Folder::write_json(&self.folder.checkpointed(), &Checkpointed { updates: self.agent.updates(), env_steps: self.state.env_steps })
     }
 
     /// Ctrl-C or the end: a last checkpoint, the leases given back, the summary.
@@ -1082,6 +1083,18 @@ fn resume_point(folder: &Folder, id: &str, parts: &Parts) -> anyhow::Result<Opti
                 folder.dir.display()
             );
         }
+        if let Some(mark) = folder.last_checkpointed()? {
+            anyhow::bail!(
+                "{} is missing (and no .checkpoint.previous holds), but {} says a checkpoint of this learner was written at update {} \
+                 (env step {}): restore checkpoint/ (or .checkpoint.previous) from a backup, or move the folder {} aside to start this \
+                 learner over deliberately",
+                folder.checkpoint().display(),
+                folder.checkpointed().display(),
+                mark.updates,
+                mark.env_steps,
+                folder.dir.display()
+            );
+        }
     }
     Ok(resume_from)
 }
@@ -1116,6 +1129,10 @@ fn set_aside_history(folder: &Folder, id: &str, ours: u64, now: u64) -> anyhow::
     }
     keep_jsonl(&folder.metrics(), &format!("stale-{ours:016x}"), |_| false)?;
     let _ = std::fs::remove_file(folder.run_info());
+    if folder.checkpointed().exists() {
+        let to = folder.dir.join(format!("checkpointed.json.stale-{ours:016x}"));
+        std::fs::rename(folder.checkpointed(), &to).with_context(|| format!("cannot move {} aside", folder.checkpointed().display()))?;
+    }
     if folder.summary().exists() {
         let to = folder.dir.join(format!("summary.json.stale-{ours:016x}"));
         std::fs::rename(folder.summary(), &to).with_context(|| format!("cannot move {} aside", folder.summary().display()))?;
