@@ -18,6 +18,7 @@ pub mod bench;
 pub mod index;
 pub mod leases;
 pub mod metrics;
+pub mod minari;
 pub mod npz;
 pub mod recording;
 pub mod sampler;

@@ -29,29 +29,40 @@ enum Command {
         #[arg(long, value_parser = proto::cli::name, default_value = "pipeline")]
         dataset: String,
     },
-    /// Export a dataset's episodes as `.npz` files with DreamerV3's replay keys.
+    /// Export a dataset's episodes as `.npz` files with DreamerV3's replay keys, or as a Minari
+    /// dataset (`--format minari`: `<out>/tandem/<env>/<dataset>-v0/`, which
+    /// `minari.load_dataset` finds with `MINARI_DATASETS_PATH=<out>`).
     Export {
         #[arg(long)]
         run_dir: PathBuf,
         #[arg(long, value_parser = proto::cli::name, default_value = "pipeline")]
         dataset: String,
-        /// Folder for the .npz files (created).
+        /// Folder for the .npz files, or the Minari datasets root (created).
         #[arg(long)]
         out: PathBuf,
-        /// Also the episodes still running at the dataset's end (`…-unfinished-len<N>.npz`).
+        /// Also the episodes still running at the dataset's end (`…-unfinished-len<N>.npz`;
+        /// npz only: a Minari episode ends terminated or truncated).
         #[arg(long)]
         include_unfinished: bool,
+        /// `npz` (one file per episode) or `minari` (HDF5, through the venv's minari 0.5.4).
+        #[arg(long, default_value = "npz", value_parser = ["npz", "minari"])]
+        format: String,
     },
-    /// Import `.npz` episodes (DreamerV3 replay keys) as a new dataset.
+    /// Import `.npz` episodes (DreamerV3 replay keys), or a Minari dataset (`--format minari`), as
+    /// a new dataset.
     Import {
         #[arg(long)]
         run_dir: PathBuf,
         /// Name of the new dataset.
         #[arg(long, value_parser = proto::cli::name)]
         dataset: String,
-        /// Folder holding the .npz files.
+        /// Folder holding the .npz files; for Minari, the dataset's folder (or its `data/`), or
+        /// its id under `MINARI_DATASETS_PATH`.
         #[arg(long)]
         from: PathBuf,
+        /// `npz` or `minari`.
+        #[arg(long, default_value = "npz", value_parser = ["npz", "minari"])]
+        format: String,
         /// Env id the episodes come from, e.g. dmc/cheetah_run: the files must hold its
         /// observations and actions.
         #[arg(long)]
@@ -132,11 +143,21 @@ fn main() -> anyhow::Result<()> {
                 std::process::exit(3);
             }
         }
-        Command::Export { run_dir, dataset, out, include_unfinished } => {
+        Command::Export { run_dir, dataset, out, include_unfinished, format } if format == "minari" => {
+            anyhow::ensure!(!include_unfinished, "--include-unfinished is for --format npz: a Minari episode ends terminated or truncated");
+            let summary = buffer_server::minari::export(&run_dir.join("datasets").join(&dataset), &out)?;
+            println!("{}", serde_json::json!({ "dataset": dataset, "format": "minari", "minari": summary }));
+        }
+        Command::Export { run_dir, dataset, out, include_unfinished, .. } => {
             let files = buffer_server::npz::export_with(&run_dir.join("datasets").join(&dataset), &out, include_unfinished)?;
             println!("{}", serde_json::json!({ "dataset": dataset, "episodes": files, "out": out }));
         }
-        Command::Import { run_dir, dataset, from, env, action } => {
+        Command::Import { run_dir, dataset, from, env, action, format } if format == "minari" => {
+            anyhow::ensure!(action.is_none(), "--action is for --format npz: a Minari dataset names its action space, checked against --env's");
+            let (episodes, steps, id) = buffer_server::minari::import(&from, &run_dir.join("datasets").join(&dataset), &dataset, &env)?;
+            println!("{}", serde_json::json!({ "dataset": dataset, "format": "minari", "minari_id": id, "episodes": episodes, "steps": steps }));
+        }
+        Command::Import { run_dir, dataset, from, env, action, .. } => {
             let spec = action.as_deref().map(parse_action).transpose()?;
             let (episodes, steps) = buffer_server::npz::import(&from, &run_dir.join("datasets").join(&dataset), &dataset, &env, spec)?;
             println!("{}", serde_json::json!({ "dataset": dataset, "episodes": episodes, "steps": steps }));

@@ -132,7 +132,18 @@ fn format_err(path: &Path, detail: impl Into<String>) -> NpzError {
 /// Writes `arrays` as an uncompressed `.npz` archive.
 pub fn write_npz(path: &Path, arrays: &[(&str, Array)]) -> Result<(), NpzError> {
     let file = File::create(path).map_err(io(path))?;
-    let mut zip = zip::ZipWriter::new(file);
+    write_npz_to(file, path, arrays)
+}
+
+/// The bytes of `arrays` as an uncompressed `.npz` archive (`label` names it in errors).
+pub fn npz_bytes(label: &Path, arrays: &[(&str, Array)]) -> Result<Vec<u8>, NpzError> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    write_npz_to(&mut out, label, arrays)?;
+    Ok(out.into_inner())
+}
+
+fn write_npz_to(to: impl Write + std::io::Seek, path: &Path, arrays: &[(&str, Array)]) -> Result<(), NpzError> {
+    let mut zip = zip::ZipWriter::new(to);
     let options = zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Stored).large_file(true);
     for (name, array) in arrays {
         zip.start_file(format!("{name}.npy"), options).map_err(|e| format_err(path, e.to_string()))?;
@@ -145,7 +156,12 @@ pub fn write_npz(path: &Path, arrays: &[(&str, Array)]) -> Result<(), NpzError> 
 /// Reads every array of a `.npz` archive.
 pub fn read_npz(path: &Path) -> Result<HashMap<String, Array>, NpzError> {
     let file = File::open(path).map_err(io(path))?;
-    let mut zip = zip::ZipArchive::new(file).map_err(|e| format_err(path, format!("not a zip archive: {e}")))?;
+    read_npz_from(file, path)
+}
+
+/// Reads every array of a `.npz` archive held in `from` (`path` names it in errors).
+pub fn read_npz_from(from: impl Read + std::io::Seek, path: &Path) -> Result<HashMap<String, Array>, NpzError> {
+    let mut zip = zip::ZipArchive::new(from).map_err(|e| format_err(path, format!("not a zip archive: {e}")))?;
     let mut out = HashMap::new();
     for i in 0..zip.len() {
         let mut entry = zip.by_index(i).map_err(|e| format_err(path, e.to_string()))?;
@@ -178,8 +194,23 @@ pub fn export(dir: &Path, out: &Path) -> Result<usize, NpzError> {
 /// (its last step not `is_last`; file name `…-unfinished-len<N>.npz`), so that every stored step
 /// whose episode start is stored is in a file.
 pub fn export_with(dir: &Path, out: &Path, unfinished: bool) -> Result<usize, NpzError> {
-    let meta = DatasetMeta::load(dir)?.ok_or_else(|| format_err(&dir.join("meta.json"), "missing: not a tandem dataset"))?;
     std::fs::create_dir_all(out).map_err(io(out))?;
+    for_each_episode(dir, unfinished, |name, arrays| {
+        let path = out.join(format!("{name}.npz"));
+        write_npz(&path, &arrays)
+    })
+}
+
+/// Gives `each` every complete episode of the dataset folder `dir` (and, with `unfinished`, the
+/// episodes still running at its end), in stored order, as its name (`<dataset>-<source>-slot<S>-
+/// <index>-len<L>`) and arrays with DreamerV3's replay keys. Only one episode per slot is held in
+/// memory at a time. Returns the episode count.
+pub fn for_each_episode(
+    dir: &Path,
+    unfinished: bool,
+    mut each: impl FnMut(String, Vec<(&'static str, Array)>) -> Result<(), NpzError>,
+) -> Result<usize, NpzError> {
+    let meta = DatasetMeta::load(dir)?.ok_or_else(|| format_err(&dir.join("meta.json"), "missing: not a tandem dataset"))?;
     let mut open: HashMap<(u16, u32), Episode> = HashMap::new();
     let mut written = 0usize;
     let mut failure = None;
@@ -204,8 +235,8 @@ pub fn export_with(dir: &Path, out: &Path, unfinished: bool) -> Result<usize, Np
             if step.meta.is_last() {
                 let ep = open.remove(&key).expect("present");
                 let source = meta.sources.get(r.source as usize).map_or("unknown", String::as_str);
-                let path = out.join(format!("{}-{source}-slot{}-{written:06}-len{}.npz", meta.name, key.1, ep.reward.len()));
-                if let Err(e) = write_episode(&path, &meta, ep) {
+                let name = format!("{}-{source}-slot{}-{written:06}-len{}", meta.name, key.1, ep.reward.len());
+                if let Err(e) = each(name, episode_arrays(&meta, ep)) {
                     failure = Some(e);
                 }
                 written += 1;
@@ -219,16 +250,16 @@ pub fn export_with(dir: &Path, out: &Path, unfinished: bool) -> Result<usize, Np
         let mut rest: Vec<((u16, u32), Episode)> = open.into_iter().collect();
         rest.sort_by_key(|(k, _)| *k);
         for ((source, slot), ep) in rest {
-            let name = meta.sources.get(source as usize).map_or("unknown", String::as_str);
-            let path = out.join(format!("{}-{name}-slot{slot}-{written:06}-unfinished-len{}.npz", meta.name, ep.reward.len()));
-            write_episode(&path, &meta, ep)?;
+            let source = meta.sources.get(source as usize).map_or("unknown", String::as_str);
+            let name = format!("{}-{source}-slot{slot}-{written:06}-unfinished-len{}", meta.name, ep.reward.len());
+            each(name, episode_arrays(&meta, ep))?;
             written += 1;
         }
     }
     Ok(written)
 }
 
-fn write_episode(path: &Path, meta: &DatasetMeta, ep: Episode) -> Result<(), NpzError> {
+fn episode_arrays(meta: &DatasetMeta, ep: Episode) -> Vec<(&'static str, Array)> {
     let len = ep.reward.len();
     let obs = match meta.obs {
         ObsSpec::Image { height, width, channels } => ("image", Array::new("|u1", vec![len, height as usize, width as usize, channels as usize], ep.obs)),
@@ -239,17 +270,14 @@ fn write_episode(path: &Path, meta: &DatasetMeta, ep: Episode) -> Result<(), Npz
         ActionSpec::Continuous { dim, .. } => Array::new("<f4", vec![len, dim as usize], ep.action.iter().flat_map(|a| a.to_le_bytes()).collect()),
     };
     let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    write_npz(
-        path,
-        &[
-            obs,
-            ("action", action),
-            ("reward", Array::new("<f4", vec![len], f32s(&ep.reward))),
-            ("is_first", Array::new("|b1", vec![len], ep.is_first)),
-            ("is_last", Array::new("|b1", vec![len], ep.is_last)),
-            ("is_terminal", Array::new("|b1", vec![len], ep.is_terminal)),
-        ],
-    )
+    vec![
+        obs,
+        ("action", action),
+        ("reward", Array::new("<f4", vec![len], f32s(&ep.reward))),
+        ("is_first", Array::new("|b1", vec![len], ep.is_first)),
+        ("is_last", Array::new("|b1", vec![len], ep.is_last)),
+        ("is_terminal", Array::new("|b1", vec![len], ep.is_terminal)),
+    ]
 }
 
 /// Imports every `.npz` file of `from` into a new dataset folder `dir` (which must not exist), for
@@ -261,6 +289,29 @@ fn write_episode(path: &Path, meta: &DatasetMeta, ep: Episode) -> Result<(), Npz
 /// into a hidden sibling folder (`.<name>.importing`) and renamed into place only when every file
 /// was read: a failed import leaves nothing behind, and the same command can simply run again.
 pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: Option<ActionSpec>) -> Result<(usize, u64), NpzError> {
+    let mut files: Vec<PathBuf> =
+        std::fs::read_dir(from).map_err(io(from))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "npz")).collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(format_err(from, "holds no .npz files"));
+    }
+    import_from(from, dir, name, env, action, files.into_iter().map(|p| read_npz(&p).map(|a| (p, a))))
+}
+
+/// One episode to import: a label that names it in errors (its file, or its place in a stream)
+/// and its arrays with DreamerV3's replay keys.
+pub type Archive = (PathBuf, HashMap<String, Array>);
+
+/// [`import`] from any source of episodes (`from` names the source in errors and in the
+/// dataset's metadata): the same checks, the same all-or-nothing folder.
+pub fn import_from(
+    from: &Path,
+    dir: &Path,
+    name: &str,
+    env: &str,
+    action: Option<ActionSpec>,
+    episodes: impl Iterator<Item = Result<Archive, NpzError>>,
+) -> Result<(usize, u64), NpzError> {
     let env_spec = proto::envs::spec(env).map_err(|e| format_err(from, format!("--env: {e}")))?;
     let action = match action {
         Some(a) if a != env_spec.action => {
@@ -277,7 +328,7 @@ pub fn import(from: &Path, dir: &Path, name: &str, env: &str, action: Option<Act
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
-    match import_into(from, &tmp, name, env_spec, action) {
+    match import_into(from, episodes, &tmp, name, env_spec, action) {
         Ok(counts) => {
             std::fs::rename(&tmp, dir).map_err(io(dir))?;
             Ok(counts)
@@ -342,8 +393,7 @@ fn read_observations(image: Option<&Array>, vector: Option<&Array>, len: usize) 
 }
 
 /// Reads `path` and checks it is one whole episode of `env` with action space `action`.
-fn read_episode(path: &Path, env: &proto::envs::EnvSpec, action: &ActionSpec) -> Result<ImportedEpisode, NpzError> {
-    let arrays = read_npz(path)?;
+fn read_episode(path: &Path, arrays: &HashMap<String, Array>, env: &proto::envs::EnvSpec, action: &ActionSpec) -> Result<ImportedEpisode, NpzError> {
     let bad = |detail: String| format_err(path, detail);
     let get = |k: &str| {
         arrays
@@ -365,7 +415,7 @@ fn read_episode(path: &Path, env: &proto::envs::EnvSpec, action: &ActionSpec) ->
         return Err(bad(format!("array \"reward\" step {i}: value {} is not finite", reward[i])));
     }
     let action = read_actions(get("action")?, len, action).map_err(bad)?;
-    let flags = read_flags(&arrays, len).map_err(bad)?;
+    let flags = read_flags(arrays, len).map_err(bad)?;
     Ok(ImportedEpisode { obs_spec, obs, action, reward, flags })
 }
 
@@ -428,19 +478,25 @@ fn read_flags(arrays: &HashMap<String, Array>, len: usize) -> Result<Vec<u32>, S
     Ok(flags)
 }
 
-fn import_into(from: &Path, dir: &Path, name: &str, env: &proto::envs::EnvSpec, action: ActionSpec) -> Result<(usize, u64), NpzError> {
-    let mut files: Vec<PathBuf> =
-        std::fs::read_dir(from).map_err(io(from))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "npz")).collect();
-    files.sort();
-    if files.is_empty() {
-        return Err(format_err(from, "holds no .npz files"));
-    }
+fn import_into(
+    from: &Path,
+    episodes: impl Iterator<Item = Result<Archive, NpzError>>,
+    dir: &Path,
+    name: &str,
+    env: &proto::envs::EnvSpec,
+    action: ActionSpec,
+) -> Result<(usize, u64), NpzError> {
     let mut meta: Option<DatasetMeta> = None;
     let (mut writer, _) = DatasetWriter::open(dir, 1024, proto::config::FsyncPolicy::Chunk)?;
     let mut steps = 0u64;
     let (action_kind, action_len) = (action.kind(), action.values() as usize);
-    for (slot, path) in files.iter().enumerate() {
-        let ep = read_episode(path, env, &action)?;
+    let mut count = 0usize;
+    for (slot, archive) in episodes.enumerate() {
+        let (path, arrays) = archive?;
+        let path = &path;
+        let ep = read_episode(path, &arrays, env, &action)?;
+        drop(arrays);
+        count += 1;
         match &meta {
             None => {
                 let m = DatasetMeta {
@@ -493,11 +549,10 @@ fn import_into(from: &Path, dir: &Path, name: &str, env: &proto::envs::EnvSpec, 
         }
     }
     writer.write_chunk(true)?;
-    if let Some(mut m) = meta {
-        (m.steps, m.episodes) = (steps, files.len() as u64);
-        m.save(dir)?;
-    }
-    Ok((files.len(), steps))
+    let Some(mut m) = meta else { return Err(format_err(from, "holds no episodes")) };
+    (m.steps, m.episodes) = (steps, count as u64);
+    m.save(dir)?;
+    Ok((count, steps))
 }
 
 #[cfg(test)]
