@@ -92,7 +92,8 @@ def to_minari(ep, discrete):
         truncated[-1] = True
     infos = {}
     if "success" in ep:
-        infos["success"] = ep["success"][1:].astype(bool)
+        # As Minari's collector records infos: the reset's first, then one per step (T + 1).
+        infos["success"] = ep["success"].astype(bool)
     return EpisodeBuffer(
         observations=obs,
         actions=action,
@@ -276,8 +277,12 @@ def from_minari(i, ep, obs_key, obs_spec, action_spec):
     infos = ep.get("infos") or {}
     if isinstance(infos, dict) and "success" in infos:
         success = np.asarray(infos["success"]).astype(bool).reshape(-1)
-        if len(success) in (t, t + 1):
-            out["success"] = np.concatenate([[False], success[-t:]])
+        if len(success) == t + 1:
+            out["success"] = success
+        elif len(success) == t:
+            out["success"] = np.concatenate([[False], success])
+        else:
+            raise Refused(f"{where}, field infos/success: {len(success)} entries, but the episode has {t} steps")
     return out
 
 

@@ -29,6 +29,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+# Text in the SVGs stays text (searchable, editable), not outlines.
+plt.rcParams["svg.fonttype"] = "none"
+
 PANELS = [
     ("return_mean", "episode score"),
     ("eval_wm", "world-model loss on eval trajectories"),
@@ -36,6 +39,8 @@ PANELS = [
     ("value_error", "value error (value − MC return)"),
 ]
 OOD_THRESHOLD = 1.35
+# Beside the score for tasks whose evaluations carry it (Metaworld: the paper's metric).
+SUCCESS_PANEL = ("success_rate", "success rate (episodes with a success)")
 
 
 def label(learner):
@@ -86,28 +91,33 @@ def curves(out, task, rows):
     by_learner = defaultdict(lambda: defaultdict(list))
     for r in rows:
         by_learner[r["learner"]][r["seed"]].append(r)
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.6))
+    panels = list(PANELS)
+    if any(not math.isnan(number(r.get(SUCCESS_PANEL[0]))) for r in rows):
+        panels.insert(1, SUCCESS_PANEL)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6))
     for learner in order(by_learner):
         seeds = [sorted(v, key=lambda r: number(r["env_steps"])) for v in by_learner[learner].values()]
         n = min(len(s) for s in seeds)
         if n == 0:
             continue
         steps = np.array([[number(r["env_steps"]) for r in s[:n]] for s in seeds]).mean(0)
-        for ax, (key, title) in zip(axes, PANELS):
+        for ax, (key, title) in zip(axes, panels):
             vals = np.array([[number(r.get(key)) for r in s[:n]] for s in seeds], dtype=float)
             if np.all(np.isnan(vals)):
                 continue
             mean, std = np.nanmean(vals, 0), np.nanstd(vals, 0)
             line, = ax.plot(steps, mean, label=f"{label(learner)} (n={len(seeds)})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=line.get_color())
-    for ax, (key, title) in zip(axes, PANELS):
+    for ax, (key, title) in zip(axes, panels):
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
         if key == "ood_ratio":
             ax.axhline(OOD_THRESHOLD, color="k", ls="--", lw=1, label=f"threshold {OOD_THRESHOLD}")
+        if key == SUCCESS_PANEL[0]:
+            ax.set_ylim(-0.05, 1.05)
     handles, labels = axes[-1].get_legend_handles_labels()
-    h2, l2 = axes[2].get_legend_handles_labels()
+    h2, l2 = axes[[k for k, _ in panels].index("ood_ratio")].get_legend_handles_labels()
     for h, l in zip(h2, l2):
         if l not in labels:
             handles.append(h)

@@ -356,7 +356,7 @@ mod tests {
     use super::*;
 
     fn info(reward: f32) -> StepInfo {
-        StepInfo { reward, discount: 1.0, is_first: false, is_last: false, is_terminal: false }
+        StepInfo { reward, discount: 1.0, is_first: false, is_last: false, is_terminal: false, success: None }
     }
 
     fn bytes(values: &[f32]) -> Vec<u8> {

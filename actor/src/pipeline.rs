@@ -85,7 +85,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
                 metrics.env_failures.inc();
                 tracing::error!(slot = i, episode = slot.stream.episode, step = slot.stream.step_in_episode, "env failure (non-finite physics); episode ended");
             }
-            let extra = if failed { step_flags::ENV_FAILURE } else { 0 };
+            let extra = if failed { step_flags::ENV_FAILURE } else { 0 } | step_flags::of_success(step.success);
             slot.episode_return += step.reward as f64;
             link.publish(&mut slot.stream, Outgoing { slot: i as u32, step: &step, obs, action: act, lease_id: 0, flags: extra })?;
             metrics.count_success(slot);

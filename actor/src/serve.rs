@@ -520,7 +520,7 @@ impl Slots<'_> {
             },
         };
         let (failed, obs) = sanitize(&mut step, obs, self.obs_kind, &mut self.repaired);
-        let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 };
+        let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 } | step_flags::of_success(step.success);
         let out = Outgoing { slot: i as u32, step: &step, obs, action: &self.zero_action, lease_id: run.lease_id, flags };
         let seq = self.link.publish(&mut slot.stream, out)?;
         self.metrics.count_success(slot);
@@ -561,7 +561,7 @@ impl Slots<'_> {
         let (mut step, obs) = slot.env.step_into(&self.action, &mut self.scratch);
         run.steps += 1;
         let (failed, obs) = sanitize(&mut step, obs, self.obs_kind, &mut self.repaired);
-        let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 };
+        let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 } | step_flags::of_success(step.success);
         let amount_done = match run.amount {
             LeaseAmount::Steps(n) => run.steps >= n,
             LeaseAmount::Episodes(n) => step.is_last && run.episodes + 1 >= n,

@@ -4,7 +4,9 @@
 //! - `image` (L, H, W, C) uint8 for image observations, or `vector` (L, D) float32;
 //! - `action` (L, A) float32 for continuous actions, or (L,) int32 action indices for discrete ones
 //!   (the action that led to each step; zeros on the first);
-//! - `reward` (L,) float32; `is_first`, `is_last`, `is_terminal` (L,) bool.
+//! - `reward` (L,) float32; `is_first`, `is_last`, `is_terminal` (L,) bool;
+//! - `success` (L,) bool, only for envs that define success (Metaworld): the env's flag at each
+//!   step. Steps stored before success was carried have none, and export without it.
 //!
 //! Export writes uncompressed archives (as `numpy.savez`); import reads both `savez` and
 //! `savez_compressed` archives. An imported episode becomes a stream of its own in the dataset
@@ -183,6 +185,9 @@ struct Episode {
     is_first: Vec<u8>,
     is_last: Vec<u8>,
     is_terminal: Vec<u8>,
+    /// Per step, for envs that define success (`HAS_SUCCESS` on a step): whether it succeeded.
+    success: Vec<u8>,
+    has_success: bool,
 }
 
 /// Exports every complete episode of the dataset folder `dir` into `out`. Returns the file count.
@@ -232,6 +237,8 @@ pub fn for_each_episode(
             ep.is_first.push(step.meta.is_first() as u8);
             ep.is_last.push(step.meta.is_last() as u8);
             ep.is_terminal.push(step.meta.is_terminal() as u8);
+            ep.has_success |= step.meta.success().is_some();
+            ep.success.push(step.meta.success().unwrap_or(false) as u8);
             if step.meta.is_last() {
                 let ep = open.remove(&key).expect("present");
                 let source = meta.sources.get(r.source as usize).map_or("unknown", String::as_str);
@@ -270,14 +277,18 @@ fn episode_arrays(meta: &DatasetMeta, ep: Episode) -> Vec<(&'static str, Array)>
         ActionSpec::Continuous { dim, .. } => Array::new("<f4", vec![len, dim as usize], ep.action.iter().flat_map(|a| a.to_le_bytes()).collect()),
     };
     let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    vec![
+    let mut arrays = vec![
         obs,
         ("action", action),
         ("reward", Array::new("<f4", vec![len], f32s(&ep.reward))),
         ("is_first", Array::new("|b1", vec![len], ep.is_first)),
         ("is_last", Array::new("|b1", vec![len], ep.is_last)),
         ("is_terminal", Array::new("|b1", vec![len], ep.is_terminal)),
-    ]
+    ];
+    if ep.has_success {
+        arrays.push(("success", Array::new("|b1", vec![len], ep.success)));
+    }
+    arrays
 }
 
 /// Imports every `.npz` file of `from` into a new dataset folder `dir` (which must not exist), for
@@ -473,6 +484,15 @@ fn read_flags(arrays: &HashMap<String, Array>, len: usize) -> Result<Vec<u32>, S
         }
         if terminal {
             *f |= step_flags::IS_LAST;
+        }
+    }
+    // Optional: the env's success at each step (Metaworld episodes).
+    if let Some(array) = arrays.get("success") {
+        if array.shape != [len] {
+            return Err(format!("array \"success\" has shape {:?}, not ({len},)", array.shape));
+        }
+        for (f, v) in flags.iter_mut().zip(array.to_f32()) {
+            *f |= step_flags::of_success(Some(v != 0.0));
         }
     }
     Ok(flags)

@@ -54,6 +54,8 @@ pub struct LeasedStep {
     pub is_last: bool,
     pub is_terminal: bool,
     pub env_failure: bool,
+    /// The env's success at this step, where it defines one (Metaworld).
+    pub success: Option<bool>,
 }
 
 /// A lease held.
@@ -321,6 +323,7 @@ impl LeaseClient {
                     is_last: f & step_flags::IS_LAST != 0,
                     is_terminal: f & step_flags::IS_TERMINAL != 0,
                     env_failure: f & step_flags::ENV_FAILURE != 0,
+                    success: step_flags::success(f),
                 });
                 n += 1;
             }

@@ -15,6 +15,8 @@ pub struct LearnerMetrics {
     pub updates: IntCounter,
     pub episodes: IntCounter,
     pub eval_return: prometheus::Gauge,
+    /// The last evaluation's success rate (envs that define success; stays unset elsewhere).
+    pub eval_success_rate: prometheus::Gauge,
     pub leased_slots: IntGauge,
     pub train_seconds: Histogram,
     pub fetch_seconds: Histogram,
@@ -41,6 +43,12 @@ impl LearnerMetrics {
         let eval_return =
             prometheus::Gauge::new(metric_name("learner", "eval_return", "", false), "Mean return of the last evaluation.").expect("valid metric");
         registry.register(Box::new(eval_return.clone())).expect("unique metric");
+        let eval_success_rate = prometheus::Gauge::new(
+            metric_name("learner", "eval_success_rate", "", false),
+            "Share of the last evaluation's episodes with a successful step (Metaworld).",
+        )
+        .expect("valid metric");
+        registry.register(Box::new(eval_success_rate.clone())).expect("unique metric");
         let leased_slots = IntGauge::new(metric_name("learner", "leased", "slots", false), "Actor slots leased now.").expect("valid metric");
         registry.register(Box::new(leased_slots.clone())).expect("unique metric");
         Self {
@@ -48,6 +56,7 @@ impl LearnerMetrics {
             updates: counter("update", "", "Train steps (updates) done."),
             episodes: counter("train_episode", "episodes", "Training episodes finished."),
             eval_return,
+            eval_success_rate,
             leased_slots,
             train_seconds: histogram("update", "Time of one update."),
             fetch_seconds: histogram("batch_fetch", "Time to fetch one batch into tensors."),

@@ -190,7 +190,26 @@ pub mod step_flags {
     pub const ENV_FAILURE: u32 = 1 << 3;
     /// Produced under an `eval` lease: never stored, never learned from.
     pub const EVAL: u32 = 1 << 4;
-    pub const ALL: u32 = IS_FIRST | IS_LAST | IS_TERMINAL | ENV_FAILURE | EVAL;
+    /// The env defines success (Metaworld): [`SUCCESS`] says whether this step succeeded. Steps
+    /// of envs without it, and every step stored before success was carried, have neither bit.
+    pub const HAS_SUCCESS: u32 = 1 << 5;
+    /// The step succeeded (the env's `success` flag at this step); only with [`HAS_SUCCESS`].
+    pub const SUCCESS: u32 = 1 << 6;
+    pub const ALL: u32 = IS_FIRST | IS_LAST | IS_TERMINAL | ENV_FAILURE | EVAL | HAS_SUCCESS | SUCCESS;
+
+    /// The bits of an env's success at a step (`None`: the env does not define it).
+    pub fn of_success(success: Option<bool>) -> u32 {
+        match success {
+            None => 0,
+            Some(false) => HAS_SUCCESS,
+            Some(true) => HAS_SUCCESS | SUCCESS,
+        }
+    }
+
+    /// The success the bits say (`None`: not defined for this step).
+    pub fn success(flags: u32) -> Option<bool> {
+        (flags & HAS_SUCCESS != 0).then_some(flags & SUCCESS != 0)
+    }
 }
 
 /// How the observation bytes of a step are to be read.
@@ -270,6 +289,10 @@ impl StepMeta {
     }
     pub fn is_last(&self) -> bool {
         self.flags & step_flags::IS_LAST != 0
+    }
+    /// The env's success at this step, where it defines one (`step_flags::success`).
+    pub fn success(&self) -> Option<bool> {
+        step_flags::success(self.flags)
     }
     pub fn is_terminal(&self) -> bool {
         self.flags & step_flags::IS_TERMINAL != 0
@@ -786,6 +809,16 @@ mod tests {
         let v = BatchView::decode(&buf).unwrap();
         assert_eq!(v.meta, meta);
         assert!(BatchView::decode(&buf[..l.total - 1]).is_err());
+    }
+
+    #[test]
+    fn success_is_two_bits_and_steps_without_them_have_none() {
+        for s in [None, Some(false), Some(true)] {
+            assert_eq!(step_flags::success(step_flags::of_success(s)), s);
+        }
+        // Every step stored before success was carried: no bit, so no success.
+        assert_eq!(step_flags::success(step_flags::IS_FIRST | step_flags::IS_LAST), None);
+        assert_eq!(step_flags::of_success(Some(true)) & !step_flags::ALL, 0, "valid flags");
     }
 
     #[test]

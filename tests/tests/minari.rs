@@ -40,6 +40,7 @@ fn ok(what: &str, out: Output) -> Output {
 const MAKE: &str = r#"
 import sys, os, numpy as np
 out, kind, shape, act, n = sys.argv[1], sys.argv[2], [int(x) for x in sys.argv[3].split("x")], sys.argv[4], int(sys.argv[5])
+success = len(sys.argv) > 6 and sys.argv[6] == "success"
 os.makedirs(out, exist_ok=True)
 rng = np.random.default_rng(7)
 for i in range(n):
@@ -59,6 +60,8 @@ for i in range(n):
     d["is_first"] = np.arange(L) == 0
     d["is_last"] = np.arange(L) == L - 1
     d["is_terminal"] = d["is_last"] & (i % 2 == 0)
+    if success:
+        d["success"] = rng.random(L) < 0.3
     np.savez(os.path.join(out, f"ep{i:04d}.npz"), **d)
 "#;
 
@@ -82,6 +85,10 @@ for ep, f in zip(d.iterate_episodes(), files):
     assert np.array_equal(ep.terminations, t["is_terminal"][1:]), f
     trunc = np.zeros(L - 1, bool); trunc[-1] = bool(t["is_last"][-1] and not t["is_terminal"][-1])
     assert np.array_equal(ep.truncations, trunc), f
+    if "success" in t.files:
+        assert np.array_equal(ep.infos["success"], t["success"]), f
+    else:
+        assert not ep.infos or "success" not in ep.infos, f
     steps += L - 1
 assert d.total_steps == steps, (d.total_steps, steps)
 assert d.spec.dataset_id == ids
@@ -118,11 +125,11 @@ fn import_minari(run_dir: &Path, dataset: &str, env: &str, from: &Path) -> Outpu
         .unwrap()
 }
 
-fn round_trip(env: &str, kind: &str, shape: &str, action: &str) {
+fn round_trip(env: &str, kind: &str, shape: &str, action: &str, success: bool) {
     let root = std::env::temp_dir().join(format!("tandem-minari-{}-{}", std::process::id(), env.replace('/', "-")));
     let _ = std::fs::remove_dir_all(&root);
     let (made, run_dir, minari_root) = (root.join("made"), root.join("run"), root.join("minari"));
-    ok("making episodes", py(MAKE, &[made.to_str().unwrap(), kind, shape, action, "12"], &[]));
+    ok("making episodes", py(MAKE, &[made.to_str().unwrap(), kind, shape, action, "12", if success { "success" } else { "" }], &[]));
     ok(
         "npz import",
         Command::new(bin("buffer-server"))
@@ -163,17 +170,61 @@ fn round_trip(env: &str, kind: &str, shape: &str, action: &str) {
 
 #[test]
 fn a_vector_dataset_with_discrete_actions_round_trips_through_minari() {
-    round_trip("toy/corridor", "vector", "9", "discrete:2");
+    round_trip("toy/corridor", "vector", "9", "discrete:2", false);
 }
 
 #[test]
 fn an_image_dataset_round_trips_through_minari() {
-    round_trip("minatar/breakout", "image", "32x32x3", "discrete:6");
+    round_trip("minatar/breakout", "image", "32x32x3", "discrete:6", false);
 }
 
 #[test]
 fn a_continuous_action_dataset_round_trips_through_minari() {
-    round_trip("dmc/cheetah_run", "vector", "17", "continuous:6");
+    round_trip("dmc/cheetah_run", "vector", "17", "continuous:6", false);
+}
+
+#[test]
+fn metaworld_steps_carry_their_success_through_the_store_and_minari() {
+    round_trip("metaworld/button-press", "vector", "39", "continuous:4", true);
+}
+
+/// The arrays of every `.npz` file in a folder: (file, keys).
+const KEYS: &str = r#"
+import sys, glob, os, json, numpy as np
+print(json.dumps({os.path.basename(f): sorted(np.load(f).files) for f in sorted(glob.glob(os.path.join(sys.argv[1], "*.npz")))}))
+"#;
+
+#[test]
+fn a_dataset_stored_before_steps_carried_success_still_opens_and_exports_without_it() {
+    let root = std::env::temp_dir().join(format!("tandem-minari-old-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let run_dir = root.join("run");
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/datasets/before-success");
+    std::fs::create_dir_all(run_dir.join("datasets/before-success")).unwrap();
+    for f in std::fs::read_dir(&fixture).unwrap().flatten() {
+        std::fs::copy(f.path(), run_dir.join("datasets/before-success").join(f.file_name())).unwrap();
+    }
+    let audit = ok("summary", Command::new(bin("buffer-server")).args(["summary", "--dataset", "before-success", "--run-dir"]).arg(&run_dir).output().unwrap());
+    let audit = last_json("summary", &audit);
+    assert_eq!((audit["steps"].as_u64(), audit["episodes"].as_u64(), audit["invalid"].as_u64()), (Some(21), Some(3), Some(0)), "{audit}");
+    let out = root.join("npz");
+    export_npz(&run_dir, "before-success", &out);
+    let keys = ok("reading the export", py(KEYS, &[out.to_str().unwrap()], &[]));
+    let keys: serde_json::Value = serde_json::from_slice(&keys.stdout).unwrap();
+    let files = keys.as_object().unwrap();
+    assert_eq!(files.len(), 3, "{keys}");
+    assert!(files.values().all(|k| k.as_array().unwrap().iter().all(|k| k != "success")), "read as no success: {keys}");
+    ok(
+        "minari export of the old dataset",
+        Command::new(bin("buffer-server"))
+            .args(["export", "--format", "minari", "--dataset", "before-success", "--run-dir"])
+            .arg(&run_dir)
+            .arg("--out")
+            .arg(root.join("minari"))
+            .output()
+            .unwrap(),
+    );
+    let _ = std::fs::remove_dir_all(&root);
 }
 
 /// Metaworld's Gymnasium env recorded with `minari.DataCollector` (random actions, short episodes).
@@ -193,12 +244,19 @@ SawyerMocapBase.reset_mocap_welds = reset_mocap_welds
 
 os.environ["MINARI_DATASETS_PATH"] = root
 # The registered spec holds a callable entry point, which Gymnasium cannot write as JSON: the
-# collector sees the env without it.
-class NoSpec(gym.Wrapper):
+# collector sees the env without it. Minari keeps infos only when reset's and step's have the
+# same keys: both give the package's success flag.
+class Recorded(gym.Wrapper):
     @property
     def spec(self):
         return None
-env = minari.DataCollector(NoSpec(gym.make("Meta-World/MT1", env_name="button-press-v3", max_episode_steps=60)))
+    def reset(self, **kw):
+        obs, _ = self.env.reset(**kw)
+        return obs, {"success": 0.0}
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        return obs, r, term, trunc, {"success": float(info["success"])}
+env = minari.DataCollector(Recorded(gym.make("Meta-World/MT1", env_name="button-press-v3", max_episode_steps=60)), record_infos=True)
 for i in range(episodes):
     env.reset(seed=i)
     while True:
@@ -251,6 +309,32 @@ fn a_passive_learner_trains_on_a_dataset_minari_collected_from_metaworld() {
     assert_eq!(summary["updates"], 6, "{summary}");
     assert_eq!(summary["dataset"], "mw", "{summary}");
     assert_eq!(summary["finished"], true, "{summary}");
+
+    // The success the package recorded is stored with every step.
+    let exported = exp.run_dir.join("mw-npz");
+    export_npz(&exp.run_dir, "mw", &exported);
+    let keys = ok("reading the export", py(KEYS, &[exported.to_str().unwrap()], &[]));
+    let keys: serde_json::Value = serde_json::from_slice(&keys.stdout).unwrap();
+    assert!(keys.as_object().unwrap().values().all(|k| k.as_array().unwrap().iter().any(|k| k == "success")), "{keys}");
+
+    // Its evaluation on Metaworld carries the success rate, and a report plots it.
+    let metrics = std::fs::read_to_string(exp.run_dir.join("passive/metrics.jsonl")).unwrap();
+    let evals: Vec<serde_json::Value> =
+        metrics.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).filter(|l| l["kind"] == "eval").collect();
+    assert!(!evals.is_empty() && evals.iter().all(|e| e["success_rate"].as_f64().is_some_and(|r| (0.0..=1.0).contains(&r))), "{evals:?}");
+    let study = exp.run_dir.join("study");
+    let learner = study.join("metaworld-button-press/seed0/passive");
+    std::fs::create_dir_all(&learner).unwrap();
+    std::fs::write(study.join("study.json"), r#"{"name": "minari-passive"}"#).unwrap();
+    for f in ["run.json", "metrics.jsonl", "summary.json"] {
+        std::fs::copy(exp.run_dir.join("passive").join(f), learner.join(f)).unwrap();
+    }
+    let report = Command::new(bin("tandem")).arg("report").arg(&study).output().unwrap();
+    assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+    let csv = std::fs::read_to_string(study.join("report/evals.csv")).unwrap();
+    assert!(csv.lines().next().unwrap().split(',').any(|c| c == "success_rate"), "{csv}");
+    let svg = std::fs::read_to_string(study.join("report/curves-metaworld-button-press.svg")).unwrap();
+    assert!(svg.contains("success rate"), "the curves show a success-rate panel beside the score");
 }
 
 /// Damaged or unrepresentable Minari datasets, each made from a good one.

@@ -50,7 +50,7 @@ pub struct Step {
 impl Step {
     /// The step without its observation.
     pub fn info(&self) -> StepInfo {
-        StepInfo { reward: self.reward, discount: self.discount, is_first: self.is_first, is_last: self.is_last, is_terminal: self.is_terminal }
+        StepInfo { reward: self.reward, discount: self.discount, is_first: self.is_first, is_last: self.is_last, is_terminal: self.is_terminal, success: None }
     }
 }
 
@@ -67,12 +67,14 @@ pub struct StepInfo {
     pub is_last: bool,
     /// The end is a true terminal state (not a time limit).
     pub is_terminal: bool,
+    /// The env's success at this step (Metaworld's `info["success"]`); `None` where it has none.
+    pub success: Option<bool>,
 }
 
 impl StepInfo {
     /// The step with its observation.
     pub fn with_obs(self, obs: Observation) -> Step {
-        let StepInfo { reward, discount, is_first, is_last, is_terminal } = self;
+        let StepInfo { reward, discount, is_first, is_last, is_terminal, success: _ } = self;
         Step { obs, reward, discount, is_first, is_last, is_terminal }
     }
 }

@@ -38,6 +38,9 @@ pub struct EvalReport {
     pub return_mean: f64,
     pub return_std: f64,
     pub length_mean: f64,
+    /// The share of episodes with a successful step, for envs that define success (Metaworld,
+    /// as the paper scores it); `None` for the others.
+    pub success_rate: Option<f64>,
     pub eval_seconds: f64,
     /// Mean world-model losses on the evaluation windows (`loss/<term>`, `loss/model`).
     pub eval_loss: BTreeMap<String, f64>,
@@ -66,6 +69,8 @@ impl Evaluator {
         let rets: Vec<f64> = e.finished.iter().map(|f| f.ret).collect();
         let lens: Vec<f64> = e.finished.iter().map(|f| f.len as f64).collect();
         let (return_mean, return_std) = crate::episodes::mean_std(&rets);
+        let successes: Vec<bool> = e.finished.iter().filter_map(|f| f.success).collect();
+        let success_rate = (!successes.is_empty()).then(|| successes.iter().filter(|&&s| s).count() as f64 / successes.len() as f64);
         let device = agent.config().device;
         let windows: Vec<_> = e.finished.iter().map(|f| &f.window).filter(|w| w.len() >= 2).take(METRIC_EPISODES).collect();
         let mut reports = Vec::new();
@@ -86,6 +91,7 @@ impl Evaluator {
             return_mean,
             return_std,
             length_mean: crate::episodes::mean_std(&lens).0,
+            success_rate,
             eval_seconds: e.started.elapsed().as_secs_f64(),
             eval_loss,
             train_loss,
@@ -156,6 +162,9 @@ impl EvalReport {
         });
         if let Some(r) = &self.imagination {
             r.keys(&mut line);
+        }
+        if let Some(rate) = self.success_rate {
+            line["success_rate"] = serde_json::json!(rate);
         }
         for (prefix, losses) in [("eval", &self.eval_loss), ("train", &self.train_loss)] {
             for (k, v) in losses {

@@ -36,6 +36,8 @@ pub struct WindowStep {
 pub struct Finished {
     pub ret: f64,
     pub len: u64,
+    /// Whether any step succeeded, for envs that define success (the paper's success rate).
+    pub success: Option<bool>,
     pub window: Vec<WindowStep>,
 }
 
@@ -48,6 +50,8 @@ pub struct Lockstep {
     pending: BTreeMap<u32, LeasedStep>,
     /// Per slot: return and length of the running episode.
     running: BTreeMap<u32, (f64, u64)>,
+    /// Per slot: whether a step of the running episode succeeded (`None`: no success defined).
+    succeeded: BTreeMap<u32, Option<bool>>,
     /// Per slot: the episode's last steps, when windows are kept.
     windows: Option<BTreeMap<u32, VecDeque<WindowStep>>>,
     /// Most steps a window keeps ([`WINDOW_STEPS`] unless [`Lockstep::with_window_cap`]).
@@ -79,6 +83,7 @@ impl Lockstep {
             mode,
             pending: BTreeMap::new(),
             running: BTreeMap::new(),
+            succeeded: BTreeMap::new(),
             windows: keep_windows.then(BTreeMap::new),
             window_cap: WINDOW_STEPS,
             last_action: BTreeMap::new(),
@@ -128,6 +133,14 @@ impl Lockstep {
             r.1 += 1;
         }
         let (ret, len) = *r;
+        let won = self.succeeded.entry(step.slot).or_insert(None);
+        if step.is_first {
+            *won = None;
+        }
+        if let Some(s) = step.success {
+            *won = Some(won.unwrap_or(false) || s);
+        }
+        let success = *won;
         if let Some(windows) = self.windows.as_mut() {
             let w = windows.entry(step.slot).or_default();
             if step.is_first {
@@ -141,7 +154,7 @@ impl Lockstep {
         }
         if step.is_last {
             let window = self.windows.as_mut().and_then(|w| w.remove(&step.slot)).map(Vec::from).unwrap_or_default();
-            self.finished.push(Finished { ret, len, window });
+            self.finished.push(Finished { ret, len, success, window });
             *self.done.entry(step.slot).or_default() += 1;
             return self.finished.last();
         }

@@ -619,6 +619,9 @@ impl<'a> Run<'a> {
         let (dataset, view) = self.parts.source.view();
         let report = self.eval.score(&self.transport, &self.agent, &e, &dataset, &view)?;
         self.metrics.eval_return.set(report.return_mean);
+        if let Some(rate) = report.success_rate {
+            self.metrics.eval_success_rate.set(rate);
+        }
         self.evals.push((self.state.env_steps, report.return_mean));
         if self.finishing {
             self.final_eval = Some(report.return_mean);
@@ -636,7 +639,7 @@ impl<'a> Run<'a> {
                 line["decided_by"] = serde_json::json!("ood_ratio");
             }
         }
-        tracing::info!(env_steps = self.state.env_steps, updates = self.agent.updates(), return_mean = report.return_mean, ood_ratio = ?report.ood_ratio, "evaluation");
+        tracing::info!(env_steps = self.state.env_steps, updates = self.agent.updates(), return_mean = report.return_mean, success_rate = ?report.success_rate, ood_ratio = ?report.ood_ratio, "evaluation");
         append_jsonl(&self.folder.metrics(), &line)?;
         if decide {
             self.start_collection("the OOD ratio is above the threshold")?;

@@ -585,7 +585,7 @@ impl DmcEnv {
     }
 
     fn step_info(reward: f64, is_first: bool, is_last: bool) -> StepInfo {
-        StepInfo { reward: reward as f32, discount: 1.0, is_first, is_last, is_terminal: false }
+        StepInfo { reward: reward as f32, discount: 1.0, is_first, is_last, is_terminal: false, success: None }
     }
 
     fn step_record(&self, reward: f64, is_first: bool, is_last: bool) -> Step {

@@ -612,7 +612,7 @@ impl MetaworldEnv {
     }
 
     fn info(reward: f64, is_first: bool, is_last: bool) -> StepInfo {
-        StepInfo { reward: reward as f32, discount: 1.0, is_first, is_last, is_terminal: false }
+        StepInfo { reward: reward as f32, discount: 1.0, is_first, is_last, is_terminal: false, success: None }
     }
 
     fn record(&self, reward: f64, is_first: bool, is_last: bool) -> Step {
@@ -655,7 +655,7 @@ impl Env for MetaworldEnv {
     fn reset_into<'a>(&'a mut self, seed: u64, scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         self.start(seed);
         self.write_observation(scratch);
-        (Self::info(0.0, true, false), scratch)
+        (StepInfo { success: Some(self.success), ..Self::info(0.0, true, false) }, scratch)
     }
 
     fn reset_at_into<'a>(&'a mut self, seed: u64, start: &str, scratch: &'a mut Vec<u8>) -> Result<(StepInfo, &'a [u8]), String> {
@@ -663,13 +663,13 @@ impl Env for MetaworldEnv {
         self.rng = Rng::new(seed);
         self.set_start(&state)?;
         self.write_observation(scratch);
-        Ok((Self::info(0.0, true, false), scratch))
+        Ok((StepInfo { success: Some(self.success), ..Self::info(0.0, true, false) }, scratch))
     }
 
     fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
         let (reward, last) = self.step_f64(&Self::agent_action(action));
         self.write_observation(scratch);
-        (Self::info(reward, false, last), scratch)
+        (StepInfo { success: Some(self.success), ..Self::info(reward, false, last) }, scratch)
     }
 
     fn success(&self) -> Option<bool> {

@@ -487,7 +487,7 @@ impl<G: Game> MinAtar<G> {
         self.game = G::new(self.settings.difficulty_ramping, &mut self.dice);
         self.steps = 0;
         self.ended = None;
-        StepInfo { reward: 0.0, discount: 1.0, is_first: true, is_last: false, is_terminal: false }
+        StepInfo { reward: 0.0, discount: 1.0, is_first: true, is_last: false, is_terminal: false, success: None }
     }
 
     /// `step` but for the observation.
@@ -495,7 +495,7 @@ impl<G: Game> MinAtar<G> {
     fn advance(&mut self, action: &[f32]) -> StepInfo {
         if let Some(terminal) = self.ended {
             let discount = if terminal { 0.0 } else { 1.0 };
-            return StepInfo { reward: 0.0, discount, is_first: false, is_last: true, is_terminal: terminal };
+            return StepInfo { reward: 0.0, discount, is_first: false, is_last: true, is_terminal: terminal, success: None };
         }
         let chosen = Action::from_env_action(action);
         let action = if self.sticky.chance(self.settings.sticky_action_prob) { self.last_action } else { chosen };
@@ -506,7 +506,14 @@ impl<G: Game> MinAtar<G> {
         if over || truncated {
             self.ended = Some(over);
         }
-        StepInfo { reward: reward as f32, discount: if over { 0.0 } else { 1.0 }, is_first: false, is_last: over || truncated, is_terminal: over }
+        StepInfo {
+            reward: reward as f32,
+            discount: if over { 0.0 } else { 1.0 },
+            is_first: false,
+            is_last: over || truncated,
+            is_terminal: over,
+            success: None,
+        }
     }
 }
 
