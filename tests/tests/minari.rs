@@ -426,5 +426,11 @@ fn a_minari_dataset_that_tandem_cannot_take_is_refused_naming_the_episode_and_fi
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("toy/maze"), "{}", String::from_utf8_lossy(&out.stderr));
     let out = import_minari(&run_dir, "climb", "toy/corridor", Path::new("../tandem/x-v0"));
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains(".."), "{}", String::from_utf8_lossy(&out.stderr));
+    // A tandem dataset name is one path component.
+    for name in ["../escape", "a/b"] {
+        let out = import_minari(&run_dir, name, "toy/corridor", &good);
+        assert_eq!(out.status.code(), Some(2), "{name}: refused as a bad argument: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stderr).contains(name), "{}", String::from_utf8_lossy(&out.stderr));
+    }
     let _ = std::fs::remove_dir_all(&root);
 }
