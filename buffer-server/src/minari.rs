@@ -21,7 +21,7 @@ use std::process::{Child, ChildStdout, Command, Stdio};
 use proto::control::{ActionSpec, ObsSpec};
 
 use crate::npz::{self, Archive, NpzError};
-use crate::store::DatasetMeta;
+use crate::store::{DatasetMeta, MetaFile};
 
 /// The script both directions run (`python -c`).
 const SCRIPT: &str = include_str!("../../deploy/minari_io.py");
@@ -115,9 +115,9 @@ pub fn export(dir: &Path, root: &Path) -> Result<serde_json::Value, NpzError> {
     let meta = DatasetMeta::load(dir)?.ok_or_else(|| NpzError::Format { path: dir.join("meta.json"), detail: "missing: not a tandem dataset".into() })?;
     let id = dataset_id(&meta);
     let (obs, action) = (serde_json::to_string(&meta.obs).expect("json"), serde_json::to_string(&meta.action).expect("json"));
-    let regime = meta.regime.clone().unwrap_or_default();
+    let regime = meta.regime.map_or("", |r| r.as_str());
     let root_s = root.display().to_string();
-    let args = ["write", "--root", &root_s, "--id", &id, "--obs", &obs, "--action", &action, "--env", &meta.env, "--dataset", &meta.name, "--regime", &regime];
+    let args = ["write", "--root", &root_s, "--id", &id, "--obs", &obs, "--action", &action, "--env", &meta.env, "--dataset", &meta.name, "--regime", regime];
     let mut script = Script::start(&args, Stdio::piped())?;
     let mut stdin = script.child.stdin.take().expect("piped");
     let streamed = npz::for_each_episode(dir, false, |name, arrays| {

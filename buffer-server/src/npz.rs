@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use proto::control::{ActionSpec, ObsSpec};
 use proto::wire::{self, step_flags, FrameHeader, PayloadKind, StepMeta, StepView};
 
-use crate::store::{self, DatasetMeta, DatasetWriter, StoreError};
+use crate::store::{self, DatasetMeta, DatasetWriter, MetaFile, StoreError};
 
 /// Export or import failure, naming the file and what is wrong.
 #[derive(Debug, thiserror::Error)]

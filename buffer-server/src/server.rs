@@ -21,7 +21,7 @@ use crate::leases::{EndReason, LeaseBook, Refusal};
 use crate::metrics::BufferMetrics;
 use crate::recording::{RecordedWindow, Recording, RecordingMeta};
 use crate::sampler::{RatioLimiter, WindowSampler, WindowStart};
-use crate::store::{DatasetMeta, DatasetWriter, ProducingRun, StoreError};
+use crate::store::{DatasetMeta, DatasetWriter, MetaFile, ProducingRun, StoreError};
 use crate::summary::{self, DatasetSummary};
 use crate::views::{self, View, VIEW_NAMES};
 
@@ -308,12 +308,16 @@ impl BufferServer {
     /// regime storing into the same dataset is logged).
     fn record_regime(&mut self, dataset: &str, regime: &str) -> Result<(), ServerError> {
         let Some(ds) = self.datasets.get_mut(dataset) else { return Ok(()) };
+        let Ok(regime) = regime.parse::<proto::regime::Regime>() else {
+            tracing::warn!(dataset, regime, "a train lease names a regime that is not one; the dataset's metadata does not record it");
+            return Ok(());
+        };
         match &ds.meta.regime {
             None => {
-                ds.meta.regime = Some(regime.to_owned());
+                ds.meta.regime = Some(regime);
                 ds.meta.save(&ds.dir)?;
             }
-            Some(r) if r != regime => {
+            Some(r) if *r != regime => {
                 tracing::warn!(dataset, first = %r, now = %regime, "a second regime stores into this dataset; the metadata keeps the first")
             }
             Some(_) => {}

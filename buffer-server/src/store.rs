@@ -40,7 +40,7 @@ use std::path::{Path, PathBuf};
 use crate::segment_index::IndexFile;
 use proto::config::FsyncPolicy;
 use proto::wire::{FrameHeader, StepView, FRAME_HEADER_BYTES};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 const SEGMENT_MAGIC: &[u8; 8] = b"TDSEG\0v1";
 const CHUNK_MAGIC: u32 = u32::from_le_bytes(*b"TDCK");
@@ -128,43 +128,6 @@ fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
     move |source| StoreError::Io { path: path.to_owned(), source }
 }
 
-/// What a dataset holds, kept in `meta.json` beside its segments.
-///
-/// The segments are the truth; `steps` and `episodes` are a convenience copy, rewritten at most
-/// once a second while chunks are written and whenever an actor unregisters or the server stops
-/// (after a `kill -9` they may lag until the next server opens the dataset and recounts).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DatasetMeta {
-    pub name: String,
-    pub env: String,
-    pub obs: proto::control::ObsSpec,
-    pub action: proto::control::ActionSpec,
-    /// Producers (actor ids), indexed by a record's `source`.
-    pub sources: Vec<String>,
-    /// Render preset of image observations (`paper` / `fast`), as the producers reported it.
-    #[serde(default)]
-    pub render: String,
-    /// The experiment that created the dataset.
-    #[serde(default)]
-    pub run: ProducingRun,
-    /// The training regime of the agent whose steps these are (`active`, `passive`, …), from the
-    /// first train lease whose request names one (`null` for data of self-driven actors); `sources` and `run` say
-    /// who produced the data.
-    #[serde(default)]
-    pub regime: Option<String>,
-    /// Steps stored (every step ever written, evicted ones included).
-    #[serde(default)]
-    pub steps: u64,
-    /// Episodes that ended (`is_last`) in the stored steps.
-    #[serde(default)]
-    pub episodes: u64,
-    /// Per producer slot (`"<source>/<slot>"`): one past the highest sequence number stored, as
-    /// of the last save. A reopened dataset continues each slot from at least this, so steps
-    /// lost from the segments show as a gap, and sequence numbers are never handed out twice.
-    #[serde(default)]
-    pub next_seq: std::collections::BTreeMap<String, u64>,
-}
-
 /// The key of a producer slot in [`DatasetMeta::next_seq`].
 pub fn slot_key(source: u16, slot: u32) -> String {
     format!("{source}/{slot}")
@@ -176,17 +139,18 @@ pub fn parse_slot_key(key: &str) -> Option<(u16, u32)> {
     Some((source.parse().ok()?, slot.parse().ok()?))
 }
 
-/// Which experiment produced a dataset.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct ProducingRun {
-    /// The experiment namespace (`[experiment] namespace`); `import` for `buffer-server import`.
-    pub namespace: String,
-    /// Its run folder (for an import: the folder the `.npz` files came from).
-    pub run_dir: String,
+pub use proto::files::{DatasetMeta, ProducingRun};
+
+/// Reading and writing a dataset's `meta.json` (the type is proto's, the file handling ours).
+pub trait MetaFile: Sized {
+    /// The metadata in `dir`, `None` where there is none.
+    fn load(dir: &Path) -> Result<Option<Self>, StoreError>;
+    /// Writes it atomically into `dir`.
+    fn save(&self, dir: &Path) -> Result<(), StoreError>;
 }
 
-impl DatasetMeta {
-    pub fn load(dir: &Path) -> Result<Option<Self>, StoreError> {
+impl MetaFile for DatasetMeta {
+    fn load(dir: &Path) -> Result<Option<Self>, StoreError> {
         let path = dir.join("meta.json");
         match fs::read(&path) {
             Ok(bytes) => serde_json::from_slice(&bytes).map(Some).map_err(|e| StoreError::Meta { path, detail: format!("unreadable dataset metadata: {e}") }),
@@ -196,7 +160,7 @@ impl DatasetMeta {
     }
 
     /// Writes `meta.json` atomically (temporary file, fsync, rename).
-    pub fn save(&self, dir: &Path) -> Result<(), StoreError> {
+    fn save(&self, dir: &Path) -> Result<(), StoreError> {
         let tmp = dir.join("meta.json.tmp");
         let path = dir.join("meta.json");
         let text = serde_json::to_vec_pretty(self).expect("metadata serialises");

@@ -6,7 +6,7 @@ use std::path::Path;
 use proto::wire::{PayloadKind, StepView};
 use serde::Serialize;
 
-use crate::store::{self, DatasetMeta, StoreError};
+use crate::store::{self, DatasetMeta, MetaFile, StoreError};
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct DatasetSummary {

@@ -17,6 +17,7 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use proto::files::{RunInfo, RunSummary};
 
 /// One learner's folder in a study: `<study>/<task>/seed<S>/<learner>/`.
 struct Run {
@@ -38,15 +39,13 @@ fn runs(study_dir: &Path) -> anyhow::Result<Vec<Run>> {
     for task_dir in read(study_dir)? {
         for seed_dir in read(&task_dir)?.into_iter().filter(|d| d.file_name().is_some_and(|n| n.to_string_lossy().starts_with("seed"))) {
             for dir in read(&seed_dir)? {
-                let Ok(info) = std::fs::read(dir.join("run.json")) else { continue };
-                let info: serde_json::Value =
-                    serde_json::from_slice(&info).with_context(|| format!("{} is not a learner's run.json", dir.join("run.json").display()))?;
+                let Some(info) = RunInfo::read(&dir).map_err(anyhow::Error::msg)? else { continue };
                 let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                 out.push(Run {
-                    task: info["env"].as_str().map_or_else(|| name(&task_dir), str::to_owned),
+                    task: info.env,
                     seed: name(&seed_dir).trim_start_matches("seed").to_owned(),
                     learner: name(&dir),
-                    regime: info["regime"].as_str().unwrap_or_default().to_owned(),
+                    regime: info.regime.to_string(),
                     dir,
                 });
             }
@@ -171,11 +170,7 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
     // The Active's stored steps per (task, seed): the data every offline learner starts from.
     let active_steps = |task: &str, seed: &str| {
-        runs.iter()
-            .find(|r| r.task == task && r.seed == seed && r.regime == "active")
-            .and_then(|r| std::fs::read(r.dir.join("summary.json")).ok())
-            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
-            .and_then(|s| s["env_steps"].as_u64())
+        runs.iter().find(|r| r.task == task && r.seed == seed && r.regime == "active").and_then(|r| RunSummary::read(&r.dir)).map(|s| s.env_steps)
     };
     let summary_keys = ["env_steps", "updates", "final_eval", "collections", "self_generated_steps", "resumed", "seconds"];
     let decision_keys = ["decisions", "decision_env_steps", "check_seconds_mean"];
@@ -188,8 +183,9 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         .collect();
     let mut rows = Vec::new();
     for r in &runs {
-        let Some(s) = std::fs::read(r.dir.join("summary.json")).ok().and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok()) else { continue };
-        let own = s["self_generated_steps"].as_u64().unwrap_or(0);
+        let Some(summary) = RunSummary::read(&r.dir) else { continue };
+        let own = summary.self_generated_steps;
+        let s = serde_json::to_value(&summary)?;
         let pct = active_steps(&r.task, &r.seed).filter(|_| r.regime != "active").map(|a| 100.0 * own as f64 / (a + own).max(1) as f64);
         let mut row: Vec<String> = vec![name.clone(), r.task.clone(), r.seed.clone(), r.learner.clone(), r.regime.clone()];
         row.extend(summary_keys.iter().map(|k| csv_cell(&s[*k])));

@@ -773,10 +773,10 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
                 metrics.lines().rev().filter_map(|m| serde_json::from_str::<serde_json::Value>(m).ok()).find(|m| m["kind"] == "eval").unwrap_or_default();
             // A finished learner's own summary has the final counts (train lines come every
             // log_every_updates updates).
-            let summary: serde_json::Value =
-                std::fs::read(e.dir.join(&l.id).join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
-            let (env_steps, updates) =
-                if summary.is_null() { (&last_train["env_steps"], &last_train["updates"]) } else { (&summary["env_steps"], &summary["updates"]) };
+            let (env_steps, updates) = match proto::files::RunSummary::read(&e.dir.join(&l.id)) {
+                Some(s) => (serde_json::json!(s.env_steps), serde_json::json!(s.updates)),
+                None => (last_train["env_steps"].clone(), last_train["updates"].clone()),
+            };
             let state = learner_state(e.finished_mark(&l.id).exists(), &sup, &proc);
             rows.push(serde_json::json!({
                 "experiment": e.label(),

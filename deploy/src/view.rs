@@ -56,11 +56,10 @@ pub fn progress(dir: &Path, learner: &str, finished: bool) -> Progress {
         finished,
     };
     // A finished learner's summary has the final counts (train lines come every few updates).
-    let summary: Option<serde_json::Value> = std::fs::read(dir.join(learner).join("summary.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
-    if let Some(s) = summary.filter(|_| finished) {
-        p.env_steps = s["env_steps"].as_u64().or(p.env_steps);
-        p.updates = s["updates"].as_u64().or(p.updates);
-        p.last_eval = s["final_eval"].as_f64().or(p.last_eval);
+    if let Some(s) = proto::files::RunSummary::read(&dir.join(learner)).filter(|_| finished) {
+        p.env_steps = Some(s.env_steps);
+        p.updates = Some(s.updates);
+        p.last_eval = s.final_eval.or(p.last_eval);
     }
     p
 }

@@ -2,9 +2,7 @@
 //! are in `regime/`.
 use prometheus::{Histogram, HistogramOpts, IntCounter, IntGauge, Registry};
 use proto::control::{ActionSpec, ObsSpec};
-use proto::regime::Regime;
 use proto::telemetry::metric_name;
-use serde::Serialize;
 
 use crate::nets::{ActSpace, ObsSpace};
 
@@ -72,37 +70,7 @@ impl Default for LearnerMetrics {
     }
 }
 
-/// What `learner run` prints when it stops.
-#[derive(Debug, Clone, Serialize)]
-pub struct RunSummary {
-    pub learner: String,
-    pub regime: Regime,
-    pub env: String,
-    /// The dataset its batches came from.
-    pub dataset: String,
-    pub seed: u64,
-    /// Env steps: received (Active) or virtual (offline regimes).
-    pub env_steps: u64,
-    pub updates: u64,
-    pub train_episodes: u64,
-    /// (env steps, mean return) of every evaluation of this run.
-    pub evals: Vec<(u64, f64)>,
-    /// Mean return of the evaluation at `--max-env-steps`, if it ran.
-    pub final_eval: Option<f64>,
-    pub train_return_mean_last_20: f64,
-    pub running_hash: String,
-    /// Collections of its own data (Passive with `--interact`) and the steps they stored.
-    pub collections: u64,
-    pub self_generated_steps: u64,
-    /// The env actions of those collections (stored steps less episode starts).
-    pub self_generated_actions: u64,
-    pub resumed: bool,
-    pub seconds: f64,
-    /// True only when the run reached its end (its budget and the last evaluation); a stop by a
-    /// signal or an error writes `false`. Offline learners take their budget from an Active's
-    /// summary only when this is true, so a summary left by an interrupted Active is never a budget.
-    pub finished: bool,
-}
+pub use proto::files::RunSummary;
 
 /// Maps the env's specs onto the agent's spaces.
 pub fn spaces(obs: &ObsSpec, action: &ActionSpec) -> (ObsSpace, ActSpace) {

@@ -15,6 +15,7 @@ pub mod cli;
 pub mod config;
 pub mod control;
 pub mod envs;
+pub mod files;
 pub mod fuzz;
 pub mod names;
 pub mod regime;

@@ -17,38 +17,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use proto::control::{ActionSpec, ObsSpec};
-use proto::regime::Regime;
+use proto::files::layout;
+pub use proto::files::{Checkpointed, RunInfo};
 use serde::{Deserialize, Serialize};
-
-/// What a learner trains on, written at its start (`run.json`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RunInfo {
-    pub learner: String,
-    pub regime: Regime,
-    pub env: String,
-    pub obs: ObsSpec,
-    pub action: ActionSpec,
-    /// The dataset its batches come from (the Active's: the one it fills).
-    pub dataset: String,
-    /// Its recording (Active: named after the learner).
-    pub recording: Option<String>,
-    pub batch_size: u32,
-    pub batch_length: u32,
-    pub seed: u64,
-    /// Active: the `tandem_same_wm` learners it streams its world model to.
-    #[serde(default)]
-    pub world_model_readers: u32,
-    /// The Active's training history: drawn when an Active starts from update 0, kept across its
-    /// resumes; a Tandem's is the history it replays. A Tandem whose checkpoint followed another
-    /// history than the Active's now starts over (0: a folder of an earlier version, unknown).
-    #[serde(default)]
-    pub history: u64,
-    /// libtorch's intra-op threads it trained with: an exact replay (`--init same` with the
-    /// Active's seed) needs the same count (0: unknown).
-    #[serde(default)]
-    pub threads: i32,
-}
 
 /// The paths of one learner folder.
 #[derive(Debug, Clone)]
@@ -62,10 +33,10 @@ impl Folder {
     }
 
     pub fn metrics(&self) -> PathBuf {
-        self.dir.join("metrics.jsonl")
+        self.dir.join(layout::METRICS)
     }
     pub fn checkpoint(&self) -> PathBuf {
-        self.dir.join("checkpoint")
+        self.dir.join(layout::CHECKPOINT)
     }
     /// Where folders of earlier versions kept the run's counters (now `checkpoint/run_state.json`).
     pub fn state(&self) -> PathBuf {
@@ -78,14 +49,14 @@ impl Folder {
         self.dir.join("batch_hashes.bin")
     }
     pub fn summary(&self) -> PathBuf {
-        self.dir.join("summary.json")
+        self.dir.join(layout::SUMMARY)
     }
     pub fn run_info(&self) -> PathBuf {
-        self.dir.join("run.json")
+        self.dir.join(layout::RUN_INFO)
     }
     /// The mark of the last checkpoint written ([`Checkpointed`]).
     pub fn checkpointed(&self) -> PathBuf {
-        self.dir.join("checkpointed.json")
+        self.dir.join(layout::CHECKPOINTED)
     }
 
     /// What the mark of the last checkpoint written says, if there is one.
@@ -163,14 +134,6 @@ pub struct Stopped {
     /// Absent in summaries of earlier versions, which wrote one at every stop: not a real end.
     #[serde(default)]
     pub finished: bool,
-}
-
-/// Written after every checkpoint (`checkpointed.json`), outside the checkpoint: a folder whose
-/// checkpoint is gone while this mark is there lost it, and is not started over silently.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Checkpointed {
-    pub updates: u64,
-    pub env_steps: u64,
 }
 
 /// The Active's running batch hashes, one u64 per update, appended as it trains.

@@ -33,7 +33,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use proto::config::Config;
-use proto::control::{ActionSpec, LeaseAmount, LeaseMode, ObsSpec};
+use proto::control::{LeaseAmount, LeaseMode};
 use proto::names::services;
 use proto::regime::{Interaction, Regime, TrainRatio, View};
 use proto::transport::Transport;
@@ -285,39 +285,6 @@ impl Waiting {
         self.logged = Some(now);
         tracing::warn!(waited_s = now.duration_since(since).as_secs(), "no batch for this learner yet: {}", why());
         true
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn init_parses_own_same_and_the_papers_mix_and_refuses_the_rest() {
-        let parse = |s: &str| s.parse::<Init>();
-        assert_eq!(parse("own"), Ok(Init::Own));
-        assert_eq!(parse("same"), Ok(Init::Mix(0.0)));
-        assert_eq!(parse("mix:0"), Ok(Init::Mix(0.0)));
-        assert_eq!(parse("mix:0.01"), Ok(Init::Mix(0.01)));
-        assert_eq!(parse("mix:1"), Ok(Init::Own), "mix:1 is own");
-        for bad in ["mix:1.5", "mix:-0.1", "mix:", "mix:x", "half", ""] {
-            let err = parse(bad).unwrap_err();
-            assert!(err.contains("mix:α") && err.contains(bad), "{bad}: {err}");
-        }
-        assert!(Init::Mix(0.5).uses_active() && !Init::Own.uses_active());
-    }
-
-    #[test]
-    fn a_learner_without_batches_says_why_once_per_interval_after_the_first() {
-        let mut w = Waiting { every: Duration::from_millis(60), ..Waiting::default() };
-        assert!(!w.no_batch(|| "limiter".into()), "not at once");
-        std::thread::sleep(Duration::from_millis(70));
-        assert!(w.no_batch(|| "limiter".into()), "after one interval");
-        assert!(!w.no_batch(|| "limiter".into()), "at most once per interval");
-        std::thread::sleep(Duration::from_millis(70));
-        assert!(w.no_batch(|| "limiter".into()));
-        w.got_batch();
-        assert!(!w.no_batch(|| "limiter".into()), "a batch starts the wait anew");
     }
 }
 
@@ -1164,17 +1131,8 @@ pub(crate) fn fresh_agent(config: &Config, info: &RunInfo) -> anyhow::Result<Age
     Ok(Agent::with_optimizer(AgentConfig { preset, obs, act, device, seed: info.seed, explore }, optimizer(config))?)
 }
 
-/// What `meta.json` of a stored dataset says (the buffer-server writes it).
-#[derive(Debug, Clone, Deserialize)]
-struct DatasetInfo {
-    env: String,
-    obs: ObsSpec,
-    action: ActionSpec,
-    #[serde(default)]
-    steps: u64,
-}
-
-fn dataset_meta(run_dir: &std::path::Path, name: &str) -> anyhow::Result<DatasetInfo> {
+/// The `meta.json` the buffer-server keeps of dataset `name` ([`proto::files::DatasetMeta`]).
+fn dataset_meta(run_dir: &std::path::Path, name: &str) -> anyhow::Result<proto::files::DatasetMeta> {
     let root = run_dir.join("datasets");
     let path = root.join(name).join("meta.json");
     let text = std::fs::read(&path).map_err(|e| {
@@ -1184,4 +1142,37 @@ fn dataset_meta(run_dir: &std::path::Path, name: &str) -> anyhow::Result<Dataset
         anyhow::anyhow!("no dataset {name:?} in {} ({e}); datasets there: {known:?}", root.display())
     })?;
     serde_json::from_slice(&text).with_context(|| format!("{} is not a dataset's metadata", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn init_parses_own_same_and_the_papers_mix_and_refuses_the_rest() {
+        let parse = |s: &str| s.parse::<Init>();
+        assert_eq!(parse("own"), Ok(Init::Own));
+        assert_eq!(parse("same"), Ok(Init::Mix(0.0)));
+        assert_eq!(parse("mix:0"), Ok(Init::Mix(0.0)));
+        assert_eq!(parse("mix:0.01"), Ok(Init::Mix(0.01)));
+        assert_eq!(parse("mix:1"), Ok(Init::Own), "mix:1 is own");
+        for bad in ["mix:1.5", "mix:-0.1", "mix:", "mix:x", "half", ""] {
+            let err = parse(bad).unwrap_err();
+            assert!(err.contains("mix:α") && err.contains(bad), "{bad}: {err}");
+        }
+        assert!(Init::Mix(0.5).uses_active() && !Init::Own.uses_active());
+    }
+
+    #[test]
+    fn a_learner_without_batches_says_why_once_per_interval_after_the_first() {
+        let mut w = Waiting { every: Duration::from_millis(60), ..Waiting::default() };
+        assert!(!w.no_batch(|| "limiter".into()), "not at once");
+        std::thread::sleep(Duration::from_millis(70));
+        assert!(w.no_batch(|| "limiter".into()), "after one interval");
+        assert!(!w.no_batch(|| "limiter".into()), "at most once per interval");
+        std::thread::sleep(Duration::from_millis(70));
+        assert!(w.no_batch(|| "limiter".into()));
+        w.got_batch();
+        assert!(!w.no_batch(|| "limiter".into()), "a batch starts the wait anew");
+    }
 }
