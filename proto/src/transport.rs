@@ -153,6 +153,8 @@ pub struct Transport {
     /// Random per opened transport: tells a restarted process from its dead predecessor of the
     /// same name (stream handshakes carry it).
     incarnation: u64,
+    /// Last: dropped after everything that holds the node.
+    _teardown: Teardown,
 }
 
 impl Transport {
@@ -170,7 +172,8 @@ impl Transport {
 
     fn open_with(namespace: &Namespace, process: &str, handle_signals: bool) -> Result<Self, TransportError> {
         let mut config = domain_config(namespace)?;
-        config.global.node.cleanup_dead_nodes_on_creation = true;
+        // Dead nodes are cleaned below, once their unfinished tags are gone.
+        config.global.node.cleanup_dead_nodes_on_creation = false;
         let node_name = NodeName::new(process).map_err(|e| setup("node name", process, e))?;
         let mode = if handle_signals { SignalHandlingMode::HandleTerminationRequests } else { SignalHandlingMode::Disabled };
         let node = NodeBuilder::new().name(&node_name).config(&config).signal_handling_mode(mode).create::<Ipc>().map_err(|e| setup("node", process, e))?;
@@ -178,6 +181,7 @@ impl Transport {
         if handle_signals {
             install_termination_flag();
         }
+        remove_unfinished_tags(node.config());
         let cleaned = node.try_cleanup_dead_nodes();
         if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
             tracing::info!(cleanups = cleaned.cleanups, failed = cleaned.failed_cleanups, "removed resources of dead iceoryx2 nodes");
@@ -209,7 +213,8 @@ impl Transport {
             .open_or_create()
             .map_err(|e| setup("inbox service", &inbox_name, e))?;
         let inbox = inbox_service.listener_builder().create().map_err(|e| setup("inbox listener", &inbox_name, e))?;
-        Ok(Self { node, namespace: namespace.clone(), process: process.to_owned(), inbox, peers: Default::default(), incarnation: random_u64() })
+        let _teardown = Teardown { config: node.config().clone(), own: node.id().value() };
+        Ok(Self { node, namespace: namespace.clone(), process: process.to_owned(), inbox, peers: Default::default(), incarnation: random_u64(), _teardown })
     }
 
     pub fn namespace(&self) -> &Namespace {
@@ -295,6 +300,7 @@ impl Transport {
 
     /// Removes resources of dead nodes now (the writer does this when a reader stalls).
     pub fn cleanup_dead_nodes(&self) -> u64 {
+        remove_unfinished_tags(self.node.config());
         self.node.try_cleanup_dead_nodes().cleanups
     }
 
@@ -303,14 +309,23 @@ impl Transport {
     }
 }
 
-impl Drop for Transport {
-    /// The last process of an experiment to close its transport removes iceoryx2's management
-    /// file of the namespace (a node counter, `tandem_<ns>_…_node.<version>.global_mgmt`), so a
-    /// clean teardown leaves nothing of the namespace behind.
+/// The last process of an experiment to close its transport removes iceoryx2's management file
+/// of the namespace (a node counter, `tandem_<ns>_…_node.<version>.global_mgmt`), so a clean
+/// teardown leaves nothing of the namespace behind. The last field of [`Transport`]: it runs once
+/// the node and the ports above it are gone, so of two processes closing at once (a group sent
+/// SIGTERM together) the one that looks last finds the other's node gone too; had each looked
+/// while its own node was still there, each could have seen the other alive and neither removed
+/// the file.
+struct Teardown {
+    config: iceoryx2::config::Config,
+    own: u128,
+}
+
+impl Drop for Teardown {
     fn drop(&mut self) {
-        let own = self.node.id().value();
-        if alive_nodes(self.node.config(), Some(own)) == 0 {
-            remove_management_file(self.node.config());
+        // `own` is still listed where a stream of this process outlives its transport.
+        if alive_nodes(&self.config, Some(self.own)) == 0 {
+            remove_management_file(&self.config);
         }
     }
 }
@@ -357,7 +372,7 @@ pub struct Sweep {
 /// kill -9): their dead nodes' resources and the namespace's management file. A namespace with any
 /// live process is left alone. The buffer-server calls it at start; a supervisor may too.
 pub fn sweep_stale_namespaces() -> Sweep {
-    let mut sweep = Sweep::default();
+    let mut sweep = Sweep { dead_nodes: remove_orphan_node_folders(), ..Sweep::default() };
     for ns in namespaces_on_disk() {
         let Ok(namespace) = Namespace::new(&ns) else { continue };
         let Ok(mut config) = domain_config(&namespace) else { continue };
@@ -368,12 +383,14 @@ pub fn sweep_stale_namespaces() -> Sweep {
         config.global.node.cleanup_dead_nodes_on_creation = false;
         if let Ok(node) = NodeBuilder::new().config(&config).signal_handling_mode(SignalHandlingMode::Disabled).create::<Ipc>() {
             restrict_shm_files(&ns);
+            remove_unfinished_tags(&config);
             // Waits for another process (another starting server) cleaning the same dead node.
             sweep.dead_nodes += node.blocking_cleanup_dead_nodes(Duration::from_secs(2)).cleanups;
             let own = node.id().value();
             let alone = alive_nodes(&config, Some(own)) == 0;
             drop(node);
             if alone {
+                sweep.dead_nodes += remove_dead_node_remnants(&config);
                 remove_management_file(&config);
                 remove_event_sockets(&ns);
                 remove_shm_files(&ns);
@@ -383,6 +400,108 @@ pub fn sweep_stale_namespaces() -> Sweep {
         }
     }
     sweep
+}
+
+/// Removes the tags that dead nodes of the domain of `config` were creating when they were killed.
+/// iceoryx2 makes a tag (of a node's port, of a service it uses, its details) as a file in the
+/// node's folder with the permissions of one being written (owner read-write), and sets them to
+/// owner read-only when it is done; it lists only finished tags. A process killed in between
+/// leaves a file its clean-up never lists, so that clean-up fails on the node's folder not being
+/// empty, each time it is tried, and the folder stays forever. What the unfinished tag was to
+/// name was never made (the tag comes first), so removing the file loses nothing, and the next
+/// clean-up of the node goes through.
+fn remove_unfinished_tags(config: &iceoryx2::config::Config) {
+    use std::os::unix::fs::PermissionsExt;
+    let prefix = config.global.prefix.to_string();
+    let nodes = iceoryx_root().join("nodes");
+    let _ = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            use iceoryx2::node::NodeView;
+            let folder = nodes.join(view.id().value().to_string());
+            for entry in std::fs::read_dir(&folder).into_iter().flatten().flatten() {
+                let ours = entry.file_name().to_str().is_some_and(|n| n.starts_with(&prefix));
+                let Ok(meta) = entry.metadata() else { continue };
+                if ours && meta.is_file() && meta.permissions().mode() & 0o777 == 0o600 {
+                    let _ = std::fs::remove_file(entry.path());
+                }
+            }
+        }
+        CallbackProgression::Continue
+    });
+}
+
+/// Removes by hand what is left of the dead nodes of the domain of `config` that iceoryx2's
+/// clean-up did not remove: their folder and their monitor (`<root>/nodes/<prefix><id>.node_monitor`
+/// and its `_context` and `_owner_lock`). A clean-up that failed once (before
+/// [`remove_unfinished_tags`], or killed halfway) leaves the owner lock, and iceoryx2 takes the node
+/// as being cleaned by another process from then on. Called only for a domain with no live node;
+/// returns how many nodes it removed.
+fn remove_dead_node_remnants(config: &iceoryx2::config::Config) -> u64 {
+    let prefix = config.global.prefix.to_string();
+    let nodes = iceoryx_root().join("nodes");
+    let mut dead = Vec::new();
+    let _ = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            use iceoryx2::node::NodeView;
+            dead.push(view.id().value());
+        }
+        CallbackProgression::Continue
+    });
+    let mut removed = 0;
+    for id in &dead {
+        let folder = nodes.join(id.to_string());
+        let files: Vec<_> = std::fs::read_dir(&folder).into_iter().flatten().flatten().collect();
+        // A folder holding anything not of this domain is not ours to remove.
+        if !files.iter().all(|f| f.file_name().to_str().is_some_and(|n| n.starts_with(&prefix))) {
+            continue;
+        }
+        files.iter().for_each(|f| drop(std::fs::remove_file(f.path())));
+        let _ = std::fs::remove_dir(&folder);
+        let monitor = format!("{prefix}{id}.node_monitor");
+        for entry in std::fs::read_dir(&nodes).into_iter().flatten().flatten() {
+            if entry.file_name().to_str().is_some_and(|n| n.strip_prefix(&monitor).is_some_and(|rest| ["", "_context", "_owner_lock"].contains(&rest))) {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+        removed += 1;
+    }
+    removed
+}
+
+/// How old a node's folder without a monitor must be to be taken as left by a killed process, not
+/// as one being created (iceoryx2 writes the folder's details first and the monitor right after).
+const ORPHAN_NODE_AGE: Duration = Duration::from_secs(60);
+
+/// Removes node folders of tandem's domains (`<root>/nodes/<id>/tandem_…`) that no monitor names
+/// and whose files are all unfinished: a process killed while iceoryx2 was writing its node's
+/// details, before the monitor that iceoryx2 lists nodes by existed, so nothing of iceoryx2 ever
+/// finds them. Returns how many it removed.
+fn remove_orphan_node_folders() -> u64 {
+    use std::os::unix::fs::PermissionsExt;
+    let nodes = iceoryx_root().join("nodes");
+    let entries: Vec<_> = std::fs::read_dir(&nodes).into_iter().flatten().flatten().collect();
+    let monitored: std::collections::HashSet<String> = entries
+        .iter()
+        .filter_map(|e| Some(e.file_name().to_str()?.strip_prefix("tandem_")?.strip_suffix(".node_monitor")?.rsplit_once('_')?.1.to_owned()))
+        .collect();
+    let mut removed = 0;
+    for folder in entries.iter().filter(|e| e.file_type().is_ok_and(|t| t.is_dir())) {
+        let id = folder.file_name().to_string_lossy().into_owned();
+        let old = folder.metadata().and_then(|m| m.modified()).is_ok_and(|t| t.elapsed().is_ok_and(|age| age > ORPHAN_NODE_AGE));
+        if monitored.contains(&id) || !old || !id.bytes().all(|b| b.is_ascii_digit()) {
+            continue;
+        }
+        let files: Vec<_> = std::fs::read_dir(folder.path()).into_iter().flatten().flatten().collect();
+        let unfinished = |f: &std::fs::DirEntry| {
+            let ours = f.file_name().to_str().is_some_and(|n| n.starts_with("tandem_"));
+            ours && f.metadata().is_ok_and(|m| m.is_file() && m.permissions().mode() & 0o777 == 0o600)
+        };
+        if files.iter().all(unfinished) {
+            files.iter().for_each(|f| drop(std::fs::remove_file(f.path())));
+            removed += u64::from(std::fs::remove_dir(folder.path()).is_ok());
+        }
+    }
+    removed
 }
 
 /// The namespace of an iceoryx2 file in the shared-memory folder: its name is
@@ -488,6 +607,8 @@ fn namespaces_on_disk() -> Vec<String> {
     let root = iceoryx_root();
     out.extend(names(&root).iter().filter_map(|f| Some(f.strip_prefix("tandem_")?.rsplit_once('_').filter(|(_, id)| is_event_socket(id))?.0.to_owned())));
     let nodes = root.join("nodes");
+    // A node's monitor, `<root>/nodes/tandem_<ns>_<id>.node_monitor`: what iceoryx2 lists nodes by.
+    out.extend(names(&nodes).iter().filter_map(|f| Some(f.strip_prefix("tandem_")?.strip_suffix(".node_monitor")?.rsplit_once('_')?.0.to_owned())));
     for node in names(&nodes) {
         for file in names(&nodes.join(node)) {
             if let Some(ns) = file.strip_prefix("tandem_").and_then(|f| f.strip_suffix("_node.details")) {

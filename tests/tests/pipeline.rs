@@ -118,12 +118,12 @@ fn a_process_of_another_run_folder_in_the_same_namespace_is_refused_and_stores_n
 }
 
 /// The files iceoryx2 holds of namespace `ns`: in the shared-memory folder, and in its own folder
-/// (event sockets, services, nodes).
+/// (event sockets, services, node monitors, each node's folder).
 fn iceoryx_files(ns: &str) -> Vec<String> {
     let prefix = format!("tandem_{ns}_");
     let root = Path::new("/tmp/iceoryx2");
     let nodes = std::fs::read_dir(root.join("nodes")).into_iter().flatten().flatten().map(|e| e.path());
-    let dirs = [Path::new("/dev/shm").to_owned(), root.to_owned(), root.join("services")].into_iter().chain(nodes);
+    let dirs = [Path::new("/dev/shm").to_owned(), root.to_owned(), root.join("services"), root.join("nodes")].into_iter().chain(nodes);
     let mut out = Vec::new();
     for dir in dirs {
         for e in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
@@ -156,11 +156,28 @@ fn a_clean_teardown_leaves_no_iceoryx2_file_of_the_namespace_and_the_next_start_
     }
     drop(actor);
     drop(server);
+    // A process killed while iceoryx2 was writing a tag of a port leaves the tag unfinished (owner
+    // read-write, where a finished one is read-only), which iceoryx2's clean-up does not list and
+    // so fails on; as one was, now and then, in CI.
+    let details = iceoryx_files(&crashed.ns).into_iter().find(|f| f.ends_with("_node.details")).unwrap();
+    let unfinished = Path::new(&details).with_file_name(format!("tandem_{}_1234567890123456789.port_tag", crashed.ns));
+    std::fs::write(&unfinished, b"").unwrap();
+    std::fs::set_permissions(&unfinished, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
+    // One killed while iceoryx2 was writing its node's details, before the node's monitor existed,
+    // leaves a folder nothing of iceoryx2 lists; one older than a minute is taken as such.
+    let orphan = Path::new("/tmp/iceoryx2/nodes").join(format!("{}", u64::MAX - u64::from(std::process::id())));
+    std::fs::create_dir_all(&orphan).unwrap();
+    let orphan_details = orphan.join(format!("tandem_{}_node.details", crashed.ns));
+    std::fs::write(&orphan_details, b"{}").unwrap();
+    std::fs::set_permissions(&orphan_details, std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
+    let before = std::time::SystemTime::now() - Duration::from_secs(120);
+    std::fs::File::open(&orphan).unwrap().set_modified(before).unwrap();
     // The next buffer-server to start, of any experiment, removes them.
     let next = Experiment::new("next");
     let _server = next.server();
     wait_for_file(&next.run_dir.join("metrics-buffer-server.addr"), Duration::from_secs(20));
     assert_eq!(iceoryx_files(&crashed.ns), Vec::<String>::new(), "left of a crashed experiment after the next start");
+    assert!(!orphan.exists(), "{} is left", orphan.display());
 }
 
 #[test]
