@@ -306,12 +306,8 @@ impl BufferServer {
 
     /// Writes the producing regime into a dataset's metadata (the first one stays; a second
     /// regime storing into the same dataset is logged).
-    fn record_regime(&mut self, dataset: &str, regime: &str) -> Result<(), ServerError> {
+    fn record_regime(&mut self, dataset: &str, regime: proto::regime::Regime) -> Result<(), ServerError> {
         let Some(ds) = self.datasets.get_mut(dataset) else { return Ok(()) };
-        let Ok(regime) = regime.parse::<proto::regime::Regime>() else {
-            tracing::warn!(dataset, regime, "a train lease names a regime that is not one; the dataset's metadata does not record it");
-            return Ok(());
-        };
         match &ds.meta.regime {
             None => {
                 ds.meta.regime = Some(regime);
@@ -381,7 +377,7 @@ impl BufferServer {
                 Ok(mut grant) => {
                     self.metrics.lease_grants.inc();
                     if let (proto::control::LeaseMode::Train { dataset }, Some(regime)) = (&req.mode, &req.regime) {
-                        self.record_regime(dataset, regime)?;
+                        self.record_regime(dataset, *regime)?;
                     }
                     if let proto::control::LeaseMode::Train { dataset } = &req.mode {
                         grant.dataset_steps = self.datasets.get(dataset).map(|d| d.index.len + d.writer.buffered() as u64);
@@ -903,7 +899,8 @@ impl BufferServer {
                 format!("batch {}×{} is invalid: both must be ≥ 1 and their product ≤ 1048576", req.batch_size, req.batch_length),
             );
         }
-        // A replay reads the dataset and view its recording was made from.
+        // A replay reads the dataset and view its recording was made from (a recording file
+        // naming no view is refused here; a request's own view was checked as it was decoded).
         let (dataset, view_name) = match &req.mode {
             BatchMode::Replay { recording, .. } => match self.recording(recording)? {
                 Some(r) if (r.meta.batch_size, r.meta.batch_length) == (req.batch_size, req.batch_length) => (r.meta.dataset.clone(), r.meta.view.clone()),
@@ -916,7 +913,7 @@ impl BufferServer {
                 }
                 None => return Ok(Err(BatchOutcome::NotYet(format!("recording {recording:?} does not exist")))),
             },
-            _ => (req.dataset.clone(), req.view.clone()),
+            _ => (req.dataset.clone(), req.view.to_string()),
         };
         let Some(view) = View::parse(&view_name) else {
             return fail(ErrorCode::UnknownView, format!("view {view_name:?} is not served: use {VIEW_NAMES}"));

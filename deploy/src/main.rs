@@ -273,7 +273,7 @@ fn active_group(
             name: "learner-active".into(),
             role: Role::Learner,
             program: sibling("learner")?,
-            args: with(&["run", "--regime", "active", "--id", "active"], &learner_tail),
+            args: with(&["run", "--regime", proto::regime::Regime::Active.as_str(), "--id", "active"], &learner_tail),
             cores: Some((cpus - n..cpus).collect()),
             ready: Ready::Started,
             after: Vec::new(),

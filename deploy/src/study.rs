@@ -18,10 +18,12 @@
 //!
 //! One experiment per (task, seed): a buffer-server, a leasing actor, and the learners of the
 //! regimes one after the other (the Active first; the others train on its data). A regime is
-//! `active`, `tandem`, `tandem_same_wm`, `passive` or `passive_same_wm`, with options after commas:
-//! `view=full|second_half|first_half|uniform_half` (Passive), `interact=ood:T|offline:T|fixed:N` (Passive,
-//! which then gets an actor of its own), `init=same` or `init=mix:α` (offline learners: the Active's update-0 weights, or (1 − α) of them plus α of the learner's own),
-//! `seed=active` (offline learners: the Active's seed instead of their own; with `init=same` the
+//! `active`, `tandem`, `tandem_same_wm`, `passive` or `passive_same_wm`, with options after commas,
+//! each read by the same parser as `learner run`'s flag ([`proto::regime`]):
+//! `view=full|second_half|first_half|uniform_half[:seed]|with_overlay:<dataset>` (Passive regimes),
+//! `interact=ood:T|offline:T|fixed:N|never` (Passive, which then gets an actor of its own; `ood:0`
+//! collects at every evaluation), `init=same|own|mix:α` (offline learners: the Active's update-0
+//! weights, or (1 − α) of them plus α of the learner's own), `seed=active` (offline learners: the Active's seed instead of their own; with `init=same` the
 //! exact replay that controls the initialisation experiment). An experiment whose
 //! learners all finished is skipped; an interrupted one resumes (its learners from their
 //! checkpoints). Each experiment has its own namespace, derived from the study's folder, so two
@@ -36,6 +38,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use proto::names::Namespace;
+use proto::regime::{Init, Interaction, Regime, UnknownName, View};
 use serde::{Deserialize, Serialize};
 use tokio::signal::unix::{signal, SignalKind};
 
@@ -89,80 +92,85 @@ fn proprio() -> String {
     "proprio".into()
 }
 
-/// The regimes a study may name (`learner run --regime`).
-pub const REGIMES: [&str; 5] = ["active", "tandem", "tandem_same_wm", "passive", "passive_same_wm"];
-
-/// One learner of an experiment: its id and `learner run` arguments.
+/// One learner of an experiment: its id and what `learner run` is told, in proto's types (so a
+/// study accepts exactly what `learner run` accepts); rendered to arguments at spawn.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LearnerPlan {
     pub id: String,
-    pub args: Vec<String>,
-    /// `interact=…`: the learner collects, into the dataset of its id, from an actor of its own.
-    pub collects: bool,
-    /// Tandem regimes run beside the Active (replaying each batch as it is recorded); the others
-    /// start once it is done.
-    pub live: bool,
+    pub regime: Regime,
+    /// `view=…` (Passive regimes); `None`: the learner's default.
+    pub view: Option<View>,
+    /// `interact=…` (Passive): when the learner collects, into the dataset of its id, from an actor
+    /// of its own.
+    pub interact: Option<Interaction>,
+    /// `init=…` (offline regimes).
+    pub init: Option<Init>,
     /// `seed=active`: the learner takes the Active's seed (the experiment's) instead of its own,
     /// so `init=same` replays the Active exactly (the initialisation experiment's control).
     pub active_seed: bool,
 }
 
 impl LearnerPlan {
+    /// Whether it collects data of its own (an actor of its own serves it).
+    pub fn collects(&self) -> bool {
+        self.interact.is_some_and(|i| i != Interaction::Never)
+    }
+
+    /// Tandem regimes run beside the Active (replaying each batch as it is recorded); the others
+    /// start once it is done.
+    pub fn live(&self) -> bool {
+        matches!(self.regime, Regime::Tandem | Regime::TandemSameWm)
+    }
+
     /// The Active and the Tandems beside it: they run while the Active's data is collected.
     pub fn online(&self) -> bool {
-        self.id == "active" || self.live
+        self.regime == Regime::Active || self.live()
+    }
+
+    /// Its `learner run` arguments (beyond id, seed and config).
+    pub fn args(&self) -> Vec<String> {
+        let mut args = vec!["--regime".to_owned(), self.regime.to_string()];
+        args.extend(self.view.iter().flat_map(|v| ["--view".to_owned(), v.to_string()]));
+        args.extend(self.interact.iter().flat_map(|i| ["--interact".to_owned(), i.to_string()]));
+        args.extend(self.init.iter().flat_map(|i| ["--init".to_owned(), i.to_string()]));
+        args
     }
 }
 
 /// A regime entry of the matrix, parsed: `passive,view=second_half,interact=ood:1.35`.
 pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
     let mut parts = entry.split(',').map(str::trim);
-    let regime = parts.next().unwrap_or_default();
-    if !REGIMES.contains(&regime) {
-        return Err(format!("regime {regime:?} is unknown: use one of {}", REGIMES.join(", ")));
-    }
-    let mut id = regime.to_owned();
-    let mut args = vec!["--regime".to_owned(), regime.to_owned()];
-    let (mut collects, mut active_seed) = (false, false);
+    let regime: Regime = parts.next().unwrap_or_default().parse().map_err(|e: UnknownName| e.to_string())?;
+    let mut plan = LearnerPlan { id: regime.to_string(), regime, view: None, interact: None, init: None, active_seed: false };
+    let passive = matches!(regime, Regime::Passive | Regime::PassiveSameWm);
     for option in parts {
         let (key, value) =
             option.split_once('=').ok_or_else(|| format!("option {option:?} of {entry:?}: write key=value (view=…, interact=…, init=same|mix:α)"))?;
-        let offline = regime != "active";
         match key {
-            "view" if regime.starts_with("passive") => {
-                const VIEWS: [&str; 4] = ["full", "second_half", "first_half", "uniform_half"];
-                if !VIEWS.contains(&value) {
-                    return Err(format!("view {value:?} of {entry:?}: use one of {}", VIEWS.join(", ")));
+            "view" if passive => {
+                let view: View = value.parse().map_err(|e: UnknownName| format!("{e} (in {entry:?})"))?;
+                if view.overlay().is_some() {
+                    return Err(format!("view {value:?} of {entry:?}: an overlay is added by interact=, not named (as in learner run)"));
                 }
-                args.extend(["--view".to_owned(), value.to_owned()]);
+                plan.view = Some(view);
             }
-            "interact" if regime == "passive" => {
-                let threshold = |t: &str| t.parse::<f64>().is_ok_and(|t| t > 0.0);
-                let ok = value.strip_prefix("ood:").is_some_and(threshold)
-                    || value.strip_prefix("offline:").is_some_and(threshold)
-                    || value.strip_prefix("fixed:").is_some_and(|n| n.parse::<u64>().is_ok_and(|n| n > 0));
-                if !ok {
-                    return Err(format!(
-                        "interact {value:?} of {entry:?}: use ood:T (T > 0, e.g. ood:1.35), offline:T (the imagination OOD ratio, no env interaction) or fixed:N (N env steps, e.g. fixed:4000)"
-                    ));
-                }
-                args.extend(["--interact".to_owned(), value.to_owned()]);
-                collects = true;
+            "interact" if regime == Regime::Passive => {
+                plan.interact = Some(value.parse().map_err(|_| {
+                    format!(
+                        "interact {value:?} of {entry:?}: use ood:T (T ≥ 0, e.g. ood:1.35), offline:T (the imagination OOD ratio, no env interaction), fixed:N (N ≥ 1 env steps, e.g. fixed:4000) or never"
+                    )
+                })?)
             }
-            "init" if offline => {
-                let alpha = value.strip_prefix("mix:").map(|a| a.parse::<f64>().ok().filter(|a| (0.0..=1.0).contains(a)));
-                if !(value == "same" || value == "own" || matches!(alpha, Some(Some(_)))) {
-                    return Err(format!(
-                        "init {value:?} of {entry:?}: use same, own, or mix:α with α in [0, 1] (the Active's update-0 weights mixed with the learner's own)"
-                    ));
-                }
-                args.extend(["--init".to_owned(), value.to_owned()]);
+            "init" if regime.is_offline() => {
+                plan.init = Some(value.parse().map_err(|_| {
+                    format!("init {value:?} of {entry:?}: use same, own, or mix:α with α in [0, 1] (the Active's update-0 weights mixed with the learner's own)")
+                })?)
             }
-            "seed" if offline => {
+            "seed" if regime.is_offline() => {
                 if value != "active" {
                     return Err(format!("seed {value:?} of {entry:?}: use seed=active (the Active's seed; without it each learner draws its own)"));
                 }
-                active_seed = true;
+                plan.active_seed = true;
             }
             _ => {
                 return Err(format!(
@@ -171,10 +179,10 @@ pub fn parse_regime(entry: &str) -> Result<LearnerPlan, String> {
             }
         }
         let tag: String = value.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '_' }).collect();
-        id.push('-');
-        id.push_str(&tag);
+        plan.id.push('-');
+        plan.id.push_str(&tag);
     }
-    Ok(LearnerPlan { id, args, collects, live: regime.starts_with("tandem"), active_seed })
+    Ok(plan)
 }
 
 /// A study, loaded and checked.
@@ -530,8 +538,8 @@ impl Study {
     /// offline learners after them get them all (libtorch's OpenMP threads spin: two learners on
     /// the same cores slow each other down many times over).
     fn learners(&self, e: &Experiment, cores: &[usize], phase: Phase, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
-        let readers = e.learners.iter().filter(|l| l.args.iter().any(|a| a == "tandem_same_wm")).count();
-        let together = 1 + e.learners.iter().filter(|l| l.live).count();
+        let readers = e.learners.iter().filter(|l| l.regime == Regime::TandemSameWm).count();
+        let together = 1 + e.learners.iter().filter(|l| l.live()).count();
         let share = cores.len().div_ceil(together).max(1);
         let (mut previous, mut next_share, mut out) = (None::<String>, 0, Vec::new());
         // In the offline phase the online learners are done: the supervisor skips them.
@@ -539,13 +547,13 @@ impl Study {
         let ordered = e.learners_of(phase).filter(|l| l.online()).chain(e.learners_of(phase).filter(|l| !l.online()));
         for l in ordered {
             let mut head = strings(&["run", "--id", &l.id]);
-            head.extend(l.args.iter().cloned());
+            head.extend(l.args());
             let beside = l.online();
             if l.active_seed {
                 // The Active's seed is the experiment's (it is given none of its own).
                 head.extend(["--seed".to_owned(), e.seed.to_string()]);
             }
-            if l.id == "active" {
+            if l.regime == Regime::Active {
                 head.extend(["--max-env-steps".to_owned(), self.max_env_steps.to_string()]);
                 if readers > 0 {
                     // Tandem_sameWM takes the Active's world model after every update.
@@ -567,7 +575,7 @@ impl Study {
                 args: with(head),
                 cores: Some(mine),
                 ready: Ready::Started,
-                after: if l.live { Vec::new() } else { previous.replace(name).into_iter().collect() },
+                after: if l.live() { Vec::new() } else { previous.replace(name).into_iter().collect() },
                 finished_mark: Some(e.finished_mark(&l.id)),
                 finished_record: Some(serde_json::to_value(&self.budget)?),
             });
@@ -609,7 +617,7 @@ fn analysis(
 /// Actor `a0` (the Active's dataset; train and eval slots) and one per collecting Passive.
 fn actors(e: &Experiment, loaded: &proto::config::Config, phase: Phase, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
     let mut actors = vec![("a0".to_owned(), loaded.learner.dataset.clone(), loaded.learner.slots + loaded.learner.eval_slots)];
-    actors.extend(e.learners_of(phase).filter(|l| l.collects).map(|l| (format!("a-{}", l.id), l.id.clone(), loaded.learner.slots)));
+    actors.extend(e.learners_of(phase).filter(|l| l.collects()).map(|l| (format!("a-{}", l.id), l.id.clone(), loaded.learner.slots)));
     actors
         .into_iter()
         .map(|(id, dataset, slots)| {
@@ -852,13 +860,13 @@ mod tests {
     fn regimes_parse_into_learner_ids_and_arguments_and_bad_ones_say_what_is_allowed() {
         let p = parse_regime("passive,view=second_half,interact=ood:1.35").unwrap();
         assert_eq!(p.id, "passive-second_half-ood_1_35");
-        assert_eq!(p.args, ["--regime", "passive", "--view", "second_half", "--interact", "ood:1.35"]);
-        assert!(p.collects && !p.live);
+        assert_eq!(p.args(), ["--regime", "passive", "--view", "second_half", "--interact", "ood:1.35"]);
+        assert!(p.collects() && !p.live());
         let off = parse_regime("passive,interact=offline:1.02").unwrap();
-        assert_eq!((off.id.as_str(), off.collects), ("passive-offline_1_02", true));
-        assert_eq!(off.args, ["--regime", "passive", "--interact", "offline:1.02"]);
+        assert_eq!((off.id.as_str(), off.collects()), ("passive-offline_1_02", true));
+        assert_eq!(off.args(), ["--regime", "passive", "--interact", "offline:1.02"]);
         let t = parse_regime("tandem,init=same").unwrap();
-        assert_eq!((t.id.as_str(), t.live, t.collects), ("tandem-same", true, false));
+        assert_eq!((t.id.as_str(), t.live(), t.collects()), ("tandem-same", true, false));
         let m = parse_regime("passive,init=mix:0.1").unwrap();
         assert_eq!(m.id, "passive-mix_0_1");
         let c = parse_regime("tandem,init=mix:0,seed=active").unwrap();
@@ -866,14 +874,26 @@ mod tests {
         for bad in ["tandem,seed=7", "active,seed=active"] {
             assert!(parse_regime(bad).unwrap_err().contains("seed"), "{bad}");
         }
-        assert_eq!(m.args, ["--regime", "passive", "--init", "mix:0.1"]);
-        assert_eq!(parse_regime("active").unwrap().args, ["--regime", "active"]);
+        assert_eq!(m.args(), ["--regime", "passive", "--init", "mix:0.1"]);
+        assert_eq!(parse_regime("active").unwrap().args(), ["--regime", "active"]);
+        // What `learner run` accepts, a study accepts: ood:0 (a collection at every evaluation),
+        // a seeded uniform half, never.
+        let every = parse_regime("passive,interact=ood:0").unwrap();
+        assert_eq!((every.id.as_str(), every.collects()), ("passive-ood_0", true));
+        assert_eq!(every.args(), ["--regime", "passive", "--interact", "ood:0"]);
+        let seeded = parse_regime("passive,view=uniform_half:3").unwrap();
+        assert_eq!((seeded.id.as_str(), seeded.view.clone()), ("passive-uniform_half_3", Some(View::UniformHalf { seed: Some(3) })));
+        assert_eq!(seeded.args(), ["--regime", "passive", "--view", "uniform_half:3"]);
+        assert!(!parse_regime("passive,interact=never").unwrap().collects());
         for (bad, says) in [
-            ("pasive", "active, tandem"),
+            ("pasive", "active, passive, tandem"),
             ("active,init=same", "does not apply to active"),
             ("tandem,view=full", "does not apply to tandem"),
             ("passive,interact=fixed:0", "fixed:N"),
             ("passive,interact=offline:x", "offline:T"),
+            ("passive,interact=ood:-1", "T ≥ 0"),
+            ("passive,view=uniform_half:x", "uniform_half[:<seed>]"),
+            ("passive_same_wm,view=with_overlay:x", "not named"),
             ("passive,view=half", "second_half"),
             ("passive,view", "key=value"),
             ("passive,init=mix:2", "mix:α"),
@@ -927,6 +947,16 @@ seeds = [0, 1]
         assert!(!run.exists(), "{tag}: a refused study makes no folder");
         let _ = std::fs::remove_dir_all(file.parent().unwrap());
         err
+    }
+
+    #[test]
+    fn a_study_file_takes_what_learner_run_takes_ood_0_and_a_seeded_uniform_half_included() {
+        let (file, run) =
+            study_file("typed", |t| t.replace(r#"["active", "passive"]"#, r#"["active", "passive,interact=ood:0", "passive,view=uniform_half:3"]"#));
+        let study = load(&file, Some(run)).unwrap();
+        let ids: Vec<&str> = study.experiments[0].learners.iter().map(|l| l.id.as_str()).collect();
+        assert_eq!(ids, ["active", "passive-ood_0", "passive-uniform_half_3"]);
+        let _ = std::fs::remove_dir_all(file.parent().unwrap());
     }
 
     #[test]

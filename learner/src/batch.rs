@@ -14,6 +14,7 @@ use std::time::Duration;
 
 use proto::control::{self, ActionSpec, BatchMode, BatchRequest, ErrorCode, ObsSpec, Reply, Request};
 use proto::names::services;
+use proto::regime::View;
 use proto::transport::{ControlClient, StreamOptions, StreamReader, Transport, TransportError};
 use proto::wire::{self, BatchView};
 use tch::{Device, Kind, Tensor};
@@ -103,7 +104,7 @@ impl BatchClient {
         &mut self,
         transport: &Transport,
         dataset: &str,
-        view: &str,
+        view: &View,
         mode: BatchMode,
         (batch_size, batch_length): (u32, u32),
         timeout_ms: u64,
@@ -115,7 +116,7 @@ impl BatchClient {
         let request = Request::Batch(BatchRequest {
             learner: self.learner.clone(),
             dataset: dataset.to_owned(),
-            view: view.to_owned(),
+            view: view.clone(),
             mode,
             batch_size,
             batch_length,

@@ -139,7 +139,7 @@ pub struct LeaseClient {
     last_heartbeat: Instant,
     payload: Vec<u8>,
     /// Recorded in the metadata of the datasets our train leases store into.
-    regime: Option<String>,
+    regime: Option<proto::regime::Regime>,
     /// [`proto::names::run_dir_identity`] of the learner's run folder, sent with each request.
     run_dir: String,
     /// Steps read while ending leases (a heartbeat drains the streams before it drops a lease,
@@ -207,8 +207,8 @@ impl LeaseClient {
     }
 
     /// Names the learner's regime (`active`, …) in its lease requests.
-    pub fn set_regime(&mut self, regime: &str) {
-        self.regime = Some(regime.to_owned());
+    pub fn set_regime(&mut self, regime: proto::regime::Regime) {
+        self.regime = Some(regime);
     }
 
     fn call(&mut self, transport: &Transport, request: &Request) -> Result<Reply, LeaseError> {
@@ -246,7 +246,7 @@ impl LeaseClient {
             mode: mode.clone(),
             amount,
             seed,
-            regime: self.regime.clone(),
+            regime: self.regime,
             start,
             instance: proto::transport::process_instance(),
             run_dir: self.run_dir.clone(),

@@ -6,7 +6,10 @@
 //! for anything malformed; it never panics.
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
+use crate::regime::{Regime, View};
 use crate::wire::DecodeError;
+
+pub use crate::spec::{ActionSpec, ObsSpec};
 
 /// Bumped when a message changes incompatibly.
 pub const CONTROL_VERSION: u16 = 1;
@@ -118,69 +121,6 @@ impl Reply {
     }
 }
 
-/// Observation layout of an env.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum ObsSpec {
-    /// f32 vector of this length (`proprio`).
-    Vector { dim: u32 },
-    /// u8 image of height × width × channels (`vision`).
-    Image { height: u32, width: u32, channels: u32 },
-}
-
-impl ObsSpec {
-    /// How a step record carries the observation.
-    pub fn kind(&self) -> crate::wire::ObsKind {
-        match self {
-            ObsSpec::Vector { .. } => crate::wire::ObsKind::F32Vector,
-            ObsSpec::Image { .. } => crate::wire::ObsKind::U8Image,
-        }
-    }
-
-    /// Bytes of one observation in a step record (4 per vector value, 1 per pixel channel).
-    pub fn bytes(&self) -> u32 {
-        match *self {
-            ObsSpec::Vector { dim } => 4 * dim,
-            ObsSpec::Image { height, width, channels } => height * width * channels,
-        }
-    }
-}
-
-/// Action layout of an env.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum ActionSpec {
-    Discrete { n: u32 },
-    Continuous { dim: u32, low: f32, high: f32 },
-}
-
-impl ActionSpec {
-    /// How a step or action record carries the action.
-    pub fn kind(&self) -> crate::wire::ActionKind {
-        match self {
-            ActionSpec::Discrete { .. } => crate::wire::ActionKind::Discrete,
-            ActionSpec::Continuous { .. } => crate::wire::ActionKind::Continuous,
-        }
-    }
-
-    /// f32 values of one action: 1 (the index) for a discrete action, `dim` for a continuous one.
-    pub fn values(&self) -> u32 {
-        match *self {
-            ActionSpec::Discrete { .. } => 1,
-            ActionSpec::Continuous { dim, .. } => dim,
-        }
-    }
-
-    /// A uniformly random action, into `out`: an index in `0..n`, or each of `dim` values uniform
-    /// in `[low, high)`. The one random policy of the project (`actor run`, `actor rollout`,
-    /// `learner act --random`).
-    pub fn random(&self, rng: &mut crate::rng::SplitMix64, out: &mut Vec<f32>) {
-        out.clear();
-        match *self {
-            ActionSpec::Discrete { n } => out.push(rng.below(n as usize) as f32),
-            ActionSpec::Continuous { dim, low, high } => out.extend((0..dim).map(|_| low + (high - low) * rng.unit_f32())),
-        }
-    }
-}
-
 /// An actor's announcement of itself.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActorRegistration {
@@ -230,10 +170,10 @@ pub struct LeaseRequest {
     pub amount: LeaseAmount,
     /// Seed for the slots' resets.
     pub seed: u64,
-    /// The learner's regime (`active`, `passive`, …), recorded in the metadata of the dataset a
-    /// train lease stores into.
+    /// The learner's regime, recorded in the metadata of the dataset a train lease stores into
+    /// (on the wire its name: `active`, `passive`, …).
     #[serde(default)]
-    pub regime: Option<String>,
+    pub regime: Option<Regime>,
     /// A DMC start state (the JSON of an `actor replay` state file): each slot's first episode
     /// starts there instead of at a reset drawn from the seed (`learner analyze --start`).
     #[serde(default)]
@@ -300,8 +240,9 @@ pub enum BatchMode {
 pub struct BatchRequest {
     pub learner: String,
     pub dataset: String,
-    /// `full`, `first_half`, `second_half`, `uniform_half` or `with_overlay`.
-    pub view: String,
+    /// Which stored steps the batch is drawn from (on the wire its name: `full`, `second_half`,
+    /// `uniform_half:3`, `with_overlay:<dataset>`, …).
+    pub view: View,
     pub mode: BatchMode,
     pub batch_size: u32,
     pub batch_length: u32,
@@ -419,7 +360,7 @@ mod tests {
             mode: LeaseMode::Train { dataset: "active".into() },
             amount: LeaseAmount::Steps(5000),
             seed: 3,
-            regime: Some("active".into()),
+            regime: Some(Regime::Active),
             start: None,
             instance: 9,
             run_dir: "/runs/a".into(),
@@ -439,6 +380,56 @@ mod tests {
         let bytes = rmp_serde::to_vec_named(&Old { version: 0, id: 1, body: Request::Ping }).unwrap();
         let err = decode::<Request>(&bytes).unwrap_err();
         assert!(matches!(err, DecodeError::UnsupportedVersion { found: 0, .. }), "{err}");
+    }
+
+    /// A batch request as a client of another language sends it: the view is a string.
+    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    enum ForeignRequest {
+        Batch { learner: String, dataset: String, view: String, mode: BatchMode, batch_size: u32, batch_length: u32, timeout_ms: u64 },
+    }
+
+    #[test]
+    fn a_view_and_a_regime_travel_as_their_names_and_a_name_that_is_neither_fails_to_decode_naming_it() {
+        let batch = |view: View| {
+            Request::Batch(BatchRequest {
+                learner: "l".into(),
+                dataset: "d".into(),
+                view,
+                mode: BatchMode::Sample,
+                batch_size: 2,
+                batch_length: 4,
+                timeout_ms: 0,
+            })
+        };
+        let foreign: Envelope<ForeignRequest> = decode(&encode(1, &batch(View::UniformHalf { seed: Some(3) }))).unwrap();
+        let ForeignRequest::Batch { view, .. } = &foreign.body;
+        assert_eq!(view, "uniform_half:3");
+        let back: Envelope<Request> = decode(&encode(1, &foreign.body)).unwrap();
+        assert_eq!(back.body, batch(View::UniformHalf { seed: Some(3) }));
+
+        let bad = ForeignRequest::Batch {
+            learner: "l".into(),
+            dataset: "d".into(),
+            view: "no_such_view".into(),
+            mode: BatchMode::Sample,
+            batch_size: 2,
+            batch_length: 4,
+            timeout_ms: 0,
+        };
+        let err = decode::<Request>(&encode(1, &bad)).unwrap_err().to_string();
+        assert!(err.contains("no_such_view") && err.contains("uniform_half") && err.contains("with_overlay"), "{err}");
+
+        #[derive(Serialize)]
+        struct ForeignRegime {
+            regime: &'static str,
+        }
+        #[derive(Debug, Deserialize)]
+        struct Typed {
+            regime: Regime,
+        }
+        let typed: Typed = rmp_serde::from_slice(&rmp_serde::to_vec_named(&ForeignRegime { regime: "tandem_same_wm" }).unwrap()).unwrap();
+        assert_eq!(typed.regime, Regime::TandemSameWm);
+        assert!(rmp_serde::from_slice::<Typed>(&rmp_serde::to_vec_named(&ForeignRegime { regime: "pasive" }).unwrap()).is_err());
     }
 
     #[test]

@@ -89,7 +89,7 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
                     mode: LeaseMode::Train { dataset: "d".into() },
                     amount: LeaseAmount::Episodes(4),
                     seed: 1,
-                    regime: Some("active".into()),
+                    regime: Some(crate::regime::Regime::Active),
                     start: None,
                     instance: 1,
                     run_dir: "/runs/a".into(),
@@ -114,7 +114,7 @@ fn seeds(decoder: Decoder, rng: &mut Rng) -> Vec<Vec<u8>> {
                 &Request::Batch(BatchRequest {
                     learner: "l".into(),
                     dataset: "d".into(),
-                    view: "full".into(),
+                    view: crate::regime::View::Full,
                     mode: BatchMode::Replay { recording: "r".into(), index: 5 },
                     batch_size: 16,
                     batch_length: 64,

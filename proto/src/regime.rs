@@ -1,7 +1,7 @@
 //! The vocabulary of training regimes that every process shares: which agent a learner is
-//! ([`Regime`]), when an offline agent may collect data of its own ([`Interaction`]), which stored
-//! steps its batches come from ([`View`]) and how updates are paced against env steps
-//! ([`TrainRatio`]: the buffer-server's limiter and the learners' clocks are this one rule).
+//! ([`Regime`]), how an offline one starts ([`Init`]), when it may collect data of its own
+//! ([`Interaction`]), which stored steps its batches come from ([`View`]) and how updates are
+//! paced against env steps ([`TrainRatio`]: the buffer-server's limiter and the learners' clocks are this one rule).
 use std::fmt;
 use std::str::FromStr;
 
@@ -121,6 +121,50 @@ impl fmt::Display for Interaction {
     }
 }
 
+/// An offline learner's initial weights (`--init`): its own (`own`, seeded with its own seed), the
+/// Active's update-0 weights (`same` = `mix:0`), or the paper's mix `(1 − α)·Active + α·own`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    Own,
+    Mix(f64),
+}
+
+impl Init {
+    /// Whether the Active's update-0 weights take part.
+    pub fn uses_active(self) -> bool {
+        !matches!(self, Init::Own | Init::Mix(1.0))
+    }
+}
+
+impl FromStr for Init {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("--init {s:?}: expected own, same, or mix:α with α in [0, 1] (mix:0 = same, mix:1 = own)");
+        match s {
+            "own" => Ok(Init::Own),
+            "same" => Ok(Init::Mix(0.0)),
+            _ => {
+                let alpha: f64 = s.strip_prefix("mix:").ok_or_else(bad)?.parse().map_err(|_| bad())?;
+                if !(0.0..=1.0).contains(&alpha) {
+                    return Err(bad());
+                }
+                Ok(if alpha == 1.0 { Init::Own } else { Init::Mix(alpha) })
+            }
+        }
+    }
+}
+
+impl fmt::Display for Init {
+    /// The spelling [`Init::from_str`] reads back: `own`, `same` (`mix:0`) or `mix:α`.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Init::Own => f.write_str("own"),
+            Init::Mix(alpha) if *alpha == 0.0 => f.write_str("same"),
+            Init::Mix(alpha) => write!(f, "mix:{alpha}"),
+        }
+    }
+}
+
 /// Bit 31 of a batch's `stream` key: the row's window lies in the overlay dataset of a
 /// `with_overlay` view (the rest of the key is the stream's index in its dataset).
 pub const OVERLAY_STREAM_BIT: u32 = 1 << 31;
@@ -131,7 +175,11 @@ pub const VIEW_NAMES: &str = "full, first_half, second_half, uniform_half[:<seed
 /// Which stored steps of a dataset batches are drawn from (the buffer-server's `views`
 /// documents each; the paper's names: `second_half` "expert", `first_half` "suboptimal",
 /// `uniform_half` "mixed").
+///
+/// On the wire and in files it is its name ([`View::parse`] / `Display`): a name that is not a
+/// view fails to decode, naming itself and the views there are.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(into = "String", try_from = "String")]
 pub enum View {
     Full,
     FirstHalf,
@@ -176,6 +224,19 @@ impl FromStr for View {
     type Err = UnknownName;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         View::parse(s).ok_or_else(|| UnknownName { what: "view", given: s.to_owned(), allowed: VIEW_NAMES.into() })
+    }
+}
+
+impl From<View> for String {
+    fn from(view: View) -> String {
+        view.to_string()
+    }
+}
+
+impl TryFrom<String> for View {
+    type Error = UnknownName;
+    fn try_from(name: String) -> Result<Self, Self::Error> {
+        name.parse()
     }
 }
 
@@ -242,6 +303,20 @@ impl TrainRatio {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_init_interaction_and_view_reads_back_what_it_writes() {
+        for init in [Init::Own, Init::Mix(0.0), Init::Mix(0.25)] {
+            assert_eq!(init.to_string().parse::<Init>(), Ok(init), "{init}");
+        }
+        assert_eq!((Init::Mix(0.0).to_string(), Init::Mix(0.25).to_string()), ("same".to_owned(), "mix:0.25".to_owned()));
+        for i in ["never", "fixed:4000", "ood:0", "ood:1.35", "ood:inf", "offline:1.02"] {
+            assert_eq!(i.parse::<Interaction>().unwrap().to_string(), i);
+        }
+        for v in ["full", "first_half", "second_half", "uniform_half", "uniform_half:3", "with_overlay:passive-ood_0"] {
+            assert_eq!(v.parse::<View>().unwrap().to_string(), v);
+        }
+    }
 
     #[test]
     fn regimes_views_and_interactions_round_trip_through_their_names() {

@@ -125,9 +125,14 @@ fn two_learners_sampling_the_same_data_get_different_but_valid_batches() {
 #[test]
 fn an_unknown_view_or_dataset_is_refused_by_name_and_the_server_keeps_serving() {
     let exp = WithData::new("badbatch");
+    // A view that is none is refused before it is sent by our clients (the view is a type on the
+    // wire), and by the server, naming it, when a client in another language sends one.
     let out = exp.learner("x", "no_such_view", "sample", 1).finish(Duration::from_secs(60));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("UnknownView") && err.contains("no_such_view"), "{err}");
+    assert!(!out.status.success() && err.contains("no_such_view") && err.contains("is not known"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["control", &exp.ns, "bad-view"]).output().unwrap();
+    let reply = last_json("bad-view", &out)["reply"].as_str().unwrap().to_owned();
+    assert!(reply.contains("Malformed") && reply.contains("no_such_view") && reply.contains("uniform_half"), "{reply}");
     let out =
         Command::new(env!("CARGO_BIN_EXE_stream-peer")).args(["batch", &exp.ns, "y", "no_such_dataset", "full", "sample", "1", "4", "16"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

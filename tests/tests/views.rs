@@ -136,7 +136,7 @@ fn with_overlay_pools_two_datasets_without_crossing_and_unfit_overlays_or_views_
     let err = exp.refused("b", "pipeline", "with_overlay:other");
     assert!(err.contains("UnknownDataset") && err.contains("other") && err.contains("minatar/breakout") && err.contains("passive"), "{err}");
     let err = exp.refused("c", "pipeline", "no_such_view");
-    assert!(err.contains("UnknownView") && err.contains("no_such_view") && err.contains("uniform_half") && err.contains("with_overlay"), "{err}");
+    assert!(err.contains("is not known") && err.contains("no_such_view") && err.contains("uniform_half") && err.contains("with_overlay"), "{err}");
     // The server keeps serving everyone else.
     exp.batches("d", "passive", "with_overlay:pipeline", "sample", 2);
 }

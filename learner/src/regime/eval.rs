@@ -10,6 +10,7 @@ use std::collections::BTreeMap;
 
 use proto::config::Config;
 use proto::control::BatchMode;
+use proto::regime::View;
 use proto::transport::Transport;
 
 use crate::agent::Agent;
@@ -65,7 +66,7 @@ impl Evaluator {
     }
 
     /// Scores the finished evaluation `e`; the training-data windows come from `dataset`/`view`.
-    pub fn score(&mut self, transport: &Transport, agent: &Agent, e: &Lockstep, dataset: &str, view: &str) -> anyhow::Result<EvalReport> {
+    pub fn score(&mut self, transport: &Transport, agent: &Agent, e: &Lockstep, dataset: &str, view: &View) -> anyhow::Result<EvalReport> {
         let rets: Vec<f64> = e.finished.iter().map(|f| f.ret).collect();
         let lens: Vec<f64> = e.finished.iter().map(|f| f.len as f64).collect();
         let (return_mean, return_std) = crate::episodes::mean_std(&rets);
@@ -107,7 +108,7 @@ impl Evaluator {
     /// The imagination OOD ratio on one replay batch from `dataset`/`view` (no env interaction):
     /// at least 16 rows of at least 4H steps (3 starts a row), at least the training batch's shape;
     /// `None`, with a warning, when the view holds no such window yet.
-    pub fn imagination(&mut self, transport: &Transport, agent: &Agent, dataset: &str, view: &str) -> Option<ImaginationReport> {
+    pub fn imagination(&mut self, transport: &Transport, agent: &Agent, dataset: &str, view: &View) -> Option<ImaginationReport> {
         let t0 = std::time::Instant::now();
         let shape = (self.info.batch_size.max(16), self.info.batch_length.max(4 * self.imag_length));
         let fetched = self.reference.fetch(transport, dataset, view, BatchMode::Sample, shape, 0, &self.info.obs, &self.info.action, agent.config().device);
@@ -120,7 +121,7 @@ impl Evaluator {
             // The cost of a check: the batch's fetch as well as the measurement.
             Ok(r) => Some(ImaginationReport { seconds: t0.elapsed().as_secs_f64(), ..r }),
             Err(e) => {
-                tracing::warn!(error = %e, dataset, view, "no imagination OOD ratio");
+                tracing::warn!(error = %e, dataset, %view, "no imagination OOD ratio");
                 None
             }
         }
@@ -128,7 +129,7 @@ impl Evaluator {
 
     /// The world-model loss on `rows` training windows of `length` steps (none if the view holds
     /// no such window yet, with a warning: the OOD ratio is then missing from the line).
-    fn train_loss(&mut self, transport: &Transport, agent: &Agent, dataset: &str, view: &str, rows: u32, length: u32) -> BTreeMap<String, f64> {
+    fn train_loss(&mut self, transport: &Transport, agent: &Agent, dataset: &str, view: &View, rows: u32, length: u32) -> BTreeMap<String, f64> {
         if rows == 0 || length < 2 {
             return BTreeMap::new();
         }
@@ -144,7 +145,7 @@ impl Evaluator {
             },
             Ok(None) => BTreeMap::new(),
             Err(e) => {
-                tracing::warn!(error = %e, dataset, view, rows, length, "no training windows for the OOD ratio");
+                tracing::warn!(error = %e, dataset, %view, rows, length, "no training windows for the OOD ratio");
                 BTreeMap::new()
             }
         }

@@ -87,38 +87,7 @@ struct PendingEval {
     next_try: Instant,
 }
 
-/// An offline learner's initial weights (`--init`): its own (`own`, seeded with its own seed), the
-/// Active's update-0 weights (`same` = `mix:0`), or the paper's mix `(1 − α)·Active + α·own`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Init {
-    Own,
-    Mix(f64),
-}
-
-impl Init {
-    /// Whether the Active's update-0 weights take part.
-    pub fn uses_active(self) -> bool {
-        !matches!(self, Init::Own | Init::Mix(1.0))
-    }
-}
-
-impl std::str::FromStr for Init {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        let bad = || format!("--init {s:?}: expected own, same, or mix:α with α in [0, 1] (mix:0 = same, mix:1 = own)");
-        match s {
-            "own" => Ok(Init::Own),
-            "same" => Ok(Init::Mix(0.0)),
-            _ => {
-                let alpha: f64 = s.strip_prefix("mix:").ok_or_else(bad)?.parse().map_err(|_| bad())?;
-                if !(0.0..=1.0).contains(&alpha) {
-                    return Err(bad());
-                }
-                Ok(if alpha == 1.0 { Init::Own } else { Init::Mix(alpha) })
-            }
-        }
-    }
-}
+pub use proto::regime::Init;
 
 /// The side file of a learner's checkpoint with its [`RunState`].
 const RUN_STATE: &str = "run_state.json";
@@ -297,7 +266,7 @@ impl<'a> Run<'a> {
         let transport = Transport::open(&ns, &services::learner_process(id))?;
         let folder = Folder::new(config.experiment.run_dir.join(id));
         let mut leases = LeaseClient::new(&transport, id, &config.experiment.run_dir)?;
-        leases.set_regime(opts.regime.as_str());
+        leases.set_regime(opts.regime);
         let heartbeats = HeartbeatThread::spawn(&ns, id);
         let (parts, train_held) = Self::parts(config, id, &opts, &transport, &mut leases)?;
         let resume_from = resume_point(&folder, id, &parts)?;

@@ -45,11 +45,11 @@ pub struct Diverged {
 impl BatchSource {
     /// The dataset and view the agent samples from now, as the server names them (also the
     /// training data of the OOD ratio's reference loss).
-    pub fn view(&self) -> (String, String) {
+    pub fn view(&self) -> (String, View) {
         match self {
-            BatchSource::Record { dataset, .. } | BatchSource::Replay { dataset, .. } => (dataset.clone(), View::Full.to_string()),
-            BatchSource::Sample { dataset, view, overlay: None } => (dataset.clone(), view.to_string()),
-            BatchSource::Sample { dataset, overlay: Some(o), .. } => (dataset.clone(), View::WithOverlay { overlay: o.clone() }.to_string()),
+            BatchSource::Record { dataset, .. } | BatchSource::Replay { dataset, .. } => (dataset.clone(), View::Full),
+            BatchSource::Sample { dataset, view, overlay: None } => (dataset.clone(), view.clone()),
+            BatchSource::Sample { dataset, overlay: Some(o), .. } => (dataset.clone(), View::WithOverlay { overlay: o.clone() }),
         }
     }
 

@@ -158,6 +158,23 @@ fn control(ns: &Namespace, args: &[String]) -> anyhow::Result<()> {
             rmp_serde::to_vec_named(&Old { version: 0, id: 9, body: proto::control::Request::Ping })?
         }
         "ping" => proto::control::encode(1, &proto::control::Request::Ping),
+        // A batch request as a client in another language could send it: a view that is none.
+        "bad-view" => {
+            #[derive(serde::Serialize)]
+            enum Foreign {
+                Batch { learner: String, dataset: String, view: String, mode: proto::control::BatchMode, batch_size: u32, batch_length: u32, timeout_ms: u64 },
+            }
+            let body = Foreign::Batch {
+                learner: "foreign".into(),
+                dataset: "pipeline".into(),
+                view: "no_such_view".into(),
+                mode: proto::control::BatchMode::Sample,
+                batch_size: 4,
+                batch_length: 16,
+                timeout_ms: 0,
+            };
+            proto::control::encode(1, &body)
+        }
         other => anyhow::bail!("unknown control case {other:?}"),
     };
     let reply = client.call(&transport, &body, Duration::from_secs(30))?;
@@ -184,7 +201,8 @@ fn hold_requests(ns: &Namespace, args: &[String]) -> anyhow::Result<()> {
 fn batch(ns: &Namespace, args: &[String]) -> anyhow::Result<()> {
     use proto::control::{BatchMode, BatchRequest, Reply, Request};
     use proto::wire::{batch_hash, BatchView, BATCH_META_BYTES, HASH_START};
-    let (learner, dataset, view, mode) = (&args[2], &args[3], &args[4], &args[5]);
+    let (learner, dataset, mode) = (&args[2], &args[3], &args[5]);
+    let view: proto::regime::View = args[4].parse()?;
     let count: u64 = args[6].parse()?;
     let (b, t): (u32, u32) = (args[7].parse()?, args[8].parse()?);
     let timeout_ms: u64 = args.get(9).map(|a| a.parse()).transpose()?.unwrap_or(30_000);
