@@ -123,7 +123,7 @@ fn a_bad_study_file_is_refused_before_anything_starts_naming_the_file_and_the_al
     let same = |t: String| t;
     type Case<'a> = (&'a str, &'a str, &'a str, &'a dyn Fn(String) -> String, Vec<&'a str>);
     let cases: [Case; 9] = [
-        ("regime", r#"["active", "pasive"]"#, r#"["toy/corridor"]"#, &same, vec!["pasive", "active, tandem, tandem_same_wm, passive, passive_same_wm"]),
+        ("regime", r#"["active", "pasive"]"#, r#"["toy/corridor"]"#, &same, vec!["pasive", "active, passive, tandem, passive_same_wm, tandem_same_wm"]),
         ("task", r#"["active"]"#, r#"["dmc/cheetah_fly"]"#, &same, vec!["dmc/cheetah_fly", "dmc/cheetah_run"]),
         ("option", r#"["active", "passive,interact=ood:x"]"#, r#"["toy/corridor"]"#, &same, vec!["ood:x", "ood:T"]),
         ("order", r#"["passive", "active"]"#, r#"["toy/corridor"]"#, &same, vec!["first regime is `active`"]),
