@@ -324,7 +324,7 @@ pub(crate) fn connect<'a>(
     let obs_spec = slots[0].env.obs_spec();
     let action_spec = slots[0].env.action_spec();
     metrics.slots.set(slots.len() as i64);
-    let max_payload = wire::max_step_payload(&obs_spec, action_spec.values());
+    let max_payload = wire::max_step_payload(obs_spec.bytes(), action_spec.values());
     let steps_service = ns.service(&services::actor_steps(actor_id));
     let writer = StreamWriter::create(transport, &steps_service, StreamOptions { max_payload, ..StreamOptions::default() })?;
     // A server that is gone is noticed within a second, not at the end of a call's timeout.
@@ -349,6 +349,23 @@ pub(crate) fn connect<'a>(
         slot.stream.first_seq = seq;
     }
     Ok(link)
+}
+
+impl Slot {
+    /// Counts a step's success, for envs that report one, into the episode and `metrics`.
+    pub(crate) fn count_success(&mut self, metrics: &ActorMetrics) {
+        if self.env.success() == Some(true) {
+            metrics.success_steps.inc();
+            self.episode_success = true;
+        }
+    }
+
+    /// Counts a finished episode's success into `metrics` and clears it.
+    pub(crate) fn end_episode(&mut self, metrics: &ActorMetrics) {
+        if std::mem::take(&mut self.episode_success) {
+            metrics.successful_episodes.inc();
+        }
+    }
 }
 
 #[cfg(test)]
@@ -390,5 +407,69 @@ mod tests {
         let (bad, published) = sanitize(&mut step, &pixels, ObsKind::U8Image, &mut repaired);
         assert!(!bad);
         assert_eq!(published, &pixels[..]);
+    }
+}
+
+#[cfg(test)]
+mod success_tests {
+    use std::collections::VecDeque;
+
+    use proto::control::{ActionSpec, ObsSpec};
+    use proto::rng::SplitMix64;
+
+    use super::*;
+    use crate::env::{Env, Observation, Step};
+
+    /// An env whose steps succeed where `plan` says so (`None`: no success criterion).
+    struct Planned {
+        plan: Vec<Option<bool>>,
+        t: usize,
+    }
+
+    impl Env for Planned {
+        fn obs_spec(&self) -> ObsSpec {
+            ObsSpec::Vector { dim: 1 }
+        }
+        fn action_spec(&self) -> ActionSpec {
+            ActionSpec::Discrete { n: 1 }
+        }
+        fn reset(&mut self, _seed: u64) -> Step {
+            Step { obs: Observation::Vector(vec![0.0]), reward: 0.0, discount: 1.0, is_first: true, is_last: false, is_terminal: false }
+        }
+        fn step(&mut self, _action: &[f32]) -> Step {
+            self.t += 1;
+            Step { obs: Observation::Vector(vec![0.0]), reward: 0.0, discount: 1.0, is_first: false, is_last: false, is_terminal: false }
+        }
+        fn success(&self) -> Option<bool> {
+            self.plan[self.t]
+        }
+    }
+
+    fn slot(plan: Vec<Option<bool>>) -> Slot {
+        let stream = SlotStream { seq: 0, first_seq: 0, retained: VecDeque::new(), episode: 0, step_in_episode: 0 };
+        Slot { env: Box::new(Planned { plan, t: 0 }), rng: SplitMix64::new(0), episode_return: 0.0, episode_success: false, stream }
+    }
+
+    /// Steps the slot through its plan, ending an episode after each of `ends`' steps.
+    fn play(metrics: &ActorMetrics, slot: &mut Slot, steps: usize, ends: &[usize]) {
+        for t in 1..=steps {
+            slot.env.step(&[0.0]);
+            slot.count_success(metrics);
+            if ends.contains(&t) {
+                slot.end_episode(metrics);
+            }
+        }
+    }
+
+    #[test]
+    fn successful_steps_and_episodes_are_counted_once_each_and_envs_without_success_count_none() {
+        let m = ActorMetrics::new();
+        // Episode 1 (steps 1-3) succeeds twice, episode 2 (steps 4-5) never, episode 3 (step 6) once.
+        let mut s = slot(vec![None, Some(false), Some(true), Some(true), Some(false), Some(false), Some(true)]);
+        play(&m, &mut s, 6, &[3, 5, 6]);
+        assert_eq!((m.success_steps.get(), m.successful_episodes.get()), (3, 2));
+        let mut none = slot(vec![None; 4]);
+        play(&m, &mut none, 3, &[3]);
+        assert_eq!((m.success_steps.get(), m.successful_episodes.get()), (3, 2), "no success criterion, nothing counted");
     }
 }

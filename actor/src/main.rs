@@ -52,9 +52,6 @@ enum Command {
         /// Render preset of vision frames: paper (dm_control's visuals) or fast.
         #[arg(long, default_value = "fast")]
         render: proto::config::RenderPreset,
-        /// Print JSON (the only format).
-        #[arg(long)]
-        json: bool,
     },
     /// Measure env steps per second (and, for simulated envs, the bare simulator loop) as JSON.
     Bench {
@@ -72,9 +69,6 @@ enum Command {
         /// Render preset of vision frames: paper (dm_control's visuals) or fast.
         #[arg(long, default_value = "fast")]
         render: proto::config::RenderPreset,
-        /// Print JSON (the only format).
-        #[arg(long)]
-        json: bool,
     },
     /// Check the native libraries: prints MuJoCo's version and a free-fall self-check as JSON.
     Doctor,
@@ -134,12 +128,12 @@ fn main() -> anyhow::Result<()> {
             let summary = actor::serve::serve(&config, &id, &dataset, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Rollout { env, obs, policy, episodes, seed, render, json: _ } => {
+        Command::Rollout { env, obs, policy, episodes, seed, render } => {
             anyhow::ensure!(policy == "random", "unknown policy {policy:?}: only `random` is available");
             let summary = actor::rollout::rollout(&env, obs.into(), render, episodes, seed)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Bench { env, obs, steps, rounds, render, json: _ } => {
+        Command::Bench { env, obs, steps, rounds, render } => {
             let steps = steps.unwrap_or(if env.starts_with("minatar/") { 1_000_000 } else { 20_000 });
             let report = actor::rollout::bench(&env, obs.into(), render, steps, rounds as usize, 0)?;
             println!("{}", serde_json::to_string(&report)?);

@@ -88,12 +88,12 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
             let extra = if failed { step_flags::ENV_FAILURE } else { 0 } | step_flags::of_success(step.success);
             slot.episode_return += step.reward as f64;
             link.publish(&mut slot.stream, Outgoing { slot: i as u32, step: &step, obs, action: act, lease_id: 0, flags: extra })?;
-            metrics.count_success(slot);
+            slot.count_success(metrics);
             if step.is_last {
                 returns.push(slot.episode_return);
                 slot.stream.episode += 1;
                 metrics.episodes.inc();
-                metrics.end_episode(slot);
+                slot.end_episode(metrics);
                 pending_reset[i] = true;
             }
         }

@@ -523,7 +523,7 @@ impl Slots<'_> {
         let flags = if run.eval { step_flags::EVAL } else { 0 } | if failed { step_flags::ENV_FAILURE } else { 0 } | step_flags::of_success(step.success);
         let out = Outgoing { slot: i as u32, step: &step, obs, action: &self.zero_action, lease_id: run.lease_id, flags };
         let seq = self.link.publish(&mut slot.stream, out)?;
-        self.metrics.count_success(slot);
+        slot.count_success(self.metrics);
         count(&mut self.summary, run.eval);
         if failed {
             end_failed(i, slot, run, self.metrics);
@@ -573,7 +573,7 @@ impl Slots<'_> {
         slot.episode_return += step.reward as f64;
         let out = Outgoing { slot: i as u32, step: &step, obs, action: &self.action, lease_id: run.lease_id, flags };
         let seq = self.link.publish(&mut slot.stream, out)?;
-        self.metrics.count_success(slot);
+        slot.count_success(self.metrics);
         count(&mut self.summary, run.eval);
         if failed {
             end_failed(i, slot, run, self.metrics);
@@ -583,7 +583,7 @@ impl Slots<'_> {
             slot.stream.episode += 1;
             self.summary.episodes += 1;
             self.metrics.episodes.inc();
-            self.metrics.end_episode(slot);
+            slot.end_episode(self.metrics);
             run.needs_reset = true;
         }
         if amount_done {

@@ -71,7 +71,7 @@ fn step_into_gives_the_bytes_of_step_s_observation_on_every_task() {
 #[test]
 fn without_dm_control_the_error_names_the_path_and_the_bootstrap() {
     let out = Command::new(env!("CARGO_BIN_EXE_actor"))
-        .args(["rollout", "--env", "dmc/cheetah_run", "--episodes", "1", "--json"])
+        .args(["rollout", "--env", "dmc/cheetah_run", "--episodes", "1"])
         .env("TANDEM_DM_CONTROL", "/nonexistent/dm_control")
         .output()
         .unwrap();
@@ -82,7 +82,7 @@ fn without_dm_control_the_error_names_the_path_and_the_bootstrap() {
 
 #[test]
 fn a_rollout_of_zero_episodes_is_refused_naming_the_flag() {
-    let out = Command::new(env!("CARGO_BIN_EXE_actor")).args(["rollout", "--env", "toy/corridor", "--episodes", "0", "--json"]).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_actor")).args(["rollout", "--env", "toy/corridor", "--episodes", "0"]).output().unwrap();
     assert!(!out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--episodes") && err.contains('0'), "{err}");

@@ -184,8 +184,7 @@ fn make_gives_64_by_64_rgb_frames_with_the_default_fast_preset() {
 fn mujoco_warnings_go_to_the_log_not_to_a_file_in_the_working_directory() {
     // cheetah.xml's deprecated `settotalmass` makes MuJoCo warn while loading it.
     let dir = scratch("log");
-    let run =
-        Command::new(env!("CARGO_BIN_EXE_actor")).args(["bench", "--env", "dmc/cheetah_run", "--steps", "1", "--json"]).current_dir(&dir).output().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_actor")).args(["bench", "--env", "dmc/cheetah_run", "--steps", "1"]).current_dir(&dir).output().unwrap();
     assert!(run.status.success(), "actor bench failed:\n{}", String::from_utf8_lossy(&run.stderr));
     let stdout = String::from_utf8_lossy(&run.stdout);
     assert!(!dir.join("MUJOCO_LOG.TXT").exists(), "MuJoCo wrote {}", dir.join("MUJOCO_LOG.TXT").display());

@@ -6,6 +6,7 @@
 //! - [`batch`]: cutting a batch straight into its shared-memory slice.
 //! - [`recording`]: batch recordings for Tandem replay.
 //! - [`store`]: append-only segment files of checksummed chunks.
+//! - [`record`]: where a stored record lies (`FrameLoc`, `WrittenRecord`).
 //! - [`segment_index`]: the persisted index of each closed segment, so opening reads no segment twice.
 //! - [`sampler`]: uniform windows over the stored streams, and the train-ratio limiter.
 //! - [`views`]: which stored steps a view (full, halves, uniform_half, with_overlay) and the capacity let batches use.
@@ -20,6 +21,7 @@ pub mod leases;
 pub mod metrics;
 pub mod minari;
 pub mod npz;
+pub mod record;
 pub mod recording;
 pub mod sampler;
 pub mod segment_index;

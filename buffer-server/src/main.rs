@@ -72,19 +72,16 @@ enum Command {
         #[arg(long)]
         action: Option<String>,
     },
-    /// Benchmarks: `bench ipc --json` compares our step stream with raw iceoryx2 and a socket;
-    /// `bench ingest --json` compares the server's ingest of image steps with a subscriber that
-    /// stores each payload; `bench store --json` compares cutting image batches with memcpy and
-    /// sizes stored steps; `bench open --json` times opening a dataset of `--open-steps` image
+    /// Benchmarks: `bench ipc` compares our step stream with raw iceoryx2 and a socket;
+    /// `bench ingest` compares the server's ingest of image steps with a subscriber that
+    /// stores each payload; `bench store` compares cutting image batches with memcpy and
+    /// sizes stored steps; `bench open` times opening a dataset of `--open-steps` image
     /// steps with and without its segment index files (1M steps: 12 GB in the temp folder);
-    /// `bench --json` runs ingest, store and open and prints the targets together.
+    /// `bench` runs ingest, store and open and prints the targets together.
     Bench {
         /// What to measure: `targets` (default: ingest + store + open), `ingest`, `store`, `open` or `ipc`.
         #[arg(default_value = "targets")]
         what: String,
-        /// Print JSON (the only format).
-        #[arg(long)]
-        json: bool,
         /// Seconds per measurement.
         #[arg(long, default_value_t = 0.5)]
         seconds: f64,
@@ -162,7 +159,7 @@ fn main() -> anyhow::Result<()> {
             let (episodes, steps) = buffer_server::npz::import(&from, &run_dir.join("datasets").join(&dataset), &dataset, &env, spec)?;
             println!("{}", serde_json::json!({ "dataset": dataset, "episodes": episodes, "steps": steps }));
         }
-        Command::Bench { what, json: _, seconds, rounds, open_steps } => match what.as_str() {
+        Command::Bench { what, seconds, rounds, open_steps } => match what.as_str() {
             "ipc" => {
                 proto::telemetry::init_tracing("warn");
                 let report = buffer_server::bench::ipc(std::time::Duration::from_secs_f64(seconds), rounds)?;

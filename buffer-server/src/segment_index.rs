@@ -19,7 +19,7 @@ use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::UNIX_EPOCH;
 
-use crate::store::{FrameLoc, WrittenRecord};
+use crate::record::{FrameLoc, WrittenRecord};
 
 const MAGIC: &[u8; 8] = b"TDIDX\0v1";
 const TRAILER_MAGIC: &[u8; 8] = b"TDIDXEND";

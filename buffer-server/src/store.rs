@@ -37,6 +37,7 @@ use std::fs::{self, File, OpenOptions};
 use std::io::{self, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
+pub use crate::record::{FrameLoc, WrittenRecord};
 use crate::segment_index::IndexFile;
 use proto::config::FsyncPolicy;
 use proto::wire::{FrameHeader, StepView, FRAME_HEADER_BYTES};
@@ -331,25 +332,6 @@ impl StoredRecord<'_> {
             is_last: step.meta.is_last(),
         })
     }
-}
-
-/// Where a stored frame (FrameHeader + payload) lies.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct FrameLoc {
-    pub segment: u32,
-    pub offset: u64,
-    pub len: u32,
-}
-
-/// A record that a chunk write made durable, with its location.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct WrittenRecord {
-    pub source: u16,
-    pub slot: u32,
-    pub seq: u64,
-    pub loc: FrameLoc,
-    /// Whether the step ends an episode, for the dataset's episode count.
-    pub is_last: bool,
 }
 
 /// What a scan of one segment found.

@@ -15,7 +15,7 @@ steps after one warm-up step, every measured step, parameter counts, the setting
 run departs from r2dreamer's shipped defaults, and what differs from our learner's train step.
 
   python deploy/anchor/bench.py --src .deps/r2dreamer-546e4fa --preset size1m --device cpu \
-      --steps 3 --threads 2 --json
+      --steps 3 --threads 2
 """
 import argparse
 import contextlib
@@ -327,7 +327,6 @@ def main():
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     ap.add_argument("--steps", type=int, default=3, help="measured train steps, after one warm-up step")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
-    ap.add_argument("--json", action="store_true", help="print JSON (the only format)")
     ap.add_argument("--rep-loss", default="dreamer", choices=["dreamer", "r2dreamer", "infonce", "dreamerpro"],
                     help="dreamer (default) = DreamerV3's decoder reconstruction, as ours; r2dreamer's own default is r2dreamer")
     ap.add_argument("--amp", action="store_true", help="keep r2dreamer's float16 autocast + GradScaler (default: float32, as ours)")

@@ -31,42 +31,18 @@ use anyhow::{bail, Context};
 use serde::{Deserialize, Serialize};
 use tokio::signal::unix::{signal, SignalKind};
 
-use crate::study::{Experiment, Phase, Study};
+use crate::study::{Experiment, Phase, Resources, Study};
 
-/// `[slurm]` of a study file: the resources of each job.
-#[derive(Debug, Default, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Resources {
-    pub partition: Option<String>,
-    pub cpus_per_task: Option<usize>,
-    pub mem: Option<String>,
-    pub time: Option<String>,
-    pub gres: Option<String>,
-    #[serde(default)]
-    pub extra: Vec<String>,
-}
-
-impl Resources {
-    pub fn check(&self) -> Result<(), String> {
-        if self.cpus_per_task == Some(0) {
-            return Err("cpus_per_task is at least 1".into());
+/// The sbatch options of `r` for a job whose learners get `learner_cores` cores.
+fn sbatch_args(r: &Resources, learner_cores: usize) -> Vec<String> {
+    let mut args = vec![format!("--cpus-per-task={}", r.cpus_per_task.unwrap_or(learner_cores + 1))];
+    for (flag, value) in [("partition", &r.partition), ("mem", &r.mem), ("time", &r.time), ("gres", &r.gres)] {
+        if let Some(v) = value {
+            args.push(format!("--{flag}={v}"));
         }
-        if let Some(bad) = self.extra.iter().find(|a| !a.starts_with("--")) {
-            return Err(format!("extra entry {bad:?}: give whole sbatch options, e.g. \"--account=rl\""));
-        }
-        Ok(())
     }
-
-    fn sbatch_args(&self, learner_cores: usize) -> Vec<String> {
-        let mut args = vec![format!("--cpus-per-task={}", self.cpus_per_task.unwrap_or(learner_cores + 1))];
-        for (flag, value) in [("partition", &self.partition), ("mem", &self.mem), ("time", &self.time), ("gres", &self.gres)] {
-            if let Some(v) = value {
-                args.push(format!("--{flag}={v}"));
-            }
-        }
-        args.extend(self.extra.iter().cloned());
-        args
-    }
+    args.extend(r.extra.iter().cloned());
+    args
 }
 
 /// A submitted job, as `slurm.json` keeps it.
@@ -223,7 +199,7 @@ fn submit(study: &Study, e: &Experiment, phase: Phase, after: Option<&str>) -> a
         format!("--chdir={}", std::env::current_dir()?.display()),
         format!("--output={}", std::path::absolute(&logs)?.join(format!("slurm-{}-%j.out", phase_name(phase))).display()),
     ];
-    args.extend(study.slurm.sbatch_args(study.learner_cores()));
+    args.extend(sbatch_args(&study.slurm, study.learner_cores()));
     if let Some(id) = after {
         args.extend([format!("--dependency=afterok:{id}"), "--kill-on-invalid-dep=yes".to_owned()]);
     }
@@ -390,7 +366,7 @@ mod tests {
     #[test]
     fn resources_become_sbatch_options_and_bad_ones_are_refused() {
         let r: Resources = toml::from_str("partition = \"gpu\"\ngres = \"gpu:1\"\nextra = [\"--account=rl\"]").unwrap();
-        assert_eq!(r.sbatch_args(4), ["--cpus-per-task=5", "--partition=gpu", "--gres=gpu:1", "--account=rl"]);
+        assert_eq!(sbatch_args(&r, 4), ["--cpus-per-task=5", "--partition=gpu", "--gres=gpu:1", "--account=rl"]);
         assert!(Resources { extra: vec!["account=rl".into()], ..Default::default() }.check().unwrap_err().contains("--account=rl"));
         assert!(Resources { cpus_per_task: Some(0), ..Default::default() }.check().is_err());
         assert!(toml::from_str::<Resources>("partiton = \"x\"").is_err(), "a misspelt key is an error");

@@ -57,7 +57,9 @@ enum Command {
         #[arg(long, default_value = "own")]
         init: learner::regime::Init,
         /// Passive: collect `learner.collect_steps` steps of its own policy into dataset `<id>`:
-        /// never, fixed:<every N env steps>, ood:<OOD-ratio threshold> (checked at each evaluation).
+        /// never, fixed:<every N env steps>, ood:<OOD-ratio threshold> (checked at each evaluation;
+        /// ood:0 collects at every one), offline:<imagination OOD-ratio threshold> (checked every
+        /// `learner.check_every_env_steps` without env interaction).
         #[arg(long, default_value = "never")]
         interact: proto::regime::Interaction,
         /// The agent's seed (default: the experiment's for the Active; offline learners mix it
@@ -79,9 +81,6 @@ enum Command {
         /// `corridor` (8×16 of toy/corridor: a 9-dim vector, 2 discrete actions).
         #[arg(long, default_value = "reference")]
         input: String,
-        /// Print JSON (the only format).
-        #[arg(long)]
-        json: bool,
         /// Leave glibc malloc at its defaults (every other command keeps freed tensor memory in
         /// the process; see `learner::alloc`), to measure what that setting is worth.
         #[arg(long)]
@@ -128,8 +127,9 @@ enum Command {
         /// The per-step lines (default `<run_dir>/analyze-seed<seed>.jsonl`).
         #[arg(long)]
         out: Option<std::path::PathBuf>,
-        /// DMC: start every episode at this state (an `actor replay` state file) instead of the
-        /// start the seed draws.
+        /// DMC or Metaworld: start every episode at this state (an `actor replay` state file;
+        /// Metaworld's adds the mocap pose, the last frame and the episode's constants) instead of
+        /// the start the seed draws.
         #[arg(long)]
         start: Option<std::path::PathBuf>,
         /// This process's learner name.
@@ -157,7 +157,7 @@ fn main() -> anyhow::Result<()> {
             let summary = learner::regime::run(&config, &id, opts, &metrics)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
-        Command::Bench { preset, device, steps, input, json: _, default_malloc: _ } => {
+        Command::Bench { preset, device, steps, input, default_malloc: _ } => {
             proto::telemetry::init_tracing("warn");
             let report = learner::bench::run(&preset, learner::check_device(&device)?, steps, &input)?;
             println!("{}", serde_json::to_string(&report)?);

@@ -271,6 +271,16 @@ pub struct TrainRatio {
 
 impl TrainRatio {
     /// Updates allowed after `env_steps` env steps.
+    ///
+    /// The paper's Atari setting, by hand: batches of 16 × 64 = 1024 steps at train ratio 512 give
+    /// one update per 2 env steps after the first 1024, so 1024 + 10 env steps allow 1 + 5:
+    ///
+    /// ```
+    /// use proto::regime::TrainRatio;
+    /// let r = TrainRatio { train_ratio: 512.0, batch_steps: 16 * 64, min_steps: 1024 };
+    /// assert_eq!((r.allowed(1023), r.allowed(1024), r.allowed(1034)), (0, 1, 6));
+    /// assert_eq!(r.env_steps_at(6), 1036); // the first count that allows a 7th
+    /// ```
     pub fn allowed(&self, env_steps: u64) -> u64 {
         if env_steps < self.min_steps {
             return 0;

@@ -708,10 +708,10 @@ impl<'a> Writer<'a> {
     }
 }
 
-/// The largest step payload of an env with observation `obs` and `action_len` action values:
-/// what an actor's step stream must carry.
-pub fn max_step_payload(obs: &crate::control::ObsSpec, action_len: u32) -> usize {
-    STEP_META_BYTES + pad4(obs.bytes() as usize) + 4 * action_len as usize
+/// The largest step payload of an env whose observation is `obs_bytes` long (`ObsSpec::bytes`)
+/// with `action_len` action values: what an actor's step stream must carry.
+pub fn max_step_payload(obs_bytes: u32, action_len: u32) -> usize {
+    STEP_META_BYTES + pad4(obs_bytes as usize) + 4 * action_len as usize
 }
 
 #[cfg(test)]

@@ -17,7 +17,7 @@ fn positive(v: &serde_json::Value, key: &str) {
 
 #[test]
 fn bench_ingest_measures_the_server_ingest_path_against_a_storing_subscriber_in_one_run() {
-    let r = report(&["bench", "ingest", "--json", "--rounds", "1", "--seconds", "0.2"]);
+    let r = report(&["bench", "ingest", "--rounds", "1", "--seconds", "0.2"]);
     for key in ["ours_steps_per_s", "storing_subscriber_steps_per_s", "raw_iceoryx2_steps_per_s", "ingest_vs_storing_subscriber", "ours_gb_per_s"] {
         positive(&r, key);
     }
@@ -28,7 +28,7 @@ fn bench_ingest_measures_the_server_ingest_path_against_a_storing_subscriber_in_
 
 #[test]
 fn bench_without_a_subcommand_prints_all_three_targets() {
-    let r = report(&["bench", "--json", "--rounds", "1", "--seconds", "0.2", "--open-steps", "30000"]);
+    let r = report(&["bench", "--rounds", "1", "--seconds", "0.2", "--open-steps", "30000"]);
     for key in ["ingest_vs_storing_subscriber", "sampling_vs_gather", "sampling_vs_memcpy", "storage_vs_raw"] {
         positive(&r["targets"][key], "value");
     }

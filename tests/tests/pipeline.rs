@@ -274,7 +274,7 @@ fn the_binaries_find_libtorch_and_libmujoco_without_ld_library_path() {
 
 #[test]
 fn bench_ipc_measures_ours_and_every_baseline_in_one_run() {
-    let out = Command::new(bin("buffer-server")).args(["bench", "ipc", "--json", "--seconds", "0.1", "--rounds", "1"]).output().unwrap();
+    let out = Command::new(bin("buffer-server")).args(["bench", "ipc", "--seconds", "0.1", "--rounds", "1"]).output().unwrap();
     let report = last_json_object(&out);
     for key in ["ours", "raw_iceoryx2"] {
         let runs = report[key].as_array().unwrap_or_else(|| panic!("{key} missing: {report}"));
@@ -291,7 +291,7 @@ fn bench_ipc_measures_ours_and_every_baseline_in_one_run() {
 
 #[test]
 fn bench_store_measures_batch_cutting_against_memcpy_and_the_bytes_per_stored_step() {
-    let out = Command::new(bin("buffer-server")).args(["bench", "store", "--json", "--rounds", "1"]).output().unwrap();
+    let out = Command::new(bin("buffer-server")).args(["bench", "store", "--rounds", "1"]).output().unwrap();
     let report = last_json_object(&out);
     for key in
         ["sampling_gb_per_s", "gather_gb_per_s", "sampling_vs_gather", "memcpy_gb_per_s", "sampling_vs_memcpy", "storage_vs_raw", "running_hash_gb_per_s"]
