@@ -61,9 +61,17 @@ fn the_maze_runs_end_to_end_and_a_tandem_of_the_actives_seed_and_weights_ends_on
     assert_eq!((active["env"].as_str(), active["finished"].as_bool()), (Some("toy/maze"), Some(true)), "{active}");
     let updates = active["updates"].as_u64().unwrap();
     assert!(updates > 100, "{active}");
-    let stored = exp.stored("active");
+    // The open chunk is written a moment (the server's FLUSH_AFTER) after the train leases end,
+    // which on busy cores can be after the learner has exited: read the disk until it is there.
+    let trained = active["env_steps"].as_u64().unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let mut stored = exp.stored("active");
+    while stored["steps"].as_u64().unwrap_or(0) < trained && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+        stored = exp.stored("active");
+    }
     assert_eq!((stored["env"].as_str(), stored["gaps"].as_u64(), stored["duplicates"].as_u64()), (Some("toy/maze"), Some(0), Some(0)), "{stored}");
-    assert!(stored["steps"].as_u64().unwrap() >= active["env_steps"].as_u64().unwrap(), "every step it trained on is stored: {stored} {active}");
+    assert!(stored["steps"].as_u64().unwrap() >= trained, "every step it trained on is stored: {stored} {active}");
     let run: serde_json::Value = serde_json::from_slice(&std::fs::read(exp.run_dir.join("active/run.json")).unwrap()).unwrap();
     assert_eq!(run["threads"], 1, "run.json records the thread count: {run}");
     let evals: Vec<serde_json::Value> = std::fs::read_to_string(exp.run_dir.join("active/metrics.jsonl"))

@@ -48,7 +48,7 @@ pub fn sweep_stale_namespaces() -> Sweep {
 }
 
 /// Removes the tags that dead nodes of the domain of `config` were creating when they were killed.
-/// iceoryx2 makes a tag (of a node's port, of a service it uses, its details) as a file in the
+/// iceoryx2 makes a tag (of a node's port, of a service it uses) as a file in the
 /// node's folder with the permissions of one being written (owner read-write), and sets them to
 /// owner read-only when it is done; it lists only finished tags. A process killed in between
 /// leaves a file its clean-up never lists, so that clean-up fails on the node's folder not being
@@ -58,13 +58,17 @@ pub fn sweep_stale_namespaces() -> Sweep {
 pub(super) fn remove_unfinished_tags(config: &iceoryx2::config::Config) {
     use std::os::unix::fs::PermissionsExt;
     let prefix = config.global.prefix.to_string();
+    let (port_tag, service_tag) = (config.global.node.port_tag_suffix.to_string(), config.global.node.service_tag_suffix.to_string());
     let nodes = iceoryx_root().join("nodes");
     let _ = Node::<Ipc>::list(config, |state| {
         if let NodeState::Dead(view) = state {
             use iceoryx2::node::NodeView;
             let folder = nodes.join(view.id().value().to_string());
             for entry in std::fs::read_dir(&folder).into_iter().flatten().flatten() {
-                let ours = entry.file_name().to_str().is_some_and(|n| n.starts_with(&prefix));
+                // Tags only: a node's details file keeps the permissions of one being written
+                // for the node's whole life, and iceoryx2's clean-up reads it (the node's config).
+                let tag = |n: &str| n.ends_with(port_tag.as_str()) || n.ends_with(service_tag.as_str());
+                let ours = entry.file_name().to_str().is_some_and(|n| n.starts_with(&prefix) && tag(n));
                 let Ok(meta) = entry.metadata() else { continue };
                 if ours && meta.is_file() && meta.permissions().mode() & 0o777 == 0o600 {
                     let _ = std::fs::remove_file(entry.path());
