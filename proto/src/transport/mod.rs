@@ -30,7 +30,7 @@ pub use control::{ControlCall, ControlClient, ControlServer};
 pub use identity::{process_instance, random_u64};
 use signals::{install_termination_flag, TERMINATION_REQUESTED};
 pub use stream::{Frame, PendingReader, Polled, ReaderStats, StreamHello, StreamOptions, StreamReader, StreamWelcome, StreamWriter, MAX_SPIN};
-use sweep::{remove_unfinished_tags, restrict_shm_files};
+use sweep::restrict_shm_files;
 pub use sweep::{sweep_stale_namespaces, Sweep};
 
 use std::collections::HashMap;
@@ -140,8 +140,7 @@ impl Transport {
 
     fn open_with(namespace: &Namespace, process: &str, handle_signals: bool) -> Result<Self, TransportError> {
         let mut config = domain_config(namespace)?;
-        // Dead nodes are cleaned below, once their unfinished tags are gone.
-        config.global.node.cleanup_dead_nodes_on_creation = false;
+        config.global.node.cleanup_dead_nodes_on_creation = true;
         let node_name = NodeName::new(process).map_err(|e| setup("node name", process, e))?;
         let mode = if handle_signals { SignalHandlingMode::HandleTerminationRequests } else { SignalHandlingMode::Disabled };
         let node = NodeBuilder::new().name(&node_name).config(&config).signal_handling_mode(mode).create::<Ipc>().map_err(|e| setup("node", process, e))?;
@@ -149,7 +148,6 @@ impl Transport {
         if handle_signals {
             install_termination_flag();
         }
-        remove_unfinished_tags(node.config());
         let cleaned = node.try_cleanup_dead_nodes();
         if cleaned.cleanups > 0 || cleaned.failed_cleanups > 0 {
             tracing::info!(cleanups = cleaned.cleanups, failed = cleaned.failed_cleanups, "removed resources of dead iceoryx2 nodes");
@@ -268,7 +266,6 @@ impl Transport {
 
     /// Removes resources of dead nodes now (the writer does this when a reader stalls).
     pub fn cleanup_dead_nodes(&self) -> u64 {
-        remove_unfinished_tags(self.node.config());
         self.node.try_cleanup_dead_nodes().cleanups
     }
 

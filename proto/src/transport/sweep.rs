@@ -54,7 +54,8 @@ pub fn sweep_stale_namespaces() -> Sweep {
 /// leaves a file its clean-up never lists, so that clean-up fails on the node's folder not being
 /// empty, each time it is tried, and the folder stays forever. What the unfinished tag was to
 /// name was never made (the tag comes first), so removing the file loses nothing, and the next
-/// clean-up of the node goes through.
+/// clean-up of the node goes through. Called by the sweep, for namespaces with no live process,
+/// before their dead nodes are cleaned.
 pub(super) fn remove_unfinished_tags(config: &iceoryx2::config::Config) {
     use std::os::unix::fs::PermissionsExt;
     let prefix = config.global.prefix.to_string();
@@ -65,8 +66,8 @@ pub(super) fn remove_unfinished_tags(config: &iceoryx2::config::Config) {
             use iceoryx2::node::NodeView;
             let folder = nodes.join(view.id().value().to_string());
             for entry in std::fs::read_dir(&folder).into_iter().flatten().flatten() {
-                // Tags only: a node's details file keeps the permissions of one being written
-                // for the node's whole life, and iceoryx2's clean-up reads it (the node's config).
+                // Tags only: a node's details file is iceoryx2's (its clean-up reads the node's
+                // config from it).
                 let tag = |n: &str| n.ends_with(port_tag.as_str()) || n.ends_with(service_tag.as_str());
                 let ours = entry.file_name().to_str().is_some_and(|n| n.starts_with(&prefix) && tag(n));
                 let Ok(meta) = entry.metadata() else { continue };
