@@ -18,12 +18,14 @@ import pathlib
 
 import numpy as np
 
+import metrics
+
 RESAMPLES = 10_000
 SEED = {True: "the Active's", False: "its own"}
 
 
 def lines(path):
-    return [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
+    return metrics.read(path)
 
 
 def alpha_of(name):

@@ -20,13 +20,14 @@ import pathlib
 
 import numpy as np
 
+import metrics
+
 ACTIVE = "active"
 RESAMPLES = 10_000
 
 
 def evals(path):
-    lines = [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
-    return [m for m in lines if m.get("kind") == "eval"]
+    return metrics.read(path, "eval")
 
 
 def load(study):

@@ -13,13 +13,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+import metrics  # noqa: E402
+
 FIXED = [("active", "Active"), ("tandem", "Tandem"), ("passive", "Passive")]
 PANELS = [("return_mean", "episode score"), ("eval_wm", "world-model loss (eval)"), ("ood_ratio", "OOD ratio")]
 
 
 def evals(path):
-    lines = [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
-    return [l for l in lines if l.get("kind") == "eval"]
+    return metrics.read(path, "eval")
 
 
 def learners(seeds):

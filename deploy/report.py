@@ -29,6 +29,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+import metrics  # noqa: E402
+
 # Text in the SVGs stays text (searchable, editable), not outlines.
 plt.rcParams["svg.fonttype"] = "none"
 
@@ -73,6 +75,16 @@ def number(s):
 def read(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+def check_evals(path, rows):
+    """evals.csv holds a column per key of the learners' eval lines (metrics.py's schema): the
+    required ones must all be there, or the table came from another version of `tandem report`."""
+    if not rows:
+        return
+    missing = sorted(set(metrics.KINDS["eval"]) - set(rows[0]))
+    if missing:
+        sys.exit(f"report.py: {path} lacks the eval columns {missing}: run `tandem report` again to rewrite it")
 
 
 def order(learners):
@@ -411,6 +423,7 @@ def summary(out, runs, evals):
 
 def main(out):
     evals, runs = read(out / "evals.csv"), read(out / "runs.csv")
+    check_evals(out / "evals.csv", evals)
     for task in sorted({r["task"] for r in evals}):
         curves(out, task, [r for r in evals if r["task"] == task])
     self_generated(out, runs)

@@ -110,22 +110,16 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Run { config, id, dataset } => {
             let config = config.load()?;
-            proto::telemetry::init_tracing(&config.telemetry.log);
-            config.write_resolved(&config.experiment.run_dir, &format!("actor-{id}"))?;
             let metrics = actor::metrics::ActorMetrics::new();
-            let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.actor_metrics_port, "actor")?;
-            server.write_address(&config.experiment.run_dir, &format!("actor-{id}"), &config.telemetry.prometheus_targets)?;
-            let summary = actor::pipeline::run(&config, &id, &dataset, &metrics)?;
+            let _telemetry = proto::telemetry::start(&config, &format!("actor-{id}"), metrics.registry.clone(), config.telemetry.actor_metrics_port)?;
+            let summary = actor::pipeline::run(&config, &id, &dataset, &metrics, proto::transport::Stop::new())?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Serve { config, id, dataset } => {
             let config = config.load()?;
-            proto::telemetry::init_tracing(&config.telemetry.log);
-            config.write_resolved(&config.experiment.run_dir, &format!("actor-{id}"))?;
             let metrics = actor::metrics::ActorMetrics::new();
-            let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.actor_metrics_port, "actor")?;
-            server.write_address(&config.experiment.run_dir, &format!("actor-{id}"), &config.telemetry.prometheus_targets)?;
-            let summary = actor::serve::serve(&config, &id, &dataset, &metrics)?;
+            let _telemetry = proto::telemetry::start(&config, &format!("actor-{id}"), metrics.registry.clone(), config.telemetry.actor_metrics_port)?;
+            let summary = actor::serve::serve(&config, &id, &dataset, &metrics, proto::transport::Stop::new())?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Rollout { env, obs, policy, episodes, seed, render } => {

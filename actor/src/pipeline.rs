@@ -42,9 +42,9 @@ pub struct PipelineSummary {
 pub const ACK_EVERY_ROUNDS: u64 = 128;
 
 /// Runs the pipeline actor `actor_id` to completion (or until SIGINT/SIGTERM).
-pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetrics) -> Result<PipelineSummary, ActorError> {
+pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetrics, stop: proto::transport::Stop) -> Result<PipelineSummary, ActorError> {
     let ns = config.experiment.namespace();
-    let transport = Transport::open(&ns, &services::actor_process(actor_id))?;
+    let transport = Transport::open(&ns, &services::actor_process(actor_id))?.stopped_by(stop);
     let slots_n = config.actor.slots;
     let mut slots = make_slots(config, |i| config.experiment.seed.wrapping_mul(1_000_003).wrapping_add(i as u64))?;
     let action_spec = slots[0].env.action_spec();

@@ -123,8 +123,8 @@ fn checked_action(spec: &ActionSpec, view: &ActionView<'_>, out: &mut Vec<f32>) 
 }
 
 /// Serves leases on `config.actor.slots` slots until SIGINT/SIGTERM; train steps go to `dataset`.
-pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetrics) -> Result<ServeSummary, ActorError> {
-    let transport = Transport::open(&config.experiment.namespace(), &services::actor_process(actor_id))?;
+pub fn serve(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetrics, stop: proto::transport::Stop) -> Result<ServeSummary, ActorError> {
+    let transport = Transport::open(&config.experiment.namespace(), &services::actor_process(actor_id))?.stopped_by(stop);
     let mut serving = Serving::start(&transport, config, actor_id, dataset, metrics)?;
     while !transport.termination_requested() {
         serving.turn()?;

@@ -682,12 +682,11 @@ fn ours_ingest(duration: Duration) -> anyhow::Result<Throughput> {
     config.experiment.namespace = ns.to_string();
     config.experiment.run_dir = run_dir.clone();
     config.buffer.fsync = FsyncPolicy::Never;
-    let stop = Arc::new(AtomicBool::new(false));
+    let stop = proto::transport::Stop::new();
     let server = {
         let stop = stop.clone();
         thread::Builder::new().name("ingest-server".into()).spawn(move || -> anyhow::Result<Vec<crate::summary::DatasetSummary>> {
-            let server = crate::server::BufferServer::open(config, crate::metrics::BufferMetrics::new())?;
-            Ok(server.serve_until(|| stop.load(Ordering::Relaxed))?)
+            Ok(crate::server::BufferServer::open(config, crate::metrics::BufferMetrics::new(), stop)?.serve()?)
         })?
     };
     let payloads: Vec<Vec<u8>> = (0..INGEST_SLOTS).map(image_step).collect::<anyhow::Result<_>>()?;
@@ -730,7 +729,7 @@ fn ours_ingest(duration: Duration) -> anyhow::Result<Throughput> {
         other => anyhow::bail!("bench ingest: UnregisterActor answered {other:?}"),
     };
     let seconds = start.elapsed().as_secs_f64();
-    stop.store(true, Ordering::Relaxed);
+    stop.request();
     t.notify(services::BUFFER_SERVER_PROCESS);
     let summaries = server.join().expect("server thread")?;
     let total: u64 = seq.iter().sum();

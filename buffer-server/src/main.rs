@@ -98,17 +98,14 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Serve { config } => {
             let config = config.load()?;
-            proto::telemetry::init_tracing(&config.telemetry.log);
-            config.write_resolved(&config.experiment.run_dir, "buffer-server")?;
+            let metrics = buffer_server::metrics::BufferMetrics::new();
+            let _telemetry = proto::telemetry::start(&config, "buffer-server", metrics.registry.clone(), config.telemetry.buffer_metrics_port)?;
             // What crashed experiments left in shared memory (theirs have no live process).
             let swept = proto::transport::sweep_stale_namespaces();
             if !swept.namespaces.is_empty() {
                 tracing::info!(namespaces = ?swept.namespaces, dead_processes = swept.dead_nodes, "removed the iceoryx2 files of experiments with no live process");
             }
-            let metrics = buffer_server::metrics::BufferMetrics::new();
-            let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.buffer_metrics_port, "buffer-server")?;
-            server.write_address(&config.experiment.run_dir, "buffer-server", &config.telemetry.prometheus_targets)?;
-            let summaries = buffer_server::server::BufferServer::open(config, metrics)?.serve()?;
+            let summaries = buffer_server::server::BufferServer::open(config, metrics, proto::transport::Stop::new())?.serve()?;
             println!("{}", serde_json::json!({ "datasets": summaries }));
         }
         Command::Summary { run_dir, dataset } => {

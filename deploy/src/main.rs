@@ -188,7 +188,7 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
             // Each learner's summary (the last JSON line it printed), as running it alone shows it.
             for name in &learners {
                 let out = std::fs::read_to_string(logs.join(format!("{name}.out"))).unwrap_or_default();
-                if let Some(line) = out.lines().rev().find(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()) {
+                if let Some(line) = out.lines().rev().find(|l| serde_json::from_str::<proto::files::RunSummary>(l).is_ok()) {
                     println!("{line}");
                 }
             }

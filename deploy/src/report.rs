@@ -17,14 +17,15 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use proto::files::{RunInfo, RunSummary};
+use proto::files::{MetricsLine, RunInfo, RunSummary};
+use proto::regime::Regime;
 
 /// One learner's folder in a study: `<study>/<task>/seed<S>/<learner>/`.
 struct Run {
     task: String,
     seed: String,
     learner: String,
-    regime: String,
+    regime: Regime,
     dir: PathBuf,
 }
 
@@ -41,13 +42,7 @@ fn runs(study_dir: &Path) -> anyhow::Result<Vec<Run>> {
             for dir in read(&seed_dir)? {
                 let Some(info) = RunInfo::read(&dir).map_err(anyhow::Error::msg)? else { continue };
                 let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                out.push(Run {
-                    task: info.env,
-                    seed: name(&seed_dir).trim_start_matches("seed").to_owned(),
-                    learner: name(&dir),
-                    regime: info.regime.to_string(),
-                    dir,
-                });
+                out.push(Run { task: info.env, seed: name(&seed_dir).trim_start_matches("seed").to_owned(), learner: name(&dir), regime: info.regime, dir });
             }
         }
     }
@@ -77,18 +72,20 @@ fn write_csv(path: &Path, header: &[String], rows: &[Vec<String>]) -> anyhow::Re
 /// (`ood:T`: every episode of each deciding evaluation; `offline:T`: none) and the mean seconds of
 /// an offline check. Empty cells for a learner without a trigger.
 fn decisions(dir: &Path) -> [String; 3] {
-    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap_or_default();
-    let lines: Vec<serde_json::Value> = text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let lines = MetricsLine::read_all(dir);
     // The last evaluation decides nothing (the learner stops after it; older learners tagged it).
-    let last_eval = lines.iter().rposition(|l| l["kind"] == "eval");
-    let deciding: Vec<&serde_json::Value> =
-        lines.iter().enumerate().filter(|(i, l)| l["decided_by"].is_string() && Some(*i) != last_eval).map(|(_, l)| l).collect();
+    let last_eval = lines.iter().rposition(|l| l.as_eval().is_some());
+    let deciding = |i: usize, l: &MetricsLine| match l {
+        MetricsLine::Eval(e) => e.decision.as_ref().is_some_and(|d| d.decided_by.is_some()) && Some(i) != last_eval,
+        MetricsLine::Check(_) => true,
+        _ => false,
+    };
+    let deciding: Vec<&MetricsLine> = lines.iter().enumerate().filter(|(i, l)| deciding(*i, l)).map(|(_, l)| l).collect();
     if deciding.is_empty() {
         return Default::default();
     }
-    let steps: f64 =
-        deciding.iter().filter(|l| l["kind"] == "eval").map(|l| l["episodes"].as_f64().unwrap_or(0.0) * l["length_mean"].as_f64().unwrap_or(0.0)).sum();
-    let checks: Vec<f64> = deciding.iter().filter(|l| l["kind"] == "check").filter_map(|l| l["imag_seconds"].as_f64()).collect();
+    let steps: f64 = deciding.iter().filter_map(|l| l.as_eval()).map(|e| e.episodes as f64 * e.length_mean).sum();
+    let checks: Vec<f64> = deciding.iter().filter_map(|l| l.as_check()?.imagination.as_ref().map(|i| i.imag_seconds)).collect();
     let mean = if checks.is_empty() { String::new() } else { format!("{:.4}", checks.iter().sum::<f64>() / checks.len() as f64) };
     [deciding.len().to_string(), format!("{}", steps.round() as u64), mean]
 }
@@ -147,8 +144,9 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut evals = Vec::new();
     let mut keys = BTreeSet::new();
     for r in &runs {
-        let text = std::fs::read_to_string(r.dir.join("metrics.jsonl")).unwrap_or_default();
-        for line in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).filter(|l| l["kind"] == "eval") {
+        for line in MetricsLine::read_all(&r.dir).into_iter().filter(|l| l.as_eval().is_some()) {
+            // The typed line's own keys, one column each (`kind` is the same in every row).
+            let line = serde_json::to_value(&line)?;
             keys.extend(line.as_object().into_iter().flat_map(|o| o.keys().filter(|k| *k != "kind").cloned()));
             evals.push((r, line));
         }
@@ -159,7 +157,7 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let rows: Vec<Vec<String>> = evals
         .iter()
         .map(|(r, line)| {
-            [name.clone(), r.task.clone(), r.seed.clone(), r.learner.clone(), r.regime.clone()]
+            [name.clone(), r.task.clone(), r.seed.clone(), r.learner.clone(), r.regime.to_string()]
                 .into_iter()
                 .chain(keys.iter().map(|k| csv_cell(&line[k])))
                 .collect()
@@ -170,7 +168,7 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
 
     // The Active's stored steps per (task, seed): the data every offline learner starts from.
     let active_steps = |task: &str, seed: &str| {
-        runs.iter().find(|r| r.task == task && r.seed == seed && r.regime == "active").and_then(|r| RunSummary::read(&r.dir)).map(|s| s.env_steps)
+        runs.iter().find(|r| r.task == task && r.seed == seed && r.regime == Regime::Active).and_then(|r| RunSummary::read(&r.dir)).map(|s| s.env_steps)
     };
     let summary_keys = ["env_steps", "updates", "final_eval", "collections", "self_generated_steps", "resumed", "seconds"];
     let decision_keys = ["decisions", "decision_env_steps", "check_seconds_mean"];
@@ -186,8 +184,8 @@ pub fn report(study_dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         let Some(summary) = RunSummary::read(&r.dir) else { continue };
         let own = summary.self_generated_steps;
         let s = serde_json::to_value(&summary)?;
-        let pct = active_steps(&r.task, &r.seed).filter(|_| r.regime != "active").map(|a| 100.0 * own as f64 / (a + own).max(1) as f64);
-        let mut row: Vec<String> = vec![name.clone(), r.task.clone(), r.seed.clone(), r.learner.clone(), r.regime.clone()];
+        let pct = active_steps(&r.task, &r.seed).filter(|_| r.regime != Regime::Active).map(|a| 100.0 * own as f64 / (a + own).max(1) as f64);
+        let mut row: Vec<String> = vec![name.clone(), r.task.clone(), r.seed.clone(), r.learner.clone(), r.regime.to_string()];
         row.extend(summary_keys.iter().map(|k| csv_cell(&s[*k])));
         row.push(pct.map_or(String::new(), |p| format!("{p:.2}")));
         row.extend(decisions(&r.dir));

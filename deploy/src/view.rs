@@ -11,6 +11,8 @@ use std::time::Duration;
 
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
+use proto::files::MetricsLine;
+
 use crate::study::{Experiment, LearnerPlan};
 
 /// The view being drawn, once one is: log lines are written around it.
@@ -46,15 +48,10 @@ pub struct Progress {
 pub fn progress(dir: &Path, learner: &str, finished: bool) -> Progress {
     let path = dir.join(learner).join("metrics.jsonl");
     let text = tail(&path, 256 * 1024);
-    let lines: Vec<serde_json::Value> = text.lines().rev().filter_map(|l| serde_json::from_str(l).ok()).collect();
-    let train = lines.iter().find(|m| m["kind"] == "train");
-    let eval = lines.iter().find(|m| m["kind"] == "eval");
-    let mut p = Progress {
-        env_steps: train.and_then(|t| t["env_steps"].as_u64()),
-        updates: train.and_then(|t| t["updates"].as_u64()),
-        last_eval: eval.and_then(|e| e["return_mean"].as_f64()),
-        finished,
-    };
+    let lines = MetricsLine::parse_all(&text);
+    let train = lines.iter().rev().find_map(MetricsLine::as_train);
+    let eval = lines.iter().rev().find_map(MetricsLine::as_eval);
+    let mut p = Progress { env_steps: train.map(|t| t.env_steps), updates: train.map(|t| t.updates), last_eval: eval.map(|e| e.return_mean), finished };
     // A finished learner's summary has the final counts (train lines come every few updates).
     if let Some(s) = proto::files::RunSummary::read(&dir.join(learner)).filter(|_| finished) {
         p.env_steps = Some(s.env_steps);
@@ -230,24 +227,38 @@ fn row_key(e: &Experiment, l: &LearnerPlan) -> String {
 mod tests {
     use super::*;
 
+    fn train(env_steps: u64, updates: u64) -> String {
+        format!("{{\"kind\":\"train\",\"env_steps\":{env_steps},\"updates\":{updates},\"seconds\":1.0,\"loss/model\":2.0}}\n")
+    }
+
+    /// An eval line with every key the schema requires.
+    fn eval(return_mean: f64) -> String {
+        let keys = "\"env_steps\":5,\"updates\":1,\"episodes\":2,\"return_std\":0.0,\"length_mean\":3.0,\"seconds\":1.0,\"eval_seconds\":0.1,\"metric_episodes\":2,\"window_steps\":3,\"ood_ratio\":null,\"value\":0.0,\"mc_return\":0.0,\"value_error\":0.0,\"self_generated_steps\":0,\"self_generated_actions\":0,\"collections\":0,\"self_generated_pct\":null";
+        format!("{{\"kind\":\"eval\",\"return_mean\":{return_mean},{keys}}}\n")
+    }
+
     #[test]
     fn a_learners_row_reads_the_last_lines_of_its_metrics_and_a_cut_first_line_is_skipped() {
         let dir = std::env::temp_dir().join(format!("view-{}", std::process::id()));
         std::fs::create_dir_all(dir.join("active")).unwrap();
-        let mut text = String::from("{\"kind\":\"train\",\"env_steps\":1,\"updates\":1}\n");
+        let mut text = train(1, 1);
         for i in 0..5000 {
-            text.push_str(&format!("{{\"kind\":\"train\",\"env_steps\":{},\"updates\":{i}}}\n", i * 10));
+            text.push_str(&train(i * 10, i));
         }
-        text.push_str("{\"kind\":\"eval\",\"return_mean\":0.5}\n{\"kind\":\"train\",\"env_steps\":50000,\"updates\":5000}\n");
+        text.push_str(&eval(0.5));
+        text.push_str(&train(50000, 5000));
         std::fs::write(dir.join("active/metrics.jsonl"), &text).unwrap();
         let p = progress(&dir, "active", false);
         assert_eq!(p, Progress { env_steps: Some(50000), updates: Some(5000), last_eval: Some(0.5), finished: false });
         assert_eq!(describe(&p), "updates 5000 · last eval 0.500 · training");
         assert_eq!(describe(&progress(&dir, "passive", false)), "updates - · last eval none yet · waiting");
+        // An eval line that lacks a key the schema requires is not an eval line.
+        std::fs::write(dir.join("active/metrics.jsonl"), format!("{}{{\"kind\":\"eval\",\"return_mean\":1}}\n", eval(0.25))).unwrap();
+        assert_eq!(progress(&dir, "active", false).last_eval, Some(0.25));
         // Only the tail is read: a file whose last 256 KiB hold no eval line shows none (the view
         // keeps the last one it saw).
-        let long: String = (0..20000).map(|i| format!("{{\"kind\":\"train\",\"env_steps\":{i},\"updates\":{i}}}\n")).collect();
-        std::fs::write(dir.join("active/metrics.jsonl"), format!("{{\"kind\":\"eval\",\"return_mean\":1}}\n{long}")).unwrap();
+        let long: String = (0..20000).map(|i| train(i, i)).collect();
+        std::fs::write(dir.join("active/metrics.jsonl"), format!("{}{long}", eval(1.0))).unwrap();
         assert_eq!(progress(&dir, "active", true).last_eval, None);
         assert_eq!((duration(59), duration(245), duration(7300)), ("59s".to_owned(), "4m05s".to_owned(), "2h01m".to_owned()));
         let _ = std::fs::remove_dir_all(&dir);

@@ -26,9 +26,9 @@ use proto::transport::Transport;
 use tch::Kind;
 
 use crate::agent::{Agent, PolicyMode};
+use crate::folder::{Folder, RunInfo};
 use crate::leasing::{HeartbeatThread, LeaseClient};
-use crate::regime::folder::{Folder, RunInfo};
-use crate::regime::lockstep::{Finished, Lockstep};
+use crate::lockstep::{Finished, Lockstep};
 use crate::run::LearnerMetrics;
 
 /// How long one episode may take before the analysis gives up.

@@ -238,7 +238,7 @@ fn measure(preset_name: &str, device: Device, steps: usize, input: Input) -> Res
     // The reference figures were measured on the reference input only.
     let reference = if input.name == REFERENCE_INPUT.name { reference_seconds(preset_name) } else { None };
     let mut twin = Agent::new(agent.config().clone())?;
-    let mut stream = crate::regime::wm_stream::bench(&agent, &mut twin, steps).map_err(BenchError::Stream)?;
+    let mut stream = crate::wm_stream::bench(&agent, &mut twin, steps).map_err(BenchError::Stream)?;
     stream["publish_share_of_train_update"] = json!(stream["publish_seconds"].as_f64().unwrap_or(0.0) / medians[5]);
     Ok(json!({
         "preset": preset_name,

@@ -12,7 +12,7 @@ use proto::transport::Transport;
 use serde::Serialize;
 
 use crate::leasing::{LeaseClient, LeaseError, LeasedStep};
-use crate::regime::lockstep::Lockstep;
+use crate::lockstep::Lockstep;
 
 /// A policy over a batch of steps of leased slots.
 pub trait Policy {
@@ -51,7 +51,7 @@ pub struct EpisodesSummary {
 }
 
 /// Leases `slots` slots in `mode` for `episodes_per_slot` episodes each and runs them under
-/// `policy`, in lockstep (the learner's own loop, `regime::lockstep`). Gives up after `timeout`.
+/// `policy`, in lockstep (the learner's own loop, `crate::lockstep`). Gives up after `timeout`.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episodes(
     transport: &Transport,

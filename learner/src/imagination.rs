@@ -63,16 +63,20 @@ impl ImaginationReport {
     }
 
     /// The keys of a metrics line: the signal, its alternatives, the errors, the cost.
-    pub fn keys(&self, line: &mut serde_json::Value) {
-        line["imag_ratio"] = serde_json::json!(self.ratio());
-        line["imag_ratio_full"] = serde_json::json!(ratio(self.policy.full, self.open_loop.full));
-        line["imag_ratio_replay"] = serde_json::json!(ratio(self.policy.full, self.replay.full));
-        for (name, e) in [("policy", self.policy), ("open_loop", self.open_loop), ("replay", self.replay)] {
-            line[format!("imag_pae_h_{name}")] = serde_json::json!(e.deter);
-            line[format!("imag_pae_{name}")] = serde_json::json!(e.full);
+    pub fn keys(&self) -> proto::files::Imagination {
+        proto::files::Imagination {
+            imag_ratio: self.ratio(),
+            imag_ratio_full: ratio(self.policy.full, self.open_loop.full),
+            imag_ratio_replay: ratio(self.policy.full, self.replay.full),
+            imag_pae_h_policy: self.policy.deter,
+            imag_pae_policy: self.policy.full,
+            imag_pae_h_open_loop: self.open_loop.deter,
+            imag_pae_open_loop: self.open_loop.full,
+            imag_pae_h_replay: self.replay.deter,
+            imag_pae_replay: self.replay.full,
+            imag_starts: self.starts as u64,
+            imag_seconds: self.seconds,
         }
-        line["imag_starts"] = serde_json::json!(self.starts);
-        line["imag_seconds"] = serde_json::json!(self.seconds);
     }
 }
 

@@ -1,6 +1,8 @@
 //! The learner: DreamerV3 on tch (`agent`, `nets/`, `behavior`, `expl`, `optim`, `returns`,
-//! `checkpoint`), the online side (`leasing`, `batch`, `episodes`), the regimes on one training
-//! loop (`regime/`), the evaluation metrics and OOD ratio (`ood`), `bench` and `learner doctor`.
+//! `checkpoint`), the online side (`leasing`, `batch`, `episodes`, acting in `lockstep`), the
+//! regimes on one training loop (`regime/`), a learner's folder (`folder`), the Active's world
+//! model stream to its Tandem_sameWM twins (`wm_stream`), the evaluation metrics and OOD ratio
+//! (`ood`), `bench` and `learner doctor`.
 pub mod agent;
 pub mod alloc;
 pub mod analyze;
@@ -10,8 +12,10 @@ pub mod bench;
 pub mod checkpoint;
 pub mod episodes;
 pub mod expl;
+pub mod folder;
 pub mod imagination;
 pub mod leasing;
+pub mod lockstep;
 pub mod nets;
 pub mod ood;
 pub mod optim;
@@ -21,6 +25,7 @@ pub mod returns;
 pub mod run;
 #[cfg(test)]
 mod testing;
+pub mod wm_stream;
 
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};

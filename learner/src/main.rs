@@ -148,13 +148,10 @@ fn main() -> anyhow::Result<()> {
             let config = config.load()?;
             // A device this machine cannot give stops the learner before it writes or connects.
             learner::check_device(&config.learner.device).map_err(|e| anyhow::anyhow!("learner.device: {e}"))?;
-            proto::telemetry::init_tracing(&config.telemetry.log);
-            config.write_resolved(&config.experiment.run_dir, &format!("learner-{id}"))?;
             let metrics = learner::run::LearnerMetrics::new();
-            let mut server = proto::telemetry::serve_metrics(metrics.registry.clone(), config.telemetry.learner_metrics_port, "learner")?;
-            server.write_address(&config.experiment.run_dir, &format!("learner-{id}"), &config.telemetry.prometheus_targets)?;
+            let _telemetry = proto::telemetry::start(&config, &format!("learner-{id}"), metrics.registry.clone(), config.telemetry.learner_metrics_port)?;
             let opts = learner::regime::Options { regime, from_run, dataset, view, max_updates, init, interact, seed, max_env_steps };
-            let summary = learner::regime::run(&config, &id, opts, &metrics)?;
+            let summary = learner::regime::run(&config, &id, opts, &metrics, proto::transport::Stop::new())?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Bench { preset, device, steps, input, default_malloc: _ } => {

@@ -23,7 +23,7 @@ use proto::control::{ActionSpec, ObsSpec};
 use tch::{Device, Kind, Tensor};
 
 use crate::agent::{Agent, TrainBatch};
-use crate::regime::lockstep::WindowStep;
+use crate::lockstep::WindowStep;
 
 /// The world model's report on one batch: every `loss/<term>` (unscaled), `loss/model` (the
 /// scaled total), `policy_input` (the policy-input autoencoder's reconstruction loss on the

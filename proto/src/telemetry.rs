@@ -61,6 +61,30 @@ pub enum TelemetryError {
         /// What failed.
         source: io::Error,
     },
+    /// The resolved config could not be kept beside the run.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// The endpoint's address could not be written where tests and Prometheus look for it.
+    #[error("cannot write the metrics address of {process} into {}: {source}", dir.display())]
+    Address { process: String, dir: std::path::PathBuf, source: io::Error },
+}
+
+/// What every serving process (buffer-server, actor, learner) does first: logs at the config's
+/// `telemetry.log` (or `RUST_LOG`), keeps the config it resolved in the run folder
+/// (`config.<process>.resolved.toml`), serves `registry` on `port` and writes the endpoint's
+/// address for tests and Prometheus (`metrics-<process>.addr`, `telemetry.prometheus_targets`).
+/// Hold the returned server for the life of the process.
+pub fn start(config: &crate::config::Config, process: &str, registry: Registry, port: u16) -> Result<MetricsServer, TelemetryError> {
+    init_tracing(&config.telemetry.log);
+    let run_dir = &config.experiment.run_dir;
+    config.write_resolved(run_dir, process)?;
+    let mut server = serve_metrics(registry, port, process)?;
+    server.write_address(run_dir, process, &config.telemetry.prometheus_targets).map_err(|source| TelemetryError::Address {
+        process: process.to_owned(),
+        dir: run_dir.clone(),
+        source,
+    })?;
+    Ok(server)
 }
 
 /// Sets up `tracing` to write to stderr, filtered by `RUST_LOG` if it is set, else by

@@ -118,6 +118,27 @@ pub fn http_get(addr: &str, path: &str) -> String {
     out
 }
 
+/// The project venv's Python (`deploy/bootstrap` makes it).
+pub fn python() -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.deps/venv/bin/python");
+    assert!(p.exists(), "{} is missing: run deploy/bootstrap", p.display());
+    p
+}
+
+/// `deploy/metrics.py check FILE`: every line of a learner's `metrics.jsonl` against the Python
+/// side's schema. Panics with what it printed when a line breaks it.
+pub fn check_metrics_schema(file: &std::path::Path) {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/metrics.py");
+    let out = Command::new(python()).arg(&script).arg("check").arg(file).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{} breaks the schema of deploy/metrics.py: {}{}",
+        file.display(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// Parses the last non-empty stdout line of a finished process as JSON, with its stderr on failure.
 pub fn last_json(name: &str, out: &Output) -> serde_json::Value {
     let stdout = String::from_utf8_lossy(&out.stdout);

@@ -13,13 +13,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::Duration;
 
-use tests::{bin, last_json, Experiment, Proc};
-
-fn python() -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.deps/venv/bin/python");
-    assert!(p.exists(), "{} is missing: run deploy/bootstrap", p.display());
-    p
-}
+use tests::{bin, last_json, python, Experiment, Proc};
 
 fn py(script: &str, args: &[&str], env: &[(&str, &Path)]) -> Output {
     let mut c = Command::new(python());

@@ -4,13 +4,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
-use tests::{bin, last_json, remove_namespace_files, unique_namespace, Proc};
-
-fn python() -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../.deps/venv/bin/python");
-    assert!(p.exists(), "{} is missing: run deploy/bootstrap", p.display());
-    p
-}
+use tests::{bin, last_json, python, remove_namespace_files, unique_namespace, Proc};
 
 const CHECK: &str = r#"
 import sys, glob, os, numpy as np

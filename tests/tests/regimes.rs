@@ -119,6 +119,7 @@ fn datasets(exp: &Experiment) -> Vec<String> {
 }
 
 fn assert_eval_lines(exp: &Experiment, id: &str) -> Vec<serde_json::Value> {
+    tests::check_metrics_schema(&exp.run_dir.join(id).join("metrics.jsonl"));
     let lines = evals(exp, id);
     assert!(lines.len() >= 2, "{id}: evaluations every 300 env steps: {lines:?}");
     for line in &lines {

@@ -93,7 +93,8 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
             return Err(at(format!("matrix.regimes: {entries} (learner id {}, one folder): list each regime once", l.id)));
         }
     }
-    if learners.first().is_none_or(|l| l.id != "active") || learners.iter().skip(1).any(|l| l.id == "active") {
+    let active = |l: &LearnerPlan| l.regime == proto::regime::Regime::Active;
+    if !learners.first().is_some_and(active) || learners.iter().skip(1).any(active) {
         return Err(at("matrix.regimes: the first regime is `active` (the others train on its data), and only the first".into()));
     }
     let dir = run_dir.or(s.run_dir).unwrap_or_else(|| PathBuf::from("runs/studies").join(&s.name));

@@ -1,5 +1,7 @@
 //! A study's status: one row per learner, from the run folder's files.
 
+use proto::files::MetricsLine;
+
 use crate::supervisor;
 
 use super::*;
@@ -12,16 +14,14 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
         let sup: serde_json::Value = std::fs::read(e.dir.join("supervisor.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
         for l in &e.learners {
             let proc = sup["processes"].as_array().and_then(|p| p.iter().find(|p| p["name"] == format!("learner-{}", l.id)).cloned()).unwrap_or_default();
-            let metrics = std::fs::read_to_string(e.dir.join(&l.id).join("metrics.jsonl")).unwrap_or_default();
-            let last_train =
-                metrics.lines().rev().filter_map(|m| serde_json::from_str::<serde_json::Value>(m).ok()).find(|m| m["kind"] == "train").unwrap_or_default();
-            let last_eval =
-                metrics.lines().rev().filter_map(|m| serde_json::from_str::<serde_json::Value>(m).ok()).find(|m| m["kind"] == "eval").unwrap_or_default();
+            let metrics = MetricsLine::read_all(&e.dir.join(&l.id));
+            let last_train = metrics.iter().rev().find_map(MetricsLine::as_train);
+            let last_eval = metrics.iter().rev().find_map(MetricsLine::as_eval);
             // A finished learner's own summary has the final counts (train lines come every
             // log_every_updates updates).
             let (env_steps, updates) = match proto::files::RunSummary::read(&e.dir.join(&l.id)) {
-                Some(s) => (serde_json::json!(s.env_steps), serde_json::json!(s.updates)),
-                None => (last_train["env_steps"].clone(), last_train["updates"].clone()),
+                Some(s) => (Some(s.env_steps), Some(s.updates)),
+                None => (last_train.map(|t| t.env_steps), last_train.map(|t| t.updates)),
             };
             let state = learner_state(e.finished_mark(&l.id).exists(), &sup, &proc);
             rows.push(serde_json::json!({
@@ -32,7 +32,7 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
                 "state": state,
                 "env_steps": env_steps,
                 "updates": updates,
-                "last_eval": last_eval["return_mean"].clone(),
+                "last_eval": last_eval.map(|e| e.return_mean),
                 "restarts": proc["restarts"],
                 "slurm_job": jobs.get(&(e.label(), crate::slurm::phase_name(if l.online() { Phase::Online } else { Phase::Offline }).to_owned())),
             }));

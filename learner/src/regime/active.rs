@@ -6,9 +6,9 @@ use proto::control::{LeaseAmount, LeaseMode};
 use proto::regime::{Interaction, Regime};
 use proto::transport::Transport;
 
-use super::folder::RunInfo;
 use super::source::BatchSource;
-use super::{Parts, Setup, LEASE_WAIT};
+use super::{Parts, Setup, Start, LEASE_WAIT};
+use crate::folder::RunInfo;
 use crate::leasing::{Held, LeaseClient};
 
 pub(super) fn parts(s: &Setup, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Held)> {
@@ -40,5 +40,17 @@ pub(super) fn parts(s: &Setup, transport: &Transport, leases: &mut LeaseClient) 
         threads: 0,
     };
     let source = BatchSource::Record { dataset, recording: s.id.to_owned() };
-    Ok((Parts { info, source, schedule: s.schedule(true, Interaction::Never), max_updates: None, active: None, collect_dataset: None, twin: None }, held))
+    Ok((
+        Parts {
+            info,
+            start: Start::Fresh,
+            source,
+            schedule: s.schedule(true, Interaction::Never),
+            max_updates: None,
+            active: None,
+            collect_dataset: None,
+            twin: None,
+        },
+        held,
+    ))
 }

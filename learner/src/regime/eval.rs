@@ -15,10 +15,11 @@ use proto::transport::Transport;
 
 use crate::agent::Agent;
 use crate::batch::BatchClient;
+use crate::folder::RunInfo;
 use crate::imagination::ImaginationReport;
+use crate::lockstep::Lockstep;
 use crate::ood;
-use crate::regime::folder::RunInfo;
-use crate::regime::lockstep::Lockstep;
+use proto::files::{Collections, EvalLine};
 
 /// Episodes whose windows the world-model metrics use (the first to finish): the paper's 4, and
 /// a bound on the scoring time of larger evaluations (the train slots wait meanwhile).
@@ -153,30 +154,40 @@ impl Evaluator {
 }
 
 impl EvalReport {
-    /// The `eval` line of `metrics.jsonl` (keys in docs/ARCHITECTURE.md).
-    pub fn line(&self, env_steps: u64, updates: u64, seconds: f64) -> serde_json::Value {
-        let mut line = serde_json::json!({
-            "kind": "eval", "env_steps": env_steps, "updates": updates, "episodes": self.episodes,
-            "return_mean": self.return_mean, "return_std": self.return_std, "length_mean": self.length_mean,
-            "seconds": seconds, "eval_seconds": self.eval_seconds, "metric_episodes": self.metric_episodes, "window_steps": self.window_steps,
-            "ood_ratio": self.ood_ratio, "value": self.value, "mc_return": self.mc_return, "value_error": self.value - self.mc_return,
-        });
-        if let Some(r) = &self.imagination {
-            r.keys(&mut line);
-        }
-        if let Some(rate) = self.success_rate {
-            line["success_rate"] = serde_json::json!(rate);
-        }
-        for (prefix, losses) in [("eval", &self.eval_loss), ("train", &self.train_loss)] {
-            for (k, v) in losses {
+    /// The `eval` line of `metrics.jsonl` (keys in docs/ARCHITECTURE.md), without the
+    /// collection counts and the trigger's decision, which the loop knows.
+    pub fn line(&self, env_steps: u64, updates: u64, seconds: f64) -> EvalLine {
+        let mut losses = BTreeMap::new();
+        for (prefix, measured) in [("eval", &self.eval_loss), ("train", &self.train_loss)] {
+            for (k, v) in measured {
                 let key = match k.strip_prefix("loss/") {
                     Some("model") => format!("{prefix}_wm"),
                     Some(term) => format!("{prefix}_wm/{term}"),
                     None => format!("{prefix}_{k}"),
                 };
-                line[key] = serde_json::json!(v);
+                losses.insert(key, *v);
             }
         }
-        line
+        EvalLine {
+            env_steps,
+            updates,
+            episodes: self.episodes as u64,
+            return_mean: self.return_mean,
+            return_std: self.return_std,
+            length_mean: self.length_mean,
+            success_rate: self.success_rate,
+            seconds,
+            eval_seconds: self.eval_seconds,
+            metric_episodes: self.metric_episodes as u64,
+            window_steps: self.window_steps as u64,
+            ood_ratio: self.ood_ratio,
+            value: self.value,
+            mc_return: self.mc_return,
+            value_error: self.value - self.mc_return,
+            collections: Collections::default(),
+            imagination: self.imagination.as_ref().map(ImaginationReport::keys),
+            decision: None,
+            losses,
+        }
     }
 }

@@ -3,12 +3,12 @@
 //! `--interact fixed:N|ood:T` it collects data of its own policy into the dataset named after it,
 //! sampled together with the original (`with_overlay`) from the first collection on.
 //! `passive_same_wm` is the same with the Active's final world model, frozen (paper Alg. 2).
-use proto::regime::Interaction;
+use proto::regime::{Interaction, Regime};
 use std::time::Duration;
 
-use super::folder::RunInfo;
 use super::source::BatchSource;
-use super::{dataset_meta, Parts, Setup};
+use super::{dataset_meta, Parts, Setup, Start};
+use crate::folder::RunInfo;
 
 pub(super) fn parts(s: &Setup) -> anyhow::Result<Parts> {
     let active = s.active_folder();
@@ -51,5 +51,16 @@ pub(super) fn parts(s: &Setup) -> anyhow::Result<Parts> {
     // A resumed learner's earlier collections are overlaid at once.
     let overlay = collect_dataset.as_ref().filter(|d| s.config.experiment.run_dir.join("datasets").join(d).join("meta.json").exists()).cloned();
     let source = BatchSource::Sample { dataset, view: s.opts.view.clone(), overlay };
-    Ok(Parts { info, source, schedule: s.schedule(false, s.opts.interact), max_updates: Some(max_updates), active: Some(active), collect_dataset, twin: None })
+    // Passive_sameWM trains only its actor-critic, on the Active's final world model.
+    let start = if s.opts.regime == Regime::PassiveSameWm { Start::ActiveFinalWorldModel } else { Start::Fresh };
+    Ok(Parts {
+        info,
+        start,
+        source,
+        schedule: s.schedule(false, s.opts.interact),
+        max_updates: Some(max_updates),
+        active: Some(active),
+        collect_dataset,
+        twin: None,
+    })
 }

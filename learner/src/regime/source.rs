@@ -15,7 +15,7 @@ use proto::transport::Transport;
 use tch::Device;
 
 use crate::batch::{BatchClient, Fetched};
-use crate::regime::folder::HashLog;
+use crate::folder::HashLog;
 
 /// How long a Tandem learner waits for the Active's hash of a batch it already replayed (the
 /// Active writes it right after receiving the batch).

@@ -11,7 +11,7 @@ use proto::regime::{Interaction, Regime};
 use proto::transport::Transport;
 
 use super::source::BatchSource;
-use super::{Parts, Setup, LEASE_WAIT};
+use super::{Parts, Setup, Start, LEASE_WAIT};
 
 pub(super) fn parts(s: &Setup, transport: &Transport) -> anyhow::Result<Parts> {
     let active = s.active_folder();
@@ -44,7 +44,7 @@ pub(super) fn parts(s: &Setup, transport: &Transport) -> anyhow::Result<Parts> {
             active.dir.display()
         );
     }
-    let info = super::folder::RunInfo {
+    let info = crate::folder::RunInfo {
         learner: s.id.to_owned(),
         regime: s.opts.regime,
         recording: Some(recording.clone()),
@@ -55,5 +55,7 @@ pub(super) fn parts(s: &Setup, transport: &Transport) -> anyhow::Result<Parts> {
     let source = BatchSource::Replay { recording, dataset: twin.dataset, hashes: active.hashes() };
     let max_updates = s.opts.max_updates.or(finished);
     let twin = same_wm.then(|| twin.learner.clone());
-    Ok(Parts { info, source, schedule: s.schedule(false, Interaction::Never), max_updates, active: Some(active), collect_dataset: None, twin })
+    // Tandem_sameWM trains only its actor-critic, on the Active's world model of each update.
+    let start = if same_wm { Start::ActiveLiveWorldModel } else { Start::Fresh };
+    Ok(Parts { info, start, source, schedule: s.schedule(false, Interaction::Never), max_updates, active: Some(active), collect_dataset: None, twin })
 }

@@ -28,6 +28,7 @@ mod tests;
 
 pub use control::{ControlCall, ControlClient, ControlServer};
 pub use identity::{process_instance, random_u64};
+pub use signals::Stop;
 use signals::{install_termination_flag, TERMINATION_REQUESTED};
 pub use stream::{Frame, PendingReader, Polled, ReaderStats, StreamHello, StreamOptions, StreamReader, StreamWelcome, StreamWriter, MAX_SPIN};
 use sweep::restrict_shm_files;
@@ -121,6 +122,8 @@ pub struct Transport {
     /// Random per opened transport: tells a restarted process from its dead predecessor of the
     /// same name (stream handshakes carry it).
     incarnation: u64,
+    /// The caller's stop handle ([`Transport::stopped_by`]).
+    stop: Stop,
     /// Last: dropped after everything that holds the node.
     _teardown: Teardown,
 }
@@ -180,7 +183,16 @@ impl Transport {
             .map_err(|e| setup("inbox service", &inbox_name, e))?;
         let inbox = inbox_service.listener_builder().create().map_err(|e| setup("inbox listener", &inbox_name, e))?;
         let _teardown = Teardown { config: node.config().clone(), own: node.id().value() };
-        Ok(Self { node, namespace: namespace.clone(), process: process.to_owned(), inbox, peers: Default::default(), incarnation: random_u64(), _teardown })
+        Ok(Self {
+            node,
+            namespace: namespace.clone(),
+            process: process.to_owned(),
+            inbox,
+            peers: Default::default(),
+            incarnation: random_u64(),
+            stop: Stop::new(),
+            _teardown,
+        })
     }
 
     pub fn namespace(&self) -> &Namespace {
@@ -214,10 +226,16 @@ impl Transport {
         }
     }
 
-    /// Whether SIGINT/SIGTERM was received. Sticky: iceoryx2 reports a signal once, so the answer
-    /// is remembered for the whole process.
+    /// This transport stops its loops when `stop` is requested, as on a signal.
+    pub fn stopped_by(mut self, stop: Stop) -> Self {
+        self.stop = stop;
+        self
+    }
+
+    /// Whether SIGINT/SIGTERM was received, or this transport's [`Stop`] requested. Sticky:
+    /// iceoryx2 reports a signal once, so the answer is remembered for the whole process.
     pub fn termination_requested(&self) -> bool {
-        if TERMINATION_REQUESTED.load(std::sync::atomic::Ordering::Relaxed) {
+        if self.stop.requested() || TERMINATION_REQUESTED.load(std::sync::atomic::Ordering::Relaxed) {
             return true;
         }
         let requested = self.node.wait(Duration::ZERO).is_err();

@@ -1,4 +1,29 @@
-//! SIGINT and SIGTERM as a flag every loop can read, kept beside iceoryx2's own handling.
+//! SIGINT and SIGTERM as a flag every loop can read, kept beside iceoryx2's own handling, and
+//! [`Stop`], the handle a caller stops a loop with.
+
+/// A request to stop that the holder of a handle makes: a test stopping a server, actor or
+/// learner loop it runs in a thread, or a program that embeds one. Each entry point takes one and
+/// gives it to its [`super::Transport`], whose `termination_requested` (read by every loop) is
+/// true once a signal came or the handle was used. Clones share the request.
+#[derive(Debug, Clone, Default)]
+pub struct Stop(std::sync::Arc<std::sync::atomic::AtomicBool>);
+
+impl Stop {
+    /// A handle nothing has requested a stop through yet (signals still stop the loop).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Asks every loop that reads this handle to stop, at its next turn.
+    pub fn request(&self) {
+        self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Whether [`Stop::request`] was called on this handle or a clone of it.
+    pub fn requested(&self) -> bool {
+        self.0.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
 
 /// Set once a termination request was seen (iceoryx2 hands each signal out only once).
 pub(super) static TERMINATION_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);

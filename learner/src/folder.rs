@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use proto::files::layout;
+use proto::files::{layout, MetricsLine};
 pub use proto::files::{Checkpointed, RunInfo};
 use serde::{Deserialize, Serialize};
 
@@ -186,10 +186,9 @@ impl HashLog {
     }
 }
 
-/// Appends one JSON line.
-/// Keeps the lines of `path` that `keep` accepts: the file as it was is copied to
-/// `<path>.<suffix>` first, when any line goes. Returns how many lines went.
-pub fn keep_jsonl(path: &Path, suffix: &str, keep: impl Fn(&serde_json::Value) -> bool) -> anyhow::Result<usize> {
+/// Keeps the metrics lines of `path` that `keep` accepts (and any line that is not one): the file
+/// as it was is copied to `<path>.<suffix>` first, when any line goes. Returns how many lines went.
+pub fn keep_jsonl(path: &Path, suffix: &str, keep: impl Fn(&MetricsLine) -> bool) -> anyhow::Result<usize> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(0) };
     let (kept, gone): (Vec<&str>, Vec<&str>) = text.lines().filter(|l| !l.trim().is_empty()).partition(|l| serde_json::from_str(l).map_or(true, |v| keep(&v)));
     if gone.is_empty() {
@@ -203,9 +202,10 @@ pub fn keep_jsonl(path: &Path, suffix: &str, keep: impl Fn(&serde_json::Value) -
     Ok(gone.len())
 }
 
-pub fn append_jsonl(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
+/// Appends one line to `metrics.jsonl`.
+pub fn append_jsonl(path: &Path, line: &MetricsLine) -> anyhow::Result<()> {
     let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("cannot append to {}", path.display()))?;
-    writeln!(f, "{value}")?;
+    writeln!(f, "{}", line.to_json())?;
     Ok(())
 }
 
@@ -219,18 +219,15 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("metrics.jsonl");
         for i in 0..6 {
-            append_jsonl(&path, &serde_json::json!({"kind": "train", "env_steps": i})).unwrap();
+            let line = proto::files::TrainLine { env_steps: i, updates: i, seconds: 0.0, means: Default::default() };
+            append_jsonl(&path, &MetricsLine::Train(line)).unwrap();
         }
         let before = std::fs::read_to_string(&path).unwrap();
         assert_eq!(keep_jsonl(&path, "after-9", |_| true).unwrap(), 0);
         assert!(!dir.join("metrics.jsonl.after-9").exists(), "nothing goes: no copy");
-        assert_eq!(keep_jsonl(&path, "after-3", |l| l["env_steps"].as_u64() <= Some(3)).unwrap(), 2);
+        assert_eq!(keep_jsonl(&path, "after-3", |l| l.env_steps() <= 3).unwrap(), 2);
         assert_eq!(std::fs::read_to_string(dir.join("metrics.jsonl.after-3")).unwrap(), before);
-        let kept: Vec<u64> = std::fs::read_to_string(&path)
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["env_steps"].as_u64().unwrap())
-            .collect();
+        let kept: Vec<u64> = MetricsLine::parse_all(&std::fs::read_to_string(&path).unwrap()).iter().map(MetricsLine::env_steps).collect();
         assert_eq!(kept, [0, 1, 2, 3]);
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -27,8 +27,8 @@ use proto::transport::{StreamOptions, StreamReader, StreamWriter, Transport, Tra
 use proto::wire::PayloadKind;
 use tch::{Device, Kind, Tensor};
 
-use super::folder::Folder;
 use crate::agent::Agent;
+use crate::folder::Folder;
 
 /// How long the Active waits on a twin that does not read before it gives up on the stream
 /// (longer than any evaluation of the twin, during which it reads no frames).
@@ -321,7 +321,7 @@ impl WmFollower {
         let layout = Layout::of(agent)?;
         let service = service(transport, active_id);
         let opts = StreamOptions::for_world_models();
-        let reader = StreamReader::connect(transport, &service, &services::learner_process(active_id), &opts, super::LEASE_WAIT)
+        let reader = StreamReader::connect(transport, &service, &services::learner_process(active_id), &opts, crate::regime::LEASE_WAIT)
             .with_context(|| format!("cannot connect to the world-model stream of the Active learner {active_id:?} (is it running, started with --set learner.world_model_readers=1 or more?)"))?;
         Ok(Self { reader, layout, active, loaded: None })
     }

@@ -6,11 +6,15 @@
 //! <run_dir>/<learner>/run.json            RunInfo       (a learner, at its start)
 //! <run_dir>/<learner>/summary.json        RunSummary    (a learner, at every stop)
 //! <run_dir>/<learner>/checkpointed.json   Checkpointed  (a learner, after every checkpoint)
+//! <run_dir>/<learner>/metrics.jsonl       MetricsLine   (a learner, a line per event: metrics.rs)
 //! ```
 use serde::{Deserialize, Serialize};
 
 use crate::control::{ActionSpec, ObsSpec};
 use crate::regime::Regime;
+
+mod metrics;
+pub use metrics::{CheckLine, Collections, EpisodeLine, EvalLine, Imagination, MetricsLine, OodDecision, TrainLine};
 
 /// The names of those files and of the folders around them (one place for each).
 pub mod layout {
@@ -26,7 +30,7 @@ pub mod layout {
     pub const SUMMARY: &str = "summary.json";
     /// A learner's last checkpoint written ([`super::Checkpointed`]).
     pub const CHECKPOINTED: &str = "checkpointed.json";
-    /// A learner's episode, train and eval lines.
+    /// A learner's episode, train, eval and check lines ([`super::MetricsLine`]).
     pub const METRICS: &str = "metrics.jsonl";
     /// A learner's checkpoint folder.
     pub const CHECKPOINT: &str = "checkpoint";
