@@ -37,6 +37,24 @@ pub enum BatchError {
     Torch(#[from] tch::TchError),
 }
 
+/// What a run's batches share: their B × T (a request may ask for another, as the evaluation's
+/// windows do), the layouts of their keys, and the device their tensors go to.
+#[derive(Debug, Clone)]
+pub struct BatchShape {
+    pub batch_size: u32,
+    pub batch_length: u32,
+    pub obs: ObsSpec,
+    pub action: ActionSpec,
+    pub device: Device,
+}
+
+impl BatchShape {
+    /// The batches of the learner `info` describes, on `device`.
+    pub fn of(info: &proto::files::RunInfo, device: Device) -> Self {
+        Self { batch_size: info.batch_size, batch_length: info.batch_length, obs: info.obs.clone(), action: info.action.clone(), device }
+    }
+}
+
 /// One batch: its tensors and what the server said about it.
 pub struct Fetched {
     pub batch: TrainBatch,
@@ -58,21 +76,23 @@ pub struct BatchClient {
     /// [`proto::names::run_dir_identity`] of the learner's run folder.
     run_dir: String,
     last_not_ready: String,
+    shape: BatchShape,
 }
 
 impl BatchClient {
     /// Opens the batch stream of `learner` (the transport's process must be
     /// [`services::learner_process`]`(learner)`); the running hash continues from `running_hash`
     /// (`wire::HASH_START` for a fresh learner, its checkpoint's when it resumes), at the server
-    /// too. `run_dir` is the learner's run folder (the server refuses another experiment's).
-    pub fn open(transport: &Transport, learner: &str, running_hash: u64, run_dir: &std::path::Path) -> Result<Self, BatchError> {
+    /// too. `run_dir` is the learner's run folder (the server refuses another experiment's);
+    /// `shape` is what every batch of it is.
+    pub fn open(transport: &Transport, learner: &str, running_hash: u64, run_dir: &std::path::Path, shape: BatchShape) -> Result<Self, BatchError> {
         let ns = transport.namespace().clone();
         let client = ControlClient::create(transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?;
         let run_dir = proto::names::run_dir_identity(run_dir);
         let reader = Self::connect(transport, &client, learner, running_hash, &run_dir)?;
         // From here on the server is known: a restart of it is ridden out, not an error.
         let client = client.fail_without_server(proto::transport::SERVER_RESTART_GRACE);
-        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash, run_dir, last_not_ready: String::new() })
+        Ok(Self { learner: learner.to_owned(), client, reader, next_id: 1, running_hash, run_dir, last_not_ready: String::new(), shape })
     }
 
     /// `OpenBatches` and a reader of the stream it names.
@@ -97,10 +117,16 @@ impl BatchClient {
         self.running_hash
     }
 
-    /// Asks for one batch; `Ok(None)` when the server has none for us within `timeout_ms` (the
-    /// train-ratio limiter waits for more env steps, or a replayed batch is not recorded yet).
-    #[allow(clippy::too_many_arguments)]
-    pub fn fetch(
+    /// Asks for one batch of the client's shape; `Ok(None)` when the server has none for us
+    /// within `timeout_ms` (the train-ratio limiter waits for more env steps, or a replayed batch
+    /// is not recorded yet).
+    pub fn fetch(&mut self, transport: &Transport, dataset: &str, view: &View, mode: BatchMode, timeout_ms: u64) -> Result<Option<Fetched>, BatchError> {
+        let rows = (self.shape.batch_size, self.shape.batch_length);
+        self.fetch_rows(transport, dataset, view, mode, rows, timeout_ms)
+    }
+
+    /// [`BatchClient::fetch`] of `batch_size` rows of `batch_length` steps.
+    pub fn fetch_rows(
         &mut self,
         transport: &Transport,
         dataset: &str,
@@ -108,9 +134,6 @@ impl BatchClient {
         mode: BatchMode,
         (batch_size, batch_length): (u32, u32),
         timeout_ms: u64,
-        obs: &ObsSpec,
-        action: &ActionSpec,
-        device: Device,
     ) -> Result<Option<Fetched>, BatchError> {
         self.next_id += 1;
         let request = Request::Batch(BatchRequest {
@@ -154,7 +177,7 @@ impl BatchClient {
                 format!("running hash {:016x} here, {:016x} at the server: batches were lost or reordered", self.running_hash, ready.running_hash),
             ));
         }
-        let batch = to_tensors(&view, obs, action, device)?;
+        let batch = to_tensors(&view, &self.shape.obs, &self.shape.action, self.shape.device)?;
         Ok(Some(Fetched { batch, index: ready.index, running_hash: ready.running_hash }))
     }
 }

@@ -14,7 +14,7 @@ use proto::regime::View;
 use proto::transport::Transport;
 
 use crate::agent::Agent;
-use crate::batch::BatchClient;
+use crate::batch::{BatchClient, BatchShape};
 use crate::folder::RunInfo;
 use crate::imagination::ImaginationReport;
 use crate::lockstep::Lockstep;
@@ -60,8 +60,10 @@ pub struct EvalReport {
 }
 
 impl Evaluator {
-    pub fn open(transport: &Transport, learner: &str, config: &Config, info: &RunInfo) -> anyhow::Result<Self> {
-        let reference = BatchClient::open(transport, &format!("{learner}-ref"), proto::wire::HASH_START, &config.experiment.run_dir)?;
+    /// The evaluator of `learner`: its own batch stream (`<learner>-ref`) for the windows it
+    /// measures on, of `shape`'s layouts and device.
+    pub fn open(transport: &Transport, learner: &str, config: &Config, info: &RunInfo, shape: BatchShape) -> anyhow::Result<Self> {
+        let reference = BatchClient::open(transport, &format!("{learner}-ref"), proto::wire::HASH_START, &config.experiment.run_dir, shape)?;
         let preset = crate::preset::Preset::by_name(&config.learner.preset).map_err(|e| anyhow::anyhow!(e))?;
         Ok(Self { reference, info: info.clone(), gamma: 1.0 - 1.0 / preset.horizon, imag_length: preset.imag_length as u32 })
     }
@@ -112,7 +114,7 @@ impl Evaluator {
     pub fn imagination(&mut self, transport: &Transport, agent: &Agent, dataset: &str, view: &View) -> Option<ImaginationReport> {
         let t0 = std::time::Instant::now();
         let shape = (self.info.batch_size.max(16), self.info.batch_length.max(4 * self.imag_length));
-        let fetched = self.reference.fetch(transport, dataset, view, BatchMode::Sample, shape, 0, &self.info.obs, &self.info.action, agent.config().device);
+        let fetched = self.reference.fetch_rows(transport, dataset, view, BatchMode::Sample, shape, 0);
         let measured = match fetched {
             Ok(Some(f)) => crate::imagination::measure(agent, &f.batch).map_err(anyhow::Error::from),
             Ok(None) => return None,
@@ -134,8 +136,7 @@ impl Evaluator {
         if rows == 0 || length < 2 {
             return BTreeMap::new();
         }
-        let fetched =
-            self.reference.fetch(transport, dataset, view, BatchMode::Sample, (rows, length), 0, &self.info.obs, &self.info.action, agent.config().device);
+        let fetched = self.reference.fetch_rows(transport, dataset, view, BatchMode::Sample, (rows, length), 0);
         match fetched {
             Ok(Some(f)) => match ood::report(agent, &f.batch) {
                 Ok(r) => ood::mean_losses(&[r]),

@@ -55,7 +55,9 @@ impl<'a> Run<'a> {
         parts.info.threads = tch::get_num_threads();
         Folder::write_json(&folder.run_info(), &parts.info)?;
         let _ = std::fs::remove_file(folder.summary());
-        let batches = BatchClient::open(&transport, id, if state_exists { state.batch_hash } else { proto::wire::HASH_START }, &config.experiment.run_dir)?;
+        let hash = if state_exists { state.batch_hash } else { proto::wire::HASH_START };
+        let shape = BatchShape::of(&parts.info, agent.config().device);
+        let batches = BatchClient::open(&transport, id, hash, &config.experiment.run_dir, shape.clone())?;
         // The batches an Active trains on: their hashes, and its world model after each update
         // for its Tandem_sameWM twins.
         let hash_log = parts.records().then(|| HashLog::append_after(folder.hashes(), agent.updates())).transpose()?;
@@ -67,7 +69,7 @@ impl<'a> Run<'a> {
             (Some(twin), Some(active)) => Some(WmFollower::connect(&transport, twin, active.clone(), &agent)?),
             _ => None,
         };
-        let eval = eval::Evaluator::open(&transport, id, config, &parts.info)?;
+        let eval = eval::Evaluator::open(&transport, id, config, &parts.info, shape)?;
         let train = train_held.map(|held| Lockstep::for_agent(&agent, held, PolicyMode::Explore, false));
         metrics.leased_slots.set(train.as_ref().map_or(0, |t| t.held.grant.slots.len() as i64));
         tracing::info!(learner = id, regime = %opts.regime, env = %parts.info.env, dataset = %parts.info.dataset, seed = parts.info.seed,

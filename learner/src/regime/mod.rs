@@ -42,7 +42,7 @@ use proto::transport::{Stop, Transport};
 use serde::{Deserialize, Serialize};
 
 use crate::agent::{Agent, AgentConfig, PolicyMode};
-use crate::batch::BatchClient;
+use crate::batch::{BatchClient, BatchShape};
 use crate::folder::{append_jsonl, keep_jsonl, Checkpointed, Folder, HashLog, RunInfo};
 use crate::imagination::ImaginationReport;
 use crate::leasing::{HeartbeatThread, Held, LeaseClient, LeaseError};
@@ -432,12 +432,9 @@ impl<'a> Run<'a> {
             }
         }
         let tf = Instant::now();
-        let (b, t) = (self.config.buffer.batch_size, self.config.buffer.batch_length);
-        let device = self.agent.config().device;
         let transport = &self.transport;
         let stop = || transport.termination_requested();
-        let fetched =
-            self.parts.source.fetch(&mut self.batches, transport, self.agent.updates(), (b, t), &self.parts.info.obs, &self.parts.info.action, device, &stop);
+        let fetched = self.parts.source.fetch(&mut self.batches, transport, self.agent.updates(), &stop);
         let fetched = match fetched {
             Err(e) if e.downcast_ref::<source::Diverged>().is_some() => return Err(self.history_gone(e)),
             other => other?,

@@ -9,10 +9,9 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use proto::control::{ActionSpec, BatchMode, ObsSpec};
+use proto::control::BatchMode;
 use proto::regime::View;
 use proto::transport::Transport;
-use tch::Device;
 
 use crate::batch::{BatchClient, Fetched};
 use crate::folder::HashLog;
@@ -55,25 +54,14 @@ impl BatchSource {
 
     /// The batch of update `update`; `None` when the server has none yet (train-ratio limiter,
     /// or a Tandem's batch the Active has not recorded yet).
-    #[allow(clippy::too_many_arguments)]
-    pub fn fetch(
-        &self,
-        client: &mut BatchClient,
-        transport: &Transport,
-        update: u64,
-        shape: (u32, u32),
-        obs: &ObsSpec,
-        action: &ActionSpec,
-        device: Device,
-        stop: &dyn Fn() -> bool,
-    ) -> anyhow::Result<Option<Fetched>> {
+    pub fn fetch(&self, client: &mut BatchClient, transport: &Transport, update: u64, stop: &dyn Fn() -> bool) -> anyhow::Result<Option<Fetched>> {
         let (dataset, view) = self.view();
         let (mode, timeout_ms) = match self {
             BatchSource::Record { recording, .. } => (BatchMode::Record { recording: recording.clone(), at: Some(update) }, 0),
             BatchSource::Sample { .. } => (BatchMode::Sample, 0),
             BatchSource::Replay { recording, .. } => (BatchMode::Replay { recording: recording.clone(), index: update }, 500),
         };
-        let Some(fetched) = client.fetch(transport, &dataset, &view, mode, shape, timeout_ms, obs, action, device)? else {
+        let Some(fetched) = client.fetch(transport, &dataset, &view, mode, timeout_ms)? else {
             return Ok(None);
         };
         if let BatchSource::Replay { hashes, recording, .. } = self {
