@@ -189,3 +189,5 @@ if __name__ == "__main__":
         main(sys.argv[1:])
     except SchemaError as e:
         sys.exit(f"metrics.py: {e}")
+    except OSError as e:
+        sys.exit(f"metrics.py: cannot read or write {e.filename}: {e.strerror}")
