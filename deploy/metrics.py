@@ -115,10 +115,11 @@ def _nan(line):
 _NULLABLE = {k for table in [*KINDS.values(), *GROUPS.values()] for k, t in table.items() if t.endswith("?")}
 
 
-def read(path, kind=None, strict=False):
-    """The lines of metrics.jsonl `path` (of `kind` only, if given), nulls of measurements as NaN.
-    As the Rust readers do, a line that is not JSON (cut short by a crash) is skipped, and so is
-    one of a kind this version does not know; with `strict`, any line off the schema raises."""
+def read(path, kind=None, strict=False, nan=True):
+    """The lines of metrics.jsonl `path` (of `kind` only, if given), nulls of measurements as NaN
+    (left as None without `nan`). As the Rust readers do, a line that is not JSON (cut short by a
+    crash) is skipped, and so is one of a kind this version does not know; with `strict`, any line
+    off the schema raises."""
     out = []
     for n, text in enumerate(Path(path).read_text().splitlines(), 1):
         try:
@@ -134,7 +135,7 @@ def read(path, kind=None, strict=False):
                 raise SchemaError(f"{path}:{n}: {e}") from None
             continue
         if kind is None or line["kind"] == kind:
-            out.append(_nan(line))
+            out.append(_nan(line) if nan else line)
     return out
 
 
@@ -170,12 +171,8 @@ def main(argv):
         kinds = sorted({l["kind"] for l in lines})
         print(json.dumps({"lines": len(lines), "kinds": kinds}))
     elif len(argv) == 3 and argv[0] == "copy":
-        lines = [json.loads(t) for t in Path(argv[1]).read_text().splitlines()]
-        for n, line in enumerate(lines, 1):
-            try:
-                check(line)
-            except SchemaError as e:
-                raise SchemaError(f"{argv[1]}:{n}: {e}") from None
+        # Nulls stay null, so what is written back is what was read.
+        lines = read(argv[1], strict=True, nan=False)
         Path(argv[2]).write_text("".join(json.dumps(l) + "\n" for l in lines))
     elif len(argv) == 2 and argv[0] == "sample":
         lines = [check(l) for l in sample()]

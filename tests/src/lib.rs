@@ -125,11 +125,15 @@ pub fn python() -> PathBuf {
     p
 }
 
+/// `deploy/metrics.py`, the Python side of the metrics lines' schema.
+pub fn metrics_py() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/metrics.py")
+}
+
 /// `deploy/metrics.py check FILE`: every line of a learner's `metrics.jsonl` against the Python
 /// side's schema. Panics with what it printed when a line breaks it.
 pub fn check_metrics_schema(file: &std::path::Path) {
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/metrics.py");
-    let out = Command::new(python()).arg(&script).arg("check").arg(file).output().unwrap();
+    let out = Command::new(python()).arg(metrics_py()).arg("check").arg(file).output().unwrap();
     assert!(
         out.status.success(),
         "{} breaks the schema of deploy/metrics.py: {}{}",

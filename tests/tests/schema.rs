@@ -9,8 +9,7 @@ use proto::files::{CheckLine, Collections, EpisodeLine, EvalLine, Imagination, M
 use tests::python;
 
 fn metrics_py(args: &[&Path]) -> Output {
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../deploy/metrics.py");
-    Command::new(python()).arg(script).args(args).output().unwrap()
+    Command::new(python()).arg(tests::metrics_py()).args(args).output().unwrap()
 }
 
 fn ok(out: &Output) -> String {
