@@ -98,13 +98,15 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Serve { config } => {
             let config = config.load()?;
-            let metrics = buffer_server::metrics::BufferMetrics::new();
-            let _telemetry = proto::telemetry::start(&config, "buffer-server", metrics.registry.clone(), config.telemetry.buffer_metrics_port)?;
-            // What crashed experiments left in shared memory (theirs have no live process).
+            proto::telemetry::init_tracing(&config.telemetry.log);
+            // What crashed experiments left in shared memory (theirs have no live process). Swept
+            // before the metrics address is written, so whoever sees the address finds it done.
             let swept = proto::transport::sweep_stale_namespaces();
             if !swept.namespaces.is_empty() {
                 tracing::info!(namespaces = ?swept.namespaces, dead_processes = swept.dead_nodes, "removed the iceoryx2 files of experiments with no live process");
             }
+            let metrics = buffer_server::metrics::BufferMetrics::new();
+            let _telemetry = proto::telemetry::start(&config, "buffer-server", metrics.registry.clone(), config.telemetry.buffer_metrics_port)?;
             let summaries = buffer_server::server::BufferServer::open(config, metrics, proto::transport::Stop::new())?.serve()?;
             println!("{}", serde_json::json!({ "datasets": summaries }));
         }
