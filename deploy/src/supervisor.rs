@@ -5,9 +5,10 @@
 //!   answers a ping on its control service, an actor is registered with it. No sleeps.
 //! - **Watch**: a process that exits on its own is started again after a backoff (1 s, 2 s, 4 s, …,
 //!   at most 30 s), at most `max_restarts` times each, every restart logged and counted in
-//!   `<run_dir>/supervisor.json`. Servers and actors are found again by the others; a learner
-//!   resumes from its checkpoint. A learner that exits with success is done; when every learner
-//!   is done the group is stopped.
+//!   `<run_dir>/supervisor.json`; one that refused what it was given (exit code
+//!   [`proto::cli::EXIT_REFUSED`]) is not, and the group stops. Servers and actors are found
+//!   again by the others; a learner resumes from its checkpoint. A learner that exits with
+//!   success is done; when every learner is done the group is stopped.
 //! - **Stop** in reverse order (learners first: they checkpoint and give their leases back; then the
 //!   actors, once the server holds their steps; then the server), on Ctrl-C, SIGTERM, the end of
 //!   the run or a fatal error: SIGINT, and SIGKILL after a grace period. Then the namespace's
@@ -136,6 +137,8 @@ struct Member {
     restarts: u32,
     state: State,
     last_exit: Option<String>,
+    /// Its last exit was a refusal ([`proto::cli::EXIT_REFUSED`]): starting it again cannot help.
+    refused: bool,
 }
 
 #[derive(Serialize)]
@@ -208,7 +211,7 @@ pub async fn supervise(group: Group) -> anyhow::Result<Outcome> {
                 _ if !spec.after.is_empty() => State::Waiting,
                 _ => State::Starting,
             };
-            Member { spec: spec.clone(), pid: None, generation: 0, restarts: 0, state, last_exit: None }
+            Member { spec: spec.clone(), pid: None, generation: 0, restarts: 0, state, last_exit: None, refused: false }
         })
         .collect();
     let (sigint, sigterm) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
@@ -338,6 +341,7 @@ impl Supervisor {
         m.pid = None;
         let what = describe(&exit.status);
         m.last_exit = Some(what.clone());
+        m.refused = exit.status.as_ref().is_ok_and(|s| s.code() == Some(proto::cli::EXIT_REFUSED));
         // A learner exits 0 on the SIGINT of a stop too: only an exit of its own is a finish.
         let finished = !self.stopping && m.spec.role == Role::Learner && exit.status.as_ref().is_ok_and(|s| s.success());
         m.state = if finished { State::Done } else { State::Failed };
@@ -403,6 +407,10 @@ impl Supervisor {
     async fn restart(&mut self, slot: usize, mut failed: String) -> Result<(), Outcome> {
         loop {
             let (name, restarts, log) = (self.members[slot].spec.name.clone(), self.members[slot].restarts, self.log_of(slot));
+            if self.members[slot].refused {
+                tracing::error!(process = %name, "refused what it was given; not restarting it, stopping the group");
+                return Err(Outcome::Failed(format!("{failed}: it refused its arguments, config or folder, so it is not restarted; see {}", log.display())));
+            }
             if restarts >= self.group.max_restarts {
                 tracing::error!(process = %name, restarts, "restarts used up; stopping the group");
                 return Err(Outcome::Failed(format!("{failed}, after {restarts} restarts; see {}", log.display())));

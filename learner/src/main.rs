@@ -151,8 +151,14 @@ fn main() -> anyhow::Result<()> {
             let metrics = learner::run::LearnerMetrics::new();
             let _telemetry = proto::telemetry::start(&config, &format!("learner-{id}"), metrics.registry.clone(), config.telemetry.learner_metrics_port)?;
             let opts = learner::regime::Options { regime, from_run, dataset, view, max_updates, init, interact, seed, max_env_steps };
-            let summary = learner::regime::run(&config, &id, opts, &metrics, proto::transport::Stop::new())?;
-            println!("{}", serde_json::to_string(&summary)?);
+            match learner::regime::run(&config, &id, opts, &metrics, proto::transport::Stop::new()) {
+                Ok(summary) => println!("{}", serde_json::to_string(&summary)?),
+                Err(learner::regime::RunError::Failed(e)) => return Err(e),
+                Err(refused) => {
+                    eprintln!("learner run: {refused}");
+                    std::process::exit(refused.exit_code());
+                }
+            }
         }
         Command::Bench { preset, device, steps, input, default_malloc: _ } => {
             proto::telemetry::init_tracing("warn");

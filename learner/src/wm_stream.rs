@@ -34,6 +34,9 @@ use crate::folder::Folder;
 /// (longer than any evaluation of the twin, during which it reads no frames).
 pub const GIVE_UP: Duration = Duration::from_secs(600);
 const PREFIX: usize = 16;
+/// How long a follower waits for the Active's stream to appear (as long as a learner waits for
+/// slots when it leases).
+const PUBLISHER_WAIT: Duration = Duration::from_secs(120);
 /// A Tandem_sameWM checkpoints at least this often (in updates), so a restarted twin finds the
 /// frame it resumes from among the Active's kept ones.
 pub const TWIN_CHECKPOINT_EVERY: u64 = 10;
@@ -321,7 +324,7 @@ impl WmFollower {
         let layout = Layout::of(agent)?;
         let service = service(transport, active_id);
         let opts = StreamOptions::for_world_models();
-        let reader = StreamReader::connect(transport, &service, &services::learner_process(active_id), &opts, crate::regime::LEASE_WAIT)
+        let reader = StreamReader::connect(transport, &service, &services::learner_process(active_id), &opts, PUBLISHER_WAIT)
             .with_context(|| format!("cannot connect to the world-model stream of the Active learner {active_id:?} (is it running, started with --set learner.world_model_readers=1 or more?)"))?;
         Ok(Self { reader, layout, active, loaded: None })
     }

@@ -3,6 +3,11 @@ use std::path::PathBuf;
 
 use crate::config::{self, Config, ConfigError};
 
+/// The exit code of a process that refused what it was asked (its arguments, its config, or a
+/// folder that needs a person): running it again unchanged fails the same way, so a supervisor
+/// does not restart it. The code clap exits with on a usage error.
+pub const EXIT_REFUSED: i32 = 2;
+
 /// Where the experiment config comes from: defaults ← presets ← file ← `--set`.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct ConfigArgs {

@@ -107,7 +107,7 @@ fn a_learner_told_to_stop_after_its_server_died_writes_its_checkpoint_and_its_su
     let _a1 = actor(&exp, "a1", "active");
     let out = learner(&exp, "active", "active", &["--max-env-steps", "20000"]).finish(Duration::from_secs(120));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "an Active whose checkpoint was deleted must not start over silently");
+    assert_eq!(out.status.code(), Some(2), "an Active whose checkpoint was deleted must not start over silently, and says a restart cannot help");
     assert!(err.contains("checkpoint") && err.contains("summary.json") && err.contains("aside"), "it says what is missing and how to start over: {err}");
     assert_eq!(recordings(&exp), before, "no recording set aside");
     assert_eq!(std::fs::metadata(exp.run_dir.join("active/batch_hashes.bin")).unwrap().len(), hashes, "the hash log is kept");

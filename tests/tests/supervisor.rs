@@ -2,7 +2,7 @@
 //! it starts the buffer-server, a leasing actor and the Active learner in order, restarts each
 //! process killed with SIGKILL (actor, server, learner), stops everything in reverse order at the end or on Ctrl-C, and a
 //! supervisor itself killed with SIGKILL still takes its group down; no shared-memory file of the
-//! experiment's namespace is left.
+//! experiment's namespace is left. A learner that refuses its folder is not restarted.
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -160,4 +160,24 @@ fn ctrl_c_stops_the_group_in_reverse_order_and_a_killed_supervisor_leaves_no_pro
     let _ = Command::new("kill").args(["-KILL", &tandem.pid().to_string()]).status();
     let _ = tandem.finish(Duration::from_secs(10));
     wait_gone(&exp, &started, Duration::from_secs(90));
+}
+
+#[test]
+fn a_learner_that_refuses_its_folder_is_not_restarted_and_the_group_stops_saying_why() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let exp = Experiment::new("suprefuse");
+    // A stop's summary without the checkpoint every stop writes first: a person must restore it
+    // or move the folder aside, so a restart would fail the same way.
+    let folder = exp.run_dir.join("active");
+    std::fs::create_dir_all(&folder).unwrap();
+    std::fs::write(folder.join("summary.json"), r#"{"updates": 40, "finished": false}"#).unwrap();
+    let out = tandem_active(&exp, 100_000).finish(Duration::from_secs(120));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "the group failed: {log}");
+    assert!(log.contains("learner-active") && log.contains("exit code 2") && log.contains("not restarted"), "it says which and why: {log}");
+    let learner = process(&status(&exp), "learner-active").clone();
+    assert_eq!((learner["restarts"].as_u64(), learner["last_exit"].as_str()), (Some(0), Some("exit code 2")), "{learner}");
+    let own = std::fs::read_to_string(exp.run_dir.join("logs/learner-active.log")).unwrap();
+    assert!(own.contains("refused:") && own.contains("summary.json") && own.contains("aside"), "the learner's log names the folder's problem: {own}");
+    assert!(!folder.join("checkpoint").exists(), "nothing trained: {log}");
 }

@@ -12,7 +12,7 @@ use crate::folder::RunInfo;
 use crate::leasing::{Held, LeaseClient};
 
 pub(super) fn parts(s: &Setup, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Held)> {
-    anyhow::ensure!(
+    refuse_unless!(
         s.opts.from_run.is_none() && s.opts.init == super::Init::Own && s.opts.max_updates.is_none(),
         "--from-run, --init and --max-updates are for offline regimes"
     );

@@ -22,7 +22,7 @@ impl<'a> Run<'a> {
     /// Set-up: the regime's parts, the agent (fresh, `--init same`, or resumed), the leases.
     pub fn open(config: &'a Config, id: &str, opts: Options, metrics: &'a LearnerMetrics, stop: Stop) -> anyhow::Result<Self> {
         let started = Instant::now();
-        anyhow::ensure!(id.len() <= 60, "learner id {id:?} is too long: at most 60 characters (its evaluation stream is named <id>-ref)");
+        refuse_unless!(id.len() <= 60, "learner id {id:?} is too long: at most 60 characters (its evaluation stream is named <id>-ref)");
         let ns = config.experiment.namespace();
         let transport = Transport::open(&ns, &services::learner_process(id))?.stopped_by(stop);
         let folder = Folder::new(config.experiment.run_dir.join(id));
@@ -41,7 +41,7 @@ impl<'a> Run<'a> {
             // The counters saved with these weights (older folders kept them in state.json).
             state = saved_state(dir, &folder)?;
             let was = state.regime.unwrap_or(Regime::Active);
-            anyhow::ensure!(was == opts.regime, "{} holds a {was} learner; this is --regime {}: use another --id", folder.dir.display(), opts.regime);
+            refuse_unless!(was == opts.regime, "{} holds a {was} learner; this is --regime {}: use another --id", folder.dir.display(), opts.regime);
             tracing::info!(updates = agent.updates(), env_steps = state.env_steps, "resumed from the checkpoint");
         } else if parts.records() {
             agent.save(&folder.init()).context("cannot keep the update-0 weights (init/)")?;
@@ -111,13 +111,13 @@ impl<'a> Run<'a> {
 
     /// The regime's batch source, clock and interaction, and (Active) its train lease.
     pub(super) fn parts(config: &Config, id: &str, opts: &Options, transport: &Transport, leases: &mut LeaseClient) -> anyhow::Result<(Parts, Option<Held>)> {
-        anyhow::ensure!(opts.regime == Regime::Passive || opts.interact == Interaction::Never, "--interact {} is for --regime passive", opts.interact);
-        anyhow::ensure!(
+        refuse_unless!(opts.regime == Regime::Passive || opts.interact == Interaction::Never, "--interact {} is for --regime passive", opts.interact);
+        refuse_unless!(
             matches!(opts.regime, Regime::Passive | Regime::PassiveSameWm) || opts.view == View::Full,
             "--view {} is for --regime passive (Tandem replays the Active's batches)",
             opts.view
         );
-        anyhow::ensure!(opts.view.overlay().is_none(), "--view {}: overlays are added by --interact, not named", opts.view);
+        refuse_unless!(opts.view.overlay().is_none(), "--view {}: overlays are added by --interact, not named", opts.view);
         let setup = Setup { config, id, opts };
         Ok(match opts.regime {
             Regime::Active => {
@@ -311,7 +311,7 @@ fn resume_point(folder: &Folder, id: &str, parts: &Parts) -> anyhow::Result<Opti
     }
     if resume_from.is_none() {
         if let Some(stopped) = folder.stopped()? {
-            anyhow::bail!(
+            refuse!(
                 "{} is missing, but {} says this learner stopped at update {} (a stop writes its checkpoint first): restore checkpoint/ \
                  (or .checkpoint.previous) from a backup, or move the folder {} aside to start this learner over deliberately",
                 folder.checkpoint().display(),
@@ -321,7 +321,7 @@ fn resume_point(folder: &Folder, id: &str, parts: &Parts) -> anyhow::Result<Opti
             );
         }
         if let Some(mark) = folder.last_checkpointed()? {
-            anyhow::bail!(
+            refuse!(
                 "{} is missing (and no .checkpoint.previous holds), but {} says a checkpoint of this learner was written at update {} \
                  (env step {}): restore checkpoint/ (or .checkpoint.previous) from a backup, or move the folder {} aside to start this \
                  learner over deliberately",

@@ -19,6 +19,22 @@
 //! many updates as the Active made. Every regime evaluates every `learner.eval_every_env_steps`
 //! env steps (`learner.eval_episodes` episodes on `learner.eval_slots` eval slots; training
 //! pauses until they are done) and writes `metrics.jsonl`.
+/// Returns a [`Refused`] error (through `anyhow`): `refuse!("...", args)`.
+macro_rules! refuse {
+    ($($msg:tt)+) => {
+        return Err(anyhow::Error::new($crate::regime::Refused(format!($($msg)+))))
+    };
+}
+
+/// [`refuse!`] unless `cond` holds.
+macro_rules! refuse_unless {
+    ($cond:expr, $($msg:tt)+) => {
+        if !$cond {
+            refuse!($($msg)+);
+        }
+    };
+}
+
 mod active;
 pub mod eval;
 mod interaction;
@@ -218,15 +234,55 @@ pub struct Run<'a> {
     waiting: Waiting,
 }
 
+/// Options, or a learner folder, that cannot run as given: running again unchanged fails the
+/// same way (a person must change the command or the folder).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Refused(pub String);
+
+/// How [`run`] fails.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// Refused before training: conflicting options, a folder of another regime, a checkpoint
+    /// that its folder says was written but is missing. The process exits with
+    /// [`proto::cli::EXIT_REFUSED`] and is not restarted.
+    #[error("refused: {0}")]
+    Refused(String),
+    /// Failed while setting up or running: a peer gone or not answering in time, data or a file
+    /// that does not check out, the agent. Run again, the learner resumes from its checkpoint.
+    #[error(transparent)]
+    Failed(anyhow::Error),
+}
+
+impl From<anyhow::Error> for RunError {
+    fn from(e: anyhow::Error) -> Self {
+        match e.downcast::<Refused>() {
+            Ok(Refused(why)) => Self::Refused(why),
+            Err(e) => Self::Failed(e),
+        }
+    }
+}
+
+impl RunError {
+    /// The process's exit code for this error.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Self::Refused(_) => proto::cli::EXIT_REFUSED,
+            Self::Failed(_) => 1,
+        }
+    }
+}
+
 /// Runs learner `id` in the regime of `opts` until SIGINT/SIGTERM, `stop`, or its end. A Tandem
 /// that learns, mid-run, that the Active history its checkpoint followed is gone starts over once.
-pub fn run(config: &Config, id: &str, opts: Options, metrics: &LearnerMetrics, stop: Stop) -> anyhow::Result<RunSummary> {
-    match Run::open(config, id, opts.clone(), metrics, stop.clone())?.run() {
+pub fn run(config: &Config, id: &str, opts: Options, metrics: &LearnerMetrics, stop: Stop) -> Result<RunSummary, RunError> {
+    let once = || Run::open(config, id, opts.clone(), metrics, stop.clone())?.run();
+    match once() {
         Err(e) if e.downcast_ref::<HistoryGone>().is_some() => {
             tracing::warn!("{e}");
-            Run::open(config, id, opts, metrics, stop)?.run()
+            Ok(once()?)
         }
-        other => other,
+        other => Ok(other?),
     }
 }
 
