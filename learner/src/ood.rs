@@ -101,7 +101,18 @@ pub fn mean_losses(reports: &[WmReport]) -> BTreeMap<String, f64> {
     sums.into_iter().map(|(k, v)| (k, v / reports.len().max(1) as f64)).collect()
 }
 
-/// The OOD ratio of two mean total losses (`loss/model`).
+/// The OOD ratio of two mean total losses (`loss/model`): the world model's loss on the
+/// evaluation's data over its loss on training batches. None without both, or a zero train loss.
+///
+/// ```
+/// use std::collections::BTreeMap;
+/// use learner::ood::ood_ratio;
+///
+/// let losses = |model: f64| BTreeMap::from([("loss/model".to_owned(), model), ("loss/rew".to_owned(), 0.1)]);
+/// assert_eq!(ood_ratio(&losses(0.6), &losses(0.3)), Some(2.0));
+/// assert_eq!(ood_ratio(&losses(0.6), &losses(0.0)), None);
+/// assert_eq!(ood_ratio(&losses(0.6), &BTreeMap::new()), None);
+/// ```
 pub fn ood_ratio(eval: &BTreeMap<String, f64>, train: &BTreeMap<String, f64>) -> Option<f64> {
     let (e, t) = (eval.get("loss/model")?, train.get("loss/model")?);
     (*t > 0.0).then(|| e / t)

@@ -33,6 +33,22 @@ use tch::{nn, Device, Kind, Tensor};
 ///
 /// `disc` is the per-step discount and `lam` the λ of TD(λ); `last` and `term` are 0/1 (or
 /// probabilities) in any float or bool kind.
+///
+/// Three steps, rewards 0, 1, 2, the value 10 after the last: with λ = 1 and no discount the
+/// returns are the rewards ahead plus the bootstrap (1 + 2 + 10, 2 + 10); with λ = 0 each is one
+/// reward plus the next value (1 + 0, 2 + 10); γ = 0.5 halves each step ahead (1 + 0.5·(2 + 0.5·10)).
+///
+/// ```
+/// use learner::returns::lambda_return;
+/// use tch::Tensor;
+///
+/// let zeros = Tensor::zeros([1, 3], (tch::Kind::Float, tch::Device::Cpu));
+/// let (rew, boot) = (Tensor::from_slice(&[0f32, 1., 2.]).view([1, 3]), Tensor::from_slice(&[0f32, 0., 10.]).view([1, 3]));
+/// let returns = |disc, lam| Vec::<f32>::try_from(lambda_return(&zeros, &zeros, &rew, &boot, disc, lam).view([-1])).unwrap();
+/// assert_eq!(returns(1.0, 1.0), [13.0, 12.0]);
+/// assert_eq!(returns(1.0, 0.0), [1.0, 12.0]);
+/// assert_eq!(returns(0.5, 1.0), [4.5, 7.0]);
+/// ```
 pub fn lambda_return(last: &Tensor, term: &Tensor, rew: &Tensor, boot: &Tensor, disc: f64, lam: f64) -> Tensor {
     let shape = rew.size();
     for (name, t) in [("last", last), ("term", term), ("boot", boot)] {

@@ -32,6 +32,19 @@ pub fn bins(n: i64, lo: f64, hi: f64, device: Device) -> Tensor {
 }
 
 /// The two-hot encoding of `x [..]` over increasing `bins [n]`: `[.., n]`, each row sums to 1.
+///
+/// A value between two bins splits its weight between them by closeness (0.25 over bins 0 and 1:
+/// ¾ to 0, ¼ to 1); one on a bin, or outside them all, puts it all on the nearest:
+///
+/// ```
+/// use learner::nets::twohot::encode;
+/// use tch::Tensor;
+///
+/// let bins = Tensor::from_slice(&[-1f32, 0., 1., 2.]);
+/// let rows = encode(&Tensor::from_slice(&[0.25f32, 1., 5.]), &bins);
+/// let rows: Vec<f32> = Vec::try_from(rows.view([-1])).unwrap();
+/// assert_eq!(rows, [0., 0.75, 0.25, 0., 0., 0., 1., 0., 0., 0., 0., 1.]);
+/// ```
 pub fn encode(x: &Tensor, bins: &Tensor) -> Tensor {
     let n = bins.size()[0];
     let x = x.to_kind(Kind::Float).detach();
