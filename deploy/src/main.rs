@@ -5,7 +5,6 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use proto::cli::ConfigArgs;
-use proto::names::Namespace;
 
 mod report;
 mod slurm;
@@ -13,7 +12,7 @@ mod study;
 mod supervisor;
 mod view;
 
-use supervisor::{sibling, Group, ProcSpec, Ready, Role};
+use supervisor::{Group, Role};
 
 #[derive(Parser)]
 #[command(name = "tandem", about = "Runs tandem experiments as supervised process groups")]
@@ -200,7 +199,9 @@ fn run(cli: Cli) -> anyhow::Result<i32> {
     Ok(outcome.exit_code())
 }
 
-/// The Active group of `deploy/active`: server, one leasing actor, the Active learner.
+/// `tandem active`: a study of one experiment, the Active alone (one group builder for both:
+/// [`study::GroupPlan`]). A namespace or run folder given with `--set` is kept; the run may be
+/// open-ended (no `--max-env-steps`).
 fn active_group(
     env: &str,
     obs: &str,
@@ -210,79 +211,28 @@ fn active_group(
     learner_cores: Option<usize>,
     mut config: ConfigArgs,
 ) -> anyhow::Result<Group> {
-    let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-    let given = |sets: &[String], key: &str| sets.iter().any(|s| s.trim_start().starts_with(&format!("{key}=")));
-    if !given(&config.sets, "experiment.namespace") {
-        config.sets.push(format!("experiment.namespace=\"active-{}\"", std::process::id()));
+    if !config.sets_key("experiment.namespace") {
+        config.set_string("experiment.namespace", &format!("active-{}", std::process::id()));
     }
-    if !given(&config.sets, "experiment.run_dir") || run_dir.is_some() {
+    if !config.sets_key("experiment.run_dir") || run_dir.is_some() {
+        let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
         let dir = run_dir.unwrap_or_else(|| PathBuf::from(format!("runs/active-{}-{unix}", env.replace('/', "-"))));
-        config.sets.push(format!("experiment.run_dir={}", toml_string(&dir.display().to_string())));
+        config.set_string("experiment.run_dir", &dir.display().to_string());
     }
-    config.sets.push(format!("actor.env={}", toml_string(env)));
-    config.sets.push(format!("actor.obs={}", toml_string(obs)));
+    config.set_string("actor.env", env);
+    config.set_string("actor.obs", obs);
     // Checked here, before anything starts: a wrong key or value is an error naming it.
     let loaded = config.load()?;
-    let namespace = Namespace::new(&loaded.experiment.namespace)?;
     let run_dir = loaded.experiment.run_dir.clone();
     std::fs::create_dir_all(&run_dir).map_err(|e| anyhow::anyhow!("cannot create the run folder {}: {e}", run_dir.display()))?;
-    let mut common = Vec::new();
-    if let Some(file) = &config.config {
-        common.extend(["--config".to_owned(), file.display().to_string()]);
-    }
-    for p in &config.presets {
-        common.extend(["--preset".to_owned(), p.clone()]);
-    }
-    for s in &config.sets {
-        common.extend(["--set".to_owned(), s.clone()]);
-    }
-    let slots = loaded.learner.slots + loaded.learner.eval_slots;
-    let with = |head: &[&str], tail: &[String]| -> Vec<String> {
-        head.iter().map(|s| s.to_string()).chain(common.iter().cloned()).chain(tail.iter().cloned()).collect()
-    };
+    let active = study::parse_regime(proto::regime::Regime::Active.as_str()).map_err(anyhow::Error::msg)?;
+    let experiment = study::Experiment { task: env.to_owned(), seed: loaded.experiment.seed, dir: run_dir.clone(), learners: vec![active], analysis: false };
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let n = learner_cores.unwrap_or(cpus.saturating_sub(1)).clamp(1, cpus);
-    let mut learner_tail = Vec::new();
-    if let Some(steps) = max_env_steps {
-        learner_tail.extend(["--max-env-steps".to_owned(), steps.to_string()]);
-    }
-    let procs = vec![
-        ProcSpec {
-            name: "buffer-server".into(),
-            role: Role::Server,
-            program: sibling("buffer-server")?,
-            args: with(&["serve"], &[]),
-            cores: None,
-            ready: Ready::ServerAnswers,
-            after: Vec::new(),
-            finished_mark: None,
-            finished_record: None,
-        },
-        ProcSpec {
-            name: "actor-a0".into(),
-            role: Role::Actor,
-            program: sibling("actor")?,
-            args: with(&["serve", "--id", "a0", "--dataset", &loaded.learner.dataset], &["--set".to_owned(), format!("actor.slots={slots}")]),
-            cores: None,
-            ready: Ready::ActorRegistered("a0".into()),
-            after: Vec::new(),
-            finished_mark: None,
-            finished_record: None,
-        },
-        ProcSpec {
-            name: "learner-active".into(),
-            role: Role::Learner,
-            program: sibling("learner")?,
-            args: with(&["run", "--regime", proto::regime::Regime::Active.as_str(), "--id", "active"], &learner_tail),
-            cores: Some((cpus - n..cpus).collect()),
-            ready: Ready::Started,
-            after: Vec::new(),
-            finished_mark: None,
-            finished_record: None,
-        },
-    ];
-    tracing::info!(%env, %obs, run_dir = %run_dir.display(), namespace = %namespace, learner_cores = n, "active run; curve in {}/active/metrics.jsonl", run_dir.display());
-    Ok(Group { namespace, run_dir, procs, max_restarts, ready_timeout: Duration::from_secs(120) })
+    let plan = study::GroupPlan { experiment, config, max_env_steps, cores: (cpus - n..cpus).collect(), max_restarts, record: None };
+    let group = plan.group(study::Phase::All)?;
+    tracing::info!(%env, %obs, run_dir = %run_dir.display(), namespace = %group.namespace, learner_cores = n, "active run; curve in {}/active/metrics.jsonl", run_dir.display());
+    Ok(group)
 }
 
 fn print_status(rows: &[serde_json::Value], json: bool) {
@@ -317,9 +267,4 @@ fn print_status(rows: &[serde_json::Value], json: bool) {
             job(r)
         );
     }
-}
-
-/// `s` as a TOML string (for `--set key=value`).
-fn toml_string(s: &str) -> String {
-    toml::Value::String(s.to_owned()).to_string()
 }

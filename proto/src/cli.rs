@@ -26,6 +26,24 @@ impl ConfigArgs {
     pub fn load(&self) -> Result<Config, ConfigError> {
         config::load(self.config.as_deref(), &self.presets, &self.sets)
     }
+
+    /// The same config as another process's arguments: `--config FILE`, then each `--preset`, then
+    /// each `--set`, in order.
+    pub fn to_args(&self) -> Vec<String> {
+        let file = self.config.iter().flat_map(|f| ["--config".to_owned(), f.display().to_string()]);
+        let presets = self.presets.iter().flat_map(|p| ["--preset".to_owned(), p.clone()]);
+        file.chain(presets).chain(self.sets.iter().flat_map(|s| ["--set".to_owned(), s.clone()])).collect()
+    }
+
+    /// Appends `--set key=value` with `value` written as a TOML string (quoted and escaped).
+    pub fn set_string(&mut self, key: &str, value: &str) {
+        self.sets.push(format!("{key}={}", toml::Value::String(value.to_owned())));
+    }
+
+    /// Whether a `--set` of `key` was given.
+    pub fn sets_key(&self, key: &str) -> bool {
+        self.sets.iter().any(|s| s.split_once('=').is_some_and(|(k, _)| k.trim() == key))
+    }
 }
 
 /// A clap value parser for ids and dataset names: the one rule of [`crate::names::NAME_RULE`].

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use serde::Deserialize;
 
-use super::plan::{budget_sets, load_config};
+use super::plan::budget_sets;
 use super::*;
 
 #[derive(Debug, Deserialize)]
@@ -99,13 +99,7 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
     }
     let dir = run_dir.or(s.run_dir).unwrap_or_else(|| PathBuf::from("runs/studies").join(&s.name));
     check_folder(&dir, &s.name, path)?;
-    let mut config = Vec::new();
-    for p in &s.presets {
-        config.extend(["--preset".to_owned(), p.clone()]);
-    }
-    for set in &s.sets {
-        config.extend(["--set".to_owned(), set.clone()]);
-    }
+    let config = proto::cli::ConfigArgs { config: None, presets: s.presets.clone(), sets: s.sets.clone() };
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let learner_cores = s.learner_cores.clamp(1, cpus);
     let parallel = s.parallel.unwrap_or(cpus / learner_cores).max(1);
@@ -136,8 +130,8 @@ pub fn load(path: &Path, run_dir: Option<PathBuf>) -> anyhow::Result<Study> {
     };
     // The config of every process of every experiment must load, before anything is written.
     for e in &study.experiments {
-        let (_, common) = study.common(e)?;
-        load_config(&common).map_err(|err| at(format!("study.presets / study.sets ({}): {err:#}", e.label())))?;
+        let (_, config) = study.common(e)?;
+        config.load().map_err(|err| at(format!("study.presets / study.sets ({}): {err:#}", e.label())))?;
     }
     Ok(study)
 }

@@ -35,6 +35,7 @@
 //! finished learners would be skipped and the study would mix two budgets.
 
 mod file;
+mod group;
 mod plan;
 mod run;
 mod status;
@@ -42,6 +43,7 @@ mod status;
 mod tests;
 
 pub use file::load;
+pub use group::GroupPlan;
 pub use plan::{parse_regime, Budget, Experiment, LearnerPlan, Phase, Resources, Study, ANALYSIS};
 pub use run::run;
 pub use status::status;

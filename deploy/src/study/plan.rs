@@ -1,15 +1,17 @@
-//! What a study runs: its learners as proto's types, its experiments, their budget, and the
-//! process group of each.
+//! What a study runs: its learners as proto's types, its experiments and their budget; the
+//! process group of each is planned by [`super::group`].
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use anyhow::{bail, Context};
 use proto::names::Namespace;
 use proto::regime::{Init, Interaction, Regime, UnknownName, View};
 use serde::{Deserialize, Serialize};
 
-use crate::supervisor::{sibling, Group, ProcSpec, Ready, Role};
+use proto::cli::ConfigArgs;
+
+use super::group::GroupPlan;
+use crate::supervisor::Group;
 
 /// One learner of an experiment: its id and what `learner run` is told, in proto's types (so a
 /// study accepts exactly what `learner run` accepts); rendered to arguments at spawn.
@@ -138,7 +140,8 @@ pub struct Study {
     pub parallel: usize,
     pub(super) learner_cores: usize,
     pub(super) max_env_steps: u64,
-    pub(super) config: Vec<String>,
+    /// `study.presets` and `study.sets`.
+    pub(super) config: ConfigArgs,
     pub(super) obs: String,
     pub(super) max_restarts: u32,
     /// The study file, absolute (a Slurm job reads it again).
@@ -192,7 +195,7 @@ impl Experiment {
     }
 
     /// The phase the analysis runs in: the last one that has learners.
-    fn analysis_in(&self, phase: Phase) -> bool {
+    pub(super) fn analysis_in(&self, phase: Phase) -> bool {
         let last = if self.learners.iter().any(|l| !l.online()) { Phase::Offline } else { Phase::Online };
         self.analysis && (phase == Phase::All || phase == last)
     }
@@ -321,20 +324,17 @@ impl Study {
             .with_context(|| format!("cannot write {}", mark.display()))
     }
 
-    /// The namespace of experiment `e` and the config arguments every process of it gets.
-    pub(super) fn common(&self, e: &Experiment) -> anyhow::Result<(Namespace, Vec<String>)> {
+    /// The namespace of experiment `e` and the config every process of it gets: the study's
+    /// presets and sets, then the experiment's own (namespace, folder, seed, task, obs).
+    pub(super) fn common(&self, e: &Experiment) -> anyhow::Result<(Namespace, ConfigArgs)> {
         let ns = namespace(&self.dir, e)?;
-        let mut common = self.config.clone();
-        for set in [
-            format!("experiment.namespace=\"{ns}\""),
-            format!("experiment.run_dir=\"{}\"", e.dir.display()),
-            format!("experiment.seed={}", e.seed),
-            format!("actor.env=\"{}\"", e.task),
-            format!("actor.obs=\"{}\"", self.obs),
-        ] {
-            common.extend(["--set".to_owned(), set]);
-        }
-        Ok((ns, common))
+        let mut config = self.config.clone();
+        config.set_string("experiment.namespace", ns.as_str());
+        config.set_string("experiment.run_dir", &e.dir.display().to_string());
+        config.sets.push(format!("experiment.seed={}", e.seed));
+        config.set_string("actor.env", &e.task);
+        config.set_string("actor.obs", &self.obs);
+        Ok((ns, config))
     }
 
     /// The cores each experiment's learners get.
@@ -345,145 +345,15 @@ impl Study {
     /// The supervised group of experiment `e`'s learners of `phase`, pinned to `cores`. The
     /// offline phase starts only once the online one finished (it trains on the Active's data).
     pub fn group(&self, e: &Experiment, cores: Vec<usize>, phase: Phase) -> anyhow::Result<Group> {
-        if phase == Phase::Offline && !e.phase_done(Phase::Online) {
-            bail!("{}: the offline learners need the Active (and its Tandems) finished first; run the online phase", e.label());
-        }
-        let (ns, common) = self.common(e)?;
-        let loaded = load_config(&common)?;
-        let with = |head: Vec<String>| -> Vec<String> { head.into_iter().chain(common.iter().cloned()).collect() };
-        let server = ProcSpec {
-            name: "buffer-server".into(),
-            role: Role::Server,
-            program: sibling("buffer-server")?,
-            args: with(strings(&["serve"])),
-            cores: None,
-            ready: Ready::ServerAnswers,
-            after: Vec::new(),
-            finished_mark: None,
-            finished_record: None,
+        let (_, config) = self.common(e)?;
+        let plan = GroupPlan {
+            experiment: e.clone(),
+            config,
+            max_env_steps: Some(self.max_env_steps),
+            cores,
+            max_restarts: self.max_restarts,
+            record: Some(self.budget.clone()),
         };
-        let mut procs = vec![server];
-        procs.extend(actors(e, &loaded, phase, &with)?);
-        procs.extend(self.learners(e, &cores, phase, &with)?);
-        Ok(Group { namespace: ns, run_dir: e.dir.clone(), procs, max_restarts: self.max_restarts, ready_timeout: Duration::from_secs(120) })
+        plan.group(phase)
     }
-
-    /// The Active, the Tandems beside it, then the offline learners one after the other.
-    /// Learners that train at the same time (the Active and its Tandems) split `cores`; the
-    /// offline learners after them get them all (libtorch's OpenMP threads spin: two learners on
-    /// the same cores slow each other down many times over).
-    fn learners(&self, e: &Experiment, cores: &[usize], phase: Phase, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
-        let readers = e.learners.iter().filter(|l| l.regime == Regime::TandemSameWm).count();
-        let together = 1 + e.learners.iter().filter(|l| l.live()).count();
-        let share = cores.len().div_ceil(together).max(1);
-        let (mut previous, mut next_share, mut out) = (None::<String>, 0, Vec::new());
-        // In the offline phase the online learners are done: the supervisor skips them.
-        let phase = if phase == Phase::Offline { Phase::All } else { phase };
-        let ordered = e.learners_of(phase).filter(|l| l.online()).chain(e.learners_of(phase).filter(|l| !l.online()));
-        for l in ordered {
-            let mut head = strings(&["run", "--id", &l.id]);
-            head.extend(l.args());
-            let beside = l.online();
-            if l.active_seed {
-                // The Active's seed is the experiment's (it is given none of its own).
-                head.extend(["--seed".to_owned(), e.seed.to_string()]);
-            }
-            if l.regime == Regime::Active {
-                head.extend(["--max-env-steps".to_owned(), self.max_env_steps.to_string()]);
-                if readers > 0 {
-                    // Tandem_sameWM takes the Active's world model after every update.
-                    head.extend(["--set".to_owned(), format!("learner.world_model_readers={readers}")]);
-                }
-            }
-            let mine: Vec<usize> = if beside {
-                next_share += 1;
-                cores.iter().cycle().skip(((next_share - 1) * share) % cores.len()).take(share).copied().collect()
-            } else {
-                cores.to_vec()
-            };
-            let name = format!("learner-{}", l.id);
-            std::fs::create_dir_all(e.dir.join(&l.id)).with_context(|| format!("cannot create {}", e.dir.join(&l.id).display()))?;
-            out.push(ProcSpec {
-                name: name.clone(),
-                role: Role::Learner,
-                program: sibling("learner")?,
-                args: with(head),
-                cores: Some(mine),
-                ready: Ready::Started,
-                after: if l.live() { Vec::new() } else { previous.replace(name).into_iter().collect() },
-                finished_mark: Some(e.finished_mark(&l.id)),
-                finished_record: Some(serde_json::to_value(&self.budget)?),
-            });
-        }
-        if e.analysis_in(phase) {
-            out.push(analysis(e, cores, out.iter().map(|p| p.name.clone()).collect(), with, serde_json::to_value(&self.budget)?)?);
-        }
-        Ok(out)
-    }
-}
-
-/// `learner analyze` of every learner's final policy, after all of them (`after`), from the lease
-/// seed of the experiment: one episode each from the same start.
-pub(super) fn analysis(
-    e: &Experiment,
-    cores: &[usize],
-    after: Vec<String>,
-    with: &dyn Fn(Vec<String>) -> Vec<String>,
-    budget: serde_json::Value,
-) -> anyhow::Result<ProcSpec> {
-    let dir = e.dir.join(ANALYSIS);
-    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let ids: Vec<&str> = e.learners.iter().map(|l| l.id.as_str()).collect();
-    let out = dir.join("trajectories.jsonl").display().to_string();
-    let head = strings(&["analyze", "--learners", &ids.join(","), "--seed", &e.seed.to_string(), "--out", &out]);
-    Ok(ProcSpec {
-        name: "analysis".into(),
-        role: Role::Learner,
-        program: sibling("learner")?,
-        args: with(head),
-        cores: Some(cores.to_vec()),
-        ready: Ready::Started,
-        after,
-        finished_mark: Some(e.finished_mark(ANALYSIS)),
-        finished_record: Some(budget),
-    })
-}
-
-/// Actor `a0` (the Active's dataset; train and eval slots) and one per collecting Passive.
-pub(super) fn actors(e: &Experiment, loaded: &proto::config::Config, phase: Phase, with: &dyn Fn(Vec<String>) -> Vec<String>) -> anyhow::Result<Vec<ProcSpec>> {
-    let mut actors = vec![("a0".to_owned(), loaded.learner.dataset.clone(), loaded.learner.slots + loaded.learner.eval_slots)];
-    actors.extend(e.learners_of(phase).filter(|l| l.collects()).map(|l| (format!("a-{}", l.id), l.id.clone(), loaded.learner.slots)));
-    actors
-        .into_iter()
-        .map(|(id, dataset, slots)| {
-            Ok(ProcSpec {
-                name: format!("actor-{id}"),
-                role: Role::Actor,
-                program: sibling("actor")?,
-                args: with(strings(&["serve", "--id", &id, "--dataset", &dataset, "--set", &format!("actor.slots={slots}")])),
-                cores: None,
-                ready: Ready::ActorRegistered(id),
-                after: Vec::new(),
-                finished_mark: None,
-                finished_record: None,
-            })
-        })
-        .collect()
-}
-
-pub(super) fn strings(v: &[&str]) -> Vec<String> {
-    v.iter().map(|x| x.to_string()).collect()
-}
-
-pub(super) fn load_config(args: &[String]) -> anyhow::Result<proto::config::Config> {
-    let (mut presets, mut sets) = (Vec::new(), Vec::new());
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        match (a.as_str(), it.next()) {
-            ("--preset", Some(p)) => presets.push(p.clone()),
-            ("--set", Some(s)) => sets.push(s.clone()),
-            _ => {}
-        }
-    }
-    Ok(proto::cli::ConfigArgs { config: None, presets, sets }.load()?)
 }
