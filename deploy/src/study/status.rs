@@ -3,6 +3,7 @@
 use proto::files::MetricsLine;
 
 use crate::supervisor;
+use crate::supervisor::status::{ProcessLine, StatusFile};
 
 use super::*;
 
@@ -11,9 +12,9 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
     let mut rows = Vec::new();
     let jobs = crate::slurm::latest_jobs(study);
     for e in &study.experiments {
-        let sup: serde_json::Value = std::fs::read(e.dir.join("supervisor.json")).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+        let sup = StatusFile::read(&e.dir).unwrap_or_default();
         for l in &e.learners {
-            let proc = sup["processes"].as_array().and_then(|p| p.iter().find(|p| p["name"] == format!("learner-{}", l.id)).cloned()).unwrap_or_default();
+            let proc = sup.process(&format!("learner-{}", l.id));
             let metrics = MetricsLine::read_all(&e.dir.join(&l.id));
             let last_train = metrics.iter().rev().find_map(MetricsLine::as_train);
             let last_eval = metrics.iter().rev().find_map(MetricsLine::as_eval);
@@ -23,7 +24,7 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
                 Some(s) => (Some(s.env_steps), Some(s.updates)),
                 None => (last_train.map(|t| t.env_steps), last_train.map(|t| t.updates)),
             };
-            let state = learner_state(e.finished_mark(&l.id).exists(), &sup, &proc);
+            let state = learner_state(e.finished_mark(&l.id).exists(), &sup, proc);
             rows.push(serde_json::json!({
                 "experiment": e.label(),
                 "task": e.task,
@@ -33,7 +34,7 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
                 "env_steps": env_steps,
                 "updates": updates,
                 "last_eval": last_eval.map(|e| e.return_mean),
-                "restarts": proc["restarts"],
+                "restarts": proc.map(|p| p.restarts),
                 "slurm_job": jobs.get(&(e.label(), crate::slurm::phase_name(if l.online() { Phase::Online } else { Phase::Offline }).to_owned())),
             }));
         }
@@ -46,12 +47,12 @@ pub fn status(study: &Study) -> Vec<serde_json::Value> {
 /// the state its supervisor recorded while that supervisor runs; `interrupted` once it ended
 /// without finishing the learner, or died before it could record its end (killed with SIGKILL,
 /// the machine rebooted): see [`supervisor_alive`].
-pub(super) fn learner_state(finished: bool, sup: &serde_json::Value, proc: &serde_json::Value) -> String {
+pub(super) fn learner_state(finished: bool, sup: &StatusFile, proc: Option<&ProcessLine>) -> String {
     if finished {
         return "done".to_owned();
     }
-    match (proc["state"].as_str(), sup["outcome"].is_null()) {
-        (Some(s), true) if supervisor_alive(sup) => s.to_owned(),
+    match (proc, sup.outcome.is_none()) {
+        (Some(p), true) if supervisor_alive(sup) => serde_json::to_value(p.state).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default(),
         (Some(_), _) | (None, false) => "interrupted".to_owned(),
         (None, true) => "pending".to_owned(),
     }
@@ -62,15 +63,12 @@ pub(super) fn learner_state(finished: bool, sup: &serde_json::Value, proc: &serd
 /// supervisor on another host (a Slurm job's node) cannot be checked from here: its record is
 /// trusted. A file from before the supervisor recorded itself: alive while one of its recorded
 /// processes is (they stop with their supervisor).
-pub(super) fn supervisor_alive(sup: &serde_json::Value) -> bool {
-    if sup["host"].as_str().is_some_and(|h| h != supervisor::host_name()) {
+pub(super) fn supervisor_alive(sup: &StatusFile) -> bool {
+    if sup.host.as_deref().is_some_and(|h| h != supervisor::host_name()) {
         return true;
     }
-    let alive = |pid: u64| u32::try_from(pid).is_ok_and(supervisor::pid_alive);
-    match sup["supervisor_pid"].as_u64() {
-        Some(pid) => {
-            alive(pid) && sup["supervisor_start"].as_u64().is_none_or(|start| u32::try_from(pid).ok().and_then(supervisor::process_start) == Some(start))
-        }
-        None => sup["processes"].as_array().into_iter().flatten().filter_map(|p| p["pid"].as_u64()).any(alive),
+    match sup.supervisor_pid {
+        Some(pid) => supervisor::pid_alive(pid) && sup.supervisor_start.is_none_or(|start| supervisor::process_start(pid) == Some(start)),
+        None => sup.processes.iter().filter_map(|p| p.pid).any(supervisor::pid_alive),
     }
 }

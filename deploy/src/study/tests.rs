@@ -6,6 +6,7 @@ use super::file::*;
 use super::plan::*;
 use super::status::*;
 use crate::supervisor;
+use crate::supervisor::status::{ProcessLine, StatusFile};
 
 #[test]
 fn every_study_file_that_ships_loads_and_names_hosted_tasks() {
@@ -210,21 +211,56 @@ fn a_learner_of_a_supervisor_that_is_gone_is_interrupted_not_running() {
     assert!(!supervisor::pid_alive(dead));
     let me = std::process::id();
     assert!(supervisor::pid_alive(me));
-    let sup = |pid: u32, start: Option<u64>, host: String| serde_json::json!({ "supervisor_pid": pid, "supervisor_start": start, "host": host, "processes": [], "outcome": null });
-    let running = serde_json::json!({ "name": "learner-active", "pid": me, "state": "running" });
+    // Read as the supervisor's files are: through the typed file, older versions included.
+    let file = |v: serde_json::Value| -> StatusFile { serde_json::from_value(v).unwrap() };
+    let sup = |pid: u32, start: Option<u64>, host: String| {
+        file(serde_json::json!({ "supervisor_pid": pid, "supervisor_start": start, "host": host, "processes": [], "outcome": null }))
+    };
+    let running: ProcessLine = serde_json::from_value(serde_json::json!({ "name": "learner-active", "pid": me, "state": "running" })).unwrap();
+    let running = Some(&running);
     let here = supervisor::host_name();
     let start = supervisor::process_start(me);
     assert!(start.is_some());
-    assert_eq!(learner_state(false, &sup(me, start, here.clone()), &running), "running");
-    assert_eq!(learner_state(false, &sup(dead, None, here.clone()), &running), "interrupted", "a supervisor killed before it wrote its outcome");
-    assert_eq!(learner_state(false, &sup(me, start.map(|s| s + 1), here.clone()), &running), "interrupted", "its pid given to another process");
-    assert_eq!(learner_state(false, &sup(dead, None, format!("{here}-elsewhere")), &running), "running", "another host's record is trusted");
-    assert_eq!(learner_state(true, &sup(dead, None, here.clone()), &running), "done");
-    assert_eq!(learner_state(false, &serde_json::Value::Null, &serde_json::Value::Null), "pending");
-    let ended = serde_json::json!({ "supervisor_pid": me, "outcome": { "interrupted_by_signal": 2 } });
-    assert_eq!(learner_state(false, &ended, &running), "interrupted");
+    assert_eq!(learner_state(false, &sup(me, start, here.clone()), running), "running");
+    assert_eq!(learner_state(false, &sup(dead, None, here.clone()), running), "interrupted", "a supervisor killed before it wrote its outcome");
+    assert_eq!(learner_state(false, &sup(me, start.map(|s| s + 1), here.clone()), running), "interrupted", "its pid given to another process");
+    assert_eq!(learner_state(false, &sup(dead, None, format!("{here}-elsewhere")), running), "running", "another host's record is trusted");
+    assert_eq!(learner_state(true, &sup(dead, None, here.clone()), running), "done");
+    assert_eq!(learner_state(false, &StatusFile::default(), None), "pending");
+    // An outcome from before outcomes carried the exit code.
+    let ended = file(serde_json::json!({ "supervisor_pid": me, "outcome": { "interrupted_by_signal": 2 } }));
+    assert_eq!(learner_state(false, &ended, running), "interrupted");
     // A file from before the supervisor recorded itself: its processes tell.
-    let old = |pid: u32| serde_json::json!({ "processes": [{ "name": "learner-active", "pid": pid, "state": "running" }], "outcome": null });
-    assert_eq!(learner_state(false, &old(me), &running), "running");
-    assert_eq!(learner_state(false, &old(dead), &running), "interrupted");
+    let old = |pid: u32| file(serde_json::json!({ "processes": [{ "name": "learner-active", "pid": pid, "state": "running" }], "outcome": null }));
+    assert_eq!(learner_state(false, &old(me), running), "running");
+    assert_eq!(learner_state(false, &old(dead), running), "interrupted");
+}
+
+#[test]
+fn the_supervisor_s_status_file_reads_back_what_it_wrote() {
+    let dir = std::env::temp_dir().join(format!("tandem-status-file-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let line = ProcessLine {
+        name: "learner-active".into(),
+        role: Some(supervisor::Role::Learner),
+        pid: Some(7),
+        state: supervisor::State::Restarting,
+        restarts: 2,
+        last_exit: Some("exit code 1".into()),
+    };
+    let written = StatusFile {
+        namespace: "ns".into(),
+        run_dir: dir.clone(),
+        supervisor_pid: Some(1),
+        supervisor_start: Some(2),
+        host: Some("h".into()),
+        processes: vec![line],
+        outcome: Some((&supervisor::Outcome::Failed("learner-active exited".into())).into()),
+    };
+    written.write(&dir).unwrap();
+    assert_eq!(StatusFile::read(&dir), Some(written.clone()));
+    let text: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join(supervisor::status::FILE)).unwrap()).unwrap();
+    assert_eq!(text["processes"][0]["state"], "restarting", "{text}");
+    assert_eq!(text["outcome"], serde_json::json!({ "failed": "learner-active exited", "exit_code": 1 }));
+    let _ = std::fs::remove_dir_all(&dir);
 }

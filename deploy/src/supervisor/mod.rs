@@ -20,21 +20,26 @@
 //!
 //! One thread: children are forked from the main thread (the one `PR_SET_PDEATHSIG` watches),
 //! and tokio's current-thread runtime multiplexes their exits and the signals.
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitStatus;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use proto::control::{self, Reply, Request};
-use proto::names::{services, Namespace};
-use proto::transport::{ControlClient, Transport};
-use serde::Serialize;
+use proto::names::Namespace;
+use serde::{Deserialize, Serialize};
 use tokio::signal::unix::{signal, Signal, SignalKind};
 use tokio::sync::mpsc;
 
+mod host;
+mod ready;
+pub mod status;
+
+pub use host::{host_name, pid_alive, process_start, repository_root, sibling, CoreClaim};
+use ready::{probe_ready, CancelOnDrop};
+
 /// What a process is to the group.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Role {
     Server,
@@ -115,9 +120,10 @@ struct Exit {
     status: std::io::Result<ExitStatus>,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// A process's state in the group (`supervisor.json`'s `state`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-enum State {
+pub enum State {
     /// Not started yet: its `after` learner is not done.
     Waiting,
     Starting,
@@ -139,16 +145,6 @@ struct Member {
     last_exit: Option<String>,
     /// Its last exit was a refusal ([`proto::cli::EXIT_REFUSED`]): starting it again cannot help.
     refused: bool,
-}
-
-#[derive(Serialize)]
-struct StatusLine<'a> {
-    name: &'a str,
-    role: Role,
-    pid: Option<u32>,
-    state: State,
-    restarts: u32,
-    last_exit: Option<&'a str>,
 }
 
 /// Grace after SIGINT before SIGKILL, by role (a learner writes its last checkpoint).
@@ -470,36 +466,33 @@ impl Supervisor {
         self.logs.join(format!("{}.log", self.members[slot].spec.name))
     }
 
-    /// Rewrites `<run_dir>/supervisor.json`: every process, its state and restarts, and the outcome;
-    /// and the supervisor itself (`supervisor_pid`, its `supervisor_start` and `host`), so that a
-    /// reader can tell a group still running from one whose supervisor was killed before it could
-    /// write an outcome.
+    /// Rewrites `<run_dir>/supervisor.json` ([`status::StatusFile`]): every process, its state and
+    /// restarts, the outcome, and the supervisor itself (pid, start, host).
     fn write_status(&self, outcome: Option<&Outcome>) {
-        let procs: Vec<StatusLine> = self
+        let processes = self
             .members
             .iter()
-            .map(|m| StatusLine { name: &m.spec.name, role: m.spec.role, pid: m.pid, state: m.state, restarts: m.restarts, last_exit: m.last_exit.as_deref() })
+            .map(|m| status::ProcessLine {
+                name: m.spec.name.clone(),
+                role: Some(m.spec.role),
+                pid: m.pid,
+                state: m.state,
+                restarts: m.restarts,
+                last_exit: m.last_exit.clone(),
+            })
             .collect();
-        let outcome = outcome.map(|o| match o {
-            Outcome::Finished => serde_json::json!({ "finished": true, "exit_code": 0 }),
-            Outcome::Interrupted(sig) => serde_json::json!({ "interrupted_by_signal": sig, "exit_code": o.exit_code() }),
-            Outcome::Failed(why) => serde_json::json!({ "failed": why, "exit_code": 1 }),
-        });
         let me = std::process::id();
-        let doc = serde_json::json!({
-            "namespace": self.group.namespace.as_str(),
-            "run_dir": self.group.run_dir,
-            "supervisor_pid": me,
-            "supervisor_start": process_start(me),
-            "host": host_name(),
-            "processes": procs,
-            "outcome": outcome,
-        });
-        let path = self.group.run_dir.join("supervisor.json");
-        let tmp = path.with_extension("json.tmp");
-        let written = std::fs::write(&tmp, serde_json::to_vec_pretty(&doc).expect("status serialises")).and_then(|()| std::fs::rename(&tmp, &path));
-        if let Err(e) = written {
-            tracing::warn!(file = %path.display(), error = %e, "cannot write the supervisor's status file");
+        let file = status::StatusFile {
+            namespace: self.group.namespace.as_str().to_owned(),
+            run_dir: self.group.run_dir.clone(),
+            supervisor_pid: Some(me),
+            supervisor_start: process_start(me),
+            host: Some(host_name()),
+            processes,
+            outcome: outcome.map(status::OutcomeLine::from),
+        };
+        if let Err(e) = file.write(&self.group.run_dir) {
+            tracing::warn!(file = %self.group.run_dir.join(status::FILE).display(), error = %e, "cannot write the supervisor's status file");
         }
     }
 }
@@ -508,151 +501,4 @@ impl Member {
     fn role(&self) -> Role {
         self.spec.role
     }
-}
-
-/// Sets its flag when dropped.
-struct CancelOnDrop(Arc<AtomicBool>);
-
-impl Drop for CancelOnDrop {
-    fn drop(&mut self) {
-        self.0.store(true, Ordering::Relaxed);
-    }
-}
-
-/// Blocks until `ready` holds, `timeout` passes or `cancel` is set (polling the buffer-server's
-/// control service; the supervisor's own signal handling is left alone).
-fn probe_ready(ns: &Namespace, ready: &Ready, timeout: Duration, cancel: &AtomicBool) -> Result<(), String> {
-    if *ready == Ready::Started {
-        return Ok(());
-    }
-    let t = Transport::open_leaving_signals(ns, &format!("supervisor-{}", std::process::id())).map_err(|e| e.to_string())?;
-    let client = ControlClient::create(&t, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS).map_err(|e| e.to_string())?;
-    let deadline = Instant::now() + timeout;
-    let mut last = String::from("no answer yet");
-    let mut id = 0;
-    while Instant::now() < deadline {
-        if cancel.load(Ordering::Relaxed) {
-            return Err("the start was called off".into());
-        }
-        id += 1;
-        let request = match ready {
-            Ready::ServerAnswers => Request::Ping,
-            Ready::ActorRegistered(actor) => Request::Acknowledged { actor: actor.clone() },
-            Ready::Started => unreachable!("answered above"),
-        };
-        match client.call(&t, &control::encode(id, &request), Duration::from_secs(1)).map(|b| control::decode::<Reply>(&b).map(|e| e.body)) {
-            Ok(Ok(Reply::Pong)) if *ready == Ready::ServerAnswers => return Ok(()),
-            Ok(Ok(Reply::Acknowledged { .. })) => return Ok(()),
-            Ok(Ok(other)) => last = format!("the buffer-server answered {other:?}"),
-            Ok(Err(e)) => last = format!("an unreadable reply: {e}"),
-            Err(e) => last = e.to_string(),
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    Err(format!("not within {:?} ({last})", timeout))
-}
-
-/// When process `pid` started, in clock ticks after boot (`/proc/<pid>/stat`'s 22nd field): with
-/// the pid it names one process, not a later one that was given the same pid. `None` where it is
-/// not running or `/proc` cannot tell.
-pub fn process_start(pid: u32) -> Option<u64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // The fields after the command name, which is in parentheses and may hold anything.
-    let rest = stat.rsplit_once(')')?.1;
-    rest.split_whitespace().nth(19)?.parse().ok()
-}
-
-/// Whether process `pid` is alive: it exists and is no zombie (a killed process its parent has not
-/// waited for yet is a zombie, and dead).
-pub fn pid_alive(pid: u32) -> bool {
-    let Ok(pid_t) = libc::pid_t::try_from(pid) else { return false };
-    if pid_t <= 0 {
-        return false;
-    }
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().next()).is_some_and(|state| state != "Z" && state != "X"),
-        Err(_) if Path::new("/proc/self/stat").exists() => false,
-        // SAFETY: signal 0 sends nothing; it only asks whether the process exists.
-        Err(_) => unsafe { libc::kill(pid_t, 0) == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM) },
-    }
-}
-
-/// This machine's host name (empty if it cannot be read).
-pub fn host_name() -> String {
-    let mut buf = [0u8; 256];
-    // SAFETY: gethostname writes at most `buf.len()` bytes into `buf`.
-    if unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) } != 0 {
-        return String::new();
-    }
-    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
-    String::from_utf8_lossy(&buf[..end]).into_owned()
-}
-
-/// The repository this executable was built in: the first folder above it holding `deploy/`.
-pub fn repository_root() -> anyhow::Result<PathBuf> {
-    let exe = std::env::current_exe()?;
-    exe.ancestors()
-        .find(|d| d.join("deploy/report.py").exists())
-        .map(Path::to_path_buf)
-        .ok_or_else(|| anyhow::anyhow!("no repository above {} (its deploy/ folder): run the tandem built in the repository", exe.display()))
-}
-
-/// Where the workspace's binaries are: beside this executable.
-pub fn sibling(name: &str) -> anyhow::Result<PathBuf> {
-    let exe = std::env::current_exe()?;
-    let path = exe.parent().map(Path::to_path_buf).unwrap_or_default().join(name);
-    anyhow::ensure!(path.exists(), "{} is missing: build the workspace (cargo build --release --workspace --bins)", path.display());
-    Ok(path)
-}
-
-/// Cores an experiment's learners hold while it runs, machine-wide: one lock file per core in
-/// `<temp>/tandem-cores/`, held with `flock`. Another experiment, of this study or of another
-/// `tandem` on the machine, picks cores nobody holds; the locks go with the process that held them,
-/// however it ends.
-pub struct CoreClaim {
-    pub cores: Vec<usize>,
-    _locks: Vec<std::fs::File>,
-}
-
-impl CoreClaim {
-    /// `n` of the cores this process may run on, free ones first. When fewer than `n` are free,
-    /// the rest are shared with whoever holds them (logged: learners on shared cores slow each
-    /// other down).
-    pub fn take(n: usize) -> CoreClaim {
-        let allowed = allowed_cores();
-        let n = n.clamp(1, allowed.len().max(1));
-        let dir = std::env::temp_dir().join("tandem-cores");
-        let _ = std::fs::create_dir_all(&dir);
-        let (mut cores, mut locks) = (Vec::new(), Vec::new());
-        for &c in &allowed {
-            if cores.len() == n {
-                break;
-            }
-            let path = dir.join(format!("cpu{c}.lock"));
-            let file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).or_else(|_| std::fs::File::open(&path));
-            let Ok(file) = file else { continue };
-            use std::os::fd::AsRawFd;
-            // SAFETY: flock on a descriptor this function owns.
-            if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0 {
-                cores.push(c);
-                locks.push(file);
-            }
-        }
-        if cores.len() < n {
-            let shared: Vec<usize> = allowed.iter().copied().filter(|c| !cores.contains(c)).take(n - cores.len()).collect();
-            tracing::warn!(free = ?cores, shared = ?shared, "fewer free cores than study.learner_cores: sharing cores another experiment's learners use");
-            cores.extend(shared);
-        }
-        CoreClaim { cores, _locks: locks }
-    }
-}
-
-/// The cores this process may run on (a Slurm job's allocation where the cluster binds tasks).
-pub fn allowed_cores() -> Vec<usize> {
-    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity writes at most its size.
-    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
-    if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) } != 0 {
-        return (0..std::thread::available_parallelism().map_or(1, |n| n.get())).collect();
-    }
-    (0..libc::CPU_SETSIZE as usize).filter(|&c| unsafe { libc::CPU_ISSET(c, &set) }).collect()
 }
