@@ -258,7 +258,27 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
     check_cluster()?;
     tracing::info!(study = %study.name, experiments = study.experiments.len(), folder = %study.dir.display(), backend = "slurm", "study");
     let jobs = plan_jobs(&study)?;
-    let experiment = |j: &Job| study.experiments.iter().find(|e| e.label() == j.experiment).expect("planned from the study");
+    match follow(&study, &jobs).await? {
+        Followed::Ended(seen) => Ok(report_end(&study, &jobs, &seen)),
+        Followed::Interrupted(sig) => Ok(128 + sig),
+    }
+}
+
+/// How following a study's jobs ended.
+enum Followed {
+    /// Every job ended: its last state.
+    Ended(BTreeMap<String, JobState>),
+    /// Ctrl-C or SIGTERM (the signal); the jobs keep running.
+    Interrupted(i32),
+}
+
+/// The experiment a job runs.
+fn experiment_of<'a>(study: &'a Study, j: &Job) -> &'a Experiment {
+    study.experiments.iter().find(|e| e.label() == j.experiment).expect("planned from the study")
+}
+
+/// Follows the jobs until all ended, logging each change of state and showing progress.
+async fn follow(study: &Study, jobs: &[Job]) -> anyhow::Result<Followed> {
     let phase = |j: &Job| if j.phase == "online" { Phase::Online } else { Phase::Offline };
     let (mut sigint, mut sigterm) = (signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?);
     let mut poll = tokio::time::interval(POLL_EVERY);
@@ -278,12 +298,12 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
     };
     let mut seen: BTreeMap<String, JobState> = BTreeMap::new();
     let ids: Vec<String> = jobs.iter().map(|j| j.id.clone()).collect();
-    loop {
+    while seen.len() < jobs.len() || !seen.values().all(JobState::ended) {
         let interrupted = tokio::select! {
             _ = poll.tick() => None,
             _ = progress.tick() => {
                 let running: Vec<Experiment> =
-                    jobs.iter().filter(|j| seen.get(&j.id).is_some_and(|s| s.state == "RUNNING")).map(|j| experiment(j).clone()).collect();
+                    jobs.iter().filter(|j| seen.get(&j.id).is_some_and(|s| s.state == "RUNNING")).map(|j| experiment_of(study, j).clone()).collect();
                 show(&mut shown, &running, &seen);
                 continue;
             }
@@ -293,7 +313,7 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
         if let Some(sig) = interrupted {
             shown.finish();
             tracing::warn!(jobs = %ids.join(","), "stopped following; the jobs keep running: `tandem study status` shows them, `scancel {}` stops them", ids.join(" "));
-            return Ok(128 + sig);
+            return Ok(Followed::Interrupted(sig));
         }
         // A controller that does not answer for a moment is asked again at the next poll.
         let known = match job_states(&ids) {
@@ -303,22 +323,24 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
                 continue;
             }
         };
-        for j in &jobs {
-            let now = known.get(&j.id).cloned().unwrap_or_else(|| forgotten(experiment(j), phase(j)));
+        for j in jobs {
+            let now = known.get(&j.id).cloned().unwrap_or_else(|| forgotten(experiment_of(study, j), phase(j)));
             if seen.get(&j.id) != Some(&now) {
                 let exit_code = if now.ended() { now.exit_code.as_str() } else { "-" };
                 tracing::info!(experiment = %j.experiment, phase = %j.phase, job = %j.id, state = %now.describe(), exit_code, "slurm job");
                 seen.insert(j.id.clone(), now);
             }
         }
-        if seen.values().all(JobState::ended) {
-            break;
-        }
     }
     show(&mut shown, &[], &seen);
     shown.finish();
+    Ok(Followed::Ended(seen))
+}
+
+/// Logs each job that did not complete and why; the study's exit code (0: every experiment done).
+fn report_end(study: &Study, jobs: &[Job], seen: &BTreeMap<String, JobState>) -> i32 {
     let mut failed = 0;
-    for j in &jobs {
+    for j in jobs {
         let s = &seen[&j.id];
         if s.state == "COMPLETED" {
             continue;
@@ -328,13 +350,17 @@ pub async fn run(study: Study) -> anyhow::Result<i32> {
             let after = j.after.as_deref().unwrap_or("?");
             tracing::error!(experiment = %j.experiment, phase = %j.phase, job = %j.id, "cancelled by Slurm: job {after}, which it runs after, did not complete");
         } else {
-            let log = experiment(j).dir.join("logs").join(format!("slurm-{}-{}.out", j.phase, j.id));
+            let log = experiment_of(study, j).dir.join("logs").join(format!("slurm-{}-{}.out", j.phase, j.id));
             tracing::error!(experiment = %j.experiment, phase = %j.phase, job = %j.id, state = %s.describe(), log = %log.display(), "did not complete; the supervisor's log and each process's are in the experiment's logs/");
         }
     }
     let done = study.experiments.iter().filter(|e| e.done()).count();
     tracing::info!(done, failed_jobs = failed, of = study.experiments.len(), "study ended");
-    Ok(if failed == 0 && done == study.experiments.len() { 0 } else { 1 })
+    if failed == 0 && done == study.experiments.len() {
+        0
+    } else {
+        1
+    }
 }
 
 /// How often the controller is asked for the jobs' states.
