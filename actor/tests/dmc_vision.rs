@@ -13,9 +13,9 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use actor::env::dmc::render::{camera_id, IMAGE_SIZE};
 use actor::env::dmc::replay::StartState;
-use actor::env::dmc::{self, DmcEnv, RenderPreset, ACTION_REPEAT};
+use actor::env::dmc::{self, camera_id, DmcEnv, RenderPreset, ACTION_REPEAT};
+use actor::env::mujoco::render::IMAGE_SIZE;
 use actor::env::{self, Env, Observation};
 use proto::config::ObsMode;
 use proto::control::ObsSpec;

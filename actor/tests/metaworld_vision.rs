@@ -14,9 +14,9 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use actor::env::dmc::render::IMAGE_SIZE;
 use actor::env::metaworld::replay::StartState;
 use actor::env::metaworld::{MetaworldEnv, IDS};
+use actor::env::mujoco::render::IMAGE_SIZE;
 use actor::env::{self, Observation};
 use proto::config::{ObsMode, RenderPreset};
 use proto::control::ObsSpec;

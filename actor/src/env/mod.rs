@@ -11,6 +11,7 @@ pub mod dmc;
 pub mod maze;
 pub mod metaworld;
 pub mod minatar;
+pub mod mujoco;
 
 /// An observation as the env produced it.
 #[derive(Debug, Clone, PartialEq)]

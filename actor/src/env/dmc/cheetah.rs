@@ -7,8 +7,8 @@
 //!   let the model settle, and time reset to 0.
 use std::path::Path;
 
-use super::rewards::{tolerance, Sigmoid};
 use super::{Built, Rng, Sim, Task};
+use crate::env::mujoco::rewards::{tolerance, Sigmoid};
 
 const RUN_SPEED: f64 = 10.0;
 

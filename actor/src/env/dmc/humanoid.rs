@@ -16,8 +16,8 @@ use std::path::Path;
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 
-use super::rewards::{small_control, tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
 use super::{in_frame, randomize_limited_and_rotational_joints, Built, Rng, Sim, Task};
+use crate::env::mujoco::rewards::{small_control, tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
 
 const STAND_HEIGHT: f64 = 1.4;
 const WALK_SPEED: f64 = 1.0;

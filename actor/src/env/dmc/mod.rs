@@ -23,22 +23,20 @@
 //!   each agent step (and at reset) with a [`RenderPreset`] (see [`render`]).
 //!
 //! MuJoCo's warnings and errors go to `tracing` (target `mujoco`), so none lands in a
-//! `MUJOCO_LOG.TXT` in the working directory.
+//! `MUJOCO_LOG.TXT` in the working directory. The [`Env`] impl is the one both MuJoCo families
+//! share ([`super::mujoco`]).
 use std::path::{Path, PathBuf};
-use std::sync::Once;
 use std::time::Instant;
 
 use mujoco_rs::mujoco_c::{mj_resetData, mj_step1, mj_step2};
-use mujoco_rs::prelude::{MjLogMessage, MjtLogLevel};
 use mujoco_rs::wrappers::mj_model::{MjtDisableBit, MjtObjBase};
 use mujoco_rs::wrappers::{MjData, MjModel};
 use proto::config::ObsMode;
-use proto::control::{ActionSpec, ObsSpec};
-use proto::rng::SplitMix64;
 
-use super::{Env, EnvError, Observation, Step, StepInfo};
-pub use render::RenderPreset;
-use render::{Camera, IMAGE_SIZE};
+pub use super::mujoco::render::RenderPreset;
+use super::mujoco::render::{self, Camera, IMAGE_SIZE};
+use super::mujoco::{route_mujoco_log, Rng, Simulated};
+use super::{Env, EnvError};
 
 mod ball_in_cup;
 mod cheetah;
@@ -48,9 +46,7 @@ mod humanoid;
 mod point_mass_maze;
 mod quadruped;
 mod reacher;
-pub mod render;
 pub mod replay;
-pub(crate) mod rewards;
 mod walker;
 
 /// Env ids of this family that this build hosts.
@@ -89,30 +85,6 @@ pub fn make_with(name: &str, obs: ObsMode, preset: RenderPreset) -> Option<Resul
         return None;
     }
     Some(DmcEnv::with_obs(name, ACTION_REPEAT, obs, preset).map(|e| Box::new(e) as Box<dyn Env>))
-}
-
-/// Sends MuJoCo's messages to `tracing` instead of its default (stdout and `MUJOCO_LOG.TXT` in
-/// the working directory), once per process, before this family first touches MuJoCo.
-pub(crate) fn route_mujoco_log() {
-    static ROUTED: Once = Once::new();
-    // SAFETY: every MuJoCo use of this family starts in `build`, which waits here until the
-    // handler is in place, so no thread of ours runs MuJoCo while it is set.
-    ROUTED.call_once(|| unsafe { mujoco_rs::logging::set_log_handler(mujoco_to_tracing) });
-}
-
-fn mujoco_to_tracing(m: &MjLogMessage) {
-    let func = m.func().unwrap_or_default();
-    let subject = m.subject();
-    let body = m.body().unwrap_or_default();
-    let sep = if func.is_empty() { "" } else { ": " };
-    let text = if body.is_empty() { format!("{func}{sep}{subject}") } else { format!("{func}{sep}{subject}\n{body}") };
-    match m.level() {
-        // MuJoCo ends the process after an error message returns.
-        MjtLogLevel::mjLOG_ERROR => tracing::error!(target: "mujoco", "{text}"),
-        MjtLogLevel::mjLOG_WARNING => tracing::warn!(target: "mujoco", "{text}"),
-        MjtLogLevel::mjLOG_INFO => tracing::info!(target: "mujoco", "{text}"),
-        MjtLogLevel::mjLOG_DEBUG => tracing::debug!(target: "mujoco", "{text}"),
-    }
 }
 
 /// The installed dm_control's `suite/` folder: `$TANDEM_DM_CONTROL/suite`, else
@@ -154,26 +126,12 @@ pub(crate) fn build_error(name: &str, reason: impl std::fmt::Display) -> EnvErro
     EnvError::Build { id: format!("dmc/{name}"), reason: reason.to_string() }
 }
 
-/// The task's random numbers (our own stream: the distribution is dm_control's, the draws are not
-/// numpy's).
-pub(crate) struct Rng(SplitMix64);
-
-impl Rng {
-    pub(crate) fn new(seed: u64) -> Self {
-        Self(SplitMix64::new(seed))
-    }
-
-    /// Uniform in `[lo, hi)` with 53 bits.
-    pub(crate) fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        let u = (self.0.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
-        lo + (hi - lo) * u
-    }
-
-    /// Standard normal (Box–Muller).
-    pub(crate) fn normal(&mut self) -> f64 {
-        let u1 = 1.0 - self.uniform(0.0, 1.0);
-        let u2 = self.uniform(0.0, 1.0);
-        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+/// The camera DreamerV3 renders for a DMC task (`embodied/envs/dmc.py`): 2 for quadruped, else 0.
+pub fn camera_id(name: &str) -> usize {
+    if name.starts_with("quadruped_") {
+        2
+    } else {
+        0
     }
 }
 
@@ -422,7 +380,7 @@ impl DmcEnv {
     }
 
     /// `dmc/<name>` with `repeat` control steps per agent step and observations `obs`; `vision`
-    /// frames come from DreamerV3's camera ([`render::camera_id`]) drawn with `preset`.
+    /// frames come from DreamerV3's camera ([`camera_id`]) drawn with `preset`.
     pub fn with_obs(name: &str, repeat: u32, obs: ObsMode, preset: RenderPreset) -> Result<Self, EnvError> {
         let Built { mut sim, task } = build(name)?;
         let camera = match obs {
@@ -430,7 +388,7 @@ impl DmcEnv {
             ObsMode::Vision => {
                 // SAFETY: only visual options change, no size, index or address table.
                 render::apply(preset, unsafe { sim.data.model_mut() });
-                let camera = Camera::new(&mut sim.data, render::camera_id(name)).map_err(|e| build_error(name, e))?;
+                let camera = Camera::new(&mut sim.data, camera_id(name)).map_err(|e| build_error(name, e))?;
                 Some((camera, preset))
             }
         };
@@ -464,16 +422,6 @@ impl DmcEnv {
                 self.frame.resize(IMAGE_SIZE * IMAGE_SIZE * 3, 0);
             }
         }
-    }
-
-    /// `reset` but for the step record.
-    fn start(&mut self, seed: u64) {
-        self.rng = Rng::new(seed);
-        self.sim.reset();
-        self.task.initialize_episode(&mut self.sim, &mut self.rng);
-        self.sim.after_reset();
-        self.control_steps = 0;
-        self.observe();
     }
 
     /// `vision`: the current frame (`IMAGE_SIZE`² × 3 RGB bytes, top row first); `None` under
@@ -568,92 +516,56 @@ impl DmcEnv {
         self.observe();
         Ok(())
     }
-
-    /// The observation as the bytes of a step record, into `out` (equal to
-    /// `self.step_record(..).obs.write_bytes(out)`).
-    fn write_observation(&self, out: &mut Vec<u8>) {
-        out.clear();
-        match self.camera {
-            None => {
-                out.resize(4 * self.obs.len(), 0);
-                for (b, &x) in out.chunks_exact_mut(4).zip(&self.obs) {
-                    b.copy_from_slice(&(x as f32).to_le_bytes());
-                }
-            }
-            Some(_) => out.extend_from_slice(&self.frame),
-        }
-    }
-
-    fn step_info(reward: f64, is_first: bool, is_last: bool) -> StepInfo {
-        StepInfo { reward: reward as f32, discount: 1.0, is_first, is_last, is_terminal: false, success: None }
-    }
-
-    fn step_record(&self, reward: f64, is_first: bool, is_last: bool) -> Step {
-        let obs = match self.camera {
-            None => Observation::Vector(self.obs.iter().map(|&x| x as f32).collect()),
-            Some(_) => Observation::Image(self.frame.clone()),
-        };
-        Self::step_info(reward, is_first, is_last).with_obs(obs)
-    }
 }
 
-impl Env for DmcEnv {
-    fn obs_spec(&self) -> ObsSpec {
-        match self.camera {
-            None => ObsSpec::Vector { dim: self.obs.len() as u32 },
-            Some(_) => ObsSpec::Image { height: IMAGE_SIZE as u32, width: IMAGE_SIZE as u32, channels: 3 },
-        }
+impl Simulated for DmcEnv {
+    type Start = replay::StartState;
+
+    fn action_dim(&self) -> usize {
+        self.ctrl.len()
     }
 
-    fn action_spec(&self) -> ActionSpec {
-        // Agents act in [-1, 1]; `step` maps that onto each actuator's control range.
-        ActionSpec::Continuous { dim: self.ctrl.len() as u32, low: -1.0, high: 1.0 }
+    fn observation(&self) -> &[f64] {
+        &self.obs
     }
 
-    fn reset(&mut self, seed: u64) -> Step {
-        self.start(seed);
-        self.step_record(0.0, true, false)
+    fn image(&self) -> Option<&[u8]> {
+        self.frame()
     }
 
-    fn step(&mut self, action: &[f32]) -> Step {
-        self.set_ctrl(action);
-        let (reward, last) = self.control_steps_with_ctrl();
-        self.step_record(reward, false, last)
-    }
-
-    fn reset_into<'a>(&'a mut self, seed: u64, scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
-        self.start(seed);
-        self.write_observation(scratch);
-        (Self::step_info(0.0, true, false), scratch)
-    }
-
-    fn reset_at_into<'a>(&'a mut self, seed: u64, start: &str, scratch: &'a mut Vec<u8>) -> Result<(StepInfo, &'a [u8]), String> {
-        let state: replay::StartState = serde_json::from_str(start).map_err(|e| format!("not a valid start state (an `actor replay` S.json): {e}"))?;
+    /// dm_control's reset: `Sim::reset`, the task's `initialize_episode`, `Sim::after_reset`.
+    fn start(&mut self, seed: u64) {
         self.rng = Rng::new(seed);
-        self.set_start(&state)?;
-        self.write_observation(scratch);
-        Ok((Self::step_info(0.0, true, false), scratch))
+        self.sim.reset();
+        self.task.initialize_episode(&mut self.sim, &mut self.rng);
+        self.sim.after_reset();
+        self.control_steps = 0;
+        self.observe();
     }
 
-    fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
+    fn start_at(&mut self, seed: u64, start: &replay::StartState) -> Result<(), String> {
+        self.rng = Rng::new(seed);
+        self.set_start(start)
+    }
+
+    /// The action in [−1, 1] mapped onto each actuator's control range (`set_ctrl`).
+    fn act(&mut self, action: &[f32]) -> (f64, bool) {
         self.set_ctrl(action);
-        let (reward, last) = self.control_steps_with_ctrl();
-        self.write_observation(scratch);
-        (Self::step_info(reward, false, last), scratch)
+        self.control_steps_with_ctrl()
+    }
+
+    fn physics_steps(&self) -> u64 {
+        self.sim.physics_steps
+    }
+
+    fn physics_steps_per_agent_step(&self) -> u32 {
+        self.repeat * self.sim.n_sub_steps as u32
     }
 
     /// `mj_step` on a second data of the same model, from the env's current state, with a new
     /// uniform random control every control step (as under the random policy `actor bench` uses):
     /// physics steps per second, where one env step is `repeat × n_sub_steps` of them.
-    fn physics_steps_per_env_step(&self) -> Option<u32> {
-        Some(self.repeat * self.sim.n_sub_steps as u32)
-    }
-
-    fn physics_steps_taken(&self) -> Option<u64> {
-        Some(self.sim.physics_steps)
-    }
-
-    fn bare_physics_steps_per_second(&mut self, steps: usize) -> Option<f64> {
+    fn bare_physics_rate(&mut self, steps: usize) -> f64 {
         let mut data = MjData::new(self.sim.model());
         data.qpos_mut().copy_from_slice(self.sim.data.qpos());
         data.qvel_mut().copy_from_slice(self.sim.data.qvel());
@@ -668,6 +580,6 @@ impl Env for DmcEnv {
             }
             data.step();
         }
-        Some(steps as f64 / start.elapsed().as_secs_f64().max(1e-9))
+        steps as f64 / start.elapsed().as_secs_f64().max(1e-9)
     }
 }

@@ -14,8 +14,8 @@ use std::path::Path;
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 use mujoco_rs::wrappers::MjModel;
 
-use super::rewards::{small_control, tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
 use super::{randomize_limited_and_rotational_joints, Built, Rng, Sim, Task};
+use crate::env::mujoco::rewards::{small_control, tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
 
 /// The model, compiled into the binary; its `./common/` includes are dm_control's.
 pub const XML: &str = include_str!("../../../assets/point_mass_maze.xml");

@@ -20,8 +20,8 @@ use mujoco_rs::wrappers::mj_editing::MjSpec;
 use mujoco_rs::wrappers::mj_model::{MjtJoint, MjtObjBase, MjtSensor};
 use mujoco_rs::wrappers::SpecElement;
 
-use super::rewards::{tolerance, Sigmoid};
 use super::{normalised, Built, Rng, Sim, Task};
+use crate::env::mujoco::rewards::{tolerance, Sigmoid};
 
 const RUN_SPEED: f64 = 5.0;
 /// `_DEFAULT_TIME_LIMIT * _RUN_SPEED`.

@@ -5,56 +5,20 @@
 //! `S.json`: `{"qpos", "qvel", "act", "qacc_warmstart", "time", "task"}`, where `task` maps the model
 //! fields the task randomises to element names to values, e.g. reacher's
 //! `{"geom_pos": {"target": [x, y, z]}, "geom_size": {"target": [r, 0, 0]}}`. Numbers may be
-//! JSON numbers or decimal strings; both are read exactly (the workspace builds serde_json with
-//! `float_roundtrip`, without which it reads about one 17-digit number in ten one ulp off).
+//! JSON numbers or decimal strings, both read exactly ([`crate::env::mujoco::replay`]).
 //! `A.json`: a list of actions, each the task's control vector as dm_control receives it.
 //! Output: line `t` = 0 is the start state's observation (reward 0); line `t` ≥ 1 follows agent
 //! step `t` (`repeat` control steps): `{"t", "reward", "discount", "obs"}`, in f64 (the env hands the
 //! same values to agents as f32).
-use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use serde::{Deserialize, Deserializer};
+use serde::Deserialize;
 
 use super::DmcEnv;
+pub use crate::env::mujoco::replay::ReplayError;
+use crate::env::mujoco::replay::{exact, exact_task, exact_vec, read_json, Actions, TaskFields, Values};
 use crate::env::EnvError;
-
-/// A number as a JSON number or a decimal string (exact).
-#[derive(Deserialize)]
-#[serde(untagged)]
-pub(crate) enum Num {
-    Number(f64),
-    Text(String),
-}
-
-impl Num {
-    fn value<E: serde::de::Error>(self) -> Result<f64, E> {
-        match self {
-            Num::Number(x) => Ok(x),
-            Num::Text(s) => s.trim().parse().map_err(|_| E::custom(format!("{s:?} is not a number"))),
-        }
-    }
-}
-
-pub(crate) fn exact<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    Num::deserialize(d)?.value()
-}
-
-pub(crate) fn exact_vec<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
-    Vec::<Num>::deserialize(d)?.into_iter().map(Num::value).collect()
-}
-
-#[derive(Deserialize)]
-pub(crate) struct Values(#[serde(deserialize_with = "exact_vec")] pub(crate) Vec<f64>);
-
-/// Model field → element name → values.
-pub type TaskFields = BTreeMap<String, BTreeMap<String, Vec<f64>>>;
-
-pub(crate) fn exact_task<'de, D: Deserializer<'de>>(d: D) -> Result<TaskFields, D::Error> {
-    let raw = BTreeMap::<String, BTreeMap<String, Values>>::deserialize(d)?;
-    Ok(raw.into_iter().map(|(f, m)| (f, m.into_iter().map(|(n, v)| (n, v.0)).collect())).collect())
-}
 
 /// The physics state and task parameters a replay starts from (`S.json`).
 #[derive(Debug, Clone, Deserialize)]
@@ -75,33 +39,6 @@ pub struct StartState {
     /// The model fields the task randomises, by element name.
     #[serde(default, deserialize_with = "exact_task")]
     pub task: TaskFields,
-}
-
-#[derive(Deserialize)]
-pub(crate) struct Actions(pub(crate) Vec<Values>);
-
-/// Why a replay failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ReplayError {
-    #[error("replay hosts dmc/<task> and metaworld/<task> envs only, not {0:?}")]
-    NotDmc(String),
-    #[error(transparent)]
-    Env(#[from] EnvError),
-    #[error("cannot read {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
-    #[error("{path} is not a valid {what}: {source}")]
-    Parse { path: PathBuf, what: &'static str, source: serde_json::Error },
-    #[error("the start state does not fit: {0}")]
-    Start(String),
-    #[error("action {index} has {got} values; the task has {want} actuators")]
-    ActionLength { index: usize, got: usize, want: usize },
-    #[error("cannot write the output: {0}")]
-    Write(#[from] std::io::Error),
-}
-
-pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path, what: &'static str) -> Result<T, ReplayError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ReplayError::Read { path: path.into(), source })?;
-    serde_json::from_str(&text).map_err(|source| ReplayError::Parse { path: path.into(), what, source })
 }
 
 /// Replays `actions` on `env` (`dmc/<task>`) from `state`, `repeat` control steps per action,

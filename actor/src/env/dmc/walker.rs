@@ -12,8 +12,8 @@ use std::path::Path;
 
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 
-use super::rewards::{tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
 use super::{randomize_limited_and_rotational_joints, Built, Rng, Sim, Task};
+use crate::env::mujoco::rewards::{tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
 
 const STAND_HEIGHT: f64 = 1.2;
 const WALK_SPEED: f64 = 1.0;

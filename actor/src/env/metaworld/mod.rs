@@ -37,19 +37,21 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use mujoco_rs::mujoco_c::{mj_kinematics, mj_resetData, mj_step, mjtWarning};
-use mujoco_rs::wrappers::mj_model::{MjtEq, MjtObjBase};
-use mujoco_rs::wrappers::{MjData, MjModel};
+use mujoco_rs::mujoco_c::mj_resetData;
+use mujoco_rs::wrappers::mj_model::MjtObjBase;
+use mujoco_rs::wrappers::MjData;
 use proto::config::{ObsMode, RenderPreset};
-use proto::control::{ActionSpec, ObsSpec};
 
-use super::dmc::render::{self, Camera, IMAGE_SIZE};
-use super::dmc::Rng;
-use super::{Env, EnvError, Observation, Step, StepInfo};
+use super::mujoco::render::{self, Camera, IMAGE_SIZE};
+use super::mujoco::{route_mujoco_log, Rng, Simulated};
+use super::{Env, EnvError};
 
+mod arm;
 pub mod replay;
 mod rewards;
 mod tasks;
+
+pub(crate) use arm::Arm;
 
 /// Env ids of this family.
 pub const IDS: &[&str] = &[
@@ -90,10 +92,6 @@ pub const METAWORLD_ENV: &str = "TANDEM_METAWORLD";
 const HAND_SPACE: ([f64; 3], [f64; 3]) = ([-0.525, 0.348, -0.0525], [0.525, 1.025, 0.7]);
 /// Mocap displacement per unit of action.
 const ACTION_SCALE: f64 = 1.0 / 100.0;
-/// The mocap quaternion the package sets (not normalised; MuJoCo normalises its own copy).
-const MOCAP_QUAT: [f64; 4] = [1.0, 0.0, 1.0, 0.0];
-/// `_reset_hand`'s iterations of `frame_skip` steps.
-const RESET_HAND_STEPS: usize = 50;
 /// The camera the DreamerV3-family wrappers render, and the position they give it.
 const CAMERA: &str = "corner2";
 const CAMERA_POS: [f64; 3] = [0.75, 0.075, 0.7];
@@ -159,170 +157,6 @@ pub(crate) fn norm(v: &[f64]) -> f64 {
 
 pub(crate) fn dist(a: Vec3, b: Vec3) -> f64 {
     norm(&sub(a, b))
-}
-
-/// The Sawyer arm's simulator, stepped the way the package steps it.
-pub(crate) struct Arm {
-    pub(crate) data: MjData<Box<MjModel>>,
-    mocap: usize,
-    hand: usize,
-    right_claw: usize,
-    left_claw: usize,
-    left_pad: usize,
-    right_pad: usize,
-    right_effector: usize,
-    left_effector: usize,
-    /// The task's hand box, where the mocap is held.
-    mocap_low: Vec3,
-    mocap_high: Vec3,
-    /// MuJoCo steps taken since the data was made.
-    pub(crate) physics_steps: u64,
-}
-
-impl Arm {
-    fn load(path: &Path, hand_low: Vec3, hand_high: Vec3) -> Result<Self, String> {
-        let mut model = MjModel::from_xml(path).map_err(|e| format!("MuJoCo could not load {}: {e}", path.display()))?;
-        let welds: Vec<usize> = (0..model.eq_type().len()).filter(|&i| model.eq_type()[i] == MjtEq::mjEQ_WELD).collect();
-        // SAFETY: only values change, no size, index or address table.
-        let eq_data = unsafe { model.eq_data_mut() };
-        for i in welds {
-            eq_data[i] = WELD_DATA;
-        }
-        let id = |kind: MjtObjBase, name: &str| model.name_to_id(kind, name).ok_or_else(|| format!("{} has no {kind:?} named {name:?}", path.display()));
-        let body = |name: &str| id(MjtObjBase::mjOBJ_BODY, name);
-        let site = |name: &str| id(MjtObjBase::mjOBJ_SITE, name);
-        let mocap_body = body("mocap")?;
-        let mocap = usize::try_from(model.body_mocapid()[mocap_body]).map_err(|_| "the body \"mocap\" is not a mocap body".to_string())?;
-        let (hand, right_claw, left_claw) = (body("hand")?, body("rightclaw")?, body("leftclaw")?);
-        let (left_pad, right_pad) = (body("leftpad")?, body("rightpad")?);
-        let (right_effector, left_effector) = (site("rightEndEffector")?, site("leftEndEffector")?);
-        let mut data = MjData::new(Box::new(model));
-        data.forward();
-        Ok(Self {
-            data,
-            mocap,
-            hand,
-            right_claw,
-            left_claw,
-            left_pad,
-            right_pad,
-            right_effector,
-            left_effector,
-            mocap_low: hand_low,
-            mocap_high: hand_high,
-            physics_steps: 0,
-        })
-    }
-
-    pub(crate) fn model(&self) -> &MjModel {
-        self.data.model()
-    }
-
-    pub(crate) fn id(&self, kind: MjtObjBase, name: &str) -> Result<usize, String> {
-        self.model().name_to_id(kind, name).ok_or_else(|| format!("the model has no {kind:?} named {name:?}"))
-    }
-
-    /// gymnasium's `do_simulation`: the two finger controls, then `frame_skip` `mj_step`s.
-    fn simulate(&mut self, grip: f64) {
-        self.data.ctrl_mut().copy_from_slice(&[grip, -grip]);
-        for _ in 0..FRAME_SKIP {
-            // SAFETY: model and data belong together.
-            unsafe { mj_step(self.data.model().ffi(), self.data.ffi_mut()) };
-        }
-        self.physics_steps += FRAME_SKIP as u64;
-    }
-
-    /// `set_xyz_action`: moves the mocap by the clipped action, held in the hand box.
-    fn move_mocap(&mut self, action: &[f64]) {
-        let (lo, hi) = (self.mocap_low, self.mocap_high);
-        let pos = &mut self.data.mocap_pos_mut()[self.mocap];
-        for k in 0..3 {
-            pos[k] = (pos[k] + action[k].clamp(-1.0, 1.0) * ACTION_SCALE).clamp(lo[k], hi[k]);
-        }
-        self.data.mocap_quat_mut()[self.mocap] = MOCAP_QUAT;
-    }
-
-    pub(crate) fn forward(&mut self) {
-        self.data.forward();
-    }
-
-    /// The positions and orientations of the current state (`mj_kinematics`): all that the
-    /// observation and reward read. The package runs a whole `mj_forward` after each step; its
-    /// other results (accelerations, constraint forces) feed nothing it reads, and the next
-    /// `mj_step` computes them again from the same state, so the steps that follow are the same.
-    fn kinematics(&mut self) {
-        // SAFETY: model and data belong together.
-        unsafe { mj_kinematics(self.data.model().ffi(), self.data.ffi_mut()) };
-    }
-
-    /// How often MuJoCo has found the state non-finite or diverging (bad positions, velocities
-    /// or accelerations) since the data was made; each time it reset the data and went on.
-    fn divergences(&self) -> i64 {
-        let w = &self.data.ffi().warning;
-        [mjtWarning::mjWARN_BADQPOS, mjtWarning::mjWARN_BADQVEL, mjtWarning::mjWARN_BADQACC].iter().map(|&k| i64::from(w[k as usize].number)).sum()
-    }
-
-    /// `_reset_hand`: the mocap held at `pos` with the fingers opening, 50 × `frame_skip` steps.
-    /// Returns the finger centre afterwards (the episode's `init_tcp`).
-    fn reset_hand(&mut self, pos: Vec3) -> Vec3 {
-        for _ in 0..RESET_HAND_STEPS {
-            self.data.mocap_pos_mut()[self.mocap] = pos;
-            self.data.mocap_quat_mut()[self.mocap] = MOCAP_QUAT;
-            self.simulate(-1.0);
-        }
-        self.tcp_center()
-    }
-
-    /// The centre of the two finger tips (`tcp_center`).
-    pub(crate) fn tcp_center(&self) -> Vec3 {
-        let s = self.data.site_xpos();
-        let (r, l) = (s[self.right_effector], s[self.left_effector]);
-        [(r[0] + l[0]) / 2.0, (r[1] + l[1]) / 2.0, (r[2] + l[2]) / 2.0]
-    }
-
-    pub(crate) fn body_xpos(&self, id: usize) -> Vec3 {
-        self.data.xpos()[id]
-    }
-
-    pub(crate) fn site_xpos(&self, id: usize) -> Vec3 {
-        self.data.site_xpos()[id]
-    }
-
-    pub(crate) fn left_pad(&self) -> Vec3 {
-        self.body_xpos(self.left_pad)
-    }
-
-    pub(crate) fn right_pad(&self) -> Vec3 {
-        self.body_xpos(self.right_pad)
-    }
-
-    /// `_set_obj_xyz`: the main object's free joint (qpos 9..12) placed at `pos`, at rest, then a
-    /// forward pass (`set_state`).
-    pub(crate) fn set_object(&mut self, pos: Vec3) {
-        self.data.qpos_mut()[9..12].copy_from_slice(&pos);
-        self.data.qvel_mut()[9..15].fill(0.0);
-        self.forward();
-    }
-
-    pub(crate) fn set_body_pos(&mut self, id: usize, pos: Vec3) {
-        // SAFETY: only values change, no size, index or address table.
-        unsafe { self.data.model_mut() }.body_pos_mut()[id] = pos;
-    }
-
-    pub(crate) fn set_site_pos(&mut self, id: usize, pos: Vec3) {
-        // SAFETY: as above.
-        unsafe { self.data.model_mut() }.site_pos_mut()[id] = pos;
-    }
-
-    /// The 18 values of this moment: hand, finger opening, the task's objects.
-    fn frame(&self, objects: &[f64; 14]) -> [f64; 18] {
-        let mut f = [0.0; 18];
-        f[..3].copy_from_slice(&self.body_xpos(self.hand));
-        let gap = dist(self.body_xpos(self.right_claw), self.body_xpos(self.left_claw));
-        f[3] = (gap / 0.1).clamp(0.0, 1.0);
-        f[4..].copy_from_slice(objects);
-        f
-    }
 }
 
 /// What a task's reward reads of its episode start.
@@ -431,7 +265,7 @@ impl MetaworldEnv {
 
     /// As [`MetaworldEnv::new`] with `repeat` env steps per agent step.
     pub fn with_repeat(name: &str, repeat: u32, obs: ObsMode, preset: RenderPreset) -> Result<Self, EnvError> {
-        super::dmc::route_mujoco_log();
+        route_mujoco_log();
         let unknown = || EnvError::Unknown { id: format!("metaworld/{name}"), available: IDS.join(", ") };
         let mut task = tasks::make(name).ok_or_else(unknown)?;
         let assets = assets_dir().map_err(|e| build_error(name, e))?;
@@ -495,16 +329,9 @@ impl MetaworldEnv {
         self.task.reset_model(&mut self.arm, &mut self.episode, &mut draw);
     }
 
-    /// The package's `reset`: `reset_model` from where the last episode ended, `mj_resetData`,
-    /// `reset_model` again; the observation with this frame as the last.
-    ///
-    /// Of the first `reset_model` only its draws and model fields outlive `mj_resetData` (and its
-    /// model fields depend on its draws alone), so its 250 settling steps are skipped: a twelfth
-    /// of an episode's physics, with the same start bit for bit (`the_first_reset_model_s_settling_changes_nothing`).
-    fn start(&mut self, seed: u64) {
-        self.start_settling_first(seed, false);
-    }
-
+    /// The package's `reset`: `reset_model` from where the last episode ended (its hand's
+    /// settling only if `settle_first`), `mj_resetData`, `reset_model` again; the observation
+    /// with this frame as the last.
     fn start_settling_first(&mut self, seed: u64, settle_first: bool) {
         self.rng = Rng::new(seed);
         self.reset_model(settle_first);
@@ -603,26 +430,6 @@ impl MetaworldEnv {
         replay::apply(self, start)
     }
 
-    fn write_observation(&self, out: &mut Vec<u8>) {
-        out.clear();
-        match self.camera {
-            None => out.extend(self.obs.iter().flat_map(|&x| (x as f32).to_le_bytes())),
-            Some(_) => out.extend_from_slice(&self.frame),
-        }
-    }
-
-    fn info(reward: f64, is_first: bool, is_last: bool) -> StepInfo {
-        StepInfo { reward: reward as f32, discount: 1.0, is_first, is_last, is_terminal: false, success: None }
-    }
-
-    fn record(&self, reward: f64, is_first: bool, is_last: bool) -> Step {
-        let obs = match self.camera {
-            None => Observation::Vector(self.obs.iter().map(|&x| x as f32).collect()),
-            Some(_) => Observation::Image(self.frame.clone()),
-        };
-        Self::info(reward, is_first, is_last).with_obs(obs)
-    }
-
     fn agent_action(action: &[f32]) -> [f64; 4] {
         let mut a = [0.0; 4];
         a.iter_mut().zip(action).for_each(|(a, &x)| *a = x as f64);
@@ -630,64 +437,53 @@ impl MetaworldEnv {
     }
 }
 
-impl Env for MetaworldEnv {
-    fn obs_spec(&self) -> ObsSpec {
-        match self.camera {
-            None => ObsSpec::Vector { dim: OBS_DIM as u32 },
-            Some(_) => ObsSpec::Image { height: IMAGE_SIZE as u32, width: IMAGE_SIZE as u32, channels: 3 },
-        }
+impl Simulated for MetaworldEnv {
+    type Start = replay::StartState;
+
+    fn action_dim(&self) -> usize {
+        4
     }
 
-    fn action_spec(&self) -> ActionSpec {
-        ActionSpec::Continuous { dim: 4, low: -1.0, high: 1.0 }
+    fn observation(&self) -> &[f64] {
+        &self.obs
     }
 
-    fn reset(&mut self, seed: u64) -> Step {
-        self.start(seed);
-        self.record(0.0, true, false)
+    fn image(&self) -> Option<&[u8]> {
+        self.frame()
     }
 
-    fn step(&mut self, action: &[f32]) -> Step {
-        let (reward, last) = self.step_f64(&Self::agent_action(action));
-        self.record(reward, false, last)
+    /// Of the first `reset_model` only its draws and model fields outlive `mj_resetData` (and its
+    /// model fields depend on its draws alone), so its 250 settling steps are skipped: a twelfth
+    /// of an episode's physics, with the same start bit for bit (`the_first_reset_model_s_settling_changes_nothing`).
+    fn start(&mut self, seed: u64) {
+        self.start_settling_first(seed, false);
     }
 
-    fn reset_into<'a>(&'a mut self, seed: u64, scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
-        self.start(seed);
-        self.write_observation(scratch);
-        (StepInfo { success: Some(self.success), ..Self::info(0.0, true, false) }, scratch)
-    }
-
-    fn reset_at_into<'a>(&'a mut self, seed: u64, start: &str, scratch: &'a mut Vec<u8>) -> Result<(StepInfo, &'a [u8]), String> {
-        let state: replay::StartState = serde_json::from_str(start).map_err(|e| format!("not a valid start state (an `actor replay` S.json): {e}"))?;
+    fn start_at(&mut self, seed: u64, start: &replay::StartState) -> Result<(), String> {
         self.rng = Rng::new(seed);
-        self.set_start(&state)?;
-        self.write_observation(scratch);
-        Ok((StepInfo { success: Some(self.success), ..Self::info(0.0, true, false) }, scratch))
+        self.set_start(start)
     }
 
-    fn step_into<'a>(&'a mut self, action: &[f32], scratch: &'a mut Vec<u8>) -> (StepInfo, &'a [u8]) {
-        let (reward, last) = self.step_f64(&Self::agent_action(action));
-        self.write_observation(scratch);
-        (StepInfo { success: Some(self.success), ..Self::info(reward, false, last) }, scratch)
+    fn act(&mut self, action: &[f32]) -> (f64, bool) {
+        self.step_f64(&Self::agent_action(action))
     }
 
-    fn success(&self) -> Option<bool> {
+    fn task_success(&self) -> Option<bool> {
         Some(self.success)
     }
 
-    fn physics_steps_per_env_step(&self) -> Option<u32> {
-        Some(self.repeat * FRAME_SKIP as u32)
+    fn physics_steps(&self) -> u64 {
+        self.arm.physics_steps
     }
 
-    fn physics_steps_taken(&self) -> Option<u64> {
-        Some(self.arm.physics_steps)
+    fn physics_steps_per_agent_step(&self) -> u32 {
+        self.repeat * FRAME_SKIP as u32
     }
 
     /// `mj_step` on a second data of the same model from the env's current state, with a new
     /// uniform random gripper control and mocap target move every `frame_skip` steps, as the
     /// random policy `actor bench` uses drives them.
-    fn bare_physics_steps_per_second(&mut self, steps: usize) -> Option<f64> {
+    fn bare_physics_rate(&mut self, steps: usize) -> f64 {
         let model = self.arm.model();
         let mut data = MjData::new(model);
         data.qpos_mut().copy_from_slice(self.arm.data.qpos());
@@ -707,7 +503,7 @@ impl Env for MetaworldEnv {
             }
             data.step();
         }
-        Some(steps as f64 / start.elapsed().as_secs_f64().max(1e-9))
+        steps as f64 / start.elapsed().as_secs_f64().max(1e-9)
     }
 }
 

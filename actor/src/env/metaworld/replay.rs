@@ -1,5 +1,5 @@
 //! `actor replay` for `metaworld/<task>`: a task from a given start state under given actions, one
-//! JSON line per agent step (the DMC replay's idea, `crate::env::dmc::replay`).
+//! JSON line per agent step (the DMC replay's idea, [`crate::env::dmc::replay`]).
 //!
 //! `S.json`: `{"qpos", "qvel", "qacc_warmstart", "time", "mocap_pos", "mocap_quat", "prev_obs",
 //! "task"}` (and optionally `ctrl`), where `task` holds the model fields the task sets per episode
@@ -22,7 +22,7 @@ use mujoco_rs::mujoco_c::mj_resetData;
 use serde::Deserialize;
 
 use super::{Episode, Field, MetaworldEnv, OBS_DIM};
-use crate::env::dmc::replay::{exact, exact_task, exact_vec, read_json, Actions, ReplayError, Values};
+use crate::env::mujoco::replay::{exact, exact_task, exact_vec, read_json, Actions, ReplayError, Values};
 use crate::env::EnvError;
 
 /// The physics state, task fields and episode constants a replay starts from (`S.json`).

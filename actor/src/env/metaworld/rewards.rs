@@ -2,9 +2,9 @@
 //! `SawyerXYZEnv._gripper_caging_reward`), and scipy's matrix-to-quaternion conversion that some
 //! tasks observe their object's orientation with.
 //!
-//! `tolerance` is dm_control's, which the package copied: [`crate::env::dmc::rewards::tolerance`].
+//! `tolerance` is dm_control's, which the package copied: [`crate::env::mujoco::rewards::tolerance`].
 use super::{dist, norm, Arm, Episode, Vec3};
-pub(crate) use crate::env::dmc::rewards::{tolerance as tol, Sigmoid};
+pub(crate) use crate::env::mujoco::rewards::{tolerance as tol, Sigmoid};
 
 /// `tolerance(x, bounds=(lo, hi), margin, sigmoid="long_tail")` with the default value 0.1 at the
 /// margin: the only form the eight tasks use.

@@ -1,7 +1,7 @@
-//! `vision` observations: 64×64 RGB frames (H×W×C, top row first) of the camera DreamerV3's DMC
-//! setting renders (`camera_id` 0, quadruped 2), drawn headless through EGL by mujoco-rs's
-//! renderer, as dm_control's `physics.render(64, 64, camera_id=…)` draws them: a fixed camera,
-//! MuJoCo's default visual options with rangefinder rays hidden (dm_control's `MjvOption`), no
+//! `vision` observations of the MuJoCo envs: 64×64 RGB frames (H×W×C, top row first) of one fixed
+//! camera (DMC's [`camera_id`](crate::env::dmc::camera_id), Metaworld's `corner2`), drawn headless
+//! through EGL by mujoco-rs's renderer, as dm_control's `physics.render(64, 64, camera_id=…)` draws
+//! them: MuJoCo's default visual options with rangefinder rays hidden (dm_control's `MjvOption`), no
 //! perturbation, every geom category.
 //!
 //! An OpenGL context is current on one thread at a time and mujoco-rs's renderer may not leave the
@@ -16,7 +16,7 @@ use mujoco_rs::prelude::{MjtVisFlag, MjvCamera, MjvOption};
 use mujoco_rs::renderer::MjRenderer;
 use mujoco_rs::wrappers::{MjData, MjModel};
 
-/// Frame height and width of `vision` observations (DreamerV3's DMC setting).
+/// Frame height and width of `vision` observations (DreamerV3's DMC and Metaworld settings).
 pub const IMAGE_SIZE: usize = 64;
 
 pub use proto::config::RenderPreset;
@@ -28,15 +28,6 @@ pub(crate) fn apply(preset: RenderPreset, model: &mut MjModel) {
         model.vis_mut().quality.shadowsize = 0;
         model.vis_mut().quality.offsamples = 0;
         model.mat_reflectance_mut().fill(0.0);
-    }
-}
-
-/// The camera DreamerV3 renders for a DMC task (`embodied/envs/dmc.py`): 2 for quadruped, else 0.
-pub fn camera_id(name: &str) -> usize {
-    if name.starts_with("quadruped_") {
-        2
-    } else {
-        0
     }
 }
 
@@ -88,7 +79,7 @@ impl Camera {
         let (ready_tx, ready) = mpsc::sync_channel::<Result<(), String>>(1);
         let lent = Lent(NonNull::from(&mut *data));
         let thread = std::thread::Builder::new()
-            .name("dmc-render".into())
+            .name("mujoco-render".into())
             .spawn(move || {
                 let mut lent = lent;
                 // SAFETY: the constructor waits on `ready` while the renderer is built.

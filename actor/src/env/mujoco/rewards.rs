@@ -1,4 +1,5 @@
-//! dm_control's soft indicator `rewards.tolerance` (dm_control/utils/rewards.py), ported exactly.
+//! dm_control's soft indicator `rewards.tolerance` (dm_control/utils/rewards.py), ported exactly;
+//! Metaworld's `reward_utils.tolerance` is a copy of it.
 //!
 //! tolerance(x; [lo, hi], margin, sigmoid, v) = 1 inside the bounds; outside, with d the distance
 //! to the nearer bound in units of `margin`, it is sigmoid(d) where sigmoid(0) = 1 and
@@ -16,8 +17,7 @@
 
 /// The shape of the fall-off outside the bounds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[allow(dead_code)] // the full set of dm_control's sigmoids, not all used by the hosted tasks
-pub(crate) enum Sigmoid {
+pub enum Sigmoid {
     Gaussian,
     Hyperbolic,
     LongTail,
@@ -80,8 +80,22 @@ fn sigmoid(d: f64, value_at_1: f64, kind: Sigmoid) -> f64 {
     }
 }
 
-/// `rewards.tolerance(x, bounds=(lower, upper), margin, sigmoid, value_at_margin)`.
-pub(crate) fn tolerance(x: f64, lower: f64, upper: f64, margin: f64, kind: Sigmoid, value_at_margin: f64) -> f64 {
+/// `rewards.tolerance(x, bounds=(lower, upper), margin, sigmoid, value_at_margin)`: 1 inside
+/// `[lower, upper]`, outside falling off as `kind` (the module's formulas).
+///
+/// By hand, with bounds [0, 1]: inside, 1; one margin out (x = 1.5, margin 0.5) the gaussian is
+/// exp(−½ s²) with s² = −2 ln 0.1, i.e. 0.1; with margin 0, outside is 0; half a margin out
+/// (d = ½) the linear one with v = ½ is 1 − d (1 − v) = 0.75.
+///
+/// ```
+/// use actor::env::mujoco::rewards::{tolerance, Sigmoid};
+///
+/// assert_eq!(tolerance(0.5, 0.0, 1.0, 0.5, Sigmoid::Gaussian, 0.1), 1.0);
+/// assert!((tolerance(1.5, 0.0, 1.0, 0.5, Sigmoid::Gaussian, 0.1) - 0.1).abs() < 1e-12);
+/// assert_eq!(tolerance(1.5, 0.0, 1.0, 0.0, Sigmoid::Gaussian, 0.1), 0.0);
+/// assert_eq!(tolerance(1.25, 0.0, 1.0, 0.5, Sigmoid::Linear, 0.5), 0.75);
+/// ```
+pub fn tolerance(x: f64, lower: f64, upper: f64, margin: f64, kind: Sigmoid, value_at_margin: f64) -> f64 {
     debug_assert!(lower <= upper && margin >= 0.0);
     let in_bounds = lower <= x && x <= upper;
     if in_bounds {
