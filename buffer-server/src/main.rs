@@ -1,5 +1,5 @@
 //! `buffer-server`: stores the steps of an experiment (see the library docs).
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::{Parser, Subcommand};
 use proto::cli::ConfigArgs;
@@ -96,94 +96,125 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
-        Command::Serve { config } => {
-            let config = config.load()?;
-            proto::telemetry::init_tracing(&config.telemetry.log);
-            // What crashed experiments left in shared memory (theirs have no live process). Swept
-            // before the metrics address is written, so whoever sees the address finds it done.
-            let swept = proto::transport::sweep_stale_namespaces();
-            if !swept.namespaces.is_empty() {
-                tracing::info!(namespaces = ?swept.namespaces, dead_processes = swept.dead_nodes, "removed the iceoryx2 files of experiments with no live process");
-            }
-            let metrics = buffer_server::metrics::BufferMetrics::new();
-            let _telemetry = proto::telemetry::start(&config, "buffer-server", metrics.registry.clone(), config.telemetry.buffer_metrics_port)?;
-            let summaries = buffer_server::server::BufferServer::open(config, metrics, proto::transport::Stop::new())?.serve()?;
-            println!("{}", serde_json::json!({ "datasets": summaries }));
-        }
-        Command::Summary { run_dir, dataset } => {
-            let s = buffer_server::summary::summarize(&run_dir.join("datasets").join(&dataset))?;
-            println!("{}", serde_json::to_string(&s)?);
-            if s.damaged() {
-                // The JSON above says where; the exit code says that the audit failed.
-                for d in &s.damaged {
-                    eprintln!(
-                        "buffer-server summary: dataset {dataset:?}: segment {} is damaged: {} bytes at offset {} (a chunk that fails its checksum, bad bytes, or — 0 bytes at offset 0 — a break in the segments' numbering before it)",
-                        d.segment, d.bytes, d.offset
-                    );
-                }
-                if s.missing_steps > 0 {
-                    eprintln!(
-                        "buffer-server summary: dataset {dataset:?}: meta.json counted {} steps, the segments hold {} ({} missing)",
-                        s.meta_steps, s.steps, s.missing_steps
-                    );
-                }
-                if let Some(first) = &s.foreign_first {
-                    eprintln!(
-                        "buffer-server summary: dataset {dataset:?}: meta.json says env {}, but {} stored steps have another layout, the first at {first}: this meta.json is not this dataset's; restore its own",
-                        s.env, s.foreign_steps
-                    );
-                }
-                if s.gaps > 0 || s.duplicates > 0 {
-                    eprintln!("buffer-server summary: dataset {dataset:?}: {} steps missing from the slots' sequences (gaps, up to each slot's high-water mark in meta.json), {} stored twice (duplicates)", s.gaps, s.duplicates);
-                }
-                std::process::exit(3);
-            }
-        }
+        Command::Serve { config } => serve(config),
+        Command::Summary { run_dir, dataset } => summary(&run_dir, &dataset),
         Command::Export { run_dir, dataset, out, include_unfinished, format } if format == "minari" => {
-            anyhow::ensure!(!include_unfinished, "--include-unfinished is for --format npz: a Minari episode ends terminated or truncated");
-            let summary = buffer_server::minari::export(&run_dir.join("datasets").join(&dataset), &out)?;
-            println!("{}", serde_json::json!({ "dataset": dataset, "format": "minari", "minari": summary }));
+            export_minari(&run_dir, &dataset, &out, include_unfinished)
         }
-        Command::Export { run_dir, dataset, out, include_unfinished, .. } => {
-            let files = buffer_server::npz::export_with(&run_dir.join("datasets").join(&dataset), &out, include_unfinished)?;
-            println!("{}", serde_json::json!({ "dataset": dataset, "episodes": files, "out": out }));
+        Command::Export { run_dir, dataset, out, include_unfinished, .. } => export_npz(&run_dir, &dataset, &out, include_unfinished),
+        Command::Import { run_dir, dataset, from, env, action, format } if format == "minari" => import_minari(&run_dir, &dataset, &from, &env, action),
+        Command::Import { run_dir, dataset, from, env, action, .. } => import_npz(&run_dir, &dataset, &from, &env, action),
+        Command::Bench { what, seconds, rounds, open_steps } => bench(&what, seconds, rounds, open_steps),
+    }
+}
+
+/// `serve`: until Ctrl-C, then prints what is stored.
+fn serve(config: ConfigArgs) -> anyhow::Result<()> {
+    let config = config.load()?;
+    proto::telemetry::init_tracing(&config.telemetry.log);
+    // What crashed experiments left in shared memory (theirs have no live process). Swept
+    // before the metrics address is written, so whoever sees the address finds it done.
+    let swept = proto::transport::sweep_stale_namespaces();
+    if !swept.namespaces.is_empty() {
+        tracing::info!(namespaces = ?swept.namespaces, dead_processes = swept.dead_nodes, "removed the iceoryx2 files of experiments with no live process");
+    }
+    let metrics = buffer_server::metrics::BufferMetrics::new();
+    let _telemetry = proto::telemetry::start(&config, "buffer-server", metrics.registry.clone(), config.telemetry.buffer_metrics_port)?;
+    let summaries = buffer_server::server::BufferServer::open(config, metrics, proto::transport::Stop::new())?.serve()?;
+    println!("{}", serde_json::json!({ "datasets": summaries }));
+    Ok(())
+}
+
+/// `summary`: prints the audited summary; exits 3 when the data is damaged, saying what is.
+fn summary(run_dir: &Path, dataset: &str) -> anyhow::Result<()> {
+    let s = buffer_server::summary::summarize(&run_dir.join("datasets").join(dataset))?;
+    println!("{}", serde_json::to_string(&s)?);
+    if s.damaged() {
+        // The JSON above says where; the exit code says that the audit failed.
+        for d in &s.damaged {
+            eprintln!(
+                "buffer-server summary: dataset {dataset:?}: segment {} is damaged: {} bytes at offset {} (a chunk that fails its checksum, bad bytes, or — 0 bytes at offset 0 — a break in the segments' numbering before it)",
+                d.segment, d.bytes, d.offset
+            );
         }
-        Command::Import { run_dir, dataset, from, env, action, format } if format == "minari" => {
-            anyhow::ensure!(action.is_none(), "--action is for --format npz: a Minari dataset names its action space, checked against --env's");
-            let (episodes, steps, id) = buffer_server::minari::import(&from, &run_dir.join("datasets").join(&dataset), &dataset, &env)?;
-            println!("{}", serde_json::json!({ "dataset": dataset, "format": "minari", "minari_id": id, "episodes": episodes, "steps": steps }));
+        if s.missing_steps > 0 {
+            eprintln!(
+                "buffer-server summary: dataset {dataset:?}: meta.json counted {} steps, the segments hold {} ({} missing)",
+                s.meta_steps, s.steps, s.missing_steps
+            );
         }
-        Command::Import { run_dir, dataset, from, env, action, .. } => {
-            let spec = action.as_deref().map(parse_action).transpose()?;
-            let (episodes, steps) = buffer_server::npz::import(&from, &run_dir.join("datasets").join(&dataset), &dataset, &env, spec)?;
-            println!("{}", serde_json::json!({ "dataset": dataset, "episodes": episodes, "steps": steps }));
+        if let Some(first) = &s.foreign_first {
+            eprintln!(
+                "buffer-server summary: dataset {dataset:?}: meta.json says env {}, but {} stored steps have another layout, the first at {first}: this meta.json is not this dataset's; restore its own",
+                s.env, s.foreign_steps
+            );
         }
-        Command::Bench { what, seconds, rounds, open_steps } => match what.as_str() {
-            "ipc" => {
-                proto::telemetry::init_tracing("warn");
-                let report = buffer_server::bench::ipc(std::time::Duration::from_secs_f64(seconds), rounds)?;
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            }
-            "store" => {
-                let report = buffer_server::bench::store(rounds)?;
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            }
-            "ingest" => {
-                proto::telemetry::init_tracing("warn");
-                let report = buffer_server::bench::ingest(std::time::Duration::from_secs_f64(seconds), rounds)?;
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            }
-            "targets" => {
-                proto::telemetry::init_tracing("warn");
-                let report = buffer_server::bench::targets(std::time::Duration::from_secs_f64(seconds), rounds, open_steps)?;
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            }
-            "open" => {
-                let report = buffer_server::bench::open(open_steps, rounds.min(3))?;
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            }
-            other => anyhow::bail!("unknown benchmark {other:?}: available: targets (ingest + store), ingest, store, ipc, open"),
-        },
+        if s.gaps > 0 || s.duplicates > 0 {
+            eprintln!("buffer-server summary: dataset {dataset:?}: {} steps missing from the slots' sequences (gaps, up to each slot's high-water mark in meta.json), {} stored twice (duplicates)", s.gaps, s.duplicates);
+        }
+        std::process::exit(3);
+    }
+    Ok(())
+}
+
+/// `export --format minari`.
+fn export_minari(run_dir: &Path, dataset: &str, out: &Path, include_unfinished: bool) -> anyhow::Result<()> {
+    anyhow::ensure!(!include_unfinished, "--include-unfinished is for --format npz: a Minari episode ends terminated or truncated");
+    let summary = buffer_server::minari::export(&run_dir.join("datasets").join(dataset), out)?;
+    println!("{}", serde_json::json!({ "dataset": dataset, "format": "minari", "minari": summary }));
+    Ok(())
+}
+
+/// `export` as `.npz` files.
+fn export_npz(run_dir: &Path, dataset: &str, out: &Path, include_unfinished: bool) -> anyhow::Result<()> {
+    let files = buffer_server::npz::export_with(&run_dir.join("datasets").join(dataset), out, include_unfinished)?;
+    println!("{}", serde_json::json!({ "dataset": dataset, "episodes": files, "out": out }));
+    Ok(())
+}
+
+/// `import --format minari`.
+fn import_minari(run_dir: &Path, dataset: &str, from: &Path, env: &str, action: Option<String>) -> anyhow::Result<()> {
+    anyhow::ensure!(action.is_none(), "--action is for --format npz: a Minari dataset names its action space, checked against --env's");
+    let (episodes, steps, id) = buffer_server::minari::import(from, &run_dir.join("datasets").join(dataset), dataset, env)?;
+    println!("{}", serde_json::json!({ "dataset": dataset, "format": "minari", "minari_id": id, "episodes": episodes, "steps": steps }));
+    Ok(())
+}
+
+/// `import` of `.npz` files.
+fn import_npz(run_dir: &Path, dataset: &str, from: &Path, env: &str, action: Option<String>) -> anyhow::Result<()> {
+    let spec = action.as_deref().map(parse_action).transpose()?;
+    let (episodes, steps) = buffer_server::npz::import(from, &run_dir.join("datasets").join(dataset), dataset, env, spec)?;
+    println!("{}", serde_json::json!({ "dataset": dataset, "episodes": episodes, "steps": steps }));
+    Ok(())
+}
+
+/// `bench WHAT`: runs one benchmark and prints its report.
+fn bench(what: &str, seconds: f64, rounds: usize, open_steps: u64) -> anyhow::Result<()> {
+    match what {
+        "ipc" => {
+            proto::telemetry::init_tracing("warn");
+            let report = buffer_server::bench::ipc(std::time::Duration::from_secs_f64(seconds), rounds)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        "store" => {
+            let report = buffer_server::bench::store(rounds)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        "ingest" => {
+            proto::telemetry::init_tracing("warn");
+            let report = buffer_server::bench::ingest(std::time::Duration::from_secs_f64(seconds), rounds)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        "targets" => {
+            proto::telemetry::init_tracing("warn");
+            let report = buffer_server::bench::targets(std::time::Duration::from_secs_f64(seconds), rounds, open_steps)?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        "open" => {
+            let report = buffer_server::bench::open(open_steps, rounds.min(3))?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        }
+        other => anyhow::bail!("unknown benchmark {other:?}: available: targets (ingest + store), ingest, store, ipc, open"),
     }
     Ok(())
 }

@@ -3,10 +3,10 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use proto::wire::{PayloadKind, StepView};
+use proto::wire::{ActionKind, ObsKind, PayloadKind, StepMeta, StepView};
 use serde::Serialize;
 
-use crate::store::{self, DatasetMeta, MetaFile, StoreError};
+use crate::store::{self, DatasetMeta, MetaFile, StoreError, StoredRecord};
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct DatasetSummary {
@@ -64,14 +64,33 @@ impl DatasetSummary {
 
 /// Scans the dataset folder `dir`.
 pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
-    let meta = DatasetMeta::load(dir)?.ok_or_else(|| StoreError::Meta {
+    let meta = load_meta(dir)?;
+    let mut s = empty_summary(&meta);
+    let mut audit = Audit::new(&meta);
+    let segments = store::segments(dir)?;
+    // A break in the segments' numbering (one missing, or a stray far from the others) is damage
+    // of the segment after it, as the server's open path counts it.
+    for gap in store::segment_files(dir)?.gaps() {
+        s.damaged.push(SegmentDamage { segment: file_name(&gap.path), offset: 0, bytes: 0 });
+    }
+    for (i, seg) in segments.iter().enumerate() {
+        scan_into(&mut s, &mut audit, &meta, seg, i + 1 < segments.len())?;
+    }
+    finish(&mut s, &audit, &meta);
+    Ok(s)
+}
+
+/// The dataset's `meta.json`; a folder without one is not a dataset.
+fn load_meta(dir: &Path) -> Result<DatasetMeta, StoreError> {
+    DatasetMeta::load(dir)?.ok_or_else(|| StoreError::Meta {
         path: dir.join("meta.json"),
         detail: "missing: this folder is not a tandem dataset (run the buffer-server to create one)".into(),
-    })?;
-    let mut next_seq: HashMap<(u16, u32), u64> = HashMap::new();
-    let mut episode_return: HashMap<(u16, u32), f64> = HashMap::new();
-    let mut returns = Vec::new();
-    let mut s = DatasetSummary {
+    })
+}
+
+/// The summary of `meta` before any segment is read: its names, and nothing counted yet.
+fn empty_summary(meta: &DatasetMeta) -> DatasetSummary {
+    DatasetSummary {
         dataset: meta.name.clone(),
         env: meta.env.clone(),
         render: meta.render.clone(),
@@ -92,88 +111,118 @@ pub fn summarize(dir: &Path) -> Result<DatasetSummary, StoreError> {
         missing_steps: 0,
         foreign_steps: 0,
         foreign_first: None,
+    }
+}
+
+/// The file name of `path`, for the report.
+fn file_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// What the audit carries from record to record.
+struct Audit {
+    /// The step layout `meta.json` names: observation kind and bytes, action kind and values.
+    want: (ObsKind, u32, ActionKind, u32),
+    /// Each slot's next sequence number (one past the highest seen).
+    next_seq: HashMap<(u16, u32), u64>,
+    /// Each slot's return so far in its running episode (NaN when its start was not seen).
+    episode_return: HashMap<(u16, u32), f64>,
+    /// The returns of the episodes stored from `is_first` to `is_last`.
+    returns: Vec<f64>,
+}
+
+impl Audit {
+    fn new(meta: &DatasetMeta) -> Self {
+        let want = (meta.obs.kind(), meta.obs.bytes(), meta.action.kind(), meta.action.values());
+        Self { want, next_seq: HashMap::new(), episode_return: HashMap::new(), returns: Vec::new() }
+    }
+}
+
+/// Scans one segment into the summary (`closed`: not the newest, so bad bytes at its end are
+/// damage, not a torn tail).
+fn scan_into(s: &mut DatasetSummary, audit: &mut Audit, meta: &DatasetMeta, seg: &Path, closed: bool) -> Result<(), StoreError> {
+    s.segments += 1;
+    s.bytes_on_disk += std::fs::metadata(seg).map(|m| m.len()).unwrap_or(0);
+    let report = store::scan_segment(seg, |r| audit_record(s, audit, meta, seg, &r))?;
+    let report = if closed { report.of_closed_segment() } else { report };
+    s.chunks += report.chunks;
+    s.torn_tail_bytes += report.torn_tail_bytes;
+    let name = file_name(seg);
+    s.damaged.extend(report.damaged.iter().map(|d| SegmentDamage { segment: name.clone(), offset: d.offset, bytes: d.bytes }));
+    Ok(())
+}
+
+/// Counts one stored record: not a step (invalid), a step of another layout or producer
+/// (foreign), out of its slot's sequence (a gap or a duplicate), and its episode's return.
+fn audit_record(s: &mut DatasetSummary, audit: &mut Audit, meta: &DatasetMeta, seg: &Path, r: &StoredRecord<'_>) {
+    let step = match (r.header.validate(r.payload.len()), StepView::decode(r.payload)) {
+        (Ok(PayloadKind::Step), Ok(step)) => step,
+        _ => {
+            s.invalid += 1;
+            return;
+        }
     };
-    let want = (meta.obs.kind(), meta.obs.bytes(), meta.action.kind(), meta.action.values());
-    let segments = store::segments(dir)?;
-    // A break in the segments' numbering (one missing, or a stray far from the others) is damage
-    // of the segment after it, as the server's open path counts it.
-    for gap in store::segment_files(dir)?.gaps() {
-        let name = gap.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        s.damaged.push(SegmentDamage { segment: name, offset: 0, bytes: 0 });
+    let m = &step.meta;
+    if (m.obs_kind, m.obs_len, m.action_kind, m.action_len) != audit.want || r.source as usize >= meta.sources.len() {
+        s.foreign_steps += 1;
+        s.foreign_first.get_or_insert_with(|| describe_foreign(meta, seg, r, m));
     }
-    for (i, seg) in segments.iter().enumerate() {
-        let seg = seg.clone();
-        s.segments += 1;
-        s.bytes_on_disk += std::fs::metadata(&seg).map(|m| m.len()).unwrap_or(0);
-        let report = store::scan_segment(&seg, |r| {
-            let step = match (r.header.validate(r.payload.len()), StepView::decode(r.payload)) {
-                (Ok(PayloadKind::Step), Ok(step)) => step,
-                _ => {
-                    s.invalid += 1;
-                    return;
-                }
-            };
-            let m = &step.meta;
-            if (m.obs_kind, m.obs_len, m.action_kind, m.action_len) != want || r.source as usize >= meta.sources.len() {
-                s.foreign_steps += 1;
-                s.foreign_first.get_or_insert_with(|| {
-                    format!(
-                        "{} offset {}: producer {} of {}, {:?} observation of {} bytes, {:?} action of {} values (meta.json: {:?}, {:?})",
-                        seg.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-                        r.frame_offset,
-                        r.source,
-                        meta.sources.len(),
-                        m.obs_kind,
-                        m.obs_len,
-                        m.action_kind,
-                        m.action_len,
-                        meta.obs,
-                        meta.action
-                    )
-                });
-            }
-            let key = (r.source, step.meta.slot);
-            let expected = next_seq.entry(key).or_insert(0);
-            let seq = r.header.seq;
-            if seq < *expected {
-                s.duplicates += 1;
-                return;
-            }
-            s.gaps += seq - *expected;
-            *expected = seq + 1;
-            s.steps += 1;
-            let ret = episode_return.entry(key).or_insert(f64::NAN);
-            if step.meta.is_first() {
-                *ret = 0.0;
-            }
-            *ret += step.meta.reward as f64;
-            if step.meta.is_terminal() {
-                s.terminal_steps += 1;
-            }
-            if step.meta.is_last() {
-                s.episodes += 1;
-                if ret.is_finite() {
-                    returns.push(*ret);
-                }
-                *ret = f64::NAN;
-            }
-        })?;
-        let report = if i + 1 < segments.len() { report.of_closed_segment() } else { report };
-        s.chunks += report.chunks;
-        s.torn_tail_bytes += report.torn_tail_bytes;
-        let name = seg.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        s.damaged.extend(report.damaged.iter().map(|d| SegmentDamage { segment: name.clone(), offset: d.offset, bytes: d.bytes }));
+    let key = (r.source, step.meta.slot);
+    let expected = audit.next_seq.entry(key).or_insert(0);
+    let seq = r.header.seq;
+    if seq < *expected {
+        s.duplicates += 1;
+        return;
     }
+    s.gaps += seq - *expected;
+    *expected = seq + 1;
+    s.steps += 1;
+    let ret = audit.episode_return.entry(key).or_insert(f64::NAN);
+    if step.meta.is_first() {
+        *ret = 0.0;
+    }
+    *ret += step.meta.reward as f64;
+    if step.meta.is_terminal() {
+        s.terminal_steps += 1;
+    }
+    if step.meta.is_last() {
+        s.episodes += 1;
+        if ret.is_finite() {
+            audit.returns.push(*ret);
+        }
+        *ret = f64::NAN;
+    }
+}
+
+/// Where a foreign step lies and what it holds, against what `meta.json` says.
+fn describe_foreign(meta: &DatasetMeta, seg: &Path, r: &StoredRecord<'_>, m: &StepMeta) -> String {
+    format!(
+        "{} offset {}: producer {} of {}, {:?} observation of {} bytes, {:?} action of {} values (meta.json: {:?}, {:?})",
+        file_name(seg),
+        r.frame_offset,
+        r.source,
+        meta.sources.len(),
+        m.obs_kind,
+        m.obs_len,
+        m.action_kind,
+        m.action_len,
+        meta.obs,
+        meta.action
+    )
+}
+
+/// What the whole dataset shows: each slot's steps lost up to its high-water mark in `meta.json`,
+/// steps missing against its count, and the mean return.
+fn finish(s: &mut DatasetSummary, audit: &Audit, meta: &DatasetMeta) {
     // A slot's last steps lost (nothing after them shows the gap): meta.json keeps each slot's
     // high-water mark.
     for (key, &high) in &meta.next_seq {
         let Some((source, slot)) = crate::store::parse_slot_key(key) else { continue };
-        let reached = next_seq.get(&(source, slot)).copied().unwrap_or(0);
+        let reached = audit.next_seq.get(&(source, slot)).copied().unwrap_or(0);
         s.gaps += high.saturating_sub(reached);
     }
     s.missing_steps = s.meta_steps.saturating_sub(s.steps);
-    if !returns.is_empty() {
-        s.return_mean = returns.iter().sum::<f64>() / returns.len() as f64;
+    if !audit.returns.is_empty() {
+        s.return_mean = audit.returns.iter().sum::<f64>() / audit.returns.len() as f64;
     }
-    Ok(s)
 }

@@ -1,6 +1,7 @@
 //! Datasets: opened (checked against their `meta.json`, the producing run and the record
 //! layout), listed, overlaid, and synced at the end.
 use super::*;
+use crate::index::SegmentDamage;
 
 impl BufferServer {
     /// Opens the dataset folder `name` (creating it with `fresh` metadata if given and absent),
@@ -8,74 +9,14 @@ impl BufferServer {
     /// no `fresh` metadata was given.
     pub(super) fn open_dataset(&mut self, name: &str, fresh: Option<DatasetMeta>) -> Result<bool, ServerError> {
         let dir = self.datasets_dir().join(name);
-        let mut meta = match (DatasetMeta::load(&dir)?, fresh) {
-            (Some(meta), _) => meta,
-            (None, fresh) => {
-                match crate::store::orphaned_segments(&dir)? {
-                    Some(records) if records > 0 => {
-                        return Err(StoreError::Meta {
-                            path: dir.join("meta.json"),
-                            detail: format!(
-                                "missing, but the folder's segments hold {records} records: the dataset is damaged and is not used; \
-                                 restore its meta.json (e.g. from a backup), or move the folder out of {} to start a new dataset of that name",
-                                self.datasets_dir().display()
-                            ),
-                        }
-                        .into());
-                    }
-                    // A folder an older version left half-created holds no records.
-                    Some(_) => std::fs::remove_dir_all(&dir).map_err(|source| StoreError::Io { path: dir.clone(), source })?,
-                    None => {}
-                }
-                let Some(fresh) = fresh else { return Ok(false) };
-                crate::store::create_dataset(&dir, &fresh)?;
-                fresh
-            }
-        };
+        let Some(mut meta) = self.load_or_create(&dir, fresh)? else { return Ok(false) };
         let new_segment = self.config.buffer.on_damage == "new_segment";
         let (index, damaged, unindexed) = Index::load_checked(&dir)?;
-        if let Some((path, damage)) = damaged.first().filter(|_| !new_segment) {
-            return Err(StoreError::Damaged { path: path.clone(), detail: crate::store::describe_damage(damage) }.into());
-        }
-        if index.len < meta.steps {
-            // Steps its meta.json counted are not in the segments (a segment deleted or emptied, or
-            // damaged): loss is never taken for a clean dataset.
-            let detail = format!(
-                "meta.json counted {} steps, the segments hold {} ({} missing: a segment deleted, emptied or damaged)",
-                meta.steps,
-                index.len,
-                meta.steps - index.len
-            );
-            if !new_segment {
-                return Err(StoreError::Meta {
-                    path: dir.join("meta.json"),
-                    detail: format!(
-                        "{detail}; the dataset is not used: restore the segments, or set buffer.on_damage = \"new_segment\" to go on with what is there"
-                    ),
-                }
-                .into());
-            }
-            tracing::error!(dataset = name, %detail, "going on with what the segments hold (buffer.on_damage = new_segment)");
-        }
+        refuse_damage(name, &dir, &meta, &index, &damaged, new_segment)?;
         // Nothing is written before the checks above: a refused dataset stays as it was.
         let (mut writer, report) = DatasetWriter::open_with(&dir, self.config.buffer.chunk_steps, self.config.buffer.fsync, new_segment)?;
         writer.set_segment_bytes(self.config.buffer.segment_kib * 1024);
-        let mut next_seq = HashMap::new();
-        for (s, key) in index.streams.iter().enumerate() {
-            let n = index.stream_len(s);
-            if n > 0 {
-                next_seq.insert(*key, index.seq(s, n - 1) + 1);
-            }
-        }
-        // Never below what was stored before (steps lost from the segments become a gap).
-        for (key, &high) in &meta.next_seq {
-            let Some((source, slot)) = crate::store::parse_slot_key(key) else { continue };
-            let e = next_seq.entry((source, slot)).or_insert(0);
-            if *e < high {
-                tracing::warn!(dataset = name, source, slot, stored = *e, before = high, "slot continues from its earlier high-water mark: steps are missing");
-                *e = high;
-            }
-        }
+        let next_seq = continued_seqs(name, &index, &meta);
         tracing::info!(
             dataset = name,
             torn = report.torn_tail_bytes,
@@ -97,6 +38,34 @@ impl BufferServer {
         }
         self.datasets.insert(name.to_owned(), ds);
         Ok(true)
+    }
+
+    /// The metadata of the dataset folder `dir`; where it has none, the folder is created with
+    /// `fresh` (`None` if no `fresh` was given). Segments without metadata are refused if they hold
+    /// records, and removed if they hold none (a folder an older version left half-created).
+    fn load_or_create(&self, dir: &std::path::Path, fresh: Option<DatasetMeta>) -> Result<Option<DatasetMeta>, ServerError> {
+        if let Some(meta) = DatasetMeta::load(dir)? {
+            return Ok(Some(meta));
+        }
+        match crate::store::orphaned_segments(dir)? {
+            Some(records) if records > 0 => {
+                return Err(StoreError::Meta {
+                    path: dir.join("meta.json"),
+                    detail: format!(
+                        "missing, but the folder's segments hold {records} records: the dataset is damaged and is not used; \
+                         restore its meta.json (e.g. from a backup), or move the folder out of {} to start a new dataset of that name",
+                        self.datasets_dir().display()
+                    ),
+                }
+                .into());
+            }
+            // A folder an older version left half-created holds no records.
+            Some(_) => std::fs::remove_dir_all(dir).map_err(|source| StoreError::Io { path: dir.to_owned(), source })?,
+            None => {}
+        }
+        let Some(fresh) = fresh else { return Ok(None) };
+        crate::store::create_dataset(dir, &fresh)?;
+        Ok(Some(fresh))
     }
 
     /// Datasets under the run folder (on disk or open) whose metadata passes `keep`, sorted.
@@ -168,6 +137,57 @@ impl BufferServer {
         }
         Ok(())
     }
+}
+
+/// Refuses a dataset with damage in its segments (`damaged`, from its index) or fewer steps in them
+/// than its `meta.json` counted; with `new_segment` (`buffer.on_damage = "new_segment"`) the loss
+/// is logged and the dataset is used as it is.
+fn refuse_damage(name: &str, dir: &std::path::Path, meta: &DatasetMeta, index: &Index, damaged: &[SegmentDamage], new_segment: bool) -> Result<(), StoreError> {
+    if let Some((path, damage)) = damaged.first().filter(|_| !new_segment) {
+        return Err(StoreError::Damaged { path: path.clone(), detail: crate::store::describe_damage(damage) });
+    }
+    if index.len < meta.steps {
+        // Steps its meta.json counted are not in the segments (a segment deleted or emptied, or
+        // damaged): loss is never taken for a clean dataset.
+        let detail = format!(
+            "meta.json counted {} steps, the segments hold {} ({} missing: a segment deleted, emptied or damaged)",
+            meta.steps,
+            index.len,
+            meta.steps - index.len
+        );
+        if !new_segment {
+            return Err(StoreError::Meta {
+                path: dir.join("meta.json"),
+                detail: format!(
+                    "{detail}; the dataset is not used: restore the segments, or set buffer.on_damage = \"new_segment\" to go on with what is there"
+                ),
+            });
+        }
+        tracing::error!(dataset = name, %detail, "going on with what the segments hold (buffer.on_damage = new_segment)");
+    }
+    Ok(())
+}
+
+/// The next sequence number of every slot: one past its last stored step, and never below its
+/// high-water mark in `meta.json` (steps lost from the segments become a gap).
+fn continued_seqs(name: &str, index: &Index, meta: &DatasetMeta) -> HashMap<(u16, u32), u64> {
+    let mut next_seq = HashMap::new();
+    for (s, key) in index.streams.iter().enumerate() {
+        let n = index.stream_len(s);
+        if n > 0 {
+            next_seq.insert(*key, index.seq(s, n - 1) + 1);
+        }
+    }
+    // Never below what was stored before (steps lost from the segments become a gap).
+    for (key, &high) in &meta.next_seq {
+        let Some((source, slot)) = crate::store::parse_slot_key(key) else { continue };
+        let e = next_seq.entry((source, slot)).or_insert(0);
+        if *e < high {
+            tracing::warn!(dataset = name, source, slot, stored = *e, before = high, "slot continues from its earlier high-water mark: steps are missing");
+            *e = high;
+        }
+    }
+    next_seq
 }
 
 /// Whether two datasets hold the same kind of data (env, specs and, for images, render preset), so
