@@ -143,6 +143,12 @@ fn a_clean_teardown_leaves_no_iceoryx2_file_of_the_namespace_and_the_next_start_
     assert!(!iceoryx_files(&exp.ns).is_empty(), "a running experiment has iceoryx2 files");
     server.interrupt();
     assert!(server.finish(Duration::from_secs(30)).status.success());
+    // Another server starting this moment (a test beside this one) may find a node of ours in the
+    // instant it is gone but its files are not, and clean it up with us: a few seconds, not forever.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !iceoryx_files(&exp.ns).is_empty() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
     assert_eq!(iceoryx_files(&exp.ns), Vec::<String>::new(), "left after a clean teardown");
 
     // kill -9 every process of an experiment: what they held stays (until something removes it).
@@ -150,7 +156,10 @@ fn a_clean_teardown_leaves_no_iceoryx2_file_of_the_namespace_and_the_next_start_
     let server = crashed.server();
     let actor = Proc::spawn("actor serve", Command::new(bin("actor")).args(["serve", "--id", "a0"]).args(crashed.args(&[])));
     let deadline = Instant::now() + Duration::from_secs(30);
-    while iceoryx_files(&crashed.ns).iter().filter(|f| f.ends_with("_node.details")).count() < 2 {
+    // Both nodes whole: a node's details are written before its monitor, and a process killed in
+    // between leaves a folder the sweep takes as a dead node's only once it is a minute old.
+    let whole = |files: &[String]| ["_node.details", ".node_monitor"].iter().all(|end| files.iter().filter(|f| f.ends_with(end)).count() >= 2);
+    while !whole(&iceoryx_files(&crashed.ns)) {
         assert!(Instant::now() < deadline, "server and actor nodes did not appear: {:?}", iceoryx_files(&crashed.ns));
         std::thread::sleep(Duration::from_millis(50));
     }

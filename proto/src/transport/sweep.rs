@@ -15,13 +15,17 @@ pub struct Sweep {
 
 /// Removes what iceoryx2 keeps of experiments none of whose processes is alive (a crash, a
 /// kill -9): their dead nodes' resources and the namespace's management file. A namespace with any
-/// live process is left alone. The buffer-server calls it at start; a supervisor may too.
+/// live process is left alone, and so is one with no dead node whose files changed within
+/// [`QUIET_AGE`] (its processes are tearing down cleanly and remove their own files). The buffer-server calls it at start; a supervisor may too.
 pub fn sweep_stale_namespaces() -> Sweep {
+    let _one_at_a_time = sweep_lock();
     let mut sweep = Sweep { dead_nodes: remove_orphan_node_folders(), ..Sweep::default() };
     for ns in namespaces_on_disk() {
         let Ok(namespace) = Namespace::new(&ns) else { continue };
         let Ok(mut config) = domain_config(&namespace) else { continue };
-        if alive_nodes(&config, None) > 0 {
+        // Alive: in use. No dead node and fresh files: an experiment tearing down cleanly this
+        // moment, whose last process removes them; what a teardown failed to remove is old soon.
+        if alive_nodes(&config, None) > 0 || (dead_nodes(&config) == 0 && newest_file_age(&ns).is_some_and(|age| age < QUIET_AGE)) {
             continue;
         }
         // A node of our own in the domain removes the dead ones as it is created.
@@ -38,6 +42,7 @@ pub fn sweep_stale_namespaces() -> Sweep {
                 sweep.dead_nodes += remove_dead_node_remnants(&config);
                 remove_management_file(&config);
                 remove_event_sockets(&ns);
+                remove_service_files(&ns);
                 remove_shm_files(&ns);
                 crate::control::ServerStopped::clear(&namespace);
                 sweep.namespaces.push(ns);
@@ -45,6 +50,46 @@ pub fn sweep_stale_namespaces() -> Sweep {
         }
     }
     sweep
+}
+
+/// How old the newest file of a namespace without dead nodes must be before a sweep takes it.
+pub(super) const QUIET_AGE: Duration = Duration::from_secs(60);
+
+/// The dead nodes of the domain of `config` (processes killed without cleaning up).
+fn dead_nodes(config: &iceoryx2::config::Config) -> usize {
+    let mut dead = 0;
+    let _ = Node::<Ipc>::list(config, |state| {
+        dead += usize::from(matches!(state, NodeState::Dead(_)));
+        CallbackProgression::Continue
+    });
+    dead
+}
+
+/// How long ago the newest file of `namespace` was modified, in the shared-memory folder and in
+/// iceoryx2's (services, node monitors and each node's folder); `None` if it has none there.
+fn newest_file_age(namespace: &str) -> Option<Duration> {
+    let prefix = format!("tandem_{namespace}_");
+    let root = iceoryx_root();
+    let nodes = root.join("nodes");
+    let node_folders = std::fs::read_dir(&nodes).into_iter().flatten().flatten().filter(|e| e.file_type().is_ok_and(|t| t.is_dir())).map(|e| e.path());
+    let dirs = [std::path::PathBuf::from("/dev/shm"), root.clone(), root.join("services"), nodes.clone()].into_iter().chain(node_folders);
+    dirs.flat_map(|d| std::fs::read_dir(d).into_iter().flatten().flatten())
+        .filter(|e| e.file_name().to_str().is_some_and(|n| n.starts_with(&prefix)))
+        .filter_map(|e| e.metadata().and_then(|m| m.modified()).ok()?.elapsed().ok())
+        .min()
+}
+
+/// Held while a sweep runs: sweeps on one machine run one at a time. Two servers starting at once
+/// would otherwise clean the same dead namespace together, and one could skip it (the other's
+/// node in it looks alive), or remove the node folders the other's clean-up still reads, and
+/// report done before it is. `None` where the lock file cannot be opened (the sweep runs anyway).
+fn sweep_lock() -> Option<std::fs::File> {
+    let path = std::env::temp_dir().join("tandem-sweep.lock");
+    let open = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path);
+    // Another user's lock file: read-only is enough to lock it.
+    let file = open.or_else(|_| std::fs::File::open(&path)).ok()?;
+    file.lock().ok()?;
+    Some(file)
 }
 
 /// Removes the tags that dead nodes of the domain of `config` were creating when they were killed.
@@ -225,6 +270,22 @@ pub(super) fn remove_event_sockets(namespace: &str) {
     for entry in std::fs::read_dir(&root).into_iter().flatten().flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
         if name.strip_prefix(&prefix).is_some_and(is_event_socket) {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// Removes the service files (`<root>/services/tandem_<ns>_<40 hex>.service`) of `namespace` that
+/// are left once none of its processes is and its dead nodes are cleaned: a process killed while
+/// it created a service, before it wrote the tag that makes it the service's owner, leaves a
+/// service no clean-up counts as anyone's.
+pub(super) fn remove_service_files(namespace: &str) {
+    let prefix = format!("tandem_{namespace}_");
+    let exact = |name: &str| {
+        name.strip_prefix(&prefix).and_then(|r| r.strip_suffix(".service")).is_some_and(|h| h.len() == 40 && h.bytes().all(|b| b.is_ascii_hexdigit()))
+    };
+    for entry in std::fs::read_dir(iceoryx_root().join("services")).into_iter().flatten().flatten() {
+        if entry.file_name().to_str().is_some_and(exact) {
             let _ = std::fs::remove_file(entry.path());
         }
     }
