@@ -9,12 +9,13 @@
 use std::time::Instant;
 
 use proto::config::Config;
+use proto::control::ActionSpec;
 use proto::names::services;
 use proto::transport::Transport;
-use proto::wire::step_flags;
+use proto::wire::{step_flags, ObsKind};
 use serde::Serialize;
 
-use crate::link::{connect, make_slots, sanitize, ActorError, Outgoing};
+use crate::link::{connect, make_slots, sanitize, ActorError, Link, Outgoing, Slot};
 use crate::metrics::ActorMetrics;
 
 /// What the actor did, printed as JSON at the end.
@@ -53,63 +54,8 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
     tracing::info!(actor = actor_id, env = %config.actor.env, slots = slots_n, "registered; publishing steps");
 
     let started = Instant::now();
-    let target = config.pipeline.steps_per_slot;
-    // Where envs that do not keep their own observation bytes write them, and where a step's
-    // non-finite values are fixed (see `sanitize`).
-    let (mut scratch, mut repaired) = (Vec::new(), Vec::new());
-    let mut action = Vec::new();
-    let zero_action = vec![0.0f32; action_spec.values() as usize];
-    let mut returns = Vec::new();
-    let mut pending_reset = vec![true; slots_n as usize];
-    let mut interrupted = false;
-    let mut round = 0u64;
-    while slots.iter().any(|s| s.stream.seq - s.stream.first_seq < target) {
-        for (i, slot) in slots.iter_mut().enumerate() {
-            if slot.stream.seq - slot.stream.first_seq >= target {
-                continue;
-            }
-            let ((mut step, obs), act) = if pending_reset[i] {
-                pending_reset[i] = false;
-                slot.stream.step_in_episode = 0;
-                slot.episode_return = 0.0;
-                slot.episode_success = false;
-                let seed = slot.rng.next_u64();
-                (slot.env.reset_into(seed, &mut scratch), &zero_action)
-            } else {
-                action_spec.random(&mut slot.rng, &mut action);
-                slot.stream.step_in_episode += 1;
-                (slot.env.step_into(&action, &mut scratch), &action)
-            };
-            let (failed, obs) = sanitize(&mut step, obs, obs_kind, &mut repaired);
-            if failed {
-                metrics.env_failures.inc();
-                tracing::error!(slot = i, episode = slot.stream.episode, step = slot.stream.step_in_episode, "env failure (non-finite physics); episode ended");
-            }
-            let extra = if failed { step_flags::ENV_FAILURE } else { 0 } | step_flags::of_success(step.success);
-            slot.episode_return += step.reward as f64;
-            link.publish(&mut slot.stream, Outgoing { slot: i as u32, step: &step, obs, action: act, lease_id: 0, flags: extra })?;
-            slot.count_success(metrics);
-            if step.is_last {
-                returns.push(slot.episode_return);
-                slot.stream.episode += 1;
-                metrics.episodes.inc();
-                slot.end_episode(metrics);
-                pending_reset[i] = true;
-            }
-        }
-        link.writer.flush(&transport);
-        round += 1;
-        if link.writer.last_recipients() == 0 {
-            link.recover(&mut slots)?;
-        } else if round.is_multiple_of(ACK_EVERY_ROUNDS) {
-            link.trim(&mut slots)?;
-        }
-        if transport.termination_requested() {
-            tracing::warn!("termination requested; unregistering with what was published");
-            interrupted = true;
-            break;
-        }
-    }
+    let mut policy = RandomSteps::new(action_spec, obs_kind, slots_n, metrics);
+    let interrupted = publish_rounds(&transport, &mut link, &mut slots, &mut policy, config.pipeline.steps_per_slot)?;
     let elapsed = started.elapsed().as_secs_f64();
     link.writer.flush(&transport);
 
@@ -118,6 +64,7 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         tracing::info!("stopped early by a termination request; everything published is durable");
     }
     let total: u64 = slots.iter().map(|s| s.stream.seq - s.stream.first_seq).sum();
+    let returns = &policy.returns;
     Ok(PipelineSummary {
         actor: actor_id.to_owned(),
         env: config.actor.env.clone(),
@@ -130,4 +77,99 @@ pub fn run(config: &Config, actor_id: &str, dataset: &str, metrics: &ActorMetric
         return_mean: if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
         steps_per_second: total as f64 / elapsed.max(1e-9),
     })
+}
+
+/// Runs the slots round by round until each published `target` steps in this run: after each
+/// round the steps are flushed, then a lost server is recovered from (no reader got the round) or,
+/// every [`ACK_EVERY_ROUNDS`] rounds, durable steps are released; a termination request ends the
+/// rounds there. Returns whether one did.
+fn publish_rounds(transport: &Transport, link: &mut Link<'_>, slots: &mut [Slot], policy: &mut RandomSteps<'_>, target: u64) -> Result<bool, ActorError> {
+    let mut round = 0u64;
+    while slots.iter().any(|s| s.stream.seq - s.stream.first_seq < target) {
+        for (i, slot) in slots.iter_mut().enumerate() {
+            if slot.stream.seq - slot.stream.first_seq >= target {
+                continue;
+            }
+            policy.step(i, slot, link)?;
+        }
+        link.writer.flush(transport);
+        round += 1;
+        if link.writer.last_recipients() == 0 {
+            link.recover(slots)?;
+        } else if round.is_multiple_of(ACK_EVERY_ROUNDS) {
+            link.trim(slots)?;
+        }
+        if transport.termination_requested() {
+            tracing::warn!("termination requested; unregistering with what was published");
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
+/// The seeded random policy on every slot, and what its steps need between them.
+struct RandomSteps<'a> {
+    action_spec: ActionSpec,
+    obs_kind: ObsKind,
+    metrics: &'a ActorMetrics,
+    /// Where envs that do not keep their own observation bytes write them, and where a step's
+    /// non-finite values are fixed (see `sanitize`).
+    scratch: Vec<u8>,
+    repaired: Vec<u8>,
+    action: Vec<f32>,
+    zero_action: Vec<f32>,
+    /// The undiscounted returns of the finished episodes.
+    returns: Vec<f64>,
+    /// Per slot: the next step is an episode's first (a reset).
+    pending_reset: Vec<bool>,
+}
+
+impl<'a> RandomSteps<'a> {
+    fn new(action_spec: ActionSpec, obs_kind: ObsKind, slots_n: u32, metrics: &'a ActorMetrics) -> Self {
+        RandomSteps {
+            zero_action: vec![0.0f32; action_spec.values() as usize],
+            action_spec,
+            obs_kind,
+            metrics,
+            scratch: Vec::new(),
+            repaired: Vec::new(),
+            action: Vec::new(),
+            returns: Vec::new(),
+            pending_reset: vec![true; slots_n as usize],
+        }
+    }
+
+    /// One step of slot `i` (a reset where an episode begins, else a random action), published.
+    fn step(&mut self, i: usize, slot: &mut Slot, link: &mut Link<'_>) -> Result<(), ActorError> {
+        let metrics = self.metrics;
+        let ((mut step, obs), act) = if self.pending_reset[i] {
+            self.pending_reset[i] = false;
+            slot.stream.step_in_episode = 0;
+            slot.episode_return = 0.0;
+            slot.episode_success = false;
+            let seed = slot.rng.next_u64();
+            (slot.env.reset_into(seed, &mut self.scratch), &self.zero_action)
+        } else {
+            self.action_spec.random(&mut slot.rng, &mut self.action);
+            slot.stream.step_in_episode += 1;
+            (slot.env.step_into(&self.action, &mut self.scratch), &self.action)
+        };
+        let (failed, obs) = sanitize(&mut step, obs, self.obs_kind, &mut self.repaired);
+        if failed {
+            metrics.env_failures.inc();
+            tracing::error!(slot = i, episode = slot.stream.episode, step = slot.stream.step_in_episode, "env failure (non-finite physics); episode ended");
+        }
+        let extra = if failed { step_flags::ENV_FAILURE } else { 0 } | step_flags::of_success(step.success);
+        slot.episode_return += step.reward as f64;
+        link.publish(&mut slot.stream, Outgoing { slot: i as u32, step: &step, obs, action: act, lease_id: 0, flags: extra })?;
+        slot.count_success(metrics);
+        if step.is_last {
+            self.returns.push(slot.episode_return);
+            slot.stream.episode += 1;
+            metrics.episodes.inc();
+            slot.end_episode(metrics);
+            self.pending_reset[i] = true;
+        }
+        Ok(())
+    }
 }
