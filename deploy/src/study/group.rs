@@ -15,7 +15,7 @@ use proto::config::Config;
 use proto::names::Namespace;
 use proto::regime::Regime;
 
-use super::plan::{Budget, Experiment, Phase, ANALYSIS};
+use super::plan::{Budget, Experiment, Phase, Study, ANALYSIS};
 use crate::supervisor::{sibling, Group, ProcSpec, Ready, Role};
 
 /// One experiment's group, before it is rendered to processes.
@@ -172,5 +172,22 @@ impl GroupPlan {
             finished_mark: record.as_ref().map(|_| e.finished_mark(ANALYSIS)),
             finished_record: record,
         })
+    }
+}
+
+impl Study {
+    /// The supervised group of experiment `e`'s learners of `phase`, pinned to `cores`. The
+    /// offline phase starts only once the online one finished (it trains on the Active's data).
+    pub fn group(&self, e: &Experiment, cores: Vec<usize>, phase: Phase) -> anyhow::Result<Group> {
+        let (_, config) = self.common(e)?;
+        let plan = GroupPlan {
+            experiment: e.clone(),
+            config,
+            max_env_steps: Some(self.max_env_steps),
+            cores,
+            max_restarts: self.max_restarts,
+            record: Some(self.budget.clone()),
+        };
+        plan.group(phase)
     }
 }

@@ -1,17 +1,13 @@
 //! What a study runs: its learners as proto's types, its experiments and their budget; the
-//! process group of each is planned by [`super::group`].
+//! process group of each is planned by [`super::group`] (`Study::group` is there).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
+use proto::cli::ConfigArgs;
 use proto::names::Namespace;
 use proto::regime::{Init, Interaction, Regime, UnknownName, View};
 use serde::{Deserialize, Serialize};
-
-use proto::cli::ConfigArgs;
-
-use super::group::GroupPlan;
-use crate::supervisor::Group;
 
 /// One learner of an experiment: its id and what `learner run` is told, in proto's types (so a
 /// study accepts exactly what `learner run` accepts); rendered to arguments at spawn.
@@ -340,20 +336,5 @@ impl Study {
     /// The cores each experiment's learners get.
     pub fn learner_cores(&self) -> usize {
         self.learner_cores
-    }
-
-    /// The supervised group of experiment `e`'s learners of `phase`, pinned to `cores`. The
-    /// offline phase starts only once the online one finished (it trains on the Active's data).
-    pub fn group(&self, e: &Experiment, cores: Vec<usize>, phase: Phase) -> anyhow::Result<Group> {
-        let (_, config) = self.common(e)?;
-        let plan = GroupPlan {
-            experiment: e.clone(),
-            config,
-            max_env_steps: Some(self.max_env_steps),
-            cores,
-            max_restarts: self.max_restarts,
-            record: Some(self.budget.clone()),
-        };
-        plan.group(phase)
     }
 }
