@@ -29,46 +29,16 @@ impl<'a> Run<'a> {
         let mut leases = LeaseClient::new(&transport, id, &config.experiment.run_dir)?;
         leases.set_regime(opts.regime);
         let heartbeats = HeartbeatThread::spawn(&ns, id);
-        let (parts, train_held) = Self::parts(config, id, &opts, &transport, &mut leases)?;
+        let (mut parts, train_held) = Self::parts(config, id, &opts, &transport, &mut leases)?;
         let resume_from = resume_point(&folder, id, &parts)?;
         let state_exists = resume_from.is_some();
         let mut agent = Self::agent(config, &opts, &parts, state_exists)?;
-        // Only a learner whose inputs all check out gets a folder.
-        std::fs::create_dir_all(&folder.dir).with_context(|| format!("cannot create the learner folder {}", folder.dir.display()))?;
-        let mut state = RunState { regime: Some(opts.regime), next_eval: config.learner.eval_every_env_steps, ..RunState::default() };
-        if let Some(dir) = &resume_from {
-            agent.load(dir).with_context(|| format!("cannot resume from {}", dir.display()))?;
-            // The counters saved with these weights (older folders kept them in state.json).
-            state = saved_state(dir, &folder)?;
-            let was = state.regime.unwrap_or(Regime::Active);
-            refuse_unless!(was == opts.regime, "{} holds a {was} learner; this is --regime {}: use another --id", folder.dir.display(), opts.regime);
-            tracing::info!(updates = agent.updates(), env_steps = state.env_steps, "resumed from the checkpoint");
-        } else if parts.records() {
-            agent.save(&folder.init()).context("cannot keep the update-0 weights (init/)")?;
-        }
-        set_aside_unsaved_lines(&folder, resume_from.as_ref().map(|_| &state), agent.updates())?;
-        let mut parts = parts;
-        if parts.records() {
-            parts.start_history(id, state.history);
-        }
-        state.history = parts.info.history;
-        parts.info.threads = tch::get_num_threads();
-        Folder::write_json(&folder.run_info(), &parts.info)?;
-        let _ = std::fs::remove_file(folder.summary());
+        let mut state = resume_or_start(config, &opts, &folder, &parts, resume_from.as_deref(), &mut agent)?;
+        write_run_info(&folder, id, &mut parts, &mut state, state_exists, agent.updates())?;
         let hash = if state_exists { state.batch_hash } else { proto::wire::HASH_START };
         let shape = BatchShape::of(&parts.info, agent.config().device);
         let batches = BatchClient::open(&transport, id, hash, &config.experiment.run_dir, shape.clone())?;
-        // The batches an Active trains on: their hashes, and its world model after each update
-        // for its Tandem_sameWM twins.
-        let hash_log = parts.records().then(|| HashLog::append_after(folder.hashes(), agent.updates())).transpose()?;
-        let wm_publisher = match (parts.records(), config.learner.world_model_readers) {
-            (true, n) if n > 0 => Some(WmPublisher::create(&transport, id, n, &agent)?),
-            _ => None,
-        };
-        let wm_follower = match (&parts.twin, &parts.active) {
-            (Some(twin), Some(active)) => Some(WmFollower::connect(&transport, twin, active.clone(), &agent)?),
-            _ => None,
-        };
+        let (hash_log, wm_publisher, wm_follower) = replay_links(config, id, &parts, &folder, &transport, &agent)?;
         let eval = eval::Evaluator::open(&transport, id, config, &parts.info, shape)?;
         let train = train_held.map(|held| Lockstep::for_agent(&agent, held, PolicyMode::Explore, false));
         metrics.leased_slots.set(train.as_ref().map_or(0, |t| t.held.grant.slots.len() as i64));
@@ -245,6 +215,71 @@ impl<'a> Run<'a> {
         Folder::write_json(&self.folder.summary(), &summary)?;
         Ok(summary)
     }
+}
+
+/// The learner folder, created only now that every input has checked out, and the counters the
+/// run starts from: the checkpoint's at `resume_from` (its weights loaded into `agent`), or fresh
+/// ones (a recording learner then keeps its update-0 weights in `init/`).
+fn resume_or_start(
+    config: &Config,
+    opts: &Options,
+    folder: &Folder,
+    parts: &Parts,
+    resume_from: Option<&std::path::Path>,
+    agent: &mut Agent,
+) -> anyhow::Result<RunState> {
+    // Only a learner whose inputs all check out gets a folder.
+    std::fs::create_dir_all(&folder.dir).with_context(|| format!("cannot create the learner folder {}", folder.dir.display()))?;
+    let mut state = RunState { regime: Some(opts.regime), next_eval: config.learner.eval_every_env_steps, ..RunState::default() };
+    if let Some(dir) = resume_from {
+        agent.load(dir).with_context(|| format!("cannot resume from {}", dir.display()))?;
+        // The counters saved with these weights (older folders kept them in state.json).
+        state = saved_state(dir, folder)?;
+        let was = state.regime.unwrap_or(Regime::Active);
+        refuse_unless!(was == opts.regime, "{} holds a {was} learner; this is --regime {}: use another --id", folder.dir.display(), opts.regime);
+        tracing::info!(updates = agent.updates(), env_steps = state.env_steps, "resumed from the checkpoint");
+    } else if parts.records() {
+        agent.save(&folder.init()).context("cannot keep the update-0 weights (init/)")?;
+    }
+    Ok(state)
+}
+
+/// This start's files, in this order: the metrics lines a killed run wrote after its checkpoint
+/// set aside (`resumed`: `state` is the checkpoint's), the history drawn or kept (a recording
+/// learner), `run.json` written, and the last stop's `summary.json` removed.
+fn write_run_info(folder: &Folder, id: &str, parts: &mut Parts, state: &mut RunState, resumed: bool, updates: u64) -> anyhow::Result<()> {
+    set_aside_unsaved_lines(folder, resumed.then_some(&*state), updates)?;
+    if parts.records() {
+        parts.start_history(id, state.history);
+    }
+    state.history = parts.info.history;
+    parts.info.threads = tch::get_num_threads();
+    Folder::write_json(&folder.run_info(), &parts.info)?;
+    let _ = std::fs::remove_file(folder.summary());
+    Ok(())
+}
+
+/// What ties an Active to the learners that replay it: the batches it trains on (their hashes
+/// after each update) and its world model after each update for its Tandem_sameWM twins; and a
+/// twin's follower of that world model.
+fn replay_links(
+    config: &Config,
+    id: &str,
+    parts: &Parts,
+    folder: &Folder,
+    transport: &Transport,
+    agent: &Agent,
+) -> anyhow::Result<(Option<HashLog>, Option<WmPublisher>, Option<WmFollower>)> {
+    let hash_log = parts.records().then(|| HashLog::append_after(folder.hashes(), agent.updates())).transpose()?;
+    let wm_publisher = match (parts.records(), config.learner.world_model_readers) {
+        (true, n) if n > 0 => Some(WmPublisher::create(transport, id, n, agent)?),
+        _ => None,
+    };
+    let wm_follower = match (&parts.twin, &parts.active) {
+        (Some(twin), Some(active)) => Some(WmFollower::connect(transport, twin, active.clone(), agent)?),
+        _ => None,
+    };
+    Ok((hash_log, wm_publisher, wm_follower))
 }
 
 /// Lines a killed run wrote after its checkpoint (`resumed`: the counters saved with it), or

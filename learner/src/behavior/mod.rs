@@ -34,267 +34,27 @@
 //!
 //! Total: `1.0·L_policy + 1.0·L_value + 0.3·L_repval`. Call [`Behavior::update_slow`] after
 //! each optimiser step (slow critic EMA, τ = 0.02).
+//!
+//! The settings are in `config.rs`, the policy network and its distributions in `policy.rs`;
+//! this file holds the critics, imagination and the losses.
 use std::collections::BTreeMap;
 
 use tch::{nn, Kind, Tensor};
 
-use crate::nets::{unimix_logprobs, ActSpace, Linear, Mlp, Rssm, RssmState, TwoHotHead, WorldModel};
+use crate::nets::{ActSpace, Rssm, RssmState, TwoHotHead, WorldModel};
 use crate::preset::Preset;
-use crate::returns::{lambda_return, Normalize, NormalizeConfig, SlowCopy, StateError};
+use crate::returns::{lambda_return, Normalize, SlowCopy, StateError};
 
-/// Where a critic's reward comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum RewardKind {
-    /// The world model's reward head (`r_task`); also trained on replay (repval).
-    Task,
-    /// An [`IntrinsicReward`] such as Plan2Explore's disagreement (`r_disag`).
-    Intrinsic,
-}
+mod config;
+mod policy;
 
-/// One critic of a [`Behavior`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CriticConfig {
-    /// Name in metrics and checkpoints (`extr`, `expl`).
-    pub name: String,
-    /// Which reward it predicts the return of.
-    pub reward: RewardKind,
-    /// β: the weight of its advantage (weights are normalised to sum to 1; 0 drops the critic).
-    pub weight: f64,
-}
-
-/// The actor-critic's settings; `Default` is the 2024 reference with one task critic.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct BehaviorConfig {
-    /// Imagination horizon H.
-    pub imag_length: i64,
-    /// Effective horizon of the discount `1 − 1/horizon`.
-    pub horizon: f64,
-    /// The continue head carries the discount (then the imagined `d` is 1).
-    pub contdisc: bool,
-    /// λ of the λ-return.
-    pub lam: f64,
-    /// Entropy bonus scale η.
-    pub actent: f64,
-    /// Weight of the critic's pull toward its slow copy.
-    pub slowreg: f64,
-    /// Bootstrap the returns from the slow critic instead of the critic (reference: false).
-    pub slowtar: bool,
-    /// Uniform mixture of the categorical policy: the paper's 1%. (The 2024 code's
-    /// `categorical` head never applies its `unimix` setting; only its `onehot` output does.)
-    pub unimix: f64,
-    /// Lower bound of the continuous policy's σ.
-    pub minstd: f64,
-    /// Upper bound of the continuous policy's σ.
-    pub maxstd: f64,
-    /// Init scale of the policy's output layers.
-    pub outscale: f64,
-    /// Slow critic EMA rate τ.
-    pub slow_rate: f64,
-    /// Slow critic moves on every `slow_every`-th update.
-    pub slow_every: i64,
-    /// Scale of L_policy.
-    pub policy_scale: f64,
-    /// Scale of L_value.
-    pub value_scale: f64,
-    /// Scale of L_repval.
-    pub repval_scale: f64,
-    /// Whether the replay value loss runs at all.
-    pub repval: bool,
-    /// The return normaliser of each critic.
-    pub retnorm: NormalizeConfig,
-    /// The value-target normaliser of each critic.
-    pub valnorm: NormalizeConfig,
-    /// The advantage normaliser of each critic.
-    pub advnorm: NormalizeConfig,
-    /// The critics.
-    pub critics: Vec<CriticConfig>,
-}
-
-impl Default for BehaviorConfig {
-    fn default() -> Self {
-        BehaviorConfig {
-            imag_length: 15,
-            horizon: 333.0,
-            contdisc: true,
-            lam: 0.95,
-            actent: 3e-4,
-            slowreg: 1.0,
-            slowtar: false,
-            unimix: 0.01,
-            minstd: 0.1,
-            maxstd: 1.0,
-            outscale: 0.01,
-            slow_rate: 0.02,
-            slow_every: 1,
-            policy_scale: 1.0,
-            value_scale: 1.0,
-            repval_scale: 0.3,
-            repval: true,
-            retnorm: NormalizeConfig::retnorm(),
-            valnorm: NormalizeConfig::valnorm(),
-            advnorm: NormalizeConfig::advnorm(),
-            critics: vec![CriticConfig { name: "extr".into(), reward: RewardKind::Task, weight: 1.0 }],
-        }
-    }
-}
-
-impl BehaviorConfig {
-    /// The defaults with the horizon, discount mode and loss scales of `preset`.
-    pub fn from_preset(preset: &Preset) -> Self {
-        BehaviorConfig {
-            imag_length: preset.imag_length,
-            horizon: preset.horizon,
-            contdisc: preset.contdisc,
-            policy_scale: preset.scales.policy,
-            value_scale: preset.scales.value,
-            repval_scale: preset.scales.repval,
-            ..BehaviorConfig::default()
-        }
-    }
-
-    /// Plan2Explore's exploration behaviour (paper eq. 1): critics `extr` (β = w_task) and
-    /// `expl` (β = w_expl), weights normalised to sum to 1; a zero weight drops its critic.
-    pub fn exploration(mut self, w_task: f64, w_expl: f64) -> Self {
-        assert!(w_task >= 0.0 && w_expl >= 0.0 && w_task + w_expl > 0.0, "exploration weights must be ≥ 0 with a positive sum, got {w_task}, {w_expl}");
-        let total = w_task + w_expl;
-        self.critics = [("extr", RewardKind::Task, w_task), ("expl", RewardKind::Intrinsic, w_expl)]
-            .into_iter()
-            .filter(|(_, _, w)| *w > 0.0)
-            .map(|(n, r, w)| CriticConfig { name: n.into(), reward: r, weight: w / total })
-            .collect();
-        self
-    }
-}
+pub use config::{BehaviorConfig, CriticConfig, RewardKind};
+pub use policy::{Dist, Policy};
 
 /// A reward for imagined trajectories beyond the world model's reward head.
 pub trait IntrinsicReward {
     /// The reward `[N, H+1]` of arriving in each imagined state (index 0 is the start).
     fn imagined_reward(&self, imag: &Imagined) -> Tensor;
-}
-
-/// An action distribution over a batch `[..]` of states.
-#[derive(Debug)]
-pub enum Dist {
-    /// Categorical with unimix; `logp [.., n]` are the mixed log-probabilities.
-    Categorical { logp: Tensor },
-    /// Independent normals per dimension, `mean, std [.., n]`.
-    Normal { mean: Tensor, std: Tensor },
-}
-
-impl Dist {
-    /// A sample without gradient: one-hot `[.., n]` (discrete) or `[.., n]` values.
-    pub fn sample(&self) -> Tensor {
-        tch::no_grad(|| match self {
-            Dist::Categorical { logp } => {
-                let size = logp.size();
-                let n = *size.last().expect("a class axis");
-                let index = logp.exp().reshape([-1, n]).multinomial(1, true).reshape(&size[..size.len() - 1]);
-                index.one_hot(n).to_kind(Kind::Float)
-            }
-            Dist::Normal { mean, std } => mean + std * mean.randn_like(),
-        })
-    }
-
-    /// The most likely action, shaped as [`Dist::sample`]'s.
-    pub fn mode(&self) -> Tensor {
-        tch::no_grad(|| match self {
-            Dist::Categorical { logp } => {
-                let n = *logp.size().last().expect("a class axis");
-                logp.argmax(-1, false).one_hot(n).to_kind(Kind::Float)
-            }
-            Dist::Normal { mean, .. } => mean.copy(),
-        })
-    }
-
-    /// `log π(a)` `[..]` for `a [.., n]` (one-hot for a categorical; integer indices `[..]` also
-    /// accepted); gradients reach the distribution's parameters, not `a`.
-    pub fn log_prob(&self, action: &Tensor) -> Tensor {
-        let action = action.detach();
-        match self {
-            Dist::Categorical { logp } => {
-                let n = *logp.size().last().expect("a class axis");
-                let onehot = match action.kind() {
-                    Kind::Int64 | Kind::Int | Kind::Int16 | Kind::Int8 | Kind::Uint8 => action.to_kind(Kind::Int64).one_hot(n),
-                    _ => action,
-                };
-                (logp * onehot.to_kind(Kind::Float)).sum_dim_intlist(-1, false, Kind::Float)
-            }
-            Dist::Normal { mean, std } => {
-                let z = (action.to_kind(Kind::Float) - mean) / std;
-                let per_dim = z.square() * -0.5 - std.log() - 0.5 * (2.0 * std::f64::consts::PI).ln();
-                per_dim.sum_dim_intlist(-1, false, Kind::Float)
-            }
-        }
-    }
-
-    /// Entropy `[..]` (summed over dimensions for the normal).
-    pub fn entropy(&self) -> Tensor {
-        match self {
-            Dist::Categorical { logp } => -(logp.exp() * logp).sum_dim_intlist(-1, false, Kind::Float),
-            Dist::Normal { std, .. } => {
-                let per_dim = (std.square() * (2.0 * std::f64::consts::PI)).log() * 0.5 + 0.5;
-                per_dim.sum_dim_intlist(-1, false, Kind::Float)
-            }
-        }
-    }
-}
-
-/// The policy network: MLP on the model state, then a categorical or bounded-normal head.
-#[derive(Debug)]
-pub struct Policy {
-    /// Hidden layers `F → units`.
-    pub mlp: Mlp,
-    /// Logits (discrete) or mean (continuous), outscale 0.01.
-    pub out: Linear,
-    /// Pre-activation of σ (continuous only), outscale 0.01.
-    pub std: Option<Linear>,
-    /// Categorical unimix.
-    pub unimix: f64,
-    /// σ bounds (continuous).
-    pub minstd: f64,
-    /// σ bounds (continuous).
-    pub maxstd: f64,
-}
-
-impl Policy {
-    /// A policy for `act` on features of width `feat` under `path / {mlp, out, std}`.
-    pub fn new(path: nn::Path, feat: i64, act: ActSpace, units: i64, layers: usize, cfg: &BehaviorConfig) -> Policy {
-        let mlp = Mlp::new(&path / "mlp", feat, units, layers);
-        let out = Linear::new(&path / "out", mlp.output(), act.dim(), cfg.outscale, true);
-        let std = match act {
-            ActSpace::Discrete(_) => None,
-            ActSpace::Continuous(n) => Some(Linear::new(&path / "std", mlp.output(), n, cfg.outscale, true)),
-        };
-        Policy { mlp, out, std, unimix: cfg.unimix, minstd: cfg.minstd, maxstd: cfg.maxstd }
-    }
-
-    /// The action distribution at features `feat [.., F]`.
-    pub fn dist(&self, feat: &Tensor) -> Dist {
-        let x = self.mlp.forward(feat);
-        let out = self.out.forward(&x);
-        match &self.std {
-            None => Dist::Categorical { logp: unimix_logprobs(&out, self.unimix) },
-            Some(std) => {
-                let std = (std.forward(&x) + 2.0).sigmoid() * (self.maxstd - self.minstd) + self.minstd;
-                Dist::Normal { mean: out.tanh(), std }
-            }
-        }
-    }
-
-    /// The entropy range `(min, max)` per state, for the `rand` metric.
-    fn entropy_range(&self) -> (f64, f64) {
-        let n = self.out.output() as f64;
-        match self.std {
-            None => (0.0, n.ln()),
-            Some(_) => {
-                let h = |s: f64| n * (0.5 * (2.0 * std::f64::consts::PI * s * s).ln() + 0.5);
-                (h(self.minstd), h(self.maxstd))
-            }
-        }
-    }
 }
 
 /// A critic, its slow copy and its normalisers.
@@ -642,53 +402,7 @@ mod tests {
     use super::*;
     use crate::nets::ObsSpace;
     use crate::optim::{LaProp, LaPropConfig};
-    use crate::testing::{close, vals};
     use tch::Device;
-
-    #[test]
-    fn categorical_policy_with_unimix_has_the_hand_computed_log_prob_and_entropy() {
-        // logits [0, ln 3] → softmax [1/4, 3/4] → unimix 0.99·p + 0.005 = [0.2525, 0.7475].
-        // log π(a = 1) = ln 0.7475 = −0.291016; H = −(0.2525 ln 0.2525 + 0.7475 ln 0.7475)
-        // = 0.347587 + 0.217535 = 0.565122.
-        let logits = Tensor::from_slice(&[0.0f32, 3f32.ln()]).view([1, 2]);
-        let d = Dist::Categorical { logp: unimix_logprobs(&logits, 0.01) };
-        close(&vals(&d.log_prob(&Tensor::from_slice(&[0.0f32, 1.0]).view([1, 2]))), &[0.7475f64.ln()], 1e-6);
-        close(&vals(&d.log_prob(&Tensor::from_slice(&[1i64]))), &[0.7475f64.ln()], 1e-6);
-        let h = -(0.2525 * 0.2525f64.ln() + 0.7475 * 0.7475f64.ln());
-        close(&vals(&d.entropy()), &[h], 1e-6);
-        assert_eq!(vals(&d.mode()), vec![0.0, 1.0]);
-        let s = d.sample();
-        assert_eq!(s.size(), vec![1, 2]);
-        assert_eq!(vals(&s.sum(Kind::Float)), vec![1.0]);
-    }
-
-    #[test]
-    fn bounded_normal_std_stays_within_its_bounds_and_starts_near_the_top() {
-        // σ = 0.9·sigmoid(ρ + 2) + 0.1: ρ → −∞ gives 0.1, ρ → +∞ gives 1; a fresh policy has
-        // ρ ≈ 0 (outscale 0.01), so σ ≈ 0.9·sigmoid(2) + 0.1 = 0.9·0.880797 + 0.1 = 0.892717.
-        tch::manual_seed(0);
-        let vs = nn::VarStore::new(Device::Cpu);
-        let cfg = BehaviorConfig::default();
-        let pol = Policy::new(vs.root() / "pol", 6, ActSpace::Continuous(2), 16, 2, &cfg);
-        let feat = Tensor::randn([64, 6], (Kind::Float, Device::Cpu));
-        let Dist::Normal { mean, std } = pol.dist(&feat) else { panic!("continuous policy") };
-        assert!(vals(&std).iter().all(|s| (s - 0.892717).abs() < 0.01), "{:?}", vals(&std));
-        assert!(vals(&mean).iter().all(|m| m.abs() < 0.1));
-        // Push ρ to ±100 through the bias: σ hits the bounds and no further.
-        let std_layer = pol.std.as_ref().unwrap();
-        for (bias, want) in [(-100.0, 0.1), (100.0, 1.0)] {
-            tch::no_grad(|| {
-                let _ = std_layer.bias.as_ref().unwrap().shallow_clone().fill_(bias);
-            });
-            let Dist::Normal { std, .. } = pol.dist(&feat) else { unreachable!() };
-            assert!(vals(&std).iter().all(|s| (s - want).abs() < 1e-5 && *s >= 0.1 - 1e-7 && *s <= 1.0 + 1e-7));
-        }
-        // Normal log-density at the mean with σ = 1: −½ ln 2π per dim, two dims: −1.837877.
-        let d = Dist::Normal { mean: Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)), std: Tensor::ones([1, 2], (Kind::Float, Device::Cpu)) };
-        close(&vals(&d.log_prob(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)))), &[-(2.0 * std::f64::consts::PI).ln()], 1e-6);
-        // Entropy 2·(½ ln 2π + ½) = 2.837877.
-        close(&vals(&d.entropy()), &[(2.0 * std::f64::consts::PI).ln() + 1.0], 1e-6);
-    }
 
     fn tiny_agent(act: ActSpace) -> (nn::VarStore, WorldModel, Behavior) {
         let vs = nn::VarStore::new(Device::Cpu);
