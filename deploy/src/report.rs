@@ -111,8 +111,11 @@ fn maze_inputs(study_dir: &Path, out: &Path) -> anyhow::Result<()> {
         let _ = std::fs::remove_dir_all(&replay);
         std::fs::create_dir_all(&replay).with_context(|| format!("cannot create {}", replay.display()))?;
         std::fs::copy(&trajectories, dest.join("trajectories.jsonl")).with_context(|| format!("cannot copy {}", trajectories.display()))?;
+        // The Active's dataset, as the experiment's server resolved its config.
+        let resolved = seed_dir.path().join("config.buffer-server.resolved.toml");
+        let dataset = proto::config::load(Some(&resolved), &[], &[]).map_or_else(|_| proto::config::LearnerConfig::default().dataset, |c| c.learner.dataset);
         let export = std::process::Command::new(&server)
-            .args(["export", "--include-unfinished", "--dataset", "active", "--run-dir"])
+            .args(["export", "--include-unfinished", "--dataset", dataset.as_str(), "--run-dir"])
             .arg(seed_dir.path())
             .arg("--out")
             .arg(&replay)
