@@ -17,9 +17,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use proto::files::{layout, MetricsLine};
+use proto::files::{layout, MetricsLine, RunSummary};
 pub use proto::files::{Checkpointed, RunInfo};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 /// The paths of one learner folder.
 #[derive(Debug, Clone)]
@@ -61,12 +61,12 @@ impl Folder {
 
     /// What the mark of the last checkpoint written says, if there is one.
     pub fn last_checkpointed(&self) -> anyhow::Result<Option<Checkpointed>> {
-        let path = self.checkpointed();
-        match std::fs::read(&path) {
-            Ok(text) => Ok(Some(serde_json::from_slice(&text).with_context(|| format!("{} is not a checkpoint mark", path.display()))?)),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
-        }
+        self.read(layout::CHECKPOINTED)
+    }
+
+    /// The JSON file `name` of this folder through its proto type, `None` if there is none.
+    fn read<T: serde::de::DeserializeOwned>(&self, name: &str) -> anyhow::Result<Option<T>> {
+        proto::files::read_json(&self.dir, name).map_err(anyhow::Error::msg)
     }
 
     /// The learner's name: the folder's.
@@ -102,8 +102,7 @@ impl Folder {
             );
             std::thread::sleep(Duration::from_millis(100));
         }
-        let text = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        serde_json::from_slice(&text).with_context(|| format!("{} is not a learner's run.json", path.display()))
+        self.read(layout::RUN_INFO)?.with_context(|| format!("{} went away while it was read", path.display()))
     }
 
     /// The updates of a learner that reached its end (`summary.json` with `finished`), or `None`
@@ -113,27 +112,11 @@ impl Folder {
         Ok(self.stopped()?.filter(|s| s.finished).map(|s| s.updates))
     }
 
-    /// What `summary.json` says of the last stop, if there is one.
-    pub fn stopped(&self) -> anyhow::Result<Option<Stopped>> {
-        let path = self.summary();
-        match std::fs::read(&path) {
-            Ok(text) => {
-                let s: Stopped = serde_json::from_slice(&text).with_context(|| format!("{} is not a run summary", path.display()))?;
-                Ok(Some(s))
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
-        }
+    /// What `summary.json` says of the last stop, if there is one (a summary of an earlier
+    /// version, which wrote one at every stop and no `finished`, reads as not finished).
+    pub fn stopped(&self) -> anyhow::Result<Option<RunSummary>> {
+        self.read(layout::SUMMARY)
     }
-}
-
-/// The part of a learner's `summary.json` other learners read.
-#[derive(Debug, Clone, Deserialize)]
-pub struct Stopped {
-    pub updates: u64,
-    /// Absent in summaries of earlier versions, which wrote one at every stop: not a real end.
-    #[serde(default)]
-    pub finished: bool,
 }
 
 /// The Active's running batch hashes, one u64 per update, appended as it trains.
