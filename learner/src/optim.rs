@@ -98,27 +98,73 @@ pub enum OptimError {
 }
 
 /// LaProp + AGC over a fixed list of parameter tensors (see the module header).
+///
+/// The parameters, their gradients and both moments live in four flat buffers, one element
+/// per parameter element in the order of `params`: each parameter (and, after the first update,
+/// its gradient) is made a view of its range, so the update is a handful of whole-buffer
+/// operations, not two dozen per tensor. Only the two norms of the clipping are taken per
+/// tensor, as before, so the numbers are those of the per-tensor form.
 #[derive(Debug)]
 pub struct LaProp {
     cfg: LaPropConfig,
     /// The parameters, updated in place; their order names the state slots.
     params: Vec<Tensor>,
-    /// Second moments ν, one per parameter.
-    nu: Vec<Tensor>,
-    /// Momenta μ, one per parameter.
-    mu: Vec<Tensor>,
+    /// Every parameter's elements, in order; `params[i]` is a view of its range.
+    flat: Tensor,
+    /// The gradients, laid out as `flat`; each parameter's gradient becomes a view of its range
+    /// at the first update that finds it.
+    grad: Tensor,
+    /// Second moments ν, laid out as `flat`.
+    nu: Tensor,
+    /// Momenta μ, laid out as `flat`.
+    mu: Tensor,
+    /// `(start, numel)` of each parameter's range.
+    ranges: Vec<(i64, i64)>,
+    /// The element counts as a tensor, to spread one value per parameter over its range.
+    counts: Tensor,
+    /// 1 on the elements of tensors of rank ≥ 2 (the decayed ones), else 0; only with `wd ≠ 0`.
+    decayed: Option<Tensor>,
     /// Updates done so far (t of the last update).
     step: i64,
 }
 
 impl LaProp {
     /// An optimiser over `params` (e.g. `VarStore::trainable_variables()`, whose order is the
-    /// creation order and so the same for every run of the same model).
+    /// creation order and so the same for every run of the same model). The parameters move
+    /// into the optimiser's flat buffer (their values, names and gradients stay theirs); they
+    /// must share one kind and device.
     pub fn new(params: Vec<Tensor>, cfg: LaPropConfig) -> Self {
-        let zeros = |p: &Tensor| tch::no_grad(|| p.zeros_like().to_kind(work_kind(p)));
-        let nu = params.iter().map(zeros).collect();
-        let mu = params.iter().map(zeros).collect();
-        Self { cfg, params, nu, mu, step: 0 }
+        let (kind, device) = params.first().map_or((Kind::Float, tch::Device::Cpu), |p| (p.kind(), p.device()));
+        for p in &params {
+            assert!(p.kind() == kind && p.device() == device, "LaProp: parameters of {kind:?} on {device:?} and of {:?} on {:?}", p.kind(), p.device());
+        }
+        let mut ranges = Vec::with_capacity(params.len());
+        let mut total = 0;
+        for p in &params {
+            ranges.push((total, p.numel() as i64));
+            total += p.numel() as i64;
+        }
+        let work = if kind == Kind::Double { Kind::Double } else { Kind::Float };
+        let (flat, grad, nu, mu, counts, decayed) = tch::no_grad(|| {
+            let flat = if params.is_empty() {
+                Tensor::zeros([0], (kind, device))
+            } else {
+                Tensor::cat(&params.iter().map(|p| p.detach().reshape([-1])).collect::<Vec<_>>(), 0)
+            };
+            let zeros = || Tensor::zeros([total], (work, device));
+            let counts = Tensor::from_slice(&ranges.iter().map(|r| r.1).collect::<Vec<i64>>()).to_device(device);
+            let decayed = (cfg.wd != 0.0).then(|| {
+                let rank2 = Tensor::from_slice(&params.iter().map(|p| f64::from(u8::from(p.dim() >= 2))).collect::<Vec<f64>>());
+                rank2.to_kind(work).to_device(device).repeat_interleave_self_tensor(&counts, 0, Some(total))
+            });
+            (flat, Tensor::zeros([total], (kind, device)), zeros(), zeros(), counts, decayed)
+        });
+        let mut params = params;
+        for (p, &(start, n)) in params.iter_mut().zip(&ranges) {
+            let view = flat.narrow(0, start, n).view(p.size().as_slice());
+            p.set_data(&view);
+        }
+        Self { cfg, params, flat, grad, nu, mu, ranges, counts, decayed, step: 0 }
     }
 
     /// The configuration.
@@ -139,10 +185,46 @@ impl LaProp {
 
     /// The first half of [`LaProp::step`]: zeroes the gradients and back-propagates `loss`.
     pub fn backward(&self, loss: &Tensor) {
-        for p in &self.params {
-            p.shallow_clone().zero_grad();
+        tch::no_grad(|| {
+            let _ = self.grad.shallow_clone().zero_();
+        });
+        for (i, p) in self.params.iter().enumerate() {
+            if !self.owns_grad(i) {
+                p.shallow_clone().zero_grad();
+            }
         }
         loss.backward();
+    }
+
+    /// The range of the flat gradient that belongs to parameter `i`, shaped like it.
+    fn grad_view(&self, i: usize) -> Tensor {
+        let (start, n) = self.ranges[i];
+        self.grad.narrow(0, start, n).view(self.params[i].size().as_slice())
+    }
+
+    /// Whether parameter `i`'s gradient is already its range of the flat gradient (autograd
+    /// then accumulates straight into it).
+    fn owns_grad(&self, i: usize) -> bool {
+        let g = self.params[i].grad();
+        g.defined() && g.numel() as i64 == self.ranges[i].1 && g.data_ptr() == self.grad_view(i).data_ptr()
+    }
+
+    /// Brings every gradient into the flat buffer: one autograd made on its own is copied in
+    /// and from then on is a view of its range; a missing one counts as zero.
+    fn gather_grads(&self) {
+        for (i, p) in self.params.iter().enumerate() {
+            if self.owns_grad(i) {
+                continue;
+            }
+            let mut g = p.grad();
+            let mut view = self.grad_view(i);
+            if g.defined() {
+                view.copy_(&g);
+                g.set_data(&view);
+            } else {
+                let _ = view.zero_();
+            }
+        }
     }
 
     /// Applies one update from the gradients already accumulated on the parameters (those
@@ -153,54 +235,52 @@ impl LaProp {
         let t = (self.step + 1) as f64;
         let corr2 = 1.0 - cfg.beta2.powf(t);
         let corr1 = 1.0 - cfg.beta1.powf(t);
-        let (grad_sq, upd_sq) = tch::no_grad(|| {
-            let mut grad_sq = Vec::with_capacity(self.params.len());
-            let mut upd_sq = Vec::with_capacity(self.params.len());
-            for ((p, nu), mu) in self.params.iter().zip(&self.nu).zip(&self.mu) {
-                let work = work_kind(p);
-                let g = p.grad();
-                let g = if g.defined() { g.to_kind(work) } else { p.zeros_like().to_kind(work) };
-                let pf = p.to_kind(work);
-                grad_sq.push(g.square().sum(Kind::Double));
-                let g = if cfg.agc > 0.0 {
-                    let upper = pf.norm().clamp_min(cfg.pmin) * cfg.agc;
-                    let factor = (g.norm() / upper).clamp_min(1.0).reciprocal();
-                    g * factor
-                } else {
-                    g
-                };
-                let (mut nu, mut mu) = (nu.shallow_clone(), mu.shallow_clone());
-                nu.copy_(&(&nu * cfg.beta2 + g.square() * (1.0 - cfg.beta2)));
-                let u = &g / ((&nu / corr2).sqrt() + cfg.eps);
-                mu.copy_(&(&mu * cfg.beta1 + u * (1.0 - cfg.beta1)));
-                let mut m = &mu / corr1;
-                if cfg.wd != 0.0 && p.dim() >= 2 {
-                    m += &pf * cfg.wd;
-                }
-                let delta = m * lr;
-                upd_sq.push(delta.square().sum(Kind::Double));
-                let mut p = p.shallow_clone();
-                let _ = p.g_sub_(&delta.to_kind(p.kind()));
+        let norms = tch::no_grad(|| {
+            self.gather_grads();
+            let work = self.nu.kind();
+            let g = self.grad.to_kind(work);
+            let pf = self.flat.to_kind(work);
+            let grad_sq = g.square().sum(Kind::Double);
+            let g = if cfg.agc > 0.0 && !self.params.is_empty() {
+                // Per tensor, as in the reference: ‖g‖ and ‖p‖ of each parameter's range.
+                let norms = |t: &Tensor| Tensor::stack(&self.ranges.iter().map(|&(s, n)| t.narrow(0, s, n).norm()).collect::<Vec<_>>(), 0);
+                let upper = norms(&pf).clamp_min(cfg.pmin) * cfg.agc;
+                let factor = (norms(&g) / upper).clamp_min(1.0).reciprocal();
+                g * factor.repeat_interleave_self_tensor(&self.counts, 0, Some(self.flat.numel() as i64))
+            } else {
+                g
+            };
+            let (mut nu, mut mu) = (self.nu.shallow_clone(), self.mu.shallow_clone());
+            nu.copy_(&(&nu * cfg.beta2 + g.square() * (1.0 - cfg.beta2)));
+            let u = &g / ((&nu / corr2).sqrt() + cfg.eps);
+            mu.copy_(&(&mu * cfg.beta1 + u * (1.0 - cfg.beta1)));
+            let mut m = &mu / corr1;
+            if let Some(decayed) = &self.decayed {
+                m += &pf * decayed * cfg.wd;
             }
-            (grad_sq, upd_sq)
+            let delta = m * lr;
+            let upd_sq = delta.square().sum(Kind::Double);
+            let _ = self.flat.shallow_clone().g_sub_(&delta.to_kind(self.flat.kind()));
+            Tensor::stack(&[grad_sq, upd_sq], 0).sqrt()
         });
         self.step += 1;
-        let norms = if grad_sq.is_empty() {
-            vec![0.0, 0.0]
-        } else {
-            let total = |sq: &[Tensor]| Tensor::stack(sq, 0).sum(Kind::Double);
-            let both = Tensor::stack(&[total(&grad_sq), total(&upd_sq)], 0).sqrt();
-            Vec::<f64>::try_from(both.to_device(tch::Device::Cpu)).unwrap_or(vec![f64::NAN; 2])
-        };
+        let norms = Vec::<f64>::try_from(norms.to_device(tch::Device::Cpu)).unwrap_or(vec![f64::NAN; 2]);
         OptStats { grad_norm: norms[0], update_norm: norms[1], lr, step: self.step }
     }
 
-    /// The optimiser's state for a checkpoint: `laprop/step` and `laprop/{nu,mu}/<index>`.
+    /// The range of `buffer` that belongs to parameter `i`, shaped like it.
+    fn slot(&self, buffer: &Tensor, i: usize) -> Tensor {
+        let (start, n) = self.ranges[i];
+        buffer.narrow(0, start, n).view(self.params[i].size().as_slice())
+    }
+
+    /// The optimiser's state for a checkpoint: `laprop/step` and `laprop/{nu,mu}/<index>`, one
+    /// tensor of the parameter's shape per slot.
     pub fn state(&self) -> Vec<(String, Tensor)> {
         let mut out = vec![("laprop/step".to_owned(), Tensor::from_slice(&[self.step]))];
-        for (i, (nu, mu)) in self.nu.iter().zip(&self.mu).enumerate() {
-            out.push((format!("laprop/nu/{i}"), nu.detach().copy()));
-            out.push((format!("laprop/mu/{i}"), mu.detach().copy()));
+        for i in 0..self.params.len() {
+            out.push((format!("laprop/nu/{i}"), self.slot(&self.nu, i).detach().copy()));
+            out.push((format!("laprop/mu/{i}"), self.slot(&self.mu, i).detach().copy()));
         }
         out
     }
@@ -220,29 +300,20 @@ impl LaProp {
             Ok(t.to_device(like.device()).to_kind(like.kind()))
         };
         let mut loaded = Vec::with_capacity(self.params.len());
-        for (i, (nu, mu)) in self.nu.iter().zip(&self.mu).enumerate() {
-            loaded.push((get(format!("laprop/nu/{i}"), nu)?, get(format!("laprop/mu/{i}"), mu)?));
+        for i in 0..self.params.len() {
+            let (nu, mu) = (self.slot(&self.nu, i), self.slot(&self.mu, i));
+            loaded.push((get(format!("laprop/nu/{i}"), &nu)?, nu, get(format!("laprop/mu/{i}"), &mu)?, mu));
         }
         let step = map.get("laprop/step").ok_or_else(|| OptimError::Missing("laprop/step".into()))?;
         let step = step.f_int64_value(&[0])?;
         tch::no_grad(|| {
-            for ((nu, mu), (nu_new, mu_new)) in self.nu.iter().zip(&self.mu).zip(&loaded) {
-                nu.shallow_clone().copy_(nu_new);
-                mu.shallow_clone().copy_(mu_new);
+            for (nu_new, mut nu, mu_new, mut mu) in loaded {
+                nu.copy_(&nu_new);
+                mu.copy_(&mu_new);
             }
         });
         self.step = step;
         Ok(())
-    }
-}
-
-/// The precision the update is computed and stored in: f64 stays f64, everything else
-/// (f32, and bf16/f16 parameters) works in f32.
-fn work_kind(p: &Tensor) -> Kind {
-    if p.kind() == Kind::Double {
-        Kind::Double
-    } else {
-        Kind::Float
     }
 }
 
@@ -261,6 +332,68 @@ mod tests {
     /// `loss = Σ w ⊙ p`, whose gradient is `w`.
     fn linear_loss(p: &Tensor, w: &[f64]) -> Tensor {
         (p * Tensor::from_slice(w)).sum(Kind::Double)
+    }
+
+    /// The update as it was written per tensor before the flat buffers (the oracle of the test
+    /// below): `(params, nu, mu)` move by one step of LaProp + AGC from their own gradients.
+    fn per_tensor_step(cfg: &LaPropConfig, step: i64, params: &[Tensor], nu: &[Tensor], mu: &[Tensor]) {
+        let lr = cfg.lr_at(step);
+        let t = (step + 1) as f64;
+        let (corr2, corr1) = (1.0 - cfg.beta2.powf(t), 1.0 - cfg.beta1.powf(t));
+        tch::no_grad(|| {
+            for ((p, nu), mu) in params.iter().zip(nu).zip(mu) {
+                let g = p.grad();
+                let upper = p.norm().clamp_min(cfg.pmin) * cfg.agc;
+                let g = &g * (g.norm() / upper).clamp_min(1.0).reciprocal();
+                let (mut nu, mut mu) = (nu.shallow_clone(), mu.shallow_clone());
+                nu.copy_(&(&nu * cfg.beta2 + g.square() * (1.0 - cfg.beta2)));
+                let u = &g / ((&nu / corr2).sqrt() + cfg.eps);
+                mu.copy_(&(&mu * cfg.beta1 + u * (1.0 - cfg.beta1)));
+                let mut m = &mu / corr1;
+                if cfg.wd != 0.0 && p.dim() >= 2 {
+                    m += p * cfg.wd;
+                }
+                let _ = p.shallow_clone().g_sub_(&(m * lr));
+            }
+        });
+    }
+
+    #[test]
+    fn the_flat_update_is_bit_for_bit_the_per_tensor_one_and_gradients_become_views_of_its_buffer() {
+        // Four f32 tensors of several ranks, one of them clipped hard (a weight of 50 on its
+        // loss), with and without weight decay: five updates each way, compared exactly.
+        for wd in [0.0, 0.1] {
+            let cfg = LaPropConfig { lr: 0.01, warmup: 2, wd, ..LaPropConfig::default() };
+            tch::manual_seed(7);
+            let shapes: [&[i64]; 4] = [&[3, 4], &[5], &[2, 3, 2], &[1]];
+            let ours: Vec<Tensor> = shapes.iter().map(|s| Tensor::randn(*s, (Kind::Float, tch::Device::Cpu)).set_requires_grad(true)).collect();
+            let theirs: Vec<Tensor> = ours.iter().map(|p| p.detach().copy().set_requires_grad(true)).collect();
+            let loss = |ps: &[Tensor], k: i64| {
+                ps.iter().enumerate().map(|(i, p)| (p.square() * (if i == 0 { 50.0 } else { 1.0 + k as f64 })).sum(Kind::Float)).sum::<Tensor>()
+            };
+            let mut opt = LaProp::new(ours.iter().map(|p| p.shallow_clone()).collect(), cfg);
+            let nu: Vec<Tensor> = theirs.iter().map(|p| p.detach().zeros_like()).collect();
+            let mu: Vec<Tensor> = theirs.iter().map(|p| p.detach().zeros_like()).collect();
+            for k in 0..5 {
+                opt.step(&loss(&ours, k));
+                for p in &theirs {
+                    p.shallow_clone().zero_grad();
+                }
+                loss(&theirs, k).backward();
+                per_tensor_step(&cfg, k, &theirs, &nu, &mu);
+                for (a, b) in ours.iter().zip(&theirs) {
+                    assert_eq!(Vec::<f32>::try_from(a.reshape([-1])).unwrap(), Vec::<f32>::try_from(b.reshape([-1])).unwrap(), "wd {wd}, update {k}");
+                }
+            }
+            for (i, (nu_b, mu_b)) in nu.iter().zip(&mu).enumerate() {
+                let state = opt.state();
+                let get = |name: String| state.iter().find(|(k, _)| *k == name).unwrap().1.shallow_clone();
+                assert!(get(format!("laprop/nu/{i}")).equal(nu_b) && get(format!("laprop/mu/{i}")).equal(mu_b));
+            }
+            for i in 0..ours.len() {
+                assert!(opt.owns_grad(i), "parameter {i}'s gradient is a view of the flat buffer");
+            }
+        }
     }
 
     #[test]
