@@ -220,8 +220,8 @@ impl Behavior {
             });
             let (voff, vscale) = critic.valnorm.call(&ret, update);
             let tar = ((&ret - voff) / vscale).detach();
-            let lg = logits.narrow(1, 0, h);
-            let loss = critic.value.loss_of_logits(&lg, &tar) + critic.value.loss_of_logits(&lg, &slowval.narrow(1, 0, h)) * self.cfg.slowreg;
+            let lp = logits.narrow(1, 0, h).log_softmax(-1, Kind::Float);
+            let loss = critic.value.loss_of_logprobs(&lp, &tar) + critic.value.loss_of_logprobs(&lp, &slowval.narrow(1, 0, h)) * self.cfg.slowreg;
             let loss = (&w * loss).mean(Kind::Float);
             metrics.push((format!("loss/value_{name}"), loss.detach()));
             metrics.push((format!("ret/{name}"), ret.mean(Kind::Float)));
@@ -278,9 +278,9 @@ impl Behavior {
             let ret = lambda_return(&last, &term, &rew, &boot, disc, self.cfg.lam);
             let (voff, vscale) = critic.valnorm.call(&ret, update);
             let tar = ((&ret - voff) / vscale).detach();
-            let lg = critic.value.logits(&feat).narrow(1, 0, t - 1);
+            let lp = critic.value.logits(&feat).narrow(1, 0, t - 1).log_softmax(-1, Kind::Float);
             let slow = tch::no_grad(|| critic.slow.mean(&feat.detach()).narrow(1, 0, t - 1));
-            let loss = critic.value.loss_of_logits(&lg, &tar) + critic.value.loss_of_logits(&lg, &slow) * self.cfg.slowreg;
+            let loss = critic.value.loss_of_logprobs(&lp, &tar) + critic.value.loss_of_logprobs(&lp, &slow) * self.cfg.slowreg;
             let loss = (&weight * loss).mean(Kind::Float);
             metrics.push((format!("loss/repval_{name}"), loss.detach()));
             metrics.push((format!("repret/{name}"), ret.mean(Kind::Float)));

@@ -3,7 +3,7 @@
 use tch::{nn, Kind, Tensor};
 
 use super::config::BehaviorConfig;
-use crate::nets::{unimix_logprobs, ActSpace, Linear, Mlp};
+use crate::nets::{math::sample_onehot, unimix_logprobs, ActSpace, Linear, Mlp};
 
 /// An action distribution over a batch `[..]` of states.
 #[derive(Debug)]
@@ -18,12 +18,7 @@ impl Dist {
     /// A sample without gradient: one-hot `[.., n]` (discrete) or `[.., n]` values.
     pub fn sample(&self) -> Tensor {
         tch::no_grad(|| match self {
-            Dist::Categorical { logp } => {
-                let size = logp.size();
-                let n = *size.last().expect("a class axis");
-                let index = logp.exp().reshape([-1, n]).multinomial(1, true).reshape(&size[..size.len() - 1]);
-                index.one_hot(n).to_kind(Kind::Float)
-            }
+            Dist::Categorical { logp } => sample_onehot(&logp.exp()),
             Dist::Normal { mean, std } => mean + std * mean.randn_like(),
         })
     }

@@ -62,10 +62,17 @@ impl TwoHotHead {
 
     /// As [`TwoHotHead::loss`], from logits `[.., n]`.
     pub fn loss_of_logits(&self, logits: &Tensor, target: &Tensor) -> Tensor {
-        let lsize = logits.size();
+        self.loss_of_logprobs(&logits.log_softmax(-1, Kind::Float), target)
+    }
+
+    /// [`TwoHotHead::loss_of_logits`] from the log-probabilities `log_softmax(logits)`, so that
+    /// two targets of the same logits (the critic's return and slow-critic regularisers) share
+    /// one log-softmax. `−(w_below · logp[below] + w_above · logp[above])`: the cross-entropy
+    /// against the two-hot encoding, whose other entries are zero.
+    pub fn loss_of_logprobs(&self, logp: &Tensor, target: &Tensor) -> Tensor {
+        let lsize = logp.size();
         assert_eq!(&lsize[..lsize.len() - 1], target.size().as_slice(), "TwoHotHead::loss: logits {lsize:?} vs target");
-        let enc = twohot::encode(&target.to_kind(Kind::Float), &self.bins);
-        -(enc * logits.log_softmax(-1, Kind::Float)).sum_dim_intlist(-1, false, Kind::Float)
+        -twohot::Neighbours::of(target, &self.bins).dot(logp)
     }
 }
 
@@ -151,6 +158,35 @@ mod tests {
         for (y, want) in [(0.0, 6.072_402), (0.5, 9.123_928), (-3.2, 9.345_478), (1234.5, 13.225_569), (1e9, 32.666_63)] {
             let loss = head.loss_of_logits(&logits, &Tensor::from(y as f32)).double_value(&[]);
             assert!((loss - want).abs() < 1e-4, "loss({y}) = {loss}, reference {want}");
+        }
+    }
+
+    #[test]
+    fn the_two_hot_loss_and_its_gradient_equal_the_dense_cross_entropy_and_a_shared_log_softmax_stays_within_rounding() {
+        // Targets inside the bins, on a bin, and beyond both ends, against the cross-entropy with
+        // the dense encoding: the same loss and logit gradient, bit for bit.
+        let vs = nn::VarStore::new(Device::Cpu);
+        let head = TwoHotHead::new(vs.root() / "value", 2, 4, 1);
+        tch::manual_seed(5);
+        let logits = (Tensor::randn([6, 255], (Kind::Float, Device::Cpu)) * 3.0).set_requires_grad(true);
+        let bin = Vec::<f32>::try_from(&head.bins).unwrap()[140];
+        let target = Tensor::from_slice(&[0.0f32, 0.3, -7.5, bin, 1e10, -1e10]);
+        let grad_of = |loss: Tensor| {
+            let g = Tensor::run_backward(&[loss.sum(Kind::Float)], &[&logits], false, false);
+            Vec::<f32>::try_from(g[0].reshape([-1])).unwrap()
+        };
+        let ours = head.loss_of_logits(&logits, &target);
+        let dense = -(twohot::encode(&target, &head.bins) * logits.log_softmax(-1, Kind::Float)).sum_dim_intlist(-1, false, Kind::Float);
+        assert_eq!(Vec::<f32>::try_from(&ours).unwrap(), Vec::<f32>::try_from(&dense).unwrap());
+        assert_eq!(grad_of(ours), grad_of(dense));
+        // Two targets on one log-softmax (the critic's loss plus its slow regulariser): the
+        // gradient sums before the log-softmax's backward, so it may differ in the last bits.
+        let slow = Tensor::from_slice(&[0.1f32, 0.2, -7.0, 3.0, 5.0, -5.0]);
+        let logp = logits.log_softmax(-1, Kind::Float);
+        let shared = grad_of(head.loss_of_logprobs(&logp, &target) + head.loss_of_logprobs(&logp, &slow));
+        let apart = grad_of(head.loss_of_logits(&logits, &target) + head.loss_of_logits(&logits, &slow));
+        for (a, b) in shared.iter().zip(&apart) {
+            assert!((a - b).abs() <= 1e-6 * (1.0 + b.abs()), "{a} vs {b}");
         }
     }
 

@@ -49,15 +49,35 @@ pub fn categorical_entropy(logits: &Tensor, mix: f64) -> Tensor {
     -(logp.exp() * logp).sum_dim_intlist(-1, false, Kind::Float)
 }
 
-/// Draws one class per categorical from `probs [.., K]` with tch's RNG and returns the
-/// one-hot sample with straight-through gradients `onehot + probs − sg(probs)`, `[.., K]`.
+/// Draws one class per categorical from `probs [.., K]` (rows summing to one) with tch's RNG:
+/// one-hot `[.., K]`, no gradient. The class is where the row's CDF first passes a uniform
+/// draw `u ∈ [0, 1)`: class `k` has `P(cdf_{k−1} ≤ u < cdf_k) = p_k`, so a class of
+/// probability 0 is never drawn. One uniform per row and a handful of whole-tensor operations
+/// (`multinomial` draws an exponential per class and checks its input with three host syncs).
+pub fn sample_onehot(probs: &Tensor) -> Tensor {
+    tch::no_grad(|| {
+        let probs = probs.to_kind(Kind::Float);
+        let mut rows = probs.size();
+        let classes = *rows.last().expect("a categorical needs a class axis");
+        *rows.last_mut().expect("a class axis") = 1;
+        let u = Tensor::rand(rows.as_slice(), (Kind::Float, probs.device()));
+        let cdf = probs.cumsum(-1, Kind::Float);
+        // Rounding can leave the last CDF value a hair under one: a draw above it is the last class.
+        let index = cdf.le_tensor(&u).sum_dim_intlist(-1, true, Kind::Int64).clamp_max(classes - 1);
+        probs.zeros_like().scatter_value(-1, &index, 1.0)
+    })
+}
+
+/// Draws one class per categorical from `probs [.., K]` ([`sample_onehot`]) and returns the
+/// one-hot sample with straight-through gradients `onehot + probs − sg(probs)`, `[.., K]`; where
+/// `probs` carries no gradient (imagination, acting) the plain one-hot.
 pub fn onehot_straight_through(probs: &Tensor) -> Tensor {
-    let size = probs.size();
-    let classes = *size.last().expect("a categorical needs a class axis");
-    let flat = probs.detach().reshape([-1, classes]);
-    let index = flat.multinomial(1, true);
-    let onehot = flat.zeros_like().scatter_value(1, &index, 1.0).reshape(size.as_slice());
-    onehot + probs - probs.detach()
+    let onehot = sample_onehot(probs);
+    if probs.requires_grad() {
+        onehot + probs - probs.detach()
+    } else {
+        onehot
+    }
 }
 
 /// Mode (argmax) of `probs [.., K]` as a one-hot tensor with straight-through gradients.
@@ -103,6 +123,27 @@ mod tests {
         // Entropy of [1/4, 3/4] = −(0.25 ln 0.25 + 0.75 ln 0.75) = 0.562335...
         let h = -(0.25 * 0.25f64.ln() + 0.75 * 0.75f64.ln());
         close(&vals(&categorical_entropy(&p, 0.0)), &[h], 1e-6);
+    }
+
+    #[test]
+    fn samples_follow_the_probabilities_and_never_draw_a_class_of_probability_zero() {
+        // 200 000 draws of [0.1, 0.2, 0.3, 0.4]: each frequency within 0.005 (the standard error
+        // is at most 0.0011); [0.5, 0, 0.5]: the middle class never comes up. Rows of a [.., K]
+        // tensor are drawn apart: shape kept, one 1 per row.
+        tch::manual_seed(3);
+        let n = 200_000;
+        let probs = Tensor::from_slice(&[0.1f32, 0.2, 0.3, 0.4]).view([1, 4]).expand([n, 4], false).contiguous();
+        let freq = vals(&(sample_onehot(&probs).sum_dim_intlist(0, false, Kind::Float) / n as f64));
+        for (f, p) in freq.iter().zip([0.1, 0.2, 0.3, 0.4]) {
+            assert!((f - p).abs() < 0.005, "{freq:?}");
+        }
+        let gap = Tensor::from_slice(&[0.5f32, 0.0, 0.5]).view([1, 1, 3]).expand([100, 50, 3], false).contiguous();
+        let s = sample_onehot(&gap);
+        assert_eq!(s.size(), vec![100, 50, 3]);
+        assert_eq!(vals(&s.sum_dim_intlist(-1, false, Kind::Float)), vec![1.0; 5000]);
+        assert_eq!(vals(&s.select(-1, 1).sum(Kind::Float)), vec![0.0]);
+        let halves = vals(&s.select(-1, 0).sum(Kind::Float))[0] / 5000.0;
+        assert!((halves - 0.5).abs() < 0.03, "{halves}");
     }
 
     #[test]

@@ -47,26 +47,56 @@ pub fn bins(n: i64, lo: f64, hi: f64, device: Device) -> Tensor {
 /// ```
 pub fn encode(x: &Tensor, bins: &Tensor) -> Tensor {
     let n = bins.size()[0];
-    let x = x.to_kind(Kind::Float).detach();
-    let xe = x.unsqueeze(-1);
-    let below = (bins.le_tensor(&xe).to_kind(Kind::Int64).sum_dim_intlist(-1, false, Kind::Int64) - 1).clamp(0, n - 1);
-    let above = (bins.gt_tensor(&xe).to_kind(Kind::Int64).sum_dim_intlist(-1, false, Kind::Int64).neg() + n).clamp(0, n - 1);
-    let equal = below.eq_tensor(&above);
-    let shape = below.size();
-    let pick = |idx: &Tensor| bins.index_select(0, &idx.reshape([-1])).reshape(shape.as_slice());
-    let one = x.ones_like();
-    let to_below = one.where_self(&equal, &(pick(&below) - &x).abs());
-    let to_above = one.where_self(&equal, &(pick(&above) - &x).abs());
-    let total = &to_below + &to_above;
-    let w_below = (&to_above / &total).unsqueeze(-1);
-    let w_above = (&to_below / &total).unsqueeze(-1);
-    let mut out_shape = shape.clone();
+    let near = Neighbours::of(x, bins);
+    let mut out_shape = near.below.size();
     out_shape.push(n);
-    Tensor::zeros(out_shape.as_slice(), (Kind::Float, x.device())).scatter_add(-1, &below.unsqueeze(-1), &w_below).scatter_add(
+    Tensor::zeros(out_shape.as_slice(), (Kind::Float, bins.device())).scatter_add(-1, &near.below.unsqueeze(-1), &near.w_below.unsqueeze(-1)).scatter_add(
         -1,
-        &above.unsqueeze(-1),
-        &w_above,
+        &near.above.unsqueeze(-1),
+        &near.w_above.unsqueeze(-1),
     )
+}
+
+/// The two bins of the two-hot encoding of each `x [..]` and their weights, all `[..]`: the
+/// encoding's only non-zero entries, so a loss against it can gather two log-probabilities a
+/// row instead of multiplying all `n`. One on a bin, or outside them all, has `below = above`
+/// and half its weight on each.
+#[derive(Debug)]
+pub struct Neighbours {
+    /// Index of the last bin `≤ x` (0 below the grid).
+    pub below: Tensor,
+    /// Index of the first bin `> x` (`n − 1` above the grid).
+    pub above: Tensor,
+    /// Weight on `below`, `(b_above − x) / (b_above − b_below)`.
+    pub w_below: Tensor,
+    /// Weight on `above`, `(x − b_below) / (b_above − b_below)`.
+    pub w_above: Tensor,
+}
+
+impl Neighbours {
+    /// The neighbours of `x [..]` among increasing `bins [n]` (no gradient).
+    pub fn of(x: &Tensor, bins: &Tensor) -> Neighbours {
+        let n = bins.size()[0];
+        let x = x.to_kind(Kind::Float).detach();
+        // How many bins are ≤ x, each row found by bisection.
+        let at_or_below = x.contiguous().searchsorted(bins, false, true, "right", None::<Tensor>);
+        let below = (&at_or_below - 1).clamp(0, n - 1);
+        let above = at_or_below.clamp(0, n - 1);
+        let equal = below.eq_tensor(&above);
+        let shape = below.size();
+        let pick = |idx: &Tensor| bins.index_select(0, &idx.reshape([-1])).reshape(shape.as_slice());
+        let one = x.ones_like();
+        let to_below = one.where_self(&equal, &(pick(&below) - &x).abs());
+        let to_above = one.where_self(&equal, &(pick(&above) - &x).abs());
+        let total = &to_below + &to_above;
+        Neighbours { w_below: &to_above / &total, w_above: &to_below / &total, below, above }
+    }
+
+    /// `Σ_k twohot(x)_k · v_k` over the last axis of `values [.., n]`: `[..]`.
+    pub fn dot(&self, values: &Tensor) -> Tensor {
+        let at = |idx: &Tensor| values.gather(-1, &idx.unsqueeze(-1), false).squeeze_dim(-1);
+        &self.w_below * at(&self.below) + &self.w_above * at(&self.above)
+    }
 }
 
 /// The expectation `Σ_k probs_k · bins_k` over the last axis of `probs [.., n]`: `[..]`.
