@@ -92,10 +92,12 @@ impl Neighbours {
         Neighbours { w_below: &to_above / &total, w_above: &to_below / &total, below, above }
     }
 
-    /// `Σ_k twohot(x)_k · v_k` over the last axis of `values [.., n]`: `[..]`.
+    /// `Σ_k twohot(x)_k · v_k` over the last axis of `values [.., n]`: `[..]`. One gather of
+    /// both bins, so the gradient of `values` is one scatter into zeros.
     pub fn dot(&self, values: &Tensor) -> Tensor {
-        let at = |idx: &Tensor| values.gather(-1, &idx.unsqueeze(-1), false).squeeze_dim(-1);
-        &self.w_below * at(&self.below) + &self.w_above * at(&self.above)
+        let index = Tensor::stack(&[&self.below, &self.above], -1);
+        let weight = Tensor::stack(&[&self.w_below, &self.w_above], -1);
+        (values.gather(-1, &index, false) * weight).sum_dim_intlist(-1, false, Kind::Float)
     }
 }
 
