@@ -183,7 +183,9 @@ fn submit(study: &Study, e: &Experiment, phase: Phase, after: Option<&str>) -> a
     std::fs::create_dir_all(&logs).with_context(|| format!("cannot create {}", logs.display()))?;
     let script = std::path::absolute(e.dir.join(format!("slurm-{}.sh", phase_name(phase))))?;
     let text = format!(
-        "#!/bin/sh\n# tandem study {study}: the {phase} learners of {exp}\nexec {tandem} study job {file} --run-dir {dir} --experiment {label} --phase {phase}\n",
+        "#!/bin/sh\n# tandem study {study}: the {phase} learners of {exp}\n\
+         echo \"tandem study job: Slurm job $SLURM_JOB_ID on $SLURMD_NODENAME, attempt $((${{SLURM_RESTART_COUNT:-0}} + 1))\" >&2\n\
+         exec {tandem} study job {file} --run-dir {dir} --experiment {label} --phase {phase}\n",
         study = study.name,
         phase = phase_name(phase),
         exp = e.label(),
@@ -198,6 +200,9 @@ fn submit(study: &Study, e: &Experiment, phase: Phase, after: Option<&str>) -> a
         format!("--job-name=tandem-{}-{}-seed{}-{}", study.name, e.task.replace('/', "-"), e.seed, phase_name(phase)),
         format!("--chdir={}", std::env::current_dir()?.display()),
         format!("--output={}", std::path::absolute(&logs)?.join(format!("slurm-{}-%j.out", phase_name(phase))).display()),
+        // A job requeued after its node failed runs again under the same id: its next attempt
+        // goes on in the same log instead of truncating the failed one's.
+        "--open-mode=append".to_owned(),
     ];
     args.extend(sbatch_args(&study.slurm, study.learner_cores()));
     if let Some(id) = after {
