@@ -56,10 +56,17 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let size = x.size();
         assert_eq!(size.last().copied(), Some(self.input()), "Linear: expected [.., {}], got {size:?}", self.input());
-        let y = x.matmul(&self.weight);
         match &self.bias {
-            Some(b) => y + b,
-            None => y,
+            // One fused GEMM with the bias as its addend (and one backward node), over the rows
+            // of `x` flattened to a matrix.
+            Some(b) => {
+                let rows = x.reshape([-1, self.input()]);
+                let y = b.addmm(&rows, &self.weight);
+                let mut out = size;
+                *out.last_mut().expect("an input axis") = self.output();
+                y.reshape(out.as_slice())
+            }
+            None => x.matmul(&self.weight),
         }
     }
 }
@@ -93,10 +100,11 @@ impl BlockLinear {
         assert_eq!(size.last().copied(), Some(g * i), "BlockLinear: expected [.., {}], got {size:?}", g * i);
         let lead = &size[..size.len() - 1];
         let grouped = x.reshape([-1, g, i]).transpose(0, 1);
-        let y = grouped.bmm(&self.weight).transpose(0, 1);
+        // The bias as the batched GEMM's addend: block k's `[1, out/g]` broadcast over the rows.
+        let y = self.bias.view([g, 1, o]).baddbmm(&grouped, &self.weight, 1.0, 1.0).transpose(0, 1);
         let mut out = lead.to_vec();
         out.push(g * o);
-        y.reshape(out.as_slice()) + &self.bias
+        y.reshape(out.as_slice())
     }
 }
 
@@ -117,6 +125,35 @@ mod tests {
         assert!((var - 1.0).abs() < 0.02, "variance {var}");
         assert!(max <= 2.0 * 1.1368 + 1e-5, "max {max}");
         assert_eq!(l.bias.unwrap().abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+
+    #[test]
+    fn the_fused_bias_gemms_equal_matmul_plus_bias_within_rounding_values_and_gradients() {
+        // Linear (addmm) and BlockLinear (baddbmm) against the unfused form on a [3, 5, 600]
+        // input (an inner dimension long enough to be split into blocks by the GEMM), values and
+        // the gradients of input, weight and bias.
+        tch::manual_seed(11);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let lin = Linear::new(vs.root() / "l", 600, 48, 1.0, true);
+        let blk = BlockLinear::new(vs.root() / "b", 600, 48, 4, 1.0);
+        let _ = tch::no_grad(|| blk.bias.shallow_clone().copy_(&Tensor::randn([48], (Kind::Float, Device::Cpu))));
+        let x = Tensor::randn([3, 5, 600], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let flat = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).unwrap();
+        let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + y.abs()));
+        let bias = lin.bias.as_ref().unwrap();
+        let unfused_lin = x.matmul(&lin.weight) + bias;
+        let grouped = x.reshape([-1, 4, 150]).transpose(0, 1);
+        let unfused_blk = grouped.bmm(&blk.weight).transpose(0, 1).reshape([3, 5, 48]) + &blk.bias;
+        for (fused, unfused, params) in [(lin.forward(&x), unfused_lin, [&lin.weight, bias]), (blk.forward(&x), unfused_blk, [&blk.weight, &blk.bias])] {
+            assert!(close(&flat(&fused), &flat(&unfused)));
+            let w = Tensor::randn([3, 5, 48], (Kind::Float, Device::Cpu));
+            let inputs = [&x, params[0], params[1]];
+            let g1 = Tensor::run_backward(&[(&fused * &w).sum(Kind::Float)], &inputs, false, false);
+            let g2 = Tensor::run_backward(&[(&unfused * &w).sum(Kind::Float)], &inputs, false, false);
+            for (a, b) in g1.iter().zip(&g2) {
+                assert!(close(&flat(a), &flat(b)));
+            }
+        }
     }
 
     #[test]
