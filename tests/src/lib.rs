@@ -233,3 +233,41 @@ impl Drop for Experiment {
         let _ = std::fs::remove_dir_all(&self.run_dir);
     }
 }
+
+/// Polls `ok` every 200 ms until it holds; panics naming `what` after `timeout`.
+pub fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !ok() {
+        assert!(t0.elapsed() < timeout, "{what}: not within {timeout:?}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// Writes the study both Slurm tests run to `<dir>/<name>-study.toml`: `toy/corridor`, Active
+/// and Passive, seeds 0 and 1, 600 env steps under the `ci` and `quickstart` presets, one core
+/// per job, its run folder `<dir>/run`.
+pub fn slurm_study(dir: &std::path::Path, name: &str) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let file = dir.join(format!("{name}-study.toml"));
+    let text = format!(
+        r#"[study]
+name = "{name}"
+run_dir = "{run}"
+max_env_steps = 600
+learner_cores = 1
+presets = ["ci", "quickstart"]
+sets = ["learner.eval_every_env_steps=300", "learner.eval_episodes=2", "learner.log_every_updates=10", "telemetry.prometheus_targets=\"{run}/prometheus\""]
+
+[matrix]
+tasks = ["toy/corridor"]
+regimes = ["active", "passive"]
+seeds = [0, 1]
+
+[slurm]
+cpus_per_task = 1
+"#,
+        run = dir.join("run").display()
+    );
+    std::fs::write(&file, text).unwrap();
+    file
+}

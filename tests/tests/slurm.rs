@@ -90,11 +90,11 @@ impl Cluster {
         ];
         let munged_args: Vec<&str> = munged_args.iter().map(String::as_str).collect();
         cluster.daemons.push(daemon("munged", &munged_args, &dir.join("log/munged.out"), &conf));
-        wait_for("munged's socket", Duration::from_secs(20), || dir.join("munge/munge.sock").exists());
+        tests::wait_for("munged's socket", Duration::from_secs(20), || dir.join("munge/munge.sock").exists());
         let c = conf.display().to_string();
         cluster.daemons.push(daemon("slurmctld", &["-D", "-f", &c], &dir.join("log/slurmctld.out"), &conf));
         cluster.daemons.push(daemon("slurmd", &["-D", "-N", "localhost", "-f", &c], &dir.join("log/slurmd.out"), &conf));
-        wait_for("the Slurm node to be idle", Duration::from_secs(60), || cluster.client("sinfo", &["--noheader", "--format=%T"]).trim() == "idle");
+        tests::wait_for("the Slurm node to be idle", Duration::from_secs(60), || cluster.client("sinfo", &["--noheader", "--format=%T"]).trim() == "idle");
         cluster
     }
 
@@ -142,45 +142,11 @@ impl Drop for Cluster {
     }
 }
 
-fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !ok() {
-        assert!(t0.elapsed() < timeout, "{what}: not within {timeout:?}");
-        std::thread::sleep(Duration::from_millis(200));
-    }
-}
-
-fn write_study(dir: &Path) -> PathBuf {
-    std::fs::create_dir_all(dir).unwrap();
-    let file = dir.join("slurm-study.toml");
-    let text = format!(
-        r#"[study]
-name = "onslurm"
-run_dir = "{run}"
-max_env_steps = 600
-learner_cores = 1
-presets = ["ci", "quickstart"]
-sets = ["learner.eval_every_env_steps=300", "learner.eval_episodes=2", "learner.log_every_updates=10", "telemetry.prometheus_targets=\"{run}/prometheus\""]
-
-[matrix]
-tasks = ["toy/corridor"]
-regimes = ["active", "passive"]
-seeds = [0, 1]
-
-[slurm]
-cpus_per_task = 1
-"#,
-        run = dir.join("run").display()
-    );
-    std::fs::write(&file, text).unwrap();
-    file
-}
-
 #[test]
 fn without_slurm_or_with_its_controller_down_a_slurm_study_is_refused_before_anything_is_submitted() {
     let down = Cluster::new(false);
     let dir = down.dir.join("study");
-    let file = write_study(&dir);
+    let file = tests::slurm_study(&dir, "onslurm");
     // No Slurm client on PATH.
     let out = Proc::spawn("tandem study", Command::new(bin("tandem")).args(["study", "run", "--backend", "slurm"]).arg(&file).env("PATH", "/nonexistent"))
         .finish(Duration::from_secs(60));
@@ -199,7 +165,7 @@ fn without_slurm_or_with_its_controller_down_a_slurm_study_is_refused_before_any
 fn a_two_experiment_study_with_a_dependency_runs_to_completion_on_a_local_slurm_cluster() {
     let cluster = Cluster::new(true);
     let dir = cluster.dir.join("study");
-    let file = write_study(&dir);
+    let file = tests::slurm_study(&dir, "onslurm");
     let out = cluster.tandem(&["run", "--backend", "slurm"], &file, Duration::from_secs(1200));
     let log = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{log}\n{}", cluster.logs());

@@ -189,14 +189,14 @@ impl Cluster {
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start munged ({e}): deploy/test installs Debian's slurmctld, slurmd, slurm-client and munge"));
         cluster.daemons.push(munged);
-        wait_for("munged's socket", Duration::from_secs(20), || dir.join("munge/munge.sock").exists());
+        tests::wait_for("munged's socket", Duration::from_secs(20), || dir.join("munge/munge.sock").exists());
         let (out, err) = log_file(&dir.join("log/slurmctld.out"));
         let ctld = Command::new("slurmctld").args(["-D", "-f"]).arg(&conf).env("SLURM_CONF", &conf).stdout(out).stderr(err).spawn().expect("slurmctld");
         cluster.daemons.push(ctld);
         for n in NODES {
             cluster.start_node(n);
         }
-        wait_for("both Slurm nodes to be idle", Duration::from_secs(60), || NODES.iter().all(|n| cluster.node_state(n) == "idle"));
+        tests::wait_for("both Slurm nodes to be idle", Duration::from_secs(60), || NODES.iter().all(|n| cluster.node_state(n) == "idle"));
         cluster
     }
 
@@ -234,7 +234,7 @@ impl Cluster {
 
     fn resume_node(&mut self, n: &'static str) {
         self.start_node(n);
-        wait_for(&format!("{n}'s slurmd to register"), Duration::from_secs(60), || {
+        tests::wait_for(&format!("{n}'s slurmd to register"), Duration::from_secs(60), || {
             let _ = self.client("scontrol", &["update", &format!("nodename={n}"), "state=resume"]);
             matches!(self.node_state(n).as_str(), "idle" | "allocated" | "mixed")
         });
@@ -301,14 +301,6 @@ impl Drop for Cluster {
             let _ = d.wait();
         }
         let _ = std::fs::remove_dir_all(&self.dir);
-    }
-}
-
-fn wait_for(what: &str, timeout: Duration, mut ok: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !ok() {
-        assert!(t0.elapsed() < timeout, "{what}: not within {timeout:?}");
-        std::thread::sleep(Duration::from_millis(200));
     }
 }
 
@@ -389,32 +381,6 @@ fn watch(stop: Arc<AtomicBool>, seen: Arc<Mutex<Watched>>) {
     }
 }
 
-fn write_study(dir: &Path) -> PathBuf {
-    std::fs::create_dir_all(dir).unwrap();
-    let file = dir.join("nodes-study.toml");
-    let text = format!(
-        r#"[study]
-name = "nodes"
-run_dir = "{run}"
-max_env_steps = 600
-learner_cores = 1
-presets = ["ci", "quickstart"]
-sets = ["learner.eval_every_env_steps=300", "learner.eval_episodes=2", "learner.log_every_updates=10", "telemetry.prometheus_targets=\"{run}/prometheus\""]
-
-[matrix]
-tasks = ["toy/corridor"]
-regimes = ["active", "passive"]
-seeds = [0, 1]
-
-[slurm]
-cpus_per_task = 1
-"#,
-        run = dir.join("run").display()
-    );
-    std::fs::write(&file, text).unwrap();
-    file
-}
-
 /// The env steps of the Active's last training line in `exp` (0 before the first).
 fn trained_env_steps(exp: &Path) -> u64 {
     let text = std::fs::read_to_string(exp.join("active/metrics.jsonl")).unwrap_or_default();
@@ -444,7 +410,7 @@ fn a_study_runs_on_two_slurm_nodes_and_survives_one_crashing_mid_study() {
     };
     let mut cluster = Cluster::new(net);
     let dir = cluster.dir.join("study");
-    let file = write_study(&dir);
+    let file = tests::slurm_study(&dir, "nodes");
     let exp = |seed: u32| dir.join(format!("run/toy-corridor/seed{seed}"));
 
     let stop = Arc::new(AtomicBool::new(false));
@@ -489,7 +455,7 @@ fn a_study_runs_on_two_slurm_nodes_and_survives_one_crashing_mid_study() {
 
     // 2. Node 2 crashes mid-study: its job is requeued, not lost and not done.
     cluster.crash_node(NODES[1]);
-    wait_for("the crashed node's job to be requeued", Duration::from_secs(60), || {
+    tests::wait_for("the crashed node's job to be requeued", Duration::from_secs(60), || {
         let j = cluster.job(&victim);
         j.get("JobState").is_some_and(|s| s == "PENDING") && j.get("Restarts").is_some_and(|r| r != "0")
     });

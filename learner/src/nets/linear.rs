@@ -136,7 +136,7 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let lin = Linear::new(vs.root() / "l", 600, 48, 1.0, true);
         let blk = BlockLinear::new(vs.root() / "b", 600, 48, 4, 1.0);
-        let _ = tch::no_grad(|| blk.bias.shallow_clone().copy_(&Tensor::randn([48], (Kind::Float, Device::Cpu))));
+        tch::no_grad(|| blk.bias.shallow_clone().copy_(&Tensor::randn([48], (Kind::Float, Device::Cpu))));
         let x = Tensor::randn([3, 5, 600], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let flat = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).unwrap();
         let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + y.abs()));
