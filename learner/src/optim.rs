@@ -196,17 +196,11 @@ impl LaProp {
         loss.backward();
     }
 
-    /// The range of the flat gradient that belongs to parameter `i`, shaped like it.
-    fn grad_view(&self, i: usize) -> Tensor {
-        let (start, n) = self.ranges[i];
-        self.grad.narrow(0, start, n).view(self.params[i].size().as_slice())
-    }
-
     /// Whether parameter `i`'s gradient is already its range of the flat gradient (autograd
     /// then accumulates straight into it).
     fn owns_grad(&self, i: usize) -> bool {
         let g = self.params[i].grad();
-        g.defined() && g.numel() as i64 == self.ranges[i].1 && g.data_ptr() == self.grad_view(i).data_ptr()
+        g.defined() && g.numel() as i64 == self.ranges[i].1 && g.data_ptr() == self.slot(&self.grad, i).data_ptr()
     }
 
     /// Brings every gradient into the flat buffer: one autograd made on its own is copied in
@@ -217,7 +211,7 @@ impl LaProp {
                 continue;
             }
             let mut g = p.grad();
-            let mut view = self.grad_view(i);
+            let mut view = self.slot(&self.grad, i);
             if g.defined() {
                 view.copy_(&g);
                 g.set_data(&view);

@@ -271,3 +271,15 @@ cpus_per_task = 1
     std::fs::write(&file, text).unwrap();
     file
 }
+
+/// Stops a daemon as its service manager would: SIGTERM, up to `grace` to exit, then SIGKILL; reaped.
+pub fn terminate(child: &mut Child, grace: Duration) {
+    // SAFETY: kill(2) on the pid of a child this process has not reaped yet.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let t0 = Instant::now();
+    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < grace {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}

@@ -6,7 +6,7 @@
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use tests::{bin, Proc};
 
@@ -130,13 +130,7 @@ impl Drop for Cluster {
             std::thread::sleep(Duration::from_secs(1));
         }
         for d in self.daemons.iter_mut().rev() {
-            unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
-            let t0 = Instant::now();
-            while d.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
-                std::thread::sleep(Duration::from_millis(100));
-            }
-            let _ = d.kill();
-            let _ = d.wait();
+            tests::terminate(d, Duration::from_secs(10));
         }
         let _ = std::fs::remove_dir_all(&self.dir);
     }

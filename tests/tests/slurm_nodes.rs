@@ -282,23 +282,12 @@ impl Drop for Cluster {
         let _ = Command::new("scancel").arg("--user=root").env("SLURM_CONF", &self.conf).stderr(Stdio::null()).status();
         std::thread::sleep(Duration::from_secs(1));
         for (n, mut c) in std::mem::take(&mut self.nodes) {
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-            let t0 = Instant::now();
-            while c.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
-                std::thread::sleep(Duration::from_millis(100));
-            }
+            tests::terminate(&mut c, Duration::from_secs(10));
+            // What of the node outlived its slurmd (a job's processes).
             kill_node_processes(n);
-            let _ = c.kill();
-            let _ = c.wait();
         }
         for d in self.daemons.iter_mut().rev() {
-            unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
-            let t0 = Instant::now();
-            while d.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
-                std::thread::sleep(Duration::from_millis(100));
-            }
-            let _ = d.kill();
-            let _ = d.wait();
+            tests::terminate(d, Duration::from_secs(10));
         }
         let _ = std::fs::remove_dir_all(&self.dir);
     }
@@ -392,6 +381,125 @@ fn read_json(path: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
+/// Notes the node of every running job in `queue` under its id.
+fn note_running(ran_on: &mut BTreeMap<String, BTreeSet<String>>, queue: &BTreeMap<String, (String, String, String)>) {
+    for (id, (_, state, nodes)) in queue {
+        if state == "RUNNING" && !nodes.is_empty() {
+            ran_on.entry(id.clone()).or_default().insert(nodes.clone());
+        }
+    }
+}
+
+/// Waits until the online job on node 2 has trained a third of its budget (both online jobs run,
+/// one on each node): that job's id and its experiment's seed.
+fn wait_until_mid_study(cluster: &Cluster, exp: &dyn Fn(u32) -> PathBuf, ran_on: &mut BTreeMap<String, BTreeSet<String>>) -> (String, u32) {
+    let t0 = Instant::now();
+    let victim = loop {
+        let q = cluster.queue();
+        note_running(ran_on, &q);
+        let on_two = q.iter().find(|(_, (name, state, nodes))| name.ends_with("-online") && state == "RUNNING" && nodes == NODES[1]);
+        if let Some((id, (name, _, _))) = on_two {
+            let seed: u32 = name.rsplit("seed").next().and_then(|s| s.strip_suffix("-online")).unwrap().parse().unwrap();
+            // Mid-study: its Active trained on a third of its budget, stored by its server.
+            if trained_env_steps(&exp(seed)) >= 200 {
+                break (id.clone(), seed);
+            }
+        }
+        assert!(t0.elapsed() < Duration::from_secs(600), "an online job trains on {}: {q:?}\n{}", NODES[1], cluster.logs());
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    let q = cluster.queue();
+    assert!(
+        q.values().any(|(name, state, nodes)| name.ends_with("-online") && state == "RUNNING" && nodes == NODES[0]),
+        "the other online job runs on {}: {q:?}",
+        NODES[0]
+    );
+    victim
+}
+
+/// One experiment's end as on one node: both jobs completed in order, both learners finished
+/// and agreeing, the dataset audited, and every process and shared-memory file of its jobs on
+/// their node. `crashed`: its Active was killed with its node and resumed. Its iceoryx2 namespace.
+#[allow(clippy::too_many_arguments)]
+fn check_experiment(
+    cluster: &Cluster,
+    jobs: &[serde_json::Value],
+    watched: &Watched,
+    ran_on: &BTreeMap<String, BTreeSet<String>>,
+    e: &Path,
+    seed: u32,
+    crashed: bool,
+    log2: &str,
+) -> String {
+    let label = format!("toy/corridor/seed{seed}");
+    let of =
+        |phase: &str| jobs.iter().find(|j| j["experiment"] == label.as_str() && j["phase"] == phase).unwrap_or_else(|| panic!("{label} {phase}: {jobs:?}"));
+    let (online, offline) = (of("online"), of("offline"));
+    assert_eq!(offline["after"], online["id"], "{label}: the offline job runs afterok the online one");
+    let (on_id, off_id) = (online["id"].as_str().unwrap(), offline["id"].as_str().unwrap());
+    let (on, off) = (cluster.job(on_id), cluster.job(off_id));
+    assert_eq!((on["JobState"].as_str(), off["JobState"].as_str()), ("COMPLETED", "COMPLETED"), "{on:?} {off:?}");
+    assert!(off["StartTime"] >= on["EndTime"], "{label}: offline started {} before the online job ended {}", off["StartTime"], on["EndTime"]);
+    for learner in ["active", "passive"] {
+        assert!(e.join(learner).join("finished").exists(), "{label}: {learner} finished: {log2}");
+    }
+    let summary = |l: &str| read_json(&e.join(l).join("summary.json"));
+    assert_eq!(summary("passive")["updates"], summary("active")["updates"], "{label}: the Passive matched its Active's updates");
+    // The dataset as a local run's audit reads it: every step the Active took, stored once.
+    let audit = Command::new(bin("buffer-server")).args(["summary", "--dataset", "active", "--run-dir"]).arg(e).output().unwrap();
+    assert!(audit.status.success(), "{label}: {}", String::from_utf8_lossy(&audit.stderr));
+    let audit: serde_json::Value = serde_json::from_slice(&audit.stdout).unwrap();
+    assert_eq!(
+        (audit["gaps"].as_u64(), audit["duplicates"].as_u64(), audit["sources"].clone()),
+        (Some(0), Some(0), serde_json::json!(["a0"])),
+        "{label}: {audit}"
+    );
+    let (stored, counted) = (audit["steps"].as_u64().unwrap(), summary("active")["env_steps"].as_u64().unwrap());
+    if crashed {
+        // Resumed from its last checkpoint (or from 0 without one), the Active counts its env
+        // steps from there, as after a local kill -9; the steps its actor took after it stay
+        // stored. Nothing it counted is missing.
+        assert!(stored >= counted, "{label}: every step the crashed-and-resumed Active counted is stored: {audit}\n{log2}");
+    } else {
+        assert_eq!(stored, counted, "{label}: {audit}");
+    }
+
+    // Every process of its jobs lived on its job's node, and its shared memory with it.
+    let ns = read_json(&e.join("supervisor.json"))["namespace"].as_str().unwrap().to_owned();
+    let mut nodes_of_jobs = BTreeSet::new();
+    for (id, want) in [(on_id, &["tandem", "buffer-server", "actor", "learner"][..]), (off_id, &["tandem", "buffer-server", "learner"][..])] {
+        let procs: Vec<&Seen> = watched.procs.iter().filter(|s| s.job == id).collect();
+        let comms: BTreeSet<&str> = procs.iter().map(|s| s.comm.as_str()).collect();
+        assert!(want.iter().all(|c| comms.contains(c)), "{label}: job {id}'s processes {want:?} seen on its node: {procs:?}");
+        assert!(procs.iter().all(|s| s.on_its_node), "{label}: job {id}'s processes in its node's network and mount namespaces: {procs:?}");
+        let squeue_nodes = ran_on.get(id).cloned().unwrap_or_default();
+        assert!(procs.iter().all(|s| squeue_nodes.contains(&s.node)), "{label}: job {id} ran on {squeue_nodes:?}: {procs:?}");
+        nodes_of_jobs.extend(squeue_nodes);
+    }
+    let shm_nodes: BTreeSet<&String> = watched.shm.iter().filter(|(_, n)| *n == ns).map(|(node, _)| node).collect();
+    assert!(
+        !shm_nodes.is_empty() && shm_nodes.iter().all(|n| nodes_of_jobs.contains(*n)),
+        "{label}: {ns}'s shared memory only on its jobs' nodes {nodes_of_jobs:?}: {shm_nodes:?}"
+    );
+    ns
+}
+
+/// The end: every row of `study status` done; run again, nothing is submitted and both
+/// experiments are skipped.
+fn all_done_and_a_rerun_skips_everything(cluster: &Cluster, file: &Path) {
+    let rows = status_rows(cluster, file);
+    assert_eq!(rows.len(), 4, "{rows:?}");
+    for r in &rows {
+        assert_eq!(r["state"], "done", "{r}");
+        assert!(r["slurm_job"].as_str().is_some_and(|s| s.ends_with(" COMPLETED")), "{r}");
+    }
+    let again = cluster.tandem(&["run", "--backend", "slurm"], file).finish(Duration::from_secs(120));
+    let log3 = String::from_utf8_lossy(&again.stderr);
+    assert_eq!(again.status.code(), Some(0), "{log3}");
+    assert_eq!(log3.matches("finished before; skipped").count(), 2, "{log3}");
+    assert!(!log3.contains("submitted"), "{log3}");
+}
+
 /// `tandem study status --json`'s rows.
 fn status_rows(cluster: &Cluster, file: &Path) -> Vec<serde_json::Value> {
     let out = cluster.tandem(&["status", "--json"], file).finish(Duration::from_secs(60));
@@ -421,37 +529,10 @@ fn a_study_runs_on_two_slurm_nodes_and_survives_one_crashing_mid_study() {
     };
     // Every node a job was seen on by squeue.
     let mut ran_on: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
-    let mut note = |queue: &BTreeMap<String, (String, String, String)>| {
-        for (id, (_, state, nodes)) in queue {
-            if state == "RUNNING" && !nodes.is_empty() {
-                ran_on.entry(id.clone()).or_default().insert(nodes.clone());
-            }
-        }
-    };
 
     // 1. The study starts: both online jobs at once, one on each node.
     let first = cluster.tandem(&["run", "--backend", "slurm"], &file);
-    let t0 = Instant::now();
-    let (victim, victim_seed) = loop {
-        let q = cluster.queue();
-        note(&q);
-        let on_two = q.iter().find(|(_, (name, state, nodes))| name.ends_with("-online") && state == "RUNNING" && nodes == NODES[1]);
-        if let Some((id, (name, _, _))) = on_two {
-            let seed: u32 = name.rsplit("seed").next().and_then(|s| s.strip_suffix("-online")).unwrap().parse().unwrap();
-            // Mid-study: its Active trained on a third of its budget, stored by its server.
-            if trained_env_steps(&exp(seed)) >= 200 {
-                break (id.clone(), seed);
-            }
-        }
-        assert!(t0.elapsed() < Duration::from_secs(600), "an online job trains on {}: {q:?}\n{}", NODES[1], cluster.logs());
-        std::thread::sleep(Duration::from_millis(500));
-    };
-    let q = cluster.queue();
-    assert!(
-        q.values().any(|(name, state, nodes)| name.ends_with("-online") && state == "RUNNING" && nodes == NODES[0]),
-        "the other online job runs on {}: {q:?}",
-        NODES[0]
-    );
+    let (victim, victim_seed) = wait_until_mid_study(&cluster, &exp, &mut ran_on);
 
     // 2. Node 2 crashes mid-study: its job is requeued, not lost and not done.
     cluster.crash_node(NODES[1]);
@@ -483,7 +564,7 @@ fn a_study_runs_on_two_slurm_nodes_and_survives_one_crashing_mid_study() {
     let out = std::thread::scope(|s| {
         let second = s.spawn(|| cluster.tandem(&["run", "--backend", "slurm"], &file).finish(Duration::from_secs(1500)));
         while !second.is_finished() {
-            note(&cluster.queue());
+            note_running(&mut ran_on, &cluster.queue());
             std::thread::sleep(Duration::from_millis(500));
         }
         second.join().unwrap()
@@ -509,58 +590,7 @@ fn a_study_runs_on_two_slurm_nodes_and_survives_one_crashing_mid_study() {
     let watched = watched.lock().unwrap();
     let mut namespaces = BTreeSet::new();
     for seed in [0, 1] {
-        let label = format!("toy/corridor/seed{seed}");
-        let of =
-            |phase: &str| jobs.iter().find(|j| j["experiment"] == label.as_str() && j["phase"] == phase).unwrap_or_else(|| panic!("{label} {phase}: {jobs:?}"));
-        let (online, offline) = (of("online"), of("offline"));
-        assert_eq!(offline["after"], online["id"], "{label}: the offline job runs afterok the online one");
-        let (on_id, off_id) = (online["id"].as_str().unwrap(), offline["id"].as_str().unwrap());
-        let (on, off) = (cluster.job(on_id), cluster.job(off_id));
-        assert_eq!((on["JobState"].as_str(), off["JobState"].as_str()), ("COMPLETED", "COMPLETED"), "{on:?} {off:?}");
-        assert!(off["StartTime"] >= on["EndTime"], "{label}: offline started {} before the online job ended {}", off["StartTime"], on["EndTime"]);
-        let e = exp(seed);
-        for learner in ["active", "passive"] {
-            assert!(e.join(learner).join("finished").exists(), "{label}: {learner} finished: {log2}");
-        }
-        let summary = |l: &str| read_json(&e.join(l).join("summary.json"));
-        assert_eq!(summary("passive")["updates"], summary("active")["updates"], "{label}: the Passive matched its Active's updates");
-        // The dataset as a local run's audit reads it: every step the Active took, stored once.
-        let audit = Command::new(bin("buffer-server")).args(["summary", "--dataset", "active", "--run-dir"]).arg(&e).output().unwrap();
-        assert!(audit.status.success(), "{label}: {}", String::from_utf8_lossy(&audit.stderr));
-        let audit: serde_json::Value = serde_json::from_slice(&audit.stdout).unwrap();
-        assert_eq!(
-            (audit["gaps"].as_u64(), audit["duplicates"].as_u64(), audit["sources"].clone()),
-            (Some(0), Some(0), serde_json::json!(["a0"])),
-            "{label}: {audit}"
-        );
-        let (stored, counted) = (audit["steps"].as_u64().unwrap(), summary("active")["env_steps"].as_u64().unwrap());
-        if seed == victim_seed {
-            // Resumed from its last checkpoint (or from 0 without one), the Active counts its env
-            // steps from there, as after a local kill -9; the steps its actor took after it stay
-            // stored. Nothing it counted is missing.
-            assert!(stored >= counted, "{label}: every step the crashed-and-resumed Active counted is stored: {audit}\n{log2}");
-        } else {
-            assert_eq!(stored, counted, "{label}: {audit}");
-        }
-
-        // Every process of its jobs lived on its job's node, and its shared memory with it.
-        let ns = read_json(&e.join("supervisor.json"))["namespace"].as_str().unwrap().to_owned();
-        namespaces.insert(ns.clone());
-        let mut nodes_of_jobs = BTreeSet::new();
-        for (id, want) in [(on_id, &["tandem", "buffer-server", "actor", "learner"][..]), (off_id, &["tandem", "buffer-server", "learner"][..])] {
-            let procs: Vec<&Seen> = watched.procs.iter().filter(|s| s.job == id).collect();
-            let comms: BTreeSet<&str> = procs.iter().map(|s| s.comm.as_str()).collect();
-            assert!(want.iter().all(|c| comms.contains(c)), "{label}: job {id}'s processes {want:?} seen on its node: {procs:?}");
-            assert!(procs.iter().all(|s| s.on_its_node), "{label}: job {id}'s processes in its node's network and mount namespaces: {procs:?}");
-            let squeue_nodes = ran_on.get(id).cloned().unwrap_or_default();
-            assert!(procs.iter().all(|s| squeue_nodes.contains(&s.node)), "{label}: job {id} ran on {squeue_nodes:?}: {procs:?}");
-            nodes_of_jobs.extend(squeue_nodes);
-        }
-        let shm_nodes: BTreeSet<&String> = watched.shm.iter().filter(|(_, n)| *n == ns).map(|(node, _)| node).collect();
-        assert!(
-            !shm_nodes.is_empty() && shm_nodes.iter().all(|n| nodes_of_jobs.contains(*n)),
-            "{label}: {ns}'s shared memory only on its jobs' nodes {nodes_of_jobs:?}: {shm_nodes:?}"
-        );
+        namespaces.insert(check_experiment(&cluster, &jobs, &watched, &ran_on, &exp(seed), seed, seed == victim_seed, &log2));
     }
     assert_eq!(namespaces.len(), 2, "an iceoryx2 namespace per experiment: {namespaces:?}");
     assert!(ran_on[&victim].contains(NODES[1]), "the crashed job ran on {} first: {ran_on:?}", NODES[1]);
@@ -573,17 +603,6 @@ fn a_study_runs_on_two_slurm_nodes_and_survives_one_crashing_mid_study() {
     }
 
     drop(watched);
-    // A final status: all done; run again: nothing submitted, everything skipped.
-    let rows = status_rows(&cluster, &file);
-    assert_eq!(rows.len(), 4, "{rows:?}");
-    for r in &rows {
-        assert_eq!(r["state"], "done", "{r}");
-        assert!(r["slurm_job"].as_str().is_some_and(|s| s.ends_with(" COMPLETED")), "{r}");
-    }
-    let again = cluster.tandem(&["run", "--backend", "slurm"], &file).finish(Duration::from_secs(120));
-    let log3 = String::from_utf8_lossy(&again.stderr);
-    assert_eq!(again.status.code(), Some(0), "{log3}");
-    assert_eq!(log3.matches("finished before; skipped").count(), 2, "{log3}");
-    assert!(!log3.contains("submitted"), "{log3}");
+    all_done_and_a_rerun_skips_everything(&cluster, &file);
     drop(cluster);
 }
