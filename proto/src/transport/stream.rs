@@ -242,6 +242,11 @@ impl StreamWriter {
         self.auto_accept = false;
     }
 
+    /// The largest payload a frame may carry without growing the writer's memory.
+    pub fn max_payload(&self) -> usize {
+        self.opts.max_payload
+    }
+
     /// The `stream_seq` the next frame will get.
     pub fn next_stream_seq(&self) -> u64 {
         self.next_stream_seq

@@ -1,0 +1,225 @@
+//! `bridge listen`, the home half: on the host of the buffer-server and the learners, it stands in
+//! for each remote actor. For actor `X` of a linked host it opens a process `actor-X` in the
+//! experiment's shared memory, with X's step stream (the buffer-server and X's lease holders read
+//! it as if X were here), a control client to the buffer-server (X's requests go through it, as
+//! sent) and readers of the action streams of X's lease holders (their actions for X's leases go
+//! down the link).
+//!
+//! A host is linked from its accepted hello until it is silent for the link timeout, a frame of it
+//! goes missing, or it says hello again: then its stand-ins close, and the buffer-server ends their
+//! leases once they stop polling (`buffer.lease_timeout_ms`). Nothing acknowledged is lost: a step
+//! is acknowledged by the buffer-server only once stored, and the remote actor keeps every step
+//! until then, to publish again when it registers anew.
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use proto::config::Config;
+use proto::control::{self, ErrorCode, ErrorReply, Reply, Request};
+use proto::names::{services, Namespace};
+use proto::transport::{ControlClient, PendingReader, Stop, StreamOptions, StreamWriter, Transport, TransportError};
+use proto::wire::{self, ActionView, PayloadKind};
+use serde::{Deserialize, Serialize};
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::query::{Query, Queryable};
+use zenoh::sample::Sample;
+use zenoh::Wait;
+
+use crate::incoming::Incoming;
+use crate::protocol::{self, Beat, FrameEnvelope, Hello, Keys, Welcome, BEAT_EVERY};
+use crate::BridgeError;
+
+/// How long a forwarded control request may take at the buffer-server.
+const SERVER_CALL_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The home half's answer to a forwarded control request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ControlAnswer {
+    /// The reply bytes for the actor (the buffer-server's, or the bridge's refusal in its form).
+    Reply(Vec<u8>),
+    /// No buffer-server is running here: the remote half lets its actors see that.
+    NoServer(String),
+    /// The request came on a link this half does not know (say hello again).
+    NotLinked,
+}
+
+/// What the home half counted, printed as JSON when it stops.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct HomeSummary {
+    pub links: u64,
+    pub refused_hellos: u64,
+    pub steps_forwarded: u64,
+    pub actions_forwarded: u64,
+    pub control_calls: u64,
+    pub dropped_frames: u64,
+    pub links_lost: u64,
+}
+
+pub struct HomeOptions {
+    pub listen: String,
+    pub allow_any_address: bool,
+    pub key: Option<String>,
+    pub link_timeout: Duration,
+}
+
+/// A remote actor's stand-in.
+struct Proxy {
+    transport: Transport,
+    writer: StreamWriter,
+    client: ControlClient,
+    /// The actor's live leases (from its polls): lease id → holder.
+    leases: HashMap<u64, String>,
+    /// The holders' action streams, by learner.
+    actions: HashMap<String, Incoming>,
+}
+
+/// One linked remote host.
+struct Host {
+    name: String,
+    epoch: u64,
+    last_beat: Instant,
+    expected_up: u64,
+    sent_down: u64,
+    down: Publisher<'static>,
+    proxies: HashMap<String, Proxy>,
+}
+
+pub struct Home {
+    ns: Namespace,
+    session: zenoh::Session,
+    hello: Queryable<FifoChannelHandler<Query>>,
+    control: Queryable<FifoChannelHandler<Query>>,
+    up: Subscriber<FifoChannelHandler<Sample>>,
+    beats: Subscriber<FifoChannelHandler<Sample>>,
+    hosts: HashMap<String, Host>,
+    link_timeout: Duration,
+    next_beat: Instant,
+    scratch: Vec<u8>,
+    pub summary: HomeSummary,
+    /// This process in the experiment's shared memory (`bridge-home`): it takes SIGINT/SIGTERM.
+    own: Transport,
+}
+
+fn zenoh_error(what: &str, e: impl std::fmt::Display) -> BridgeError {
+    BridgeError::Zenoh(format!("{what}: {e}"))
+}
+
+impl Home {
+    pub fn open(config: &Config, opts: &HomeOptions, stop: Stop) -> Result<Self, BridgeError> {
+        let ns = config.experiment.namespace();
+        let own = Transport::open(&ns, "bridge-home")?.stopped_by(stop);
+        let key_dir = std::env::temp_dir().join(format!("tandem-bridge-{}-{}", ns.as_str(), std::process::id()));
+        std::fs::create_dir_all(&key_dir).map_err(|e| BridgeError::Zenoh(format!("cannot make {}: {e}", key_dir.display())))?;
+        let session = crate::session::open_home(&opts.listen, opts.allow_any_address, opts.key.as_deref(), &key_dir, opts.link_timeout)?;
+        let _ = std::fs::remove_dir_all(&key_dir);
+        let any = Keys::any_host(&ns);
+        let hello = session.declare_queryable(any.key("hello")).wait().map_err(|e| zenoh_error("hello queryable", e))?;
+        let control = session.declare_queryable(any.key("control")).wait().map_err(|e| zenoh_error("control queryable", e))?;
+        let up = session.declare_subscriber(any.key("up")).wait().map_err(|e| zenoh_error("step subscriber", e))?;
+        let beats = session.declare_subscriber(any.key("beat-b")).wait().map_err(|e| zenoh_error("beat subscriber", e))?;
+        if opts.key.is_none() {
+            tracing::warn!(listen = %opts.listen, "no --key-file: any host that reaches this address can link; pass --key-file to require the shared key");
+        }
+        tracing::info!(listen = %opts.listen, namespace = %ns, "bridge listening");
+        Ok(Self {
+            ns,
+            session,
+            hello,
+            control,
+            up,
+            beats,
+            hosts: HashMap::new(),
+            link_timeout: opts.link_timeout,
+            next_beat: Instant::now(),
+            scratch: Vec::new(),
+            summary: HomeSummary::default(),
+            own,
+        })
+    }
+
+    /// Serves until `stop`, SIGINT or SIGTERM.
+    pub fn run(&mut self) -> Result<(), BridgeError> {
+        while !self.own.termination_requested() {
+            self.turn()?;
+        }
+        Ok(())
+    }
+
+    /// One turn: hellos, control, frames up, actions down, beats, silent hosts.
+    pub fn turn(&mut self) -> Result<(), BridgeError> {
+        if let Ok(Some(sample)) = self.up.recv_timeout(Duration::from_micros(500)) {
+            self.step_up(&sample);
+            while let Ok(Some(sample)) = self.up.try_recv() {
+                self.step_up(&sample);
+            }
+            for host in self.hosts.values_mut() {
+                for p in host.proxies.values_mut() {
+                    p.writer.flush(&p.transport);
+                }
+            }
+        }
+        while let Ok(Some(q)) = self.hello.try_recv() {
+            self.answer_hello(&q);
+        }
+        while let Ok(Some(q)) = self.control.try_recv() {
+            self.answer_control(&q);
+        }
+        self.actions_down();
+        self.beat();
+        Ok(())
+    }
+
+    fn answer_hello(&mut self, q: &Query) {
+        let key = q.key_expr().as_str().to_owned();
+        let host_in_key = Keys::host_of(&key).unwrap_or("").to_owned();
+        let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let answer = match protocol::decode::<Hello>(&bytes, "hello") {
+            Err(e) => Welcome::Refused(e),
+            Ok(hello) => match hello.refusal(&self.ns, &host_in_key) {
+                Some(why) => Welcome::Refused(why),
+                None => match self.link(&hello) {
+                    Ok(()) => Welcome::Accepted { epoch: hello.epoch },
+                    Err(e) => Welcome::Refused(e.to_string()),
+                },
+            },
+        };
+        if let Welcome::Refused(why) = &answer {
+            self.summary.refused_hellos += 1;
+            tracing::warn!(host = %host_in_key, reason = %why, "refused a bridge peer");
+        }
+        if let Err(e) = q.reply(key, protocol::encode(&answer)).wait() {
+            tracing::warn!(host = %host_in_key, error = %e, "could not answer a hello");
+        }
+    }
+
+    fn link(&mut self, hello: &Hello) -> Result<(), BridgeError> {
+        if let Some(old) = self.hosts.remove(&hello.host) {
+            tracing::warn!(host = %old.name, "host said hello again: its earlier link and stand-ins are closed");
+        }
+        let keys = Keys::new(&self.ns, &hello.host);
+        let down = self
+            .session
+            .declare_publisher(keys.key("down"))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| zenoh_error("action publisher", e))?;
+        self.hosts.insert(
+            hello.host.clone(),
+            Host { name: hello.host.clone(), epoch: hello.epoch, last_beat: Instant::now(), expected_up: 0, sent_down: 0, down, proxies: HashMap::new() },
+        );
+        self.summary.links += 1;
+        tracing::info!(host = %hello.host, epoch = hello.epoch, "host linked");
+        Ok(())
+    }
+
+    /// Closes a host's link and its stand-ins.
+    fn unlink(&mut self, host: &str, why: &str) {
+        if self.hosts.remove(host).is_some() {
+            self.summary.links_lost += 1;
+            tracing::warn!(host, reason = why, "link lost: the host's stand-ins are closed; it links again with a new hello");
+        }
+    }
+}
+
+mod control_calls;
+mod frames;

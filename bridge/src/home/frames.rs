@@ -1,0 +1,135 @@
+//! Frames across the link: remote steps into their stand-ins' streams, lease holders' actions down
+//! to the remote host, and the beats that keep a link (or end it).
+use super::*;
+
+impl Home {
+    /// A remote step frame: into its actor's stand-in stream, in order, or the link is re-made.
+    pub(super) fn step_up(&mut self, sample: &Sample) {
+        let key = sample.key_expr().as_str();
+        let host = Keys::host_of(key).unwrap_or("").to_owned();
+        let bytes = sample.payload().to_bytes();
+        let frame = match FrameEnvelope::decode(&bytes) {
+            Ok(f) => f,
+            Err(why) => {
+                self.summary.dropped_frames += 1;
+                tracing::warn!(host, reason = %why, "dropped a frame from the remote host");
+                return;
+            }
+        };
+        let Some(h) = self.hosts.get_mut(&host) else {
+            self.summary.dropped_frames += 1;
+            tracing::debug!(host, "dropped a frame of a host that is not linked");
+            return;
+        };
+        if frame.epoch != h.epoch {
+            self.summary.dropped_frames += 1;
+            return;
+        }
+        if frame.n != h.expected_up {
+            let why = format!("frame {} came where {} was due: frames were lost in the link", frame.n, h.expected_up);
+            self.unlink(&host, &why);
+            return;
+        }
+        h.expected_up += 1;
+        let kind = frame.header.validate(frame.payload.len());
+        let Some(proxy) = h.proxies.get_mut(frame.actor) else {
+            self.summary.dropped_frames += 1;
+            tracing::warn!(host, actor = frame.actor, "dropped a frame of an actor that has not registered through this host");
+            return;
+        };
+        if !matches!(kind, Ok(PayloadKind::Step)) {
+            self.summary.dropped_frames += 1;
+            tracing::warn!(host, actor = frame.actor, ?kind, "dropped a frame that is not a step");
+            return;
+        }
+        match proxy.writer.publish(&proxy.transport, PayloadKind::Step, frame.header.seq, frame.payload) {
+            Ok(_) => self.summary.steps_forwarded += 1,
+            Err(e) => tracing::warn!(host, actor = frame.actor, error = %e, "could not publish a remote step here"),
+        }
+    }
+
+    /// Lease holders' actions for remote actors: down their host's link.
+    pub(super) fn actions_down(&mut self) {
+        for h in self.hosts.values_mut() {
+            for (actor, p) in h.proxies.iter_mut() {
+                if let Err(e) = p.writer.accept_readers(&p.transport) {
+                    tracing::warn!(actor, error = %e, "stand-in could not accept a reader");
+                }
+                let mut broken = Vec::new();
+                for (learner, stream) in p.actions.iter_mut() {
+                    if let Err(e) = forward_actions(stream, &p.transport, &p.leases, h.epoch, &mut h.sent_down, &h.down, actor, learner, &mut self.scratch) {
+                        tracing::warn!(actor, learner, error = %e, "lost the lease holder's action stream");
+                        broken.push(learner.clone());
+                    }
+                    self.summary.actions_forwarded = self.summary.actions_forwarded.max(h.sent_down);
+                }
+                for l in broken {
+                    p.actions.remove(&l);
+                }
+            }
+        }
+    }
+
+    /// Beats to linked hosts (and an epoch of 0 to hosts that beat unlinked); silent hosts unlinked.
+    pub(super) fn beat(&mut self) {
+        while let Ok(Some(sample)) = self.beats.try_recv() {
+            let host = Keys::host_of(sample.key_expr().as_str()).unwrap_or("").to_owned();
+            let Ok(beat) = protocol::decode::<Beat>(&sample.payload().to_bytes(), "beat") else { continue };
+            match self.hosts.get_mut(&host) {
+                Some(h) if h.epoch == beat.epoch => h.last_beat = Instant::now(),
+                _ => self.put_beat(&host, 0),
+            }
+        }
+        let now = Instant::now();
+        let silent: Vec<String> = self.hosts.values().filter(|h| now.duration_since(h.last_beat) > self.link_timeout).map(|h| h.name.clone()).collect();
+        for host in silent {
+            let why = format!("no beat for {:?}", self.link_timeout);
+            self.unlink(&host, &why);
+        }
+        if now >= self.next_beat {
+            self.next_beat = now + BEAT_EVERY;
+            let linked: Vec<(String, u64)> = self.hosts.values().map(|h| (h.name.clone(), h.epoch)).collect();
+            for (host, epoch) in linked {
+                self.put_beat(&host, epoch);
+            }
+        }
+    }
+
+    fn put_beat(&self, host: &str, epoch: u64) {
+        let key = Keys::new(&self.ns, host).key("beat-a");
+        let sent = self.hosts.get(host).map_or(0, |h| h.sent_down);
+        if let Err(e) = self.session.put(key, protocol::encode(&Beat { epoch, sent })).wait() {
+            tracing::debug!(host, error = %e, "could not send a beat");
+        }
+    }
+}
+
+/// Forwards the waiting actions of one holder's stream that belong to the actor's leases.
+#[allow(clippy::too_many_arguments)]
+fn forward_actions(
+    stream: &mut Incoming,
+    transport: &Transport,
+    leases: &HashMap<u64, String>,
+    epoch: u64,
+    sent: &mut u64,
+    down: &Publisher<'static>,
+    actor: &str,
+    learner: &str,
+    scratch: &mut Vec<u8>,
+) -> Result<(), BridgeError> {
+    if !stream.advance(transport)? {
+        return Ok(());
+    }
+    while let Some(frame) = stream.try_recv()? {
+        let Ok(action) = ActionView::decode(frame.payload()) else { continue };
+        if !leases.contains_key(&action.meta.lease_id) {
+            continue;
+        }
+        let envelope = FrameEnvelope { epoch, n: *sent, actor, learner, header: *frame.header(), payload: frame.payload() };
+        scratch.clear();
+        envelope.encode_into(scratch);
+        down.put(scratch.as_slice()).wait().map_err(|e| zenoh_error("sending an action down", e))?;
+        *sent += 1;
+    }
+    Ok(())
+}

@@ -1,0 +1,257 @@
+//! What the two halves of a bridge say to each other over Zenoh: the key expressions, the hello,
+//! the beats and the frame envelope.
+//!
+//! Every key lies under `tandem/<namespace>/bridge/<host>/`, where `<host>` names the remote half
+//! (its `--host`):
+//!
+//! | key      | from → to | what                                                              |
+//! |----------|-----------|-------------------------------------------------------------------|
+//! | `hello`  | B → A     | query: [`Hello`], answered by a [`Welcome`] or a refusal          |
+//! | `control`| B → A     | query: an actor's control request (proto's msgpack, as sent)      |
+//! | `up`     | B → A     | an actor's step frame, in a [`FrameEnvelope`]                     |
+//! | `down`   | A → B     | a learner's action frame for one actor, in a [`FrameEnvelope`]    |
+//! | `beat-b` | B → A     | [`Beat`] every [`BEAT_EVERY`]: B is there, and its link epoch     |
+//! | `beat-a` | A → B     | [`Beat`]: A is there, and the epoch it accepts from B (0: none)   |
+//!
+//! A frame crosses as proto's 40-byte [`FrameHeader`] and its payload, unchanged (encoded once, by
+//! the actor or the learner), behind an envelope that names the actor (and, for actions, the
+//! learner) and numbers the frames of one direction of one link epoch. A number that skips is a
+//! lost frame (Zenoh drops what is in flight when a link breaks): the link is then re-made, and the
+//! actors recover as from a restarted buffer-server (see the crate docs).
+use std::time::Duration;
+
+use proto::names::Namespace;
+use proto::wire::{FrameHeader, FRAME_HEADER_BYTES};
+use serde::{Deserialize, Serialize};
+
+/// Version of this protocol; a peer of another version is refused at its hello.
+pub const BRIDGE_VERSION: u16 = 1;
+/// How often each half says it is there.
+pub const BEAT_EVERY: Duration = Duration::from_millis(250);
+/// Default time without a beat after which a half takes the link for lost.
+pub const DEFAULT_LINK_TIMEOUT: Duration = Duration::from_secs(3);
+/// First bytes of a [`FrameEnvelope`].
+const MAGIC: u32 = u32::from_le_bytes(*b"TDMB");
+
+/// The keys of one remote host's link.
+#[derive(Debug, Clone)]
+pub struct Keys {
+    prefix: String,
+}
+
+impl Keys {
+    pub fn new(namespace: &Namespace, host: &str) -> Self {
+        Self { prefix: format!("tandem/{}/bridge/{host}", namespace.as_str()) }
+    }
+
+    /// The same key of every host (`*` in the host's place), for the home half.
+    pub fn any_host(namespace: &Namespace) -> Self {
+        Self::new(namespace, "*")
+    }
+
+    pub fn key(&self, what: &str) -> String {
+        format!("{}/{what}", self.prefix)
+    }
+
+    /// The host named by a key under some host's prefix (`tandem/<ns>/bridge/<host>/<what>`).
+    pub fn host_of(key: &str) -> Option<&str> {
+        key.split('/').nth(3)
+    }
+}
+
+/// The remote half introduces itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Hello {
+    pub bridge_version: u16,
+    /// proto's frame layout and control versions of the remote half.
+    pub layout_version: u16,
+    pub control_version: u16,
+    pub namespace: String,
+    pub host: String,
+    /// Random per link: frames and beats of an earlier link are told apart by it.
+    pub epoch: u64,
+}
+
+impl Hello {
+    pub fn new(namespace: &Namespace, host: &str, epoch: u64) -> Self {
+        Self {
+            bridge_version: BRIDGE_VERSION,
+            layout_version: proto::wire::LAYOUT_VERSION,
+            control_version: proto::control::CONTROL_VERSION,
+            namespace: namespace.to_string(),
+            host: host.to_owned(),
+            epoch,
+        }
+    }
+
+    /// Why the home half of `namespace` refuses this hello, if it does.
+    pub fn refusal(&self, namespace: &Namespace, host_in_key: &str) -> Option<String> {
+        let ours = Hello::new(namespace, host_in_key, self.epoch);
+        if self.bridge_version != ours.bridge_version || self.layout_version != ours.layout_version || self.control_version != ours.control_version {
+            return Some(format!(
+                "versions differ: the remote half speaks bridge {} / frame layout {} / control {}, this one {} / {} / {}: run the same tandem build on both hosts",
+                self.bridge_version, self.layout_version, self.control_version, ours.bridge_version, ours.layout_version, ours.control_version
+            ));
+        }
+        if self.namespace != ours.namespace {
+            return Some(format!(
+                "the remote half serves namespace {:?}, this bridge {:?}: give both the same experiment config",
+                self.namespace, ours.namespace
+            ));
+        }
+        if self.host != host_in_key || !proto::names::valid_name(&self.host) {
+            return Some(format!("host name {:?} does not match its key's {host_in_key:?} (or breaks the name rule)", self.host));
+        }
+        None
+    }
+}
+
+/// The home half's answer to a [`Hello`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Welcome {
+    Accepted { epoch: u64 },
+    Refused(String),
+}
+
+/// A half is there. `epoch`: for B, its link epoch; for A, the epoch it accepts from this host
+/// (0 when it knows none: B must say hello again).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Beat {
+    pub epoch: u64,
+    /// Frames sent in this epoch so far (diagnostics).
+    pub sent: u64,
+}
+
+pub fn encode<T: Serialize>(value: &T) -> Vec<u8> {
+    rmp_serde::to_vec_named(value).expect("bridge messages serialise")
+}
+
+pub fn decode<'a, T: Deserialize<'a>>(bytes: &'a [u8], what: &str) -> Result<T, String> {
+    rmp_serde::from_slice(bytes).map_err(|e| format!("malformed {what}: {e}"))
+}
+
+/// One frame across the link: whose it is, its place in the link's order, and the frame itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameEnvelope<'a> {
+    pub epoch: u64,
+    /// Position among the frames of this direction and epoch, from 0.
+    pub n: u64,
+    pub actor: &'a str,
+    /// The learner whose action this is (empty for steps).
+    pub learner: &'a str,
+    pub header: FrameHeader,
+    pub payload: &'a [u8],
+}
+
+/// Fixed part of an envelope: magic, version, two reserved bytes, epoch, n.
+const FIXED: usize = 4 + 2 + 2 + 8 + 8;
+
+impl<'a> FrameEnvelope<'a> {
+    /// Encoded size.
+    pub fn len(&self) -> usize {
+        FIXED + 2 + self.actor.len() + self.learner.len() + FRAME_HEADER_BYTES + self.payload.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// Appends the encoding to `out` (the one copy of the payload on this side).
+    pub fn encode_into(&self, out: &mut Vec<u8>) {
+        out.reserve(self.len());
+        out.extend_from_slice(&MAGIC.to_le_bytes());
+        out.extend_from_slice(&BRIDGE_VERSION.to_le_bytes());
+        out.extend_from_slice(&[0, 0]);
+        out.extend_from_slice(&self.epoch.to_le_bytes());
+        out.extend_from_slice(&self.n.to_le_bytes());
+        for name in [self.actor, self.learner] {
+            out.push(name.len() as u8);
+            out.extend_from_slice(name.as_bytes());
+        }
+        out.extend_from_slice(&self.header.to_bytes());
+        out.extend_from_slice(self.payload);
+    }
+
+    /// Reads an envelope; the error says what is wrong with it.
+    pub fn decode(bytes: &'a [u8]) -> Result<Self, String> {
+        let short = || format!("truncated bridge frame ({} bytes)", bytes.len());
+        if bytes.len() < FIXED + 2 {
+            return Err(short());
+        }
+        let u64_at = |i: usize| u64::from_le_bytes(bytes[i..i + 8].try_into().expect("8 bytes"));
+        if u32::from_le_bytes(bytes[0..4].try_into().expect("4 bytes")) != MAGIC {
+            return Err("not a bridge frame (bad magic)".into());
+        }
+        let version = u16::from_le_bytes([bytes[4], bytes[5]]);
+        if version != BRIDGE_VERSION {
+            return Err(format!("bridge frame of version {version}, this bridge speaks {BRIDGE_VERSION}"));
+        }
+        let (epoch, n) = (u64_at(8), u64_at(16));
+        let mut at = FIXED;
+        let name = |at: &mut usize| -> Result<&'a str, String> {
+            let len = *bytes.get(*at).ok_or_else(short)? as usize;
+            let raw = bytes.get(*at + 1..*at + 1 + len).ok_or_else(short)?;
+            *at += 1 + len;
+            std::str::from_utf8(raw).map_err(|_| "a name in a bridge frame is not UTF-8".to_owned())
+        };
+        let actor = name(&mut at)?;
+        let learner = name(&mut at)?;
+        let header_bytes = bytes.get(at..at + FRAME_HEADER_BYTES).ok_or_else(short)?;
+        let header = FrameHeader::from_bytes(header_bytes).map_err(|e| format!("bad frame header: {e}"))?;
+        let payload = &bytes[at + FRAME_HEADER_BYTES..];
+        header.validate(payload.len()).map_err(|e| format!("bad frame header: {e}"))?;
+        let payload = &payload[..header.payload_len as usize];
+        Ok(Self { epoch, n, actor, learner, header, payload })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::wire::PayloadKind;
+
+    fn envelope<'a>(payload: &'a [u8], actor: &'a str) -> FrameEnvelope<'a> {
+        let mut header = FrameHeader::new(PayloadKind::Step, payload.len() as u32);
+        header.seq = 41;
+        header.stream_seq = 7;
+        FrameEnvelope { epoch: 9, n: 3, actor, learner: "", header, payload }
+    }
+
+    #[test]
+    fn an_envelope_reads_back_as_written_and_every_truncation_is_refused() {
+        let payload: Vec<u8> = (0..=255).collect();
+        let e = envelope(&payload, "a0");
+        let mut bytes = Vec::new();
+        e.encode_into(&mut bytes);
+        assert_eq!(bytes.len(), e.len());
+        assert_eq!(FrameEnvelope::decode(&bytes).unwrap(), e);
+        for cut in 0..bytes.len() {
+            assert!(FrameEnvelope::decode(&bytes[..cut]).is_err(), "a frame cut at {cut} bytes was read");
+        }
+        let mut bad = bytes.clone();
+        bad[0] ^= 1;
+        assert!(FrameEnvelope::decode(&bad).unwrap_err().contains("magic"));
+        let mut other = bytes.clone();
+        other[4] = 99;
+        assert!(FrameEnvelope::decode(&other).unwrap_err().contains("version 99"));
+    }
+
+    #[test]
+    fn hellos_of_another_version_namespace_or_host_are_refused_with_the_reason() {
+        let ns = Namespace::new("exp").unwrap();
+        let good = Hello::new(&ns, "hostb", 5);
+        assert_eq!(good.refusal(&ns, "hostb"), None);
+        let old = Hello { bridge_version: 0, ..good.clone() };
+        assert!(old.refusal(&ns, "hostb").unwrap().contains("versions differ"));
+        let other = Hello::new(&Namespace::new("other").unwrap(), "hostb", 5);
+        assert!(other.refusal(&ns, "hostb").unwrap().contains("namespace \"other\""));
+        assert!(good.refusal(&ns, "hostc").unwrap().contains("does not match"));
+    }
+
+    #[test]
+    fn the_host_is_read_from_a_key() {
+        let keys = Keys::new(&Namespace::new("exp").unwrap(), "hostb");
+        assert_eq!(Keys::host_of(&keys.key("up")), Some("hostb"));
+        assert_eq!(keys.key("up"), "tandem/exp/bridge/hostb/up");
+    }
+}
