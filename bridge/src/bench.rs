@@ -26,6 +26,12 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
     },
+    /// A sink in the buffer-server's place that reads steps and stores nothing: with it at the
+    /// far end, `bench actor` through the bridge measures the bridge alone. Runs until SIGINT.
+    Sink {
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
     /// Receive raw Zenoh payloads on `--listen` until the sender's end mark; print the rate.
     RawReceive {
         #[arg(long)]
@@ -45,6 +51,7 @@ pub enum BenchCommand {
 pub fn run(what: BenchCommand) -> anyhow::Result<()> {
     let report = match what {
         BenchCommand::Actor { config, obs, seconds } => actor(&config.load()?, &obs, Duration::from_secs_f64(seconds))?,
+        BenchCommand::Sink { config } => sink(&config.load()?)?,
         BenchCommand::RawReceive { listen } => raw_receive(&listen)?,
         BenchCommand::RawSend { connect, bytes, seconds } => raw_send(&connect, bytes, Duration::from_secs_f64(seconds))?,
     };
@@ -129,6 +136,56 @@ fn actor(config: &proto::config::Config, obs: &str, duration: Duration) -> anyho
         "bench": "actor", "obs": obs, "payload_bytes": payload.len(), "steps": steps, "seconds": seconds,
         "steps_per_s": steps as f64 / seconds, "bytes_per_s": (steps * payload.len() as u64) as f64 / seconds,
     }))
+}
+
+/// `bench sink`: answers `RegisterActor` and `UnregisterActor` (once it has read every step
+/// published), reads each registered actor's step stream, counts and drops.
+fn sink(config: &proto::config::Config) -> anyhow::Result<serde_json::Value> {
+    use proto::transport::{ControlServer, PendingReader, Polled, StreamReader};
+    let ns = config.experiment.namespace();
+    let t = Transport::open(&ns, services::BUFFER_SERVER_PROCESS)?;
+    let control = ControlServer::create(&t, &ns.service(services::BUFFER_CONTROL))?;
+    let (mut reader, mut pending): (Option<StreamReader>, Option<PendingReader>) = (None, None);
+    let mut counts: Vec<u64> = Vec::new();
+    let mut waiting: Option<(proto::transport::ControlCall, u64, Vec<u64>)> = None;
+    let mut steps = 0u64;
+    while !t.termination_requested() {
+        t.wait(Duration::from_millis(1))?;
+        if let Some(p) = pending.take() {
+            match p.poll(&t)? {
+                Polled::Ready(r) => reader = Some(r),
+                Polled::Pending(p) => pending = Some(p),
+            }
+        }
+        if let Some(r) = reader.as_mut() {
+            while let Some(frame) = r.try_recv()? {
+                let slot = wire::StepView::decode(frame.payload())?.meta.slot as usize;
+                counts[slot] = counts[slot].max(frame.header().seq + 1);
+                steps += 1;
+            }
+        }
+        if waiting.as_ref().is_some_and(|(_, _, published)| &counts == published) {
+            let (call, id, _) = waiting.take().expect("checked");
+            call.reply(&t, &control::encode(id, &Reply::Unregistered { actor: "bench".into(), acknowledged: counts.clone() }))?;
+            reader = None;
+        }
+        while let Some(call) = control.try_recv()? {
+            let envelope = control::decode::<Request>(call.body().unwrap_or_default())?;
+            match envelope.body {
+                Request::RegisterActor(reg) => {
+                    counts = vec![0; reg.slots as usize];
+                    let service = ns.service(&services::actor_steps(&reg.actor));
+                    pending =
+                        Some(PendingReader::start(&t, &service, &services::actor_process(&reg.actor), &StreamOptions::default(), Duration::from_secs(30))?);
+                    let reply = Reply::Registered { actor: reg.actor, dataset: reg.dataset, next_seq: counts.clone() };
+                    call.reply(&t, &control::encode(envelope.id, &reply))?;
+                }
+                Request::UnregisterActor { published, .. } => waiting = Some((call, envelope.id, published)),
+                other => anyhow::bail!("bench sink: {other:?} is not a bench actor's request"),
+            }
+        }
+    }
+    Ok(json!({ "bench": "sink", "steps": steps }))
 }
 
 fn raw_session(endpoint: &str, listen: bool) -> anyhow::Result<zenoh::Session> {

@@ -29,6 +29,8 @@ use crate::incoming::Incoming;
 use crate::protocol::{self, Beat, FrameEnvelope, Hello, Keys, Welcome, BEAT_EVERY};
 use crate::BridgeError;
 
+/// Longest time a turn forwards frames before it looks at everything else.
+pub(crate) const TURN_BUDGET: Duration = Duration::from_millis(5);
 /// How long a forwarded control request may take at the buffer-server.
 const SERVER_CALL_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -73,6 +75,15 @@ struct Proxy {
     actions: HashMap<String, Incoming>,
 }
 
+/// A control request waiting for the frames sent before it.
+struct Deferred {
+    query: Query,
+    host: String,
+    /// Link epoch (8 bytes), frames sent before it (8 bytes), the request.
+    bytes: Vec<u8>,
+    after: u64,
+}
+
 /// One linked remote host.
 struct Host {
     name: String,
@@ -92,9 +103,9 @@ pub struct Home {
     up: Subscriber<FifoChannelHandler<Sample>>,
     beats: Subscriber<FifoChannelHandler<Sample>>,
     hosts: HashMap<String, Host>,
+    deferred: Vec<Deferred>,
     link_timeout: Duration,
     next_beat: Instant,
-    scratch: Vec<u8>,
     pub summary: HomeSummary,
     /// This process in the experiment's shared memory (`bridge-home`): it takes SIGINT/SIGTERM.
     own: Transport,
@@ -113,7 +124,8 @@ impl Home {
         let session = crate::session::open_home(&opts.listen, opts.allow_any_address, opts.key.as_deref(), &key_dir, opts.link_timeout)?;
         let _ = std::fs::remove_dir_all(&key_dir);
         let any = Keys::any_host(&ns);
-        let hello = session.declare_queryable(any.key("hello")).wait().map_err(|e| zenoh_error("hello queryable", e))?;
+        // Hellos of every namespace: one of another experiment is refused with the reason.
+        let hello = session.declare_queryable(Keys::any_namespace().key("hello")).wait().map_err(|e| zenoh_error("hello queryable", e))?;
         let control = session.declare_queryable(any.key("control")).wait().map_err(|e| zenoh_error("control queryable", e))?;
         let up = session.declare_subscriber(any.key("up")).wait().map_err(|e| zenoh_error("step subscriber", e))?;
         let beats = session.declare_subscriber(any.key("beat-b")).wait().map_err(|e| zenoh_error("beat subscriber", e))?;
@@ -129,9 +141,9 @@ impl Home {
             up,
             beats,
             hosts: HashMap::new(),
+            deferred: Vec::new(),
             link_timeout: opts.link_timeout,
             next_beat: Instant::now(),
-            scratch: Vec::new(),
             summary: HomeSummary::default(),
             own,
         })
@@ -149,7 +161,11 @@ impl Home {
     pub fn turn(&mut self) -> Result<(), BridgeError> {
         if let Ok(Some(sample)) = self.up.recv_timeout(Duration::from_micros(500)) {
             self.step_up(&sample);
-            while let Ok(Some(sample)) = self.up.try_recv() {
+            // A bounded share of the turn: hellos, control and beats must not wait behind a
+            // stream that never runs dry.
+            let until = Instant::now() + TURN_BUDGET;
+            while Instant::now() < until {
+                let Ok(Some(sample)) = self.up.try_recv() else { break };
                 self.step_up(&sample);
             }
             for host in self.hosts.values_mut() {
@@ -162,8 +178,9 @@ impl Home {
             self.answer_hello(&q);
         }
         while let Ok(Some(q)) = self.control.try_recv() {
-            self.answer_control(&q);
+            self.take_control(q);
         }
+        self.answer_deferred();
         self.actions_down();
         self.beat();
         Ok(())

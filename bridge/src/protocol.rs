@@ -49,6 +49,11 @@ impl Keys {
         Self::new(namespace, "*")
     }
 
+    /// The same key of every namespace and host, for the home half's hellos.
+    pub fn any_namespace() -> Self {
+        Self { prefix: "tandem/*/bridge/*".into() }
+    }
+
     pub fn key(&self, what: &str) -> String {
         format!("{}/{what}", self.prefix)
     }
@@ -130,6 +135,72 @@ pub fn decode<'a, T: Deserialize<'a>>(bytes: &'a [u8], what: &str) -> Result<T, 
     rmp_serde::from_slice(bytes).map_err(|e| format!("malformed {what}: {e}"))
 }
 
+/// Most bytes of frames sent in one Zenoh message (below Zenoh's 64 KiB batch, so a message of
+/// small frames is not split).
+pub const BATCH_BYTES: usize = 48 * 1024;
+
+/// Frames sent together: each a 4-byte length and its envelope. Many small steps then cost Zenoh
+/// one message, not one each.
+#[derive(Default)]
+pub struct Batch {
+    buf: Vec<u8>,
+}
+
+impl Batch {
+    pub fn push(&mut self, frame: &FrameEnvelope<'_>) {
+        if self.buf.is_empty() {
+            self.buf.reserve(BATCH_BYTES.max(frame.len() + 4));
+        }
+        self.buf.extend_from_slice(&(frame.len() as u32).to_le_bytes());
+        frame.encode_into(&mut self.buf);
+    }
+
+    /// Whether the batch should go now.
+    pub fn full(&self) -> bool {
+        self.buf.len() >= BATCH_BYTES
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.buf.is_empty()
+    }
+
+    /// The batch's bytes, handed over without a copy; the batch is empty after.
+    pub fn take(&mut self) -> Vec<u8> {
+        std::mem::take(&mut self.buf)
+    }
+}
+
+/// The frames of a batch, in order; a malformed one ends it (the error says why).
+pub fn frames(bytes: &[u8]) -> impl Iterator<Item = Result<FrameEnvelope<'_>, String>> {
+    let mut at = 0;
+    std::iter::from_fn(move || {
+        if at >= bytes.len() {
+            return None;
+        }
+        let Some(len) = bytes.get(at..at + 4).map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")) as usize) else {
+            at = bytes.len();
+            return Some(Err("truncated bridge batch".to_owned()));
+        };
+        let Some(frame) = bytes.get(at + 4..at + 4 + len) else {
+            at = bytes.len();
+            return Some(Err(format!("a bridge batch declares a {len}-byte frame past its end")));
+        };
+        at += 4 + len;
+        let decoded = FrameEnvelope::decode(frame);
+        if decoded.is_err() {
+            at = bytes.len();
+        }
+        Some(decoded)
+    })
+}
+
+/// Sends a beat ahead of the frames (a priority of its own, so a full data queue does not hold it
+/// back) and drops it rather than wait when the link is congested: the next one follows.
+pub fn beat(session: &zenoh::Session, key: String, beat: &Beat) -> zenoh::Result<()> {
+    use zenoh::Wait;
+    session.put(key, encode(beat)).priority(zenoh::qos::Priority::InteractiveHigh).congestion_control(zenoh::qos::CongestionControl::Drop).wait()
+}
+
 /// One frame across the link: whose it is, its place in the link's order, and the frame itself.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameEnvelope<'a> {
@@ -154,6 +225,13 @@ impl<'a> FrameEnvelope<'a> {
 
     pub fn is_empty(&self) -> bool {
         false
+    }
+
+    /// The encoding, in a buffer of its own (handed to Zenoh without another copy).
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.len());
+        self.encode_into(&mut out);
+        out
     }
 
     /// Appends the encoding to `out` (the one copy of the payload on this side).
@@ -234,6 +312,26 @@ mod tests {
         let mut other = bytes.clone();
         other[4] = 99;
         assert!(FrameEnvelope::decode(&other).unwrap_err().contains("version 99"));
+    }
+
+    #[test]
+    fn a_batch_reads_back_frame_by_frame_and_a_cut_one_ends_with_an_error() {
+        let payloads: Vec<Vec<u8>> = (0..5).map(|i| vec![i as u8; 10 + i]).collect();
+        let mut batch = Batch::default();
+        for (i, p) in payloads.iter().enumerate() {
+            batch.push(&FrameEnvelope { n: i as u64, ..envelope(p, "a0") });
+        }
+        let bytes = batch.take();
+        assert!(batch.is_empty());
+        let read: Vec<FrameEnvelope> = frames(&bytes).map(Result::unwrap).collect();
+        assert_eq!(
+            read.iter().map(|f| (f.n, f.payload.to_vec())).collect::<Vec<_>>(),
+            payloads.iter().cloned().enumerate().map(|(i, p)| (i as u64, p)).collect::<Vec<_>>()
+        );
+        let cut = &bytes[..bytes.len() - 3];
+        let results: Vec<_> = frames(cut).collect();
+        assert_eq!(results.len(), 5);
+        assert!(results[..4].iter().all(Result::is_ok) && results[4].is_err());
     }
 
     #[test]

@@ -87,7 +87,6 @@ struct Linked {
     steps: HashMap<String, Incoming>,
     holders: HashMap<String, Holder>,
     pending: Vec<Pending>,
-    scratch: Vec<u8>,
 }
 
 enum State {
@@ -209,7 +208,6 @@ impl Remote {
             steps: HashMap::new(),
             holders: HashMap::new(),
             pending: Vec::new(),
-            scratch: Vec::new(),
         })
     }
 }
@@ -231,7 +229,13 @@ impl Linked {
         while let Some(call) = self.control.try_recv().map_err(|e| e.to_string())? {
             let Some(body) = call.body() else { continue };
             let request = control::decode::<Request>(body).ok().map(|e| e.body);
+            // What the actor published before it asked goes home first, and home answers only
+            // once it has passed those frames on (an unregistration counts on it).
+            if let Some(actor) = request.as_ref().and_then(requester) {
+                self.forward_steps(&actor, None, summary)?;
+            }
             let mut payload = self.epoch.to_le_bytes().to_vec();
+            payload.extend_from_slice(&self.sent_up.to_le_bytes());
             payload.extend_from_slice(body);
             let answers =
                 self.session.get(self.keys.key("control")).payload(payload).timeout(CONTROL_WAIT).wait().map_err(|e| format!("sending a request home: {e}"))?;
@@ -305,39 +309,43 @@ impl Linked {
         Ok(())
     }
 
-    /// The actors' steps: each frame home, numbered.
+    /// The actors' steps: each frame home, numbered (a bounded share of the turn per actor).
     fn steps_up(&mut self, summary: &mut RemoteSummary) -> Result<(), String> {
-        let mut broken = Vec::new();
-        for (actor, stream) in self.steps.iter_mut() {
-            match stream.advance(&self.server) {
-                Ok(true) => {}
-                Ok(false) => continue,
+        let actors: Vec<String> = self.steps.keys().cloned().collect();
+        for actor in actors {
+            self.forward_steps(&actor, Some(Instant::now() + crate::home::TURN_BUDGET), summary)?;
+        }
+        Ok(())
+    }
+
+    /// Sends home the waiting frames of `actor`'s step stream, until `until` if given. A stream
+    /// that fails is dropped (logged); `Err` only when the link fails.
+    fn forward_steps(&mut self, actor: &str, until: Option<Instant>, summary: &mut RemoteSummary) -> Result<(), String> {
+        let Some(stream) = self.steps.get_mut(actor) else { return Ok(()) };
+        let mut failed = stream.advance(&self.server).err();
+        let mut batch = protocol::Batch::default();
+        while failed.is_none() && until.is_none_or(|u| Instant::now() < u) {
+            let frame = match stream.try_recv() {
+                Ok(Some(f)) => f,
+                Ok(None) => break,
                 Err(e) => {
-                    tracing::warn!(actor, error = %e, "lost an actor's step stream");
-                    broken.push(actor.clone());
-                    continue;
+                    failed = Some(e);
+                    break;
                 }
-            }
-            loop {
-                let frame = match stream.try_recv() {
-                    Ok(Some(f)) => f,
-                    Ok(None) => break,
-                    Err(e) => {
-                        tracing::warn!(actor, error = %e, "lost an actor's step stream");
-                        broken.push(actor.clone());
-                        break;
-                    }
-                };
-                let envelope = FrameEnvelope { epoch: self.epoch, n: self.sent_up, actor, learner: "", header: *frame.header(), payload: frame.payload() };
-                self.scratch.clear();
-                envelope.encode_into(&mut self.scratch);
-                self.up.put(self.scratch.as_slice()).wait().map_err(|e| format!("sending a step home: {e}"))?;
-                self.sent_up += 1;
-                summary.steps_forwarded += 1;
+            };
+            batch.push(&FrameEnvelope { epoch: self.epoch, n: self.sent_up, actor, learner: "", header: *frame.header(), payload: frame.payload() });
+            self.sent_up += 1;
+            summary.steps_forwarded += 1;
+            if batch.full() {
+                self.up.put(batch.take()).wait().map_err(|e| format!("sending steps home: {e}"))?;
             }
         }
-        for a in broken {
-            self.steps.remove(&a);
+        if !batch.is_empty() {
+            self.up.put(batch.take()).wait().map_err(|e| format!("sending steps home: {e}"))?;
+        }
+        if let Some(e) = failed {
+            tracing::warn!(actor, error = %e, "lost an actor's step stream");
+            self.steps.remove(actor);
         }
         Ok(())
     }
@@ -348,38 +356,40 @@ impl Linked {
         let mut touched = Vec::new();
         while let Ok(Some(sample)) = self.down.try_recv() {
             let bytes = sample.payload().to_bytes();
-            let frame = match FrameEnvelope::decode(&bytes) {
-                Ok(f) => f,
-                Err(why) => {
+            for frame in protocol::frames(&bytes) {
+                let frame = match frame {
+                    Ok(f) => f,
+                    Err(why) => {
+                        summary.dropped_frames += 1;
+                        tracing::warn!(reason = %why, "dropped a frame from home");
+                        break;
+                    }
+                };
+                if frame.epoch != self.epoch {
                     summary.dropped_frames += 1;
-                    tracing::warn!(reason = %why, "dropped a frame from home");
+                    break;
+                }
+                if frame.n != self.expected_down {
+                    return Err(format!("action {} came where {} was due: frames were lost in the link", frame.n, self.expected_down));
+                }
+                self.expected_down += 1;
+                if !proto::names::valid_name(frame.learner) || !matches!(frame.header.validate(frame.payload.len()), Ok(PayloadKind::Action)) {
+                    summary.dropped_frames += 1;
+                    tracing::warn!(learner = frame.learner, "dropped a frame from home that is not an action of a valid learner");
                     continue;
                 }
-            };
-            if frame.epoch != self.epoch {
-                summary.dropped_frames += 1;
-                continue;
-            }
-            if frame.n != self.expected_down {
-                return Err(format!("action {} came where {} was due: frames were lost in the link", frame.n, self.expected_down));
-            }
-            self.expected_down += 1;
-            if !proto::names::valid_name(frame.learner) || !matches!(frame.header.validate(frame.payload.len()), Ok(PayloadKind::Action)) {
-                summary.dropped_frames += 1;
-                tracing::warn!(learner = frame.learner, "dropped a frame from home that is not an action of a valid learner");
-                continue;
-            }
-            let holder = match self.holders.entry(frame.learner.to_owned()) {
-                std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-                std::collections::hash_map::Entry::Vacant(v) => v.insert(Holder::open(&ns, frame.learner).map_err(|e| e.to_string())?),
-            };
-            match holder.writer.publish(&holder.transport, PayloadKind::Action, frame.header.seq, frame.payload) {
-                Ok(_) => summary.actions_forwarded += 1,
-                // An actor that stopped reading: its lease ends by its own timeout, the link stays.
-                Err(e) => tracing::warn!(learner = frame.learner, error = %e, "could not hand an action to the actors here"),
-            }
-            if !touched.contains(&frame.learner.to_owned()) {
-                touched.push(frame.learner.to_owned());
+                let holder = match self.holders.entry(frame.learner.to_owned()) {
+                    std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(v) => v.insert(Holder::open(&ns, frame.learner).map_err(|e| e.to_string())?),
+                };
+                match holder.writer.publish(&holder.transport, PayloadKind::Action, frame.header.seq, frame.payload) {
+                    Ok(_) => summary.actions_forwarded += 1,
+                    // An actor that stopped reading: its lease ends by its own timeout, the link stays.
+                    Err(e) => tracing::warn!(learner = frame.learner, error = %e, "could not hand an action to the actors here"),
+                }
+                if !touched.contains(&frame.learner.to_owned()) {
+                    touched.push(frame.learner.to_owned());
+                }
             }
         }
         for l in touched {
@@ -426,10 +436,19 @@ impl Linked {
         }
         if now >= self.next_beat {
             self.next_beat = now + BEAT_EVERY;
-            let beat = protocol::encode(&Beat { epoch: self.epoch, sent: self.sent_up });
-            self.session.put(self.keys.key("beat-b"), beat).wait().map_err(|e| format!("sending a beat: {e}"))?;
+            let beat = Beat { epoch: self.epoch, sent: self.sent_up };
+            crate::protocol::beat(&self.session, self.keys.key("beat-b"), &beat).map_err(|e| format!("sending a beat: {e}"))?;
         }
         Ok(())
+    }
+}
+
+/// The actor a request is from, where it names one.
+fn requester(request: &Request) -> Option<String> {
+    match request {
+        Request::RegisterActor(r) => Some(r.actor.clone()),
+        Request::UnregisterActor { actor, .. } | Request::Acknowledged { actor } | Request::ActorPoll { actor } => Some(actor.clone()),
+        _ => None,
     }
 }
 

@@ -4,23 +4,42 @@
 use super::*;
 
 impl Home {
-    pub(super) fn answer_control(&mut self, q: &Query) {
+    /// Takes a control request: answered now, or once the frames its actor sent before it are
+    /// passed on (the request carries their count), in [`Home::answer_deferred`].
+    pub(super) fn take_control(&mut self, q: Query) {
         let key = q.key_expr().as_str().to_owned();
         let host = Keys::host_of(&key).unwrap_or("").to_owned();
         let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-        let answer = self.control_answer(&host, &bytes);
-        if let Err(e) = q.reply(key, protocol::encode(&answer)).wait() {
-            tracing::warn!(host, error = %e, "could not answer a control request");
+        let after = bytes.get(8..16).map_or(0, |b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
+        self.deferred.push(Deferred { query: q, host, bytes, after });
+        self.answer_deferred();
+    }
+
+    /// Answers the requests whose preceding frames have all been passed on.
+    pub(super) fn answer_deferred(&mut self) {
+        let mut i = 0;
+        while i < self.deferred.len() {
+            let d = &self.deferred[i];
+            let waiting = self.hosts.get(&d.host).is_some_and(|h| h.epoch.to_le_bytes()[..] == d.bytes[..8.min(d.bytes.len())] && h.expected_up < d.after);
+            if waiting {
+                i += 1;
+                continue;
+            }
+            let d = self.deferred.swap_remove(i);
+            let answer = self.control_answer(&d.host, &d.bytes);
+            if let Err(e) = d.query.reply(d.query.key_expr().clone(), protocol::encode(&answer)).wait() {
+                tracing::warn!(host = d.host, error = %e, "could not answer a control request");
+            }
         }
     }
 
     fn control_answer(&mut self, host: &str, bytes: &[u8]) -> ControlAnswer {
-        let linked = bytes.len() >= 8 && self.hosts.get(host).is_some_and(|h| h.epoch.to_le_bytes() == bytes[..8]);
+        let linked = bytes.len() >= 16 && self.hosts.get(host).is_some_and(|h| h.epoch.to_le_bytes() == bytes[..8]);
         if !linked {
             return ControlAnswer::NotLinked;
         }
         self.summary.control_calls += 1;
-        let body = &bytes[8..];
+        let body = &bytes[16..];
         let envelope = match control::decode::<Request>(body) {
             Ok(e) => e,
             Err(e) => {

@@ -3,49 +3,59 @@
 use super::*;
 
 impl Home {
-    /// A remote step frame: into its actor's stand-in stream, in order, or the link is re-made.
+    /// A batch of remote step frames: each into its actor's stand-in stream, in order, or the
+    /// link is re-made.
     pub(super) fn step_up(&mut self, sample: &Sample) {
-        let key = sample.key_expr().as_str();
-        let host = Keys::host_of(key).unwrap_or("").to_owned();
+        let host = Keys::host_of(sample.key_expr().as_str()).unwrap_or("").to_owned();
         let bytes = sample.payload().to_bytes();
-        let frame = match FrameEnvelope::decode(&bytes) {
-            Ok(f) => f,
-            Err(why) => {
-                self.summary.dropped_frames += 1;
-                tracing::warn!(host, reason = %why, "dropped a frame from the remote host");
+        for frame in protocol::frames(&bytes) {
+            let frame = match frame {
+                Ok(f) => f,
+                Err(why) => {
+                    self.summary.dropped_frames += 1;
+                    tracing::warn!(host, reason = %why, "dropped a frame from the remote host");
+                    return;
+                }
+            };
+            if !self.step_frame(&host, &frame) {
                 return;
             }
-        };
-        let Some(h) = self.hosts.get_mut(&host) else {
+        }
+    }
+
+    /// One remote step; `false` when the rest of its batch is to be dropped.
+    fn step_frame(&mut self, host: &str, frame: &FrameEnvelope<'_>) -> bool {
+        let Some(h) = self.hosts.get_mut(host) else {
             self.summary.dropped_frames += 1;
             tracing::debug!(host, "dropped a frame of a host that is not linked");
-            return;
+            return false;
         };
         if frame.epoch != h.epoch {
             self.summary.dropped_frames += 1;
-            return;
+            return false;
         }
         if frame.n != h.expected_up {
             let why = format!("frame {} came where {} was due: frames were lost in the link", frame.n, h.expected_up);
-            self.unlink(&host, &why);
-            return;
+            self.unlink(host, &why);
+            return false;
         }
         h.expected_up += 1;
         let kind = frame.header.validate(frame.payload.len());
         let Some(proxy) = h.proxies.get_mut(frame.actor) else {
             self.summary.dropped_frames += 1;
             tracing::warn!(host, actor = frame.actor, "dropped a frame of an actor that has not registered through this host");
-            return;
+            return true;
         };
         if !matches!(kind, Ok(PayloadKind::Step)) {
             self.summary.dropped_frames += 1;
             tracing::warn!(host, actor = frame.actor, ?kind, "dropped a frame that is not a step");
-            return;
+            return true;
         }
         match proxy.writer.publish(&proxy.transport, PayloadKind::Step, frame.header.seq, frame.payload) {
             Ok(_) => self.summary.steps_forwarded += 1,
             Err(e) => tracing::warn!(host, actor = frame.actor, error = %e, "could not publish a remote step here"),
         }
+        true
     }
 
     /// Lease holders' actions for remote actors: down their host's link.
@@ -57,7 +67,7 @@ impl Home {
                 }
                 let mut broken = Vec::new();
                 for (learner, stream) in p.actions.iter_mut() {
-                    if let Err(e) = forward_actions(stream, &p.transport, &p.leases, h.epoch, &mut h.sent_down, &h.down, actor, learner, &mut self.scratch) {
+                    if let Err(e) = forward_actions(stream, &p.transport, &p.leases, h.epoch, &mut h.sent_down, &h.down, actor, learner) {
                         tracing::warn!(actor, learner, error = %e, "lost the lease holder's action stream");
                         broken.push(learner.clone());
                     }
@@ -98,7 +108,7 @@ impl Home {
     fn put_beat(&self, host: &str, epoch: u64) {
         let key = Keys::new(&self.ns, host).key("beat-a");
         let sent = self.hosts.get(host).map_or(0, |h| h.sent_down);
-        if let Err(e) = self.session.put(key, protocol::encode(&Beat { epoch, sent })).wait() {
+        if let Err(e) = crate::protocol::beat(&self.session, key, &Beat { epoch, sent }) {
             tracing::debug!(host, error = %e, "could not send a beat");
         }
     }
@@ -115,21 +125,24 @@ fn forward_actions(
     down: &Publisher<'static>,
     actor: &str,
     learner: &str,
-    scratch: &mut Vec<u8>,
 ) -> Result<(), BridgeError> {
     if !stream.advance(transport)? {
         return Ok(());
     }
+    let mut batch = protocol::Batch::default();
     while let Some(frame) = stream.try_recv()? {
         let Ok(action) = ActionView::decode(frame.payload()) else { continue };
         if !leases.contains_key(&action.meta.lease_id) {
             continue;
         }
-        let envelope = FrameEnvelope { epoch, n: *sent, actor, learner, header: *frame.header(), payload: frame.payload() };
-        scratch.clear();
-        envelope.encode_into(scratch);
-        down.put(scratch.as_slice()).wait().map_err(|e| zenoh_error("sending an action down", e))?;
+        batch.push(&FrameEnvelope { epoch, n: *sent, actor, learner, header: *frame.header(), payload: frame.payload() });
         *sent += 1;
+        if batch.full() {
+            down.put(batch.take()).wait().map_err(|e| zenoh_error("sending actions down", e))?;
+        }
+    }
+    if !batch.is_empty() {
+        down.put(batch.take()).wait().map_err(|e| zenoh_error("sending actions down", e))?;
     }
     Ok(())
 }
