@@ -260,3 +260,43 @@ fn stored_steps(run_dir: &Path, dataset: &str) -> u64 {
     let series = format!("buffer_server_dataset_steps{{dataset=\"{dataset}\"}} ");
     text.lines().find_map(|l| l.strip_prefix(&series)).and_then(|v| v.trim().parse().ok()).unwrap_or(0)
 }
+
+/// Resident memory of process `pid`, in MiB.
+fn rss_mib(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let kb: f64 = status.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok()).unwrap_or(0.0);
+    kb / 1024.0
+}
+
+#[test]
+fn a_stalled_buffer_server_holds_the_remote_actor_back_and_the_bridge_stays_small() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(host) = remote_host("bridge backpressure") else { return };
+    let exp = Experiment::new("bridgeflood");
+    let server = exp.server();
+    let bridge = Bridge::start(&exp, &host, 3000);
+    let actor = host.spawn("actor run", &bin("actor"), &command(&exp, &["run", "--id", "p0"], &["--set", "pipeline.steps_per_slot=400000"]));
+    tests::wait_for("steps stored through the bridge", Duration::from_secs(60), || stored_steps(&exp.run_dir, "pipeline") >= 20000);
+    let (home_pid, remote_pid) = (bridge.home.pid(), bridge.remote.pid());
+    let before = (rss_mib(home_pid), rss_mib(remote_pid));
+    // The server stops taking steps for 6 s (SIGSTOP): the actor, still publishing at full speed,
+    // must be held back, not buffered in the bridge.
+    unsafe { libc::kill(server.pid() as i32, libc::SIGSTOP) };
+    let mut peak = before;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(6) {
+        peak = (peak.0.max(rss_mib(home_pid)), peak.1.max(rss_mib(remote_pid)));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    unsafe { libc::kill(server.pid() as i32, libc::SIGCONT) };
+    println!("bridge RSS (MiB) before the stall: home {:.1}, remote {:.1}; peak during it: home {:.1}, remote {:.1}", before.0, before.1, peak.0, peak.1);
+    let out = actor.finish(Duration::from_secs(300));
+    assert!(out.status.success(), "the remote actor failed: {}", String::from_utf8_lossy(&out.stderr));
+    let summary = last_json("actor run", &out);
+    assert_eq!(summary["acknowledged"], summary["published"], "{summary}");
+    bridge.stop();
+    server.interrupt();
+    server.finish(Duration::from_secs(30));
+    assert_eq!(audit_clean(&exp, "pipeline")["steps"], 800000);
+    assert!(peak.0 - before.0 < 64.0 && peak.1 - before.1 < 64.0, "the bridge grew while the server stalled: {before:?} -> {peak:?} MiB");
+}
