@@ -26,6 +26,7 @@ use zenoh::sample::Sample;
 use zenoh::Wait;
 
 use crate::incoming::Incoming;
+use crate::metrics::BridgeMetrics;
 use crate::protocol::{self, Beat, FrameEnvelope, Hello, Keys, Welcome, BEAT_EVERY};
 use crate::BridgeError;
 
@@ -43,18 +44,6 @@ pub enum ControlAnswer {
     NoServer(String),
     /// The request came on a link this half does not know (say hello again).
     NotLinked,
-}
-
-/// What the home half counted, printed as JSON when it stops.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct HomeSummary {
-    pub links: u64,
-    pub refused_hellos: u64,
-    pub steps_forwarded: u64,
-    pub actions_forwarded: u64,
-    pub control_calls: u64,
-    pub dropped_frames: u64,
-    pub links_lost: u64,
 }
 
 pub struct HomeOptions {
@@ -106,7 +95,7 @@ pub struct Home {
     deferred: Vec<Deferred>,
     link_timeout: Duration,
     next_beat: Instant,
-    pub summary: HomeSummary,
+    pub metrics: BridgeMetrics,
     /// This process in the experiment's shared memory (`bridge-home`): it takes SIGINT/SIGTERM.
     own: Transport,
 }
@@ -144,7 +133,7 @@ impl Home {
             deferred: Vec::new(),
             link_timeout: opts.link_timeout,
             next_beat: Instant::now(),
-            summary: HomeSummary::default(),
+            metrics: BridgeMetrics::new("home"),
             own,
         })
     }
@@ -201,7 +190,7 @@ impl Home {
             },
         };
         if let Welcome::Refused(why) = &answer {
-            self.summary.refused_hellos += 1;
+            self.metrics.refused_hellos.inc();
             tracing::warn!(host = %host_in_key, reason = %why, "refused a bridge peer");
         }
         if let Err(e) = q.reply(key, protocol::encode(&answer)).wait() {
@@ -224,7 +213,8 @@ impl Home {
             hello.host.clone(),
             Host { name: hello.host.clone(), epoch: hello.epoch, last_beat: Instant::now(), expected_up: 0, sent_down: 0, down, proxies: HashMap::new() },
         );
-        self.summary.links += 1;
+        self.metrics.links.inc();
+        self.metrics.linked.set(self.hosts.len() as i64);
         tracing::info!(host = %hello.host, epoch = hello.epoch, "host linked");
         Ok(())
     }
@@ -232,7 +222,8 @@ impl Home {
     /// Closes a host's link and its stand-ins.
     fn unlink(&mut self, host: &str, why: &str) {
         if self.hosts.remove(host).is_some() {
-            self.summary.links_lost += 1;
+            self.metrics.links_lost.inc();
+            self.metrics.linked.set(self.hosts.len() as i64);
             tracing::warn!(host, reason = why, "link lost: the host's stand-ins are closed; it links again with a new hello");
         }
     }

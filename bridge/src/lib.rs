@@ -14,6 +14,7 @@
 pub mod bench;
 pub mod home;
 mod incoming;
+pub mod metrics;
 pub mod protocol;
 pub mod remote;
 pub mod session;

@@ -63,6 +63,9 @@ struct LinkArgs {
     /// A half silent this long is taken for gone (the link is closed and made again).
     #[arg(long, default_value_t = 3000)]
     link_timeout_ms: u64,
+    /// Prometheus port on 127.0.0.1 (0: any free one; the address is written to the run folder).
+    #[arg(long, default_value_t = 0)]
+    metrics_port: u16,
 }
 
 impl LinkArgs {
@@ -89,8 +92,9 @@ fn run(command: Command) -> anyhow::Result<()> {
             let config = config.load()?;
             let opts = HomeOptions { listen, allow_any_address, key: link.key()?, link_timeout: Duration::from_millis(link.link_timeout_ms) };
             let mut home = Home::open(&config, &opts, stop)?;
+            let _telemetry = proto::telemetry::start(&config, "bridge-home", home.metrics.registry.clone(), link.metrics_port)?;
             let result = home.run();
-            println!("{}", serde_json::to_string(&home.summary)?);
+            println!("{}", serde_json::to_string(&home.metrics.summary())?);
             Ok(result?)
         }
         Command::Connect { config, connect, host, give_up_after_s, link } => {
@@ -103,8 +107,10 @@ fn run(command: Command) -> anyhow::Result<()> {
                 give_up_after: Duration::from_secs_f64(give_up_after_s),
             };
             let mut remote = Remote::new(&config, opts, stop)?;
+            let process = format!("bridge-{}", remote.host());
+            let _telemetry = proto::telemetry::start(&config, &process, remote.metrics.registry.clone(), link.metrics_port)?;
             let result = remote.run();
-            println!("{}", serde_json::to_string(&remote.summary)?);
+            println!("{}", serde_json::to_string(&remote.metrics.summary())?);
             Ok(result?)
         }
         Command::Bench { what } => bridge::bench::run(what),

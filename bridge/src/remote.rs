@@ -19,7 +19,6 @@ use proto::control::{self, Reply, Request};
 use proto::names::{services, Namespace};
 use proto::transport::{ControlCall, ControlServer, PendingReader, Stop, StreamOptions, StreamWriter, Transport};
 use proto::wire::PayloadKind;
-use serde::Serialize;
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::sample::Sample;
@@ -27,6 +26,7 @@ use zenoh::Wait;
 
 use crate::home::ControlAnswer;
 use crate::incoming::Incoming;
+use crate::metrics::BridgeMetrics;
 use crate::protocol::{self, Beat, FrameEnvelope, Hello, Keys, Welcome, BEAT_EVERY};
 use crate::BridgeError;
 
@@ -42,17 +42,6 @@ pub struct RemoteOptions {
     pub link_timeout: Duration,
     /// Give up when no link was made for this long (from the start, or since the link was lost).
     pub give_up_after: Duration,
-}
-
-/// What the remote half counted, printed as JSON when it stops.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct RemoteSummary {
-    pub links: u64,
-    pub links_lost: u64,
-    pub steps_forwarded: u64,
-    pub actions_forwarded: u64,
-    pub control_calls: u64,
-    pub dropped_frames: u64,
 }
 
 /// A lease holder's stand-in: its action stream, and its readers of the leased actors' steps.
@@ -99,7 +88,7 @@ pub struct Remote {
     opts: RemoteOptions,
     state: State,
     own: Transport,
-    pub summary: RemoteSummary,
+    pub metrics: BridgeMetrics,
 }
 
 fn zenoh_error(what: &str, e: impl std::fmt::Display) -> BridgeError {
@@ -112,7 +101,12 @@ impl Remote {
         let ns = config.experiment.namespace();
         let own = Transport::open(&ns, &format!("bridge-{}", opts.host))?.stopped_by(stop);
         let now = Instant::now();
-        Ok(Self { ns, opts, state: State::Down { since: now, next_try: now }, own, summary: RemoteSummary::default() })
+        Ok(Self { ns, opts, state: State::Down { since: now, next_try: now }, own, metrics: BridgeMetrics::new("remote") })
+    }
+
+    /// This host's name in the link.
+    pub fn host(&self) -> &str {
+        &self.opts.host
     }
 
     /// Runs until stopped, or until no link could be made for `give_up_after`.
@@ -136,7 +130,8 @@ impl Remote {
                 }
                 match self.try_link() {
                     Ok(linked) => {
-                        self.summary.links += 1;
+                        self.metrics.links.inc();
+                        self.metrics.linked.set(1);
                         tracing::info!(home = %self.opts.connect, epoch = linked.epoch, "linked: standing in for the buffer-server here");
                         self.state = State::Linked(Box::new(linked));
                     }
@@ -149,8 +144,9 @@ impl Remote {
                 Ok(())
             }
             State::Linked(linked) => {
-                if let Err(why) = linked.turn(&mut self.summary, self.opts.link_timeout) {
-                    self.summary.links_lost += 1;
+                if let Err(why) = linked.turn(&self.metrics, self.opts.link_timeout) {
+                    self.metrics.links_lost.inc();
+                    self.metrics.linked.set(0);
                     tracing::warn!(home = %self.opts.connect, reason = %why, "link lost: the stand-ins here are closed until it is back");
                     let now = Instant::now();
                     let State::Linked(linked) = std::mem::replace(&mut self.state, State::Down { since: now, next_try: now + RELINK_EVERY }) else {
@@ -214,32 +210,32 @@ impl Remote {
 
 impl Linked {
     /// One turn while linked; `Err(why)` ends the link.
-    fn turn(&mut self, summary: &mut RemoteSummary, link_timeout: Duration) -> Result<(), String> {
+    fn turn(&mut self, metrics: &BridgeMetrics, link_timeout: Duration) -> Result<(), String> {
         self.server.wait(Duration::from_micros(300)).map_err(|e| e.to_string())?;
-        self.requests(summary)?;
+        self.requests(metrics)?;
         self.answers()?;
-        self.steps_up(summary)?;
-        self.actions_down(summary)?;
+        self.steps_up(metrics)?;
+        self.actions_down(metrics)?;
         self.holders_read()?;
         self.beat(link_timeout)
     }
 
     /// Actors' control requests: each sent home.
-    fn requests(&mut self, summary: &mut RemoteSummary) -> Result<(), String> {
+    fn requests(&mut self, metrics: &BridgeMetrics) -> Result<(), String> {
         while let Some(call) = self.control.try_recv().map_err(|e| e.to_string())? {
             let Some(body) = call.body() else { continue };
             let request = control::decode::<Request>(body).ok().map(|e| e.body);
             // What the actor published before it asked goes home first, and home answers only
             // once it has passed those frames on (an unregistration counts on it).
             if let Some(actor) = request.as_ref().and_then(requester) {
-                self.forward_steps(&actor, None, summary)?;
+                self.forward_steps(&actor, None, metrics)?;
             }
             let mut payload = self.epoch.to_le_bytes().to_vec();
             payload.extend_from_slice(&self.sent_up.to_le_bytes());
             payload.extend_from_slice(body);
             let answers =
                 self.session.get(self.keys.key("control")).payload(payload).timeout(CONTROL_WAIT).wait().map_err(|e| format!("sending a request home: {e}"))?;
-            summary.control_calls += 1;
+            metrics.control_calls.inc();
             self.pending.push(Pending { call, request, answers });
         }
         Ok(())
@@ -310,17 +306,17 @@ impl Linked {
     }
 
     /// The actors' steps: each frame home, numbered (a bounded share of the turn per actor).
-    fn steps_up(&mut self, summary: &mut RemoteSummary) -> Result<(), String> {
+    fn steps_up(&mut self, metrics: &BridgeMetrics) -> Result<(), String> {
         let actors: Vec<String> = self.steps.keys().cloned().collect();
         for actor in actors {
-            self.forward_steps(&actor, Some(Instant::now() + crate::home::TURN_BUDGET), summary)?;
+            self.forward_steps(&actor, Some(Instant::now() + crate::home::TURN_BUDGET), metrics)?;
         }
         Ok(())
     }
 
     /// Sends home the waiting frames of `actor`'s step stream, until `until` if given. A stream
     /// that fails is dropped (logged); `Err` only when the link fails.
-    fn forward_steps(&mut self, actor: &str, until: Option<Instant>, summary: &mut RemoteSummary) -> Result<(), String> {
+    fn forward_steps(&mut self, actor: &str, until: Option<Instant>, metrics: &BridgeMetrics) -> Result<(), String> {
         let Some(stream) = self.steps.get_mut(actor) else { return Ok(()) };
         let mut failed = stream.advance(&self.server).err();
         let mut batch = protocol::Batch::default();
@@ -335,7 +331,7 @@ impl Linked {
             };
             batch.push(&FrameEnvelope { epoch: self.epoch, n: self.sent_up, actor, learner: "", header: *frame.header(), payload: frame.payload() });
             self.sent_up += 1;
-            summary.steps_forwarded += 1;
+            metrics.steps_forwarded.inc();
             if batch.full() {
                 self.up.put(batch.take()).wait().map_err(|e| format!("sending steps home: {e}"))?;
             }
@@ -351,7 +347,7 @@ impl Linked {
     }
 
     /// Actions from home: into their holder's stand-in stream, in order.
-    fn actions_down(&mut self, summary: &mut RemoteSummary) -> Result<(), String> {
+    fn actions_down(&mut self, metrics: &BridgeMetrics) -> Result<(), String> {
         let ns = self.server.namespace().clone();
         let mut touched = Vec::new();
         while let Ok(Some(sample)) = self.down.try_recv() {
@@ -360,13 +356,13 @@ impl Linked {
                 let frame = match frame {
                     Ok(f) => f,
                     Err(why) => {
-                        summary.dropped_frames += 1;
+                        metrics.dropped_frames.inc();
                         tracing::warn!(reason = %why, "dropped a frame from home");
                         break;
                     }
                 };
                 if frame.epoch != self.epoch {
-                    summary.dropped_frames += 1;
+                    metrics.dropped_frames.inc();
                     break;
                 }
                 if frame.n != self.expected_down {
@@ -374,7 +370,7 @@ impl Linked {
                 }
                 self.expected_down += 1;
                 if !proto::names::valid_name(frame.learner) || !matches!(frame.header.validate(frame.payload.len()), Ok(PayloadKind::Action)) {
-                    summary.dropped_frames += 1;
+                    metrics.dropped_frames.inc();
                     tracing::warn!(learner = frame.learner, "dropped a frame from home that is not an action of a valid learner");
                     continue;
                 }
@@ -383,7 +379,7 @@ impl Linked {
                     std::collections::hash_map::Entry::Vacant(v) => v.insert(Holder::open(&ns, frame.learner).map_err(|e| e.to_string())?),
                 };
                 match holder.writer.publish(&holder.transport, PayloadKind::Action, frame.header.seq, frame.payload) {
-                    Ok(_) => summary.actions_forwarded += 1,
+                    Ok(_) => metrics.actions_forwarded.inc(),
                     // An actor that stopped reading: its lease ends by its own timeout, the link stays.
                     Err(e) => tracing::warn!(learner = frame.learner, error = %e, "could not hand an action to the actors here"),
                 }

@@ -53,7 +53,7 @@ fn bad_hellos_frames_and_requests_get_a_reason_and_the_home_half_serves_on() {
             let opts = HomeOptions { listen: endpoint, allow_any_address: false, key: None, link_timeout: Duration::from_secs(30) };
             let mut home = Home::open(&config, &opts, stop).unwrap();
             home.run().unwrap();
-            home.summary
+            home.metrics.summary()
         })
     };
     let t0 = Instant::now();

@@ -38,7 +38,7 @@ impl Home {
         if !linked {
             return ControlAnswer::NotLinked;
         }
-        self.summary.control_calls += 1;
+        self.metrics.control_calls.inc();
         let body = &bytes[16..];
         let envelope = match control::decode::<Request>(body) {
             Ok(e) => e,

@@ -12,7 +12,7 @@ impl Home {
             let frame = match frame {
                 Ok(f) => f,
                 Err(why) => {
-                    self.summary.dropped_frames += 1;
+                    self.metrics.dropped_frames.inc();
                     tracing::warn!(host, reason = %why, "dropped a frame from the remote host");
                     return;
                 }
@@ -26,12 +26,12 @@ impl Home {
     /// One remote step; `false` when the rest of its batch is to be dropped.
     fn step_frame(&mut self, host: &str, frame: &FrameEnvelope<'_>) -> bool {
         let Some(h) = self.hosts.get_mut(host) else {
-            self.summary.dropped_frames += 1;
+            self.metrics.dropped_frames.inc();
             tracing::debug!(host, "dropped a frame of a host that is not linked");
             return false;
         };
         if frame.epoch != h.epoch {
-            self.summary.dropped_frames += 1;
+            self.metrics.dropped_frames.inc();
             return false;
         }
         if frame.n != h.expected_up {
@@ -42,17 +42,17 @@ impl Home {
         h.expected_up += 1;
         let kind = frame.header.validate(frame.payload.len());
         let Some(proxy) = h.proxies.get_mut(frame.actor) else {
-            self.summary.dropped_frames += 1;
+            self.metrics.dropped_frames.inc();
             tracing::warn!(host, actor = frame.actor, "dropped a frame of an actor that has not registered through this host");
             return true;
         };
         if !matches!(kind, Ok(PayloadKind::Step)) {
-            self.summary.dropped_frames += 1;
+            self.metrics.dropped_frames.inc();
             tracing::warn!(host, actor = frame.actor, ?kind, "dropped a frame that is not a step");
             return true;
         }
         match proxy.writer.publish(&proxy.transport, PayloadKind::Step, frame.header.seq, frame.payload) {
-            Ok(_) => self.summary.steps_forwarded += 1,
+            Ok(_) => self.metrics.steps_forwarded.inc(),
             Err(e) => tracing::warn!(host, actor = frame.actor, error = %e, "could not publish a remote step here"),
         }
         true
@@ -67,11 +67,12 @@ impl Home {
                 }
                 let mut broken = Vec::new();
                 for (learner, stream) in p.actions.iter_mut() {
-                    if let Err(e) = forward_actions(stream, &p.transport, &p.leases, h.epoch, &mut h.sent_down, &h.down, actor, learner) {
+                    if let Err(e) =
+                        forward_actions(stream, &p.transport, &p.leases, h.epoch, &mut h.sent_down, &h.down, actor, learner, &self.metrics.actions_forwarded)
+                    {
                         tracing::warn!(actor, learner, error = %e, "lost the lease holder's action stream");
                         broken.push(learner.clone());
                     }
-                    self.summary.actions_forwarded = self.summary.actions_forwarded.max(h.sent_down);
                 }
                 for l in broken {
                     p.actions.remove(&l);
@@ -125,6 +126,7 @@ fn forward_actions(
     down: &Publisher<'static>,
     actor: &str,
     learner: &str,
+    forwarded: &prometheus::IntCounter,
 ) -> Result<(), BridgeError> {
     if !stream.advance(transport)? {
         return Ok(());
@@ -137,6 +139,7 @@ fn forward_actions(
         }
         batch.push(&FrameEnvelope { epoch, n: *sent, actor, learner, header: *frame.header(), payload: frame.payload() });
         *sent += 1;
+        forwarded.inc();
         if batch.full() {
             down.put(batch.take()).wait().map_err(|e| zenoh_error("sending actions down", e))?;
         }
