@@ -1,6 +1,7 @@
 //! The Zenoh session of each half: where it listens or connects (never a wildcard address unless
-//! asked), no scouting (a bridge finds its peer by its address, not by multicast), and the shared
-//! key, Zenoh's user–password authentication: a peer without the key cannot open a session.
+//! asked), no scouting and no connection made by gossip (a bridge finds its peer by its address),
+//! and the shared key, Zenoh's user–password authentication: a peer without the key cannot open a
+//! session.
 use std::net::IpAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -66,14 +67,16 @@ fn quoted(s: &str) -> String {
     serde_json::to_string(s).expect("a string serialises")
 }
 
-/// Settings both halves share: no multicast scouting, no gossip; Zenoh's own link lease, and the
+/// Settings both halves share: no multicast scouting, no connection made by gossip; Zenoh's own link lease, and the
 /// longest a blocked send may wait before Zenoh closes the link, are the bridge's link timeout
 /// (so a dead link never holds a send longer than the bridge would wait for a beat).
 fn base(mode: &str, link_timeout: Duration) -> Result<zenoh::Config, SessionError> {
     let mut config = zenoh::Config::default();
     set(&mut config, "mode", quoted(mode))?;
     set(&mut config, "scouting/multicast/enabled", "false".into())?;
-    set(&mut config, "scouting/gossip/enabled", "false".into())?;
+    // Gossip stays on (a peer without it warns that it cannot de-duplicate routed data), but
+    // never makes a connection by itself: a bridge talks only to the peer it was given.
+    set(&mut config, "scouting/gossip/autoconnect", "{ router: [], peer: [], client: [] }".into())?;
     let ms = link_timeout.as_millis().max(1000);
     set(&mut config, "transport/link/tx/lease", ms.to_string())?;
     set(&mut config, "transport/link/tx/queue/congestion_control/block/wait_before_close", (ms * 1000).to_string())?;
