@@ -27,7 +27,7 @@ use zenoh::Wait;
 
 use crate::incoming::Incoming;
 use crate::metrics::BridgeMetrics;
-use crate::protocol::{self, Beat, FrameEnvelope, Hello, Keys, Welcome, BEAT_EVERY};
+use crate::protocol::{self, Beat, FrameEnvelope, Hello, Keys, Welcome};
 use crate::BridgeError;
 
 /// Longest time a turn forwards frames before it looks at everything else.
@@ -94,7 +94,7 @@ pub struct Home {
     hosts: HashMap<String, Host>,
     deferred: Vec<Deferred>,
     link_timeout: Duration,
-    next_beat: Instant,
+    beater: protocol::Beater,
     pub metrics: BridgeMetrics,
     /// This process in the experiment's shared memory (`bridge-home`): it takes SIGINT/SIGTERM.
     own: Transport,
@@ -122,6 +122,7 @@ impl Home {
             tracing::warn!(listen = %opts.listen, "no --key-file: any host that reaches this address can link; pass --key-file to require the shared key");
         }
         tracing::info!(listen = %opts.listen, namespace = %ns, "bridge listening");
+        let beater = protocol::Beater::start(session.clone());
         Ok(Self {
             ns,
             session,
@@ -132,7 +133,7 @@ impl Home {
             hosts: HashMap::new(),
             deferred: Vec::new(),
             link_timeout: opts.link_timeout,
-            next_beat: Instant::now(),
+            beater,
             metrics: BridgeMetrics::new("home"),
             own,
         })
@@ -215,6 +216,7 @@ impl Home {
         );
         self.metrics.links.inc();
         self.metrics.linked.set(self.hosts.len() as i64);
+        self.beat_linked();
         tracing::info!(host = %hello.host, epoch = hello.epoch, "host linked");
         Ok(())
     }
@@ -224,6 +226,7 @@ impl Home {
         if self.hosts.remove(host).is_some() {
             self.metrics.links_lost.inc();
             self.metrics.linked.set(self.hosts.len() as i64);
+            self.beat_linked();
             tracing::warn!(host, reason = why, "link lost: the host's stand-ins are closed; it links again with a new hello");
         }
     }

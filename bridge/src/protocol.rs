@@ -123,8 +123,56 @@ pub enum Welcome {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Beat {
     pub epoch: u64,
-    /// Frames sent in this epoch so far (diagnostics).
-    pub sent: u64,
+}
+
+/// Beats from a thread of their own, every [`BEAT_EVERY`] to each (key, epoch) it is given: a
+/// half whose loop waits on a slow peer (a send held back, a buffer-server that takes its time)
+/// still says it is there, so only a dead process or link goes silent.
+pub struct Beater {
+    links: std::sync::Arc<std::sync::Mutex<Vec<(String, u64)>>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Beater {
+    pub fn start(session: zenoh::Session) -> Self {
+        let links = std::sync::Arc::new(std::sync::Mutex::new(Vec::<(String, u64)>::new()));
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let thread = {
+            let (links, stop) = (links.clone(), stop.clone());
+            std::thread::Builder::new()
+                .name("beats".into())
+                .spawn(move || {
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        let now: Vec<(String, u64)> = links.lock().map(|l| l.clone()).unwrap_or_default();
+                        for (key, epoch) in now {
+                            if let Err(e) = beat(&session, key, &Beat { epoch }) {
+                                tracing::debug!(error = %e, "could not send a beat");
+                            }
+                        }
+                        std::thread::sleep(BEAT_EVERY);
+                    }
+                })
+                .expect("a thread starts")
+        };
+        Self { links, stop, thread: Some(thread) }
+    }
+
+    /// Beats go to these (key, epoch) from now on.
+    pub fn set(&self, links: Vec<(String, u64)>) {
+        if let Ok(mut l) = self.links.lock() {
+            *l = links;
+        }
+    }
+}
+
+impl Drop for Beater {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 pub fn encode<T: Serialize>(value: &T) -> Vec<u8> {

@@ -27,7 +27,7 @@ use zenoh::Wait;
 use crate::home::ControlAnswer;
 use crate::incoming::Incoming;
 use crate::metrics::BridgeMetrics;
-use crate::protocol::{self, Beat, FrameEnvelope, Hello, Keys, Welcome, BEAT_EVERY};
+use crate::protocol::{self, Beat, FrameEnvelope, Hello, Keys, Welcome};
 use crate::BridgeError;
 
 /// How long a forwarded control request waits for the home half's answer.
@@ -64,7 +64,8 @@ struct Linked {
     keys: Keys,
     epoch: u64,
     last_beat: Instant,
-    next_beat: Instant,
+    /// Last: stopped before the session closes.
+    _beater: protocol::Beater,
     sent_up: u64,
     expected_down: u64,
     up: Publisher<'static>,
@@ -187,13 +188,15 @@ impl Remote {
         let beats = session.declare_subscriber(keys.key("beat-a")).wait().map_err(|e| zenoh_error("beat subscriber", e))?;
         let server = Transport::open_leaving_signals(&self.ns, services::BUFFER_SERVER_PROCESS)?;
         let control = ControlServer::create(&server, &self.ns.service(services::BUFFER_CONTROL))?;
+        let beater = protocol::Beater::start(session.clone());
+        beater.set(vec![(keys.key("beat-b"), epoch)]);
         let now = Instant::now();
         Ok(Linked {
             session,
             keys,
             epoch,
             last_beat: now,
-            next_beat: now,
+            _beater: beater,
             sent_up: 0,
             expected_down: 0,
             up,
@@ -429,11 +432,6 @@ impl Linked {
         let now = Instant::now();
         if now.duration_since(self.last_beat) > link_timeout {
             return Err(format!("no beat from home for {link_timeout:?}"));
-        }
-        if now >= self.next_beat {
-            self.next_beat = now + BEAT_EVERY;
-            let beat = Beat { epoch: self.epoch, sent: self.sent_up };
-            crate::protocol::beat(&self.session, self.keys.key("beat-b"), &beat).map_err(|e| format!("sending a beat: {e}"))?;
         }
         Ok(())
     }

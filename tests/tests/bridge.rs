@@ -294,9 +294,11 @@ fn a_stalled_buffer_server_holds_the_remote_actor_back_and_the_bridge_stays_smal
     assert!(out.status.success(), "the remote actor failed: {}", String::from_utf8_lossy(&out.stderr));
     let summary = last_json("actor run", &out);
     assert_eq!(summary["acknowledged"], summary["published"], "{summary}");
-    bridge.stop();
+    let (home, remote) = bridge.stop();
     server.interrupt();
     server.finish(Duration::from_secs(30));
     assert_eq!(audit_clean(&exp, "pipeline")["steps"], 800000);
+    // Both halves kept beating while their loops were held back: a slow server is not a lost link.
+    assert_eq!((home["links_lost"].as_u64(), remote["links_lost"].as_u64()), (Some(0), Some(0)), "{home} {remote}");
     assert!(peak.0 - before.0 < 64.0 && peak.1 - before.1 < 64.0, "the bridge grew while the server stalled: {before:?} -> {peak:?} MiB");
 }

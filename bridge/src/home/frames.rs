@@ -81,7 +81,7 @@ impl Home {
         }
     }
 
-    /// Beats to linked hosts (and an epoch of 0 to hosts that beat unlinked); silent hosts unlinked.
+    /// Beats of the hosts read (an epoch of 0 to hosts that beat unlinked); silent hosts unlinked.
     pub(super) fn beat(&mut self) {
         while let Ok(Some(sample)) = self.beats.try_recv() {
             let host = Keys::host_of(sample.key_expr().as_str()).unwrap_or("").to_owned();
@@ -97,19 +97,16 @@ impl Home {
             let why = format!("no beat for {:?}", self.link_timeout);
             self.unlink(&host, &why);
         }
-        if now >= self.next_beat {
-            self.next_beat = now + BEAT_EVERY;
-            let linked: Vec<(String, u64)> = self.hosts.values().map(|h| (h.name.clone(), h.epoch)).collect();
-            for (host, epoch) in linked {
-                self.put_beat(&host, epoch);
-            }
-        }
+    }
+
+    /// The linked hosts' beats (sent by the beat thread).
+    pub(super) fn beat_linked(&self) {
+        self.beater.set(self.hosts.values().map(|h| (Keys::new(&self.ns, &h.name).key("beat-a"), h.epoch)).collect());
     }
 
     fn put_beat(&self, host: &str, epoch: u64) {
         let key = Keys::new(&self.ns, host).key("beat-a");
-        let sent = self.hosts.get(host).map_or(0, |h| h.sent_down);
-        if let Err(e) = crate::protocol::beat(&self.session, key, &Beat { epoch, sent }) {
+        if let Err(e) = crate::protocol::beat(&self.session, key, &Beat { epoch }) {
             tracing::debug!(host, error = %e, "could not send a beat");
         }
     }
