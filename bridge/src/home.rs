@@ -32,6 +32,12 @@ use crate::BridgeError;
 
 /// Longest time a turn forwards frames before it looks at everything else.
 pub(crate) const TURN_BUDGET: Duration = Duration::from_millis(5);
+/// Longest a step passed to the stream of a stand-in without leases waits before the stream's
+/// readers are woken. Waking them after every burst from the link (a burst is often one Zenoh
+/// message, five image steps) cost the buffer-server a wake-up every few steps; the stream also
+/// wakes its readers every `notify_every` frames by itself. A stand-in with live leases wakes its
+/// readers after every burst: a lease holder acts on each step, and waits for it.
+const WAKE_READERS_WITHIN: Duration = Duration::from_micros(500);
 /// How long a forwarded control request may take at the buffer-server.
 const SERVER_CALL_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -57,6 +63,8 @@ pub struct HomeOptions {
 struct Proxy {
     transport: Transport,
     writer: StreamWriter,
+    /// Frames published since its readers were last woken.
+    unflushed: bool,
     client: ControlClient,
     /// The actor's live leases (from its polls): lease id → holder.
     leases: HashMap<u64, String>,
@@ -70,12 +78,22 @@ struct Deferred {
     host: String,
     /// Link epoch (8 bytes), frames sent before it (8 bytes), the request.
     bytes: Vec<u8>,
-    after: u64,
 }
 
-/// One linked remote host.
+impl Deferred {
+    /// The link epoch the request was sent in (None: too short to say).
+    fn epoch(&self) -> Option<u64> {
+        self.bytes.get(..8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+    }
+
+    /// How many frames its host sent before it.
+    fn after(&self) -> u64 {
+        self.bytes.get(8..16).map_or(0, |b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+    }
+}
+
+/// One linked remote host (by its name, in [`Home::hosts`]).
 struct Host {
-    name: String,
     epoch: u64,
     last_beat: Instant,
     expected_up: u64,
@@ -92,16 +110,14 @@ pub struct Home {
     up: Subscriber<FifoChannelHandler<Sample>>,
     beats: Subscriber<FifoChannelHandler<Sample>>,
     hosts: HashMap<String, Host>,
+    /// Since when steps were passed on without their readers woken.
+    unflushed_since: Option<Instant>,
     deferred: Vec<Deferred>,
     link_timeout: Duration,
     beater: protocol::Beater,
     pub metrics: BridgeMetrics,
     /// This process in the experiment's shared memory (`bridge-home`): it takes SIGINT/SIGTERM.
     own: Transport,
-}
-
-fn zenoh_error(what: &str, e: impl std::fmt::Display) -> BridgeError {
-    BridgeError::Zenoh(format!("{what}: {e}"))
 }
 
 impl Home {
@@ -114,10 +130,10 @@ impl Home {
         let _ = std::fs::remove_dir_all(&key_dir);
         let any = Keys::any_host(&ns);
         // Hellos of every namespace: one of another experiment is refused with the reason.
-        let hello = session.declare_queryable(Keys::any_namespace().key("hello")).wait().map_err(|e| zenoh_error("hello queryable", e))?;
-        let control = session.declare_queryable(any.key("control")).wait().map_err(|e| zenoh_error("control queryable", e))?;
-        let up = session.declare_subscriber(any.key("up")).wait().map_err(|e| zenoh_error("step subscriber", e))?;
-        let beats = session.declare_subscriber(any.key("beat-b")).wait().map_err(|e| zenoh_error("beat subscriber", e))?;
+        let hello = session.declare_queryable(Keys::any_namespace().key("hello")).wait().map_err(|e| BridgeError::zenoh("hello queryable", e))?;
+        let control = session.declare_queryable(any.key("control")).wait().map_err(|e| BridgeError::zenoh("control queryable", e))?;
+        let up = session.declare_subscriber(any.key("up")).wait().map_err(|e| BridgeError::zenoh("step subscriber", e))?;
+        let beats = session.declare_subscriber(any.key("beat-b")).wait().map_err(|e| BridgeError::zenoh("beat subscriber", e))?;
         if opts.key.is_none() {
             tracing::warn!(listen = %opts.listen, "no --key-file: any host that reaches this address can link; pass --key-file to require the shared key");
         }
@@ -131,6 +147,7 @@ impl Home {
             up,
             beats,
             hosts: HashMap::new(),
+            unflushed_since: None,
             deferred: Vec::new(),
             link_timeout: opts.link_timeout,
             beater,
@@ -149,7 +166,8 @@ impl Home {
 
     /// One turn: hellos, control, frames up, actions down, beats, silent hosts.
     pub fn turn(&mut self) -> Result<(), BridgeError> {
-        if let Ok(Some(sample)) = self.up.recv_timeout(Duration::from_micros(500)) {
+        let wait = self.unflushed_since.map_or(Duration::from_micros(500), |t| WAKE_READERS_WITHIN.saturating_sub(t.elapsed()));
+        if let Ok(Some(sample)) = self.up.recv_timeout(wait) {
             self.step_up(&sample);
             // A bounded share of the turn: hellos, control and beats must not wait behind a
             // stream that never runs dry.
@@ -158,11 +176,10 @@ impl Home {
                 let Ok(Some(sample)) = self.up.try_recv() else { break };
                 self.step_up(&sample);
             }
-            for host in self.hosts.values_mut() {
-                for p in host.proxies.values_mut() {
-                    p.writer.flush(&p.transport);
-                }
-            }
+            let overdue = self.unflushed_since.is_some_and(|t| t.elapsed() >= WAKE_READERS_WITHIN);
+            self.wake_readers(!overdue);
+        } else {
+            self.wake_readers(false);
         }
         while let Ok(Some(q)) = self.hello.try_recv() {
             self.answer_hello(&q);
@@ -174,6 +191,24 @@ impl Home {
         self.actions_down();
         self.beat();
         Ok(())
+    }
+
+    /// Wakes the readers of the stand-ins' streams that got steps since they were last woken
+    /// (with `only_leased`, of those with live leases only; the rest wait, see
+    /// [`WAKE_READERS_WITHIN`]).
+    fn wake_readers(&mut self, only_leased: bool) {
+        let mut left = false;
+        for p in self.hosts.values_mut().flat_map(|h| h.proxies.values_mut()).filter(|p| p.unflushed) {
+            if only_leased && p.leases.is_empty() {
+                left = true;
+                continue;
+            }
+            p.writer.flush(&p.transport);
+            p.unflushed = false;
+        }
+        if !left {
+            self.unflushed_since = None;
+        }
     }
 
     fn answer_hello(&mut self, q: &Query) {
@@ -200,8 +235,8 @@ impl Home {
     }
 
     fn link(&mut self, hello: &Hello) -> Result<(), BridgeError> {
-        if let Some(old) = self.hosts.remove(&hello.host) {
-            tracing::warn!(host = %old.name, "host said hello again: its earlier link and stand-ins are closed");
+        if self.hosts.remove(&hello.host).is_some() {
+            tracing::warn!(host = %hello.host, "host said hello again: its earlier link and stand-ins are closed");
         }
         let keys = Keys::new(&self.ns, &hello.host);
         let down = self
@@ -209,11 +244,9 @@ impl Home {
             .declare_publisher(keys.key("down"))
             .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
-            .map_err(|e| zenoh_error("action publisher", e))?;
-        self.hosts.insert(
-            hello.host.clone(),
-            Host { name: hello.host.clone(), epoch: hello.epoch, last_beat: Instant::now(), expected_up: 0, sent_down: 0, down, proxies: HashMap::new() },
-        );
+            .map_err(|e| BridgeError::zenoh("action publisher", e))?;
+        self.hosts
+            .insert(hello.host.clone(), Host { epoch: hello.epoch, last_beat: Instant::now(), expected_up: 0, sent_down: 0, down, proxies: HashMap::new() });
         self.metrics.links.inc();
         self.metrics.linked.set(self.hosts.len() as i64);
         self.beat_linked();

@@ -34,3 +34,10 @@ pub enum BridgeError {
     #[error("no link to the home bridge at {endpoint} for {waited:?}: start `bridge listen` there (same namespace, same --key-file), check the address, then run this again")]
     NoLink { endpoint: String, waited: std::time::Duration },
 }
+
+impl BridgeError {
+    /// A Zenoh call that failed: what it was for, and Zenoh's reason.
+    pub fn zenoh(what: &str, e: impl std::fmt::Display) -> Self {
+        BridgeError::Zenoh(format!("{what}: {e}"))
+    }
+}

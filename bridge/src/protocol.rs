@@ -8,8 +8,8 @@
 //! |----------|-----------|-------------------------------------------------------------------|
 //! | `hello`  | B → A     | query: [`Hello`], answered by a [`Welcome`] or a refusal          |
 //! | `control`| B → A     | query: an actor's control request (proto's msgpack, as sent)      |
-//! | `up`     | B → A     | an actor's step frame, in a [`FrameEnvelope`]                     |
-//! | `down`   | A → B     | a learner's action frame for one actor, in a [`FrameEnvelope`]    |
+//! | `up`     | B → A     | actors' step frames, a [`Batch`] of [`FrameEnvelope`]s            |
+//! | `down`   | A → B     | learners' action frames for the actors, a [`Batch`] of envelopes  |
 //! | `beat-b` | B → A     | [`Beat`] every [`BEAT_EVERY`]: B is there, and its link epoch     |
 //! | `beat-a` | A → B     | [`Beat`]: A is there, and the epoch it accepts from B (0: none)   |
 //!
@@ -183,9 +183,11 @@ pub fn decode<'a, T: Deserialize<'a>>(bytes: &'a [u8], what: &str) -> Result<T, 
     rmp_serde::from_slice(bytes).map_err(|e| format!("malformed {what}: {e}"))
 }
 
-/// Most bytes of frames sent in one Zenoh message (below Zenoh's 64 KiB batch, so a message of
-/// small frames is not split).
-pub const BATCH_BYTES: usize = 48 * 1024;
+/// Most bytes of frames sent in one Zenoh message: a message that fits in what is left of Zenoh's
+/// 64 KiB batch (its TCP limit) after its own headers is sent whole, never split in fragments;
+/// and the fuller the message, the fewer writes and reads per byte (12 KiB steps go five at a
+/// time, not four as under a 48 KiB bound).
+pub const BATCH_BYTES: usize = 65_535 - 512;
 
 /// Frames sent together: each a 4-byte length and its envelope. Many small steps then cost Zenoh
 /// one message, not one each.
@@ -195,17 +197,18 @@ pub struct Batch {
 }
 
 impl Batch {
-    pub fn push(&mut self, frame: &FrameEnvelope<'_>) {
+    /// Adds a frame. When the frame would take the batch past [`BATCH_BYTES`], the batch so far
+    /// is returned first, to be sent (a frame larger than that alone goes in a batch of its own).
+    #[must_use = "a returned batch must be sent"]
+    pub fn push(&mut self, frame: &FrameEnvelope<'_>) -> Option<Vec<u8>> {
+        let len = 4 + frame.encoded_len();
+        let full = (!self.buf.is_empty() && self.buf.len() + len > BATCH_BYTES).then(|| self.take());
         if self.buf.is_empty() {
-            self.buf.reserve(BATCH_BYTES.max(frame.len() + 4));
+            self.buf.reserve(BATCH_BYTES.max(len));
         }
-        self.buf.extend_from_slice(&(frame.len() as u32).to_le_bytes());
+        self.buf.extend_from_slice(&((len - 4) as u32).to_le_bytes());
         frame.encode_into(&mut self.buf);
-    }
-
-    /// Whether the batch should go now.
-    pub fn full(&self) -> bool {
-        self.buf.len() >= BATCH_BYTES
+        full
     }
 
     pub fn is_empty(&self) -> bool {
@@ -267,24 +270,13 @@ const FIXED: usize = 4 + 2 + 2 + 8 + 8;
 
 impl<'a> FrameEnvelope<'a> {
     /// Encoded size.
-    pub fn len(&self) -> usize {
+    pub fn encoded_len(&self) -> usize {
         FIXED + 2 + self.actor.len() + self.learner.len() + FRAME_HEADER_BYTES + self.payload.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        false
-    }
-
-    /// The encoding, in a buffer of its own (handed to Zenoh without another copy).
-    pub fn encode(&self) -> Vec<u8> {
-        let mut out = Vec::with_capacity(self.len());
-        self.encode_into(&mut out);
-        out
     }
 
     /// Appends the encoding to `out` (the one copy of the payload on this side).
     pub fn encode_into(&self, out: &mut Vec<u8>) {
-        out.reserve(self.len());
+        out.reserve(self.encoded_len());
         out.extend_from_slice(&MAGIC.to_le_bytes());
         out.extend_from_slice(&BRIDGE_VERSION.to_le_bytes());
         out.extend_from_slice(&[0, 0]);
@@ -349,7 +341,7 @@ mod tests {
         let e = envelope(&payload, "a0");
         let mut bytes = Vec::new();
         e.encode_into(&mut bytes);
-        assert_eq!(bytes.len(), e.len());
+        assert_eq!(bytes.len(), e.encoded_len());
         assert_eq!(FrameEnvelope::decode(&bytes).unwrap(), e);
         for cut in 0..bytes.len() {
             assert!(FrameEnvelope::decode(&bytes[..cut]).is_err(), "a frame cut at {cut} bytes was read");
@@ -367,7 +359,7 @@ mod tests {
         let payloads: Vec<Vec<u8>> = (0..5).map(|i| vec![i as u8; 10 + i]).collect();
         let mut batch = Batch::default();
         for (i, p) in payloads.iter().enumerate() {
-            batch.push(&FrameEnvelope { n: i as u64, ..envelope(p, "a0") });
+            assert!(batch.push(&FrameEnvelope { n: i as u64, ..envelope(p, "a0") }).is_none(), "five small frames fill no batch");
         }
         let bytes = batch.take();
         assert!(batch.is_empty());
@@ -380,6 +372,26 @@ mod tests {
         let results: Vec<_> = frames(cut).collect();
         assert_eq!(results.len(), 5);
         assert!(results[..4].iter().all(Result::is_ok) && results[4].is_err());
+    }
+
+    #[test]
+    fn a_batch_goes_before_a_frame_would_take_it_past_the_bound_and_a_large_frame_goes_alone() {
+        let step = vec![1u8; 12_348];
+        let mut batch = Batch::default();
+        let mut sent = Vec::new();
+        for i in 0..11 {
+            sent.extend(batch.push(&FrameEnvelope { n: i, ..envelope(&step, "a0") }));
+        }
+        sent.push(batch.take());
+        assert_eq!(sent.iter().map(|b| frames(b).count()).collect::<Vec<_>>(), [5, 5, 1]);
+        assert!(sent.iter().all(|b| b.len() <= BATCH_BYTES));
+        let large = vec![2u8; BATCH_BYTES];
+        let first = batch.push(&FrameEnvelope { n: 11, ..envelope(&step, "a0") });
+        assert!(first.is_none());
+        let before = batch.push(&FrameEnvelope { n: 12, ..envelope(&large, "a0") }).expect("the step goes first");
+        assert_eq!(frames(&before).count(), 1);
+        let alone = batch.take();
+        assert_eq!(frames(&alone).map(|f| f.unwrap().n).collect::<Vec<_>>(), [12]);
     }
 
     #[test]

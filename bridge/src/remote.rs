@@ -92,10 +92,6 @@ pub struct Remote {
     pub metrics: BridgeMetrics,
 }
 
-fn zenoh_error(what: &str, e: impl std::fmt::Display) -> BridgeError {
-    BridgeError::Zenoh(format!("{what}: {e}"))
-}
-
 impl Remote {
     pub fn new(config: &Config, opts: RemoteOptions, stop: Stop) -> Result<Self, BridgeError> {
         proto::names::check_name("host", &opts.host).map_err(BridgeError::Refused)?;
@@ -166,14 +162,18 @@ impl Remote {
         let keys = Keys::new(&self.ns, &self.opts.host);
         let epoch = proto::transport::random_u64() | 1;
         let hello = Hello::new(&self.ns, &self.opts.host, epoch);
-        let answers =
-            session.get(keys.key("hello")).payload(protocol::encode(&hello)).timeout(Duration::from_secs(3)).wait().map_err(|e| zenoh_error("hello", e))?;
+        let answers = session
+            .get(keys.key("hello"))
+            .payload(protocol::encode(&hello))
+            .timeout(Duration::from_secs(3))
+            .wait()
+            .map_err(|e| BridgeError::zenoh("hello", e))?;
         let reply = answers
             .recv_timeout(Duration::from_secs(4))
             .ok()
             .flatten()
             .ok_or_else(|| BridgeError::Zenoh("no answer to hello (is `bridge listen` of this namespace running there?)".into()))?;
-        let sample = reply.result().map_err(|e| zenoh_error("hello refused", format!("{:?}", e.payload().to_bytes())))?;
+        let sample = reply.result().map_err(|e| BridgeError::zenoh("hello refused", format!("{:?}", e.payload().to_bytes())))?;
         match protocol::decode::<Welcome>(&sample.payload().to_bytes(), "welcome").map_err(BridgeError::Zenoh)? {
             Welcome::Accepted { epoch: e } if e == epoch => {}
             Welcome::Accepted { .. } => return Err(BridgeError::Zenoh("a welcome of another link".into())),
@@ -183,9 +183,9 @@ impl Remote {
             .declare_publisher(keys.key("up"))
             .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
-            .map_err(|e| zenoh_error("step publisher", e))?;
-        let down = session.declare_subscriber(keys.key("down")).wait().map_err(|e| zenoh_error("action subscriber", e))?;
-        let beats = session.declare_subscriber(keys.key("beat-a")).wait().map_err(|e| zenoh_error("beat subscriber", e))?;
+            .map_err(|e| BridgeError::zenoh("step publisher", e))?;
+        let down = session.declare_subscriber(keys.key("down")).wait().map_err(|e| BridgeError::zenoh("action subscriber", e))?;
+        let beats = session.declare_subscriber(keys.key("beat-a")).wait().map_err(|e| BridgeError::zenoh("beat subscriber", e))?;
         let server = Transport::open_leaving_signals(&self.ns, services::BUFFER_SERVER_PROCESS)?;
         let control = ControlServer::create(&server, &self.ns.service(services::BUFFER_CONTROL))?;
         let beater = protocol::Beater::start(session.clone());
@@ -285,10 +285,7 @@ impl Linked {
             }
             (Some(Request::ActorPoll { actor }), Ok(Reply::Assignments { leases, .. })) => {
                 for a in &leases {
-                    let holder = match self.holders.entry(a.learner.clone()) {
-                        std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-                        std::collections::hash_map::Entry::Vacant(v) => v.insert(Holder::open(&ns, &a.learner).map_err(|e| e.to_string())?),
-                    };
+                    let holder = Holder::get_or_open(&mut self.holders, &ns, &a.learner)?;
                     if !holder.steps.contains_key(actor) {
                         let service = ns.service(&services::actor_steps(actor));
                         let pending = PendingReader::start(
@@ -332,12 +329,12 @@ impl Linked {
                     break;
                 }
             };
-            batch.push(&FrameEnvelope { epoch: self.epoch, n: self.sent_up, actor, learner: "", header: *frame.header(), payload: frame.payload() });
+            let envelope = FrameEnvelope { epoch: self.epoch, n: self.sent_up, actor, learner: "", header: *frame.header(), payload: frame.payload() };
+            if let Some(full) = batch.push(&envelope) {
+                self.up.put(full).wait().map_err(|e| format!("sending steps home: {e}"))?;
+            }
             self.sent_up += 1;
             metrics.steps_forwarded.inc();
-            if batch.full() {
-                self.up.put(batch.take()).wait().map_err(|e| format!("sending steps home: {e}"))?;
-            }
         }
         if !batch.is_empty() {
             self.up.put(batch.take()).wait().map_err(|e| format!("sending steps home: {e}"))?;
@@ -377,10 +374,7 @@ impl Linked {
                     tracing::warn!(learner = frame.learner, "dropped a frame from home that is not an action of a valid learner");
                     continue;
                 }
-                let holder = match self.holders.entry(frame.learner.to_owned()) {
-                    std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
-                    std::collections::hash_map::Entry::Vacant(v) => v.insert(Holder::open(&ns, frame.learner).map_err(|e| e.to_string())?),
-                };
+                let holder = Holder::get_or_open(&mut self.holders, &ns, frame.learner)?;
                 match holder.writer.publish(&holder.transport, PayloadKind::Action, frame.header.seq, frame.payload) {
                     Ok(_) => metrics.actions_forwarded.inc(),
                     // An actor that stopped reading: its lease ends by its own timeout, the link stays.
@@ -447,9 +441,14 @@ fn requester(request: &Request) -> Option<String> {
 }
 
 impl Holder {
-    fn open(ns: &Namespace, learner: &str) -> Result<Self, proto::transport::TransportError> {
-        let transport = Transport::open_leaving_signals(ns, &services::learner_process(learner))?;
-        let writer = StreamWriter::create(&transport, &ns.service(&services::learner_actions(learner)), StreamOptions::for_actions())?;
-        Ok(Self { transport, writer, steps: HashMap::new() })
+    /// `learner`'s stand-in, opened the first time it is needed.
+    fn get_or_open<'h>(holders: &'h mut HashMap<String, Holder>, ns: &Namespace, learner: &str) -> Result<&'h mut Holder, String> {
+        if !holders.contains_key(learner) {
+            let transport = Transport::open_leaving_signals(ns, &services::learner_process(learner)).map_err(|e| e.to_string())?;
+            let writer =
+                StreamWriter::create(&transport, &ns.service(&services::learner_actions(learner)), StreamOptions::for_actions()).map_err(|e| e.to_string())?;
+            holders.insert(learner.to_owned(), Holder { transport, writer, steps: HashMap::new() });
+        }
+        Ok(holders.get_mut(learner).expect("inserted above"))
     }
 }

@@ -67,6 +67,9 @@ fn quoted(s: &str) -> String {
     serde_json::to_string(s).expect("a string serialises")
 }
 
+/// What Zenoh may hold of one link's received batches (16 of 64 KiB).
+const RX_BUFFER_BYTES: usize = 16 * 65_535;
+
 /// Settings both halves share: no multicast scouting, no connection made by gossip; Zenoh's own link lease, and the
 /// longest a blocked send may wait before Zenoh closes the link, are the bridge's link timeout
 /// (so a dead link never holds a send longer than the bridge would wait for a beat).
@@ -80,6 +83,10 @@ fn base(mode: &str, link_timeout: Duration) -> Result<zenoh::Config, SessionErro
     let ms = link_timeout.as_millis().max(1000);
     set(&mut config, "transport/link/tx/lease", ms.to_string())?;
     set(&mut config, "transport/link/tx/queue/congestion_control/block/wait_before_close", (ms * 1000).to_string())?;
+    // Zenoh reads a link into a pool of `buffer_size / 64 KiB` buffers, and a received message
+    // holds its buffer until the reader drops it. With the default (one buffer), a read while
+    // that buffer is still held allocates and zeroes a fresh 64 KiB; 16 are recycled instead.
+    set(&mut config, "transport/link/rx/buffer_size", RX_BUFFER_BYTES.to_string())?;
     Ok(config)
 }
 

@@ -74,7 +74,7 @@ fn bad_hellos_frames_and_requests_get_a_reason_and_the_home_half_serves_on() {
     let payload = [0u8; 16];
     let header = FrameHeader::new(PayloadKind::Step, payload.len() as u32);
     let mut batch = Batch::default();
-    batch.push(&FrameEnvelope { epoch: 12, n: 0, actor: "nobody", learner: "", header, payload: &payload });
+    assert!(batch.push(&FrameEnvelope { epoch: 12, n: 0, actor: "nobody", learner: "", header, payload: &payload }).is_none());
     let good = batch.take();
     session.put(&up, good[..good.len() - 5].to_vec()).wait().unwrap();
     session.put(&up, good).wait().unwrap();

@@ -10,8 +10,7 @@ impl Home {
         let key = q.key_expr().as_str().to_owned();
         let host = Keys::host_of(&key).unwrap_or("").to_owned();
         let bytes = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-        let after = bytes.get(8..16).map_or(0, |b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
-        self.deferred.push(Deferred { query: q, host, bytes, after });
+        self.deferred.push(Deferred { query: q, host, bytes });
         self.answer_deferred();
     }
 
@@ -20,12 +19,14 @@ impl Home {
         let mut i = 0;
         while i < self.deferred.len() {
             let d = &self.deferred[i];
-            let waiting = self.hosts.get(&d.host).is_some_and(|h| h.epoch.to_le_bytes()[..] == d.bytes[..8.min(d.bytes.len())] && h.expected_up < d.after);
+            let waiting = self.hosts.get(&d.host).is_some_and(|h| d.epoch() == Some(h.epoch) && h.expected_up < d.after());
             if waiting {
                 i += 1;
                 continue;
             }
             let d = self.deferred.swap_remove(i);
+            // The server reads the steps sent before the request before it answers it.
+            self.wake_readers(false);
             let answer = self.control_answer(&d.host, &d.bytes);
             if let Err(e) = d.query.reply(d.query.key_expr().clone(), protocol::encode(&answer)).wait() {
                 tracing::warn!(host = d.host, error = %e, "could not answer a control request");
@@ -121,7 +122,7 @@ impl Proxy {
         let writer = StreamWriter::create(&transport, &ns.service(&services::actor_steps(actor)), StreamOptions { max_payload, ..StreamOptions::default() })?;
         let client = ControlClient::create(&transport, &ns.service(services::BUFFER_CONTROL), services::BUFFER_SERVER_PROCESS)?
             .fail_without_server(Duration::from_secs(1));
-        Ok(Self { transport, writer, client, leases: HashMap::new(), actions: HashMap::new() })
+        Ok(Self { transport, writer, unflushed: false, client, leases: HashMap::new(), actions: HashMap::new() })
     }
 
     fn max_payload(&self) -> usize {

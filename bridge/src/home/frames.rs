@@ -51,6 +51,8 @@ impl Home {
             tracing::warn!(host, actor = frame.actor, ?kind, "dropped a frame that is not a step");
             return true;
         }
+        proxy.unflushed = true;
+        self.unflushed_since.get_or_insert_with(Instant::now);
         match proxy.writer.publish(&proxy.transport, PayloadKind::Step, frame.header.seq, frame.payload) {
             Ok(_) => self.metrics.steps_forwarded.inc(),
             Err(e) => tracing::warn!(host, actor = frame.actor, error = %e, "could not publish a remote step here"),
@@ -92,7 +94,8 @@ impl Home {
             }
         }
         let now = Instant::now();
-        let silent: Vec<String> = self.hosts.values().filter(|h| now.duration_since(h.last_beat) > self.link_timeout).map(|h| h.name.clone()).collect();
+        let silent: Vec<String> =
+            self.hosts.iter().filter(|(_, h)| now.duration_since(h.last_beat) > self.link_timeout).map(|(name, _)| name.clone()).collect();
         for host in silent {
             let why = format!("no beat for {:?}", self.link_timeout);
             self.unlink(&host, &why);
@@ -101,7 +104,7 @@ impl Home {
 
     /// The linked hosts' beats (sent by the beat thread).
     pub(super) fn beat_linked(&self) {
-        self.beater.set(self.hosts.values().map(|h| (Keys::new(&self.ns, &h.name).key("beat-a"), h.epoch)).collect());
+        self.beater.set(self.hosts.iter().map(|(name, h)| (Keys::new(&self.ns, name).key("beat-a"), h.epoch)).collect());
     }
 
     fn put_beat(&self, host: &str, epoch: u64) {
@@ -134,15 +137,14 @@ fn forward_actions(
         if !leases.contains_key(&action.meta.lease_id) {
             continue;
         }
-        batch.push(&FrameEnvelope { epoch, n: *sent, actor, learner, header: *frame.header(), payload: frame.payload() });
+        if let Some(full) = batch.push(&FrameEnvelope { epoch, n: *sent, actor, learner, header: *frame.header(), payload: frame.payload() }) {
+            down.put(full).wait().map_err(|e| BridgeError::zenoh("sending actions down", e))?;
+        }
         *sent += 1;
         forwarded.inc();
-        if batch.full() {
-            down.put(batch.take()).wait().map_err(|e| zenoh_error("sending actions down", e))?;
-        }
     }
     if !batch.is_empty() {
-        down.put(batch.take()).wait().map_err(|e| zenoh_error("sending actions down", e))?;
+        down.put(batch.take()).wait().map_err(|e| BridgeError::zenoh("sending actions down", e))?;
     }
     Ok(())
 }

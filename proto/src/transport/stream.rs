@@ -85,6 +85,22 @@ impl StreamOptions {
     }
 }
 
+/// Retries of a send into a full reader buffer that only yield the CPU (iceoryx2 yields between
+/// retries); after them each retry first sleeps [`FULL_BUFFER_NAP`].
+const FULL_BUFFER_YIELDS: u64 = 2;
+/// Long enough that a writer held back by a slow reader leaves the CPU to it (iceoryx2 alone
+/// yields 10 000 times before it sleeps: a blocked bench actor took a third of two cores from
+/// the bridge it waited on), short against the time a reader takes to drain a buffer (256 image
+/// steps are milliseconds of work for the buffer-server).
+const FULL_BUFFER_NAP: Duration = Duration::from_micros(50);
+
+/// The writer's wait before its `retries`-th retry into a full reader buffer.
+fn back_off(retries: u64) {
+    if retries >= FULL_BUFFER_YIELDS {
+        std::thread::sleep(FULL_BUFFER_NAP);
+    }
+}
+
 /// Hello of a reader: where to wake it.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
@@ -177,15 +193,14 @@ impl StreamWriter {
             .initial_max_slice_len(opts.max_payload)
             .allocation_strategy(if opts.growable { AllocationStrategy::PowerOfTwo } else { AllocationStrategy::Static })
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(
-                move |info: &iceoryx2::port::BackpressureInfo| {
-                    if info.elapsed_time > stall {
-                        BackpressureAction::DiscardDataAndFail
-                    } else {
-                        BackpressureAction::Retry
-                    }
-                },
-            )
+            .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                if info.elapsed_time > stall {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    back_off(info.retries);
+                    BackpressureAction::Retry
+                }
+            })
             .create()
             .map_err(|e| setup("stream writer", service, e))?;
         let hello = hello_service(transport, service)?.server_builder().create().map_err(|e| setup("stream hello server", service, e))?;

@@ -83,3 +83,57 @@ fn handshakes_name_each_sides_incarnation_and_a_restarted_reader_replaces_its_pr
     assert_eq!(writer.reader_incarnation("r"), Some(again.incarnation()));
     assert_eq!(writer.readers(), ["r"]);
 }
+
+fn thread_cpu_time() -> Duration {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    assert_eq!(unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) }, 0);
+    Duration::new(t.tv_sec as u64, t.tv_nsec as u32)
+}
+
+/// A writer held back by a slow reader sleeps between its retries: iceoryx2 alone yields up to
+/// 10 000 times per blocked send, so a writer kept at a full buffer by a reader that frees a slot
+/// now and then spun all the while (a bench actor took a third of two cores from the bridge it
+/// waited on).
+#[test]
+fn a_writer_held_back_by_a_slow_reader_leaves_the_cpu_to_it() {
+    let ns = Namespace::new(&format!("t{}bp", std::process::id())).unwrap();
+    let opts = StreamOptions { max_payload: 64, ..StreamOptions::default() };
+    let (frames, slow) = (opts.reader_buffer + 800, 800);
+    let ns2 = ns.clone();
+    let wopts = opts.clone();
+    let writer = std::thread::spawn(move || {
+        let w = Transport::open_leaving_signals(&ns2, "w").unwrap();
+        let mut writer = StreamWriter::create(&w, "t/s", wopts).unwrap();
+        writer.wait_for_readers(&w, 1, Duration::from_secs(20)).unwrap();
+        let (wall, cpu) = (Instant::now(), thread_cpu_time());
+        for seq in 0..frames as u64 {
+            writer.publish(&w, PayloadKind::Step, seq, &[0u8; 64]).unwrap();
+        }
+        writer.flush(&w);
+        (wall.elapsed(), thread_cpu_time() - cpu)
+    });
+    let r = Transport::open_leaving_signals(&ns, "r").unwrap();
+    let mut pending = PendingReader::start(&r, "t/s", "w", &opts, Duration::from_secs(20)).unwrap();
+    let mut reader = loop {
+        pending = match pending.poll(&r).unwrap() {
+            Polled::Ready(reader) => break reader,
+            Polled::Pending(p) => p,
+        };
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    // The buffer fills at once; then the reader frees a slot every 300 µs for `slow` frames.
+    std::thread::sleep(Duration::from_millis(50));
+    let mut read = 0;
+    while read < frames {
+        if reader.recv(&r, Duration::from_secs(10)).unwrap().is_some() {
+            read += 1;
+        }
+        if read < slow {
+            std::thread::sleep(Duration::from_micros(300));
+        }
+    }
+    let (wall, cpu) = writer.join().unwrap();
+    assert!(wall > Duration::from_millis(200), "the reader held the writer back ({wall:?})");
+    assert!(cpu < wall / 4, "the blocked writer used {cpu:?} of CPU in {wall:?}");
+}
