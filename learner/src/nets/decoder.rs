@@ -135,10 +135,10 @@ impl Decoder {
             let g = d.bspace;
             // Block k of deter fills channels k·c/g .. (k+1)·c/g of every grid cell.
             let x0 = d.sp0.forward(&deter).view([n, g, h, w, c / g]).permute([0, 2, 3, 1, 4]).reshape([n, h, w, c]);
-            let x1 = d.sp2.forward(&d.sp1norm.forward(&d.sp1.forward(&stoch)).silu()).view([n, h, w, c]);
-            let mut x = d.spnorm.forward(&(x0 + x1)).silu();
+            let x1 = d.sp2.forward(&d.sp1norm.forward_silu(&d.sp1.forward(&stoch))).view([n, h, w, c]);
+            let mut x = d.spnorm.forward_silu(&(x0 + x1));
             for (conv, norm) in &d.convs {
-                x = norm.forward(&conv.forward_up2_nhwc(&x)).silu();
+                x = norm.forward_silu(&conv.forward_up2_nhwc(&x));
             }
             let x = d.out.forward_up2_nhwc(&x).sigmoid();
             let (hh, ww, cc) = d.shape;

@@ -71,7 +71,7 @@ impl Encoder {
             let lead = &size[..n - 3];
             let mut x = img.reshape([-1, h, w, c]).to_kind(Kind::Float) / 255.0 - 0.5;
             for (conv, norm) in &self.cnn {
-                x = norm.forward(&maxpool2(&conv.forward_nhwc(&x))).silu();
+                x = norm.forward_silu(&maxpool2(&conv.forward_nhwc(&x)));
             }
             let mut out = lead.to_vec();
             out.push(-1);

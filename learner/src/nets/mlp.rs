@@ -41,7 +41,7 @@ impl Mlp {
         assert_eq!(size.last().copied(), Some(self.input), "Mlp: expected [.., {}], got {size:?}", self.input);
         let mut x = x.shallow_clone();
         for (linear, norm) in &self.layers {
-            x = norm.forward(&linear.forward(&x)).silu();
+            x = norm.forward_silu(&linear.forward(&x));
         }
         x
     }

@@ -122,7 +122,7 @@ fn stack_layers(path: &nn::Path, name: &str, input: i64, units: i64, layers: usi
 fn run_layers(layers: &[(Linear, RmsNorm)], x: &Tensor) -> Tensor {
     let mut x = x.shallow_clone();
     for (l, n) in layers {
-        x = n.forward(&l.forward(&x)).silu();
+        x = n.forward_silu(&l.forward(&x));
     }
     x
 }
@@ -196,11 +196,11 @@ impl Rssm {
         let (d, g) = (self.deter, self.blocks);
         let action = action / action.abs().clamp_min(1.0).detach();
         let inputs = [deter.shallow_clone(), stoch.reshape([n, -1]), action];
-        let xs: Vec<Tensor> = self.dynin.iter().zip(&inputs).map(|((l, norm), x)| norm.forward(&l.forward(x)).silu()).collect();
+        let xs: Vec<Tensor> = self.dynin.iter().zip(&inputs).map(|((l, norm), x)| norm.forward_silu(&l.forward(x))).collect();
         let x = Tensor::cat(&xs, -1).unsqueeze(1).expand([n, g, -1], false);
         let mut x = Tensor::cat(&[deter.view([n, g, d / g]), x], -1).reshape([n, -1]);
         for (l, norm) in &self.dynhid {
-            x = norm.forward(&l.forward(&x)).silu();
+            x = norm.forward_silu(&l.forward(&x));
         }
         let gates = self.dyngru.forward(&x).view([n, g, 3, d / g]);
         let reset = gates.select(2, 0).reshape([n, d]).sigmoid();

@@ -1,0 +1,128 @@
+// Fused CPU kernels for the learner's small-tensor hot path (issue 29), as libtorch autograd
+// functions behind a C ABI the Rust side calls through tch's raw tensor pointers.
+//
+// `rms_silu(x, g, eps)`: `silu(x · rsqrt(mean(x²) + eps) · g)` over the last axis of a float32 CPU
+// tensor — the RMSNorm + SiLU that ends every dense and convolutional layer of DreamerV3. Eager
+// libtorch runs it as 7 kernels forward and ~7 autograd nodes backward; here it is one pass plus
+// ATen's vectorised SiLU forward, and one node of two passes plus ATen's sigmoid backward. Rows
+// are independent, so the result does not depend on the thread count.
+//
+// Every entry point catches C++ exceptions: on failure it returns null and leaves the message
+// for `tandem_last_error`.
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/csrc/autograd/custom_function.h>
+
+#include <cmath>
+#include <string>
+
+namespace {
+
+thread_local std::string last_error;
+
+using torch::autograd::AutogradContext;
+using torch::autograd::tensor_list;
+
+// Rows of at least this many elements in all go to one thread (ATen's own grain).
+int64_t grain_rows(int64_t n) { return std::max<int64_t>(1, at::internal::GRAIN_SIZE / std::max<int64_t>(n, 1)); }
+
+// Σ_j f(j) over 0 ≤ j < n in 8 interleaved partial sums (a loop the compiler vectorises).
+template <typename F>
+float lane_sum(int64_t n, F f) {
+  float acc[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  int64_t j = 0;
+  for (; j + 8 <= n; j += 8)
+    for (int k = 0; k < 8; ++k) acc[k] += f(j + k);
+  for (; j < n; ++j) acc[0] += f(j);
+  return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+}
+
+// u = x · r · g and r = rsqrt(mean(x²) + eps) per row, for x [m, n].
+void norm_rows(const float* x, const float* g, float eps, int64_t m, int64_t n, float* u, float* r) {
+  at::parallel_for(0, m, grain_rows(n), [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      const float* xi = x + i * n;
+      float ri = 1.0f / std::sqrt(lane_sum(n, [&](int64_t j) { return xi[j] * xi[j]; }) / float(n) + eps);
+      r[i] = ri;
+      float* ui = u + i * n;
+      for (int64_t j = 0; j < n; ++j) ui[j] = (xi[j] * ri) * g[j];
+    }
+  });
+}
+
+class RmsSilu : public torch::autograd::Function<RmsSilu> {
+ public:
+  static at::Tensor forward(AutogradContext* ctx, const at::Tensor& x_in, const at::Tensor& g, double eps) {
+    at::Tensor x = x_in.contiguous();
+    int64_t n = x.size(-1);
+    int64_t m = x.numel() / std::max<int64_t>(n, 1);
+    at::Tensor u = at::empty_like(x);
+    at::Tensor r = at::empty({m}, x.options());
+    at::Tensor gc = g.contiguous();
+    norm_rows(x.data_ptr<float>(), gc.data_ptr<float>(), float(eps), m, n, u.data_ptr<float>(), r.data_ptr<float>());
+    ctx->save_for_backward({x, gc, u, r});
+    return at::silu(u);
+  }
+
+  static tensor_list backward(AutogradContext* ctx, tensor_list grads) {
+    auto saved = ctx->get_saved_variables();
+    const at::Tensor &x = saved[0], &g = saved[1], &u = saved[2], &r = saved[3];
+    at::Tensor dy = grads[0].contiguous();
+    at::Tensor s = at::sigmoid(u);
+    int64_t n = x.size(-1);
+    int64_t m = x.numel() / std::max<int64_t>(n, 1);
+    at::Tensor dx = at::empty_like(x);
+    at::Tensor dg_rows = at::empty_like(x);
+    const float *px = x.data_ptr<float>(), *pg = g.data_ptr<float>(), *pu = u.data_ptr<float>(), *pr = r.data_ptr<float>();
+    const float *ps = s.data_ptr<float>(), *pdy = dy.data_ptr<float>();
+    float *pdx = dx.data_ptr<float>(), *pdg = dg_rows.data_ptr<float>();
+    at::parallel_for(0, m, grain_rows(n), [&](int64_t begin, int64_t end) {
+      for (int64_t i = begin; i < end; ++i) {
+        const int64_t o = i * n;
+        const float ri = pr[i];
+        // du = dy · silu'(u), silu'(u) = s (1 + u (1 − s)); with xhat = x r: dg row = du · xhat,
+        // dxhat = du · g, dx = r (dxhat − xhat · mean(dxhat · xhat)).
+        for (int64_t j = 0; j < n; ++j) {
+          const float sj = ps[o + j];
+          const float du = pdy[o + j] * (sj * (1.0f + pu[o + j] * (1.0f - sj)));
+          pdg[o + j] = du * (px[o + j] * ri);
+          pdx[o + j] = du * pg[j];
+        }
+        const float mean = lane_sum(n, [&](int64_t j) { return pdx[o + j] * (px[o + j] * ri); }) / float(n);
+        for (int64_t j = 0; j < n; ++j) pdx[o + j] = ri * (pdx[o + j] - px[o + j] * ri * mean);
+      }
+    });
+    at::Tensor dg = dg_rows.view({m, n}).sum(0);
+    return {dx.view(grads[0].sizes()), dg, at::Tensor()};
+  }
+};
+
+template <typename F>
+at::Tensor* guarded(F f) {
+  try {
+    return new at::Tensor(f());
+  } catch (const std::exception& e) {
+    last_error = e.what();
+  } catch (...) {
+    last_error = "unknown C++ exception";
+  }
+  return nullptr;
+}
+
+}  // namespace
+
+extern "C" {
+
+// `silu(rms_norm(x) · g)` over the last axis; x and g float32 on the CPU, g of x's last size.
+at::Tensor* tandem_rms_silu(const at::Tensor* x, const at::Tensor* g, double eps) {
+  return guarded([&] {
+    TORCH_CHECK(x->device().is_cpu() && g->device().is_cpu(), "rms_silu: CPU tensors only");
+    TORCH_CHECK(x->scalar_type() == at::kFloat && g->scalar_type() == at::kFloat, "rms_silu: float32 only");
+    TORCH_CHECK(x->dim() >= 1 && g->dim() == 1 && g->size(0) == x->size(-1), "rms_silu: x [.., n] and g [n], got ", x->sizes(), " and ", g->sizes());
+    return RmsSilu::apply(*x, *g, eps);
+  });
+}
+
+// The message of the last failed call on this thread.
+const char* tandem_last_error() { return last_error.c_str(); }
+}
