@@ -5,7 +5,7 @@
 //! - unimix: `p = (1 − α) · softmax(l) + α / K` over the last axis of `l [.., K]`, α = 0.01.
 //! - `KL(p ‖ q) = Σ_k p_k (ln p_k − ln q_k)` over the last axis, both after unimix.
 //! - straight-through one-hot sample: `onehot(k ~ p) + p − sg(p)`, shape `[.., K]`.
-use tch::{Kind, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// `sign(x) · ln(1 + |x|)`, elementwise.
 pub fn symlog(x: &Tensor) -> Tensor {
@@ -17,9 +17,37 @@ pub fn symexp(x: &Tensor) -> Tensor {
     x.sign() * x.abs().expm1()
 }
 
+/// Below this many classes a CPU softmax runs across rows ([`softmax_last`]).
+const SHORT_CLASS_AXIS: i64 = 8;
+
+/// `f(rows, axis)` over the last axis of `x [.., K]`: on the CPU with `K` below
+/// [`SHORT_CLASS_AXIS`], on the rows transposed to `[K, rows]` along axis 0, else on `x` along
+/// axis −1. ATen's last-axis softmax kernels work one row at a time, vectorised along the row,
+/// which a row of 4 classes leaves mostly idle; along the first axis of `[K, rows]` they are
+/// vectorised across rows. Same values within rounding (a few 1e-8), and the result is a
+/// strided view of the `[K, rows]` one.
+fn over_classes(x: &Tensor, f: impl Fn(&Tensor, i64) -> Tensor) -> Tensor {
+    let size = x.size();
+    let classes = *size.last().expect("a categorical needs a class axis");
+    if classes >= SHORT_CLASS_AXIS || x.device() != Device::Cpu {
+        return f(x, -1);
+    }
+    f(&x.reshape([-1, classes]).tr(), 0).tr().reshape(size.as_slice())
+}
+
+/// `softmax(x)` over the last axis, in f32 ([`over_classes`]).
+pub fn softmax_last(x: &Tensor) -> Tensor {
+    over_classes(x, |x, axis| x.softmax(axis, Kind::Float))
+}
+
+/// `log_softmax(x)` over the last axis, in f32 ([`over_classes`]).
+pub fn log_softmax_last(x: &Tensor) -> Tensor {
+    over_classes(x, |x, axis| x.log_softmax(axis, Kind::Float))
+}
+
 /// Probabilities `(1 − mix) · softmax(logits) + mix / K` over the last axis `[.., K]`.
 pub fn unimix_probs(logits: &Tensor, mix: f64) -> Tensor {
-    let probs = logits.to_kind(Kind::Float).softmax(-1, Kind::Float);
+    let probs = softmax_last(&logits.to_kind(Kind::Float));
     if mix == 0.0 {
         return probs;
     }
@@ -30,7 +58,7 @@ pub fn unimix_probs(logits: &Tensor, mix: f64) -> Tensor {
 /// Log-probabilities `ln((1 − mix) · softmax(logits) + mix / K)` over the last axis `[.., K]`.
 pub fn unimix_logprobs(logits: &Tensor, mix: f64) -> Tensor {
     if mix == 0.0 {
-        return logits.to_kind(Kind::Float).log_softmax(-1, Kind::Float);
+        return log_softmax_last(&logits.to_kind(Kind::Float));
     }
     unimix_probs(logits, mix).log()
 }
@@ -110,6 +138,27 @@ mod tests {
         let l = Tensor::from_slice(&[0.0f32, 3f32.ln()]);
         close(&vals(&unimix_probs(&l, 0.01)), &[0.2525, 0.7475], 1e-6);
         close(&vals(&unimix_logprobs(&l, 0.01)), &[0.2525f64.ln(), 0.7475f64.ln()], 1e-6);
+    }
+
+    #[test]
+    fn the_softmax_across_rows_equals_the_last_axis_kernel_within_rounding_values_and_gradients() {
+        // Short class axes (across rows) and long ones (the last-axis kernel itself), 2-D to 4-D.
+        tch::manual_seed(21);
+        let opts = (Kind::Float, tch::Device::Cpu);
+        for shape in [vec![128, 8, 4], vec![4, 5, 32, 4], vec![33, 3], vec![7, 1], vec![64, 16], vec![9, 255]] {
+            let x = (Tensor::randn(shape.as_slice(), opts) * 4.0).set_requires_grad(true);
+            let w = Tensor::randn(shape.as_slice(), opts);
+            let pairs = [(softmax_last(&x), x.softmax(-1, Kind::Float)), (log_softmax_last(&x), x.log_softmax(-1, Kind::Float))];
+            for (i, (ours, eager)) in pairs.iter().enumerate() {
+                assert_eq!(ours.size(), shape);
+                let gap = (ours - eager).abs().max().double_value(&[]);
+                assert!(gap <= 1e-6, "{shape:?} form {i}: values differ by {gap}");
+                let g1 = Tensor::run_backward(&[(ours * &w).sum(Kind::Float)], &[&x], true, false);
+                let g2 = Tensor::run_backward(&[(eager * &w).sum(Kind::Float)], &[&x], true, false);
+                let gap = (&g1[0] - &g2[0]).abs().max().double_value(&[]);
+                assert!(gap <= 1e-5, "{shape:?} form {i}: gradients differ by {gap}");
+            }
+        }
     }
 
     #[test]

@@ -91,6 +91,9 @@ pub struct Rssm {
     pub embed: i64,
     /// Where the initial state lives.
     pub device: Device,
+    /// Actions are one-hot (a discrete action space), so the core's bound `a / max(1, |a|)` is
+    /// the identity and is skipped; the world model sets it.
+    pub one_hot_actions: bool,
     /// Input layers on deter, stoch and action, each with its norm.
     pub dynin: Vec<(Linear, RmsNorm)>,
     /// Block-linear hidden layers before the gates.
@@ -159,6 +162,7 @@ impl Rssm {
             action,
             embed,
             device: path.device(),
+            one_hot_actions: false,
             dynin,
             dynhid,
             dyngru,
@@ -192,21 +196,37 @@ impl Rssm {
 
     /// The block GRU: next deter `[N, D]` from deter `[N, D]`, stoch `[N, S, K]`, action `[N, A]`.
     pub fn core(&self, deter: &Tensor, stoch: &Tensor, action: &Tensor) -> Tensor {
+        self.core_bounded(deter, stoch, &self.bound_action(action))
+    }
+
+    /// `a / max(1, |a|)` elementwise, the core's action bound; the identity (skipped) for
+    /// one-hot actions (`one_hot_actions`: every entry is 0 or 1).
+    pub fn bound_action(&self, action: &Tensor) -> Tensor {
+        if self.one_hot_actions {
+            return action.shallow_clone();
+        }
+        action / action.abs().clamp_min(1.0).detach()
+    }
+
+    /// [`Rssm::core`] for an action already bounded by [`Rssm::bound_action`].
+    fn core_bounded(&self, deter: &Tensor, stoch: &Tensor, action: &Tensor) -> Tensor {
         let n = deter.size()[0];
         let (d, g) = (self.deter, self.blocks);
-        let action = action / action.abs().clamp_min(1.0).detach();
-        let inputs = [deter.shallow_clone(), stoch.reshape([n, -1]), action];
+        let inputs = [deter.shallow_clone(), stoch.reshape([n, -1]), action.shallow_clone()];
         let xs: Vec<Tensor> = self.dynin.iter().zip(&inputs).map(|((l, norm), x)| norm.forward_silu(&l.forward(x))).collect();
         let x = Tensor::cat(&xs, -1).unsqueeze(1).expand([n, g, -1], false);
         let mut x = Tensor::cat(&[deter.view([n, g, d / g]), x], -1).reshape([n, -1]);
         for (l, norm) in &self.dynhid {
             x = norm.forward_silu(&l.forward(&x));
         }
+        // The gates as strided views `[N, g, D/g]` of the block outputs (no copies); deter seen
+        // the same way, so the update stays elementwise and is flattened once at the end.
         let gates = self.dyngru.forward(&x).view([n, g, 3, d / g]);
-        let reset = gates.select(2, 0).reshape([n, d]).sigmoid();
-        let cand = (reset * gates.select(2, 1).reshape([n, d])).tanh();
-        let update = (gates.select(2, 2).reshape([n, d]) - 1.0).sigmoid();
-        &update * cand + (1.0 - &update) * deter
+        let reset = gates.select(2, 0).sigmoid();
+        let cand = (reset * gates.select(2, 1)).tanh();
+        let update = (gates.select(2, 2) - 1.0).sigmoid();
+        let next: Tensor = &update * cand + (1.0 - &update) * deter.view([n, g, d / g]);
+        next.reshape([n, d])
     }
 
     /// Prior logits `[.., S, K]` from deter `[.., D]`.
@@ -268,11 +288,17 @@ impl Rssm {
         let n = state.deter.size()[0];
         self.check_action(action, n);
         assert_eq!(is_first.size(), vec![n], "Rssm: expected is_first [{n}]");
-        let keep: Tensor = 1.0 - is_first.to_kind(Kind::Float);
+        self.observe_deter_kept(state, &self.bound_action(action), &keep_mask(is_first))
+    }
+
+    /// The next deter from `state`, a bounded `action [N, A]` and `keep [N]` (0 where the step
+    /// is first, so state and action are zeroed; the bound of a zero is zero).
+    fn observe_deter_kept(&self, state: &RssmState, action: &Tensor, keep: &Tensor) -> Tensor {
+        let n = state.deter.size()[0];
         let deter = &state.deter * keep.view([n, 1]);
         let stoch = &state.stoch * keep.view([n, 1, 1]);
         let action = action * keep.view([n, 1]);
-        self.core(&deter, &stoch, &action)
+        self.core_bounded(&deter, &stoch, &action)
     }
 
     fn check_action(&self, action: &Tensor, n: i64) {
@@ -288,8 +314,10 @@ impl Rssm {
         assert_eq!(is_first.size(), vec![b, t], "Rssm::observe: expected is_first [{b}, {t}]");
         let mut state = start.shallow_clone();
         let mut posts = Vec::with_capacity(t as usize);
+        // Elementwise, so bounded and masked once for the whole sequence.
+        let (actions, keep) = (self.bound_action(actions), keep_mask(is_first));
         for i in 0..t {
-            let deter = self.observe_deter(&state, &actions.select(1, i), &is_first.select(1, i));
+            let deter = self.observe_deter_kept(&state, &actions.select(1, i), &keep.select(1, i));
             let logits = self.post_logits(&deter, &embeds.select(1, i));
             state = RssmState { deter, stoch: self.sample(&logits), logits };
             posts.push(state.shallow_clone());
@@ -322,6 +350,11 @@ impl Rssm {
     pub fn kl_loss(&self, post_logits: &Tensor, prior_logits: &Tensor) -> (Tensor, Tensor) {
         kl_loss(post_logits, prior_logits, self.unimix, self.free_nats)
     }
+}
+
+/// `1 − is_first` as f32: the factor that zeroes the state and action of a first step.
+fn keep_mask(is_first: &Tensor) -> Tensor {
+    1.0 - is_first.to_kind(Kind::Float)
 }
 
 /// `(dyn, rep)` = `(max(f, Σ_s KL(sg(q_s) ‖ p_s)), max(f, Σ_s KL(q_s ‖ sg(p_s))))` for posterior and
@@ -421,5 +454,42 @@ mod tests {
         assert_eq!((&a.logits - &b.logits).abs().max().double_value(&[]), 0.0);
         let (c, _) = rssm.obs_step(&busy, &Tensor::ones([1, 2], opts), &e, &Tensor::from_slice(&[false]));
         assert!((&a.deter - &c.deter).abs().max().double_value(&[]) > 0.0);
+    }
+
+    #[test]
+    fn the_core_is_bit_for_bit_the_form_it_replaced_and_one_hot_actions_skip_only_an_identity() {
+        // The form before: the action bounded inside, each gate copied out to [N, D].
+        tch::manual_seed(8);
+        let (_vs, mut rssm) = tiny(3, 6);
+        let opts = (Kind::Float, Device::Cpu);
+        let n = 5;
+        let deter = Tensor::randn([n, 64], opts);
+        let stoch = rssm.sample(&Tensor::randn([n, 8, 4], opts));
+        let before = |action: &Tensor| {
+            let (d, g) = (rssm.deter, rssm.blocks);
+            let action = action / action.abs().clamp_min(1.0).detach();
+            let inputs = [deter.shallow_clone(), stoch.reshape([n, -1]), action];
+            let xs: Vec<Tensor> = rssm.dynin.iter().zip(&inputs).map(|((l, norm), x)| norm.forward_silu(&l.forward(x))).collect();
+            let x = Tensor::cat(&xs, -1).unsqueeze(1).expand([n, g, -1], false);
+            let mut x = Tensor::cat(&[deter.view([n, g, d / g]), x], -1).reshape([n, -1]);
+            for (l, norm) in &rssm.dynhid {
+                x = norm.forward_silu(&l.forward(&x));
+            }
+            let gates = rssm.dyngru.forward(&x).view([n, g, 3, d / g]);
+            let reset = gates.select(2, 0).reshape([n, d]).sigmoid();
+            let cand = (reset * gates.select(2, 1).reshape([n, d])).tanh();
+            let update = (gates.select(2, 2).reshape([n, d]) - 1.0).sigmoid();
+            &update * cand + (1.0 - &update) * &deter
+        };
+        let same = |a: &Tensor, b: &Tensor| assert!(a.equal(b), "max difference {}", (a - b).abs().max().double_value(&[]));
+        // Continuous actions, some beyond the bound.
+        let wide = Tensor::randn([n, 3], opts) * 2.0;
+        same(&rssm.core(&deter, &stoch, &wide), &before(&wide));
+        // One-hot actions (and a zero row, as after is_first): the skipped bound changes nothing.
+        let onehot = Tensor::from_slice(&[1.0f32, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]).view([n, 3]);
+        let bounded = rssm.core(&deter, &stoch, &onehot);
+        rssm.one_hot_actions = true;
+        same(&rssm.core(&deter, &stoch, &onehot), &bounded);
+        same(&bounded, &before(&onehot));
     }
 }

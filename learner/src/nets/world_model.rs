@@ -61,7 +61,8 @@ impl WorldModel {
     /// rew, con}`.
     pub fn new(path: &nn::Path, preset: &Preset, obs: &ObsSpace, act: &ActSpace) -> WorldModel {
         let encoder = Encoder::new(path / "enc", obs, preset);
-        let rssm = Rssm::new(path / "rssm", preset, act.dim(), encoder.embed);
+        let mut rssm = Rssm::new(path / "rssm", preset, act.dim(), encoder.embed);
+        rssm.one_hot_actions = matches!(act, ActSpace::Discrete(_));
         let decoder = Decoder::new(path / "dec", obs, preset);
         let feat = rssm.feat_dim();
         let reward = TwoHotHead::new(path / "rew", feat, preset.units, preset.rew_layers);
