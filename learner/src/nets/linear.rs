@@ -108,6 +108,29 @@ impl BlockLinear {
     }
 }
 
+impl BlockLinear {
+    /// [`BlockLinear::forward`] of `[own_k, shared]` per block without building that input:
+    /// `own [N, g, a]` (block `k`'s own features) and `shared [N, c]` (the same for every
+    /// block), `a + c = in/g`. Block `k`'s weight rows are its `a` own inputs then the `c`
+    /// shared ones, so `y_k = own_k W_k[..a] + shared W_k[a..] + b_k`: the shared part is one
+    /// dense GEMM `[N, c] × [c, g·out/g]` for all blocks, the own part one batched GEMM. The
+    /// RSSM core's input is this shape (`c` = three hidden widths, the same for each of the `g`
+    /// blocks), whose concatenated form repeats `shared` `g` times in memory. Equal to the
+    /// concatenated form within rounding (the sum is split in two). Returns `[N, out]`.
+    pub fn forward_shared(&self, own: &Tensor, shared: &Tensor) -> Tensor {
+        let w = self.weight.size();
+        let (g, i, o) = (w[0], w[1], w[2]);
+        let (n, a) = (own.size()[0], own.size()[2]);
+        let c = shared.size()[1];
+        assert_eq!(own.size(), vec![n, g, a], "BlockLinear::forward_shared: own must be [N, {g}, a]");
+        assert_eq!(shared.size(), vec![n, i - a], "BlockLinear::forward_shared: shared must be [{n}, {}]", i - a);
+        let w_own = self.weight.narrow(1, 0, a);
+        let w_shared = self.weight.narrow(1, a, c).permute([1, 0, 2]).reshape([c, g * o]);
+        let y = self.bias.addmm(shared, &w_shared).view([n, g, o]).transpose(0, 1);
+        y.baddbmm(&own.transpose(0, 1), &w_own, 1.0, 1.0).transpose(0, 1).reshape([n, g * o])
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,6 +176,34 @@ mod tests {
             for (a, b) in g1.iter().zip(&g2) {
                 assert!(close(&flat(a), &flat(b)));
             }
+        }
+    }
+
+    #[test]
+    fn the_shared_input_form_equals_the_concatenated_block_input_within_rounding_values_and_gradients() {
+        // The RSSM core's shapes at size1m (8 blocks of 64 own + 192 shared inputs), fewer rows.
+        tch::manual_seed(12);
+        let (n, g, a, c, out) = (40, 8, 64, 192, 512);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let blk = BlockLinear::new(vs.root() / "b", g * (a + c), out, g, 1.0);
+        tch::no_grad(|| blk.bias.shallow_clone().copy_(&Tensor::randn([out], (Kind::Float, Device::Cpu))));
+        let own = Tensor::randn([n, g, a], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let shared = Tensor::randn([n, c], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let concatenated = Tensor::cat(&[own.shallow_clone(), shared.unsqueeze(1).expand([n, g, c], false)], -1).reshape([n, -1]);
+        let (ours, before) = (blk.forward_shared(&own, &shared), blk.forward(&concatenated));
+        let flat = |t: &Tensor| Vec::<f32>::try_from(t.reshape([-1])).unwrap();
+        let close = |a: &Tensor, b: &Tensor, what: &str| {
+            let (a, b) = (flat(a), flat(b));
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-5 * scale), "{what}: beyond rounding");
+        };
+        close(&ours, &before, "values");
+        let w = Tensor::randn([n, out], (Kind::Float, Device::Cpu));
+        let inputs = [&own, &shared, &blk.weight, &blk.bias];
+        let g1 = Tensor::run_backward(&[(&ours * &w).sum(Kind::Float)], &inputs, false, false);
+        let g2 = Tensor::run_backward(&[(&before * &w).sum(Kind::Float)], &inputs, false, false);
+        for (what, (x, y)) in ["own", "shared", "weight", "bias"].iter().zip(g1.iter().zip(&g2)) {
+            close(x, y, what);
         }
     }
 

@@ -214,14 +214,26 @@ impl Rssm {
         let (d, g) = (self.deter, self.blocks);
         let inputs = [deter.shallow_clone(), stoch.reshape([n, -1]), action.shallow_clone()];
         let xs: Vec<Tensor> = self.dynin.iter().zip(&inputs).map(|((l, norm), x)| norm.forward_silu(&l.forward(x))).collect();
-        let x = Tensor::cat(&xs, -1).unsqueeze(1).expand([n, g, -1], false);
-        let mut x = Tensor::cat(&[deter.view([n, g, d / g]), x], -1).reshape([n, -1]);
-        for (l, norm) in &self.dynhid {
-            x = norm.forward_silu(&l.forward(&x));
-        }
+        // Block k's input is [h_k, x], x the same for every block: the first block layer takes
+        // the two parts apart (BlockLinear::forward_shared) instead of g copies of x.
+        let (own, shared) = (deter.view([n, g, d / g]), Tensor::cat(&xs, -1));
+        let gates = match self.dynhid.split_first() {
+            Some(((first, norm), rest)) => {
+                let x = norm.forward_silu(&first.forward_shared(&own, &shared));
+                self.dyngru.forward(&rest.iter().fold(x, |x, (l, norm)| norm.forward_silu(&l.forward(&x))))
+            }
+            None => self.dyngru.forward_shared(&own, &shared),
+        };
+        self.gru_update(&gates, deter)
+    }
+
+    /// `h' = z̃ ⊙ c + (1 − z̃) ⊙ h` from the gate pre-activations `[N, 3D]` (module header).
+    fn gru_update(&self, gates: &Tensor, deter: &Tensor) -> Tensor {
+        let n = deter.size()[0];
+        let (d, g) = (self.deter, self.blocks);
         // The gates as strided views `[N, g, D/g]` of the block outputs (no copies); deter seen
         // the same way, so the update stays elementwise and is flattened once at the end.
-        let gates = self.dyngru.forward(&x).view([n, g, 3, d / g]);
+        let gates = gates.view([n, g, 3, d / g]);
         let reset = gates.select(2, 0).sigmoid();
         let cand = (reset * gates.select(2, 1)).tanh();
         let update = (gates.select(2, 2) - 1.0).sigmoid();
@@ -457,8 +469,10 @@ mod tests {
     }
 
     #[test]
-    fn the_core_is_bit_for_bit_the_form_it_replaced_and_one_hot_actions_skip_only_an_identity() {
-        // The form before: the action bounded inside, each gate copied out to [N, D].
+    fn the_core_equals_the_form_it_replaced_and_one_hot_actions_skip_only_an_identity() {
+        // The form before: the action bounded inside, the block input concatenated (x repeated
+        // for every block), each gate copied out to [N, D]. Equal within rounding (the first
+        // block layer sums its two parts apart); the skipped bound changes no bit.
         tch::manual_seed(8);
         let (_vs, mut rssm) = tiny(3, 6);
         let opts = (Kind::Float, Device::Cpu);
@@ -482,14 +496,15 @@ mod tests {
             &update * cand + (1.0 - &update) * &deter
         };
         let same = |a: &Tensor, b: &Tensor| assert!(a.equal(b), "max difference {}", (a - b).abs().max().double_value(&[]));
+        let close = |a: &Tensor, b: &Tensor| assert!((a - b).abs().max().double_value(&[]) < 1e-6, "max difference {}", (a - b).abs().max().double_value(&[]));
         // Continuous actions, some beyond the bound.
         let wide = Tensor::randn([n, 3], opts) * 2.0;
-        same(&rssm.core(&deter, &stoch, &wide), &before(&wide));
+        close(&rssm.core(&deter, &stoch, &wide), &before(&wide));
         // One-hot actions (and a zero row, as after is_first): the skipped bound changes nothing.
         let onehot = Tensor::from_slice(&[1.0f32, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]).view([n, 3]);
         let bounded = rssm.core(&deter, &stoch, &onehot);
         rssm.one_hot_actions = true;
         same(&rssm.core(&deter, &stoch, &onehot), &bounded);
-        same(&bounded, &before(&onehot));
+        close(&bounded, &before(&onehot));
     }
 }
