@@ -28,7 +28,7 @@ int64_t grain_rows(int64_t n) { return std::max<int64_t>(1, at::internal::GRAIN_
 
 // Σ_j f(j) over 0 ≤ j < n in 8 interleaved partial sums (a loop the compiler vectorises).
 template <typename F>
-float lane_sum(int64_t n, F f) {
+__attribute__((always_inline)) inline float lane_sum(int64_t n, F f) {
   float acc[8] = {0, 0, 0, 0, 0, 0, 0, 0};
   int64_t j = 0;
   for (; j + 8 <= n; j += 8)
@@ -37,17 +37,42 @@ float lane_sum(int64_t n, F f) {
   return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
 }
 
-// u = x · r · g and r = rsqrt(mean(x²) + eps) per row, for x [m, n].
-void norm_rows(const float* x, const float* g, float eps, int64_t m, int64_t n, float* u, float* r) {
-  at::parallel_for(0, m, grain_rows(n), [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      const float* xi = x + i * n;
-      float ri = 1.0f / std::sqrt(lane_sum(n, [&](int64_t j) { return xi[j] * xi[j]; }) / float(n) + eps);
-      r[i] = ri;
-      float* ui = u + i * n;
-      for (int64_t j = 0; j < n; ++j) ui[j] = (xi[j] * ri) * g[j];
+// Hot loops are compiled for AVX-512, AVX2 + FMA and the baseline, picked at load time (GCC
+// function multiversioning), so the binary runs on any x86-64 and vectorises where it can.
+#define TANDEM_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+
+// u = x · r · g and r = rsqrt(mean(x²) + eps) for rows [begin, end) of x [m, n].
+TANDEM_CLONES
+void norm_rows(const float* __restrict x, const float* __restrict g, float eps, int64_t begin, int64_t end, int64_t n, float* __restrict u,
+               float* __restrict r) {
+  for (int64_t i = begin; i < end; ++i) {
+    const float* xi = x + i * n;
+    float ri = 1.0f / std::sqrt(lane_sum(n, [&](int64_t j) { return xi[j] * xi[j]; }) / float(n) + eps);
+    r[i] = ri;
+    float* ui = u + i * n;
+    for (int64_t j = 0; j < n; ++j) ui[j] = (xi[j] * ri) * g[j];
+  }
+}
+
+// The backward of rows [begin, end): du = dy · silu'(u), silu'(u) = s (1 + u (1 − s)) with
+// s = σ(u); with xhat = x r: the gain's per-row gradient du · xhat, and dxhat = du · g,
+// dx = r (dxhat − xhat · mean(dxhat · xhat)).
+TANDEM_CLONES
+void backward_rows(const float* __restrict x, const float* __restrict g, const float* __restrict u, const float* __restrict r,
+                   const float* __restrict s, const float* __restrict dy, int64_t begin, int64_t end, int64_t n, float* __restrict dx,
+                   float* __restrict dg_rows) {
+  for (int64_t i = begin; i < end; ++i) {
+    const int64_t o = i * n;
+    const float ri = r[i];
+    for (int64_t j = 0; j < n; ++j) {
+      const float sj = s[o + j];
+      const float du = dy[o + j] * (sj * (1.0f + u[o + j] * (1.0f - sj)));
+      dg_rows[o + j] = du * (x[o + j] * ri);
+      dx[o + j] = du * g[j];
     }
-  });
+    const float mean = lane_sum(n, [&](int64_t j) { return dx[o + j] * (x[o + j] * ri); }) / float(n);
+    for (int64_t j = 0; j < n; ++j) dx[o + j] = ri * (dx[o + j] - x[o + j] * ri * mean);
+  }
 }
 
 class RmsSilu : public torch::autograd::Function<RmsSilu> {
@@ -59,7 +84,9 @@ class RmsSilu : public torch::autograd::Function<RmsSilu> {
     at::Tensor u = at::empty_like(x);
     at::Tensor r = at::empty({m}, x.options());
     at::Tensor gc = g.contiguous();
-    norm_rows(x.data_ptr<float>(), gc.data_ptr<float>(), float(eps), m, n, u.data_ptr<float>(), r.data_ptr<float>());
+    const float *px = x.data_ptr<float>(), *pg = gc.data_ptr<float>();
+    float *pu = u.data_ptr<float>(), *pr = r.data_ptr<float>();
+    at::parallel_for(0, m, grain_rows(n), [&](int64_t begin, int64_t end) { norm_rows(px, pg, float(eps), begin, end, n, pu, pr); });
     ctx->save_for_backward({x, gc, u, r});
     return at::silu(u);
   }
@@ -76,22 +103,7 @@ class RmsSilu : public torch::autograd::Function<RmsSilu> {
     const float *px = x.data_ptr<float>(), *pg = g.data_ptr<float>(), *pu = u.data_ptr<float>(), *pr = r.data_ptr<float>();
     const float *ps = s.data_ptr<float>(), *pdy = dy.data_ptr<float>();
     float *pdx = dx.data_ptr<float>(), *pdg = dg_rows.data_ptr<float>();
-    at::parallel_for(0, m, grain_rows(n), [&](int64_t begin, int64_t end) {
-      for (int64_t i = begin; i < end; ++i) {
-        const int64_t o = i * n;
-        const float ri = pr[i];
-        // du = dy · silu'(u), silu'(u) = s (1 + u (1 − s)); with xhat = x r: dg row = du · xhat,
-        // dxhat = du · g, dx = r (dxhat − xhat · mean(dxhat · xhat)).
-        for (int64_t j = 0; j < n; ++j) {
-          const float sj = ps[o + j];
-          const float du = pdy[o + j] * (sj * (1.0f + pu[o + j] * (1.0f - sj)));
-          pdg[o + j] = du * (px[o + j] * ri);
-          pdx[o + j] = du * pg[j];
-        }
-        const float mean = lane_sum(n, [&](int64_t j) { return pdx[o + j] * (px[o + j] * ri); }) / float(n);
-        for (int64_t j = 0; j < n; ++j) pdx[o + j] = ri * (pdx[o + j] - px[o + j] * ri * mean);
-      }
-    });
+    at::parallel_for(0, m, grain_rows(n), [&](int64_t begin, int64_t end) { backward_rows(px, pg, pu, pr, ps, pdy, begin, end, n, pdx, pdg); });
     at::Tensor dg = dg_rows.view({m, n}).sum(0);
     return {dx.view(grads[0].sizes()), dg, at::Tensor()};
   }
