@@ -215,13 +215,15 @@ fn plan2explore_collects_with_the_exploration_policy_and_evaluates_the_task_poli
 fn an_evaluation_longer_than_the_action_timeout_holds_the_train_slots_instead_of_losing_them() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // The train slots wait while an evaluation runs; its episodes on one eval slot take
-    // seconds (400 corridor episodes: ~4 s), beyond this action timeout of 2 s (1 s was too short
-    // for a policy answer on a machine busy with other work: leases timed out while acting).
+    // seconds, beyond this action timeout of 2 s (1 s was too short for a policy answer on a
+    // machine busy with other work: leases timed out while acting). 1000 corridor episodes: ~4 s
+    // with the learner of 2026-12-25 on a fast part, ~10 s on the slower ones (400 became too few
+    // when the policy call got faster: 1.6–1.7 s).
     let exp = Experiment::new("hold").with_sets(&["actor.action_timeout_ms=2000"]);
     let server = exp.server();
     let actor = exp.actor();
     let long_eval =
-        ["--set", "learner.eval_every_env_steps=300", "--set", "learner.eval_episodes=400", "--set", "learner.eval_slots=1", "--max-env-steps", "650"];
+        ["--set", "learner.eval_every_env_steps=300", "--set", "learner.eval_episodes=1000", "--set", "learner.eval_slots=1", "--max-env-steps", "650"];
     let summary = last_json("learner run", &exp.learner(&long_eval).finish(Duration::from_secs(600)));
     actor.interrupt();
     let served = last_json("actor serve", &actor.finish(Duration::from_secs(30)));
@@ -229,7 +231,7 @@ fn an_evaluation_longer_than_the_action_timeout_holds_the_train_slots_instead_of
     server.finish(Duration::from_secs(30));
 
     let evals: Vec<serde_json::Value> = exp.metrics().into_iter().filter(|m| m["kind"] == "eval").collect();
-    assert!(evals.len() >= 2 && evals.iter().all(|e| e["episodes"] == 400), "{evals:?}");
+    assert!(evals.len() >= 2 && evals.iter().all(|e| e["episodes"] == 1000), "{evals:?}");
     let longest = evals.iter().map(|e| e["eval_seconds"].as_f64().unwrap()).fold(0.0, f64::max);
     assert!(longest > 2.0, "an evaluation must outlast the action timeout (2 s) for this test to mean anything: {evals:?}");
     assert_eq!(served["leases_action_timeout"], 0, "the train lease was lost to the action timeout: {served}");
