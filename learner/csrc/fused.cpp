@@ -4,8 +4,9 @@
 // `rms_silu(x, g, eps)`: `silu(x · rsqrt(mean(x²) + eps) · g)` over the last axis of a float32 CPU
 // tensor — the RMSNorm + SiLU that ends every dense and convolutional layer of DreamerV3. Eager
 // libtorch runs it as 7 kernels forward and ~7 autograd nodes backward; here it is one pass plus
-// ATen's vectorised SiLU forward, and one node of two passes plus ATen's sigmoid backward. Rows
-// are independent, so the result does not depend on the thread count.
+// ATen's vectorised SiLU forward, and one node backward: ATen's sigmoid, one pass over the rows
+// and ATen's column sum for the gain. The passes treat rows independently, so how rows are split
+// over threads changes none of their results.
 //
 // Every entry point catches C++ exceptions: on failure it returns null and leaves the message
 // for `tandem_last_error`.
